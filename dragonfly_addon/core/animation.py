@@ -1,0 +1,201 @@
+"""Key-frame animation data: channels of keys, per-bone tracks, and takes (the thesis's animation takes).
+
+A take's key times are seconds on the take's own clock; ``start`` and ``duration`` frame the clip and the loop
+mode says what happens outside it. Treat instances as immutable: build new ones (``dataclasses.replace``) to edit,
+because sampling caches a compiled, packed form of each take.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import DragonflyValidationError
+from .transforms import quat_normalize
+
+
+class Interpolation(enum.IntEnum):
+    """How a channel is evaluated between keys."""
+
+    STEP = 0  #: the preceding key (the thesis's "last, preceding key-frame"); glTF STEP
+    NEAREST = 1  #: the closest key (the thesis's "closest key-frame"); ties take the later key
+    LINEAR = 2  #: lerp; shortest-path slerp for rotations, normalised
+    CUBICSPLINE = 3  #: glTF's cubic Hermite spline with per-key in/out tangents (per second)
+
+
+class LoopMode(enum.IntEnum):
+    """What a take does before ``start`` and after ``start + duration``."""
+
+    CLAMP = 0  #: hold the first / last pose
+    REPEAT = 1  #: wrap around
+    PING_PONG = 2  #: play forward, then backward
+
+
+CHANNELS = ("translation", "rotation", "scale")
+CHANNEL_WIDTH = {"translation": 3, "rotation": 4, "scale": 3}
+
+
+@dataclass(eq=False)
+class Channel:
+    """The keys of one property of one bone: ``times`` (K,) strictly increasing, ``values`` (K, C).
+
+    For ``CUBICSPLINE`` ``in_tangents`` and ``out_tangents`` (K, C) are required (glTF's a_k and b_k, in value units
+    per second). Rotation keys of non-cubic channels are normalised on construction.
+    """
+
+    times: np.ndarray
+    values: np.ndarray
+    interpolation: Interpolation = Interpolation.LINEAR
+    in_tangents: np.ndarray | None = None
+    out_tangents: np.ndarray | None = None
+
+    def validate(self, width: int, where: str, is_rotation: bool = False) -> None:
+        self.interpolation = Interpolation(self.interpolation)
+        times = np.asarray(self.times, dtype=np.float64)
+        if times.ndim != 1 or len(times) == 0:
+            raise DragonflyValidationError(f"{where}: times must be a non-empty 1-D array, got shape {times.shape}")
+        bad = np.flatnonzero(~np.isfinite(times))
+        if len(bad):
+            raise DragonflyValidationError(f"{where}: key #{bad[0]} has a non-finite time {times[bad[0]]}")
+        steps = np.flatnonzero(np.diff(times) <= 0)
+        if len(steps):
+            k = steps[0] + 1
+            raise DragonflyValidationError(
+                f"{where}: key times must be strictly increasing; key #{k} at t={times[k]:.6g}s follows "
+                f"t={times[k - 1]:.6g}s")
+        values = self._checked(self.values, width, len(times), where, "values")
+        if self.interpolation == Interpolation.CUBICSPLINE:
+            if self.in_tangents is None or self.out_tangents is None:
+                raise DragonflyValidationError(f"{where}: CUBICSPLINE needs in_tangents and out_tangents")
+            self.in_tangents = self._checked(self.in_tangents, width, len(times), where, "in_tangents")
+            self.out_tangents = self._checked(self.out_tangents, width, len(times), where, "out_tangents")
+        else:
+            self.in_tangents = None
+            self.out_tangents = None
+            if is_rotation:
+                norms = np.linalg.norm(values, axis=-1)
+                zero = np.flatnonzero(norms < 1e-12)
+                if len(zero):
+                    raise DragonflyValidationError(
+                        f"{where}: rotation key at t={times[zero[0]]:.6g}s is a zero quaternion")
+                values = quat_normalize(values)
+        self.times = times
+        self.values = values
+
+    @staticmethod
+    def _checked(array, width: int, count: int, where: str, label: str) -> np.ndarray:
+        array = np.asarray(array, dtype=np.float64)
+        if array.shape != (count, width):
+            raise DragonflyValidationError(f"{where}: {label} expected ({count}, {width}), got {array.shape}")
+        bad = np.flatnonzero(~np.isfinite(array).all(axis=-1))
+        if len(bad):
+            raise DragonflyValidationError(f"{where}: {label} of key #{bad[0]} is not finite")
+        return array
+
+    @property
+    def key_count(self) -> int:
+        return len(self.times)
+
+
+@dataclass(eq=False)
+class Track:
+    """The animation of one bone (by name) in one take: optional translation, rotation and scale channels."""
+
+    bone: str
+    translation: Channel | None = None
+    rotation: Channel | None = None
+    scale: Channel | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.bone, str) or not self.bone:
+            raise DragonflyValidationError(f"track bone must be a non-empty name, got {self.bone!r}")
+        for name in CHANNELS:
+            channel = getattr(self, name)
+            if channel is not None:
+                if not isinstance(channel, Channel):
+                    raise DragonflyValidationError(f"track {self.bone!r}: {name} must be a Channel")
+                channel.validate(CHANNEL_WIDTH[name], f"bone {self.bone!r} {name}", is_rotation=name == "rotation")
+
+    def channels(self):
+        """``(name, channel)`` pairs of the channels present."""
+        return [(name, getattr(self, name)) for name in CHANNELS if getattr(self, name) is not None]
+
+    @property
+    def key_count(self) -> int:
+        return sum(c.key_count for _, c in self.channels())
+
+    def time_range(self) -> tuple[float, float] | None:
+        channels = [c for _, c in self.channels()]
+        if not channels:
+            return None
+        return min(float(c.times[0]) for c in channels), max(float(c.times[-1]) for c in channels)
+
+
+@dataclass(eq=False)
+class Take:
+    """A named clip: tracks (one per animated bone), ``start`` (s), ``duration`` (s), ``loop`` mode.
+
+    ``duration`` defaults to the last key time minus ``start``. ``metadata`` holds free-form notes
+    (for example ``{"baked": True}`` when the bridge had to bake curves the core cannot represent).
+    """
+
+    name: str
+    tracks: list[Track] = field(default_factory=list)
+    start: float = 0.0
+    duration: float | None = None
+    loop: LoopMode = LoopMode.CLAMP
+    metadata: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise DragonflyValidationError(f"take name must be a non-empty string, got {self.name!r}")
+        self.tracks = list(self.tracks)
+        seen = set()
+        for track in self.tracks:
+            if not isinstance(track, Track):
+                raise DragonflyValidationError(f"take {self.name!r}: tracks must be Track objects, got {track!r}")
+            if track.bone in seen:
+                raise DragonflyValidationError(f"take {self.name!r}: bone {track.bone!r} has two tracks")
+            seen.add(track.bone)
+        self.loop = LoopMode(self.loop)
+        self.start = float(self.start)
+        if not np.isfinite(self.start):
+            raise DragonflyValidationError(f"take {self.name!r}: start {self.start} is not finite")
+        if self.duration is None:
+            ends = [r[1] for r in (t.time_range() for t in self.tracks) if r is not None]
+            self.duration = max(0.0, max(ends, default=self.start) - self.start)
+        self.duration = float(self.duration)
+        if not np.isfinite(self.duration) or self.duration < 0:
+            raise DragonflyValidationError(f"take {self.name!r}: duration {self.duration} must be finite and >= 0")
+        self._compiled = None
+
+    @property
+    def end(self) -> float:
+        return self.start + self.duration
+
+    @property
+    def key_count(self) -> int:
+        return sum(t.key_count for t in self.tracks)
+
+    def track(self, bone: str) -> Track | None:
+        for track in self.tracks:
+            if track.bone == bone:
+                return track
+        return None
+
+    def local_time(self, times) -> np.ndarray:
+        """Map clock times (s) into ``[start, start + duration]`` by the loop mode."""
+        u = np.asarray(times, dtype=np.float64) - self.start
+        d = self.duration
+        if d <= 0:
+            u = np.zeros_like(u)
+        elif self.loop == LoopMode.CLAMP:
+            u = np.clip(u, 0.0, d)
+        elif self.loop == LoopMode.REPEAT:
+            u = np.mod(u, d)
+        else:
+            m = np.mod(u, 2.0 * d)
+            u = np.where(m <= d, m, 2.0 * d - m)
+        return self.start + u

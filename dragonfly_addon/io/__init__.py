@@ -1,0 +1,1 @@
+"""Blender scene <-> core model, file formats, File > Import/Export entries."""

@@ -1,0 +1,1 @@
+"""File format readers and writers that need no bpy (BVH, DirectX .x)."""

@@ -1,0 +1,1 @@
+"""Blender operators: read context -> call core/adapter -> write Blender data -> report."""

@@ -1,0 +1,1 @@
+"""N-panel UI (View3D > Sidebar > Dragonfly): layout only, no logic."""

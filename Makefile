@@ -1,0 +1,101 @@
+# Dragonfly: every entry point a person or CI needs. `make test` and `make demo` work on a fresh machine with
+# Python 3.11: they create the virtual environments and tools they need (pinned in requirements.txt) and run.
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+CORE_VENV := .venv-core
+CORE_PY := $(CORE_VENV)/bin/python
+TOOLS := .tools
+VERSION := $(shell sed -n 's/^version *= *"\(.*\)"/\1/p' blender_manifest.toml)
+EXTENSION_ZIP := dist/dragonfly-$(VERSION).zip
+BLENDER_EXT = $(PY) $(VENV)/lib/python3.11/site-packages/bpy/5.0/scripts/addons_core/bl_pkg/cli/blender_ext.py
+PIP_FLAGS := --disable-pip-version-check --quiet
+PACKAGE_SOURCES := $(shell find dragonfly_addon -name '*.py' -not -path '*/__pycache__/*') pyproject.toml
+# Checkers the tests call (Khronos glTF-Validator wrapper, assimp) are found on PATH.
+export PATH := $(CURDIR)/$(TOOLS)/bin:$(PATH)
+export DRAGONFLY_GLTF_VALIDATOR := $(CURDIR)/$(TOOLS)/bin/gltf_validator
+
+.PHONY: help venv core-venv tools test test-core test-blender demo extension bench lint clean
+
+help:
+	@echo "make demo       build the demo dragonfly, edit it, write out/demo/{dragonfly.blend,.dfly,.glb,preview.png}"
+	@echo "make test       every test: core tests in a venv without bpy, then all tests with bpy"
+	@echo "make extension  build and validate $(EXTENSION_ZIP) with Blender's own extension builder"
+	@echo "make bench      run every benchmarks/*.py"
+	@echo "make lint       ruff"
+
+# --- environments --------------------------------------------------------------------------------------------
+# The full environment: pinned deps including bpy, plus this package in editable mode.
+$(VENV)/.stamp: requirements.txt pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install $(PIP_FLAGS) -r requirements.txt
+	$(PY) -m pip install $(PIP_FLAGS) --no-build-isolation --no-deps -e .
+	@touch $@
+
+# The core environment: the same pins without bpy, and a regular (non-editable) `pip install .`, so the core
+# tests exercise the installed package in a Python where bpy cannot be imported.
+$(CORE_VENV)/.stamp: requirements.txt $(PACKAGE_SOURCES)
+	@test -x $(CORE_PY) || $(PYTHON) -m venv $(CORE_VENV)
+	grep -v 'bpy-only' requirements.txt > $(CORE_VENV)/requirements-core.txt
+	$(CORE_PY) -m pip install $(PIP_FLAGS) -r $(CORE_VENV)/requirements-core.txt
+	$(CORE_PY) -m pip install $(PIP_FLAGS) --no-build-isolation --no-deps --force-reinstall .
+	@rm -rf build
+	@touch $@
+
+venv: $(VENV)/.stamp
+core-venv: $(CORE_VENV)/.stamp
+
+# Independent checkers: assimp (Debian package; only when missing and apt is usable as root) and the Khronos
+# glTF-Validator (npm, project-local). Missing checkers make the tests that need them skip, with a reason.
+$(TOOLS)/.stamp: scripts/gltf_validator.cjs
+	@if ! command -v assimp >/dev/null; then \
+	  if command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
+	    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq assimp-utils >/dev/null) \
+	      || echo "warning: could not install assimp-utils; assimp checks will skip"; \
+	  else echo "warning: assimp not found and apt-get unusable; assimp checks will skip"; fi; \
+	fi
+	@mkdir -p $(TOOLS)/bin
+	@if command -v npm >/dev/null; then \
+	  npm install --prefix $(TOOLS) --no-audit --no-fund --silent gltf-validator@2.0.0-dev.3.10 \
+	    && ln -sf ../../scripts/gltf_validator.cjs $(TOOLS)/bin/gltf_validator; \
+	else echo "warning: npm not found; glTF-Validator checks will skip"; fi
+	@touch $@
+
+tools: $(TOOLS)/.stamp
+
+# --- the two commands ----------------------------------------------------------------------------------------
+PYTEST_ARGS ?=
+
+test: test-core test-blender
+
+test-core: $(CORE_VENV)/.stamp $(TOOLS)/.stamp
+	@echo "== core tests, no bpy in this Python (tests needing bpy skip here and run below) =="
+	cd tests && NODE_PATH=$(CURDIR)/$(TOOLS)/node_modules ../$(CORE_PY) -m pytest -q -p no:cacheprovider \
+	  --rootdir=$(CURDIR) -c $(CURDIR)/pyproject.toml $(PYTEST_ARGS) .
+
+test-blender: $(VENV)/.stamp $(TOOLS)/.stamp extension
+	@echo "== all tests, with the bpy module =="
+	NODE_PATH=$(CURDIR)/$(TOOLS)/node_modules $(PY) -m pytest -q $(PYTEST_ARGS)
+
+demo: $(VENV)/.stamp
+	$(PY) scripts/demo.py
+
+# --- packaging, benchmarks, lint -----------------------------------------------------------------------------
+$(EXTENSION_ZIP): $(VENV)/.stamp blender_manifest.toml __init__.py $(PACKAGE_SOURCES)
+	@mkdir -p dist
+	$(BLENDER_EXT) build --source-dir . --output-filepath $@
+	$(BLENDER_EXT) validate $@
+
+extension: $(EXTENSION_ZIP)
+
+bench: $(VENV)/.stamp
+	@set -e; for bench in benchmarks/*.py; do echo "== $$bench =="; $(PY) $$bench; done
+
+lint: $(VENV)/.stamp
+	$(PY) -m ruff check .
+
+clean:
+	rm -rf dist build out .pytest_cache .ruff_cache

@@ -1,0 +1,10 @@
+"""Blender extension entry point (the repository top is the extension's source, beside blender_manifest.toml).
+
+Blender installs the zip as the package ``bl_ext.<repo>.dragonfly``; the add-on itself is its subpackage
+``dragonfly_addon``, which only uses relative imports, so it works under any package name. Outside Blender,
+import ``dragonfly_addon`` (or ``dragonfly_addon.core``) directly; this file is not part of the pip package.
+"""
+
+from .dragonfly_addon import register, unregister
+
+__all__ = ["register", "unregister"]

@@ -1,6 +1,7 @@
 # Dragonfly: every entry point a person or CI needs. `make test` and `make demo` work on a fresh machine with
 # Python 3.11: they create the virtual environments and tools they need (pinned in requirements.txt) and run.
 SHELL := /bin/bash
+.SHELLFLAGS := -o pipefail -c
 .DEFAULT_GOAL := help
 
 PYTHON ?= python3.11
@@ -13,6 +14,7 @@ VERSION := $(shell sed -n 's/^version *= *"\(.*\)"/\1/p' blender_manifest.toml)
 EXTENSION_ZIP := dist/dragonfly-$(VERSION).zip
 BLENDER_EXT = $(PY) $(VENV)/lib/python3.11/site-packages/bpy/5.0/scripts/addons_core/bl_pkg/cli/blender_ext.py
 PIP_FLAGS := --disable-pip-version-check --quiet
+PIP_QUIET := 2>&1 | { grep -v 'is ignored: it is neither a file nor a directory' || true; }
 PACKAGE_SOURCES := $(shell find dragonfly_addon -name '*.py' -not -path '*/__pycache__/*') pyproject.toml
 # Checkers the tests call (Khronos glTF-Validator wrapper, assimp) are found on PATH.
 export PATH := $(CURDIR)/$(TOOLS)/bin:$(PATH)
@@ -31,8 +33,8 @@ help:
 # The full environment: pinned deps including bpy, plus this package in editable mode.
 $(VENV)/.stamp: requirements.txt pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install $(PIP_FLAGS) -r requirements.txt
-	$(PY) -m pip install $(PIP_FLAGS) --no-build-isolation --no-deps -e .
+	$(PY) -m pip install $(PIP_FLAGS) -r requirements.txt $(PIP_QUIET)
+	$(PY) -m pip install $(PIP_FLAGS) --no-build-isolation --no-deps -e . $(PIP_QUIET)
 	@touch $@
 
 # The core environment: the same pins without bpy, and a regular (non-editable) `pip install .`, so the core
@@ -40,8 +42,8 @@ $(VENV)/.stamp: requirements.txt pyproject.toml
 $(CORE_VENV)/.stamp: requirements.txt $(PACKAGE_SOURCES)
 	@test -x $(CORE_PY) || $(PYTHON) -m venv $(CORE_VENV)
 	grep -v 'bpy-only' requirements.txt > $(CORE_VENV)/requirements-core.txt
-	$(CORE_PY) -m pip install $(PIP_FLAGS) -r $(CORE_VENV)/requirements-core.txt
-	$(CORE_PY) -m pip install $(PIP_FLAGS) --no-build-isolation --no-deps --force-reinstall .
+	$(CORE_PY) -m pip install $(PIP_FLAGS) -r $(CORE_VENV)/requirements-core.txt $(PIP_QUIET)
+	$(CORE_PY) -m pip install $(PIP_FLAGS) --no-build-isolation --no-deps --force-reinstall . $(PIP_QUIET)
 	@rm -rf build
 	@touch $@
 
@@ -60,7 +62,9 @@ $(TOOLS)/.stamp: scripts/gltf_validator.cjs
 	@mkdir -p $(TOOLS)/bin
 	@if command -v npm >/dev/null; then \
 	  npm install --prefix $(TOOLS) --no-audit --no-fund --silent gltf-validator@2.0.0-dev.3.10 \
-	    && ln -sf ../../scripts/gltf_validator.cjs $(TOOLS)/bin/gltf_validator; \
+	    && printf '#!/bin/sh\nNODE_PATH="%s" exec node "%s" "$$@"\n' \
+	      "$(CURDIR)/$(TOOLS)/node_modules" "$(CURDIR)/scripts/gltf_validator.cjs" > $(TOOLS)/bin/gltf_validator \
+	    && chmod +x $(TOOLS)/bin/gltf_validator; \
 	else echo "warning: npm not found; glTF-Validator checks will skip"; fi
 	@touch $@
 
@@ -73,12 +77,12 @@ test: test-core test-blender
 
 test-core: $(CORE_VENV)/.stamp $(TOOLS)/.stamp
 	@echo "== core tests, no bpy in this Python (tests needing bpy skip here and run below) =="
-	cd tests && NODE_PATH=$(CURDIR)/$(TOOLS)/node_modules ../$(CORE_PY) -m pytest -q -p no:cacheprovider \
+	cd tests && ../$(CORE_PY) -m pytest -q -p no:cacheprovider \
 	  --rootdir=$(CURDIR) -c $(CURDIR)/pyproject.toml $(PYTEST_ARGS) .
 
 test-blender: $(VENV)/.stamp $(TOOLS)/.stamp extension
 	@echo "== all tests, with the bpy module =="
-	NODE_PATH=$(CURDIR)/$(TOOLS)/node_modules $(PY) -m pytest -q $(PYTEST_ARGS)
+	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 demo: $(VENV)/.stamp
 	$(PY) scripts/demo.py

@@ -746,8 +746,8 @@ class InitManager:
             part.started = True
 
     def stop(self, timeout: float = DEFAULT_STOP_TIMEOUT) -> list[str]:
-        """Stop every started part in reverse order within about ``timeout`` s; returns the names that failed."""
-        deadline = time.perf_counter() + timeout
+        """Stop every started part in reverse order, waiting up to ``timeout`` s for each thread; returns the names
+        that failed or overran (so the whole shutdown is bounded by ``timeout`` times the number of threads)."""
         failed = []
         with self._lock:
             parts = self._parts
@@ -757,7 +757,7 @@ class InitManager:
                 continue
             try:
                 if part.is_thread:
-                    ended = part.stop(timeout=max(0.0, deadline - time.perf_counter()))
+                    ended = part.stop(timeout=timeout)
                 else:
                     ended = part.stop()
                 if ended is False:

@@ -78,7 +78,8 @@ test: test-core test-blender
 test-core: $(CORE_VENV)/.stamp $(TOOLS)/.stamp
 	@echo "== core tests, no bpy in this Python (tests needing bpy skip here and run below) =="
 	cd tests && ../$(CORE_PY) -m pytest -q -p no:cacheprovider \
-	  --rootdir=$(CURDIR) -c $(CURDIR)/pyproject.toml $(PYTEST_ARGS) .
+	  --rootdir=$(CURDIR) -c $(CURDIR)/pyproject.toml $(PYTEST_ARGS) . \
+	  || { status=$$?; [ $$status = 5 ] && echo "(no bpy-free test collected)" || exit $$status; }
 
 test-blender: $(VENV)/.stamp $(TOOLS)/.stamp extension
 	@echo "== all tests, with the bpy module =="

@@ -5,6 +5,9 @@ Blender installs the zip as the package ``bl_ext.<repo>.dragonfly``; the add-on 
 import ``dragonfly_addon`` (or ``dragonfly_addon.core``) directly; this file is not part of the pip package.
 """
 
-from .dragonfly_addon import register, unregister
+# pytest imports this file when it collects the repository as a package, possibly as a top-level module
+# (no parent package) when the checkout's folder name is not an identifier: then there is nothing to re-export.
+if __package__:
+    from .dragonfly_addon import register, unregister
 
-__all__ = ["register", "unregister"]
+    __all__ = ["register", "unregister"]

@@ -7,6 +7,7 @@ seconds. Every job accepts leading batch axes, so one call animates a crowd.
 from .animation import CHANNELS, Channel, Interpolation, LoopMode, Take, Track
 from .blending import AdditiveLayer, BoneOverride, blend, make_additive
 from .bounds import animated_bounding_sphere, bone_spheres, bounding_sphere
+from .dfly import load, save
 from .errors import DragonflyEditError, DragonflyError, DragonflyFormatError, DragonflyValidationError
 from .model import AnimatedModel, Geometry, Material
 from .pose import bind_pose, final_poses, local_matrices, pose_palette, rest_to_root, to_root
@@ -18,6 +19,6 @@ __all__ = [
     "CHANNELS", "AdditiveLayer", "AnimatedModel", "BoneOverride", "Channel", "DragonflyEditError", "DragonflyError",
     "DragonflyFormatError", "DragonflyValidationError", "Geometry", "Interpolation", "LocalPose", "LoopMode",
     "Material", "Skeleton", "Take", "Track", "animated_bounding_sphere", "bind_pose", "blend", "bone_spheres",
-    "bounding_sphere", "compile_take", "final_poses", "local_matrices", "make_additive", "pose_palette",
-    "reorder_parent_first", "rest_to_root", "sample", "skin", "to_root",
+    "bounding_sphere", "compile_take", "final_poses", "load", "local_matrices", "make_additive", "pose_palette",
+    "reorder_parent_first", "rest_to_root", "sample", "save", "skin", "to_root",
 ]

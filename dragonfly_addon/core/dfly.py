@@ -377,7 +377,8 @@ class _Converting:
         return self
 
     def __exit__(self, kind, error, traceback):
-        if isinstance(error, DragonflyError) and not isinstance(error, DragonflyFormatError):
+        # plain ValueErrors too: a core constructor that trips over odd but well-formed data (say, zero vertices)
+        if isinstance(error, (ValueError, TypeError)) and not isinstance(error, DragonflyFormatError):
             raise self.reader.fail(f"{self.what}: {error}", self.offset) from error
         return False
 

@@ -14,10 +14,10 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from dragonfly_addon.core import Channel, Skeleton, Take, Track, pose_palette, sample  # noqa: E402
-from dragonfly_addon.core.runtime import FunctionReceiver, Message, TakePlayer, Thread  # noqa: E402
-from dragonfly_addon.core.transforms import compose  # noqa: E402
-from dragonfly_addon.operators import runtime_bridge as bridge  # noqa: E402
+from dragonfly_addon.core import Channel, Skeleton, Take, Track, pose_palette, sample
+from dragonfly_addon.core.runtime import FunctionReceiver, Message, TakePlayer, Thread
+from dragonfly_addon.core.transforms import compose
+from dragonfly_addon.operators import runtime_bridge as bridge
 
 pytestmark = pytest.mark.blender
 BOUND = 10.0

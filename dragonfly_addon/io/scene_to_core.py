@@ -1,0 +1,703 @@
+"""Blender scene -> core model: an armature, the meshes it deforms and its actions become one AnimatedModel.
+
+Spaces: everything is in the armature's object space. A bone's rest local transform is
+``parent.matrix_local^-1 @ bone.matrix_local``; pose channels (location, rotation, scale) are relative to the rest,
+so the core local transform is ``rest_local @ TRS(channels)``. Because Blender bones are rigid at rest, the core's
+translation is ``rest_t + R_rest @ location``, its rotation ``q_rest * q_channel`` and its scale the channel's scale:
+both maps are linear, so keys and tangents convert exactly.
+
+Curves the core represents exactly (see :mod:`.curves`) become tracks key for key; Blender's linear quaternion
+curves (component-wise lerp, then normalise) become core LINEAR when that differs from slerp by less than
+``bake_tolerance`` radians, otherwise a CUBICSPLINE whose tangents are the slopes (the core then normalises a linear
+blend too, which is exactly what Blender does). Euler / axis-angle curves, easing modes, free Bezier handles,
+F-curve modifiers, bone constraints and drivers are baked at every frame (and every key) and then reduced.
+
+Weights follow Blender's Armature modifier (and the core's rule in :mod:`dragonfly_addon.core.model`): only vertex
+groups named after deforming bones count, weights are divided by their sum, and a vertex whose sum is <= 1e-4 keeps
+its rest position. All influences are kept (the 4 strongest in ``joints``/``weights``, the rest in the extra sets).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from ..core import AnimatedModel, Channel, Geometry, Interpolation, Material, Skeleton, Take, Track
+from ..core.errors import DragonflyError
+from ..core.transforms import decompose, euler_to_quat, quat_multiply, quat_normalize, quat_rotate
+from . import curves as fc
+from .blender_math import matrices_from_blender_buffer, scene_fps, shear_and_scale, wxyz_to_xyzw
+
+_KIND_TO_INTERPOLATION = {fc.KIND_STEP: Interpolation.STEP, fc.KIND_LINEAR: Interpolation.LINEAR,
+                          fc.KIND_CUBIC: Interpolation.CUBICSPLINE}
+
+
+@dataclass
+class ConversionReport:
+    """What :func:`armature_to_model` did: warnings, baked takes, and where each core vertex came from."""
+
+    warnings: list[str] = field(default_factory=list)
+    baked_takes: list[str] = field(default_factory=list)
+    skipped_actions: list[str] = field(default_factory=list)
+    meshes: list[str] = field(default_factory=list)  #: mesh objects merged, in order
+    vertex_object: np.ndarray | None = None  #: (V,) index into ``meshes`` of each core vertex
+    vertex_source: np.ndarray | None = None  #: (V,) that object's vertex index of each core vertex
+    skinning_method: str = "linear"  #: "dual_quaternion" when an Armature modifier preserves volume
+    fps: float = 24.0
+
+    def warn(self, message: str) -> None:
+        self.warnings.append(message)
+
+
+def find_armature(context):
+    """The active armature, or the armature deforming the active mesh; raises DragonflyError saying why not."""
+    obj = context.active_object if context is not None else None
+    if obj is None:
+        raise DragonflyError("no active object: select an armature or a mesh deformed by one")
+    if obj.type == "ARMATURE":
+        return obj
+    if obj.type == "MESH":
+        for modifier in obj.modifiers:
+            if modifier.type == "ARMATURE" and modifier.object is not None:
+                return modifier.object
+        if obj.parent is not None and obj.parent.type == "ARMATURE":
+            return obj.parent
+        raise DragonflyError(f"mesh {obj.name!r} is not deformed by an armature (no Armature modifier or parent)")
+    raise DragonflyError(f"active object {obj.name!r} is a {obj.type.lower()}, not an armature or a skinned mesh")
+
+
+# --- skeleton ------------------------------------------------------------------------------------------------
+
+def _bone_matrices(armature_data) -> np.ndarray:
+    bones = armature_data.bones
+    flat = np.empty(16 * len(bones), dtype=np.float32)
+    bones.foreach_get("matrix_local", flat)
+    return matrices_from_blender_buffer(flat, len(bones))
+
+
+def skeleton_from_armature(armature_obj) -> tuple[Skeleton, np.ndarray]:
+    """The rest skeleton in armature space, and ``order`` (core bone i is Blender bone ``order[i]``)."""
+    bones = armature_obj.data.bones
+    if len(bones) == 0:
+        raise DragonflyError(f"armature {armature_obj.name!r} has no bones")
+    names = [b.name for b in bones]
+    index = {name: i for i, name in enumerate(names)}
+    parents = np.array([index[b.parent.name] if b.parent is not None else -1 for b in bones], dtype=np.int64)
+    matrix_local = _bone_matrices(armature_obj.data)
+    parent_matrix = np.where((parents >= 0)[:, None, None], matrix_local[np.maximum(parents, 0)], np.eye(4))
+    rest_local = np.linalg.inv(parent_matrix) @ matrix_local
+    translations, rotations, _ = decompose(rest_local)
+    skeleton, order = Skeleton.from_unordered(
+        names, parents, rest_translations=translations, rest_rotations=rotations,
+        rest_scales=np.ones((len(names), 3)), inverse_bind=np.linalg.inv(matrix_local))
+    return skeleton, order
+
+
+# --- geometry ------------------------------------------------------------------------------------------------
+
+def deformed_meshes(armature_obj, scene, report: ConversionReport | None = None) -> list:
+    """Mesh objects of ``scene`` deformed by ``armature_obj`` (an enabled Armature modifier or armature parenting)."""
+    found = []
+    for obj in scene.objects:
+        if obj.type != "MESH":
+            continue
+        modifiers = [m for m in obj.modifiers if m.type == "ARMATURE" and m.object == armature_obj]
+        legacy_parent = obj.parent == armature_obj and obj.parent_type == "ARMATURE"
+        if not modifiers and not legacy_parent:
+            if obj.parent == armature_obj and obj.parent_type == "BONE" and report is not None:
+                report.warn(f"mesh {obj.name!r} is parented to bone {obj.parent_bone!r}, not skinned: not converted")
+            continue
+        if modifiers and not any(m.show_viewport for m in modifiers):
+            if report is not None:
+                report.warn(f"mesh {obj.name!r}: its Armature modifier is disabled; mesh not converted")
+            continue
+        found.append(obj)
+    return found
+
+
+def _mesh_influences(obj, mesh, bone_index: dict[str, int], report: ConversionReport):
+    """Per-vertex (bone, weight) pairs as flat arrays: vertex ids, core bone ids, weights.
+
+    Blender 5.0 has no bulk (foreach_get) access to deform weights, so this is the one per-vertex loop of the
+    bridge: a flat comprehension over ``vertex.groups`` (about 0.3 s per 100k vertices).
+    """
+    group_to_bone = np.full(max(len(obj.vertex_groups), 1), -1, dtype=np.int64)
+    for group in obj.vertex_groups:
+        bone = bone_index.get(group.name)
+        if bone is not None:
+            group_to_bone[group.index] = bone
+    if not np.any(group_to_bone >= 0):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    counts = np.fromiter((len(v.groups) for v in mesh.vertices), dtype=np.int64, count=len(mesh.vertices))
+    total = int(counts.sum())
+    pairs = np.fromiter((x for v in mesh.vertices for g in v.groups for x in (g.group, g.weight)),
+                        dtype=np.float64, count=2 * total).reshape(total, 2)
+    vertex = np.repeat(np.arange(len(counts)), counts)
+    group = pairs[:, 0].astype(np.int64)
+    bone = np.where(group < len(group_to_bone), group_to_bone[np.minimum(group, len(group_to_bone) - 1)], -1)
+    keep = (bone >= 0) & (pairs[:, 1] > 0)
+    return vertex[keep], bone[keep], pairs[keep, 1]
+
+
+def _pack_influences(vertex_count: int, vertex, bone, weight):
+    """(V, 4k) joints and weights, strongest first, from flat (vertex, bone, weight) triples."""
+    if len(vertex) == 0:
+        return np.zeros((vertex_count, 4), np.int32), np.zeros((vertex_count, 4))
+    order = np.lexsort((-weight, vertex))
+    vertex, bone, weight = vertex[order], bone[order], weight[order]
+    counts = np.bincount(vertex, minlength=vertex_count)
+    width = max(4, int(-(-counts.max() // 4) * 4))
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(len(vertex)) - starts[vertex]
+    joints = np.zeros((vertex_count, width), np.int32)
+    weights = np.zeros((vertex_count, width))
+    joints[vertex, slot] = bone
+    weights[vertex, slot] = weight
+    return joints, weights
+
+
+def _material_from_blender(material) -> Material:
+    if material is None:
+        return Material(name="default")
+    diffuse = tuple(material.diffuse_color)
+    texture, image = "", None
+    specular = (material.specular_intensity,) * 3
+    power = (1.0 - material.roughness) * 128.0
+    if material.use_nodes and material.node_tree is not None:
+        for node in material.node_tree.nodes:
+            if node.type == "BSDF_PRINCIPLED":
+                color = node.inputs["Base Color"]
+                if not color.is_linked:
+                    diffuse = tuple(color.default_value)
+                for link in color.links:
+                    source = link.from_node
+                    if source.type == "TEX_IMAGE" and source.image is not None:
+                        texture = source.image.name
+                        if source.image.packed_file is not None:
+                            image = bytes(source.image.packed_file.data)
+                break
+    return Material(name=material.name, diffuse=diffuse, specular=specular, specular_power=power,
+                    texture=texture, image=image)
+
+
+def geometry_from_meshes(armature_obj, meshes: list, skeleton: Skeleton, report: ConversionReport):
+    """Merge ``meshes`` into one triangulated core Geometry in armature space, and the materials it uses."""
+    bone_index = {name: i for i, name in enumerate(skeleton.names)}
+    deforming = {b.name for b in armature_obj.data.bones if b.use_deform}
+    bone_index = {name: i for name, i in bone_index.items() if name in deforming}
+    to_armature = np.linalg.inv(np.array(armature_obj.matrix_world, dtype=np.float64))
+    materials: list[Material] = []
+    material_slot: dict = {}
+    parts = []
+    vertex_offset = 0
+    for mesh_number, obj in enumerate(meshes):
+        mesh = obj.data
+        _check_modifiers(obj, armature_obj, report)
+        v_count = len(mesh.vertices)
+        if v_count == 0:
+            report.warn(f"mesh {obj.name!r} has no vertices; skipped")
+            continue
+        matrix = to_armature @ np.array(obj.matrix_world, dtype=np.float64)
+        shear, non_uniform = shear_and_scale(matrix[:3, :3])
+        if shear > 1e-6 or non_uniform:
+            report.warn(f"mesh {obj.name!r}: object transform has {'shear' if shear > 1e-6 else 'non-uniform scale'}"
+                        "; baked into the vertices (normals use the inverse transpose)")
+        if np.linalg.det(matrix[:3, :3]) < 0:
+            report.warn(f"mesh {obj.name!r}: object transform is mirrored (negative scale); triangles flipped")
+        co = np.empty(3 * v_count, dtype=np.float32)
+        mesh.vertices.foreach_get("co", co)
+        co = co.reshape(-1, 3).astype(np.float64)
+        mesh.calc_loop_triangles()
+        t_count = len(mesh.loop_triangles)
+        tri_loops = np.empty(3 * t_count, dtype=np.int32)
+        mesh.loop_triangles.foreach_get("loops", tri_loops)
+        tri_material = np.empty(t_count, dtype=np.int32)
+        mesh.loop_triangles.foreach_get("material_index", tri_material)
+        loop_count = len(mesh.loops)
+        loop_vertex = np.empty(loop_count, dtype=np.int32)
+        mesh.loops.foreach_get("vertex_index", loop_vertex)
+        normals = np.empty(3 * loop_count, dtype=np.float32)
+        mesh.corner_normals.foreach_get("vector", normals)
+        normals = normals.reshape(-1, 3).astype(np.float64)
+        uvs = []
+        for layer in list(mesh.uv_layers)[:2]:
+            uv = np.empty(2 * loop_count, dtype=np.float32)
+            layer.uv.foreach_get("vector", uv)
+            uvs.append(uv.reshape(-1, 2).astype(np.float64))
+        if len(mesh.uv_layers) > 2:
+            report.warn(f"mesh {obj.name!r}: {len(mesh.uv_layers)} UV maps, only the first two are kept")
+        # Global material index of each of this mesh's slots (deduplicated by material datablock).
+        slot_to_global = []
+        slots = list(mesh.materials) or [None]
+        for material in slots:
+            key = material.name if material is not None else f"\0{obj.name}"
+            if key not in material_slot:
+                material_slot[key] = len(materials)
+                materials.append(_material_from_blender(material) if material is not None
+                                 else Material(name=f"{obj.name} (no material)"))
+            slot_to_global.append(material_slot[key])
+        slot_to_global = np.asarray(slot_to_global, dtype=np.int64)
+        corner_loop = tri_loops
+        corner_vertex = loop_vertex[corner_loop]
+        corner_material = slot_to_global[np.clip(np.repeat(tri_material, 3), 0, len(slot_to_global) - 1)]
+        columns = [corner_vertex[:, None].astype(np.float64), corner_material[:, None].astype(np.float64),
+                   normals[corner_loop]] + [uv[corner_loop] for uv in uvs]
+        key = np.ascontiguousarray(np.concatenate(columns, axis=1))
+        # Split vertices where corners differ (UV seams, sharp edges, material borders): unique corner rows.
+        rows = key.view(np.dtype((np.void, key.dtype.itemsize * key.shape[1]))).reshape(-1)
+        _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+        new_vertex = corner_vertex[first]
+        positions = co[new_vertex] @ matrix[:3, :3].T + matrix[:3, 3]
+        normal_matrix = np.linalg.inv(matrix[:3, :3]).T
+        new_normals = normals[corner_loop[first]] @ normal_matrix.T
+        new_normals /= np.maximum(np.linalg.norm(new_normals, axis=1, keepdims=True), 1e-300)
+        triangles = inverse.reshape(-1, 3).astype(np.int64)
+        if np.linalg.det(matrix[:3, :3]) < 0:
+            triangles = triangles[:, ::-1].copy()
+        vertex, bone, weight = _mesh_influences(obj, mesh, bone_index, report)
+        joints, weights = _pack_influences(v_count, vertex, bone, weight)
+        totals = weights.sum(axis=1)
+        if not len(vertex):
+            report.warn(f"mesh {obj.name!r} has no weights for deforming bones of {armature_obj.name!r}: "
+                        f"its {v_count} vertices keep their rest position")
+        else:
+            unweighted = int(np.count_nonzero(totals <= 1e-4))
+            if unweighted:
+                report.warn(f"mesh {obj.name!r}: {unweighted} of {v_count} vertices have no weight (sum <= 1e-4) "
+                            "and keep their rest position, as in Blender")
+        more = int(np.count_nonzero(np.count_nonzero(weights, axis=1) > 4))
+        if more:
+            report.warn(f"mesh {obj.name!r}: {more} vertices have more than 4 influences; kept in extra sets")
+        # Normalise as Blender's modifier does; vertices with a sum <= 1e-4 stay unweighted (zero).
+        safe = np.where(totals > 1e-4, totals, 1.0)[:, None]
+        weights = np.where(totals[:, None] > 1e-4, weights / safe, 0.0)
+        part = {
+            "positions": positions, "normals": new_normals, "indices": triangles + vertex_offset,
+            "joints": joints[new_vertex], "weights": weights[new_vertex],
+            "material": corner_material[first], "object": np.full(len(first), mesh_number),
+            "source": new_vertex, "uvs": [uv[corner_loop[first]] for uv in uvs],
+        }
+        parts.append(part)
+        report.meshes.append(obj.name)
+        vertex_offset += len(first)
+    if not parts:
+        return None, materials
+    width = max(p["joints"].shape[1] for p in parts)
+
+    def widen(array, dtype):
+        return np.pad(array, ((0, 0), (0, width - array.shape[1]))).astype(dtype)
+
+    joints = np.concatenate([widen(p["joints"], np.int32) for p in parts])
+    weights = np.concatenate([widen(p["weights"], np.float64) for p in parts])
+    uv_sets = []
+    for k in range(2):
+        if any(len(p["uvs"]) > k for p in parts):
+            uv_sets.append(np.concatenate([p["uvs"][k] if len(p["uvs"]) > k else np.zeros((len(p["source"]), 2))
+                                           for p in parts]))
+        else:
+            uv_sets.append(None)
+    report.vertex_object = np.concatenate([p["object"] for p in parts])
+    report.vertex_source = np.concatenate([p["source"] for p in parts])
+    geometry = Geometry(
+        positions=np.concatenate([p["positions"] for p in parts]),
+        indices=np.concatenate([p["indices"] for p in parts]),
+        normals=np.concatenate([p["normals"] for p in parts]),
+        uv0=uv_sets[0], uv1=uv_sets[1],
+        joints=joints[:, :4], weights=weights[:, :4],
+        extra_joints=joints[:, 4:] if width > 4 else None, extra_weights=weights[:, 4:] if width > 4 else None,
+        material_indices=np.concatenate([p["material"] for p in parts]))
+    return geometry, materials
+
+
+def _check_modifiers(obj, armature_obj, report: ConversionReport) -> None:
+    for modifier in obj.modifiers:
+        if not modifier.show_viewport:
+            continue
+        if modifier.type == "ARMATURE" and modifier.object == armature_obj:
+            if modifier.use_deform_preserve_volume:
+                report.skinning_method = "dual_quaternion"
+                report.warn(f"mesh {obj.name!r}: Armature modifier preserves volume; skin with "
+                            "method='dual_quaternion' to match Blender")
+            if modifier.use_bone_envelopes:
+                report.warn(f"mesh {obj.name!r}: bone envelopes are not converted (vertex groups only)")
+            if not modifier.use_vertex_groups:
+                report.warn(f"mesh {obj.name!r}: Armature modifier ignores vertex groups; converted weights differ")
+            if modifier.vertex_group:
+                report.warn(f"mesh {obj.name!r}: Armature modifier mask group {modifier.vertex_group!r} ignored")
+        else:
+            report.warn(f"mesh {obj.name!r}: modifier {modifier.name!r} ({modifier.type}) is not converted")
+    if obj.data.shape_keys is not None:
+        report.warn(f"mesh {obj.name!r}: shape keys are not converted (basis positions used)")
+
+
+# --- animation -----------------------------------------------------------------------------------------------
+
+def _channelbag(action, slot):
+    for layer in action.layers:
+        for strip in layer.strips:
+            bag = strip.channelbag(slot)
+            if bag is not None:
+                return bag
+    return None
+
+
+def action_slot_for(armature_obj, action):
+    """The slot of ``action`` that animates ``armature_obj`` (the assigned one, else by name, else the first)."""
+    anim = armature_obj.animation_data
+    if anim is not None and anim.action == action and anim.action_slot is not None:
+        return anim.action_slot
+    object_slots = [s for s in action.slots if s.target_id_type in ("OBJECT", "UNSPECIFIED")]
+    for slot in object_slots:
+        if armature_obj in slot.users():
+            return slot
+    for slot in object_slots:
+        if slot.identifier == "OB" + armature_obj.name:
+            return slot
+    for slot in object_slots:
+        bag = _channelbag(action, slot)
+        if bag is not None and any(c.data_path.startswith("pose.bones[") for c in bag.fcurves):
+            return slot
+    return None
+
+
+def _bone_fcurves(armature_obj, action, slot) -> dict[tuple[str, int], object]:
+    bag = _channelbag(action, slot) if slot is not None else None
+    if bag is None:
+        return {}
+    return {(c.data_path, c.array_index): c for c in bag.fcurves if not c.mute and len(c.keyframe_points)}
+
+
+def armature_actions(armature_obj) -> list:
+    """Actions that animate bones of ``armature_obj``: the assigned one first, then the others in file order."""
+    import bpy
+
+    result = []
+    anim = armature_obj.animation_data
+    if anim is not None and anim.action is not None:
+        result.append(anim.action)
+    names = {f'pose.bones["{bpy.utils.escape_identifier(b.name)}"]' for b in armature_obj.data.bones}
+    for action in bpy.data.actions:
+        if action in result:
+            continue
+        slot = action_slot_for(armature_obj, action)
+        if slot is None:
+            continue
+        curves = _bone_fcurves(armature_obj, action, slot)
+        if any(path.rsplit(".", 1)[0] in names for path, _ in curves):
+            result.append(action)
+    return result
+
+
+def _needs_evaluated_bake(armature_obj) -> str | None:
+    """Why pose channels alone cannot give the pose (constraints, drivers, special inheritance), or None."""
+    for pose_bone in armature_obj.pose.bones:
+        active = [c for c in pose_bone.constraints if c.enabled and c.influence > 0]
+        if active:
+            return f"bone {pose_bone.name!r} has constraint {active[0].name!r}"
+    for bone in armature_obj.data.bones:
+        if bone.inherit_scale != "FULL" or not bone.use_inherit_rotation or not bone.use_local_location:
+            return f"bone {bone.name!r} does not fully inherit its parent's transform"
+    anim = armature_obj.animation_data
+    if anim is not None and any(d.data_path.startswith("pose.bones[") for d in anim.drivers):
+        return "the armature has drivers on pose bones"
+    return None
+
+
+def _frames_to_take_times(frames, fps):
+    return np.asarray(frames, dtype=np.float64) / fps
+
+
+def _exact_or_baked(curves: list[fc.CurveData | None], defaults) -> tuple[fc.ExactChannel | None, np.ndarray | None]:
+    present = [c for c in curves if c is not None]
+    filled = [c if c is not None else fc.CurveData.constant(d) for c, d in zip(curves, defaults)]
+    exact = fc.exact_channel(present) if present else None
+    if exact is not None and len(present) != len(curves):
+        frames = exact.frames
+        values = np.stack([c.evaluate(frames)[0] for c in filled], axis=-1)
+        tangents_out = tangents_in = None
+        if exact.kind == fc.KIND_CUBIC:
+            tangents_out = np.stack([c.evaluate(frames, "right")[1] for c in filled], axis=-1)
+            tangents_in = np.stack([c.evaluate(frames, "left")[1] for c in filled], axis=-1)
+        exact = fc.ExactChannel(exact.kind, frames, values, tangents_in, tangents_out)
+    if not present:
+        frames = np.zeros(1)
+        return fc.ExactChannel(fc.KIND_LINEAR, frames, np.asarray(defaults, dtype=np.float64)[None, :]), None
+    if exact is not None:
+        return exact, None
+    frames = fc.bake_frames(present)
+    values = np.stack([c.evaluate_blender(frames) for c in filled], axis=-1)
+    return None, (frames, values)
+
+
+def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake_tolerance: float = 1e-5,
+                   slot=None, report: ConversionReport | None = None, context=None) -> Take:
+    """One take from ``action`` as it animates ``armature_obj`` (times in seconds = frame / fps).
+
+    ``bake_tolerance`` is in radians for rotations and armature units for translation and scale: it bounds the
+    slerp-vs-Blender difference accepted without baking and the key-frame reduction of baked channels.
+    """
+    import bpy
+
+    report = report if report is not None else ConversionReport(fps=fps)
+    slot = slot if slot is not None else action_slot_for(armature_obj, action)
+    curves = _bone_fcurves(armature_obj, action, slot)
+    why = _needs_evaluated_bake(armature_obj)
+    if why is not None:
+        take = _bake_evaluated(armature_obj, action, slot, skeleton, fps, context or bpy.context)
+        report.warn(f"action {action.name!r}: baked from the evaluated pose because {why}")
+        return _finish_baked(take, bake_tolerance, report, skeleton)
+    index = {name: i for i, name in enumerate(skeleton.names)}
+    tracks = []
+    baked = False
+    rest_t, rest_q = skeleton.rest_translations, skeleton.rest_rotations
+    for pose_bone in armature_obj.pose.bones:
+        name = pose_bone.name
+        bone = index[name]
+        base = f'pose.bones["{bpy.utils.escape_identifier(name)}"]'
+
+        def get(prop, count):
+            found = [curves.get((f"{base}.{prop}", i)) for i in range(count)]
+            return [fc.CurveData.from_fcurve(c) if c is not None else None for c in found]
+
+        for prop in ("location", "rotation_quaternion", "rotation_euler", "rotation_axis_angle", "scale"):
+            for curve in get(prop, 4 if prop in ("rotation_quaternion", "rotation_axis_angle") else 3):
+                if curve is not None and curve.linear_extrapolation:
+                    report.warn(f"action {action.name!r}: bone {name!r} {prop} extrapolates linearly past its keys; "
+                                "the core holds the end keys")
+                    break
+        channels = {}
+        # Channels an action does not key keep the pose bone's current value in Blender, not the rest value.
+        loc = get("location", 3)
+        current_loc = tuple(pose_bone.location)
+        if any(c is not None for c in loc) or any(abs(x) > 0 for x in current_loc):
+            exact, bake = _exact_or_baked(loc, current_loc)
+            channels["translation"] = _translation_channel(exact, bake, rest_t[bone], rest_q[bone], fps)
+            baked |= bake is not None
+        scale = get("scale", 3)
+        current_scale = tuple(pose_bone.scale)
+        if any(c is not None for c in scale) or any(x != 1.0 for x in current_scale):
+            exact, bake = _exact_or_baked(scale, current_scale)
+            channels["scale"] = _vector_channel(exact, bake, fps)
+            baked |= bake is not None
+        mode = pose_bone.rotation_mode
+        if mode == "QUATERNION":
+            rot = get("rotation_quaternion", 4)
+            current = tuple(pose_bone.rotation_quaternion)
+            if any(c is not None for c in rot) or current != (1.0, 0.0, 0.0, 0.0):
+                exact, bake = _exact_or_baked(rot, current)
+                channel, was_baked = _quaternion_channel(exact, bake, rest_q[bone], fps, bake_tolerance)
+                channels["rotation"] = channel
+                baked |= was_baked
+        elif mode == "AXIS_ANGLE":
+            rot = get("rotation_axis_angle", 4)
+            current = tuple(pose_bone.rotation_axis_angle)
+            if any(c is not None for c in rot) or current[0] != 0.0:
+                frames = fc.bake_frames([c for c in rot if c is not None] or [fc.CurveData.constant(0.0)])
+                filled = [c if c is not None else fc.CurveData.constant(d) for c, d in zip(rot, current)]
+                angle_axis = np.stack([c.evaluate_blender(frames) for c in filled], axis=-1)
+                axis = angle_axis[:, 1:]
+                axis = axis / np.where(np.linalg.norm(axis, axis=1, keepdims=True) > 0,
+                                       np.linalg.norm(axis, axis=1, keepdims=True), 1.0)
+                half = 0.5 * angle_axis[:, :1]
+                q = np.concatenate([axis * np.sin(half), np.cos(half)], axis=1)
+                channels["rotation"] = _rotation_from_basis(frames, q, rest_q[bone], fps)
+                baked = True
+        else:
+            rot = get("rotation_euler", 3)
+            current = tuple(pose_bone.rotation_euler)
+            if any(c is not None for c in rot) or any(x != 0.0 for x in current):
+                frames = fc.bake_frames([c for c in rot if c is not None] or [fc.CurveData.constant(0.0)])
+                filled = [c if c is not None else fc.CurveData.constant(d) for c, d in zip(rot, current)]
+                angles = np.stack([c.evaluate_blender(frames) for c in filled], axis=-1)
+                channels["rotation"] = _rotation_from_basis(frames, euler_to_quat(angles, mode), rest_q[bone], fps)
+                baked = True
+        if channels:
+            tracks.append(Track(name, **channels))
+    tracks.sort(key=lambda t: index[t.bone])
+    take = _take_with_range(action, tracks, fps)
+    if baked:
+        return _finish_baked(take, bake_tolerance, report, skeleton)
+    return take
+
+
+def _take_with_range(action, tracks, fps):
+    first, last = (float(x) for x in action.frame_range)
+    ranges = [t.time_range() for t in tracks if t.time_range() is not None]
+    start = min([first / fps] + [r[0] for r in ranges])
+    end = max([last / fps] + [r[1] for r in ranges])
+    return Take(action.name, tracks, start=start, duration=max(0.0, end - start),
+                metadata={"fps": fps, "frame_range": [first, last]})
+
+
+def _translation_channel(exact, bake, rest_t, rest_q, fps) -> Channel:
+    def to_core(v):
+        return rest_t + quat_rotate(rest_q, v)
+
+    def rotate(v):
+        return quat_rotate(rest_q, v) * fps  # per frame -> per second
+
+    if exact is not None:
+        times = exact.frames / fps
+        if exact.kind == fc.KIND_CUBIC:
+            return Channel(times, to_core(exact.values), Interpolation.CUBICSPLINE, rotate(exact.in_tangents),
+                           rotate(exact.out_tangents))
+        return Channel(times, to_core(exact.values), _KIND_TO_INTERPOLATION[exact.kind])
+    frames, values = bake
+    return Channel(frames / fps, to_core(values), Interpolation.LINEAR)
+
+
+def _vector_channel(exact, bake, fps) -> Channel:
+    if exact is not None:
+        times = exact.frames / fps
+        if exact.kind == fc.KIND_CUBIC:
+            return Channel(times, exact.values, Interpolation.CUBICSPLINE, exact.in_tangents * fps,
+                           exact.out_tangents * fps)
+        return Channel(times, exact.values, _KIND_TO_INTERPOLATION[exact.kind])
+    frames, values = bake
+    return Channel(frames / fps, values, Interpolation.LINEAR)
+
+
+def _rotation_from_basis(frames, q_basis_xyzw, rest_q, fps) -> Channel:
+    q = quat_normalize(quat_multiply(rest_q, q_basis_xyzw))
+    # Keep consecutive keys in the same hemisphere so the core's slerp is continuous (the sign is irrelevant).
+    flips = np.concatenate([[False], np.einsum("ki,ki->k", q[1:], q[:-1]) < 0])
+    q = np.where((np.cumsum(flips) % 2 == 1)[:, None], -q, q)
+    return Channel(np.asarray(frames) / fps, q, Interpolation.LINEAR)
+
+
+def _quaternion_channel(exact, bake, rest_q, fps, tolerance) -> tuple[Channel, bool]:
+    if exact is None:
+        frames, values = bake
+        return _rotation_from_basis(frames, wxyz_to_xyzw(values), rest_q, fps), True
+    times = exact.frames / fps
+    raw = wxyz_to_xyzw(exact.values)
+    if np.any(np.linalg.norm(raw, axis=1) < 1e-12):
+        frames = exact.frames
+        return Channel(times, np.tile(rest_q, (len(times), 1)), Interpolation.STEP), False
+    left = quat_multiply(rest_q, raw)  # left multiplication by a unit quaternion: linear and norm-preserving
+    if exact.kind == fc.KIND_STEP:
+        return Channel(times, left, Interpolation.STEP), False
+    if exact.kind == fc.KIND_LINEAR:
+        if fc.linear_quaternion_deviation(exact.values) <= tolerance:
+            return Channel(times, left, Interpolation.LINEAR), False
+        # Blender lerps components and normalises: a cubic with the segment slopes as tangents, exactly.
+        slopes = np.diff(left, axis=0) / np.diff(times)[:, None]
+        out_t = np.concatenate([slopes, slopes[-1:]])
+        in_t = np.concatenate([slopes[:1], slopes])
+        return Channel(times, left, Interpolation.CUBICSPLINE, in_t, out_t), False
+    in_t = quat_multiply(rest_q, wxyz_to_xyzw(exact.in_tangents)) * fps
+    out_t = quat_multiply(rest_q, wxyz_to_xyzw(exact.out_tangents)) * fps
+    return Channel(times, left, Interpolation.CUBICSPLINE, in_t, out_t), False
+
+
+def _finish_baked(take: Take, tolerance: float, report: ConversionReport, skeleton: Skeleton) -> Take:
+    metadata = dict(take.metadata)
+    metadata["baked"] = True
+    take = replace(take, metadata=metadata)
+    try:
+        from ..core import reduction
+    except ImportError:
+        report.warn(f"take {take.name!r}: baked keys kept (no key-frame reduction available)")
+    else:
+        try:
+            result = reduction.reduce(take, tolerance)
+        except TypeError:
+            result = reduction.reduce(take, skeleton, tolerance)
+        reduced = result[0] if isinstance(result, tuple) else result
+        if isinstance(reduced, Take):
+            meta = dict(reduced.metadata)
+            meta["baked"] = True
+            take = replace(reduced, metadata=meta)
+    if take.name not in report.baked_takes:
+        report.baked_takes.append(take.name)
+    return take
+
+
+def _bake_evaluated(armature_obj, action, slot, skeleton: Skeleton, fps: float, context) -> Take:
+    """Bake by letting Blender evaluate the pose (constraints, drivers) at every frame; restores the scene."""
+    scene = context.scene
+    anim = armature_obj.animation_data or armature_obj.animation_data_create()
+    saved = (anim.action, anim.action_slot, scene.frame_current, scene.frame_subframe)
+    first, last = (float(x) for x in action.frame_range)
+    frames = np.arange(np.floor(first), np.ceil(last) + 1.0)
+    count = len(armature_obj.pose.bones)
+    order = [armature_obj.pose.bones.find(name) for name in skeleton.names]
+    parents = skeleton.parents
+    buffer = np.empty(16 * count, dtype=np.float32)
+    poses = np.empty((len(frames), len(order), 4, 4))
+    try:
+        anim.action = action
+        if slot is not None:
+            anim.action_slot = slot
+        for i, frame in enumerate(frames.tolist()):
+            scene.frame_set(int(frame))
+            armature_obj.pose.bones.foreach_get("matrix", buffer)
+            poses[i] = matrices_from_blender_buffer(buffer, count)[order]
+    finally:
+        anim.action = saved[0]
+        if saved[0] is not None and saved[1] is not None:
+            anim.action_slot = saved[1]
+        scene.frame_set(saved[2], subframe=saved[3])
+    parent_pose = np.where((parents >= 0)[None, :, None, None], poses[:, np.maximum(parents, 0)], np.eye(4))
+    local = np.linalg.inv(parent_pose) @ poses
+    translations, rotations, scales = decompose(local)
+    times = frames / fps
+    tracks = []
+    for bone, name in enumerate(skeleton.names):
+        rotation = _rotation_from_basis(frames, rotations[:, bone], np.array([0.0, 0.0, 0.0, 1.0]), fps)
+        tracks.append(Track(name, Channel(times, translations[:, bone]), rotation, Channel(times, scales[:, bone])))
+    return _take_with_range(action, tracks, fps)
+
+
+# --- the whole model -----------------------------------------------------------------------------------------
+
+def armature_to_model(armature_obj, *, context=None, bake_tolerance: float = 1e-5, actions=None,
+                      include_geometry: bool = True) -> tuple[AnimatedModel, ConversionReport]:
+    """``armature_obj``, the meshes it deforms and its actions as one AnimatedModel (armature object space).
+
+    ``actions``: the Actions to convert (default: every action animating this armature's bones, the assigned one
+    first). Reads the scene only; nothing in the .blend changes (except a temporary frame change when baking
+    constraints, restored afterwards). Raises DragonflyError naming the object when it cannot convert.
+    """
+    import bpy
+
+    context = context if context is not None else bpy.context
+    if armature_obj is None or armature_obj.type != "ARMATURE":
+        kind = "nothing" if armature_obj is None else f"{armature_obj.name!r} ({armature_obj.type.lower()})"
+        raise DragonflyError(f"expected an armature object, got {kind}")
+    fps = scene_fps(context.scene)
+    report = ConversionReport(fps=fps)
+    if armature_obj.mode == "EDIT":
+        armature_obj.update_from_editmode()
+    world = np.array(armature_obj.matrix_world, dtype=np.float64)
+    shear, non_uniform = shear_and_scale(world[:3, :3])
+    if shear > 1e-6 or non_uniform:
+        report.warn(f"armature {armature_obj.name!r}: object transform has "
+                    f"{'shear' if shear > 1e-6 else 'non-uniform scale'}; the model is in armature object space, "
+                    "so it is not part of the model")
+    skeleton, _ = skeleton_from_armature(armature_obj)
+    geometry, materials = None, []
+    if include_geometry:
+        meshes = deformed_meshes(armature_obj, context.scene, report)
+        if not meshes:
+            report.warn(f"armature {armature_obj.name!r} deforms no mesh: skeleton-only model")
+        else:
+            geometry, materials = geometry_from_meshes(armature_obj, meshes, skeleton, report)
+    takes = []
+    for action in (armature_actions(armature_obj) if actions is None else list(actions)):
+        slot = action_slot_for(armature_obj, action)
+        if slot is None:
+            report.skipped_actions.append(action.name)
+            report.warn(f"action {action.name!r} has no slot for an object; skipped")
+            continue
+        take = action_to_take(armature_obj, action, skeleton, fps, bake_tolerance=bake_tolerance, slot=slot,
+                              report=report, context=context)
+        if not take.tracks:
+            report.skipped_actions.append(action.name)
+            report.warn(f"action {action.name!r} animates no bone of {armature_obj.name!r}; skipped")
+            continue
+        takes.append(take)
+    model = AnimatedModel(skeleton=skeleton, geometry=geometry, materials=materials, takes=takes,
+                          name=armature_obj.name)
+    return model, report

@@ -671,7 +671,8 @@ def loads(data: bytes | bytearray | memoryview, *, verify_checksums: bool = True
     except TypeError:
         raise _error("header", 0, f"expected bytes, got {type(data).__name__}", source) from None
     try:
-        return _parse(view, verify_checksums, source, progress)
+        with np.errstate(all="ignore"):  # huge but finite values in a damaged file: refused, not warned about
+            return _parse(view, verify_checksums, source, progress)
     except DragonflyFormatError:
         raise
     except DragonflyError as error:  # a core rule the reader did not check itself
@@ -695,13 +696,15 @@ def load(path: str | os.PathLike, *, verify_checksums: bool = True) -> AnimatedM
 
 
 def reseal(data: bytes) -> bytes:
-    """``data`` with every CRC-32 recomputed (tests and fuzzers use it to reach the structural checks).
+    """``data`` with the header's byte count and every CRC-32 recomputed (tests and fuzzers use it to get past
+    those checks to the structural ones).
 
     Best effort: a header or table too damaged to locate the checksums is returned unchanged.
     """
     out = bytearray(data)
     if len(out) < _HEADER.size:
         return bytes(out)
+    struct.pack_into("<Q", out, 16, len(out))
     section_count = struct.unpack_from("<I", out, 24)[0]
     table_end = _HEADER.size + _ENTRY.size * section_count
     if section_count > len(SECTIONS) or table_end > len(out):

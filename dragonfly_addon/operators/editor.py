@@ -1,0 +1,447 @@
+"""The editor's operators (ids fixed for scripts): begin/end editing, pick, transform, key-frames, takes, play, apply.
+
+Scripting contract: ``take`` (name; empty = the active take), ``time`` (seconds; negative = the current frame's
+time), ``bone`` (name; empty = the active bone). Rotations are Euler XYZ in radians; ``relative`` composes the
+rotation after the current delta, adds the translation, multiplies the scale; otherwise the delta is set. The
+operators only gather input, call :mod:`.editor_state` and report; a refused edit reports an ERROR and returns
+``{'CANCELLED'}`` (called from Python, Blender turns an ERROR report into a ``RuntimeError`` carrying the message).
+"""
+
+import time as _time
+
+import bpy
+import numpy as np
+from bpy.props import BoolProperty, FloatProperty, FloatVectorProperty, StringProperty
+
+from ..core.errors import DragonflyError
+from . import editor_state as state
+
+_FAILURES = (DragonflyError, ValueError, RuntimeError, KeyError, ReferenceError)
+
+
+def _poll_editing(cls, context) -> bool:
+    obj = getattr(context, "active_object", None)
+    if obj is None or obj.type != "ARMATURE":
+        cls.poll_message_set("The active object must be an armature")
+        return False
+    if not obj.dragonfly.editing:
+        cls.poll_message_set("Dragonfly is not editing this armature (Begin Editing first)")
+        return False
+    return True
+
+
+class _EditOperator:
+    """Mixin: poll for an edited armature, run ``self.work`` and turn failures into reports."""
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_editing(cls, context)
+
+    def execute(self, context):
+        obj = context.active_object
+        try:
+            message = self.work(context, obj)
+        except _FAILURES as error:
+            self.report({"ERROR"}, str(error))
+            return {"CANCELLED"}
+        if message:
+            self.report({"INFO"}, message)
+        return {"FINISHED"}
+
+
+def _take_prop():
+    return StringProperty(name="Take", description="Take name (empty: the active take)", default="")
+
+
+def _time_prop():
+    return FloatProperty(name="Time", description="Seconds (negative: the current frame's time)", default=-1.0)
+
+
+def _bone_prop():
+    return StringProperty(name="Bone", description="Bone name (empty: the active bone)", default="")
+
+
+def _relative_prop():
+    return BoolProperty(name="Relative", description="Add to the current delta instead of setting it",
+                        default=False)
+
+
+class DRAGONFLY_OT_edit_begin(bpy.types.Operator):
+    """Start editing the active armature with Dragonfly: its actions become the original takes"""
+
+    bl_idname = "dragonfly.edit_begin"
+    bl_label = "Begin Editing"
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    restart: BoolProperty(name="Restart", default=False,
+                          description="If already editing, drop the current delta and start again from the actions")
+
+    @classmethod
+    def poll(cls, context):
+        obj = getattr(context, "active_object", None)
+        if obj is None or obj.type != "ARMATURE":
+            cls.poll_message_set("The active object must be an armature")
+            return False
+        return True
+
+    def execute(self, context):
+        obj = context.active_object
+        if obj.dragonfly.editing and not self.restart:
+            self.report({"ERROR"}, f"already editing {obj.name!r} (End Editing first, or use Restart)")
+            return {"CANCELLED"}
+        if obj.mode == "EDIT":
+            bpy.ops.object.mode_set(mode="POSE")
+        try:
+            if obj.dragonfly.editing:
+                state.end(obj)
+            adapter, warnings = state.begin(context, obj)
+        except _FAILURES as error:
+            self.report({"ERROR"}, str(error))
+            return {"CANCELLED"}
+        for warning in warnings:
+            self.report({"WARNING"}, warning)
+        self.report({"INFO"}, f"editing {obj.name!r}: {len(adapter.take_names)} takes, "
+                              f"{adapter.skeleton.bone_count} bones")
+        return {"FINISHED"}
+
+
+class DRAGONFLY_OT_edit_end(_EditOperator, bpy.types.Operator):
+    """Stop editing: the actions keep the edited animation, Dragonfly's stored original and delta are dropped"""
+
+    bl_idname = "dragonfly.edit_end"
+    bl_label = "End Editing"
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    def work(self, context, obj):
+        _stop_playback(context)
+        adapter = state.load_adapter(obj)
+        _apply_all(context, obj, adapter)
+        state.end(obj)
+        return f"stopped editing {obj.name!r}"
+
+
+class DRAGONFLY_OT_pick_bone(_EditOperator, bpy.types.Operator):
+    """Make the bone under the mouse (or under the given ray) the active bone"""
+
+    bl_idname = "dragonfly.pick_bone"
+    bl_label = "Pick Bone"
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    ray_origin: FloatVectorProperty(name="Ray Origin", size=3, subtype="XYZ", unit="LENGTH",
+                                    description="Ray origin in world space")
+    ray_direction: FloatVectorProperty(name="Ray Direction", size=3, subtype="XYZ",
+                                       description="Ray direction in world space")
+    radius: FloatProperty(name="Bone Radius", default=0.1, min=0.001, max=1.0,
+                          description="Pick radius of a bone, relative to its length")
+
+    def invoke(self, context, event):
+        region, rv3d = context.region, context.region_data
+        if context.area is None or context.area.type != "VIEW_3D" or rv3d is None:
+            return self.execute(context)
+        origin, direction = ray_from_region(region, rv3d, (event.mouse_region_x, event.mouse_region_y))
+        self.ray_origin, self.ray_direction = origin, direction
+        self.radius = context.scene.dragonfly.pick_radius
+        return self.execute(context)
+
+    def work(self, context, obj):
+        if np.linalg.norm(np.array(self.ray_direction)) < 1e-12:
+            raise DragonflyError("no ray: give ray_direction, or invoke from the 3D view")
+        name, distance = state.pick_bone(context, obj, self.ray_origin, self.ray_direction, self.radius)
+        if name is None:
+            raise DragonflyError("no bone under the ray")
+        return f"picked {name!r} at distance {distance:.4g}"
+
+
+def ray_from_region(region, rv3d, coord) -> tuple[tuple, tuple]:
+    """World-space ray through a region pixel (perspective, orthographic and camera views alike)."""
+    from bpy_extras import view3d_utils
+
+    origin = view3d_utils.region_2d_to_origin_3d(region, rv3d, coord)
+    direction = view3d_utils.region_2d_to_vector_3d(region, rv3d, coord)
+    return tuple(origin), tuple(direction)
+
+
+class DRAGONFLY_OT_rotate_bone(_EditOperator, bpy.types.Operator):
+    """Set the delta rotation (Euler XYZ, from the original) of a bone at a key-frame"""
+
+    bl_idname = "dragonfly.rotate_bone"
+    bl_label = "Rotate Bone"
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    take: _take_prop()
+    time: _time_prop()
+    bone: _bone_prop()
+    rotation: FloatVectorProperty(name="Rotation", size=3, subtype="EULER", unit="ROTATION",
+                                  description="Euler XYZ rotation in radians (bone space, after the original)")
+    relative: _relative_prop()
+
+    def work(self, context, obj):
+        return state.transform_bone(context, obj, "rotate", tuple(self.rotation), take=self.take, bone=self.bone,
+                                    time=self.time, relative=self.relative)
+
+
+class DRAGONFLY_OT_scale_bone(_EditOperator, bpy.types.Operator):
+    """Set the delta scale (multiplying the original) of a bone at a key-frame"""
+
+    bl_idname = "dragonfly.scale_bone"
+    bl_label = "Scale Bone"
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    take: _take_prop()
+    time: _time_prop()
+    bone: _bone_prop()
+    scale: FloatVectorProperty(name="Scale", size=3, subtype="XYZ", default=(1.0, 1.0, 1.0),
+                               description="Scale factors (bone space, multiplying the original)")
+    relative: _relative_prop()
+
+    def work(self, context, obj):
+        return state.transform_bone(context, obj, "scale", tuple(self.scale), take=self.take, bone=self.bone,
+                                    time=self.time, relative=self.relative)
+
+
+class DRAGONFLY_OT_translate_bone(_EditOperator, bpy.types.Operator):
+    """Set the delta translation (added to the original, parent space) of a bone at a key-frame"""
+
+    bl_idname = "dragonfly.translate_bone"
+    bl_label = "Translate Bone"
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    take: _take_prop()
+    time: _time_prop()
+    bone: _bone_prop()
+    translation: FloatVectorProperty(name="Translation", size=3, subtype="TRANSLATION", unit="LENGTH",
+                                     description="Offset added to the original translation")
+    relative: _relative_prop()
+
+    def work(self, context, obj):
+        return state.transform_bone(context, obj, "translate", tuple(self.translation), take=self.take,
+                                    bone=self.bone, time=self.time, relative=self.relative)
+
+
+class DRAGONFLY_OT_reset_bone(_EditOperator, bpy.types.Operator):
+    """Reset a bone to its original pose at a key-frame (or at every key-frame)"""
+
+    bl_idname = "dragonfly.reset_bone"
+    bl_label = "Reset Bone"
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    take: _take_prop()
+    time: _time_prop()
+    bone: _bone_prop()
+    all_keys: BoolProperty(name="All Key-frames", default=False, description="Reset at every key-frame of the take")
+
+    def work(self, context, obj):
+        return state.reset_bone(context, obj, take=self.take, bone=self.bone, time=self.time,
+                                all_keys=self.all_keys)
+
+
+class DRAGONFLY_OT_add_keyframe(_EditOperator, bpy.types.Operator):
+    """Add a key-frame to a take: a copy of the pose at that time"""
+
+    bl_idname = "dragonfly.add_keyframe"
+    bl_label = "Add Key-frame"
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    take: _take_prop()
+    time: _time_prop()
+
+    def work(self, context, obj):
+        at = state.add_keyframe(context, obj, take=self.take, time=self.time)
+        return f"added a key-frame at t={at:.4g}s"
+
+
+class DRAGONFLY_OT_delete_keyframe(_EditOperator, bpy.types.Operator):
+    """Delete a key-frame of a take (a take keeps at least one)"""
+
+    bl_idname = "dragonfly.delete_keyframe"
+    bl_label = "Delete Key-frame"
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    take: _take_prop()
+    time: _time_prop()
+
+    def work(self, context, obj):
+        at = state.delete_keyframe(context, obj, take=self.take, time=self.time)
+        return f"deleted the key-frame at t={at:.4g}s"
+
+
+class DRAGONFLY_OT_jump_to_keyframe(_EditOperator, bpy.types.Operator):
+    """Move the current frame to a key-frame of the active take"""
+
+    bl_idname = "dragonfly.jump_to_keyframe"
+    bl_label = "Jump to Key-frame"
+    bl_options = {"REGISTER"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    time: FloatProperty(name="Time", description="Key-frame time in seconds", default=0.0)
+
+    def work(self, context, obj):
+        frame = self.time * obj.dragonfly.fps
+        whole = int(np.floor(frame + 1e-6))
+        context.scene.frame_set(whole, subframe=max(0.0, float(frame - whole)))
+        return ""
+
+
+class DRAGONFLY_OT_create_take(_EditOperator, bpy.types.Operator):
+    """Create a take as a copy of another (with its action) and make it active"""
+
+    bl_idname = "dragonfly.create_take"
+    bl_label = "Copy Take"
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    take: _take_prop()
+    name: StringProperty(name="Name", description="Name of the new take (empty: a unique copy name)", default="")
+
+    def work(self, context, obj):
+        name = state.create_take(context, obj, take=self.take, name=self.name)
+        return f"created take {name!r}"
+
+
+class DRAGONFLY_OT_delete_take(_EditOperator, bpy.types.Operator):
+    """Delete a take and its action (the model keeps at least one take)"""
+
+    bl_idname = "dragonfly.delete_take"
+    bl_label = "Delete Take"
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    take: _take_prop()
+
+    def work(self, context, obj):
+        return f"deleted take {state.delete_take(context, obj, take=self.take)!r}"
+
+
+class DRAGONFLY_OT_rename_take(_EditOperator, bpy.types.Operator):
+    """Rename a take and its action"""
+
+    bl_idname = "dragonfly.rename_take"
+    bl_label = "Rename Take"
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    take: _take_prop()
+    name: StringProperty(name="Name", description="New name", default="")
+
+    def invoke(self, context, event):
+        if not self.name:
+            self.name = state.load_adapter(context.active_object).active_take
+        return context.window_manager.invoke_props_dialog(self)
+
+    def work(self, context, obj):
+        return f"renamed to {state.rename_take(context, obj, take=self.take, name=self.name)!r}"
+
+
+# ----------------------------------------------------------------------------------------------- play / apply
+
+class _Playback:
+    """The running playback (plain Python: nothing of it is saved): its worker thread and pose receiver."""
+
+    thread = None
+    receiver = None
+    object_name = ""
+
+
+def _stop_playback(context) -> bool:
+    from . import runtime_bridge
+
+    was = _Playback.thread is not None
+    if _Playback.receiver is not None:
+        _Playback.receiver.detach()
+    if _Playback.thread is not None:
+        _Playback.thread.stop(timeout=2.0)
+    _Playback.thread = _Playback.receiver = None
+    scene = getattr(context, "scene", None)
+    if scene is not None and hasattr(scene, "dragonfly"):
+        scene.dragonfly.playing = False
+    runtime_bridge.step()  # deliver nothing stale later: the receiver is gone
+    return was
+
+
+def start_playback(context, obj) -> None:
+    """Play the active take: a worker thread samples it, the main thread's loop writes the poses."""
+    from ..core.runtime import TakePlayer, Thread, Timer
+    from . import runtime_bridge
+
+    _stop_playback(context)
+    adapter = state.load_adapter(obj)
+    take = adapter.playing_take(adapter.active_take)
+    start, duration = take.start, take.duration
+    loop = context.scene.dragonfly.loop
+    clock = Timer()
+    offset = max(0.0, state.current_time(context, obj) - start)
+
+    def playback_time() -> float:
+        t = clock.since_start() + offset
+        if duration <= 0:
+            return start
+        return start + (np.mod(t, duration) if loop else min(t, duration))
+
+    main = runtime_bridge.main_thread()
+    receiver = runtime_bridge.PoseReceiver(obj.name, adapter.skeleton, name="dragonfly playback")
+    receiver.attach(main)
+    worker = Thread("dragonfly playback", period=1.0 / 60.0)
+    worker.register_worker(TakePlayer(take, adapter.skeleton, main, receiver.rid, clock=playback_time))
+    runtime_bridge.start_thread(worker)
+    _Playback.thread, _Playback.receiver, _Playback.object_name = worker, receiver, obj.name
+    context.scene.dragonfly.playing = True
+    runtime_bridge.ensure_loop(context)
+
+
+class DRAGONFLY_OT_play(_EditOperator, bpy.types.Operator):
+    """Play the active take in the viewport (again to stop); a worker thread samples, the main thread poses"""
+
+    bl_idname = "dragonfly.play"
+    bl_label = "Play / Stop"
+    bl_options = {"REGISTER"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    stop: BoolProperty(name="Stop", default=False, description="Only stop a running playback")
+
+    def work(self, context, obj):
+        if self.stop or _Playback.thread is not None:
+            stopped = _stop_playback(context)
+            scene = context.scene
+            scene.frame_set(scene.frame_current, subframe=scene.frame_subframe)  # the action's pose again
+            return "stopped" if stopped else ""
+        start_playback(context, obj)
+        return f"playing {state.load_adapter(obj).active_take!r}"
+
+
+def _apply_all(context, obj, adapter) -> None:
+    wm = context.window_manager
+    names = adapter.take_names
+    wm.progress_begin(0, len(names))
+    try:
+        state.write_actions(obj, adapter, names, progress=lambda done, total: wm.progress_update(done))
+        state.show_active_take(obj, adapter)
+    finally:
+        wm.progress_end()
+
+
+class DRAGONFLY_OT_apply(_EditOperator, bpy.types.Operator):
+    """Write every take (original combined with delta) into its action again"""
+
+    bl_idname = "dragonfly.apply"
+    bl_label = "Apply to Actions"
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    def work(self, context, obj):
+        started = _time.perf_counter()
+        adapter = state.load_adapter(obj)
+        _apply_all(context, obj, adapter)
+        return f"applied {len(adapter.take_names)} takes in {_time.perf_counter() - started:.2f}s"
+
+
+classes = (DRAGONFLY_OT_edit_begin, DRAGONFLY_OT_edit_end, DRAGONFLY_OT_pick_bone, DRAGONFLY_OT_rotate_bone,
+           DRAGONFLY_OT_scale_bone, DRAGONFLY_OT_translate_bone, DRAGONFLY_OT_reset_bone, DRAGONFLY_OT_add_keyframe,
+           DRAGONFLY_OT_delete_keyframe, DRAGONFLY_OT_jump_to_keyframe, DRAGONFLY_OT_create_take,
+           DRAGONFLY_OT_delete_take, DRAGONFLY_OT_rename_take, DRAGONFLY_OT_play, DRAGONFLY_OT_apply)
+_register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
+
+
+def register() -> None:
+    _register_classes()
+
+
+def unregister() -> None:
+    try:
+        _stop_playback(bpy.context)
+    except (AttributeError, RuntimeError, ReferenceError):  # restricted context while Blender quits
+        pass
+    _unregister_classes()

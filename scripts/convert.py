@@ -1,0 +1,507 @@
+"""Batch conversion of animated models through Dragonfly: many files, several worker processes, one report.
+
+Run it with the ``bpy`` module or inside Blender (arguments after ``--`` in the second form)::
+
+    python scripts/convert.py IN... --to dfly|glb|gltf|fbx|bvh --out DIR [--jobs N] [--reduce TOL]
+                              [--overwrite] [--report report.json]
+    blender --background --factory-startup --python scripts/convert.py -- IN... --to glb --out DIR
+
+``IN`` are files or folders (searched recursively by extension). Inputs: ``.dfly``, ``.x`` (when the DirectX
+reader is present) and whatever Blender imports (glTF/GLB, FBX, BVH). Each file is converted in a fresh Blender
+state (factory settings) by one of ``--jobs`` worker processes; a file that fails (or crashes or hangs its
+worker) is reported with a one-line reason and the rest go on; the exit code is 1 when any file failed.
+Outputs are written to a temporary folder inside ``--out`` and renamed into place, so a partial file never
+carries the final name; a re-run skips outputs newer than their inputs unless ``--overwrite``.
+
+Workers are separate processes that speak one JSON object per line over their stdin/stdout (their Blender
+chatter goes to a log), started with the same interpreter as the main process: the Blender binary
+(``--background --factory-startup --python convert.py -- --worker``) or this Python with the ``bpy`` module.
+Python's multiprocessing cannot start Blender-binary workers, and a worker that segfaults on a bad file must
+cost that file only, not the pool.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import selectors
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run from a checkout without installing
+    sys.path.insert(0, str(ROOT))
+
+OUTPUT_FORMATS = ("dfly", "glb", "gltf", "fbx", "bvh")
+BLENDER_INPUTS = (".glb", ".gltf", ".fbx", ".bvh")
+PROTOCOL_TAG = "@dragonfly-convert@ "
+
+
+def input_suffixes() -> tuple[str, ...]:
+    """The input extensions this installation can read (``.x`` only once the DirectX reader exists)."""
+    suffixes = (".dfly", *BLENDER_INPUTS)
+    if _directx_module() is not None:
+        suffixes += (".x",)
+    return suffixes
+
+
+def _directx_module():
+    """The bpy-free DirectX ``.x`` reader/writer (``dragonfly_addon.io.formats.directx_x``), when present."""
+    try:
+        from dragonfly_addon.io.formats import directx_x
+    except ImportError:
+        return None
+    return directx_x
+
+
+# --- planning (main process, no bpy) -----------------------------------------------------------------------
+
+@dataclass
+class Job:
+    source: str
+    output: str
+    to: str
+    reduce: float | None = None
+
+
+@dataclass
+class Result:
+    source: str
+    output: str
+    status: str  # converted | skipped | failed
+    seconds: float = 0.0
+    output_bytes: int = 0
+    reason: str = ""
+    notes: list[str] = field(default_factory=list)
+
+
+def find_inputs(paths: list[str], suffixes: tuple[str, ...]) -> list[tuple[Path, Path]]:
+    """``(file, base)`` pairs: every file named, and every file under a folder with a known suffix, sorted."""
+    found: dict[Path, Path] = {}
+    for raw in paths:
+        path = Path(raw)
+        if path.is_dir():
+            for file in sorted(path.rglob("*")):
+                if file.is_file() and file.suffix.lower() in suffixes and not file.name.startswith("."):
+                    found.setdefault(file.resolve(), path.resolve())
+        elif path.is_file():
+            found.setdefault(path.resolve(), path.resolve().parent)
+        else:
+            raise SystemExit(f"convert: no such file or folder: {raw}")
+    return sorted(found.items())
+
+
+def plan(inputs: list[tuple[Path, Path]], out: Path, to: str) -> list[tuple[Path, Path]]:
+    """Map each input to ``out/<path relative to its folder argument>.<to>``; same-named inputs keep their suffix."""
+    targets = [(source, out / source.relative_to(base).with_suffix("." + to)) for source, base in inputs]
+    counts: dict[Path, int] = {}
+    for _, target in targets:
+        counts[target] = counts.get(target, 0) + 1
+    resolved = []
+    for source, target in targets:
+        if counts[target] > 1 or target == source:  # a.glb and a.fbx, or converting a.glb to glb in place
+            target = target.with_name(f"{source.stem}_{source.suffix.lstrip('.').lower()}.{to}")
+        resolved.append((source, target))
+    return resolved
+
+
+def up_to_date(source: Path, target: Path) -> bool:
+    return target.exists() and target.stat().st_mtime >= source.stat().st_mtime
+
+
+# --- the conversion itself (worker process, bpy) -----------------------------------------------------------
+
+def _factory_reset():
+    import bpy
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    return bpy.context
+
+
+def _armatures(context) -> list:
+    return [o for o in context.scene.objects if o.type == "ARMATURE"]
+
+
+def import_model_file(context, source: Path):
+    """Import ``source`` into the (fresh) scene and return its armature object."""
+    from dragonfly_addon import io as dragonfly_io
+
+    if hasattr(dragonfly_io, "import_file"):
+        result = dragonfly_io.import_file(context, str(source))
+        if getattr(result, "type", None) == "ARMATURE":
+            return result
+    else:
+        _import_fallback(context, source)
+    armatures = _armatures(context)
+    if not armatures:
+        raise ValueError(f"{source.name}: no armature after import")
+    return max(armatures, key=lambda o: len(o.data.bones))  # the main rig when a file has several
+
+
+def _import_fallback(context, source: Path) -> None:
+    """Blender's own importers, the .dfly bridge and the DirectX hook, until ``io.import_file`` exists."""
+    import bpy
+
+    suffix = source.suffix.lower()
+    if suffix in (".glb", ".gltf"):
+        result = bpy.ops.import_scene.gltf(filepath=str(source))
+    elif suffix == ".fbx":
+        result = bpy.ops.import_scene.fbx(filepath=str(source))
+    elif suffix == ".bvh":
+        result = bpy.ops.import_anim.bvh(filepath=str(source))
+    elif suffix in (".dfly", ".x"):
+        from dragonfly_addon.core import dfly
+        from dragonfly_addon.io import core_to_scene
+
+        model = dfly.load(source) if suffix == ".dfly" else _directx_module().load(source)
+        core_to_scene.model_to_scene(context, model)
+        return
+    else:
+        raise ValueError(f"{source.name}: unsupported input type {suffix}")
+    if result != {"FINISHED"}:
+        raise ValueError(f"{source.name}: Blender's importer returned {sorted(result)}")
+
+
+def export_model_file(context, armature, target: Path, to: str) -> None:
+    """Write ``armature`` (its meshes and actions) to ``target`` in format ``to``."""
+    from dragonfly_addon import io as dragonfly_io
+
+    if hasattr(dragonfly_io, "export_file"):
+        dragonfly_io.export_file(context, armature, str(target))
+        return
+    import bpy
+
+    for obj in context.scene.objects:
+        obj.select_set(obj == armature or (obj.type == "MESH" and obj.find_armature() == armature))
+    context.view_layer.objects.active = armature
+    if to == "dfly":
+        from dragonfly_addon.core import dfly
+        from dragonfly_addon.io import scene_to_core
+
+        model, _ = scene_to_core.armature_to_model(armature, context=context)
+        dfly.save(model, target)
+        return
+    if to in ("glb", "gltf"):
+        result = bpy.ops.export_scene.gltf(filepath=str(target), export_format="GLB" if to == "glb" else
+                                           "GLTF_SEPARATE", export_animations=True, export_animation_mode="ACTIONS")
+    elif to == "fbx":
+        result = bpy.ops.export_scene.fbx(filepath=str(target), object_types={"ARMATURE", "MESH"}, bake_anim=True,
+                                          add_leaf_bones=False)
+    elif to == "bvh":
+        frame_range = armature.animation_data.action.frame_range if armature.animation_data \
+            and armature.animation_data.action else (context.scene.frame_start, context.scene.frame_end)
+        result = bpy.ops.export_anim.bvh(filepath=str(target), frame_start=int(frame_range[0]),
+                                         frame_end=int(frame_range[1]))
+    else:
+        raise ValueError(f"unsupported output format {to!r}")
+    if result != {"FINISHED"}:
+        raise ValueError(f"Blender's {to} exporter returned {sorted(result)}")
+
+
+def reduce_model(model, tolerance: float):
+    """Every take of ``model`` through key-frame reduction; returns the model and one note per take."""
+    import dataclasses
+
+    from dragonfly_addon.core.reduction import reduce
+
+    takes, notes = [], []
+    for take in model.takes:
+        reduced, report = reduce(take, model.skeleton, tolerance)
+        takes.append(reduced)
+        notes.append(f"{take.name}: {report.keys_before} -> {report.keys_after} keys, max error {report.max_error:.3g}")
+    return dataclasses.replace(model, takes=takes), notes
+
+
+def convert(job: Job) -> Result:
+    """Convert one file in a fresh Blender state; writes through a temp folder then renames into place."""
+    started = time.perf_counter()
+    source, target = Path(job.source), Path(job.output)
+    notes: list[str] = []
+    target.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".convert-", dir=target.parent))
+    try:
+        context = _factory_reset()
+        armature = import_model_file(context, source)
+        staged = staging / target.name
+        if job.reduce is not None:
+            from dragonfly_addon.io import core_to_scene, scene_to_core
+
+            model, _ = scene_to_core.armature_to_model(armature, context=context)
+            model, notes = reduce_model(model, job.reduce)
+            if job.to == "dfly":
+                from dragonfly_addon.core import dfly
+
+                dfly.save(model, staged)
+            else:
+                context = _factory_reset()
+                armature = core_to_scene.model_to_scene(context, model)
+                if isinstance(armature, (list, tuple)):
+                    armature = armature[0]
+                export_model_file(context, armature, staged, job.to)
+        else:
+            export_model_file(context, armature, staged, job.to)
+        produced = sorted(staging.iterdir(), key=lambda p: p == staged)  # side files (.bin, textures) first
+        if not staged.exists():
+            raise ValueError(f"the {job.to} exporter wrote no {target.name}")
+        size = 0
+        for path in produced:
+            size += path.stat().st_size
+            os.replace(path, target.parent / path.name)
+        return Result(job.source, job.output, "converted", time.perf_counter() - started, size, notes=notes)
+    except Exception as error:  # noqa: BLE001 (one bad file must not stop the batch: report it in one line)
+        reason = f"{type(error).__name__}: {error}".splitlines()[0][:300]
+        traceback.print_exc()  # into the worker log
+        return Result(job.source, job.output, "failed", time.perf_counter() - started, reason=reason)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def worker_main() -> int:
+    """Serve jobs: one JSON job per stdin line, one JSON result per stdout line (tagged; Blender's prints go to
+    stderr, which the main process sends to a log)."""
+    protocol = os.fdopen(os.dup(1), "w", buffering=1)
+    os.dup2(2, 1)  # everything else printed (Python or C) lands in the log
+    sys.stdout = sys.stderr
+    import bpy  # noqa: F401  (fail here, loudly, if this Python has no Blender)
+
+    protocol.write(PROTOCOL_TAG + json.dumps({"ready": True}) + "\n")
+    for line in sys.stdin:
+        if not line.strip():
+            continue
+        result = convert(Job(**json.loads(line)))
+        protocol.write(PROTOCOL_TAG + json.dumps(asdict(result)) + "\n")
+    return 0
+
+
+# --- the pool (main process) -------------------------------------------------------------------------------
+
+def worker_command() -> list[str]:
+    script = str(Path(__file__).resolve())
+    bpy = sys.modules.get("bpy")
+    binary = getattr(getattr(bpy, "app", None), "binary_path", "") if bpy else ""
+    if binary:  # inside the Blender binary: workers are Blender too
+        return [binary, "--background", "--factory-startup", "--python", script, "--", "--worker"]
+    return [sys.executable, script, "--worker"]
+
+
+class Worker:
+    """One worker process; reads its tagged result lines without blocking (its stdout may carry other lines)."""
+
+    def __init__(self, command: list[str], log) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.process = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, env=env)
+        os.set_blocking(self.process.stdout.fileno(), False)
+        self.buffer = b""
+        self.job: Job | None = None
+        self.started = 0.0
+        self.ready = False
+
+    def send(self, job: Job) -> None:
+        self.job, self.started = job, time.monotonic()
+        self.process.stdin.write((json.dumps(asdict(job)) + "\n").encode())
+        self.process.stdin.flush()
+
+    def messages(self) -> list[dict] | None:
+        """Protocol messages that arrived since the last call; None once the process has closed its stdout."""
+        try:
+            chunk = os.read(self.process.stdout.fileno(), 1 << 16)
+        except BlockingIOError:
+            return []
+        if not chunk:
+            return None
+        self.buffer += chunk
+        *lines, self.buffer = self.buffer.split(b"\n")
+        tag = PROTOCOL_TAG.encode()
+        return [json.loads(line[len(tag):]) for line in lines if line.startswith(tag)]
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            try:
+                self.process.stdin.close()
+                self.process.wait(timeout=10)
+            except (OSError, subprocess.TimeoutExpired):
+                self.process.kill()
+                self.process.wait()
+
+
+class Progress:
+    """One status line on stderr: a bar, files done / total, failed, elapsed and ETA."""
+
+    def __init__(self, total: int, stream=sys.stderr, enabled: bool = True) -> None:
+        self.total, self.stream, self.enabled = total, stream, enabled
+        self.done = self.failed = 0
+        self.started = time.monotonic()
+        self.tty = getattr(stream, "isatty", lambda: False)()
+        self.last = 0.0
+
+    def update(self, final: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if not final and not self.tty and now - self.last < 2.0 and self.done < self.total:
+            return  # logs get a line every couple of seconds, terminals a redraw
+        self.last = now
+        elapsed = now - self.started
+        width = 30
+        filled = int(width * self.done / self.total) if self.total else width
+        eta_text = f"{elapsed / self.done * (self.total - self.done):.0f}s" if self.done else "--"
+        line = (f"[{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} done, {self.failed} failed, "
+                f"{elapsed:.0f}s elapsed, ETA {eta_text}")
+        self.stream.write(("\r" + line + ("\n" if final else "")) if self.tty else line + "\n")
+        self.stream.flush()
+
+
+def run_pool(jobs: list[Job], workers: int, timeout: float, log_dir: Path, progress: Progress) -> list[Result]:
+    """Run ``jobs`` on ``workers`` processes; a worker that dies or exceeds ``timeout`` fails its file only."""
+    command = worker_command()
+    pending = list(reversed(jobs))
+    results: list[Result] = []
+    selector = selectors.DefaultSelector()
+    pool: list[Worker] = []
+    logs = []
+
+    def start(index: int) -> Worker:
+        log = open(log_dir / f"worker-{index}.log", "a", encoding="utf-8")  # noqa: SIM115 (closed below)
+        logs.append(log)
+        worker = Worker(command, log)
+        selector.register(worker.process.stdout, selectors.EVENT_READ, (index, worker))
+        return worker
+
+    def replace(index: int, worker: Worker, reason: str) -> None:
+        selector.unregister(worker.process.stdout)
+        worker.process.kill()
+        worker.process.wait()
+        if worker.job is not None:
+            finish(Result(worker.job.source, worker.job.output, "failed",
+                          time.monotonic() - worker.started, reason=reason))
+        if pending:
+            pool[index] = start(index)
+        else:
+            pool[index] = None
+
+    def finish(result: Result) -> None:
+        results.append(result)
+        progress.done += 1
+        progress.failed += result.status == "failed"
+        if result.status == "failed":
+            message = f"FAILED {result.source}: {result.reason}"
+            progress.stream.write(("\r\x1b[K" if progress.tty else "") + message + "\n")
+        progress.update()
+
+    try:
+        for index in range(min(workers, len(jobs))):
+            pool.append(start(index))
+        while pending or any(w is not None and w.job is not None for w in pool):
+            for worker in pool:
+                if worker is not None and worker.ready and worker.job is None and pending:
+                    worker.send(pending.pop())
+            for key, _ in selector.select(timeout=0.5):
+                index, worker = key.data
+                messages = worker.messages()
+                if messages is None:  # the worker died (a crash in Blender): fail its file, start a new worker
+                    code = worker.process.wait()
+                    if worker.job is None and not worker.ready:
+                        raise SystemExit(f"convert: a worker could not start (exit code {code}); see "
+                                         f"{log_dir / f'worker-{index}.log'}")
+                    replace(index, worker, f"worker crashed (exit code {code})")
+                    continue
+                for message in messages:
+                    if message.get("ready"):
+                        worker.ready = True
+                    else:
+                        worker.job = None
+                        finish(Result(**message))
+            now = time.monotonic()
+            for index, worker in enumerate(pool):
+                if worker is not None and worker.job is not None and now - worker.started > timeout:
+                    replace(index, worker, f"timed out after {timeout:.0f} s")
+            progress.update()
+    finally:
+        for worker in pool:
+            if worker is not None:
+                worker.stop()
+        for log in logs:
+            log.close()
+    return results
+
+
+# --- command line ------------------------------------------------------------------------------------------
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="convert.py", description=__doc__.split("\n\n")[0],
+                                     epilog="Inside Blender, put these arguments after `--`.")
+    parser.add_argument("inputs", nargs="+", metavar="IN", help="model files or folders (recursive)")
+    parser.add_argument("--to", required=True, choices=OUTPUT_FORMATS, help="output format")
+    parser.add_argument("--out", required=True, type=Path, help="output folder")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                        help="worker processes (default: number of cores)")
+    parser.add_argument("--reduce", type=float, default=None, metavar="TOL",
+                        help="key-frame reduction tolerance (model units) applied to every take")
+    parser.add_argument("--overwrite", action="store_true", help="convert even when the output is newer")
+    parser.add_argument("--report", type=Path, help="write the summary as JSON to this file")
+    parser.add_argument("--timeout", type=float, default=600.0, help="seconds per file before it counts as failed")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    if args.jobs < 1:
+        parser.error("--jobs must be at least 1")
+    if args.reduce is not None and not args.reduce >= 0:
+        parser.error("--reduce must be >= 0")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    if argv is None:
+        argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    if argv[:1] == ["--worker"]:
+        return worker_main()
+    args = parse_args(argv)
+    started = time.monotonic()
+    out: Path = args.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    planned = plan(find_inputs(args.inputs, input_suffixes()), out, args.to)
+    results: list[Result] = []
+    jobs: list[Job] = []
+    for source, target in planned:
+        if not args.overwrite and up_to_date(source, target):
+            results.append(Result(str(source), str(target), "skipped", output_bytes=target.stat().st_size,
+                                  reason="output is newer than the input"))
+        else:
+            jobs.append(Job(str(source), str(target), args.to, args.reduce))
+    progress = Progress(len(jobs), enabled=not args.quiet)
+    if jobs:
+        with tempfile.TemporaryDirectory(prefix="dragonfly-convert-logs-") as log_dir:
+            results += run_pool(jobs, args.jobs, args.timeout, Path(log_dir), progress)
+            progress.update(final=True)
+    order = {str(source): i for i, (source, _) in enumerate(planned)}
+    results.sort(key=lambda r: order[r.source])
+    counts = {status: sum(r.status == status for r in results) for status in ("converted", "skipped", "failed")}
+    elapsed = time.monotonic() - started
+    print(f"{'status':9} {'seconds':>8} {'bytes':>11}  file")
+    for r in results:
+        tail = f"  ({r.reason})" if r.status == "failed" else ""
+        print(f"{r.status:9} {r.seconds:8.2f} {r.output_bytes:11,}  {r.source} -> {r.output}{tail}")
+    print(f"{counts['converted']} converted, {counts['skipped']} skipped, {counts['failed']} failed "
+          f"in {elapsed:.1f} s with {args.jobs} job(s)")
+    if args.report:
+        summary = {"to": args.to, "out": str(out), "jobs": args.jobs, "reduce": args.reduce,
+                   "seconds": elapsed, **counts, "files": [asdict(r) for r in results]}
+        args.report.parent.mkdir(parents=True, exist_ok=True)
+        temporary = args.report.with_name(f".{args.report.name}.tmp")
+        temporary.write_text(json.dumps(summary, indent=2) + "\n")
+        os.replace(temporary, args.report)
+    return 1 if counts["failed"] else 0
+
+
+if __name__ == "__main__":
+    code = main()
+    if "bpy" in sys.modules and getattr(sys.modules["bpy"].app, "binary_path", ""):
+        sys.stdout.flush()
+        os._exit(code)  # inside Blender, sys.exit would only end the script, not Blender's exit code
+    sys.exit(code)

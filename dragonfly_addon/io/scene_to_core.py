@@ -450,6 +450,9 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
     index = {name: i for i, name in enumerate(skeleton.names)}
     tracks = []
     baked = False
+    # Blender keeps the current value of a channel no action keys: part of what the assigned action plays.
+    anim = armature_obj.animation_data
+    use_current = anim is not None and anim.action == action
     rest_t, rest_q = skeleton.rest_translations, skeleton.rest_rotations
     for pose_bone in armature_obj.pose.bones:
         name = pose_bone.name
@@ -467,15 +470,14 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
                                 "the core holds the end keys")
                     break
         channels = {}
-        # Channels an action does not key keep the pose bone's current value in Blender, not the rest value.
         loc = get("location", 3)
-        current_loc = tuple(pose_bone.location)
+        current_loc = tuple(pose_bone.location) if use_current else (0.0, 0.0, 0.0)
         if any(c is not None for c in loc) or any(abs(x) > 0 for x in current_loc):
             exact, bake = _exact_or_baked(loc, current_loc)
             channels["translation"] = _translation_channel(exact, bake, rest_t[bone], rest_q[bone], fps)
             baked |= bake is not None
         scale = get("scale", 3)
-        current_scale = tuple(pose_bone.scale)
+        current_scale = tuple(pose_bone.scale) if use_current else (1.0, 1.0, 1.0)
         if any(c is not None for c in scale) or any(x != 1.0 for x in current_scale):
             exact, bake = _exact_or_baked(scale, current_scale)
             channels["scale"] = _vector_channel(exact, bake, fps)
@@ -483,7 +485,7 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
         mode = pose_bone.rotation_mode
         if mode == "QUATERNION":
             rot = get("rotation_quaternion", 4)
-            current = tuple(pose_bone.rotation_quaternion)
+            current = tuple(pose_bone.rotation_quaternion) if use_current else (1.0, 0.0, 0.0, 0.0)
             if any(c is not None for c in rot) or current != (1.0, 0.0, 0.0, 0.0):
                 exact, bake = _exact_or_baked(rot, current)
                 channel, was_baked = _quaternion_channel(exact, bake, rest_q[bone], fps, bake_tolerance)
@@ -491,7 +493,7 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
                 baked |= was_baked
         elif mode == "AXIS_ANGLE":
             rot = get("rotation_axis_angle", 4)
-            current = tuple(pose_bone.rotation_axis_angle)
+            current = tuple(pose_bone.rotation_axis_angle) if use_current else (0.0, 0.0, 1.0, 0.0)
             if any(c is not None for c in rot) or current[0] != 0.0:
                 frames = fc.bake_frames([c for c in rot if c is not None] or [fc.CurveData.constant(0.0)])
                 filled = [c if c is not None else fc.CurveData.constant(d) for c, d in zip(rot, current)]
@@ -505,7 +507,7 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
                 baked = True
         else:
             rot = get("rotation_euler", 3)
-            current = tuple(pose_bone.rotation_euler)
+            current = tuple(pose_bone.rotation_euler) if use_current else (0.0, 0.0, 0.0)
             if any(c is not None for c in rot) or any(x != 0.0 for x in current):
                 frames = fc.bake_frames([c for c in rot if c is not None] or [fc.CurveData.constant(0.0)])
                 filled = [c if c is not None else fc.CurveData.constant(d) for c, d in zip(rot, current)]

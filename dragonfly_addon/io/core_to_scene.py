@@ -1,0 +1,442 @@
+"""Core model -> Blender scene: armature, skinned mesh, materials and one action per take.
+
+Blender bones are rigid at rest, so each bone's rest (``matrix_local``) is the rigid part of the core's bind
+matrix ``inverse_bind^-1``; Blender then skins with ``pose_matrix @ matrix_local^-1`` exactly as the core does with
+``to_root @ inverse_bind``. Pose channels are relative to the Blender rest: ``basis = rest_local^-1 @ core_local``
+(a rigid map, so translation, rotation and tangents convert linearly and keys stay keys). Bones the take does not
+animate but whose core rest differs from the Blender rest get constant keys, so the action plays the core pose.
+
+Interpolation: STEP -> CONSTANT, LINEAR -> LINEAR, CUBICSPLINE -> BEZIER with handles at 1/3 of each segment
+(exactly glTF's Hermite curve), NEAREST -> CONSTANT keys at the midpoints. Blender lerps quaternion components
+where the core slerps, so LINEAR rotation segments whose difference exceeds ``slerp_tolerance`` (radians) get
+extra keys (slerp samples) until it does not.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..core import AnimatedModel, Interpolation, LocalPose, Skeleton, Take
+from ..core.errors import DragonflyError
+from ..core.pose import bind_pose
+from ..core.transforms import (compose, decompose, quat_conjugate, quat_multiply, quat_rotate, quat_to_euler,
+                               slerp)
+from .blender_math import matrices_from_blender_buffer, xyzw_to_wxyz
+
+_CONSTANT, _LINEAR, _BEZIER = 0, 1, 2
+_FREE = 0
+
+
+def _bone_lengths(bind: np.ndarray, parents: np.ndarray) -> np.ndarray:
+    heads = bind[:, :3, 3]
+    count = len(heads)
+    extent = float(np.linalg.norm(heads.max(0) - heads.min(0))) if count else 1.0
+    default = max(extent * 0.05, 1e-3)
+    lengths = np.full(count, np.nan)
+    for bone in range(count):
+        children = np.flatnonzero(parents == bone)
+        if len(children):
+            distance = float(np.linalg.norm(heads[children] - heads[bone], axis=1).mean())
+            if distance > 1e-6 * max(extent, 1e-9):
+                lengths[bone] = distance
+    for bone in range(count):  # leaves (and bones with coincident children): half the parent's length
+        if np.isnan(lengths[bone]):
+            p = parents[bone]
+            lengths[bone] = 0.5 * lengths[p] if p >= 0 and not np.isnan(lengths[p]) else default
+    return np.maximum(lengths, default * 0.01)
+
+
+def _blender_rest_local(armature_obj, skeleton: Skeleton) -> np.ndarray:
+    """Blender rest local matrices (J, 4, 4) in skeleton order: ``parent.matrix_local^-1 @ bone.matrix_local``."""
+    bones = armature_obj.data.bones
+    flat = np.empty(16 * len(bones), dtype=np.float32)
+    bones.foreach_get("matrix_local", flat)
+    matrix_local = matrices_from_blender_buffer(flat, len(bones))
+    try:
+        order = np.array([bones.find(name) for name in skeleton.names])
+    except Exception:  # noqa: BLE001
+        order = None
+    if order is None or np.any(order < 0):
+        missing = [n for n in skeleton.names if bones.find(n) < 0]
+        raise DragonflyError(f"armature {armature_obj.name!r} has no bone {missing[0]!r}")
+    ml = matrix_local[order]
+    parents = skeleton.parents
+    parent_matrix = np.where((parents >= 0)[:, None, None], ml[np.maximum(parents, 0)], np.eye(4))
+    return np.linalg.inv(parent_matrix) @ ml
+
+
+def _basis_converter(armature_obj, skeleton: Skeleton):
+    """(rest_t, rest_q) of the Blender rest, for ``basis = rest^-1 @ core_local`` per bone."""
+    rest = _blender_rest_local(armature_obj, skeleton)
+    t, q, _ = decompose(rest)
+    return t, q
+
+
+def _to_basis_translation(values, rest_t, rest_q):
+    return quat_rotate(quat_conjugate(rest_q), np.asarray(values) - rest_t)
+
+
+def _to_basis_rotation(values, rest_q):
+    return quat_multiply(quat_conjugate(rest_q), values)
+
+
+def _channelbag_for(action, slot):
+    if not action.layers:
+        layer = action.layers.new("Layer")
+    else:
+        layer = action.layers[0]
+    strip = layer.strips[0] if layer.strips else layer.strips.new(type="KEYFRAME")
+    return strip.channelbag(slot, ensure=True)
+
+
+def _slot_for(action, armature_obj):
+    for slot in action.slots:
+        if slot.target_id_type == "OBJECT" and (armature_obj in slot.users()
+                                                or slot.identifier == "OB" + armature_obj.name):
+            return slot
+    return action.slots.new(id_type="OBJECT", name=armature_obj.name)
+
+
+def _subdivide_slerp(times, values, tolerance):
+    """Extra slerp keys so Blender's component lerp stays within ``tolerance`` radians of the core's slerp."""
+    from .curves import linear_quaternion_deviation
+
+    if len(times) < 2 or tolerance is None:
+        return times, values
+    a, b = values[:-1], values[1:]
+    dot = np.abs(np.einsum("ki,ki->k", a, b))
+    omega = np.arccos(np.clip(dot, -1.0, 1.0))
+    # the difference grows like omega^3; measure it once on a reference segment of the largest angle
+    big = float(omega.max())
+    if big < 1e-4:
+        return times, values
+    ref = np.array([[0.0, 0.0, 0.0, 1.0], [np.sin(big), 0.0, 0.0, np.cos(big)]])
+    worst = linear_quaternion_deviation(ref)
+    if worst <= tolerance:
+        return times, values
+    pieces = np.maximum(1, np.ceil((worst * (omega / big) ** 3 / tolerance) ** (1 / 3))).astype(np.int64)
+    pieces = np.minimum(pieces, 256)
+    if np.all(pieces == 1):
+        return times, values
+    seg = np.repeat(np.arange(len(a)), pieces)
+    local = np.concatenate([np.arange(p) / p for p in pieces.tolist()])
+    new_times = np.concatenate([times[:-1][seg] + (times[1:] - times[:-1])[seg] * local, times[-1:]])
+    new_values = np.concatenate([slerp(a[seg], b[seg], local[:, None]), values[-1:]])
+    return new_times, new_values
+
+
+def _fill_curve(bag, data_path, index, group, frames, values, interpolation, left=None, right=None):
+    curve = bag.fcurves.find(data_path, index=index)
+    if curve is None:
+        curve = bag.fcurves.new(data_path, index=index, group_name=group)
+    else:
+        curve.keyframe_points.clear()
+    count = len(frames)
+    points = curve.keyframe_points
+    points.add(count)
+    co = np.empty((count, 2), dtype=np.float32)
+    co[:, 0] = frames
+    co[:, 1] = values
+    points.foreach_set("co", co.reshape(-1))
+    points.foreach_set("interpolation", np.full(count, interpolation, dtype=np.int32))
+    if left is not None:
+        points.foreach_set("handle_left_type", np.full(count, _FREE, dtype=np.int32))
+        points.foreach_set("handle_right_type", np.full(count, _FREE, dtype=np.int32))
+        points.foreach_set("handle_left", np.ascontiguousarray(left, dtype=np.float32).reshape(-1))
+        points.foreach_set("handle_right", np.ascontiguousarray(right, dtype=np.float32).reshape(-1))
+    curve.update()
+    return curve
+
+
+def _channel_keys(channel, fps, slerp_tolerance, is_rotation):
+    """(frames, values, in_tangents/s, out_tangents/s, blender interpolation) of a core channel."""
+    times = channel.times
+    values = channel.values
+    mode = channel.interpolation
+    if mode == Interpolation.CUBICSPLINE:
+        return times * fps, values, channel.in_tangents, channel.out_tangents, _BEZIER
+    if mode == Interpolation.STEP:
+        return times * fps, values, None, None, _CONSTANT
+    if mode == Interpolation.NEAREST:
+        mid = np.concatenate([times[:1], 0.5 * (times[:-1] + times[1:])])
+        return mid * fps, values, None, None, _CONSTANT
+    if is_rotation:
+        times, values = _subdivide_slerp(times, values, slerp_tolerance)
+    return times * fps, values, None, None, _LINEAR
+
+
+def take_to_action(armature_obj, take: Take, skeleton: Skeleton, fps: float, *, action=None,
+                   slerp_tolerance: float | None = 1e-7):
+    """Create (or overwrite) ``action``'s F-curves for ``armature_obj``'s slot from ``take``; returns the action.
+
+    Key times: frame = seconds * fps. Every bone whose core pose differs from the Blender rest is keyed, so the
+    action plays the core pose. Bulk: ``keyframe_points.add`` + ``foreach_set``; no per-key Python.
+    """
+    import bpy
+
+    if action is None:
+        action = bpy.data.actions.new(take.name)
+    slot = _slot_for(action, armature_obj)
+    bag = _channelbag_for(action, slot)
+    rest_t, rest_q = _basis_converter(armature_obj, skeleton)
+    start_frame = take.start * fps
+    by_bone = {track.bone: track for track in take.tracks}
+    written = set()
+    for bone, name in enumerate(skeleton.names):
+        pose_bone = armature_obj.pose.bones.get(name)
+        if pose_bone is None:
+            raise DragonflyError(f"armature {armature_obj.name!r} has no bone {name!r}")
+        base = f'pose.bones["{bpy.utils.escape_identifier(name)}"]'
+        track = by_bone.get(name)
+        for kind in ("translation", "rotation", "scale"):
+            channel = getattr(track, kind) if track is not None else None
+            if channel is None:
+                rest_value = {"translation": skeleton.rest_translations, "rotation": skeleton.rest_rotations,
+                              "scale": skeleton.rest_scales}[kind][bone]
+                frames, values, in_t, out_t, interp = np.array([start_frame]), rest_value[None, :], None, None, _LINEAR
+            else:
+                frames, values, in_t, out_t, interp = _channel_keys(channel, fps, slerp_tolerance, kind == "rotation")
+            if kind == "translation":
+                basis = _to_basis_translation(values, rest_t[bone], rest_q[bone])
+                tangent = (lambda v: quat_rotate(quat_conjugate(rest_q[bone]), v))
+                identity = np.zeros(3)
+            elif kind == "rotation":
+                basis = _to_basis_rotation(values, rest_q[bone])
+                tangent = (lambda v: quat_multiply(quat_conjugate(rest_q[bone]), v))
+                identity = np.array([0.0, 0.0, 0.0, 1.0])
+            else:
+                basis = np.asarray(values, dtype=np.float64)
+                tangent = (lambda v: v)
+                identity = np.ones(3)
+            if channel is None:
+                if kind == "rotation":
+                    close = abs(abs(float(basis[0] @ identity)) - 1.0) < 1e-12
+                else:
+                    close = np.allclose(basis[0], identity, rtol=0, atol=1e-12)
+                if close:
+                    continue
+            if kind == "rotation":
+                if pose_bone.rotation_mode != "QUATERNION":
+                    pose_bone.rotation_mode = "QUATERNION"
+                if interp != _BEZIER:  # keep neighbours in one hemisphere: Blender lerps components
+                    flips = np.concatenate([[False], np.einsum("ki,ki->k", basis[1:], basis[:-1]) < 0])
+                    basis = np.where((np.cumsum(flips) % 2 == 1)[:, None], -basis, basis)
+                basis_b = xyzw_to_wxyz(basis)
+                prop = "rotation_quaternion"
+            else:
+                basis_b = basis
+                prop = "location" if kind == "translation" else "scale"
+            left = right = None
+            if interp == _BEZIER:
+                in_b = tangent(in_t)
+                out_b = tangent(out_t)
+                if kind == "rotation":
+                    in_b, out_b = xyzw_to_wxyz(in_b), xyzw_to_wxyz(out_b)
+                dt = np.diff(frames) / fps  # seconds
+                before = np.concatenate([dt[:1], dt]) if len(dt) else np.ones(1)
+                after = np.concatenate([dt, dt[-1:]]) if len(dt) else np.ones(1)
+            for component in range(basis_b.shape[1]):
+                if interp == _BEZIER:
+                    left = np.stack([frames - before * fps / 3, basis_b[:, component] - in_b[:, component] * before / 3],
+                                    axis=-1)
+                    right = np.stack([frames + after * fps / 3,
+                                      basis_b[:, component] + out_b[:, component] * after / 3], axis=-1)
+                _fill_curve(bag, f"{base}.{prop}", component, name, frames, basis_b[:, component], interp, left, right)
+                written.add((f"{base}.{prop}", component))
+    for curve in list(bag.fcurves):  # overwrite: drop this slot's bone curves the take no longer has
+        if curve.data_path.startswith("pose.bones[") and (curve.data_path, curve.array_index) not in written:
+            bag.fcurves.remove(curve)
+    first, last = take.start * fps, take.end * fps
+    if last > first:
+        action.frame_start, action.frame_end = first, last
+        action.use_frame_range = True
+    return action
+
+
+def pose_armature(armature_obj, local_pose: LocalPose, skeleton: Skeleton) -> None:
+    """Set every pose bone from one core LocalPose (J,·) (for playback); rotation modes are respected."""
+    rest_t, rest_q = _basis_converter(armature_obj, skeleton)
+    translation = _to_basis_translation(local_pose.translations, rest_t, rest_q)
+    rotation = _to_basis_rotation(local_pose.rotations, rest_q)
+    scale = np.asarray(local_pose.scales, dtype=np.float64)
+    bones = armature_obj.pose.bones
+    order = np.array([bones.find(n) for n in skeleton.names])
+    count = len(bones)
+    loc = np.zeros((count, 3), dtype=np.float32)
+    quat = np.tile(np.array([1.0, 0.0, 0.0, 0.0], dtype=np.float32), (count, 1))
+    scl = np.ones((count, 3), dtype=np.float32)
+    loc[order] = translation
+    quat[order] = xyzw_to_wxyz(rotation)
+    scl[order] = scale
+    bones.foreach_set("location", loc.reshape(-1))
+    bones.foreach_set("rotation_quaternion", quat.reshape(-1))
+    bones.foreach_set("scale", scl.reshape(-1))
+    modes = [pb.rotation_mode for pb in bones]
+    euler = np.zeros((count, 3), dtype=np.float32)
+    if any(m not in ("QUATERNION", "AXIS_ANGLE") for m in modes):
+        xyzw = np.empty((count, 4))
+        xyzw[order] = rotation
+        for mode in set(modes) - {"QUATERNION", "AXIS_ANGLE"}:
+            rows = np.array([i for i, m in enumerate(modes) if m == mode])
+            euler[rows] = quat_to_euler(xyzw[rows], mode)
+        bones.foreach_set("rotation_euler", euler.reshape(-1))
+    for i, mode in enumerate(modes):
+        if mode == "AXIS_ANGLE":  # rare; per bone
+            bones[i].rotation_axis_angle = _axis_angle_wxyz(quat[i])
+    armature_obj.update_tag()
+
+
+def _axis_angle_wxyz(q_wxyz):
+    w, x, y, z = (float(v) for v in q_wxyz)
+    angle = 2.0 * np.arccos(np.clip(w, -1.0, 1.0))
+    s = np.sqrt(max(1.0 - w * w, 0.0))
+    axis = (x / s, y / s, z / s) if s > 1e-12 else (0.0, 1.0, 0.0)
+    return (angle, *axis)
+
+
+def _build_armature(context, model: AnimatedModel, name: str, collection, warnings: list[str]):
+    import bpy
+    from mathutils import Matrix
+
+    skeleton = model.skeleton
+    bind = bind_pose(skeleton)
+    t, q, s = decompose(bind)
+    scaled = np.flatnonzero(np.any(np.abs(s - 1.0) > 1e-5, axis=1))
+    if len(scaled):
+        warnings.append(f"{len(scaled)} bind matrices have scale (e.g. bone {skeleton.names[scaled[0]]!r}); Blender "
+                        "bones are rigid, so their scale is dropped from the rest and skinning will differ")
+    rigid = compose(t, q, np.ones_like(s))
+    lengths = _bone_lengths(rigid, skeleton.parents)
+    data = bpy.data.armatures.new(name)
+    obj = bpy.data.objects.new(name, data)
+    collection.objects.link(obj)
+    view_layer = context.view_layer
+    previous_active = view_layer.objects.active
+    previous_mode = previous_active.mode if previous_active is not None else "OBJECT"
+    if previous_active is not None and previous_mode != "OBJECT":
+        bpy.ops.object.mode_set(mode="OBJECT")
+    view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        edit_bones = []
+        for i, bone_name in enumerate(skeleton.names):
+            eb = data.edit_bones.new(bone_name)
+            eb.head = (0.0, 0.0, 0.0)
+            eb.tail = (0.0, float(lengths[i]), 0.0)
+            eb.matrix = Matrix(rigid[i].tolist())
+            edit_bones.append(eb)
+        for i, p in enumerate(skeleton.parents.tolist()):
+            if p >= 0:
+                edit_bones[i].parent = edit_bones[p]
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    return obj, previous_active
+
+
+def _build_materials(model: AnimatedModel):
+    import bpy
+
+    out = []
+    for material in model.materials:
+        blender = bpy.data.materials.new(material.name)
+        blender.diffuse_color = material.diffuse
+        blender.specular_intensity = float(np.mean(material.specular))
+        blender.roughness = float(np.clip(1.0 - material.specular_power / 128.0, 0.0, 1.0))
+        blender.use_nodes = True
+        bsdf = next((n for n in blender.node_tree.nodes if n.type == "BSDF_PRINCIPLED"), None)
+        if bsdf is not None:
+            bsdf.inputs["Base Color"].default_value = material.diffuse
+            if material.image:
+                image = bpy.data.images.new(material.texture or material.name, 1, 1)
+                image.pack(data=material.image, data_len=len(material.image))
+                image.source = "FILE"
+                node = blender.node_tree.nodes.new("ShaderNodeTexImage")
+                node.image = image
+                blender.node_tree.links.new(node.outputs["Color"], bsdf.inputs["Base Color"])
+        out.append(blender)
+    return out
+
+
+def _build_mesh(context, model: AnimatedModel, armature_obj, name: str, collection, materials):
+    import bpy
+
+    g = model.geometry
+    mesh = bpy.data.meshes.new(name)
+    v, t = g.vertex_count, g.triangle_count
+    mesh.vertices.add(v)
+    mesh.vertices.foreach_set("co", g.positions.astype(np.float32).reshape(-1))
+    mesh.loops.add(3 * t)
+    mesh.loops.foreach_set("vertex_index", g.indices.astype(np.int32).reshape(-1))
+    mesh.polygons.add(t)
+    mesh.polygons.foreach_set("loop_start", np.arange(0, 3 * t, 3, dtype=np.int32))
+    for material in materials:
+        mesh.materials.append(material)
+    if materials and t:
+        mesh.polygons.foreach_set("material_index", g.material_indices[g.indices[:, 0]].astype(np.int32))
+    corner = g.indices.reshape(-1)
+    for k, uv in enumerate((g.uv0, g.uv1)):
+        if uv is not None:
+            layer = mesh.uv_layers.new(name=f"UVMap{'' if k == 0 else '.001'}")
+            layer.uv.foreach_set("vector", uv[corner].astype(np.float32).reshape(-1))
+    mesh.update()
+    mesh.validate(clean_customdata=False)
+    if g.normals is not None and len(mesh.vertices) == v:
+        mesh.normals_split_custom_set_from_vertices(g.normals.astype(np.float32).tolist())
+    obj = bpy.data.objects.new(name, mesh)
+    collection.objects.link(obj)
+    obj.parent = armature_obj
+    joints, weights = g.all_influences()
+    weights = g.normalized_weights() if g.extra_joints is None else weights / np.where(
+        weights.sum(1, keepdims=True) > 1e-4, weights.sum(1, keepdims=True), np.inf)
+    for bone, bone_name in enumerate(model.skeleton.names):
+        column = np.where(joints == bone, weights, 0.0).sum(axis=1)
+        if not np.any(column > 0):
+            continue
+        attribute = mesh.attributes.new("dragonfly_weight", "FLOAT", "POINT")
+        attribute.data.foreach_set("value", column.astype(np.float32))
+        mesh.attributes.active = attribute
+        with context.temp_override(object=obj, active_object=obj):
+            bpy.ops.geometry.attribute_convert(mode="VERTEX_GROUP")
+        obj.vertex_groups[-1].name = bone_name
+    modifier = obj.modifiers.new("Armature", "ARMATURE")
+    modifier.object = armature_obj
+    return obj
+
+
+def model_to_scene(context, model: AnimatedModel, *, name: str | None = None, collection=None,
+                   warnings: list[str] | None = None, slerp_tolerance: float | None = 1e-7):
+    """Build ``model`` in Blender: armature, skinned mesh (vertex groups + Armature modifier), materials and one
+    action per take (the first assigned through its slot, the others kept with a fake user). Returns the armature.
+
+    On any failure every datablock created so far is removed, so the .blend is never left half-changed.
+    """
+    import bpy
+
+    name = name or model.name or "Dragonfly"
+    collection = collection if collection is not None else context.scene.collection
+    warnings = warnings if warnings is not None else []
+    fps = context.scene.render.fps / context.scene.render.fps_base
+    before = {kind: set(getattr(bpy.data, kind)) for kind in ("objects", "armatures", "meshes", "materials",
+                                                             "actions", "images")}
+    try:
+        armature_obj, previous_active = _build_armature(context, model, name, collection, warnings)
+        materials = _build_materials(model)
+        if model.geometry is not None and model.geometry.vertex_count:
+            _build_mesh(context, model, armature_obj, f"{name}_mesh", collection, materials)
+        anim = armature_obj.animation_data_create()
+        for i, take in enumerate(model.takes):
+            action = take_to_action(armature_obj, take, model.skeleton, fps, slerp_tolerance=slerp_tolerance)
+            action.name = take.name
+            if i == 0:
+                anim.action = action
+                anim.action_slot = _slot_for(action, armature_obj)
+            else:
+                action.use_fake_user = True
+        context.view_layer.objects.active = armature_obj
+    except Exception:
+        for kind, old in before.items():
+            collection_data = getattr(bpy.data, kind)
+            for block in [b for b in collection_data if b not in old]:
+                collection_data.remove(block)
+        raise
+    return armature_obj

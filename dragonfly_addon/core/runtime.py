@@ -231,6 +231,7 @@ class ThreadStats:
     dropped: int = 0  #: messages to unknown receivers, or left in the queue at stop
     idle_seconds: float = 0.0  #: time spent in condition waits (idle, sleeping, paused)
     max_batch: int = 0  #: the largest number of messages swapped out at once
+    lock_seconds: float = 0.0  #: time spent waiting to take the queue lock for the swap (contention with senders)
     removed: list[str] = field(default_factory=list)  #: labels of workers/receivers removed because they raised
 
 
@@ -564,7 +565,9 @@ class Thread:
 
     def _dispatch(self) -> bool:
         """Deliver every queued message in order; False if a stop message ended the loop."""
+        asked = time.perf_counter()
         with self._cond:
+            self.stats.lock_seconds += time.perf_counter() - asked
             batch = self._queue
             if not batch:
                 return True

@@ -1,0 +1,457 @@
+"""Messages vs locks for an editor-like workload, and the runtime's raw delivery rate. Prints one table per run.
+
+The workload (the thesis's editor): a UI thread issues edits (a new rotation for one key of one bone of the take)
+and shows the latest result; a compute thread rebuilds the take when it changed, samples it (``sample``),
+computes the palette (``pose_palette``) and skins a ~20k-vertex mesh (``skin``). Built three ways:
+
+- **messages**: two runtime Threads; edits and frames travel as messages; nothing is shared.
+- **fine locks**: ordinary ``threading.Lock`` around the shared state, held as briefly as possible (the edit
+  state is copied out under the lock, the frame copied in and out under it; the heavy work runs outside).
+- **coarse lock**: the same shared state with the straightforward critical section: the compute thread holds
+  the lock for the whole frame (rebuild, sample, skin, write).
+
+Two UI paces: ``paced`` (one edit per millisecond, as a fast drag) and ``flood`` (edits back to back).
+Figures: edits/s, frames computed and shown per second, latency from issuing an edit to showing the first frame
+that includes it (median, p99), time blocked on locks (lock variants: ``acquire``; messages: ``send`` plus the
+queue swap), and process CPU per wall second. Then 1,000,000 messages across 4 threads (exactly-once and order
+checked) for messages/s.
+
+Run: ``python benchmarks/bench_runtime.py [--duration 3] [--messages 1000000] [--vertices 20000]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dragonfly_addon.core import Channel, Geometry, LoopMode, Skeleton, Take, Track, pose_palette, sample, skin
+from dragonfly_addon.core.runtime import Message, MessageData, Receiver, Thread, Worker, wait_for
+
+# --- the workload ---------------------------------------------------------------------------------------------
+
+
+class Workload:
+    """A 40-bone skeleton, a looping take of 30 rotation keys per bone, a skinned mesh, and a stream of edits."""
+
+    def __init__(self, bones: int = 40, keys: int = 30, vertices: int = 20000, seed: int = 6):
+        rng = np.random.default_rng(seed)
+        parents = np.array([-1] + [(i - 1) // 2 for i in range(1, bones)])
+        self.skeleton = Skeleton([f"bone{i}" for i in range(bones)], parents,
+                                 rest_translations=np.tile([0.0, 0.1, 0.0], (bones, 1)))
+        self.names = self.skeleton.names
+        self.key_times = np.linspace(0.0, 2.0, keys)
+        values = rng.normal(size=(bones, keys, 4))
+        self.values = values / np.linalg.norm(values, axis=-1, keepdims=True)
+        positions = rng.normal(size=(vertices, 3))
+        self.geometry = Geometry(positions, np.zeros((0, 3), dtype=np.int64),
+                                 normals=positions / np.linalg.norm(positions, axis=1, keepdims=True),
+                                 joints=rng.integers(0, bones, (vertices, 4)), weights=rng.random((vertices, 4)))
+        edits = rng.normal(size=(4096, 4))
+        self.edit_rotations = edits / np.linalg.norm(edits, axis=-1, keepdims=True)
+        self.bones, self.keys = bones, keys
+
+    def edit(self, seq: int) -> tuple[int, int, np.ndarray]:
+        """The seq-th edit: (bone, key, new rotation)."""
+        return seq % self.bones, (seq // self.bones) % self.keys, self.edit_rotations[seq % len(self.edit_rotations)]
+
+    def build_take(self, values: np.ndarray) -> Take:
+        """A new take from the edited key values (takes are immutable; an edit makes a new one)."""
+        return Take("edited", [Track(name, rotation=Channel(self.key_times, values[i].copy()))
+                               for i, name in enumerate(self.names)], loop=LoopMode.REPEAT)
+
+    def frame(self, take: Take, t: float):
+        """Sample, palette, skin: the compute thread's job per frame."""
+        palette = pose_palette(sample(take, self.skeleton, t), self.skeleton)
+        return skin(palette, self.geometry, dtype=np.float32)
+
+
+@dataclass
+class Result:
+    name: str
+    wall: float = 0.0
+    edits: int = 0
+    frames_computed: int = 0
+    frames_shown: int = 0
+    latencies: list = field(default_factory=list)
+    wait_ui: float = 0.0
+    wait_compute: float = 0.0
+    cpu: float = 0.0
+
+    def latency(self, q: float) -> float:
+        values = np.concatenate(self.latencies) if self.latencies else np.zeros(1)
+        return float(np.quantile(values, q)) * 1e3
+
+
+class Shower:
+    """The UI's display: copies a frame into the display buffers and books the latency of every edit it shows."""
+
+    def __init__(self, work: Workload, result: Result):
+        self.display_positions = np.zeros((work.geometry.vertex_count, 3), dtype=np.float32)
+        self.display_normals = np.zeros_like(self.display_positions)
+        self.edit_times: list[float] = []
+        self.shown_upto = 0  # edits [0, shown_upto) have been shown
+        self.result = result
+
+    def show(self, positions, normals, edit_seq: int) -> None:
+        np.copyto(self.display_positions, positions)
+        np.copyto(self.display_normals, normals)
+        self.result.frames_shown += 1
+        if edit_seq >= self.shown_upto:
+            now = time.perf_counter()
+            issued = np.asarray(self.edit_times[self.shown_upto:edit_seq + 1])
+            self.result.latencies.append(now - issued)
+            self.shown_upto = edit_seq + 1
+
+
+def pace(next_tick: float, interval: float) -> float:
+    """Sleep until the next UI tick; returns the one after."""
+    delay = next_tick - time.perf_counter()
+    if delay > 0:
+        time.sleep(delay)
+    return max(next_tick + interval, time.perf_counter()) if interval else next_tick
+
+
+# --- with messages --------------------------------------------------------------------------------------------
+
+
+@dataclass(slots=True)
+class EditData(MessageData):
+    seq: int
+    bone: int
+    key: int
+    rotation: np.ndarray
+
+
+@dataclass(slots=True)
+class FrameData(MessageData):
+    edit_seq: int
+    positions: np.ndarray
+    normals: np.ndarray
+
+
+class ComputeSide(Receiver, Worker):
+    """Owns the edit state: edits arrive as messages; each update computes one frame and sends it to the UI."""
+
+    name = "compute"
+
+    def __init__(self, work: Workload, result: Result, clock):
+        self.work, self.result, self.clock = work, result, clock
+        self.values = work.values.copy()
+        self.take = work.build_take(self.values)
+        self.dirty = False
+        self.edit_seq = -1
+        self.ui: tuple[Thread, int] | None = None
+
+    def receive(self, message: Message) -> None:
+        edit = message.data
+        self.values[edit.bone, edit.key] = edit.rotation
+        self.edit_seq = edit.seq
+        self.dirty = True
+
+    def update(self) -> bool:
+        if self.dirty:
+            self.take = self.work.build_take(self.values)
+            self.dirty = False
+        positions, normals = self.work.frame(self.take, self.clock())
+        ui_thread, rid = self.ui
+        asked = time.perf_counter()
+        ui_thread.send(Message(rid, FrameData(self.edit_seq, positions, normals), ui_thread))
+        self.result.wait_compute += time.perf_counter() - asked
+        self.result.frames_computed += 1
+        return True
+
+
+class UISide(Receiver, Worker):
+    """Keeps the latest frame that arrived; each update shows it, then issues the next edit."""
+
+    name = "ui"
+
+    def __init__(self, work: Workload, result: Result, shower: Shower, compute: tuple[Thread, int], end: float):
+        self.work, self.result, self.shower, self.compute, self.end = work, result, shower, compute, end
+        self.latest: FrameData | None = None
+        self.seq = 0
+
+    def receive(self, message: Message) -> None:
+        self.latest = message.data
+
+    def update(self) -> bool:
+        frame, self.latest = self.latest, None
+        if frame is not None:
+            self.shower.show(frame.positions, frame.normals, frame.edit_seq)
+        if time.perf_counter() < self.end:
+            bone, key, rotation = self.work.edit(self.seq)
+            thread, rid = self.compute
+            asked = time.perf_counter()
+            self.shower.edit_times.append(asked)
+            thread.send(Message(rid, EditData(self.seq, bone, key, rotation), thread))
+            self.result.wait_ui += time.perf_counter() - asked
+            self.seq += 1
+            self.result.edits += 1
+        return True
+
+
+def run_messages(work: Workload, duration: float, interval: float) -> Result:
+    result = Result("messages")
+    started = time.perf_counter()
+    clock = lambda: time.perf_counter() - started
+    compute_thread = Thread("compute", period=0.0)
+    ui_thread = Thread("ui", period=interval)
+    compute = ComputeSide(work, result, clock)
+    compute_rid = compute_thread.register_receiver(compute)
+    compute_thread.register_worker(compute)
+    shower = Shower(work, result)
+    ui = UISide(work, result, shower, (compute_thread, compute_rid), started + duration)
+    compute.ui = (ui_thread, ui_thread.register_receiver(ui))
+    ui_thread.register_worker(ui)
+    cpu = time.process_time()
+    compute_thread.start()
+    ui_thread.start()
+    time.sleep(duration)
+    ui_thread.stop()
+    compute_thread.stop()
+    assert wait_for([ui_thread, compute_thread], 10.0)
+    result.wall = time.perf_counter() - started
+    result.cpu = (time.process_time() - cpu) / result.wall
+    result.wait_ui += ui_thread.stats.lock_seconds
+    result.wait_compute += compute_thread.stats.lock_seconds
+    return result
+
+
+# --- with locks -----------------------------------------------------------------------------------------------
+
+
+class Shared:
+    """The state both threads touch, behind one lock."""
+
+    def __init__(self, work: Workload):
+        self.lock = threading.Lock()
+        self.values = work.values.copy()
+        self.dirty = True
+        self.edit_seq = -1
+        self.positions = np.zeros((work.geometry.vertex_count, 3), dtype=np.float32)
+        self.normals = np.zeros_like(self.positions)
+        self.frame_edit_seq = -1
+        self.frame_id = 0
+        self.take = None
+
+
+class TimedLock:
+    """``with TimedLock(lock, add)``: acquire, adding the time blocked to a counter."""
+
+    __slots__ = ("add", "lock")
+
+    def __init__(self, lock, add):
+        self.lock, self.add = lock, add
+
+    def __enter__(self):
+        asked = time.perf_counter()
+        self.lock.acquire()
+        self.add(time.perf_counter() - asked)
+
+    def __exit__(self, *exc):
+        self.lock.release()
+
+
+def run_locks(work: Workload, duration: float, interval: float, coarse: bool) -> Result:
+    result = Result("coarse lock" if coarse else "fine locks")
+    shared = Shared(work)
+    shower = Shower(work, result)
+    started = time.perf_counter()
+    end = started + duration
+    stop = threading.Event()
+
+    def add_ui(seconds):
+        result.wait_ui += seconds
+
+    def add_compute(seconds):
+        result.wait_compute += seconds
+
+    ui_lock = TimedLock(shared.lock, add_ui)
+    compute_lock = TimedLock(shared.lock, add_compute)
+
+    def ui_loop():
+        seq, last_frame, next_tick = 0, 0, time.perf_counter()
+        while time.perf_counter() < end:
+            with ui_lock:
+                if shared.frame_id != last_frame:
+                    last_frame = shared.frame_id
+                    shower.show(shared.positions, shared.normals, shared.frame_edit_seq)  # copy out, under the lock
+            bone, key, rotation = work.edit(seq)
+            shower.edit_times.append(time.perf_counter())
+            with ui_lock:
+                shared.values[bone, key] = rotation
+                shared.edit_seq = seq
+                shared.dirty = True
+            seq += 1
+            result.edits += 1
+            next_tick = pace(next_tick, interval)
+
+    def compute_loop():
+        take = None
+        while not stop.is_set():
+            t = time.perf_counter() - started
+            if coarse:
+                with compute_lock:  # the whole frame in the critical section
+                    if shared.dirty or take is None:
+                        take = work.build_take(shared.values)
+                        shared.dirty = False
+                    positions, normals = work.frame(take, t)
+                    shared.positions[...] = positions
+                    shared.normals[...] = normals
+                    shared.frame_edit_seq = shared.edit_seq
+                    shared.frame_id += 1
+            else:
+                values = None
+                with compute_lock:  # copy the edit state out
+                    if shared.dirty or take is None:
+                        values = shared.values.copy()
+                        shared.dirty = False
+                    seq = shared.edit_seq
+                if values is not None:
+                    take = work.build_take(values)
+                positions, normals = work.frame(take, t)
+                with compute_lock:  # and the frame in
+                    np.copyto(shared.positions, positions)
+                    np.copyto(shared.normals, normals)
+                    shared.frame_edit_seq = seq
+                    shared.frame_id += 1
+            result.frames_computed += 1
+
+    cpu = time.process_time()
+    threads = [threading.Thread(target=ui_loop, name="ui"), threading.Thread(target=compute_loop, name="compute")]
+    for t in threads:
+        t.start()
+    threads[0].join()
+    stop.set()
+    threads[1].join()
+    result.wall = time.perf_counter() - started
+    result.cpu = (time.process_time() - cpu) / result.wall
+    return result
+
+
+# --- raw delivery ---------------------------------------------------------------------------------------------
+
+
+@dataclass(slots=True)
+class SeqData(MessageData):
+    sender: int
+    seq: int
+
+
+class Checker(Receiver):
+    def __init__(self, senders: int):
+        self.next = [0] * senders
+        self.errors = 0
+        self.count = 0
+
+    def receive(self, message: Message) -> None:
+        data = message.data
+        if data.seq != self.next[data.sender]:
+            self.errors += 1
+        self.next[data.sender] = data.seq + 1
+        self.count += 1
+
+
+class Sender(Worker):
+    def __init__(self, index: int, targets, total: int, chunk: int = 1000):
+        self.index, self.targets, self.total, self.chunk = index, targets, total, chunk
+        self.sent = 0
+        self.seq = [0] * len(targets)
+
+    def update(self) -> bool:
+        end = min(self.total, self.sent + self.chunk)
+        n = len(self.targets)
+        for i in range(self.sent, end):
+            k = i % n
+            thread, rid = self.targets[k]
+            thread.send(Message(rid, SeqData(self.index, self.seq[k]), thread))
+            self.seq[k] += 1
+        self.sent = end
+        return True
+
+
+def delivery_stress(total: int, count: int = 4) -> tuple[float, int, int]:
+    """Seconds to deliver ``total`` messages among ``count`` threads; (seconds, delivered, order errors)."""
+    runtime = [Thread(f"stress {i}", period=0.0) for i in range(count)]
+    checkers = [Checker(count) for _ in runtime]
+    targets = [(t, t.register_receiver(c)) for t, c in zip(runtime, checkers)]
+    per_thread = total // count
+    senders = [Sender(i, targets, per_thread) for i in range(count)]
+    for t, s in zip(runtime, senders):
+        t.register_worker(s)
+    started = time.perf_counter()
+    for t in runtime:
+        t.start()
+    while sum(c.count for c in checkers) < per_thread * count:
+        time.sleep(0.0005)
+        if time.perf_counter() - started > 300:
+            break
+    seconds = time.perf_counter() - started
+    for t in runtime:
+        t.remote_stop()
+    wait_for(runtime, 10.0)
+    errors = sum(c.errors for c in checkers)
+    for r, checker in enumerate(checkers):  # every sender's count to this receiver arrived
+        errors += sum(checker.next[s.index] != s.seq[r] for s in senders)
+    return seconds, sum(c.count for c in checkers), errors
+
+
+# --- main -----------------------------------------------------------------------------------------------------
+
+
+def print_table(rows: list[tuple[str, Result]]) -> None:
+    header = (f"{'pace':<7} {'variant':<12} {'edits/s':>9} {'frames/s':>9} {'shown/s':>8} {'lat p50':>8} "
+              f"{'lat p99':>8} {'UI wait':>8} {'comp wait':>9} {'CPU':>5}")
+    print(header)
+    print("-" * len(header))
+    for pace_name, r in rows:
+        print(f"{pace_name:<7} {r.name:<12} {r.edits / r.wall:>9.0f} {r.frames_computed / r.wall:>9.1f} "
+              f"{r.frames_shown / r.wall:>8.1f} {r.latency(0.5):>6.2f}ms {r.latency(0.99):>6.2f}ms "
+              f"{100 * r.wait_ui / r.wall:>7.2f}% {100 * r.wait_compute / r.wall:>8.2f}% {100 * r.cpu:>4.0f}%")
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=3.0, help="seconds per variant and pace")
+    parser.add_argument("--messages", type=int, default=1_000_000, help="messages in the delivery stress")
+    parser.add_argument("--vertices", type=int, default=20_000)
+    args = parser.parse_args(argv)
+
+    work = Workload(vertices=args.vertices)
+    take = work.build_take(work.values)
+    work.frame(take, 0.0)  # warm up
+    timings = {}
+    for label, fn in (("rebuild take", lambda: work.build_take(work.values)), ("frame", lambda: work.frame(take, 0.3))):
+        t0 = time.perf_counter()
+        for _ in range(20):
+            fn()
+        timings[label] = (time.perf_counter() - t0) / 20 * 1e3
+    print(f"workload: {work.bones} bones x {work.keys} keys, {args.vertices} vertices; per call: "
+          f"rebuild take {timings['rebuild take']:.2f} ms, sample+palette+skin {timings['frame']:.2f} ms; "
+          f"{args.duration:g} s per row; Python {sys.version.split()[0]}, GIL switch interval "
+          f"{sys.getswitchinterval() * 1e3:g} ms")
+    print("wait = time blocked on a lock (locks: acquire; messages: send + queue swap), % of wall time; "
+          "latency = edit issued -> first frame including it shown on the UI thread\n")
+    rows = []
+    for pace_name, interval in (("paced", 0.001), ("flood", 0.0)):
+        rows.append((pace_name, run_messages(work, args.duration, interval)))
+        rows.append((pace_name, run_locks(work, args.duration, interval, coarse=False)))
+        rows.append((pace_name, run_locks(work, args.duration, interval, coarse=True)))
+    print_table(rows)
+
+    seconds, delivered, errors = delivery_stress(args.messages)
+    print(f"\ndelivery: {delivered:,} of {args.messages:,} messages among 4 threads (each sends to all, itself "
+          f"included) in {seconds:.2f} s = {delivered / seconds:,.0f} messages/s; order/duplicate/loss errors: "
+          f"{errors}")
+
+
+if __name__ == "__main__":
+    main()

@@ -370,3 +370,21 @@ def test_real_directx_model_round_trips():
     if not isinstance(model, AnimatedModel):
         pytest.skip(f"read_x returned {type(model).__name__}, not an AnimatedModel")
     assert_models_equal(model, dfly.loads(dfly.dumps(model)))
+
+
+def test_memory_mapped_load(tmp_path):
+    model = build_model(extra=True)
+    path = tmp_path / "model.dfly"
+    core.save(model, path)
+    assert_models_equal(model, core.load(path, memory_map=True))
+    broken = tmp_path / "broken.dfly"
+    data = bytearray(path.read_bytes())
+    struct.pack_into("<d", data, data.index(struct.pack("<d", model.skeleton.inverse_bind[1, 0, 0])), np.nan)
+    broken.write_bytes(dfly.reseal(bytes(data)))
+    with pytest.raises(DragonflyFormatError, match="broken.dfly: BONE section, byte .*: inverse_bind: non-finite"):
+        core.load(broken, memory_map=True)
+    empty = tmp_path / "empty.dfly"
+    empty.write_bytes(b"")
+    with pytest.raises(DragonflyFormatError, match="truncated file: 0 bytes"):
+        core.load(empty, memory_map=True)
+    path.unlink()  # the mapping was closed: the file can go

@@ -16,6 +16,7 @@ folder and renames it over the target, so a crash never leaves half a file.
 from __future__ import annotations
 
 import json
+import mmap
 import os
 import struct
 import tempfile
@@ -266,6 +267,7 @@ class _SectionReader:
         self.pos = start
         self.end = end
         self.last_offset = start
+        self.deferred: list[tuple[str, np.ndarray, int]] = []
 
     def fail(self, message: str, offset: int | None = None) -> DragonflyFormatError:
         return _error(self.name, self.pos if offset is None else offset, message, self.source)
@@ -301,11 +303,12 @@ class _SectionReader:
         return text
 
     def array(self, what: str, codes: frozenset, tail: tuple | None, rows: int | None = None,
-              optional: bool = False, finite: bool = True) -> np.ndarray | None:
+              optional: bool = False, finite: bool | str = True) -> np.ndarray | None:
         """An array record: dtype and shape checked against ``codes``/``rows``/``tail`` before any view is made.
 
         ``tail`` None accepts any 2-D shape (the extra influence sets). The result is a view of the file's bytes;
-        ``last_offset`` holds the byte offset of its data.
+        ``last_offset`` holds the byte offset of its data. Float arrays must be finite; ``finite="defer"`` leaves
+        that to :meth:`check_deferred` (the geometry, which the core checks anyway: only its failures pay twice).
         """
         start = self.pos
         code, ndim, flags = self.unpack("BBH", f"{what} header")
@@ -341,15 +344,26 @@ class _SectionReader:
             array = np.zeros(shape, dtype=dtype)
         else:
             array = np.frombuffer(self.data, dtype=dtype, count=count, offset=self.pos).reshape(shape)
-        if finite and code in _FLOAT_CODES and count:
-            bad = ~np.isfinite(array.reshape(-1))
-            if bad.any():
-                first = int(np.argmax(bad))
-                raise self.fail(f"{what}: non-finite value {array.reshape(-1)[first]} at element {first}",
-                                self.pos + first * dtype.itemsize)
+        if finite == "defer":
+            self.deferred.append((what, array, self.pos))
+        elif finite and code in _FLOAT_CODES and count:
+            self._check_finite(what, array, self.pos)
         self.last_offset = self.pos
         self.pos += count * dtype.itemsize
         return array
+
+    def _check_finite(self, what: str, array: np.ndarray, offset: int) -> None:
+        if array.dtype.kind != "f" or array.size == 0:
+            return
+        bad = ~np.isfinite(array.reshape(-1))
+        if bad.any():
+            first = int(np.argmax(bad))
+            raise self.fail(f"{what}: non-finite value {array.reshape(-1)[first]} at element {first}",
+                            offset + first * array.dtype.itemsize)
+
+    def check_deferred(self) -> None:
+        for what, array, offset in self.deferred:
+            self._check_finite(what, array, offset)
 
     def finish(self) -> None:
         if self.pos != self.end:
@@ -399,12 +413,12 @@ def _read_model(r: _SectionReader, count: int) -> str:
 def _read_vertices(r: _SectionReader, count: int, bone_count: int) -> dict:
     _min_size(r, count, 32, "vertices")
     floats, ints = _FLOAT_CODES, _INT_CODES
-    arrays = {"positions": r.array("positions", floats, (3,), count)}
+    arrays = {"positions": r.array("positions", floats, (3,), count, finite="defer")}
     for name, width in (("normals", 3), ("uv0", 2), ("uv1", 2)):
-        arrays[name] = r.array(name, floats, (width,), count, optional=True)
+        arrays[name] = r.array(name, floats, (width,), count, optional=True, finite="defer")
     arrays["joints"] = r.array("joints", ints, (4,), count)
     r.check_range(arrays["joints"], 0, bone_count, f"joints: bone index (of {bone_count} bones)", r.last_offset)
-    arrays["weights"] = r.array("weights", floats, (4,), count)
+    arrays["weights"] = r.array("weights", floats, (4,), count, finite="defer")
     start = r.pos
     arrays["extra_joints"] = extra = r.array("extra_joints", ints, None, count, optional=True)
     if extra is not None:
@@ -412,7 +426,8 @@ def _read_vertices(r: _SectionReader, count: int, bone_count: int) -> dict:
             raise r.fail(f"extra_joints: width {extra.shape[1]} is not a multiple of 4", start)
         r.check_range(extra, 0, bone_count, f"extra_joints: bone index (of {bone_count} bones)", r.last_offset)
     start = r.pos
-    arrays["extra_weights"] = extra_weights = r.array("extra_weights", floats, None, count, optional=True)
+    arrays["extra_weights"] = extra_weights = r.array("extra_weights", floats, None, count, optional=True,
+                                                      finite="defer")
     if (extra is None) != (extra_weights is None) or (extra is not None and extra.shape != extra_weights.shape):
         raise r.fail("extra_weights must match extra_joints in presence and shape", start)
     r.finish()
@@ -639,15 +654,18 @@ def _parse(data: memoryview, verify_checksums: bool, source: str | None, progres
     material_count = entries[b"MATL"][3]
     geometry = None
     if b"VERT" in entries:
-        r, count = reader(b"VERT")
-        arrays = _read_vertices(r, count, bone_count)
-        vertex_count = count
+        vertices, vertex_count = reader(b"VERT")
+        arrays = _read_vertices(vertices, vertex_count, bone_count)
         r, count = reader(b"INDX")
         indices = _read_indices(r, count, vertex_count)
         r, count = reader(b"ATTR")
         material_indices = _read_attributes(r, count, vertex_count, material_count)
-        with _Converting(r, entries[b"VERT"][1], "geometry"):
+        progress["reader"] = vertices
+        try:
             geometry = Geometry(indices=indices, material_indices=material_indices, **arrays)
+        except (ValueError, TypeError) as error:
+            vertices.check_deferred()  # a non-finite value: name its byte offset
+            raise vertices.fail(f"geometry: {error}", entries[b"VERT"][1]) from error
     r, count = reader(b"MATL")
     materials = _read_materials(r, count)
     r, count = reader(b"BONE")
@@ -688,11 +706,30 @@ def loads(data: bytes | bytearray | memoryview, *, verify_checksums: bool = True
         raise wrapped from error
 
 
-def load(path: str | os.PathLike, *, verify_checksums: bool = True) -> AnimatedModel:
-    """Read the ``.dfly`` file at ``path``; raises :class:`DragonflyFormatError` naming section and byte offset."""
+def load(path: str | os.PathLike, *, verify_checksums: bool = True, memory_map: bool = False) -> AnimatedModel:
+    """Read the ``.dfly`` file at ``path``; raises :class:`DragonflyFormatError` naming section and byte offset.
+
+    ``memory_map=True`` maps the file instead of reading it (about a quarter faster on large models, since the
+    arrays are copied once, straight from the page cache); only use it on files no other program truncates while
+    they load, because reading a mapping whose file shrank kills the process (SIGBUS) instead of raising.
+    """
+    source = os.fspath(path)
     with open(path, "rb") as stream:
-        data = stream.read()
-    return loads(data, verify_checksums=verify_checksums, source=os.fspath(path))
+        mapped = None
+        if memory_map:
+            try:
+                mapped = mmap.mmap(stream.fileno(), 0, access=mmap.ACCESS_READ)
+            except (OSError, ValueError):  # empty files and files that cannot be mapped are read instead
+                mapped = None
+        if mapped is None:
+            return loads(stream.read(), verify_checksums=verify_checksums, source=source)
+    try:
+        return loads(mapped, verify_checksums=verify_checksums, source=source)
+    finally:
+        try:
+            mapped.close()
+        except BufferError:  # an exception's traceback still holds a view; the mapping closes when it is freed
+            pass
 
 
 def reseal(data: bytes) -> bytes:

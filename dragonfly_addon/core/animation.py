@@ -186,8 +186,12 @@ class Take:
         return None
 
     def local_time(self, times) -> np.ndarray:
-        """Map clock times (s) into ``[start, start + duration]`` by the loop mode."""
-        u = np.asarray(times, dtype=np.float64) - self.start
+        """Map clock times (s) into ``[start, start + duration]`` by the loop mode.
+
+        Times inside the clip come back unchanged (bit for bit, so a key time still hits its key).
+        """
+        times = np.asarray(times, dtype=np.float64)
+        u = times - self.start
         d = self.duration
         if d <= 0:
             u = np.zeros_like(u)
@@ -198,4 +202,5 @@ class Take:
         else:
             m = np.mod(u, 2.0 * d)
             u = np.where(m <= d, m, 2.0 * d - m)
-        return self.start + u
+        inside = (times >= self.start) & (times <= self.start + d)
+        return np.where(inside, times, self.start + u)

@@ -171,7 +171,7 @@ class AnimatedModel:
         j = self.skeleton.bone_count
         g = self.geometry
         if g is not None:
-            joints, weights = g.all_influences()
+            joints, _ = g.all_influences()
             bad = (joints < 0) | (joints >= j)
             if bad.any():
                 vert = int(np.flatnonzero(bad.any(-1))[0])

@@ -1,19 +1,29 @@
 """Sampling: a take at one or many times -> local bone poses.
 
-All tracks of a channel kind are packed into flat arrays once per (take, skeleton); one ``searchsorted`` then
-finds the keys of every bone at every requested time, so a crowd of characters costs one vectorised call.
+A take is compiled once per skeleton (:class:`CompiledTake`, cached on the take): every bone gets a translation,
+a rotation and a scale track (missing ones become a single key holding the rest value), and the keys of all tracks
+are packed into flat arrays with per-key precomputed interval data (reciprocal length, aligned next rotation and
+slerp angle). Tracks that share the same key times (the usual case for baked or exported animation) share one
+key search: a single ``searchsorted`` finds the keys of every bone at every requested time, and a forward-playback
+cache of the last key indices skips even that when time moves by less than a key interval. So one character costs
+a few dozen numpy calls and a crowd costs one vectorised call.
 """
 
 from __future__ import annotations
 
+import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
 
-from .animation import CHANNELS, Interpolation, Take
+from .animation import CHANNELS, Interpolation, LoopMode, Take
 from .errors import DragonflyValidationError
 from .skeleton import Skeleton
 from .transforms import quat_normalize
+
+#: slerp angle used for intervals whose two keys are the same rotation: sin(a * tiny) / sin(tiny) == a exactly
+_TINY_ANGLE = 1e-150
 
 
 @dataclass
@@ -28,143 +38,336 @@ class LocalPose:
     def batch_shape(self) -> tuple[int, ...]:
         return self.translations.shape[:-2]
 
-    def __getitem__(self, index) -> "LocalPose":
+    def __getitem__(self, index) -> LocalPose:
         return LocalPose(self.translations[index], self.rotations[index], self.scales[index])
 
-    def copy(self) -> "LocalPose":
+    def copy(self) -> LocalPose:
         return LocalPose(self.translations.copy(), self.rotations.copy(), self.scales.copy())
 
     @classmethod
-    def rest(cls, skeleton: Skeleton, batch_shape: tuple[int, ...] = ()) -> "LocalPose":
+    def rest(cls, skeleton: Skeleton, batch_shape: tuple[int, ...] = ()) -> LocalPose:
         """The rest pose, broadcast to ``batch_shape``."""
         def tile(a):
             return np.broadcast_to(a, batch_shape + a.shape).copy()
         return cls(tile(skeleton.rest_translations), tile(skeleton.rest_rotations), tile(skeleton.rest_scales))
 
 
-class _PackedChannel:
-    """Every track's keys of one channel kind, concatenated; offsets make one sorted array for searchsorted."""
+class _KeyTable:
+    """All tracks of a compiled take, in slot order: rotations of bones 0..J-1, then translations, then scales.
 
-    def __init__(self, bones, channels, width: int, is_rotation: bool):
-        self.bones = np.asarray(bones, dtype=np.int64)
-        self.width = width
-        self.is_rotation = is_rotation
-        counts = np.array([len(c.times) for c in channels], dtype=np.int64)
-        self.first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    Keys live in one flat array; ``first``/``last`` index each track's run. Tracks with identical key times share
+    a *time base*; searches run per base, and ``first[track] + local index`` gives the global key.
+    """
+
+    def __init__(self, channels: list, rest_values: np.ndarray):
+        slots = len(channels)
+        bases: dict[bytes, int] = {}
+        base_times: list[np.ndarray] = []
+        self.base_of = np.empty(slots, dtype=np.intp)
+        values, in_tan, out_tan, times_list = [], [], [], []
+        modes = np.empty(slots, dtype=np.int64)
+        for slot, channel in enumerate(channels):
+            if channel is None:
+                times = np.zeros(1)
+                vals = rest_values[slot][None, :]
+                mode = Interpolation.STEP
+            else:
+                times, vals, mode = channel.times, channel.values, Interpolation(channel.interpolation)
+            key = times.tobytes()
+            if key not in bases:
+                bases[key] = len(base_times)
+                base_times.append(times)
+            self.base_of[slot] = bases[key]
+            padded = np.zeros((len(times), 4))
+            padded[:, :vals.shape[1]] = vals
+            values.append(padded)
+            times_list.append(times)
+            modes[slot] = int(mode)
+            if mode == Interpolation.CUBICSPLINE:
+                for source, target in ((channel.in_tangents, in_tan), (channel.out_tangents, out_tan)):
+                    padded_t = np.zeros((len(times), 4))
+                    padded_t[:, :vals.shape[1]] = source
+                    target.append(padded_t)
+            else:
+                in_tan.append(np.zeros((len(times), 4)))
+                out_tan.append(in_tan[-1])
+        counts = np.array([len(t) for t in times_list], dtype=np.intp)
+        self.first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.intp)
         self.last = self.first + counts - 1
-        self.times = np.concatenate([c.times for c in channels])
-        self.values = np.concatenate([c.values for c in channels])
-        modes = np.array([int(c.interpolation) for c in channels], dtype=np.int64)
+        self.values = np.concatenate(values)  # (keys, 4)
         self.modes = modes
-        self.t_first = self.times[self.first]
-        self.t_last = self.times[self.last]
-        span = max(float(np.max(np.abs(self.times))), 1.0)
-        # Separate tracks by more than any time difference so each track's keys form its own sorted run;
-        # queries get the same offset added, so equal times stay equal after rounding.
-        self.offsets = np.arange(len(channels), dtype=np.float64) * (4.0 * span + 4.0)
-        self.keyed = self.times + np.repeat(self.offsets, counts)
+        key_count = len(self.values)
+        track_of_key = np.repeat(np.arange(slots), counts)
+        self.next_key = np.minimum(np.arange(key_count) + 1, self.last[track_of_key])
+        self.delta = self.values[self.next_key] - self.values  # lerp: v0 + alpha * delta
+
+        # Time bases: one sorted run per base, separated by offsets larger than any time difference.
+        self.base_count = len(base_times)
+        base_counts = np.array([len(t) for t in base_times], dtype=np.intp)
+        self.base_first = np.concatenate([[0], np.cumsum(base_counts)[:-1]]).astype(np.intp)
+        self.base_last = self.base_first + base_counts - 1
+        self.base_key_times = np.concatenate(base_times)
+        self.base_t_first = self.base_key_times[self.base_first]
+        self.base_t_last = self.base_key_times[self.base_last]
+        span = max(float(np.max(np.abs(self.base_key_times))), 1.0)
+        self.base_offsets = np.arange(self.base_count, dtype=np.float64) * (4.0 * span + 4.0)
+        self.base_keyed = self.base_key_times + np.repeat(self.base_offsets, base_counts)
+        base_of_key = np.repeat(np.arange(self.base_count), base_counts)
+        nxt = np.minimum(np.arange(len(self.base_key_times)) + 1, self.base_last[base_of_key])
+        interval = self.base_key_times[nxt] - self.base_key_times
+        self.base_inv_dt = np.where(interval > 0, 1.0 / np.where(interval > 0, interval, 1.0), 0.0)
+        self.base_dt = interval
+        # upper end of each key's interval on the offset axis (the last key's is +inf)
+        self.base_keyed_hi = np.where(nxt > np.arange(len(nxt)), self.base_keyed[nxt], np.inf)
+        self.local_first = self.first - self.base_first[self.base_of]  # global key = local_first + base key
+
+        # Rotation slots are the first ``rotation_slots``: precompute per key the aligned next key and the angle.
+        self.rotation_slots = slots // 3
+        rot_keys = slice(0, int(self.first[self.rotation_slots]) if self.rotation_slots < slots else key_count)
+        q0 = self.values[rot_keys]
+        q1 = self.values[self.next_key[rot_keys]]
+        dot = np.einsum("ki,ki->k", q0, q1)
+        sign = np.where(dot < 0, -1.0, 1.0)
+        self.rot_next = q1 * sign[:, None]
+        theta = np.arccos(np.minimum(np.abs(dot), 1.0))
+        theta = np.where(theta > 0, theta, _TINY_ANGLE)
+        self.rot_theta = theta
+        self.rot_inv_sin = 1.0 / np.sin(theta)
+        self.step = np.flatnonzero(modes == Interpolation.STEP)
+        self.step = self.step[counts[self.step] > 1]  # single keys need no special case
+        self.nearest = np.flatnonzero(modes == Interpolation.NEAREST)
         self.cubic = np.flatnonzero(modes == Interpolation.CUBICSPLINE)
         if len(self.cubic):
-            zeros = np.zeros((width,))
-            self.in_tangents = np.concatenate(
-                [c.in_tangents if c.in_tangents is not None else np.broadcast_to(zeros, c.values.shape)
-                 for c in channels])
-            self.out_tangents = np.concatenate(
-                [c.out_tangents if c.out_tangents is not None else np.broadcast_to(zeros, c.values.shape)
-                 for c in channels])
-        self.linear_like = np.all(modes != Interpolation.CUBICSPLINE)
+            self.in_tangents = np.concatenate(in_tan)
+            self.out_tangents = np.concatenate(out_tan)
+        self._build_groups(slots)
+        self._cache_lock = threading.Lock()
+        self._cache: dict[int, np.ndarray] = {}
+
+    def _build_groups(self, slots: int) -> None:
+        """Frame-major copies for the big time bases: one contiguous row of every slot's values per key.
+
+        Sampling a base then gathers whole rows (one memcpy per time) instead of one small row per slot; slots of
+        small bases and CUBICSPLINE slots go through the flat per-slot path.
+        """
+        sizes = np.bincount(self.base_of, minlength=self.base_count)
+        order = np.argsort(-sizes, kind="stable")
+        cubic = np.zeros(slots, dtype=bool)
+        cubic[self.cubic] = True
+        self.groups = []
+        grouped = np.zeros(slots, dtype=bool)
+        for base in order[:8]:
+            members = np.flatnonzero((self.base_of == base) & ~cubic)
+            if len(members) < max(4, slots // 16):
+                break
+            grouped[members] = True
+            rot = members[members < self.rotation_slots]
+            lerp = members[members >= self.rotation_slots]
+            count = int(self.base_last[base] - self.base_first[base] + 1)
+            local = np.arange(count)
+            rot_keys = self.first[rot][None, :] + local[:, None]  # (K, R) global keys
+            lerp_keys = self.first[lerp][None, :] + local[:, None]
+            group = {
+                "base": int(base), "base_first": int(self.base_first[base]), "rot": rot, "lerp": lerp,
+                "rot_slice": _as_slice(rot), "lerp_slice": _as_slice(lerp),
+                "rot_values": np.ascontiguousarray(self.values[rot_keys]),
+                "rot_next": np.ascontiguousarray(self.rot_next[rot_keys]),
+                "rot_theta": np.ascontiguousarray(self.rot_theta[rot_keys]),
+                "rot_inv_sin": np.ascontiguousarray(self.rot_inv_sin[rot_keys]),
+                "lerp_values": np.ascontiguousarray(self.values[lerp_keys]),
+                "lerp_delta": np.ascontiguousarray(self.delta[lerp_keys]),
+                "rot_step": np.flatnonzero(np.isin(rot, self.step)), "rot_nearest": np.flatnonzero(np.isin(rot, self.nearest)),
+                "lerp_step": np.flatnonzero(np.isin(lerp, self.step)),
+                "lerp_nearest": np.flatnonzero(np.isin(lerp, self.nearest)),
+            }
+            self.groups.append(group)
+        self.flat = np.flatnonzero(~grouped & ~cubic)
+        self.flat_rot = self.flat[self.flat < self.rotation_slots]
+        self.flat_lerp = self.flat[self.flat >= self.rotation_slots]
+
+    def base_keys(self, local_times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Clipped times (B, U) and the key of each time base that starts each time's interval (B, U).
+
+        Keys are found on the offset axis (``time + base offset``), where a time within rounding of a key lands
+        on it; the forward-playback cache checks the previous keys with the same arithmetic, so both paths agree.
+        """
+        t = np.clip(local_times[:, None], self.base_t_first, self.base_t_last)
+        query = t + self.base_offsets
+        batch = t.shape[0]
+        cached = self._cache.get(batch)
+        if cached is not None:
+            ok = (self.base_keyed[cached] <= query) & (query < self.base_keyed_hi[cached])
+            if ok.all():
+                return t, cached
+            keys = cached.copy()
+            miss = np.flatnonzero(~ok.reshape(-1))
+            keys.reshape(-1)[miss] = self._search(query.reshape(-1)[miss], miss % self.base_count)
+        else:
+            keys = self._search(query.reshape(-1), np.tile(np.arange(self.base_count), batch)).reshape(t.shape)
+        with self._cache_lock:
+            if len(self._cache) > 8:
+                self._cache.clear()
+            self._cache[batch] = keys
+        return t, keys
+
+    def _search(self, query: np.ndarray, base: np.ndarray) -> np.ndarray:
+        keys = np.searchsorted(self.base_keyed, query, side="right") - 1
+        return np.clip(keys, self.base_first[base], self.base_last[base])
 
     def evaluate(self, local_times: np.ndarray) -> np.ndarray:
-        """Values (B, N, C) of the N packed tracks at times (B,)."""
-        t = np.clip(local_times[:, None], self.t_first, self.t_last)  # (B, N)
-        g = np.searchsorted(self.keyed, t + self.offsets, side="right") - 1
-        g = np.clip(g, self.first, self.last)
-        n = np.minimum(g + 1, self.last)
-        t0 = self.times[g]
-        dt = self.times[n] - t0
-        alpha = np.where(dt > 0, (t - t0) / np.where(dt > 0, dt, 1.0), 0.0)
-        modes = self.modes
-        alpha = np.where(modes == Interpolation.STEP, 0.0, alpha)
-        alpha = np.where(modes == Interpolation.NEAREST, (alpha >= 0.5).astype(np.float64), alpha)
-        v0 = self.values[g]
-        v1 = self.values[n]
-        a = alpha[..., None]
-        if self.is_rotation:
-            out = _slerp_fast(v0, v1, a)
-        else:
-            out = v0 + (v1 - v0) * a
-        if len(self.cubic):
-            c = self.cubic
-            s = alpha[:, c, None]
-            s2, s3 = s * s, s * s * s
-            d = dt[:, c, None]
-            hermite = ((2 * s3 - 3 * s2 + 1) * v0[:, c] + (s3 - 2 * s2 + s) * d * self.out_tangents[g[:, c]]
-                       + (-2 * s3 + 3 * s2) * v1[:, c] + (s3 - s2) * d * self.in_tangents[n[:, c]])
-            if self.is_rotation:
-                hermite = quat_normalize(hermite)
-            out[:, c] = hermite
+        """Values (B, slots, 4) at the flat local times (B,)."""
+        t, base_key = self.base_keys(local_times)
+        base_alpha = (t - self.base_key_times[base_key]) * self.base_inv_dt[base_key]  # (B, U)
+        batch = base_key.shape[0]
+        out = np.empty((batch, len(self.first), 4))
+        for group in self.groups:
+            self._evaluate_group(group, base_key, base_alpha, out)
+        if len(self.flat) or len(self.cubic):
+            keys = base_key[:, self.base_of] + self.local_first  # (B, slots) global keys
+            alpha = base_alpha[:, self.base_of]
+            if len(self.step) or len(self.nearest):
+                alpha[:, self.step] = 0.0
+                alpha[:, self.nearest] = alpha[:, self.nearest] >= 0.5
+            if len(self.flat_lerp):
+                k = keys[:, self.flat_lerp]
+                out[:, self.flat_lerp] = self.values[k] + self.delta[k] * alpha[:, self.flat_lerp, None]
+            if len(self.flat_rot):
+                k = keys[:, self.flat_rot]
+                out[:, self.flat_rot] = _slerp_keys(self.values[k], self.rot_next[k], self.rot_theta[k],
+                                                    self.rot_inv_sin[k], alpha[:, self.flat_rot])
+            if len(self.cubic):
+                self._cubic(out, keys, alpha)
         return out
 
+    @staticmethod
+    def _evaluate_group(group: dict, base_key: np.ndarray, base_alpha: np.ndarray, out: np.ndarray) -> None:
+        base = group["base"]
+        key = base_key[:, base] - group["base_first"]  # (B,) key of this base per time
+        alpha = base_alpha[:, base, None]  # (B, 1)
+        if len(group["lerp"]):
+            a = alpha
+            if len(group["lerp_step"]) or len(group["lerp_nearest"]):
+                a = np.repeat(alpha, len(group["lerp"]), axis=1)
+                a[:, group["lerp_step"]] = 0.0
+                a[:, group["lerp_nearest"]] = a[:, group["lerp_nearest"]] >= 0.5
+            value = np.take(group["lerp_delta"], key, axis=0)  # (B, L, 4)
+            value *= a[..., None]
+            value += np.take(group["lerp_values"], key, axis=0)
+            target = group["lerp_slice"]
+            out[:, group["lerp"] if target is None else target] = value
+        if len(group["rot"]):
+            a = alpha
+            if len(group["rot_step"]) or len(group["rot_nearest"]):
+                a = np.repeat(alpha, len(group["rot"]), axis=1)
+                a[:, group["rot_step"]] = 0.0
+                a[:, group["rot_nearest"]] = a[:, group["rot_nearest"]] >= 0.5
+            q = _slerp_keys(np.take(group["rot_values"], key, axis=0), np.take(group["rot_next"], key, axis=0),
+                            np.take(group["rot_theta"], key, axis=0), np.take(group["rot_inv_sin"], key, axis=0), a)
+            target = group["rot_slice"]
+            out[:, group["rot"] if target is None else target] = q
 
-def _slerp_fast(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Shortest-path slerp of unit quaternions (normalised), vectorised for the sampler."""
-    dot = np.einsum("...i,...i->...", a, b)[..., None]
-    sign = np.where(dot < 0, -1.0, 1.0)
-    dot = dot * sign
-    theta = np.arccos(np.minimum(dot, 1.0))
-    sin_theta = np.sin(theta)
-    close = sin_theta < 1e-6
-    inv = 1.0 / np.where(close, 1.0, sin_theta)
-    wa = np.where(close, 1.0 - t, np.sin((1.0 - t) * theta) * inv)
-    wb = np.where(close, t, np.sin(t * theta) * inv) * sign
-    q = wa * a + wb * b
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+    def _cubic(self, out: np.ndarray, keys: np.ndarray, alpha: np.ndarray) -> None:
+        """glTF's cubic Hermite spline for the CUBICSPLINE slots (rotations normalised)."""
+        c = self.cubic
+        g = keys[:, c]
+        n = self.next_key[g]
+        s = alpha[:, c, None]
+        s2, s3 = s * s, s * s * s
+        base_key = g - self.local_first[c]
+        d = self.base_dt[base_key][..., None]
+        hermite = ((2 * s3 - 3 * s2 + 1) * self.values[g] + (s3 - 2 * s2 + s) * d * self.out_tangents[g]
+                   + (-2 * s3 + 3 * s2) * self.values[n] + (s3 - s2) * d * self.in_tangents[n])
+        rotation = c < self.rotation_slots
+        if rotation.any():
+            hermite[:, rotation] = quat_normalize(hermite[:, rotation])
+        out[:, c] = hermite
+
+
+def _as_slice(indices: np.ndarray) -> slice | None:
+    """``indices`` as a slice when they are a contiguous run (basic indexing avoids a gather)."""
+    if len(indices) and np.array_equal(indices, np.arange(indices[0], indices[0] + len(indices))):
+        return slice(int(indices[0]), int(indices[0]) + len(indices))
+    return None
+
+
+def _slerp_keys(q0: np.ndarray, q1: np.ndarray, theta: np.ndarray, inv_sin: np.ndarray, alpha: np.ndarray):
+    """Slerp from q0 to the hemisphere-aligned q1 (..., 4) with precomputed angle and 1/sin(angle), normalised."""
+    wa = np.sin((1.0 - alpha) * theta)
+    wa *= inv_sin
+    wb = np.sin(alpha * theta)
+    wb *= inv_sin
+    q0 *= wa[..., None]
+    q1 *= wb[..., None]
+    q0 += q1
+    q0 /= np.sqrt(np.einsum("...i,...i->...", q0, q0))[..., None]
+    return q0
 
 
 class CompiledTake:
-    """A take bound to a skeleton: bone names resolved, channels packed."""
+    """A take bound to a skeleton: bone names resolved, channels packed (see the module docstring)."""
 
     def __init__(self, take: Take, skeleton: Skeleton):
         index = {name: i for i, name in enumerate(skeleton.names)}
         self.skeleton = skeleton
         self.take = take
-        self.packed: dict[str, _PackedChannel | None] = {}
-        for kind in CHANNELS:
-            bones, channels = [], []
-            for track in take.tracks:
-                channel = getattr(track, kind)
-                if channel is None:
-                    continue
-                if track.bone not in index:
-                    raise DragonflyValidationError(
-                        f"take {take.name!r}: track for unknown bone {track.bone!r}")
-                bones.append(index[track.bone])
-                channels.append(channel)
-            width = 4 if kind == "rotation" else 3
-            self.packed[kind] = _PackedChannel(bones, channels, width, kind == "rotation") if channels else None
+        j = skeleton.bone_count
+        by_kind: dict[str, list] = {kind: [None] * j for kind in CHANNELS}
         for track in take.tracks:
             if track.bone not in index:
                 raise DragonflyValidationError(f"take {take.name!r}: track for unknown bone {track.bone!r}")
+            for kind in CHANNELS:
+                by_kind[kind][index[track.bone]] = getattr(track, kind)
+        channels = by_kind["rotation"] + by_kind["translation"] + by_kind["scale"]
+        rest = np.zeros((3 * j, 4))
+        rest[:j] = skeleton.rest_rotations
+        rest[j:2 * j, :3] = skeleton.rest_translations
+        rest[2 * j:, :3] = skeleton.rest_scales
+        self.table = _KeyTable(channels, rest) if j else None
+        self._start = take.start
+        self._duration = take.duration
+        self._loop = take.loop
+
+    def local_times(self, times: np.ndarray) -> np.ndarray:
+        """Clock times (flat) -> times on the take's clock (the take's loop mode)."""
+        if times.shape == (1,):  # one character: plain float arithmetic is much cheaper than numpy calls
+            return np.array([self._local_time_scalar(float(times[0]))])
+        return self.take.local_time(times)
+
+    def _local_time_scalar(self, t: float) -> float:
+        u = t - self._start
+        d = self._duration
+        if d <= 0 or not math.isfinite(u):
+            return float(self.take.local_time(t))
+        if self._start <= t <= self._start + d:
+            return t
+        if self._loop == LoopMode.CLAMP:
+            u = min(max(u, 0.0), d)
+        elif self._loop == LoopMode.REPEAT:
+            u = u % d  # Python's float modulo is numpy's np.mod
+        else:
+            m = u % (2.0 * d)
+            u = m if m <= d else 2.0 * d - m
+        return self._start + u
 
     def sample(self, times, out: LocalPose | None = None) -> LocalPose:
+        """Local pose at ``times`` (scalar or any shape) -> arrays (..., J, C); ``out`` (flat batch) is filled."""
         times = np.asarray(times, dtype=np.float64)
         batch = times.shape
-        flat = self.take.local_time(times.reshape(-1))
+        flat = self.local_times(times.reshape(-1))
         skeleton = self.skeleton
-        pose = out if out is not None else LocalPose.rest(skeleton, (flat.shape[0],))
-        if out is not None:
-            pose.translations[...] = skeleton.rest_translations
-            pose.rotations[...] = skeleton.rest_rotations
-            pose.scales[...] = skeleton.rest_scales
-        targets = {"translation": pose.translations, "rotation": pose.rotations, "scale": pose.scales}
-        for kind, packed in self.packed.items():
-            if packed is not None:
-                targets[kind][:, packed.bones] = packed.evaluate(flat)
-        if out is not None:
-            return out
         j = skeleton.bone_count
-        return LocalPose(pose.translations.reshape(batch + (j, 3)), pose.rotations.reshape(batch + (j, 4)),
-                         pose.scales.reshape(batch + (j, 3)))
+        if self.table is None:
+            pose = LocalPose.rest(skeleton, batch)
+        else:
+            values = self.table.evaluate(flat).reshape(batch + (3, j, 4))
+            pose = LocalPose(values[..., 1, :, :3], values[..., 0, :, :], values[..., 2, :, :3])
+        if out is not None:
+            shape = out.translations.shape
+            out.translations[...] = pose.translations.reshape(shape)
+            out.rotations[...] = pose.rotations.reshape(out.rotations.shape)
+            out.scales[...] = pose.scales.reshape(out.scales.shape)
+            return out
+        return pose
 
 
 def compile_take(take: Take, skeleton: Skeleton) -> CompiledTake:

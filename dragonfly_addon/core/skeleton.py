@@ -123,7 +123,7 @@ class Skeleton:
         return array.copy()
 
     @classmethod
-    def from_unordered(cls, names: list[str], parents, **arrays) -> tuple["Skeleton", np.ndarray]:
+    def from_unordered(cls, names: list[str], parents, **arrays) -> tuple[Skeleton, np.ndarray]:
         """Build a skeleton from bones in any order; returns it and the permutation ``order`` applied."""
         order = reorder_parent_first(parents, list(names))
         parents = np.asarray(parents, dtype=np.int64)

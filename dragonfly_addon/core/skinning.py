@@ -5,15 +5,42 @@ leading batch axes. Weights are divided by their sum (see :mod:`.model`); unweig
 position. Normals are transformed by the blended 3x3 and renormalised (exact for rotations and uniform scale, as
 in a shader). Dual quaternion skinning follows Blender's "Preserve Volume": the rigid part of each matrix blends
 as a dual quaternion, the remaining scale/shear part blends linearly and is applied first.
+
+Speed: the palette's top three rows are flattened to (J, 12) so one ``np.take`` gathers every influence of a block
+of vertices; an ``einsum`` blends them and two more apply the blend. Vertices are processed in blocks that stay in
+cache, spread over a small thread pool (numpy releases the GIL in these calls). A :class:`Geometry` keeps the
+prepared per-vertex data (normalised weights, index arrays) in a plan cached on it, keyed by the identity of its
+arrays: replace an array (``geometry.positions = new``) rather than writing into it after skinning.
 """
 
 from __future__ import annotations
+
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 from .errors import DragonflyValidationError
 from .model import ZERO_WEIGHT_SUM, Geometry
 from .transforms import matrix3_to_quat, quat_multiply, quat_rotate
+
+#: vertices per block: the gathered (block, 4, 12) influences and the blended (block, 12) stay in L2 cache
+BLOCK_VERTICES = 16384
+#: below this many skinned vertices (batch x V) everything is done in one vectorised pass on the calling thread
+THREAD_MIN_VERTICES = 2 * BLOCK_VERTICES
+
+_pool: ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
+
+
+def _thread_pool() -> ThreadPoolExecutor:
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(max_workers=max(1, min(os.cpu_count() or 1, 8)),
+                                       thread_name_prefix="dragonfly-skin")
+        return _pool
 
 
 def _influences(geometry: Geometry, joints, weights):
@@ -27,12 +54,57 @@ def _influences(geometry: Geometry, joints, weights):
     return joints, weights, unweighted
 
 
+class _Plan:
+    """Per-vertex data prepared once for a dtype: contiguous inputs, intp joints, normalised weights."""
+
+    def __init__(self, positions, normals, joints, weights, dtype, sources=()):
+        joints, weights64, unweighted = _influences(None, joints, weights)
+        self.sources = sources
+        self.positions = np.ascontiguousarray(positions, dtype=dtype)
+        self.normals = None if normals is None else np.ascontiguousarray(normals, dtype=dtype)
+        if self.positions.ndim != 2 or self.positions.shape[1] != 3:
+            raise DragonflyValidationError(f"skin: positions expected (V, 3), got {self.positions.shape}")
+        v = len(self.positions)
+        if self.normals is not None and self.normals.shape != (v, 3):
+            raise DragonflyValidationError(f"skin: normals expected ({v}, 3), got {self.normals.shape}")
+        if joints.ndim != 2 or joints.shape[0] != v or weights64.shape != joints.shape:
+            raise DragonflyValidationError(
+                f"skin: joints and weights expected (V, K) for {v} vertices, got {joints.shape} and {weights64.shape}")
+        if joints.size and not np.issubdtype(joints.dtype, np.integer):
+            raise DragonflyValidationError(f"skin: joints must be integers, got {joints.dtype}")
+        self.joints = np.ascontiguousarray(joints, dtype=np.intp)
+        self.weights = np.ascontiguousarray(weights64, dtype=dtype)
+        self.weights64 = weights64
+        self.unweighted_mask = unweighted
+        self.unweighted = np.flatnonzero(unweighted)
+        self.joint_min = int(self.joints.min()) if self.joints.size else 0
+        self.joint_max = int(self.joints.max()) if self.joints.size else -1
+        self.dtype = np.dtype(dtype)
+
+
+def _plan_for(geometry, positions, normals, joints, weights, dtype) -> _Plan:
+    if geometry is None or joints is not None:
+        if joints is None:
+            raise DragonflyValidationError("skin: joints and weights are required without a Geometry")
+        return _Plan(positions, normals, joints, weights, dtype)
+    joints, weights = geometry.all_influences()
+    sources = (positions, normals, geometry.joints, geometry.weights, geometry.extra_joints, geometry.extra_weights)
+    cache = geometry.__dict__.setdefault("_skin_plans", {})
+    key = np.dtype(dtype).str
+    plan = cache.get(key)
+    if plan is None or len(plan.sources) != len(sources) or any(a is not b for a, b in zip(plan.sources, sources)):
+        plan = _Plan(positions, normals, joints, weights, dtype, sources)
+        cache[key] = plan
+    return plan
+
+
 def skin(palette: np.ndarray, geometry: Geometry | None = None, *, positions=None, normals=None, joints=None,
-         weights=None, method: str = "linear", dtype=np.float64):
+         weights=None, method: str = "linear", dtype=np.float64, threads: int | None = None):
     """Skinned ``(positions, normals)`` (..., V, 3) for palettes (..., J, 4, 4); normals is None if absent.
 
     Pass a :class:`Geometry`, or ``positions``/``normals``/``joints``/``weights`` arrays directly.
     ``method`` is ``"linear"`` (LBS) or ``"dual_quaternion"``. ``dtype=np.float32`` halves memory traffic.
+    ``threads`` caps the worker threads of large linear jobs (default: the CPU count; 1 runs on the caller).
     """
     palette = np.asarray(palette)
     if palette.ndim < 3 or palette.shape[-2:] != (4, 4):
@@ -42,44 +114,94 @@ def skin(palette: np.ndarray, geometry: Geometry | None = None, *, positions=Non
         normals = geometry.normals if normals is None else normals
     if positions is None:
         raise DragonflyValidationError("skin: no positions (pass a Geometry or positions=)")
-    joints, weights, unweighted = _influences(geometry, joints, weights)
-    if joints.size and (joints.min() < 0 or joints.max() >= palette.shape[-3]):
+    if method not in ("linear", "dual_quaternion"):
+        raise DragonflyValidationError(f"skin: unknown method {method!r} (use 'linear' or 'dual_quaternion')")
+    plan = _plan_for(geometry, positions, normals, joints, weights, dtype)
+    if plan.joints.size and (plan.joint_min < 0 or plan.joint_max >= palette.shape[-3]):
+        bad = plan.joint_max if plan.joint_max >= palette.shape[-3] else plan.joint_min
         raise DragonflyValidationError(
-            f"skin: joint index {int(joints.max())} out of range for a palette of {palette.shape[-3]} bones")
-    positions = np.asarray(positions, dtype=dtype)
+            f"skin: joint index {bad} out of range for a palette of {palette.shape[-3]} bones")
     if method == "linear":
-        blended = blend_matrices(palette, joints, weights, unweighted, dtype)
-        out_p = _apply(blended, positions, translate=True)
-        out_n = None
-        if normals is not None:
-            out_n = _apply(blended, np.asarray(normals, dtype=dtype), translate=False)
-            length = np.linalg.norm(out_n, axis=-1, keepdims=True)
-            out_n = out_n / np.where(length > 0, length, 1.0)
-        return out_p, out_n
-    if method == "dual_quaternion":
-        return _skin_dq(palette, positions, normals, joints, weights, unweighted, dtype)
-    raise DragonflyValidationError(f"skin: unknown method {method!r} (use 'linear' or 'dual_quaternion')")
+        return _skin_linear(palette, plan, threads)
+    return _skin_dq(palette, plan.positions, plan.normals, plan.joints, plan.weights64, plan.unweighted_mask,
+                    plan.dtype)
+
+
+def _skin_linear(palette: np.ndarray, plan: _Plan, threads: int | None):
+    dtype = plan.dtype
+    batch = palette.shape[:-3]
+    j = palette.shape[-3]
+    rows = np.ascontiguousarray(palette[..., :3, :], dtype=dtype).reshape((-1, j, 12))  # (B, J, 12)
+    b_count = rows.shape[0]
+    v = len(plan.positions)
+    out_p = np.empty((b_count, v, 3), dtype=dtype)
+    out_n = None if plan.normals is None else np.empty((b_count, v, 3), dtype=dtype)
+    if v and b_count:
+        # Work items: (batch range, vertex range) blocks of about BLOCK_VERTICES skinned vertices.
+        per_block = max(1, BLOCK_VERTICES // v) if v < BLOCK_VERTICES else 1
+        v_step = min(v, BLOCK_VERTICES)
+        items = [(b0, min(b0 + per_block, b_count), v0, min(v0 + v_step, v))
+                 for b0 in range(0, b_count, per_block) for v0 in range(0, v, v_step)]
+        workers = (os.cpu_count() or 1) if threads is None else max(1, int(threads))
+        if workers > 1 and len(items) > 1 and b_count * v >= THREAD_MIN_VERTICES:
+            list(_thread_pool().map(lambda item: _lbs_block(rows, plan, out_p, out_n, *item), items))
+        else:
+            for item in items:
+                _lbs_block(rows, plan, out_p, out_n, *item)
+        if len(plan.unweighted):
+            out_p[:, plan.unweighted] = plan.positions[plan.unweighted]
+            if out_n is not None:
+                rest = plan.normals[plan.unweighted]
+                length = np.sqrt(np.einsum("vi,vi->v", rest, rest))
+                out_n[:, plan.unweighted] = rest / np.where(length > 0, length, 1)[:, None]
+    out_p = out_p.reshape(batch + (v, 3))
+    return out_p, (None if out_n is None else out_n.reshape(batch + (v, 3)))
+
+
+def _lbs_block(rows, plan: _Plan, out_p, out_n, b0: int, b1: int, v0: int, v1: int) -> None:
+    """Skin vertices v0:v1 for palettes b0:b1 into ``out_p``/``out_n`` (the hot loop; one block stays in cache)."""
+    joints = plan.joints[v0:v1]
+    weights = plan.weights[v0:v1]
+    n = v1 - v0
+    if b1 - b0 == 1:
+        gathered = np.take(rows[b0], joints, axis=0)  # (n, K, 12)
+        blended = np.einsum("vk,vkc->vc", weights, gathered, optimize=False).reshape(n, 3, 4)
+        target = out_p[b0, v0:v1]
+        np.einsum("vij,vj->vi", blended[..., :3], plan.positions[v0:v1], out=target, optimize=False)
+        target += blended[..., 3]
+        if out_n is not None:
+            normal = np.einsum("vij,vj->vi", blended[..., :3], plan.normals[v0:v1], optimize=False)
+            length = np.einsum("vi,vi->v", normal, normal, optimize=False)
+            np.sqrt(length, out=length)
+            np.maximum(length, np.finfo(length.dtype).tiny, out=length)  # a zero normal stays zero
+            np.divide(normal, length[:, None], out=out_n[b0, v0:v1])
+        return
+    gathered = np.take(rows[b0:b1], joints, axis=1)  # (nb, n, K, 12)
+    blended = np.einsum("vk,bvkc->bvc", weights, gathered, optimize=False).reshape(b1 - b0, n, 3, 4)
+    target = out_p[b0:b1, v0:v1]
+    np.einsum("bvij,vj->bvi", blended[..., :3], plan.positions[v0:v1], out=target, optimize=False)
+    target += blended[..., 3]
+    if out_n is not None:
+        normal = np.einsum("bvij,vj->bvi", blended[..., :3], plan.normals[v0:v1], optimize=False)
+        length = np.einsum("bvi,bvi->bv", normal, normal, optimize=False)
+        np.sqrt(length, out=length)
+        np.maximum(length, np.finfo(length.dtype).tiny, out=length)
+        np.divide(normal, length[..., None], out=out_n[b0:b1, v0:v1])
 
 
 def blend_matrices(palette, joints, weights, unweighted, dtype=np.float64) -> np.ndarray:
     """Per-vertex blended 3x4 matrices (..., V, 3, 4): sum over influences of weight * palette[joint]."""
-    rows = np.ascontiguousarray(palette[..., :3, :], dtype=dtype)  # (..., J, 3, 4)
-    w = weights.astype(dtype)
-    blended = rows[..., joints[:, 0], :, :] * w[:, 0, None, None]
-    for k in range(1, joints.shape[1]):  # loop over influence slots (4), not vertices
-        blended += rows[..., joints[:, k], :, :] * w[:, k, None, None]
+    palette = np.asarray(palette)
+    j = palette.shape[-3]
+    rows = np.ascontiguousarray(palette[..., :3, :], dtype=dtype).reshape(palette.shape[:-3] + (j, 12))
+    joints = np.asarray(joints, dtype=np.intp)
+    gathered = np.take(rows, joints, axis=rows.ndim - 2)  # (..., V, K, 12)
+    blended = np.einsum("vk,...vkc->...vc", np.asarray(weights, dtype=dtype), gathered, optimize=False)
+    blended = blended.reshape(blended.shape[:-1] + (3, 4))
+    unweighted = np.asarray(unweighted, dtype=bool)
     if unweighted.any():
         blended[..., unweighted, :, :] = np.eye(3, 4, dtype=dtype)
     return blended
-
-
-def _apply(blended: np.ndarray, vectors: np.ndarray, translate: bool) -> np.ndarray:
-    out = np.einsum("...vij,vj->...vi", blended[..., :3], vectors)
-    if translate:
-        out += blended[..., 3]
-    return out
-
-
 def matrices_to_dual_quaternions(matrices: np.ndarray):
     """Split affine matrices into (real, dual) unit dual quaternions of their rigid part and the 3x3 remainder.
 

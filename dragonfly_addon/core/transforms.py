@@ -107,15 +107,40 @@ def matrix3_to_quat(m: np.ndarray) -> np.ndarray:
     return np.where(q[..., 3:4] < 0, -q, q)
 
 
+def _quat_product_to_rotation() -> tuple[np.ndarray, np.ndarray]:
+    """``R.flat = outer(q, q).flat @ A + b`` for unit quaternions (x, y, z, w): the matrix as one linear map."""
+    a = np.zeros((4, 4, 3, 3))
+    x, y, z, w = range(4)
+    for (i, j), terms in {
+        (0, 0): [(y, y, -2), (z, z, -2)], (1, 1): [(x, x, -2), (z, z, -2)], (2, 2): [(x, x, -2), (y, y, -2)],
+        (0, 1): [(x, y, 2), (w, z, -2)], (1, 0): [(x, y, 2), (w, z, 2)],
+        (0, 2): [(x, z, 2), (w, y, 2)], (2, 0): [(x, z, 2), (w, y, -2)],
+        (1, 2): [(y, z, 2), (w, x, -2)], (2, 1): [(y, z, 2), (w, x, 2)],
+    }.items():
+        for p, q, c in terms:
+            a[p, q, i, j] = c
+    return a.reshape(16, 9), np.eye(3).reshape(9)
+
+
+_QUAT_OUTER_TO_ROTATION, _ROTATION_CONSTANT = _quat_product_to_rotation()
+
+
 def compose(translations: np.ndarray, rotations: np.ndarray, scales: np.ndarray) -> np.ndarray:
-    """4x4 matrices ``T @ R @ S`` from translations (...,3), rotations (...,4) and scales (...,3)."""
+    """4x4 matrices ``T @ R @ S`` from translations (...,3), rotations (...,4) and scales (...,3).
+
+    The rotation is the quaternion's quadratic form applied as one matrix product (few numpy calls per batch).
+    """
     translations = np.asarray(translations, dtype=np.float64)
-    rot = quat_to_matrix3(rotations)
-    shape = np.broadcast_shapes(translations.shape[:-1], rot.shape[:-2], np.shape(scales)[:-1])
-    out = np.zeros(shape + (4, 4))
-    out[..., :3, :3] = rot * np.asarray(scales, dtype=np.float64)[..., None, :]
+    rotations = np.asarray(rotations, dtype=np.float64)
+    scales = np.asarray(scales, dtype=np.float64)
+    shape = np.broadcast_shapes(translations.shape[:-1], rotations.shape[:-1], scales.shape[:-1])
+    outer = rotations[..., :, None] * rotations[..., None, :]
+    rot = outer.reshape(-1, 16) @ _QUAT_OUTER_TO_ROTATION  # 2-D: one BLAS call, not one per batch item
+    rot += _ROTATION_CONSTANT
+    out = np.empty(shape + (4, 4))
+    np.multiply(rot.reshape(rotations.shape[:-1] + (3, 3)), scales[..., None, :], out=out[..., :3, :3])
     out[..., :3, 3] = translations
-    out[..., 3, 3] = 1.0
+    out[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
     return out
 
 

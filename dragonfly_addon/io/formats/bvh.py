@@ -201,8 +201,11 @@ def _parse_joint(tokens: _Tokens, joints: list[_Joint], parent: int, line: int, 
             joint = _Joint(name, parent, offset, line, end_site=end_site)
             joints.append(joint)
             stack.append(len(joints) - 1)
-        keyword, kline = tokens.next("'}'")
         current = joints[stack[-1]]
+        if tokens.peek() is None:
+            raise tokens.error(f"missing '}}' to close joint {current.name!r} (line {current.line})",
+                               tokens.items[-1][1])
+        keyword, kline = tokens.next("'}'")
         if keyword == "CHANNELS":
             if current.end_site:
                 raise tokens.error(f"End Site of {joints[current.parent].name!r} cannot have CHANNELS", kline)

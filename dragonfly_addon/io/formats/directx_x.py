@@ -4,8 +4,8 @@ Conventions (details and reasons in ``docs/directx-x.md``):
 
 - ``.x`` stores row vectors in a left-handed frame. Every matrix becomes ``M_core = F @ M_file.T @ F`` with
   ``F = diag(1, 1, -1, 1)``: transposed to column vectors, then Z mirrored to go right-handed. Points and directions
-  get ``z -> -z``; rotation keys (``w, x, y, z`` in the file, D3DX's row-vector quaternions) become core
-  ``(x, y, -z, w)``; triangles flip winding ``(a, b, c) -> (a, c, b)``; texture ``v -> 1 - v`` (bottom-left
+  get ``z -> -z``; rotation keys (``w, x, y, z`` in the file) become core
+  ``(x, y, -z, w)``; triangles flip winding ``(a, b, c) -> (c, b, a)``; texture ``v -> 1 - v`` (bottom-left
   origin, as Blender and assimp). This is exactly what assimp's X importer does, and the writer applies the inverse.
 - Frames become bones in file order (depth first, so parents come first). ``SkinWeights`` offset matrices are the
   inverse bind matrices; a skinned mesh's vertices are used as stored (D3DX ignores the mesh frame's transform for
@@ -83,9 +83,11 @@ vectors_to_x = vectors_from_x
 
 
 def quat_wxyz_from_x(wxyz: np.ndarray) -> np.ndarray:
-    """File rotation keys ``(w, x, y, z)`` (D3DX row-vector quaternions) -> core ``(x, y, z, w)``.
+    """File rotation keys ``(w, x, y, z)`` -> core ``(x, y, z, w)``.
 
-    Transposing the rotation conjugates the quaternion, mirroring Z negates x and y again: ``(x, y, -z, w)``.
+    The ordinary matrix of a key's quaternion is the row-vector matrix (``.x`` keys are the conjugate of D3DX's
+    own quaternion; assimp: "needs quat inversion"). Transposing it conjugates the quaternion, mirroring Z negates
+    x and y again: ``(x, y, -z, w)``.
     """
     q = np.asarray(wxyz, dtype=np.float64)
     return np.stack([q[..., 1], q[..., 2], -q[..., 3], q[..., 0]], axis=-1)
@@ -253,7 +255,7 @@ def _parse_tree(ctx: _Context, start: int) -> _Object:
         if reference is not None:
             raise ctx.error(found.start(), "unexpected data inside a reference { Name }")
         if pending:
-            raise ctx.error(found.start(), f"expected '{{' after {pending[-1][0]!r}")
+            raise ctx.error(pending[-1][1], f"unexpected {pending[-1][0]!r}: not a number, and no '{{' follows it")
         if len(stack) == 1:
             raise ctx.error(found.start(), f"data outside any object: {text[found.start():found.start() + 20]!r}")
         stack[-1].items.append(("num", last, end))
@@ -600,13 +602,16 @@ def _read_take(ctx: _Context, obj: _Object, name: str, ticks: float, bones: set[
 # Reading: intermediate data -> core model
 
 def _triangulate(counts: np.ndarray, flat: np.ndarray) -> np.ndarray:
-    """Fan triangulation (T, 3) of corner index arrays, then winding flipped for the Z mirror."""
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    """Each polygon reversed (the winding flip that goes with the Z mirror, as assimp does), then fanned: (T, 3).
+
+    A triangle ``(a, b, c)`` becomes ``(c, b, a)``; a quad ``(a, b, c, d)`` becomes ``(d, c, b), (d, b, a)``.
+    """
+    ends = np.cumsum(counts).astype(np.int64) - 1  # last corner of each face: the first once reversed
     per_face = counts - 2
     face = np.repeat(np.arange(len(counts)), per_face)
     k = np.arange(len(face)) - np.repeat(np.cumsum(per_face) - per_face, per_face) + 1
-    base = starts[face]
-    return np.stack([flat[base], flat[base + k + 1], flat[base + k]], axis=-1)  # (a, c, b): winding flipped
+    last = ends[face]
+    return np.stack([flat[last], flat[last - k], flat[last - k - 1]], axis=-1)
 
 
 def _weld(mesh: _Mesh, material_offset: int):
@@ -1137,7 +1142,7 @@ def _write_mesh(w: _Writer, model: AnimatedModel, names: list[str], messages: li
     g = model.geometry
     mesh_name = _x_names([f"{model.name}_mesh"], [], "mesh")[0]
     v, f = g.vertex_count, g.triangle_count
-    faces = np.column_stack([np.full(f, 3), g.indices[:, 0], g.indices[:, 2], g.indices[:, 1]])  # winding flipped
+    faces = np.column_stack([np.full(f, 3), g.indices[:, ::-1]])  # winding flipped back: (a, b, c) -> (c, b, a)
     face_rows = _rows(faces, [";", ",", ",", ";,"], ";;", "    ") if f else "    ;\n"
     w.line(0, f"Mesh {mesh_name} {{")
     w.line(1, f"{v};")

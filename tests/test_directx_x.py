@@ -1,0 +1,526 @@
+"""DirectX .x reader/writer: assimp cross-check on anim_test.x, round trips, one refusal per kind of bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dragonfly_addon.core import (
+    AnimatedModel,
+    Channel,
+    DragonflyFormatError,
+    Geometry,
+    Interpolation,
+    LoopMode,
+    Material,
+    Skeleton,
+    Take,
+    Track,
+    final_poses,
+    sample,
+    skin,
+    to_root,
+)
+from dragonfly_addon.core.transforms import euler_to_quat
+from dragonfly_addon.io.formats import directx_x as dx
+
+ASSETS = Path(__file__).resolve().parents[1] / ".." / "shared" / "assets"
+ANIM_TEST = ASSETS / "x" / "anim_test.x"
+needs_asset = pytest.mark.skipif(not ANIM_TEST.exists(), reason=f"test asset {ANIM_TEST} not present")
+needs_assimp = pytest.mark.skipif(shutil.which("assimp") is None,
+                                  reason="assimp CLI not installed (apt-get install assimp-utils)")
+SAMPLE_TIMES = (0.0, 0.1, 0.3, 1 / 3, 0.5, 0.62, 0.77, 0.9, 1.0)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# helpers
+
+def model_size(model: AnimatedModel) -> float:
+    p = model.geometry.positions
+    return float(np.linalg.norm(p.max(axis=0) - p.min(axis=0)))
+
+
+def skinned(model: AnimatedModel, take: Take, times) -> np.ndarray:
+    pose = sample(take, model.skeleton, np.asarray(times))
+    return skin(final_poses(to_root(pose, model.skeleton), model.skeleton), model.geometry)[0]
+
+
+def influence_map(joints, weights, names) -> list[dict[str, float]]:
+    """Per vertex {bone name: weight} without zero entries, for order-independent comparison."""
+    out = []
+    for j, w in zip(joints.tolist(), weights.tolist()):
+        d: dict[str, float] = {}
+        for b, x in zip(j, w):
+            if x > 0:
+                d[names[b]] = d.get(names[b], 0.0) + x
+        out.append(d)
+    return out
+
+
+def assert_models_equal(a: AnimatedModel, b: AnimatedModel, atol: float = 1e-9) -> None:
+    sa, sb = a.skeleton, b.skeleton
+    assert sa.names == sb.names
+    np.testing.assert_array_equal(sa.parents, sb.parents)
+    np.testing.assert_allclose(sa.rest_local(), sb.rest_local(), atol=atol)
+    np.testing.assert_allclose(sa.inverse_bind, sb.inverse_bind, atol=atol)
+    assert (a.geometry is None) == (b.geometry is None)
+    if a.geometry is not None:
+        ga, gb = a.geometry, b.geometry
+        np.testing.assert_array_equal(ga.indices, gb.indices)
+        np.testing.assert_allclose(ga.positions, gb.positions, atol=atol)
+        for label in ("normals", "uv0", "uv1"):
+            x, y = getattr(ga, label), getattr(gb, label)
+            assert (x is None) == (y is None), label
+            if x is not None:
+                np.testing.assert_allclose(x, y, atol=atol, err_msg=label)
+        np.testing.assert_array_equal(ga.material_indices, gb.material_indices)
+        ma = influence_map(*ga.all_influences(), sa.names)
+        mb = influence_map(*gb.all_influences(), sb.names)
+        assert ma == mb
+    assert [m.__dict__ for m in a.materials] == [m.__dict__ for m in b.materials]
+    assert [t.name for t in a.takes] == [t.name for t in b.takes]
+    for ta, tb in zip(a.takes, b.takes):
+        assert (ta.start, ta.duration) == pytest.approx((tb.start, tb.duration))
+        assert (ta.loop, ta.metadata) == (tb.loop, tb.metadata)
+        assert [t.bone for t in ta.tracks] == [t.bone for t in tb.tracks]
+        for xa, xb in zip(ta.tracks, tb.tracks):
+            assert [k for k, _ in xa.channels()] == [k for k, _ in xb.channels()]
+            for (kind, ca), (_, cb) in zip(xa.channels(), xb.channels()):
+                np.testing.assert_allclose(ca.times, cb.times, atol=1e-12, err_msg=f"{xa.bone} {kind}")
+                np.testing.assert_allclose(ca.values, cb.values, atol=atol, err_msg=f"{xa.bone} {kind}")
+                assert ca.interpolation == cb.interpolation
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# assimp, an independent reader
+
+def assimp_json(path: Path, tmp_path: Path) -> dict:
+    out = tmp_path / (path.stem + ".json")
+    # no post-processing flags: assimp's X importer itself mirrors Z, transposes and flips winding
+    subprocess.run(["assimp", "export", str(path), str(out), "-fassjson"], check=True, capture_output=True)
+    return json.loads(out.read_text())
+
+
+def assimp_nodes(scene: dict) -> tuple[list[str], list[str | None], dict[str, np.ndarray]]:
+    names, parents, local = [], [], {}
+    root = scene["rootnode"]
+    stack = [(c, None) for c in reversed(root["children"])] if root["name"] == "$dummy_root" else [(root, None)]
+    while stack:
+        node, parent = stack.pop()
+        names.append(node["name"])
+        parents.append(parent)
+        local[node["name"]] = np.array(node["transformation"], dtype=np.float64).reshape(4, 4)
+        stack.extend((c, node["name"]) for c in reversed(node.get("children", [])))
+    return names, parents, local
+
+
+def _slerp(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:
+    if np.dot(a, b) < 0:
+        b = -b
+    d = min(float(np.dot(a, b)), 1.0)
+    theta = np.arccos(d)
+    if theta < 1e-9:
+        q = a + (b - a) * t
+    else:
+        q = (np.sin((1 - t) * theta) * a + np.sin(t * theta) * b) / np.sin(theta)
+    return q / np.linalg.norm(q)
+
+
+def _key_at(keys: list, tick: float, rotation: bool) -> np.ndarray:
+    times = np.array([k[0] for k in keys], dtype=np.float64)
+    values = np.array([k[1] for k in keys], dtype=np.float64)
+    if tick <= times[0]:
+        return values[0]
+    if tick >= times[-1]:
+        return values[-1]
+    i = int(np.searchsorted(times, tick, side="right")) - 1
+    t = (tick - times[i]) / (times[i + 1] - times[i])
+    return _slerp(values[i], values[i + 1], t) if rotation else values[i] + (values[i + 1] - values[i]) * t
+
+
+def _wxyz_matrix(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def assimp_skinned(scene: dict, seconds: float) -> tuple[np.ndarray, np.ndarray]:
+    """Skinned corner positions (faces flattened) as an assimp user computes them; bones without a node stay put."""
+    names, parents, local = assimp_nodes(scene)
+    animation = scene["animations"][0]
+    tick = seconds * (animation["tickspersecond"] or 25.0)
+    for channel in animation["channels"]:
+        m = np.eye(4)
+        rotation = _wxyz_matrix(_key_at(channel["rotationkeys"], tick, True))
+        scale = _key_at(channel["scalingkeys"], tick, False)
+        m[:3, :3] = rotation * scale
+        m[:3, 3] = _key_at(channel["positionkeys"], tick, False)
+        local[channel["name"]] = m
+    world = {}
+    for name, parent in zip(names, parents):
+        world[name] = local[name] if parent is None else world[parent] @ local[name]
+    mesh = scene["meshes"][0]
+    vertices = np.array(mesh["vertices"], dtype=np.float64).reshape(-1, 3)
+    out = np.zeros_like(vertices)
+    for bone in mesh["bones"]:
+        offset = np.array(bone["offsetmatrix"], dtype=np.float64).reshape(4, 4)
+        final = world[bone["name"]] @ offset if bone["name"] in world else np.eye(4)
+        idx = np.array([w[0] for w in bone["weights"]], dtype=np.int64)
+        wt = np.array([w[1] for w in bone["weights"]], dtype=np.float64)
+        out[idx] += wt[:, None] * (vertices[idx] @ final[:3, :3].T + final[:3, 3])
+    faces = np.array(mesh["faces"], dtype=np.int64)
+    return out[faces.ravel()], vertices[faces.ravel()]
+
+
+@pytest.fixture(scope="module")
+def anim_test():
+    if not ANIM_TEST.exists():
+        pytest.skip(f"test asset {ANIM_TEST} not present")
+    messages: list[str] = []
+    return dx.read_x(ANIM_TEST, messages=messages), messages
+
+
+@pytest.fixture(scope="module")
+def assimp_scene(tmp_path_factory):
+    if shutil.which("assimp") is None:
+        pytest.skip("assimp CLI not installed (apt-get install assimp-utils)")
+    if not ANIM_TEST.exists():
+        pytest.skip(f"test asset {ANIM_TEST} not present")
+    return assimp_json(ANIM_TEST, tmp_path_factory.mktemp("assimp"))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# anim_test.x
+
+@needs_asset
+def test_anim_test_reads_skins_and_plays(anim_test):
+    model, messages = anim_test
+    assert model.skeleton.names == ["pCylinder1", "joint1", "joint2", "ikHandle1", "joint3", "joint4"]
+    assert model.skeleton.parents.tolist() == [-1, -1, 1, -1, -1, -1]
+    # the file skins to two frames it never defines; they become static roots, and the reader says so
+    assert len(messages) == 2 and all("unknown frame" in m for m in messages)
+    g = model.geometry
+    assert g.triangle_count == 840 and g.vertex_count == 1720
+    assert g.normals is not None and g.uv0 is not None
+    np.testing.assert_allclose(g.weights.sum(axis=1), 1.0, atol=1e-4)
+    (take,) = model.takes
+    assert take.name == "cylinder_test" and take.duration == pytest.approx(1.0)  # 24 ticks at 24 per second
+    assert {t.bone for t in take.tracks} == {"pCylinder1", "joint1", "joint2", "ikHandle1"}
+    positions = skinned(model, take, [0.0, 0.5, 1.0])
+    size = model_size(model)
+    assert np.abs(positions[1] - positions[0]).max() > 0.05 * size  # it bends
+    assert np.abs(positions[2] - positions[1]).max() > 0.05 * size
+
+
+@needs_asset
+def test_anim_test_strict_refuses_unknown_frames():
+    with pytest.raises(DragonflyFormatError, match=r"line 26539: .*unknown frame 'joint3'"):
+        dx.read_x(ANIM_TEST, strict=True)
+
+
+@needs_asset
+@needs_assimp
+def test_hierarchy_matches_assimp(anim_test, assimp_scene):
+    model, _ = anim_test
+    names, parents, local = assimp_nodes(assimp_scene)
+    skeleton = model.skeleton
+    framed = [n for n in skeleton.names if n in names]
+    assert framed == names  # same frames, same depth-first order
+    for name, parent in zip(names, parents):
+        p = skeleton.parents[skeleton.index(name)]
+        assert (skeleton.names[p] if p >= 0 else None) == parent
+        # rest matrices agree once both are in right-handed column-vector form (assimp prints 6 digits)
+        np.testing.assert_allclose(skeleton.rest_local()[skeleton.index(name)], local[name], atol=2e-5)
+    bones = {b["name"] for b in assimp_scene["meshes"][0]["bones"]}
+    assert bones - set(names) == set(skeleton.names) - set(names) == {"joint3", "joint4"}
+
+
+@needs_asset
+@needs_assimp
+def test_weights_match_assimp(anim_test, assimp_scene):
+    model, _ = anim_test
+    g, names = model.geometry, model.skeleton.names
+    mesh = assimp_scene["meshes"][0]
+    corners = np.array(mesh["faces"], dtype=np.int64)
+    assert corners.shape == g.indices.shape  # same triangles, same order and winding
+    bone_names = [b["name"] for b in mesh["bones"]]
+    dense_assimp = np.zeros((len(mesh["vertices"]) // 3, len(bone_names)))
+    for k, bone in enumerate(mesh["bones"]):
+        idx = np.array([w[0] for w in bone["weights"]])
+        dense_assimp[idx, k] = [w[1] for w in bone["weights"]]
+    ours = np.zeros((g.vertex_count, len(bone_names)))
+    column = np.array([bone_names.index(n) if n in bone_names else -1 for n in names])
+    joints, weights = g.all_influences()
+    for slot in range(joints.shape[1]):
+        np.add.at(ours, (np.arange(g.vertex_count), column[joints[:, slot]]), weights[:, slot])
+    np.testing.assert_allclose(ours[g.indices.ravel()], dense_assimp[corners.ravel()], atol=1e-6)
+    # same positions per corner at rest
+    rest_assimp = np.array(mesh["vertices"]).reshape(-1, 3)[corners.ravel()]
+    np.testing.assert_allclose(g.positions[g.indices.ravel()], rest_assimp, atol=1e-5)
+
+
+@needs_asset
+@needs_assimp
+def test_skinned_positions_match_assimp(anim_test, assimp_scene):
+    model, _ = anim_test
+    size = model_size(model)
+    ours = skinned(model, model.takes[0], SAMPLE_TIMES)[:, model.geometry.indices.ravel()]
+    worst = 0.0
+    for k, seconds in enumerate(SAMPLE_TIMES):
+        theirs, _ = assimp_skinned(assimp_scene, seconds)
+        worst = max(worst, float(np.abs(ours[k] - theirs).max()))
+    print(f"anim_test.x vs assimp: max skinned position difference {worst:.3g} "
+          f"({worst / size:.3g} of the model size {size:.3g}) over {len(SAMPLE_TIMES)} times")
+    assert worst <= 1e-4 * size
+
+
+@needs_asset
+def test_anim_test_round_trip(anim_test, tmp_path):
+    model, _ = anim_test
+    path = tmp_path / "again.x"
+    dx.write_x(model, path)
+    again = dx.read_x(path, strict=True)  # the written file defines every frame it uses
+    assert_models_equal(model, again)
+
+
+@needs_asset
+@needs_assimp
+def test_assimp_reads_what_we_write(anim_test, tmp_path):
+    model, _ = anim_test
+    path = tmp_path / "written.x"
+    dx.write_x(model, path)
+    scene = assimp_json(path, tmp_path)
+    size = model_size(model)
+    ours = skinned(model, model.takes[0], SAMPLE_TIMES)[:, model.geometry.indices.ravel()]
+    for k, seconds in enumerate(SAMPLE_TIMES):
+        theirs, _ = assimp_skinned(scene, seconds)
+        assert np.abs(ours[k] - theirs).max() <= 1e-4 * size
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# generated models
+
+def generated_model() -> AnimatedModel:
+    rng = np.random.default_rng(7)
+    names = ["root", "spine", "arm.L", "hand.L", "arm R", "tail"]
+    parents = [-1, 0, 1, 2, 1, 0]
+    rotations = euler_to_quat(rng.uniform(-1, 1, (6, 3)))
+    skeleton = Skeleton(names, parents, rng.uniform(-1, 1, (6, 3)), rotations, rng.uniform(0.5, 1.5, (6, 3)))
+    v = 40
+    joints = np.stack([rng.permutation(6)[:4] for _ in range(v)]).astype(np.int32)
+    weights = -np.sort(-rng.uniform(0.01, 1, (v, 4)), axis=1)
+    weights[:5, 2:] = 0.0  # some vertices with two influences
+    weights[5] = 0.0  # one unweighted vertex
+    normals = rng.normal(size=(v, 3))
+    geometry = Geometry(
+        positions=rng.normal(size=(v, 3)), indices=rng.integers(0, v, (30, 3)),
+        normals=normals / np.linalg.norm(normals, axis=1, keepdims=True),
+        uv0=rng.uniform(0, 1, (v, 2)), uv1=rng.uniform(0, 1, (v, 2)), joints=joints, weights=weights,
+        material_indices=np.zeros(v, dtype=np.int32))
+    materials = [Material("skin", (0.1, 0.2, 0.3), (0.9, 0.8, 0.7, 0.5), (1, 1, 1), 32.0, "skin.png")]
+    times = np.array([0.0, 0.25, 0.5, 1.0])
+    tracks = [
+        Track("root", translation=Channel(times, rng.normal(size=(4, 3)))),
+        Track("spine", rotation=Channel(times, euler_to_quat(rng.uniform(-2, 2, (4, 3))))),
+        Track("hand.L", scale=Channel(times[:2], rng.uniform(0.5, 2, (2, 3))),
+              rotation=Channel(times[1:], euler_to_quat(rng.uniform(-2, 2, (3, 3))))),
+    ]
+    takes = [Take("walk", tracks, loop=LoopMode.REPEAT, metadata={"source": "test"}),
+             Take("idle", [Track("tail", rotation=Channel([0.5], [[0, 0, 0, 1.0]]))], start=0.5, duration=2.0)]
+    return AnimatedModel(skeleton, geometry, materials, takes, name="generated")
+
+
+def test_generated_round_trip():
+    model = generated_model()
+    messages: list[str] = []
+    text = dx.write_x_text(model, messages=messages)
+    assert messages == ["bone 'arm R' written as 'arm_R'"]
+    again = dx.read_x_text(text, name="other", strict=True)
+    assert again.name == "generated"  # from the DragonflyExtras object
+    model.skeleton.names[4] = "arm_R"  # the one name .x cannot hold
+    assert_models_equal(model, again)
+
+
+def test_generated_without_extras_keeps_geometry_and_keys():
+    model = generated_model()
+    again = dx.read_x_text(dx.write_x_text(model, extras=False), name="plain")
+    assert again.name == "plain"
+    assert again.takes[0].loop == LoopMode.REPEAT  # AnimationOptions openclosed 0
+    assert again.takes[1].start == 0.0 and again.takes[1].duration == 0.5  # .x has no clip range
+    np.testing.assert_allclose(again.geometry.positions, model.geometry.positions, atol=1e-12)
+
+
+def test_non_linear_channels_are_baked():
+    model = generated_model()
+    step = Channel([0.0, 0.5, 1.0], [[0, 0, 0], [1, 0, 0], [2, 0, 0]], Interpolation.STEP)
+    take = Take("steps", [Track("root", translation=step)])
+    model = AnimatedModel(model.skeleton, model.geometry, model.materials, [take], name="steps")
+    messages: list[str] = []
+    again = dx.read_x_text(dx.write_x_text(model, messages=messages), strict=True)
+    assert any("STEP keys baked" in m for m in messages)
+    times = np.linspace(0, 1, 41)
+    ours = sample(again.takes[0], again.skeleton, times).translations[:, 0]
+    want = sample(take, model.skeleton, times).translations[:, 0]
+    off = np.abs(ours - want).max(axis=1) > 1e-9
+    assert off.sum() <= 2  # only inside the one-tick ramps before each step
+
+
+def test_quaternion_and_matrix_conventions_are_inverse():
+    rng = np.random.default_rng(1)
+    m = rng.normal(size=(5, 4, 4))
+    np.testing.assert_array_equal(dx.matrix_from_x(dx.matrix_to_x(m)), m)
+    q = rng.normal(size=(5, 4))
+    np.testing.assert_array_equal(dx.quat_wxyz_from_x(dx.quat_wxyz_to_x(q)), q)
+    # a rotation key and the same rotation as a matrix key read to the same core rotation
+    from dragonfly_addon.core.transforms import quat_to_matrix3
+    wxyz = np.array([0.9, 0.1, -0.3, 0.2]) / np.linalg.norm([0.9, 0.1, -0.3, 0.2])
+    core_q = dx.quat_wxyz_from_x(wxyz)
+    # .x keys are the conjugate of D3DX's quaternion, so the ordinary matrix of (w, x, y, z) is the row-vector
+    # matrix a FrameTransformMatrix would hold (assimp: "needs quat inversion"; anim_test.x's keys agree)
+    file_matrix = np.eye(4)
+    file_matrix[:3, :3] = _wxyz_matrix(wxyz)
+    np.testing.assert_allclose(quat_to_matrix3(core_q), dx.matrix_from_x(file_matrix)[:3, :3], atol=1e-12)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# tolerance of real exporters
+
+TOLERANT = """xof 0303txt 0032
+// a comment
+# another comment
+template Dummy { <00000000-0000-0000-0000-000000000000> DWORD x; }
+Header { 1; 0; 1; }
+Material Red { 1.0;0.0;0.0;1.0;; 5.0; 0.5;0.5;0.5;; 0.0;0.0;0.0;; TextureFilename { "red.png"; } }
+Mesh Quad {
+  4
+  0 0 0  1 0 0  1 1 0  0 1 0
+  1
+  4 0 1 2 3
+}
+Frame Root {
+  FrameTransformMatrix { 1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,2,1;; }
+  { Quad }
+  Frame 3DSChild {
+    Mesh {
+      3;
+      0.0;0.0;0.0;, 1.0;0.0;0.0;, 0.0;1.0;0.0;;
+      1;
+      3;0,1,2;;
+      MeshMaterialList { 1; 1; 0;; { Red } }
+      MeshNormals { 1; 0;0;1;; 1; 3;0,0,0;; }
+    }
+  }
+}
+AnimationSet { Animation Anim1 { { 3DSChild } AnimationKey { 4; 1; 0; 16; 1,0,0,0,0,1,0,0,0,0,1,0,1.5e+0,0,0,1;;; } } }
+"""
+
+
+def test_tolerant_of_real_exporter_text():
+    model = dx.read_x_text(TOLERANT, name="tolerant", strict=True)
+    assert model.skeleton.names == ["Root", "3DSChild"]
+    g = model.geometry
+    assert g.triangle_count == 3  # quad (2) + triangle (1)
+    # rigid meshes follow their frames: the quad (in Root, z = 2 in the file) sits at z = -2 in the core
+    np.testing.assert_allclose(g.positions[:4, 2], -2.0)
+    np.testing.assert_array_equal(g.joints[:4, 0], 0)
+    np.testing.assert_array_equal(g.joints[4:, 0], 1)
+    # the mesh without normals gets zero normals once another mesh has them
+    np.testing.assert_allclose(g.normals[4:], [[0, 0, -1]] * 3)
+    assert model.materials[0].name == "Red" and model.materials[0].texture == "red.png"
+    assert model.takes[0].name == "AnimationSet0"
+    (track,) = model.takes[0].tracks
+    np.testing.assert_allclose(track.translation.values, [[1.5, 0, 0]])
+    # winding flipped with the mirror: the quad (0, 1, 2, 3) is reversed, then fanned
+    np.testing.assert_array_equal(g.indices[:2], [[3, 2, 1], [3, 1, 0]])
+
+
+def test_default_ticks_per_second_is_4800():
+    text = ("xof 0303txt 0032\nFrame A { }\nAnimationSet S { Animation { {A} AnimationKey { 2; 2; "
+            "0;3;0,0,0;;, 4800;3;1,0,0;;; } } }\n")
+    model = dx.read_x_text(text)
+    assert model.takes[0].tracks[0].translation.times.tolist() == [0.0, 1.0]
+
+
+def test_binary_and_compressed_are_refused():
+    for kind in ("bin ", "tzip", "bzip"):
+        with pytest.raises(DragonflyFormatError, match="line 1: .*not supported"):
+            dx.read_x_text(f"xof 0303{kind}0032" + "\0" * 20)
+    with pytest.raises(DragonflyFormatError, match="not a DirectX .x file"):
+        dx.read_x_text("hello world, not a model")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# one refusal per kind of bad input, each naming the line
+
+GOOD = """xof 0303txt 0032
+Frame Bone {
+  FrameTransformMatrix { 1,0,0,0,0,1,0,0,0,0,1,0,0,0,0,1;; }
+}
+Mesh M {
+  3;
+  0;0;0;,
+  1;0;0;,
+  0;1;0;;
+  1;
+  3;0,1,2;;
+  SkinWeights {
+    "Bone";
+    3;
+    0,1,2;
+    1,1,1;
+    1,0,0,0,0,1,0,0,0,0,1,0,0,0,0,1;;
+  }
+}
+AnimationSet S {
+  Animation { { Bone }
+    AnimationKey { 0; 2; 0;4;1,0,0,0;;, 10;4;1,0,0,0;;; }
+  }
+}
+"""
+
+
+def test_good_input_reads():
+    model = dx.read_x_text(GOOD, strict=True)
+    assert model.geometry.vertex_count == 3 and model.takes[0].duration == pytest.approx(10 / 4800)
+
+
+@pytest.mark.parametrize("old, new, pattern", [
+    ("1,0,0,0;;; }\n  }\n}\n", "1,0,0,0;;; }\n  }\n", r"line 20: unbalanced braces: AnimationSet 'S' is never closed"),
+    ("0,0,0,1;; }\n}", "0,0,0,1;; }\n}}", r"line 4: unbalanced braces: '}' without a matching '{'"),
+    ("  3;\n  0;0;0;", "  2;\n  0;0;0;", r"line 9: Mesh 'M': .*left over \(a count does not match the data"),
+    ("  1;\n  3;0,1,2;;", "  2;\n  3;0,1,2;;", r"line \d+: Mesh 'M': .*count does not match the data"),
+    ("3;0,1,2;;", "3;0,1,7;;", r"line 11: Mesh 'M': face #0 refers to vertex 7, out of range \[0, 3\)"),
+    ("0,1,2;\n    1,1,1", "0,1,5;\n    1,1,1", r"line 15: SkinWeights: vertex index #2 is 5, out of range"),
+    ('"Bone";', '"Nobody";', r"line 13: SkinWeights refers to unknown frame 'Nobody'"),
+    ("{ Bone }", "{ Nobody }", r"line 21: Animation animates unknown frame 'Nobody'"),
+    ("10;4;1,0,0,0", "0;4;1,0,0,0", r"line 22: AnimationKey: key #1 at tick 0 does not follow tick 0"),
+    ("0;4;1,0,0,0;;,", "0;3;1,0,0,0;;,", r"line 22: AnimationKey: key #0 has 3 values, expected 4"),
+    ("AnimationKey { 0;", "AnimationKey { 7;", r"line 22: AnimationKey: unknown key type 7"),
+    ("1,1,1;", "1,-1,1;", r"line 16: SkinWeights: weight #1 is negative"),
+    ("  0;1;0;;", "  0;1;zero;;", r"line 9: unexpected 'zero': not a number"),
+    ("  0;1;0;;", "  0;1;+-0;;", r"line 9: expected a number, found '\+-0'"),
+    ("Mesh M {", "42;\nMesh M {", r"line 5: data outside any object"),
+])
+def test_corruption_is_refused_with_line(old, new, pattern):
+    assert old in GOOD
+    with pytest.raises(DragonflyFormatError, match=pattern):
+        dx.read_x_text(GOOD.replace(old, new, 1), strict=True)
+
+
+def test_atomic_write_leaves_no_partial_file(tmp_path):
+    model = generated_model()
+    path = tmp_path / "model.x"
+    path.write_text("old")
+    bad = AnimatedModel(model.skeleton, model.geometry, model.materials,
+                        [Take("neg", [Track("root", translation=Channel([-1.0, 0.0], np.zeros((2, 3))))])])
+    with pytest.raises(Exception, match="before 0 s"):
+        dx.write_x(bad, path)
+    assert path.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["model.x"]
+    dx.write_x(model, path)
+    assert dx.read_x(path).skeleton.bone_count == 6

@@ -160,7 +160,7 @@ def _import_fallback(context, source: Path) -> None:
         from dragonfly_addon.core import dfly
         from dragonfly_addon.io import core_to_scene
 
-        model = dfly.load(source) if suffix == ".dfly" else _directx_module().load(source)
+        model = dfly.load(source) if suffix == ".dfly" else _directx_module().read_x(source)
         core_to_scene.model_to_scene(context, model)
         return
     else:
@@ -219,6 +219,14 @@ def reduce_model(model, tolerance: float):
     return dataclasses.replace(model, takes=takes), notes
 
 
+def one_line_reason(error: BaseException) -> str:
+    """The exception as one line; for Blender's multi-line operator errors, the line that names the cause."""
+    lines = [line.strip() for line in str(error).strip().splitlines() if line.strip()]
+    if len(lines) > 1 and any("Traceback" in line for line in lines):
+        return f"{type(error).__name__}: {lines[-1]}"[:300]
+    return f"{type(error).__name__}: {' '.join(lines)}"[:300]
+
+
 def convert(job: Job) -> Result:
     """Convert one file in a fresh Blender state; writes through a temp folder then renames into place."""
     started = time.perf_counter()
@@ -256,7 +264,7 @@ def convert(job: Job) -> Result:
             os.replace(path, target.parent / path.name)
         return Result(job.source, job.output, "converted", time.perf_counter() - started, size, notes=notes)
     except Exception as error:  # noqa: BLE001 (one bad file must not stop the batch: report it in one line)
-        reason = f"{type(error).__name__}: {error}".splitlines()[0][:300]
+        reason = one_line_reason(error)
         traceback.print_exc()  # into the worker log
         return Result(job.source, job.output, "failed", time.perf_counter() - started, reason=reason)
     finally:
@@ -340,14 +348,15 @@ class Progress:
         self.started = time.monotonic()
         self.tty = getattr(stream, "isatty", lambda: False)()
         self.last = 0.0
+        self.last_done = -1
 
     def update(self, final: bool = False) -> None:
         if not self.enabled:
             return
         now = time.monotonic()
-        if not final and not self.tty and now - self.last < 2.0 and self.done < self.total:
-            return  # logs get a line every couple of seconds, terminals a redraw
-        self.last = now
+        if not final and not self.tty and now - self.last < 5.0 and self.done == self.last_done:
+            return  # a log gets a line per finished file and every few seconds; a terminal a redraw
+        self.last, self.last_done = now, self.done
         elapsed = now - self.started
         width = 30
         filled = int(width * self.done / self.total) if self.total else width

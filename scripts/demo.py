@@ -38,7 +38,7 @@ EDITED_TAKE = "hover_edited"
 EDITED_BONE = "wing_front_L"
 EDIT_TIME = 0.25  # a key of the hover take (keys every 1/8 s)
 EDIT_ROTATION = (0.0, 0.0, math.radians(35.0))  # sweep the wing forward in its plane, clearly visible from above
-ADDED_KEY_TIME = 0.3125  # between the keys at 0.25 and 0.375
+ADDED_KEY_TIME = 0.3125  # add a key half-way between the two keys around this time
 
 
 # --- the model (bpy-free) -----------------------------------------------------------------------------------
@@ -200,13 +200,11 @@ def _turn_take(skeleton: core.Skeleton) -> core.Take:
     return core.Take("turn", tracks, start=0.0, duration=2.0, loop=core.LoopMode.CLAMP)
 
 
-def wing_ray(model: core.AnimatedModel, bone: str = EDITED_BONE, take: str = "hover", time_s: float = 0.0):
-    """A world-space ray straight down onto the middle of ``bone`` as posed at ``time_s`` (model = world here)."""
-    pose = core.sample(model.take(take), model.skeleton, time_s)
-    to_root = core.to_root(core.local_matrices(pose), model.skeleton)
-    index = model.skeleton.names.index(bone)
-    middle = to_root[index] @ np.array([0.0, 0.5, 0.0, 1.0])
-    return (float(middle[0]), float(middle[1]), float(middle[2]) + 5.0), (0.0, 0.0, -1.0)
+def wing_ray(armature, bone: str = EDITED_BONE):
+    """A world-space ray straight down onto the middle of ``bone`` as the viewport shows it (where a user clicks)."""
+    pose_bone = armature.pose.bones[bone]
+    middle = armature.matrix_world @ ((pose_bone.head + pose_bone.tail) / 2)
+    return (middle.x, middle.y, middle.z + 5.0), (0.0, 0.0, -1.0)
 
 
 # --- PNG (no Blender needed to write the sheet) --------------------------------------------------------------
@@ -281,16 +279,27 @@ def edit_in_blender(model: core.AnimatedModel):
 
     print("editing through the operators:")
     run("dragonfly.edit_begin")
-    origin, direction = wing_ray(model)
+    origin, direction = wing_ray(armature)
     run("dragonfly.pick_bone", ray_origin=origin, ray_direction=direction)
     picked = armature.data.bones.active.name if armature.data.bones.active else None
     if picked != EDITED_BONE:
         raise SystemExit(f"demo: the ray at {EDITED_BONE} picked {picked!r}")
     run("dragonfly.create_take", take="hover", name=EDITED_TAKE)
     run("dragonfly.rotate_bone", take=EDITED_TAKE, time=EDIT_TIME, bone="", rotation=EDIT_ROTATION, relative=False)
-    run("dragonfly.add_keyframe", take=EDITED_TAKE, time=ADDED_KEY_TIME)
+    run("dragonfly.add_keyframe", take=EDITED_TAKE, time=time_between_keys(armature, EDITED_TAKE, ADDED_KEY_TIME))
     run("dragonfly.apply")
     return armature
+
+
+def time_between_keys(armature, take: str, near: float) -> float:
+    """The middle of the two key-frames of ``take`` around ``near`` (what the panel's key list shows)."""
+    from dragonfly_addon.operators import editor_state
+
+    times = np.asarray(editor_state.load_adapter(armature).key_times(take), dtype=np.float64)
+    after = int(np.searchsorted(times, near, side="right"))
+    if not 0 < after < len(times):
+        raise SystemExit(f"demo: take {take!r} has no keys on both sides of t={near}s")
+    return float((times[after - 1] + times[after]) / 2)
 
 
 def _show_take(armature, take: str) -> None:
@@ -320,17 +329,17 @@ def _setup_render(scene, size: tuple[int, int]) -> object:
     shading.show_cavity = True
     scene.world = scene.world or bpy.data.worlds.new("World")
     camera_data = bpy.data.cameras.new("PreviewCamera")
-    camera_data.lens = 40
+    camera_data.lens = 50
     camera = bpy.data.objects.new("PreviewCamera", camera_data)
     scene.collection.objects.link(camera)
-    camera.location = (2.6, -3.4, 3.1)
+    camera.location = (2.3, -3.0, 2.9)
     target = np.array([0.0, 0.45, 1.05])
     forward = target - np.array(camera.location)
     camera.rotation_euler = (math.atan2(math.hypot(forward[0], forward[1]), -forward[2]), 0.0,
                              math.atan2(forward[1], forward[0]) - math.pi / 2)
     scene.camera = camera
     label_data = bpy.data.curves.new("PreviewLabel", "FONT")
-    label_data.size = 0.045
+    label_data.size = 0.05
     label = bpy.data.objects.new("PreviewLabel", label_data)
     scene.collection.objects.link(label)
     label.parent = camera
@@ -386,8 +395,8 @@ def main(argv: list[str] | None = None) -> int:
         argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
     parser = argparse.ArgumentParser(prog="demo.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "demo", help="output folder (default out/demo)")
-    parser.add_argument("--columns", type=int, default=6, help="frames per take in the contact sheet")
-    parser.add_argument("--size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"), help="frame size")
+    parser.add_argument("--columns", type=int, default=9, help="frames per take in the contact sheet")
+    parser.add_argument("--size", type=int, nargs=2, default=(256, 192), metavar=("W", "H"), help="frame size")
     args = parser.parse_args(argv)
     started = time.perf_counter()
     import bpy
@@ -402,22 +411,24 @@ def main(argv: list[str] | None = None) -> int:
           f"{model.geometry.triangle_count} triangles, takes {[t.name for t in model.takes]}")
     armature = edit_in_blender(model)
 
-    edited = scene_to_core.armature_to_model(armature)
+    edited, _report = scene_to_core.armature_to_model(armature)
     names = [t.name for t in edited.takes]
     if EDITED_TAKE not in names:
         raise SystemExit(f"demo: the edited scene has no take {EDITED_TAKE!r} (takes: {names})")
     dfly.save(edited, out / "dragonfly.dfly")
     bpy.ops.export_scene.gltf(filepath=str(out / "dragonfly.glb"), export_format="GLB", export_animations=True,
                               export_animation_mode="ACTIONS", use_selection=False)
-    print("dragonfly info dragonfly.dfly:")
-    subprocess.run([sys.executable, "-m", "dragonfly_addon.core", "info", str(out / "dragonfly.dfly")], check=True,
-                   cwd=ROOT)
-    takes = [(t.name, t.duration) for t in edited.takes]
+    takes = sorted((t.name, t.duration) for t in edited.takes)  # hover next to hover_edited
     sheet = render_contact_sheet(armature, takes, out, args.columns, tuple(args.size))
     bpy.ops.wm.save_as_mainfile(filepath=str(out / "dragonfly.blend"))
     for name in ("dragonfly.blend", "dragonfly.dfly", "dragonfly.glb", sheet.name):
         path = out / name
         print(f"wrote {path} ({path.stat().st_size:,} bytes)")
+    print("dragonfly info dragonfly.dfly:", flush=True)
+    info = subprocess.run([sys.executable, "-m", "dragonfly_addon.core", "info", str(out / "dragonfly.dfly")],
+                          cwd=ROOT, check=False)
+    if info.returncode:
+        raise SystemExit(f"demo: `dragonfly info` failed (exit code {info.returncode})")
     print(f"contact sheet rows: {', '.join(name for name, _ in takes)}; {args.columns} frames each "
           f"({time.perf_counter() - started:.1f} s)")
     return 0

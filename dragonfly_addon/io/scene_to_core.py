@@ -27,7 +27,7 @@ from ..core import AnimatedModel, Channel, Geometry, Interpolation, Material, Sk
 from ..core.errors import DragonflyError
 from ..core.transforms import decompose, euler_to_quat, quat_multiply, quat_normalize, quat_rotate
 from . import curves as fc
-from .blender_math import matrices_from_blender_buffer, scene_fps, shear_and_scale, wxyz_to_xyzw
+from .blender_math import matrices_from_blender_buffer, scene_fps, shear_and_scale, wxyz_to_xyzw, xyzw_to_wxyz
 
 _KIND_TO_INTERPOLATION = {fc.KIND_STEP: Interpolation.STEP, fc.KIND_LINEAR: Interpolation.LINEAR,
                           fc.KIND_CUBIC: Interpolation.CUBICSPLINE}
@@ -408,7 +408,37 @@ def _frames_to_take_times(frames, fps):
     return np.asarray(frames, dtype=np.float64) / fps
 
 
-def _exact_or_baked(curves: list[fc.CurveData | None], defaults) -> tuple[fc.ExactChannel | None, np.ndarray | None]:
+def _adaptive_bake(frames: np.ndarray, evaluate, rotation: bool, tolerance: float,
+                   max_pieces: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Sample ``evaluate`` (frames -> (N, C) values) at ``frames``, adding sub-frame samples where the core's
+    interpolation between samples (lerp, or slerp for xyzw quaternions) strays from Blender's curve by more than
+    ``tolerance`` at the segment midpoint; the error falls with the square of the pieces, so one pass suffices."""
+    values = evaluate(frames)
+    if len(frames) < 2 or tolerance <= 0:
+        return frames, values
+    mid = 0.5 * (frames[:-1] + frames[1:])
+    blender = evaluate(mid)
+    if rotation:
+        core = quat_normalize(_short_slerp_half(values[:-1], values[1:]))
+        deviation = 2.0 * np.arccos(np.clip(np.abs(np.einsum("ki,ki->k", core, quat_normalize(blender))), 0.0, 1.0))
+    else:
+        deviation = np.linalg.norm(0.5 * (values[:-1] + values[1:]) - blender, axis=1)
+    pieces = np.clip(np.ceil(np.sqrt(deviation / tolerance)), 1, max_pieces).astype(np.int64)
+    if np.all(pieces == 1):
+        return frames, values
+    seg = np.repeat(np.arange(len(pieces)), pieces)
+    local = np.concatenate([np.arange(n) / n for n in pieces.tolist()])
+    frames = np.concatenate([frames[:-1][seg] + np.diff(frames)[seg] * local, frames[-1:]])
+    return frames, evaluate(frames)
+
+
+def _short_slerp_half(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    b = np.where((np.einsum("ki,ki->k", a, b) < 0)[:, None], -b, b)
+    return a + b  # the normalised sum is the slerp midpoint
+
+
+def _exact_or_baked(curves: list[fc.CurveData | None], defaults, tolerance: float = 1e-5, rotation: bool = False
+                    ) -> tuple[fc.ExactChannel | None, tuple | None]:
     present = [c for c in curves if c is not None]
     filled = [c if c is not None else fc.CurveData.constant(d) for c, d in zip(curves, defaults)]
     exact = fc.exact_channel(present) if present else None
@@ -425,9 +455,14 @@ def _exact_or_baked(curves: list[fc.CurveData | None], defaults) -> tuple[fc.Exa
         return fc.ExactChannel(fc.KIND_LINEAR, frames, np.asarray(defaults, dtype=np.float64)[None, :]), None
     if exact is not None:
         return exact, None
-    frames = fc.bake_frames(present)
-    values = np.stack([c.evaluate_blender(frames) for c in filled], axis=-1)
-    return None, (frames, values)
+    if rotation:
+        def evaluate(at):
+            return wxyz_to_xyzw(np.stack([c.evaluate_blender(at) for c in filled], axis=-1))
+    else:
+        def evaluate(at):
+            return np.stack([c.evaluate_blender(at) for c in filled], axis=-1)
+    frames, values = _adaptive_bake(fc.bake_frames(present), evaluate, rotation, tolerance)
+    return None, (frames, xyzw_to_wxyz(values) if rotation else values)
 
 
 def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake_tolerance: float = 1e-5,
@@ -449,7 +484,7 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
         return _finish_baked(take, bake_tolerance, report, skeleton)
     index = {name: i for i, name in enumerate(skeleton.names)}
     tracks = []
-    baked = False
+    baked_channels: set[tuple[str, str]] = set()
     # Blender keeps the current value of a channel no action keys: part of what the assigned action plays.
     anim = armature_obj.animation_data
     use_current = anim is not None and anim.action == action
@@ -473,53 +508,64 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
         loc = get("location", 3)
         current_loc = tuple(pose_bone.location) if use_current else (0.0, 0.0, 0.0)
         if any(c is not None for c in loc) or any(abs(x) > 0 for x in current_loc):
-            exact, bake = _exact_or_baked(loc, current_loc)
+            exact, bake = _exact_or_baked(loc, current_loc, bake_tolerance)
             channels["translation"] = _translation_channel(exact, bake, rest_t[bone], rest_q[bone], fps)
-            baked |= bake is not None
+            if bake is not None:
+                baked_channels.add((name, "translation"))
         scale = get("scale", 3)
         current_scale = tuple(pose_bone.scale) if use_current else (1.0, 1.0, 1.0)
         if any(c is not None for c in scale) or any(x != 1.0 for x in current_scale):
-            exact, bake = _exact_or_baked(scale, current_scale)
+            exact, bake = _exact_or_baked(scale, current_scale, bake_tolerance)
             channels["scale"] = _vector_channel(exact, bake, fps)
-            baked |= bake is not None
+            if bake is not None:
+                baked_channels.add((name, "scale"))
         mode = pose_bone.rotation_mode
         if mode == "QUATERNION":
             rot = get("rotation_quaternion", 4)
             current = tuple(pose_bone.rotation_quaternion) if use_current else (1.0, 0.0, 0.0, 0.0)
             if any(c is not None for c in rot) or current != (1.0, 0.0, 0.0, 0.0):
-                exact, bake = _exact_or_baked(rot, current)
+                exact, bake = _exact_or_baked(rot, current, bake_tolerance, rotation=True)
                 channel, was_baked = _quaternion_channel(exact, bake, rest_q[bone], fps, bake_tolerance)
                 channels["rotation"] = channel
-                baked |= was_baked
+                if was_baked:
+                    baked_channels.add((name, "rotation"))
         elif mode == "AXIS_ANGLE":
             rot = get("rotation_axis_angle", 4)
             current = tuple(pose_bone.rotation_axis_angle) if use_current else (0.0, 0.0, 1.0, 0.0)
             if any(c is not None for c in rot) or current[0] != 0.0:
                 frames = fc.bake_frames([c for c in rot if c is not None] or [fc.CurveData.constant(0.0)])
                 filled = [c if c is not None else fc.CurveData.constant(d) for c, d in zip(rot, current)]
-                angle_axis = np.stack([c.evaluate_blender(frames) for c in filled], axis=-1)
-                axis = angle_axis[:, 1:]
-                axis = axis / np.where(np.linalg.norm(axis, axis=1, keepdims=True) > 0,
-                                       np.linalg.norm(axis, axis=1, keepdims=True), 1.0)
-                half = 0.5 * angle_axis[:, :1]
-                q = np.concatenate([axis * np.sin(half), np.cos(half)], axis=1)
+
+                def axis_angle(at, filled=filled):
+                    angle_axis = np.stack([c.evaluate_blender(at) for c in filled], axis=-1)
+                    axis = angle_axis[:, 1:]
+                    norm = np.linalg.norm(axis, axis=1, keepdims=True)
+                    axis = axis / np.where(norm > 0, norm, 1.0)
+                    half = 0.5 * angle_axis[:, :1]
+                    return np.concatenate([axis * np.sin(half), np.cos(half)], axis=1)
+
+                frames, q = _adaptive_bake(frames, axis_angle, True, bake_tolerance)
                 channels["rotation"] = _rotation_from_basis(frames, q, rest_q[bone], fps)
-                baked = True
+                baked_channels.add((name, "rotation"))
         else:
             rot = get("rotation_euler", 3)
             current = tuple(pose_bone.rotation_euler) if use_current else (0.0, 0.0, 0.0)
             if any(c is not None for c in rot) or any(x != 0.0 for x in current):
                 frames = fc.bake_frames([c for c in rot if c is not None] or [fc.CurveData.constant(0.0)])
                 filled = [c if c is not None else fc.CurveData.constant(d) for c, d in zip(rot, current)]
-                angles = np.stack([c.evaluate_blender(frames) for c in filled], axis=-1)
-                channels["rotation"] = _rotation_from_basis(frames, euler_to_quat(angles, mode), rest_q[bone], fps)
-                baked = True
+
+                def euler(at, filled=filled, mode=mode):
+                    return euler_to_quat(np.stack([c.evaluate_blender(at) for c in filled], axis=-1), mode)
+
+                frames, q = _adaptive_bake(frames, euler, True, bake_tolerance)
+                channels["rotation"] = _rotation_from_basis(frames, q, rest_q[bone], fps)
+                baked_channels.add((name, "rotation"))
         if channels:
             tracks.append(Track(name, **channels))
     tracks.sort(key=lambda t: index[t.bone])
     take = _take_with_range(action, tracks, fps)
-    if baked:
-        return _finish_baked(take, bake_tolerance, report, skeleton)
+    if baked_channels:
+        return _finish_baked(take, bake_tolerance, report, skeleton, baked_channels)
     return take
 
 
@@ -593,24 +639,41 @@ def _quaternion_channel(exact, bake, rest_q, fps, tolerance) -> tuple[Channel, b
     return Channel(times, left, Interpolation.CUBICSPLINE, in_t, out_t), False
 
 
-def _finish_baked(take: Take, tolerance: float, report: ConversionReport, skeleton: Skeleton) -> Take:
+def _finish_baked(take: Take, tolerance: float, report: ConversionReport, skeleton: Skeleton,
+                  baked_channels: set | None = None) -> Take:
+    """Mark ``take`` baked and reduce its baked channels (only those: exact channels stay key for key).
+
+    Reduction tolerance: ``0.1 * tolerance * skeleton.height()`` model-space displacement (see core.reduction).
+    """
     metadata = dict(take.metadata)
     metadata["baked"] = True
-    take = replace(take, metadata=metadata)
     try:
-        from ..core import reduction
+        from ..core.reduction import reduce
     except ImportError:
+        reduce = None
         report.warn(f"take {take.name!r}: baked keys kept (no key-frame reduction available)")
-    else:
-        try:
-            result = reduction.reduce(take, tolerance)
-        except TypeError:
-            result = reduction.reduce(take, skeleton, tolerance)
-        reduced = result[0] if isinstance(result, tuple) else result
-        if isinstance(reduced, Take):
-            meta = dict(reduced.metadata)
-            meta["baked"] = True
-            take = replace(reduced, metadata=meta)
+    if reduce is not None:
+        baked_channels = baked_channels if baked_channels is not None else {
+            (t.bone, kind) for t in take.tracks for kind, _ in t.channels()}
+        sub_tracks = []
+        for track in take.tracks:
+            kinds = {kind: ch for kind, ch in track.channels() if (track.bone, kind) in baked_channels}
+            if kinds:
+                sub_tracks.append(Track(track.bone, **kinds))
+        if sub_tracks:
+            sub = Take(take.name, sub_tracks, start=take.start, duration=take.duration, loop=take.loop)
+            height = skeleton.height() or 1.0
+            reduced, _ = reduce(sub, skeleton, 0.1 * tolerance * height)
+            replaced = {t.bone: t for t in reduced.tracks}
+            tracks = []
+            for track in take.tracks:
+                channels = dict(track.channels())
+                new = replaced.get(track.bone)
+                if new is not None:
+                    channels.update(dict(new.channels()))
+                tracks.append(Track(track.bone, **channels))
+            take = replace(take, tracks=tracks)
+    take = replace(take, metadata=metadata)
     if take.name not in report.baked_takes:
         report.baked_takes.append(take.name)
     return take

@@ -1,0 +1,201 @@
+"""Import and export by file extension: ``.dfly`` through the bridge, glTF/GLB, FBX and BVH through Blender's own
+bundled add-ons (the bridge then works on whatever they create). Other formats register with
+:func:`register_format` (for example a bpy-free ``.x`` reader that returns an AnimatedModel).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from pathlib import Path
+from typing import Callable
+
+from ..core.errors import DragonflyError
+from .fbx_workaround import fbx_light_workaround
+
+_DATA_KINDS = ("objects", "armatures", "meshes", "materials", "actions", "images", "lights", "cameras")
+
+#: extension -> importer(context, path) -> armature object
+IMPORTERS: dict[str, Callable] = {}
+#: extension -> exporter(context, armature_obj, path) -> None
+EXPORTERS: dict[str, Callable] = {}
+
+
+def register_format(extension: str, importer: Callable | None = None, exporter: Callable | None = None) -> None:
+    """Add (or replace) the importer/exporter of ``extension`` (with the dot, e.g. ``".x"``)."""
+    extension = extension.lower()
+    if importer is not None:
+        IMPORTERS[extension] = importer
+    if exporter is not None:
+        EXPORTERS[extension] = exporter
+
+
+def model_importer(read: Callable) -> Callable:
+    """An importer from a bpy-free reader ``read(path) -> AnimatedModel``: builds it with the bridge."""
+    def importer(context, path):
+        from .core_to_scene import model_to_scene
+        return model_to_scene(context, read(path), name=Path(path).stem)
+    return importer
+
+
+def _extension(path) -> str:
+    return Path(path).suffix.lower()
+
+
+def import_file(context, path) -> object:
+    """Import ``path`` by its extension and return the armature object it created.
+
+    Raises DragonflyError for unknown extensions, missing files, or files with no armature; on failure the
+    datablocks the importer created are removed, so the .blend is not left half-changed.
+    """
+    path = os.fspath(path)
+    extension = _extension(path)
+    importer = IMPORTERS.get(extension)
+    if importer is None:
+        raise DragonflyError(f"{path}: cannot import {extension or 'files without an extension'} "
+                             f"(known: {', '.join(sorted(IMPORTERS))})")
+    if not Path(path).is_file():
+        raise DragonflyError(f"{path}: no such file")
+    import bpy
+
+    before = {kind: set(getattr(bpy.data, kind)) for kind in _DATA_KINDS}
+    try:
+        return importer(context, path)
+    except Exception:
+        _remove_new(before)
+        raise
+
+
+def export_file(context, armature_obj, path) -> None:
+    """Export ``armature_obj`` (with the meshes it deforms and its actions) to ``path`` by extension."""
+    path = os.fspath(path)
+    extension = _extension(path)
+    exporter = EXPORTERS.get(extension)
+    if exporter is None:
+        raise DragonflyError(f"{path}: cannot export {extension or 'files without an extension'} "
+                             f"(known: {', '.join(sorted(EXPORTERS))})")
+    if armature_obj is None or armature_obj.type != "ARMATURE":
+        raise DragonflyError(f"{path}: export needs an armature object, got "
+                             f"{'nothing' if armature_obj is None else repr(armature_obj.name)}")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    exporter(context, armature_obj, path)
+
+
+def _remove_new(before: dict) -> None:
+    import bpy
+
+    for kind, old in before.items():
+        data = getattr(bpy.data, kind)
+        for block in [b for b in data if b not in old]:
+            with contextlib.suppress(ReferenceError, RuntimeError):
+                data.remove(block)
+
+
+def _new_armature(before_objects: set, path: str):
+    import bpy
+
+    created = [o for o in bpy.data.objects if o not in before_objects]
+    armatures = [o for o in created if o.type == "ARMATURE"]
+    if not armatures:
+        raise DragonflyError(f"{path}: the file has no armature (objects: "
+                             f"{', '.join(o.name for o in created) or 'none'})")
+    # the one with the most bones when a file holds several
+    return max(armatures, key=lambda o: len(o.data.bones))
+
+
+def _check(result, what: str, path: str) -> None:
+    if "FINISHED" not in result:
+        raise DragonflyError(f"{path}: Blender's {what} importer/exporter did not finish ({', '.join(result)})")
+
+
+def _via_operator(operator_name: str, **kwargs) -> Callable:
+    def importer(context, path):
+        import bpy
+
+        before = set(bpy.data.objects)
+        category, name = operator_name.split(".")
+        operator = getattr(getattr(bpy.ops, category), name)
+        if operator_name == "import_scene.fbx":
+            with fbx_light_workaround():
+                result = operator(filepath=path, **kwargs)
+        else:
+            result = operator(filepath=path, **kwargs)
+        _check(result, operator_name, path)
+        return _new_armature(before, path)
+    return importer
+
+
+def _import_dfly(context, path):
+    from ..core import dfly
+    from .core_to_scene import model_to_scene
+
+    model = dfly.load(path)
+    return model_to_scene(context, model, name=Path(path).stem)
+
+
+def _export_dfly(context, armature_obj, path):
+    from ..core import dfly
+    from .scene_to_core import armature_to_model
+
+    model, _ = armature_to_model(armature_obj, context=context)
+    dfly.save(model, path)
+
+
+@contextlib.contextmanager
+def _selected(context, armature_obj):
+    """Select the armature and the meshes it deforms (restoring selection and the active object afterwards)."""
+    from .scene_to_core import deformed_meshes
+
+    view_layer = context.view_layer
+    previous_selection = [o for o in context.scene.objects if o.select_get()]
+    previous_active = view_layer.objects.active
+    try:
+        for obj in previous_selection:
+            obj.select_set(False)
+        for obj in [armature_obj] + deformed_meshes(armature_obj, context.scene):
+            obj.select_set(True)
+        view_layer.objects.active = armature_obj
+        yield
+    finally:
+        for obj in context.scene.objects:
+            obj.select_set(obj in previous_selection)
+        view_layer.objects.active = previous_active
+
+
+def _export_gltf(context, armature_obj, path):
+    import bpy
+
+    export_format = "GLB" if path.lower().endswith(".glb") else "GLTF_SEPARATE"
+    with _selected(context, armature_obj):
+        result = bpy.ops.export_scene.gltf(filepath=path, export_format=export_format, use_selection=True,
+                                           export_animations=True, export_skins=True)
+    _check(result, "glTF", path)
+
+
+def _export_fbx(context, armature_obj, path):
+    import bpy
+
+    with _selected(context, armature_obj):
+        result = bpy.ops.export_scene.fbx(filepath=path, use_selection=True, object_types={"ARMATURE", "MESH"},
+                                          add_leaf_bones=False, bake_anim=True)
+    _check(result, "FBX", path)
+
+
+def _export_bvh(context, armature_obj, path):
+    import bpy
+
+    anim = armature_obj.animation_data
+    start, end = context.scene.frame_start, context.scene.frame_end
+    if anim is not None and anim.action is not None:
+        first, last = anim.action.frame_range
+        start, end = int(first), int(round(last))
+    with _selected(context, armature_obj):
+        result = bpy.ops.export_anim.bvh(filepath=path, frame_start=start, frame_end=max(end, start + 1))
+    _check(result, "BVH", path)
+
+
+register_format(".dfly", _import_dfly, _export_dfly)
+register_format(".glb", _via_operator("import_scene.gltf"), _export_gltf)
+register_format(".gltf", _via_operator("import_scene.gltf"), _export_gltf)
+register_format(".fbx", _via_operator("import_scene.fbx"), _export_fbx)
+register_format(".bvh", _via_operator("import_anim.bvh"), _export_bvh)

@@ -5,6 +5,8 @@ and shows the latest result; a compute thread rebuilds the take when it changed,
 computes the palette (``pose_palette``) and skins a ~20k-vertex mesh (``skin``). Built three ways:
 
 - **messages**: two runtime Threads; edits and frames travel as messages; nothing is shared.
+- **msg+batch**: the same, but the UI holds edits back until the frame with its previous batch came back, then
+  sends them as one message (coalescing, with the frame as the acknowledgement).
 - **fine locks**: ordinary ``threading.Lock`` around the shared state, held as briefly as possible (the edit
   state is copied out under the lock, the frame copied in and out under it; the heavy work runs outside).
 - **coarse lock**: the same shared state with the straightforward critical section: the compute thread holds
@@ -22,6 +24,7 @@ Run: ``python benchmarks/bench_runtime.py [--duration 3] [--messages 1000000] [-
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import threading
 import time
@@ -114,8 +117,7 @@ class Shower:
 def pace(next_tick: float, interval: float) -> float:
     """Sleep until the next UI tick; returns the one after."""
     delay = next_tick - time.perf_counter()
-    if delay > 0:
-        time.sleep(delay)
+    time.sleep(max(delay, 0.0))  # sleep(0) still hands the GIL over, as a UI toolkit's event wait would
     return max(next_tick + interval, time.perf_counter()) if interval else next_tick
 
 
@@ -137,6 +139,16 @@ class FrameData(MessageData):
     normals: np.ndarray
 
 
+@dataclass(slots=True)
+class EditBatchData(MessageData):
+    """Several edits in one message: the last seq, and (bone, key, rotation) rows."""
+
+    seq: int
+    bones: np.ndarray
+    keys: np.ndarray
+    rotations: np.ndarray
+
+
 class ComputeSide(Receiver, Worker):
     """Owns the edit state: edits arrive as messages; each update computes one frame and sends it to the UI."""
 
@@ -152,7 +164,10 @@ class ComputeSide(Receiver, Worker):
 
     def receive(self, message: Message) -> None:
         edit = message.data
-        self.values[edit.bone, edit.key] = edit.rotation
+        if isinstance(edit, EditBatchData):
+            self.values[edit.bones, edit.keys] = edit.rotations
+        else:
+            self.values[edit.bone, edit.key] = edit.rotation
         self.edit_seq = edit.seq
         self.dirty = True
 
@@ -178,6 +193,7 @@ class UISide(Receiver, Worker):
         self.work, self.result, self.shower, self.compute, self.end = work, result, shower, compute, end
         self.latest: FrameData | None = None
         self.seq = 0
+        self.yield_gil = False  # flood pace: sleep(0) after each update, like the lock variant's loop
 
     def receive(self, message: Message) -> None:
         self.latest = message.data
@@ -195,11 +211,54 @@ class UISide(Receiver, Worker):
             self.result.wait_ui += time.perf_counter() - asked
             self.seq += 1
             self.result.edits += 1
+        if self.yield_gil:
+            time.sleep(0)
         return True
 
 
-def run_messages(work: Workload, duration: float, interval: float) -> Result:
-    result = Result("messages")
+class BatchingUISide(UISide):
+    """Like :class:`UISide`, but edits wait on the UI side until the compute thread has shown the previous batch.
+
+    The message form of coalescing (what a lock gives for free by overwriting shared state): at most one edit
+    message per computed frame, however fast edits come.
+    """
+
+    def __init__(self, *args):
+        super().__init__(*args)
+        self.pending: dict[tuple[int, int], np.ndarray] = {}
+        self.in_flight = -1  # seq of the last batch sent
+        self.acked = -1  # highest edit seq included in a frame that arrived
+
+    def receive(self, message: Message) -> None:
+        self.latest = message.data
+        self.acked = max(self.acked, message.data.edit_seq)
+
+    def update(self) -> bool:
+        frame, self.latest = self.latest, None
+        if frame is not None:
+            self.shower.show(frame.positions, frame.normals, frame.edit_seq)
+        if time.perf_counter() < self.end:
+            bone, key, rotation = self.work.edit(self.seq)
+            self.shower.edit_times.append(time.perf_counter())
+            self.pending[bone, key] = rotation
+            self.seq += 1
+            self.result.edits += 1
+        if self.pending and self.acked >= self.in_flight:
+            bones, keys = (np.array(axis) for axis in zip(*self.pending))
+            batch = EditBatchData(self.seq - 1, bones, keys, np.stack(list(self.pending.values())))
+            self.pending = {}
+            self.in_flight = batch.seq
+            thread, rid = self.compute
+            asked = time.perf_counter()
+            thread.send(Message(rid, batch, thread))
+            self.result.wait_ui += time.perf_counter() - asked
+        if self.yield_gil:
+            time.sleep(0)
+        return True
+
+
+def run_messages(work: Workload, duration: float, interval: float, batch: bool = False) -> Result:
+    result = Result("msg+batch" if batch else "messages")
     started = time.perf_counter()
     clock = lambda: time.perf_counter() - started
     compute_thread = Thread("compute", period=0.0)
@@ -208,8 +267,10 @@ def run_messages(work: Workload, duration: float, interval: float) -> Result:
     compute_rid = compute_thread.register_receiver(compute)
     compute_thread.register_worker(compute)
     shower = Shower(work, result)
-    ui = UISide(work, result, shower, (compute_thread, compute_rid), started + duration)
+    ui = (BatchingUISide if batch else UISide)(work, result, shower, (compute_thread, compute_rid),
+                                                started + duration)
     compute.ui = (ui_thread, ui_thread.register_receiver(ui))
+    ui.yield_gil = interval == 0
     ui_thread.register_worker(ui)
     cpu = time.process_time()
     compute_thread.start()
@@ -407,20 +468,36 @@ def delivery_stress(total: int, count: int = 4) -> tuple[float, int, int]:
 # --- main -----------------------------------------------------------------------------------------------------
 
 
-def print_table(rows: list[tuple[str, Result]]) -> None:
+def figures(r: Result) -> dict[str, float]:
+    return {"edits/s": r.edits / r.wall, "frames/s": r.frames_computed / r.wall, "shown/s": r.frames_shown / r.wall,
+            "lat p50": r.latency(0.5), "lat p99": r.latency(0.99), "UI wait": 100 * r.wait_ui / r.wall,
+            "comp wait": 100 * r.wait_compute / r.wall, "CPU": 100 * r.cpu}
+
+
+def print_table(rows: list[tuple[str, str, dict[str, float]]]) -> None:
     header = (f"{'pace':<7} {'variant':<12} {'edits/s':>9} {'frames/s':>9} {'shown/s':>8} {'lat p50':>8} "
               f"{'lat p99':>8} {'UI wait':>8} {'comp wait':>9} {'CPU':>5}")
     print(header)
     print("-" * len(header))
-    for pace_name, r in rows:
-        print(f"{pace_name:<7} {r.name:<12} {r.edits / r.wall:>9.0f} {r.frames_computed / r.wall:>9.1f} "
-              f"{r.frames_shown / r.wall:>8.1f} {r.latency(0.5):>6.2f}ms {r.latency(0.99):>6.2f}ms "
-              f"{100 * r.wait_ui / r.wall:>7.2f}% {100 * r.wait_compute / r.wall:>8.2f}% {100 * r.cpu:>4.0f}%")
+    for pace_name, name, f in rows:
+        print(f"{pace_name:<7} {name:<12} {f['edits/s']:>9.0f} {f['frames/s']:>9.1f} {f['shown/s']:>8.1f} "
+              f"{f['lat p50']:>6.1f}ms {f['lat p99']:>6.1f}ms {f['UI wait']:>7.1f}% {f['comp wait']:>8.1f}% "
+              f"{f['CPU']:>4.0f}%")
+
+
+VARIANTS = {
+    "messages": lambda work, d, i: run_messages(work, d, i),
+    "msg+batch": lambda work, d, i: run_messages(work, d, i, batch=True),
+    "fine locks": lambda work, d, i: run_locks(work, d, i, coarse=False),
+    "coarse lock": lambda work, d, i: run_locks(work, d, i, coarse=True),
+}
+PACES = {"paced": 0.001, "flood": 0.0}
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--duration", type=float, default=3.0, help="seconds per variant and pace")
+    parser.add_argument("--duration", type=float, default=2.0, help="seconds per variant, pace and round")
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds; the table shows medians")
     parser.add_argument("--messages", type=int, default=1_000_000, help="messages in the delivery stress")
     parser.add_argument("--vertices", type=int, default=20_000)
     args = parser.parse_args(argv)
@@ -436,15 +513,19 @@ def main(argv=None) -> None:
         timings[label] = (time.perf_counter() - t0) / 20 * 1e3
     print(f"workload: {work.bones} bones x {work.keys} keys, {args.vertices} vertices; per call: "
           f"rebuild take {timings['rebuild take']:.2f} ms, sample+palette+skin {timings['frame']:.2f} ms; "
-          f"{args.duration:g} s per row; Python {sys.version.split()[0]}, GIL switch interval "
-          f"{sys.getswitchinterval() * 1e3:g} ms")
-    print("wait = time blocked on a lock (locks: acquire; messages: send + queue swap), % of wall time; "
-          "latency = edit issued -> first frame including it shown on the UI thread\n")
-    rows = []
-    for pace_name, interval in (("paced", 0.001), ("flood", 0.0)):
-        rows.append((pace_name, run_messages(work, args.duration, interval)))
-        rows.append((pace_name, run_locks(work, args.duration, interval, coarse=False)))
-        rows.append((pace_name, run_locks(work, args.duration, interval, coarse=True)))
+          f"Python {sys.version.split()[0]}, GIL switch interval {sys.getswitchinterval() * 1e3:g} ms, "
+          f"{os.cpu_count()} CPUs")
+    print(f"medians of {args.rounds} interleaved rounds of {args.duration:g} s; paced = one edit per ms, flood = "
+          "edits back to back (sleep(0) between); wait = time blocked in lock acquire (locks) or send + queue swap "
+          "(messages), GIL hand-over included, in % of wall time; latency = edit issued -> first frame including "
+          "it shown on the UI thread\n")
+    runs: dict[tuple[str, str], list[dict[str, float]]] = {}
+    for _ in range(args.rounds):
+        for pace_name, interval in PACES.items():
+            for name, run in VARIANTS.items():
+                runs.setdefault((pace_name, name), []).append(figures(run(work, args.duration, interval)))
+    rows = [(pace_name, name, {k: float(np.median([f[k] for f in found])) for k in found[0]})
+            for (pace_name, name), found in runs.items()]
     print_table(rows)
 
     seconds, delivered, errors = delivery_stress(args.messages)

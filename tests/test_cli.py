@@ -1,0 +1,325 @@
+"""The `dragonfly` command line, run in-process (main(argv)) and as a subprocess (python -m dragonfly_addon.core)."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_dfly import ASSETS, build_model, build_skeleton, build_takes
+
+from dragonfly_addon import core
+from dragonfly_addon.core import AnimatedModel, DragonflyFormatError, cli, dfly
+from dragonfly_addon.core.bounds import bounding_sphere
+from dragonfly_addon.core.pose import pose_palette
+
+
+@pytest.fixture
+def model_path(tmp_path):
+    path = tmp_path / "model.dfly"
+    core.save(build_model(vertices=30, bones=5), path)
+    return path
+
+
+def run(*argv: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "dragonfly_addon.core", *map(str, argv)], check=False,
+                          capture_output=True, text=True, cwd=cwd, timeout=120)
+
+
+def call(capsys, *argv) -> tuple[int, str, str]:
+    code = cli.main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def assert_one_error_line(err: str, pattern: str) -> None:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("dragonfly: error: ") and pattern in lines[0], err
+    assert "Traceback" not in err
+
+
+# ----------------------------------------------------------------------------------------------------- subprocess
+
+
+def test_help_of_every_subcommand_in_a_subprocess():
+    result = run("--help")
+    assert result.returncode == 0 and "info" in result.stdout and "validate" in result.stdout
+    for command in ("info", "skin", "reduce", "validate"):
+        result = run(command, "--help")
+        assert result.returncode == 0, result.stderr
+        assert f"usage: dragonfly {command}" in result.stdout and "--json" in result.stdout
+
+
+def test_info_in_a_subprocess_without_bpy(model_path):
+    code = ("import sys; sys.modules['bpy'] = None; sys.modules['mathutils'] = None\n"
+            "from dragonfly_addon.core.cli import main\n"
+            f"sys.exit(main(['info', '--json', {str(model_path)!r}]))")
+    result = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    info = json.loads(result.stdout)
+    assert info["bones"] == 5 and info["vertices"] == 30
+
+
+def test_errors_in_a_subprocess_are_one_line(tmp_path, model_path):
+    result = run("info", tmp_path / "missing.dfly")
+    assert result.returncode == 1 and result.stdout == ""
+    assert_one_error_line(result.stderr, "missing.dfly: no such file")
+    broken = tmp_path / "broken.dfly"
+    broken.write_bytes(model_path.read_bytes()[:-10])
+    result = run("validate", broken)
+    assert result.returncode == 1
+    assert_one_error_line(result.stderr, "broken.dfly: header section, byte")
+    result = run("validate", "--debug", broken)
+    assert result.returncode == 1 and "Traceback" in result.stderr and "DragonflyFormatError" in result.stderr
+    result = run("info", "--bogus", model_path)
+    assert result.returncode == 2 and "unrecognized arguments: --bogus" in result.stderr
+
+
+def test_skin_in_a_subprocess(tmp_path, model_path):
+    out = tmp_path / "pose.npy"
+    result = run("skin", model_path, "--take", "take_repeat", "--time", "0.3", "--out", out, "--normals")
+    assert result.returncode == 0, result.stderr
+    model = core.load(model_path)
+    take = model.take("take_repeat")
+    positions, normals = core.skin(pose_palette(core.sample(take, model.skeleton, 0.3), model.skeleton),
+                                   model.geometry)
+    saved = np.load(out)
+    assert saved.dtype == np.float64 and saved.shape == (30, 3)
+    np.testing.assert_array_equal(saved, positions)
+    np.testing.assert_array_equal(np.load(tmp_path / "pose_normals.npy"), normals)
+
+
+def test_console_script_when_installed():
+    script = Path(sys.executable).parent / "dragonfly"
+    if not script.exists():
+        script = shutil.which("dragonfly")
+        if script is None:
+            pytest.skip("the package is not installed with its console script in this Python")
+    result = subprocess.run([str(script), "--help"], check=False, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0 and "usage: dragonfly" in result.stdout
+
+
+# ----------------------------------------------------------------------------------------------------- info
+
+
+def test_info_text(capsys, model_path):
+    code, out, err = call(capsys, "info", model_path)
+    assert code == 0 and err == ""
+    model = core.load(model_path)
+    assert f"bones: {model.skeleton.bone_count}" in out
+    assert f"vertices: {model.geometry.vertex_count}, triangles: {model.geometry.triangle_count}" in out
+    assert f"materials: {len(model.materials)}" in out and "skin (texture skin.png," in out
+    for take in model.takes:
+        assert re.search(rf"{take.name} +duration {take.duration:.6g} s  keys {take.key_count}  ", out), out
+    _center, radius = bounding_sphere(model.geometry.positions)
+    assert f"radius {radius:.6g} (of the rest mesh)" in out
+
+
+def test_info_json(capsys, model_path):
+    code, out, _ = call(capsys, "info", "--json", model_path)
+    assert code == 0
+    info = json.loads(out)
+    model = core.load(model_path)
+    assert info["bones"] == model.skeleton.bone_count and info["bone_names"] == model.skeleton.names
+    assert info["vertices"] == model.geometry.vertex_count and info["uv_sets"] == 2 and info["normals"] is True
+    assert [t["name"] for t in info["takes"]] == [t.name for t in model.takes]
+    assert [t["keys"] for t in info["takes"]] == [t.key_count for t in model.takes]
+    assert [t["duration"] for t in info["takes"]] == [t.duration for t in model.takes]
+    assert [m["embedded_image_bytes"] for m in info["materials"]] == [
+        None if m.image is None else len(m.image) for m in model.materials]
+    center, radius = bounding_sphere(model.geometry.positions)
+    assert info["bounding_sphere"] == {"center": center.tolist(), "radius": float(radius), "of": "rest mesh"}
+
+
+def test_info_json_flag_before_the_command(capsys, model_path):
+    code, out, _ = call(capsys, "--json", "info", model_path)
+    assert code == 0 and json.loads(out)["bones"] == 5
+
+
+def test_info_of_a_model_without_geometry(capsys, tmp_path):
+    skeleton = build_skeleton(4)
+    path = tmp_path / "mocap.dfly"
+    core.save(AnimatedModel(skeleton, None, [], build_takes(skeleton)), path)
+    code, out, _ = call(capsys, "info", path)
+    assert code == 0 and "geometry: none" in out and "(of the rest skeleton joints)" in out
+
+
+def test_info_of_real_assets(capsys):
+    for path, module in ((ASSETS / "bvh" / "01_01.bvh", "bvh"), (ASSETS / "x" / "anim_test.x", "directx_x")):
+        if not path.exists():
+            continue
+        pytest.importorskip(f"dragonfly_addon.io.formats.{module}")
+        code, out, err = call(capsys, "info", "--json", path)
+        assert code == 0, err
+        info = json.loads(out)
+        assert info["bones"] > 0 and info["takes"] and info["takes"][0]["keys"] > 0
+
+
+# ----------------------------------------------------------------------------------------------------- skin
+
+
+def test_skin_rest_pose_is_the_mesh(capsys, tmp_path, model_path):
+    out = tmp_path / "rest.npy"
+    code, stdout, _ = call(capsys, "skin", model_path, "--rest", "--out", out, "--json")
+    assert code == 0 and json.loads(stdout)["rest"] is True
+    model = core.load(model_path)
+    np.testing.assert_allclose(np.load(out), model.geometry.positions, rtol=0, atol=1e-9)
+
+
+def test_skin_appends_npy_and_takes_the_only_take(capsys, tmp_path):
+    skeleton = build_skeleton(3)
+    model = build_model(vertices=10, bones=3)
+    path = tmp_path / "one.dfly"
+    core.save(AnimatedModel(skeleton, model.geometry, model.materials, build_takes(skeleton)[:1]), path)
+    code, out, _ = call(capsys, "skin", path, "--time", "0.1", "--out", tmp_path / "pose")
+    assert code == 0 and (tmp_path / "pose.npy").exists() and "take 'take_clamp' at t=0.1 s" in out
+
+
+def test_skin_errors(capsys, tmp_path, model_path):
+    code, _, err = call(capsys, "skin", model_path, "--out", tmp_path / "x.npy")
+    assert code == 1
+    assert_one_error_line(err, "choose a take with --take (the model has 3 takes")
+    code, _, err = call(capsys, "skin", model_path, "--take", "nope", "--out", tmp_path / "x.npy")
+    assert code == 1
+    assert_one_error_line(err, "unknown take 'nope'")
+    skeleton = build_skeleton(3)
+    mocap = tmp_path / "mocap.dfly"
+    core.save(AnimatedModel(skeleton, None, [], build_takes(skeleton)), mocap)
+    code, _, err = call(capsys, "skin", mocap, "--take", "take_clamp", "--out", tmp_path / "x.npy")
+    assert code == 1
+    assert_one_error_line(err, "has no geometry to skin")
+    no_normals = tmp_path / "plain.dfly"
+    core.save(build_model(normals=False), no_normals)
+    code, _, err = call(capsys, "skin", no_normals, "--rest", "--normals", "--out", tmp_path / "x.npy")
+    assert code == 1
+    assert_one_error_line(err, "the model has no normals")
+
+
+# ----------------------------------------------------------------------------------------------------- reduce
+
+
+def test_reduce_writes_a_smaller_valid_model(capsys, tmp_path, model_path):
+    out = tmp_path / "reduced.dfly"
+    code, stdout, err = call(capsys, "reduce", model_path, out, "--tolerance", "0.01", "--json")
+    if code == 1 and "not available" in err:
+        pytest.skip(err)
+    assert code == 0, err
+    from dragonfly_addon.core.reduction import reduce
+    report = json.loads(stdout)
+    original, reduced = core.load(model_path), core.load(out)
+    assert [t.name for t in reduced.takes] == [t.name for t in original.takes]
+    assert [r["take"] for r in report["takes"]] == [t.name for t in original.takes]
+    for entry, before, after in zip(report["takes"], original.takes, reduced.takes):
+        assert entry["keys_before"] == before.key_count and entry["keys_after"] == after.key_count
+        if not entry["resampled"]:  # CUBICSPLINE channels are resampled to LINEAR first, which may add keys
+            assert entry["keys_after"] <= entry["keys_before"] and entry["bytes_after"] <= entry["bytes_before"]
+        assert 0 <= entry["p99_error"] <= entry["max_error"]
+        _, direct = reduce(before, original.skeleton, 0.01)  # the CLI reports what the library measured
+        assert entry["max_error"] == direct.max_error and entry["keys_after"] == direct.keys_after
+    assert report["total"]["keys_before"] == sum(t.key_count for t in original.takes)
+    assert np.array_equal(reduced.geometry.positions, original.geometry.positions)
+
+
+def test_reduce_text_and_take_filter(capsys, tmp_path, model_path):
+    out = tmp_path / "reduced.dfly"
+    code, stdout, err = call(capsys, "reduce", model_path, out, "--tolerance", "0.001", "--relative",
+                             "--take", "take_repeat", "--distance", "0.5")
+    if code == 1 and "not available" in err:
+        pytest.skip(err)
+    assert code == 0, err
+    assert "take_repeat" in stdout and "take_clamp" not in stdout and "of the skeleton's height" in stdout
+    original, reduced = core.load(model_path), core.load(out)
+    assert reduced.take("take_clamp").key_count == original.take("take_clamp").key_count
+
+
+def test_reduce_errors(capsys, tmp_path, model_path):
+    code, _, err = call(capsys, "reduce", model_path, tmp_path / "out.bin", "--tolerance", "1")
+    assert code == 1
+    assert_one_error_line(err, "reduce writes .dfly files")
+    code, _, err = call(capsys, "reduce", model_path, tmp_path / "out.dfly", "--tolerance", "1", "--take", "nope")
+    assert code == 1
+    assert_one_error_line(err, "unknown take 'nope'")
+    assert not (tmp_path / "out.dfly").exists()
+    code, _, err = call(capsys, "reduce", model_path, tmp_path / "out.dfly", "--tolerance", "-1")
+    assert code == 1
+    assert "Traceback" not in err and err.startswith("dragonfly: error: ")
+
+
+# ----------------------------------------------------------------------------------------------------- validate
+
+
+def test_validate(capsys, tmp_path, model_path):
+    code, out, err = call(capsys, "validate", model_path)
+    assert code == 0 and "valid (5 bones, 30 vertices, 3 materials, 3 takes)" in out and err == ""
+    code, out, _ = call(capsys, "validate", "--json", model_path)
+    assert code == 0 and json.loads(out)["valid"] is True
+    data = bytearray(model_path.read_bytes())
+    data[-3] ^= 0xFF
+    broken = tmp_path / "broken.dfly"
+    broken.write_bytes(bytes(data))
+    code, out, err = call(capsys, "validate", broken)
+    assert code == 1 and out == ""
+    assert_one_error_line(err, "TAKE section, byte")
+    with pytest.raises(DragonflyFormatError):
+        dfly.load(broken)
+    code, out, err = call(capsys, "validate", "--json", broken)
+    assert code == 1 and json.loads(out)["valid"] is False and "checksum mismatch" in json.loads(out)["error"]
+
+
+# ----------------------------------------------------------------------------------------------------- registry
+
+
+def test_unknown_extension(capsys, tmp_path):
+    path = tmp_path / "model.fbx"
+    path.write_bytes(b"")
+    code, _, err = call(capsys, "info", path)
+    assert code == 1
+    assert_one_error_line(err, "unknown model format '.fbx'; known: .bvh, .dfly, .x")
+
+
+def test_registry_accepts_new_loaders_and_reports_missing_readers(capsys, tmp_path, monkeypatch, model_path):
+    monkeypatch.setattr(cli, "LOADERS", dict(cli.LOADERS))
+    cli.register_loader("DFX", lambda path: core.load(model_path))
+    other = tmp_path / "model.dfx"
+    other.write_bytes(b"anything")
+    code, out, _ = call(capsys, "info", "--json", other)
+    assert code == 0 and json.loads(out)["bones"] == 5
+    cli.register_loader(".nope", cli._lazy("dragonfly_addon.io.formats.no_such_reader", "read_nope", "nope"))
+    missing = tmp_path / "model.nope"
+    missing.write_bytes(b"")
+    code, _, err = call(capsys, "info", missing)
+    assert code == 1
+    assert_one_error_line(err, "needs dragonfly_addon.io.formats.no_such_reader.read_nope, which is not available")
+
+
+def test_internal_errors_are_one_line_with_exit_3(capsys, tmp_path, monkeypatch):
+    monkeypatch.setattr(cli, "LOADERS", dict(cli.LOADERS))
+
+    def broken_reader(path):
+        raise RuntimeError("a bug\nover two lines")
+
+    cli.register_loader(".bug", broken_reader)
+    path = tmp_path / "model.bug"
+    path.write_bytes(b"")
+    code, _, err = call(capsys, "info", path)
+    assert code == 3
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("dragonfly: internal error: RuntimeError: a bug over two lines")
+    code, _, err = call(capsys, "info", "--debug", path)
+    assert code == 3 and "Traceback" in err
+
+
+def test_loader_returning_something_else(capsys, tmp_path, monkeypatch):
+    monkeypatch.setattr(cli, "LOADERS", dict(cli.LOADERS))
+    cli.register_loader(".odd", lambda path: {"not": "a model"})
+    path = tmp_path / "model.odd"
+    path.write_bytes(b"")
+    code, _, err = call(capsys, "validate", path)
+    assert code == 1
+    assert_one_error_line(err, "returned dict, not an AnimatedModel")

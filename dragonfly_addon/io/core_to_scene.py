@@ -247,6 +247,9 @@ def take_to_action(armature_obj, take: Take, skeleton: Skeleton, fps: float, *, 
         if curve.data_path.startswith("pose.bones[") and (curve.data_path, curve.array_index) not in written:
             bag.fcurves.remove(curve)
     first, last = take.start * fps, take.end * fps
+    # Snap float32 key-time noise (50/24 s stored as 2.0833330 s is frame 49.99999): exporters that sample whole
+    # frames up to int(frame_end), such as glTF's, would otherwise drop the last key.
+    first, last = (float(np.round(f)) if abs(f - np.round(f)) < 1e-3 else f for f in (first, last))
     if last > first:
         action.frame_start, action.frame_end = first, last
         action.use_frame_range = True

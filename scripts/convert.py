@@ -219,6 +219,11 @@ def reduce_model(model, tolerance: float):
     return dataclasses.replace(model, takes=takes), notes
 
 
+def staging_dir(target: Path) -> Path:
+    """Where a job writes before renaming into place: beside the target (same file system), hidden, per target."""
+    return target.parent / f".{target.name}.converting"
+
+
 def one_line_reason(error: BaseException) -> str:
     """The exception as one line; for Blender's multi-line operator errors, the line that names the cause."""
     lines = [line.strip() for line in str(error).strip().splitlines() if line.strip()]
@@ -233,7 +238,9 @@ def convert(job: Job) -> Result:
     source, target = Path(job.source), Path(job.output)
     notes: list[str] = []
     target.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=".convert-", dir=target.parent))
+    staging = staging_dir(target)
+    shutil.rmtree(staging, ignore_errors=True)  # left by a worker that was killed mid-file
+    staging.mkdir()
     try:
         context = _factory_reset()
         armature = import_model_file(context, source)
@@ -351,7 +358,7 @@ class Progress:
         self.last_done = -1
 
     def update(self, final: bool = False) -> None:
-        if not self.enabled:
+        if not self.enabled or (final and not self.tty and self.done == self.last_done):
             return
         now = time.monotonic()
         if not final and not self.tty and now - self.last < 5.0 and self.done == self.last_done:
@@ -388,6 +395,7 @@ def run_pool(jobs: list[Job], workers: int, timeout: float, log_dir: Path, progr
         worker.process.kill()
         worker.process.wait()
         if worker.job is not None:
+            shutil.rmtree(staging_dir(Path(worker.job.output)), ignore_errors=True)
             finish(Result(worker.job.source, worker.job.output, "failed",
                           time.monotonic() - worker.started, reason=reason))
         if pending:
@@ -430,7 +438,7 @@ def run_pool(jobs: list[Job], workers: int, timeout: float, log_dir: Path, progr
             now = time.monotonic()
             for index, worker in enumerate(pool):
                 if worker is not None and worker.job is not None and now - worker.started > timeout:
-                    replace(index, worker, f"timed out after {timeout:.0f} s")
+                    replace(index, worker, f"timed out after {timeout:g} s")
             progress.update()
     finally:
         for worker in pool:

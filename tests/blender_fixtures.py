@@ -132,7 +132,8 @@ def key_pose(rig, frame, values, interpolation="LINEAR"):
             else:
                 setattr(pb, prop, value)
             pb.keyframe_insert(prop, frame=frame)
-    set_interpolation(rig.animation_data.action, interpolation)
+    if interpolation is not None:
+        set_interpolation(rig.animation_data.action, interpolation)
 
 
 def set_interpolation(action, interpolation):
@@ -193,7 +194,7 @@ def parity_error(context, model, report, armature_obj, take, frames, method="lin
     return worst / diagonal
 
 
-def test_frames(take, fps, extra=2.5):
+def probe_frames(take, fps, extra=2.5):
     """Frames to probe: keys, halfway between, a third of the way, and past the end."""
     first = take.start * fps
     last = take.end * fps

@@ -409,7 +409,7 @@ def _frames_to_take_times(frames, fps):
 
 
 def _adaptive_bake(frames: np.ndarray, evaluate, rotation: bool, tolerance: float,
-                   max_pieces: int = 16) -> tuple[np.ndarray, np.ndarray]:
+                   max_pieces: int = 64) -> tuple[np.ndarray, np.ndarray]:
     """Sample ``evaluate`` (frames -> (N, C) values) at ``frames``, adding sub-frame samples where the core's
     interpolation between samples (lerp, or slerp for xyzw quaternions) strays from Blender's curve by more than
     ``tolerance`` at the segment midpoint; the error falls with the square of the pieces, so one pass suffices."""
@@ -488,6 +488,9 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
     # Blender keeps the current value of a channel no action keys: part of what the assigned action plays.
     anim = armature_obj.animation_data
     use_current = anim is not None and anim.action == action
+    # Baking samples tighter than the tolerance: errors of parent bones add up along chains.
+    angle_tolerance = 0.1 * bake_tolerance
+    length_tolerance = 0.1 * bake_tolerance * (skeleton.height() or 1.0)
     rest_t, rest_q = skeleton.rest_translations, skeleton.rest_rotations
     for pose_bone in armature_obj.pose.bones:
         name = pose_bone.name
@@ -508,14 +511,14 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
         loc = get("location", 3)
         current_loc = tuple(pose_bone.location) if use_current else (0.0, 0.0, 0.0)
         if any(c is not None for c in loc) or any(abs(x) > 0 for x in current_loc):
-            exact, bake = _exact_or_baked(loc, current_loc, bake_tolerance)
+            exact, bake = _exact_or_baked(loc, current_loc, length_tolerance)
             channels["translation"] = _translation_channel(exact, bake, rest_t[bone], rest_q[bone], fps)
             if bake is not None:
                 baked_channels.add((name, "translation"))
         scale = get("scale", 3)
         current_scale = tuple(pose_bone.scale) if use_current else (1.0, 1.0, 1.0)
         if any(c is not None for c in scale) or any(x != 1.0 for x in current_scale):
-            exact, bake = _exact_or_baked(scale, current_scale, bake_tolerance)
+            exact, bake = _exact_or_baked(scale, current_scale, 0.1 * bake_tolerance)
             channels["scale"] = _vector_channel(exact, bake, fps)
             if bake is not None:
                 baked_channels.add((name, "scale"))
@@ -524,7 +527,7 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
             rot = get("rotation_quaternion", 4)
             current = tuple(pose_bone.rotation_quaternion) if use_current else (1.0, 0.0, 0.0, 0.0)
             if any(c is not None for c in rot) or current != (1.0, 0.0, 0.0, 0.0):
-                exact, bake = _exact_or_baked(rot, current, bake_tolerance, rotation=True)
+                exact, bake = _exact_or_baked(rot, current, angle_tolerance, rotation=True)
                 channel, was_baked = _quaternion_channel(exact, bake, rest_q[bone], fps, bake_tolerance)
                 channels["rotation"] = channel
                 if was_baked:
@@ -544,7 +547,7 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
                     half = 0.5 * angle_axis[:, :1]
                     return np.concatenate([axis * np.sin(half), np.cos(half)], axis=1)
 
-                frames, q = _adaptive_bake(frames, axis_angle, True, bake_tolerance)
+                frames, q = _adaptive_bake(frames, axis_angle, True, angle_tolerance)
                 channels["rotation"] = _rotation_from_basis(frames, q, rest_q[bone], fps)
                 baked_channels.add((name, "rotation"))
         else:
@@ -557,7 +560,7 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
                 def euler(at, filled=filled, mode=mode):
                     return euler_to_quat(np.stack([c.evaluate_blender(at) for c in filled], axis=-1), mode)
 
-                frames, q = _adaptive_bake(frames, euler, True, bake_tolerance)
+                frames, q = _adaptive_bake(frames, euler, True, angle_tolerance)
                 channels["rotation"] = _rotation_from_basis(frames, q, rest_q[bone], fps)
                 baked_channels.add((name, "rotation"))
         if channels:

@@ -1,0 +1,201 @@
+"""Parity: the core against Blender's Armature modifier (Blender is the oracle).
+
+Every glTF/GLB, BVH and FBX file in ../shared/assets is imported with Blender's own importer, converted with the
+bridge, and compared at several frames (on keys, between keys, past the last key): core ``skin()`` positions
+against the evaluated mesh in armature space, or for BVH the core's to-root bone heads/tails against
+``pose_bone.head/tail`` plus a generated box skinned to the rig. Generated rigs cover chains, branching trees,
+several roots, non-uniform scale, Euler modes, Bezier/constant curves. Max errors go to out/parity_errors.json.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from blender_fixtures import (  # noqa: E402
+    ASSETS, build_rig, chain_bones, clean_blender, evaluated_positions, grid_mesh, key_pose, parity_error,
+    pose_heads_tails, record_error, set_interpolation, skin_to_rig, probe_frames,
+)
+
+from dragonfly_addon.core import sample, to_root  # noqa: E402
+from dragonfly_addon.io import import_file  # noqa: E402
+from dragonfly_addon.io.scene_to_core import armature_to_model  # noqa: E402
+
+__all__ = ["clean_blender"]
+TOLERANCE = 1e-5  # of the bounding-box diagonal
+
+pytestmark = pytest.mark.blender
+
+
+def _assets(*patterns):
+    if not ASSETS.is_dir():
+        return [pytest.param(None, marks=pytest.mark.skip(reason=f"shared assets not found at {ASSETS}"))]
+    found = sorted({p for pattern in patterns for p in ASSETS.rglob(pattern)})
+    return [pytest.param(p, id=str(p.relative_to(ASSETS))) for p in found]
+
+
+@pytest.mark.parametrize("path", _assets("*.glb", "*.gltf", "*.fbx"))
+def test_asset_mesh_parity(clean_blender, path):
+    context = clean_blender
+    armature = import_file(context, path)  # Blender's importer (FBX through the light workaround)
+    model, report = armature_to_model(armature, context=context)
+    assert model.geometry is not None and model.takes, report.warnings
+    worst = 0.0
+    for take in model.takes:
+        action = bpy.data.actions[take.name]
+        armature.animation_data.action = action
+        model_take, _ = armature_to_model(armature, context=context, actions=[action], include_geometry=False)
+        error = parity_error(context, model, report, armature, model_take.takes[0],
+                             probe_frames(take, report.fps))
+        worst = max(worst, error)
+    record_error(str(path.relative_to(ASSETS)), worst, vertices=model.geometry.vertex_count,
+                 bones=model.skeleton.bone_count, takes=len(model.takes))
+    assert worst <= TOLERANCE
+
+
+def _bone_error(context, armature, model, take, frames) -> float:
+    skeleton = model.skeleton
+    names = skeleton.names
+    lengths = np.array([armature.data.bones[n].length for n in names])
+    fps = context.scene.render.fps / context.scene.render.fps_base
+    worst = 0.0
+    for frame in frames:
+        whole = math.floor(frame)
+        context.scene.frame_set(whole, subframe=frame - whole)
+        matrices = to_root(sample(take, skeleton, frame / fps), skeleton)
+        heads = matrices[:, :3, 3]
+        tails = heads + matrices[:, :3, 1] * lengths[:, None]
+        blender_heads, blender_tails = pose_heads_tails(armature, names)
+        points = np.concatenate([blender_heads, blender_tails])
+        diagonal = np.linalg.norm(points.max(0) - points.min(0))
+        err = max(np.linalg.norm(heads - blender_heads, axis=1).max(), np.linalg.norm(tails - blender_tails, axis=1).max())
+        worst = max(worst, float(err / diagonal))
+    return worst
+
+
+@pytest.mark.parametrize("path", _assets("*.bvh"))
+def test_bvh_parity(clean_blender, path):
+    context = clean_blender
+    armature = import_file(context, path)
+    model, report = armature_to_model(armature, context=context)
+    assert model.geometry is None and any("skeleton-only" in w for w in report.warnings)
+    take = model.takes[0]
+    assert take.metadata.get("baked") and take.name in report.baked_takes  # Euler curves are baked
+    frames = probe_frames(take, report.fps) + [101.0, 101.5, 333.25]
+    bone_error = _bone_error(context, armature, model, take, frames)
+    # a generated box bound to the rig
+    box = grid_mesh("Box", size=(20.0, 20.0, 60.0), segments=(4, 4, 12), origin=(0.0, 0.0, -5.0))
+    skin_to_rig(box, armature, falloff=0.2)
+    skinned, skinned_report = armature_to_model(armature, context=context)
+    mesh_error = parity_error(context, skinned, skinned_report, armature, skinned.takes[0], frames)
+    record_error(str(path.relative_to(ASSETS)), max(bone_error, mesh_error), bone_error=bone_error,
+                 box_error=mesh_error, bones=model.skeleton.bone_count)
+    assert bone_error <= TOLERANCE
+    assert mesh_error <= TOLERANCE
+
+
+# --- generated rigs --------------------------------------------------------------------------------------------
+
+def _quat(axis, angle):
+    axis = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    return (math.cos(angle / 2), *(axis * math.sin(angle / 2)))
+
+
+def _animate(rig, frames, rng, *, location=True, scale=False, angle=1.2):
+    for frame in frames:
+        values = {}
+        for pb in rig.pose.bones:
+            channels = {"rotation": (tuple(rng.uniform(-angle, angle, 3)) if pb.rotation_mode not in
+                                     ("QUATERNION", "AXIS_ANGLE") else
+                                     (_quat(rng.normal(size=3), rng.uniform(-angle, angle))
+                                      if pb.rotation_mode == "QUATERNION"
+                                      else (rng.uniform(-angle, angle), *rng.normal(size=3))))}
+            if location:
+                channels["location"] = tuple(rng.uniform(-0.3, 0.3, 3))
+            if scale:
+                channels["scale"] = tuple(rng.uniform(0.6, 1.5, 3))
+            values[pb.name] = channels
+        key_pose(rig, frame, values, interpolation=None)
+
+
+def _generated(kind):
+    rng = np.random.default_rng(zlib.crc32(kind.encode()))
+    interpolation = "LINEAR"
+    if kind == "chain":
+        rig = build_rig(chain_bones(6))
+        _animate(rig, [1, 12, 30], rng)
+    elif kind == "tree_euler_bezier":
+        bones = [("root", None, (0, 0, 0), (0, 0, 1), 0.0)]
+        for branch, direction in enumerate([(1, 0, 1), (-1, 0, 1), (0, 1, 1)]):
+            bones += chain_bones(3, prefix=f"br{branch}_", origin=(0, 0, 1), step=direction, parent="root")
+        modes = {name: mode for (name, *_), mode in zip(bones, ["XYZ", "ZXY", "YZX", "XZY", "ZYX", "YXZ"] * 3)}
+        rig = build_rig(bones, rotation_modes=modes)
+        _animate(rig, [1, 8, 20, 27], rng)
+        interpolation = "BEZIER"
+    elif kind == "roots_constant":
+        bones = chain_bones(3, prefix="a") + chain_bones(3, prefix="b", origin=(2.0, 0.0, 0.0))
+        rig = build_rig(bones)
+        _animate(rig, [1, 10, 19], rng)
+        interpolation = "CONSTANT"
+    elif kind == "nonuniform_scale":
+        from mathutils import Matrix
+        rig = build_rig(chain_bones(4), matrix_world=Matrix.Diagonal((1.0, 2.0, 0.5, 1.0)))
+        _animate(rig, [1, 15, 25], rng, scale=True)
+    elif kind == "axis_angle_quaternion_mix":
+        rig = build_rig(chain_bones(4), rotation_modes={"b1": "AXIS_ANGLE", "b3": "XYZ"})
+        _animate(rig, [1, 9, 21], rng)
+        interpolation = "BEZIER"
+    else:
+        raise AssertionError(kind)
+    set_interpolation(rig.animation_data.action, interpolation)
+    mesh = grid_mesh("Skin", size=(0.6, 0.6, 8.0), segments=(3, 3, 24), origin=(0.0, 0.0, 0.0))
+    if kind == "nonuniform_scale":
+        from mathutils import Matrix
+        mesh.matrix_world = Matrix.Diagonal((1.0, 2.0, 0.5, 1.0)) @ Matrix.Diagonal((1.3, 0.7, 1.0, 1.0))
+    if kind == "roots_constant":
+        second = grid_mesh("Skin2", size=(0.6, 0.6, 4.0), segments=(3, 3, 12), origin=(2.0, 0.0, 0.0))
+        skin_to_rig(second, rig, bone_names=["b0", "b1", "b2"])
+        skin_to_rig(mesh, rig, bone_names=["a0", "a1", "a2"])
+    else:
+        skin_to_rig(mesh, rig)
+    return rig
+
+
+@pytest.mark.parametrize("kind", ["chain", "tree_euler_bezier", "roots_constant", "nonuniform_scale",
+                                  "axis_angle_quaternion_mix"])
+def test_generated_rig_parity(clean_blender, kind):
+    context = clean_blender
+    rig = _generated(kind)
+    model, report = armature_to_model(rig, context=context)
+    take = model.takes[0]
+    frames = probe_frames(take, report.fps) + [5.5, 13.25]
+    if kind == "roots_constant":  # constant curves jump at keys: probe away from the jumps
+        frames = [1.0, 4.5, 9.75, 10.0, 12.5, 19.0, 22.0]
+    error = parity_error(context, model, report, rig, take, frames)
+    record_error(f"generated:{kind}", error, vertices=model.geometry.vertex_count, bones=model.skeleton.bone_count,
+                 baked=bool(take.metadata.get("baked")))
+    assert error <= TOLERANCE
+
+
+def test_constant_interpolation_is_exact_step(clean_blender):
+    rig = build_rig(chain_bones(2))
+    _animate(rig, [1, 10], np.random.default_rng(3))
+    set_interpolation(rig.animation_data.action, "CONSTANT")
+    model, _ = armature_to_model(rig)
+    channels = [c for t in model.takes[0].tracks for _, c in t.channels()]
+    assert {c.interpolation.name for c in channels} == {"STEP"}
+    assert not model.takes[0].metadata.get("baked")
+
+
+def test_evaluated_positions_helper_matches_rest(clean_blender):
+    rig = build_rig(chain_bones(3))
+    mesh = grid_mesh("Skin", size=(0.5, 0.5, 3.0), segments=(2, 2, 6))
+    skin_to_rig(mesh, rig)
+    model, report = armature_to_model(rig)
+    rest = evaluated_positions(clean_blender, mesh, rig)
+    assert np.allclose(rest[report.vertex_source], model.geometry.positions, atol=1e-6)

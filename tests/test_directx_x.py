@@ -524,3 +524,18 @@ def test_atomic_write_leaves_no_partial_file(tmp_path):
     assert path.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["model.x"]
     dx.write_x(model, path)
     assert dx.read_x(path).skeleton.bone_count == 6
+
+
+def test_rotate_model_turns_every_pose():
+    model = generated_model()
+    rotation = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # Y-up -> Z-up
+    turned = dx.rotate_model(model, rotation)
+    for take in model.takes:
+        times = np.linspace(take.start, take.end, 7)
+        before = skinned(model, take, times)
+        after = skinned(turned, turned.take(take.name), times)
+        np.testing.assert_allclose(after, before @ rotation.T, atol=1e-9)
+    back = dx.rotate_model(turned, rotation.T)
+    assert_models_equal(model, back, atol=1e-9)
+    with pytest.raises(Exception, match="proper 3x3 rotation"):
+        dx.rotate_model(model, np.diag([1.0, 1.0, -1.0]))

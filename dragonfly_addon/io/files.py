@@ -194,7 +194,18 @@ def _export_bvh(context, armature_obj, path):
     _check(result, "BVH", path)
 
 
+def _import_x(context, path):
+    from .x_operators import import_x  # DirectX .x: bpy-free reader, Y-up turned Z-up (see x_operators)
+    return import_x(context, path)
+
+
+def _export_x(context, armature_obj, path):
+    from .x_operators import export_x
+    export_x(context, path, armature_obj)
+
+
 register_format(".dfly", _import_dfly, _export_dfly)
+register_format(".x", _import_x, _export_x)
 register_format(".glb", _via_operator("import_scene.gltf"), _export_gltf)
 register_format(".gltf", _via_operator("import_scene.gltf"), _export_gltf)
 register_format(".fbx", _via_operator("import_scene.fbx"), _export_fbx)

@@ -888,6 +888,56 @@ def _apply_extras(ctx: _Context, obj: _Object, model: AnimatedModel) -> Animated
 
 
 # ----------------------------------------------------------------------------------------------------------------
+# Axis change (for hosts that are Z-up, e.g. Blender)
+
+def rotate_model(model: AnimatedModel, rotation: np.ndarray) -> AnimatedModel:
+    """The model turned by a proper rotation (3, 3) about the origin: ``p' = R @ p`` for every point and pose.
+
+    Root bones' rest and keys are pre-multiplied by R, inverse binds post-multiplied by R^-1, vertices and normals
+    rotated; child bones are untouched. Used to go between ``.x``'s Y-up and Blender's Z-up.
+    """
+    from ...core.transforms import matrix3_to_quat, quat_multiply
+
+    rotation = np.asarray(rotation, dtype=np.float64)
+    if rotation.shape != (3, 3) or np.abs(rotation @ rotation.T - np.eye(3)).max() > 1e-9 \
+            or np.linalg.det(rotation) < 0:
+        raise DragonflyError(f"rotate_model: expected a proper 3x3 rotation, got {rotation.tolist()}")
+    q = matrix3_to_quat(rotation)
+    r4 = np.eye(4)
+    r4[:3, :3] = rotation
+    s = model.skeleton
+    roots = s.parents < 0
+    t = np.where(roots[:, None], s.rest_translations @ rotation.T, s.rest_translations)
+    r = np.where(roots[:, None], quat_multiply(q, s.rest_rotations), s.rest_rotations)
+    skeleton = Skeleton(s.names, s.parents, t, r, s.rest_scales, s.inverse_bind @ r4.T)
+    geometry = model.geometry
+    if geometry is not None:
+        g = geometry
+        geometry = Geometry(g.positions @ rotation.T, g.indices, None if g.normals is None else g.normals @ rotation.T,
+                            g.uv0, g.uv1, g.joints, g.weights, g.extra_joints, g.extra_weights, g.material_indices)
+    root_names = {s.names[i] for i in np.flatnonzero(roots)}
+
+    def turned(channel: Channel | None, kind: str) -> Channel | None:
+        if channel is None:
+            return None
+        if kind == "translation":
+            def f(v):
+                return v @ rotation.T
+        else:
+            def f(v):
+                return quat_multiply(q, v)
+        tangents = [None if x is None else f(x) for x in (channel.in_tangents, channel.out_tangents)]
+        return Channel(channel.times, f(channel.values), channel.interpolation, *tangents)
+
+    takes = []
+    for take in model.takes:
+        tracks = [Track(tr.bone, turned(tr.translation, "translation"), turned(tr.rotation, "rotation"), tr.scale)
+                  if tr.bone in root_names else tr for tr in take.tracks]
+        takes.append(Take(take.name, tracks, take.start, take.duration, take.loop, dict(take.metadata)))
+    return AnimatedModel(skeleton, geometry, model.materials, takes, name=model.name)
+
+
+# ----------------------------------------------------------------------------------------------------------------
 # Public reading API
 
 def _check_header(data: bytes, source: str) -> None:

@@ -642,3 +642,18 @@ def test_take_player_sends_sampled_poses_to_the_main_thread(threads):
     np.testing.assert_allclose(np.stack([p.pose.translations for p in poses]), expected.translations)
     assert poses[0].take == "wave"
     main.stop()
+
+
+def test_init_manager_forgets_ended_threads():
+    manager = InitManager()
+    first = manager.add(Thread("first"))
+    manager.start()
+    assert first.stop(timeout=BOUND)  # its owner stopped it early
+    second = manager.add(Thread("second"))
+    manager.prune()
+    assert manager.names == ["second"]
+    manager.start()
+    assert second.is_alive
+    manager.remove(second)
+    assert manager.stop() == [] and second.is_alive
+    assert second.stop(timeout=BOUND)

@@ -240,3 +240,29 @@ def test_pose_receiver_ignores_a_missing_armature(registered, caplog):
     receiver.detach()
     assert main.run_once()
     assert main.workers == [] and main.receivers == {}
+
+
+def test_threads_stopped_by_their_owner_are_forgotten(registered):
+    early = bridge.start_thread(Thread("early"))
+    assert early.stop(timeout=BOUND)
+    later = bridge.start_thread(Thread("later"))
+    assert bridge._bridge.threads.names == ["later"]
+    assert bridge.live_threads() == [later]
+    assert bridge.stop_all() == [] and runtime_threads() == []
+
+
+def test_addon_unregister_leaves_no_runtime_thread():
+    """Through the package's register()/unregister() (every module of the add-on), as Blender does it."""
+    import dragonfly_addon
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    dragonfly_addon.register()
+    try:
+        assert hasattr(bpy.types, "DRAGONFLY_OT_runtime_loop")
+        assert bridge.ensure_loop(bpy.context)
+        bridge.start_thread(Thread("compute"))
+        assert len(runtime_threads()) == 1
+    finally:
+        dragonfly_addon.unregister()
+    assert runtime_threads() == [] and not bridge.loop_running()
+    assert not hasattr(bpy.types, "DRAGONFLY_OT_runtime_loop")

@@ -704,6 +704,7 @@ class _Part:
     stop: Callable[..., Any] | None
     is_thread: bool = False
     started: bool = False
+    obj: Any = None
 
 
 class InitManager:
@@ -727,8 +728,19 @@ class InitManager:
             stop = stop or getattr(part, "stop", None)
         label = name or getattr(part, "name", None) or getattr(start, "__name__", None) or f"part {len(self._parts)}"
         with self._lock:
-            self._parts.append(_Part(str(label), start, stop, isinstance(part, Thread)))
+            self._parts.append(_Part(str(label), start, stop, isinstance(part, Thread), obj=part))
         return part
+
+    def remove(self, part: Any) -> None:
+        """Forget ``part`` without stopping it (for a part its owner already stopped)."""
+        with self._lock:
+            self._parts = [p for p in self._parts if p.obj is not part]
+
+    def prune(self) -> None:
+        """Forget the threads that have already ended."""
+        with self._lock:
+            self._parts = [p for p in self._parts
+                           if not (p.is_thread and p.started and p.obj.state is State.STOPPED and not p.obj.is_alive)]
 
     @property
     def names(self) -> list[str]:

@@ -102,7 +102,12 @@ def main_thread() -> Thread:
 
 
 def start_thread(thread: Thread) -> Thread:
-    """Start a worker ``thread`` that :func:`stop_all` (and unregister, and file load) will stop."""
+    """Start a new worker ``thread`` that :func:`stop_all` (and unregister, and file load) will stop.
+
+    The caller may stop it earlier itself; ended threads are forgotten here on the next call.
+    """
+    _bridge.threads.prune()
+    _bridge.started = [t for t in _bridge.started if t.is_alive]
     _bridge.threads.add(thread)
     _bridge.started.append(thread)
     _bridge.threads.start()

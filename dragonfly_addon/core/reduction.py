@@ -13,8 +13,8 @@ Algorithm (per channel, ozz-style, but with a proof of the model-space bound ins
    ``|dt| * world_scale[parent]``; a scale error by ``max|ds| * reach[j] / max_scale[j]``.
 2. **Budget.** Replacing the original channels by reduced ones one bone at a time (a telescoping sum), the error
    at a vertex is at most the sum of the per-channel displacements along its chain. Each *active* channel gets
-   ``tolerance / n`` where ``n`` is the largest number of active channels on any chain through it, so every
-   vertex's sum stays within ``tolerance``. (A channel is active unless it equals the rest pose to within
+   ``tolerance / n`` where ``n`` is the largest number of active channels on any chain through it (see
+   ``BUDGET_EXPONENT`` for weighted shares), so every vertex's sum stays within ``tolerance``. (A channel is active unless it equals the rest pose to within
    ``1e-4 * tolerance`` of displacement; inactive channels are dropped and their tiny error is reserved.)
 3. **Decimation.** LINEAR channels: Ramer-Douglas-Peucker with the sampler's own interpolation (shortest-path
    slerp for rotations), vectorised over every segment of every channel of a kind at once; each pass splits
@@ -54,10 +54,13 @@ from .transforms import quat_conjugate, quat_multiply, quat_normalize
 #: default virtual-vertex distance as a fraction of :meth:`Skeleton.height` (a bounding-box diagonal of the rest
 #: bone heads): 2 % is 3.5 cm on a 1.75 m character, close to ACL's default 3 cm shell distance.
 DEFAULT_DISTANCE_FRACTION = 0.02
-#: share of a channel's budget reserved for folding near-constant channels to one key
-FOLD_SHARE = 0.25
+#: share of a channel's budget reserved for folding near-constant channels to one key (0.1 beat 0.25 by 2-8 %)
+FOLD_SHARE = 0.1
 #: a channel within this share of the tolerance (as displacement) of the rest pose is "equal to the rest pose"
 REST_SHARE = 1e-4
+#: budgets are shared in proportion to sensitivity ** BUDGET_EXPONENT along the heaviest chain. 0 (equal shares)
+#: is within 3 % of the best exponent tried on the CMU clips (-0.5 .. 0.5); a skeleton-only rule, stable on a rerun
+BUDGET_EXPONENT = 0.0
 #: CUBICSPLINE channels are resampled with this many LINEAR segments per original segment
 CUBIC_SUBSTEPS = 4
 #: times evaluated per batch when measuring model-space error (bounds memory on long takes)
@@ -146,6 +149,7 @@ class _Entry:
     sensitivity: float = 1.0
     budget: float = 0.0  #: displacement budget (take units)
     active: bool = True
+    farthest: int = 0  #: the key farthest from the rest pose
     kept: np.ndarray | None = None
 
 
@@ -257,28 +261,31 @@ def _budgets(entries: list[_Entry], skeleton: Skeleton, tolerance: float) -> flo
             "scale": skeleton.rest_scales}
     threshold = REST_SHARE * tolerance
     count = skeleton.bone_count
-    active_per_bone = np.zeros(count, dtype=np.int64)
+    weight_per_bone = np.zeros(count)
     for entry in entries:
         deviation = _deviation(entry.kind, entry.values, rest[entry.kind][entry.bone]) * entry.sensitivity
         top = int(np.argmax(deviation))
         entry.active = bool(deviation[top] > threshold)
+        entry.farthest = top
         if entry.active:
-            entry.forced.append(top)
-            active_per_bone[entry.bone] += 1
+            weight_per_bone[entry.bone] += entry.sensitivity ** BUDGET_EXPONENT
     parents = skeleton.parents.astype(np.int64)
-    chain_active = active_per_bone.copy()
+    chain_weight = weight_per_bone.copy()
     levels = skeleton.levels()
     for level in levels[1:]:
-        chain_active[level] += chain_active[parents[level]]
-    # a channel's share: 1 / (most active channels on any chain through its bone)
-    most = chain_active.copy()
+        chain_weight[level] += chain_weight[parents[level]]
+    # the heaviest chain through each bone: a channel's share is its weight over that chain's total weight
+    heaviest = chain_weight.copy()
     for level in reversed(levels[1:]):
-        np.maximum.at(most, parents[level], most[level])
+        np.maximum.at(heaviest, parents[level], heaviest[level])
     # reserve the dropped channels' error (up to three per bone on the longest chain; a skeleton-only figure, so
     # dropping them does not change the budgets of a second pass) and a hair for rounding in the sampler's slerp
     usable = max(0.0, tolerance * (1.0 - 1e-6) - threshold * 3.0 * (int(skeleton.depth.max(initial=0)) + 1))
     for entry in entries:
-        entry.budget = usable / max(int(most[entry.bone]), 1) if entry.active else 0.0
+        if entry.active:
+            entry.budget = usable * entry.sensitivity ** BUDGET_EXPONENT / heaviest[entry.bone]
+        else:
+            entry.budget = 0.0
     return threshold
 
 
@@ -342,10 +349,17 @@ def _step(entry: _Entry) -> None:
     entry.kept = np.asarray(kept, dtype=np.int64)
 
 
-def _fold(entry: _Entry, rest_value: np.ndarray) -> None:
-    """Fold to one key when the kept keys all lie within FOLD_SHARE of the budget of one of them."""
+def _fold(entry: _Entry, rest_value: np.ndarray, threshold: float) -> None:
+    """Fold to one key when the kept keys all lie within FOLD_SHARE of the budget of one of them.
+
+    An active channel whose kept keys all sit at the rest pose also keeps its key farthest from it, so a second
+    reduction still sees it as active (and shares the budgets the same way).
+    """
+    from_rest = _deviation(entry.kind, entry.values[entry.kept], rest_value)
+    if from_rest.max() * entry.sensitivity <= threshold and entry.farthest not in entry.kept:
+        entry.kept = np.union1d(entry.kept, [entry.farthest])
+        from_rest = _deviation(entry.kind, entry.values[entry.kept], rest_value)
     values = entry.values[entry.kept]
-    from_rest = _deviation(entry.kind, values, rest_value)
     representative = int(np.argmax(from_rest))
     spread = _deviation(entry.kind, values, values[representative]).max() * entry.sensitivity
     if spread <= FOLD_SHARE * entry.budget:
@@ -366,7 +380,7 @@ def reduce(take: Take, skeleton: Skeleton, tolerance: float, distance: float | N
     compile_take(take, skeleton)  # resolves bone names, raising on unknown ones
     entries, resampled = _entries(take, skeleton)
     _sensitivities(entries, skeleton, distance)
-    _budgets(entries, skeleton, tolerance)
+    threshold = _budgets(entries, skeleton, tolerance)
     rest = {"translation": skeleton.rest_translations, "rotation": skeleton.rest_rotations,
             "scale": skeleton.rest_scales}
     active = [e for e in entries if e.active]
@@ -377,7 +391,7 @@ def reduce(take: Take, skeleton: Skeleton, tolerance: float, distance: float | N
             _step(entry)
         elif entry.mode == Interpolation.NEAREST:
             entry.kept = np.arange(len(entry.times))
-        _fold(entry, rest[entry.kind][entry.bone])
+        _fold(entry, rest[entry.kind][entry.bone], threshold)
 
     tracks = []
     folded = 0

@@ -1,0 +1,330 @@
+"""Key-frame reduction: the model-space bound, folding, rest-pose removal, idempotence, STEP, bad arguments."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from dragonfly_addon.core import (
+    Channel,
+    DragonflyValidationError,
+    Interpolation,
+    LoopMode,
+    ReductionReport,
+    Skeleton,
+    Take,
+    Track,
+    reduce,
+    sample,
+    to_root,
+)
+from dragonfly_addon.core.reduction import DEFAULT_DISTANCE_FRACTION
+from dragonfly_addon.core.transforms import euler_to_quat, quat_multiply
+
+ASSETS = Path(__file__).resolve().parents[1] / ".." / "shared" / "assets" / "bvh"
+FPS = 60
+
+
+def vertices(take: Take, skeleton: Skeleton, times: np.ndarray, distance: float) -> np.ndarray:
+    """Virtual vertices (T, J, 3, 3) computed here from sample + to_root: head + distance * each bone axis."""
+    model = to_root(sample(take, skeleton, times), skeleton)
+    heads = model[..., :3, 3]
+    axes = np.swapaxes(model[..., :3, :3], -1, -2)  # row a = model-space image of local axis a
+    return heads[..., None, :] + distance * axes
+
+
+def model_error(original: Take, reduced: Take, skeleton: Skeleton, distance: float) -> float:
+    times = np.unique(np.concatenate([[original.start]] + [c.times for t in original.tracks for _, c in t.channels()]))
+    a = vertices(original, skeleton, times, distance)
+    b = vertices(reduced, skeleton, times, distance)
+    return float(np.linalg.norm(a - b, axis=-1).max())
+
+
+def same_take(a: Take, b: Take) -> bool:
+    if [t.bone for t in a.tracks] != [t.bone for t in b.tracks]:
+        return False
+    for ta, tb in zip(a.tracks, b.tracks):
+        if [k for k, _ in ta.channels()] != [k for k, _ in tb.channels()]:
+            return False
+        for kind, ca in ta.channels():
+            cb = getattr(tb, kind)
+            if (ca.interpolation != cb.interpolation or not np.array_equal(ca.times, cb.times)
+                    or not np.array_equal(ca.values, cb.values)):
+                return False
+    return (a.name, a.start, a.duration, a.loop) == (b.name, b.start, b.duration, b.loop)
+
+
+@pytest.fixture
+def skeleton() -> Skeleton:
+    names = ["root", "spine", "chest", "head", "arm", "forearm", "hand"]
+    parents = [-1, 0, 1, 2, 2, 4, 5]
+    offsets = [[0, 0, 0], [0, 1, 0], [0, 1, 0], [0, 0.5, 0], [0.3, 0.8, 0], [1, 0, 0], [0.8, 0, 0]]
+    rest = euler_to_quat(np.radians([[0, 0, 0], [5, 0, 0], [0, 0, 0], [0, 20, 0], [0, 0, -30], [0, 0, 0],
+                                     [10, 0, 0]]), "XYZ")
+    return Skeleton(names, parents, rest_translations=offsets, rest_rotations=rest)
+
+
+def smooth_take(skeleton: Skeleton, seconds: float = 2.0, noise: float = 0.0, seed: int = 0) -> Take:
+    rng = np.random.default_rng(seed)
+    times = np.arange(int(seconds * FPS) + 1) / FPS
+    k = len(times)
+
+    def wave(*amplitudes):
+        return np.stack([a * np.sin(2 * np.pi * (0.3 + 0.2 * i) * times + i) for i, a in enumerate(amplitudes)], -1)
+
+    def rotation(bone, *degrees):
+        angles = np.radians(wave(*degrees)) + noise * rng.standard_normal((k, 3))
+        return quat_multiply(skeleton.rest_rotations[skeleton.index(bone)], euler_to_quat(angles, "XYZ"))
+
+    step_values = euler_to_quat(np.radians(np.repeat([[0, 0, 0], [0, 0, 30], [20, 0, 30], [20, 0, 30.001]],
+                                                     math.ceil(k / 4), axis=0)[:k]), "XYZ")
+    tracks = [
+        Track("root", translation=Channel(times, wave(0.2, 0.05, 0.3) + [0, 1, 0]),
+              rotation=Channel(times, rotation("root", 10, 30, 5))),
+        Track("spine", rotation=Channel(times, rotation("spine", 8, 4, 2))),
+        Track("chest", rotation=Channel(times, np.tile(euler_to_quat(np.radians([10, 0, 0])), (k, 1)))),
+        Track("head", rotation=Channel(times, np.tile(skeleton.rest_rotations[3], (k, 1)))),
+        Track("arm", rotation=Channel(times, step_values, Interpolation.STEP)),
+        Track("forearm", rotation=Channel(times, rotation("forearm", 0, 60, 0))),
+        Track("hand", translation=Channel(times, np.tile(skeleton.rest_translations[6], (k, 1))),
+              scale=Channel(times, 1.0 + wave(0.1, 0.1, 0.1))),
+    ]
+    return Take("wave", tracks, loop=LoopMode.REPEAT, metadata={"note": "synthetic"})
+
+
+@pytest.mark.parametrize("tolerance", [0.0, 1e-4, 1e-3, 1e-2, 5e-2])
+def test_reduced_take_stays_within_tolerance_at_every_key_time(skeleton, tolerance):
+    take = smooth_take(skeleton, noise=0.002)
+    distance = 0.1
+    reduced, report = reduce(take, skeleton, tolerance, distance)
+    error = model_error(take, reduced, skeleton, distance)
+    assert error <= tolerance + 1e-12
+    np.testing.assert_allclose(report.max_error, error, rtol=1e-9, atol=1e-15)
+    assert report.p99_error <= report.max_error
+    assert report.keys_after <= report.keys_before
+    assert (reduced.name, reduced.start, reduced.duration, reduced.loop) == (take.name, take.start, take.duration,
+                                                                            take.loop)
+    assert reduced.metadata["note"] == "synthetic"
+
+
+def test_reduction_removes_keys_of_smooth_motion(skeleton):
+    take = smooth_take(skeleton)
+    reduced, report = reduce(take, skeleton, 1e-2, 0.1)
+    assert report.ratio > 3
+    forearm = reduced.track("forearm").rotation
+    assert 2 < forearm.key_count < take.track("forearm").rotation.key_count * 0.6
+
+
+def test_error_is_measured_at_virtual_vertices_down_the_hierarchy():
+    """Only the root rotates, yet the budget is set by the chain's far end: a root error counts at the tip."""
+    chain = Skeleton([f"b{i}" for i in range(5)], [-1, 0, 1, 2, 3], rest_translations=[[0, 0, 0]] + [[1, 0, 0]] * 4)
+    rng = np.random.default_rng(7)
+    times = np.arange(240) / 120.0
+    angles = np.stack([np.zeros(240), np.zeros(240), 0.3 * np.sin(3 * times) + 0.002 * rng.standard_normal(240)], -1)
+    take = Take("swing", [Track("b0", rotation=Channel(times, euler_to_quat(angles, "XYZ")))])
+    tolerance, distance = 2e-3, 0.05
+    reduced, _ = reduce(take, chain, tolerance, distance)
+    a, b = vertices(take, chain, times, distance), vertices(reduced, chain, times, distance)
+    per_bone = np.linalg.norm(a - b, axis=-1).max(axis=(0, 2))
+    assert per_bone.max() <= tolerance
+    assert np.argmax(per_bone) == 4  # the tip moves most
+    # the root's own vertices sit `distance` from the pivot, the tip's 4 + distance: the root's error is tiny
+    assert per_bone[0] <= tolerance * distance / 4.0
+    assert per_bone[4] > tolerance / 10  # and the budget is used, not wasted
+    assert reduced.key_count < take.key_count
+
+
+def test_constant_track_becomes_one_key(skeleton):
+    take = smooth_take(skeleton)
+    reduced, report = reduce(take, skeleton, 1e-4, 0.1)
+    chest = reduced.track("chest").rotation
+    assert chest.key_count == 1
+    np.testing.assert_allclose(chest.values[0], take.track("chest").rotation.values[0])
+    assert report.folded >= 1
+
+
+def test_rest_pose_track_disappears(skeleton):
+    take = smooth_take(skeleton)
+    reduced, report = reduce(take, skeleton, 1e-4, 0.1)
+    assert reduced.track("head") is None
+    hand = reduced.track("hand")
+    assert hand.translation is None and hand.scale is not None  # translation equals the rest offset
+    assert report.dropped == 2
+    assert report.channels_after == report.channels_before - 2
+
+
+def test_reducing_a_reduced_take_changes_nothing(skeleton):
+    take = smooth_take(skeleton, noise=0.003)
+    for tolerance in (0.0, 1e-4, 1e-3, 1e-2):
+        once, first = reduce(take, skeleton, tolerance, 0.1)
+        twice, second = reduce(once, skeleton, tolerance, 0.1)
+        assert same_take(once, twice), tolerance
+        assert second.keys_after == second.keys_before == first.keys_after
+        assert second.max_error == 0.0
+
+
+def test_step_tracks_stay_step_and_keep_only_changes(skeleton):
+    take = smooth_take(skeleton)
+    reduced, _ = reduce(take, skeleton, 1e-3, 0.1)
+    arm = reduced.track("arm").rotation
+    assert arm.interpolation == Interpolation.STEP
+    source = take.track("arm").rotation
+    # four plateaus; the last differs from the third by 0.001 degrees, far below the budget
+    changes = [0, *np.flatnonzero(np.any(np.diff(source.values, axis=0) != 0, axis=1))[:2] + 1]
+    np.testing.assert_array_equal(arm.times, source.times[changes])
+    assert model_error(take, reduced, skeleton, 0.1) <= 1e-3
+
+
+def test_zero_tolerance_is_exact_and_drops_collinear_keys(skeleton):
+    times = np.arange(11) / 10.0
+    translation = np.stack([times, 2 * times, np.where(times <= 0.5, times, 1.0 - times)], axis=-1)
+    take = Take("line", [Track("root", translation=Channel(times, translation))])
+    reduced, report = reduce(take, skeleton, 0.0)
+    np.testing.assert_allclose(reduced.track("root").translation.times, [0.0, 0.5, 1.0])
+    assert report.max_error <= 1e-12
+
+
+def test_cubicspline_is_resampled_to_linear_and_recorded(skeleton):
+    times = np.linspace(0, 1, 6)
+    values = np.stack([np.sin(times * 3), np.cos(times * 2), times ** 2], -1)
+    tangents = np.stack([3 * np.cos(times * 3), -2 * np.sin(times * 2), 2 * times], -1)
+    take = Take("cubic", [Track("root", translation=Channel(times, values, Interpolation.CUBICSPLINE,
+                                                             tangents, tangents))])
+    reduced, report = reduce(take, skeleton, 1e-3, 0.1)
+    channel = reduced.track("root").translation
+    assert channel.interpolation == Interpolation.LINEAR
+    assert report.resampled == ["root/translation"]
+    assert reduced.metadata["resampled_cubic"] == ["root/translation"]
+    assert model_error(take, reduced, skeleton, 0.1) <= 1e-3
+    assert report.bytes_before == 4 * 6 * (1 + 3 * 3)
+
+
+def test_report_counts_bytes_of_float32_keys(skeleton):
+    take = smooth_take(skeleton)
+    reduced, report = reduce(take, skeleton, 1e-3, 0.1)
+    expected = sum(4 * c.key_count * (1 + c.values.shape[1]) for t in take.tracks for _, c in t.channels())
+    assert report.bytes_before == expected
+    assert report.bytes_after == sum(4 * c.key_count * (1 + c.values.shape[1])
+                                     for t in reduced.tracks for _, c in t.channels())
+    assert report.keys_before == take.key_count and report.keys_after == reduced.key_count
+    assert report.ratio == pytest.approx(report.bytes_before / report.bytes_after)
+    info = report.as_dict()
+    assert isinstance(report, ReductionReport)
+    assert {"keys_before", "keys_after", "bytes_before", "bytes_after", "max_error", "p99_error",
+            "ratio"} <= set(info)
+    assert report.distance == 0.1 and report.tolerance == 1e-3
+
+
+def test_default_distance_is_a_fraction_of_the_skeleton_height(skeleton):
+    _, report = reduce(smooth_take(skeleton), skeleton, 1e-3)
+    assert report.distance == pytest.approx(DEFAULT_DISTANCE_FRACTION * skeleton.height())
+
+
+def test_take_without_tracks(skeleton):
+    reduced, report = reduce(Take("empty", [], duration=1.0), skeleton, 1e-3)
+    assert reduced.tracks == [] and reduced.duration == 1.0
+    assert report.ratio == math.inf and report.max_error == 0.0
+
+
+@pytest.mark.parametrize("tolerance, distance, words", [
+    (-1e-3, None, "tolerance must be finite and >= 0, got -0.001"),
+    (float("nan"), None, "tolerance must be finite and >= 0, got nan"),
+    (float("inf"), None, "tolerance must be finite"),
+    ("small", None, "tolerance must be a number, got 'small'"),
+    (1e-3, float("nan"), "distance must be finite and > 0, got nan"),
+    (1e-3, 0.0, "distance must be finite and > 0, got 0.0"),
+    (1e-3, -2.0, "distance must be finite and > 0"),
+    (1e-3, "far", "distance must be a number"),
+])
+def test_bad_arguments_raise_naming_them(skeleton, tolerance, distance, words):
+    with pytest.raises(DragonflyValidationError, match="reduce: ") as info:
+        reduce(smooth_take(skeleton), skeleton, tolerance, distance)
+    assert words in str(info.value)
+
+
+def test_bad_take_or_skeleton(skeleton):
+    with pytest.raises(DragonflyValidationError, match="take must be a Take"):
+        reduce("take", skeleton, 1e-3)
+    with pytest.raises(DragonflyValidationError, match="skeleton must be a Skeleton"):
+        reduce(smooth_take(skeleton), None, 1e-3)
+    stray = Take("stray", [Track("tail", rotation=Channel([0.0, 1.0], [[0, 0, 0, 1], [0, 0, 1, 0]]))])
+    with pytest.raises(DragonflyValidationError, match="tail"):
+        reduce(stray, skeleton, 1e-3)
+
+
+# --- random skeletons and takes ------------------------------------------------------------------------------
+
+@st.composite
+def rigs(draw):
+    count = draw(st.integers(1, 7))
+    parents = [-1] + [draw(st.integers(-1, i - 1)) for i in range(1, count)]
+    seed = draw(st.integers(0, 2 ** 31))
+    rng = np.random.default_rng(seed)
+    offsets = rng.normal(0, 1, (count, 3))
+    scales = rng.uniform(0.5, 2.0, (count, 3)) if draw(st.booleans()) else None
+    skeleton = Skeleton([f"b{i}" for i in range(count)], parents, rest_translations=offsets, rest_scales=scales)
+    keys = draw(st.integers(1, 40))
+    times = np.sort(rng.uniform(0, 2, keys))
+    times = np.unique(np.round(times, 6))
+    tracks = []
+    for i in range(count):
+        channels = {}
+        for kind, width in (("translation", 3), ("rotation", 3), ("scale", 3)):
+            pick = draw(st.sampled_from(["none", "smooth", "noisy", "constant", "rest"]))
+            if pick == "none":
+                continue
+            if pick == "rest":
+                base = {"translation": skeleton.rest_translations[i], "scale": skeleton.rest_scales[i]}.get(
+                    kind, np.zeros(3))
+                values = np.tile(base, (len(times), 1))
+            elif pick == "constant":
+                values = np.tile(rng.normal(0, 0.5, width), (len(times), 1))
+            else:
+                phase = rng.uniform(0, 6, width)
+                values = 0.5 * np.sin(times[:, None] * 2 + phase)
+                if pick == "noisy":
+                    values = values + rng.normal(0, 0.02, values.shape)
+            if kind == "rotation":
+                values = euler_to_quat(values, "XYZ")
+            elif kind == "scale" and pick != "rest":
+                values = 1.0 + 0.3 * values
+            mode = draw(st.sampled_from([Interpolation.LINEAR, Interpolation.LINEAR, Interpolation.STEP,
+                                         Interpolation.NEAREST]))
+            channels[kind] = Channel(times, values, mode)
+        if channels:
+            tracks.append(Track(f"b{i}", **channels))
+    return skeleton, Take("random", tracks)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(rigs(), st.sampled_from([0.0, 1e-4, 1e-3, 1e-2, 1e-1]), st.sampled_from([None, 0.05, 0.5]))
+def test_random_rigs_stay_within_tolerance_and_reduce_idempotently(rig, tolerance, distance):
+    skeleton, take = rig
+    reduced, report = reduce(take, skeleton, tolerance, distance)
+    assert model_error(take, reduced, skeleton, report.distance) <= tolerance * (1 + 1e-9) + 1e-12
+    again, _ = reduce(reduced, skeleton, tolerance, distance)
+    assert same_take(reduced, again)
+
+
+# --- the shared mocap clip ------------------------------------------------------------------------------------
+
+def test_cmu_clip_within_tolerance_and_idempotent():
+    path = ASSETS / "131_01.bvh"
+    if not path.exists():
+        pytest.skip(f"shared BVH asset {path} is absent")
+    from dragonfly_addon.io.formats.bvh import read_bvh
+
+    model = read_bvh(path)
+    skeleton, take = model.skeleton, model.takes[0]
+    tolerance = 3e-4 * skeleton.height()
+    reduced, report = reduce(take, skeleton, tolerance)
+    assert model_error(take, reduced, skeleton, report.distance) <= tolerance
+    assert report.keys_after < report.keys_before
+    assert reduced.track("LHipJoint") is None  # all zero in the file: the rest pose
+    again, _ = reduce(reduced, skeleton, tolerance)
+    assert same_take(reduced, again)

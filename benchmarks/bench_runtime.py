@@ -115,7 +115,9 @@ class Shower:
 
 
 def pace(next_tick: float, interval: float) -> float:
-    """Sleep until the next UI tick; returns the one after."""
+    """Sleep until the next UI tick; returns the one after. ``HOT`` (negative): do not sleep at all."""
+    if interval < 0:
+        return next_tick
     delay = next_tick - time.perf_counter()
     time.sleep(max(delay, 0.0))  # sleep(0) still hands the GIL over, as a UI toolkit's event wait would
     return max(next_tick + interval, time.perf_counter()) if interval else next_tick
@@ -262,7 +264,7 @@ def run_messages(work: Workload, duration: float, interval: float, batch: bool =
     started = time.perf_counter()
     clock = lambda: time.perf_counter() - started
     compute_thread = Thread("compute", period=0.0)
-    ui_thread = Thread("ui", period=interval)
+    ui_thread = Thread("ui", period=max(interval, 0.0))
     compute = ComputeSide(work, result, clock)
     compute_rid = compute_thread.register_receiver(compute)
     compute_thread.register_worker(compute)
@@ -492,6 +494,7 @@ VARIANTS = {
     "coarse lock": lambda work, d, i: run_locks(work, d, i, coarse=True),
 }
 PACES = {"paced": 0.001, "flood": 0.0}
+HOT = -1.0  # flood without handing the GIL over between edits (``--hot``)
 
 
 def main(argv=None) -> None:
@@ -500,7 +503,10 @@ def main(argv=None) -> None:
     parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds; the table shows medians")
     parser.add_argument("--messages", type=int, default=1_000_000, help="messages in the delivery stress")
     parser.add_argument("--vertices", type=int, default=20_000)
+    parser.add_argument("--hot", action="store_true",
+                        help="also run 'hot': a flood whose UI never sleeps, not even sleep(0)")
     args = parser.parse_args(argv)
+    paces = dict(PACES, hot=HOT) if args.hot else PACES
 
     work = Workload(vertices=args.vertices)
     take = work.build_take(work.values)
@@ -521,7 +527,7 @@ def main(argv=None) -> None:
           "it shown on the UI thread\n")
     runs: dict[tuple[str, str], list[dict[str, float]]] = {}
     for _ in range(args.rounds):
-        for pace_name, interval in PACES.items():
+        for pace_name, interval in paces.items():
             for name, run in VARIANTS.items():
                 runs.setdefault((pace_name, name), []).append(figures(run(work, args.duration, interval)))
     rows = [(pace_name, name, {k: float(np.median([f[k] for f in found])) for k in found[0]})

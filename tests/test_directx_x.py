@@ -539,3 +539,42 @@ def test_rotate_model_turns_every_pose():
     assert_models_equal(model, back, atol=1e-9)
     with pytest.raises(Exception, match="proper 3x3 rotation"):
         dx.rotate_model(model, np.diag([1.0, 1.0, -1.0]))
+
+
+@needs_assimp
+@pytest.mark.parametrize("source", ["gltf/RiggedFigure/RiggedFigure.glb", "gltf/CesiumMan/CesiumMan.glb",
+                                    "collada/box_nested_animation.dae", "fbx/huesitos.fbx"])
+def test_reads_assimp_written_files(source, tmp_path):
+    """assimp's own .x writer (frames, meshes, materials; no skin): rigid meshes sit where assimp puts them."""
+    src = ASSETS / source
+    if not src.exists():
+        pytest.skip(f"test asset {src} not present")
+    path = tmp_path / "model.x"
+    subprocess.run(["assimp", "export", str(src), str(path), "-fx"], check=True, capture_output=True)
+    messages: list[str] = []
+    model = dx.read_x(path, strict=True, messages=messages)
+    assert messages == []
+    scene = assimp_json(path, tmp_path)
+    names, parents, local = assimp_nodes(scene)
+    assert [n for n in model.skeleton.names] == names
+    world = {}
+    for name, parent in zip(names, parents):
+        world[name] = local[name] if parent is None else world[parent] @ local[name]
+    corners = []
+    stack = [scene["rootnode"]]
+    while stack:
+        node = stack.pop()
+        stack.extend(node.get("children", []))
+        for k in node.get("meshes", []):
+            mesh = scene["meshes"][k]
+            v = np.array(mesh["vertices"], dtype=np.float64).reshape(-1, 3)
+            m = world.get(node["name"], np.eye(4))
+            fans = [[f[0], f[k], f[k + 1]] for f in mesh["faces"] for k in range(1, len(f) - 1)]
+            corners.append((v @ m[:3, :3].T + m[:3, 3])[np.array(fans, dtype=np.int64).ravel()])
+    theirs = np.concatenate(corners)
+    g = model.geometry
+    ours = g.positions[g.indices.ravel()]
+    assert ours.shape == theirs.shape
+    size = model_size(model)
+    ours, theirs = ours[np.lexsort(np.round(ours / size, 5).T)], theirs[np.lexsort(np.round(theirs / size, 5).T)]
+    assert np.abs(ours - theirs).max() <= 1e-5 * size

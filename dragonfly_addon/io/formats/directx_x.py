@@ -12,8 +12,9 @@ Conventions (details and reasons in ``docs/directx-x.md``):
   skinned meshes), a mesh without ``SkinWeights`` is bound rigidly to its frame, a top-level mesh without weights
   stays unweighted. Faces with more than three vertices are triangulated as fans; vertices are split where a
   position is used with several normals or materials.
-- Key times are ticks / ``AnimTicksPerSecond``. A file without ``AnimTicksPerSecond`` uses 4800, the value D3DX
-  assumes (assimp leaves the rate 0, "unknown"). Every channel is ``LINEAR``; the writer bakes other modes.
+- Key times are ticks / ``AnimTicksPerSecond``. A file without ``AnimTicksPerSecond`` uses 4800 (3ds Max's tick
+  rate, the usual D3DX default; assimp leaves the rate 0, "unknown"). Every channel is ``LINEAR``; the writer
+  bakes other modes.
 - Tolerant by default of what real exporters write: ``//`` and ``#`` comments, missing or extra separators,
   ``template`` declarations and unknown data objects (skipped), references ``{ Name }``. A ``SkinWeights`` or
   ``Animation`` naming a frame that does not exist (assimp's own ``anim_test.x`` has two) gets a static root bone
@@ -45,7 +46,7 @@ from ...core.sampling import sample
 from ...core.skeleton import Skeleton
 from ...core.transforms import compose, decompose
 
-#: ticks per second assumed when a file has no ``AnimTicksPerSecond`` (D3DX's default)
+#: ticks per second assumed when a file has no ``AnimTicksPerSecond`` (3ds Max's tick rate; see docs/directx-x.md)
 DEFAULT_TICKS_PER_SECOND = 4800
 #: rates the writer tries, smallest first, until every key time is a whole number of ticks
 TICK_RATES = (24, 25, 30, 48, 50, 60, 100, 120, 240, 480, 1000, 2400, 4800, 9600, 48000, 96000, 192000)
@@ -713,7 +714,9 @@ def _build_model(ctx: _Context, root: _Object, name: str) -> AnimatedModel:
     except DragonflyError as exc:
         raise ctx.error(frames[0].pos if frames else 0, str(exc)) from None
     rest_back = compose(t, r, s)
-    sheared = np.flatnonzero(np.abs(rest_back - np.array(matrices)).max(axis=(-1, -2)) > 1e-6)
+    original = np.array(matrices)
+    scale = np.maximum(np.abs(original[:, :3, :3]).max(axis=(-1, -2)), 1.0)
+    sheared = np.flatnonzero(np.abs(rest_back - original)[:, :3, :3].max(axis=(-1, -2)) > 1e-6 * scale)
     for i in sheared:
         ctx.note(frames[i].pos if i < len(frames) else 0, f"frame {names[i]!r}: shear in its matrix dropped")
 

@@ -60,8 +60,9 @@ def animated_bounding_sphere(palette: np.ndarray, centers: np.ndarray, radii: np
     """
     palette = np.asarray(palette, dtype=np.float64)
     use = radii >= 0
-    moved = np.einsum("...jik,jk->...ji", palette[..., use, :3, :3], centers[use]) + palette[..., use, :3, 3]
-    stretch = np.linalg.norm(palette[..., use, :3, :3], ord=2, axis=(-2, -1))
+    used = palette[..., use, :3, :]  # one advanced index, so the bone axis stays in place for batched palettes
+    moved = np.einsum("...jik,jk->...ji", used[..., :3], centers[use]) + used[..., 3]
+    stretch = np.linalg.norm(used[..., :3], ord=2, axis=(-2, -1))
     r = radii[use] * stretch
     lo = (moved - r[..., None]).min(axis=-2)
     hi = (moved + r[..., None]).max(axis=-2)

@@ -60,7 +60,9 @@ def to_root(local, skeleton: Skeleton) -> np.ndarray:
                                            f"got {translations.shape}")
         batch = translations.shape[:-2]
         count = int(np.prod(batch, dtype=np.int64))
-        parts = [np.asarray(a, dtype=np.float64).reshape((count, j, -1))
+        if j == 0 or count == 0:
+            return np.zeros(batch + (j, 4, 4))
+        parts = [np.asarray(a, dtype=np.float64).reshape((count, j, a.shape[-1]))
                  for a in (translations, local.rotations, local.scales)]
         if count <= JUMP_MAX_BATCH:
             flat = compose(*parts)

@@ -578,3 +578,20 @@ def test_reads_assimp_written_files(source, tmp_path):
     size = model_size(model)
     ours, theirs = ours[np.lexsort(np.round(ours / size, 5).T)], theirs[np.lexsort(np.round(theirs / size, 5).T)]
     assert np.abs(ours - theirs).max() <= 1e-5 * size
+
+
+@needs_asset
+def test_cli_info_reads_x(tmp_path):
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "dragonfly_addon.core.cli", "info", "--json", str(ANIM_TEST)],
+                          check=False, capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stderr
+    info = json.loads(done.stdout)
+    assert info["format"] == "x" and info["name"] == "anim_test"
+    assert "cylinder_test" in json.dumps(info["takes"])
+    bad = tmp_path / "bad.x"
+    bad.write_text("xof 0303txt 0032\nFrame A {\n")
+    done = subprocess.run([sys.executable, "-m", "dragonfly_addon.core.cli", "info", str(bad)],
+                          check=False, capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode != 0 and "bad.x: line 2: unbalanced braces" in done.stderr

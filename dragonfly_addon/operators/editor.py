@@ -136,7 +136,10 @@ class DRAGONFLY_OT_pick_bone(_EditOperator, bpy.types.Operator):
 
     def invoke(self, context, event):
         region, rv3d = context.region, context.region_data
-        if context.area is None or context.area.type != "VIEW_3D" or rv3d is None:
+        space = context.space_data
+        if rv3d is None and space is not None and space.type == "VIEW_3D":
+            rv3d = space.region_3d
+        if context.area is None or context.area.type != "VIEW_3D" or region is None or rv3d is None:
             return self.execute(context)
         origin, direction = ray_from_region(region, rv3d, (event.mouse_region_x, event.mouse_region_y))
         self.ray_origin, self.ray_direction = origin, direction

@@ -154,8 +154,9 @@ def write_actions(obj, adapter: ModelAdapter, takes, *, progress=None) -> None:
     for i, name in enumerate(takes):
         item = items.get(name)
         action = item.action if item is not None and item.action is not None else bpy.data.actions.get(name)
+        # keys at the editor's key-frames only (no extra slerp keys): what the Dope Sheet shows is what the list shows
         action = core_to_scene.take_to_action(obj, adapter.playing_take(name), adapter.skeleton, state.fps,
-                                              action=action)
+                                              action=action, slerp_tolerance=None)
         if action.name != name:
             action.name = name
         if item is not None:
@@ -458,7 +459,7 @@ def begin(context, obj) -> tuple[ModelAdapter, list[str]]:
     """Snapshot the armature's actions as the original and start editing; returns the adapter and warnings."""
     from ..io import scene_to_core
 
-    model, report = scene_to_core.armature_to_model(obj, context=context)
+    model, report = scene_to_core.armature_to_model(obj, context=context, include_geometry=False)
     if not model.takes:
         raise DragonflyEditError(f"{obj.name!r} has no action animating its bones (nothing to edit)")
     adapter = ModelAdapter.from_model(model)

@@ -307,26 +307,28 @@ def _rdp(kind: str, entries: list[_Entry]) -> None:
     kept[last] = True
     for e, offset in zip(entries, first):
         kept[offset + np.asarray(e.forced, dtype=np.int64)] = True
-    positions = np.arange(total)
-    open_keys = np.flatnonzero(~kept)  # keys in segments that may still need a split
+    open_keys = np.flatnonzero(~kept)  # keys in segments that may still need a split, ascending
     while len(open_keys):
-        prev = np.maximum.accumulate(np.where(kept, positions, 0))[open_keys]
-        nxt = np.minimum.accumulate(np.where(kept, positions, total)[::-1])[::-1][open_keys]
+        kept_keys = np.flatnonzero(kept)
+        slot = np.searchsorted(kept_keys, open_keys)
+        prev, nxt = kept_keys[slot - 1], kept_keys[slot]  # the kept keys around each open key (same channel)
         t0 = times[prev]
         alpha = (times[open_keys] - t0) / (times[nxt] - t0)
         approx = _interpolate(kind, values[prev], values[nxt], alpha)
         excess = _deviation(kind, approx, values[open_keys]) - limit[open_keys]
-        over = excess > 0
-        if not over.any():
+        # open keys of one segment are contiguous: reduce per run, keep each run's worst key (lowest on ties)
+        starts = np.flatnonzero(np.concatenate([[True], prev[1:] != prev[:-1]]))
+        run = np.cumsum(np.isin(np.arange(len(prev)), starts)) - 1
+        worst = np.maximum.reduceat(excess, starts)
+        splitting = worst > 0
+        if not splitting.any():
             break
-        # in every segment with an excess, keep its worst key (the lowest index among ties)
-        segments, worst = prev[over], excess[over]
-        order = np.lexsort((-worst, segments))
-        sorted_segments = segments[order]
-        lead = np.concatenate([[True], sorted_segments[1:] != sorted_segments[:-1]])
-        kept[open_keys[over][order][lead]] = True
-        split = np.isin(prev, sorted_segments[lead])
-        open_keys = open_keys[split & ~kept[open_keys]]
+        candidates = np.where(excess == worst[run], np.arange(len(prev)), len(prev))
+        first_worst = np.minimum.reduceat(candidates, starts)[splitting]
+        kept[open_keys[first_worst]] = True
+        still = splitting[run]
+        still[first_worst] = False
+        open_keys = open_keys[still]
     for e, offset, n in zip(entries, first, counts):
         e.kept = np.flatnonzero(kept[offset:offset + n])
 

@@ -432,7 +432,9 @@ def test_tolerant_of_real_exporter_text():
     np.testing.assert_array_equal(g.joints[4:, 0], 1)
     # the mesh without normals gets zero normals once another mesh has them
     np.testing.assert_allclose(g.normals[4:], [[0, 0, -1]] * 3)
-    assert model.materials[0].name == "Red" and model.materials[0].texture == "red.png"
+    # the quad has no material: it gets a default one so material indices stay valid
+    assert [m.name for m in model.materials] == ["material0", "Red"] and model.materials[1].texture == "red.png"
+    np.testing.assert_array_equal(g.material_indices, [0, 0, 0, 0, 1, 1, 1])
     assert model.takes[0].name == "AnimationSet0"
     (track,) = model.takes[0].tracks
     np.testing.assert_allclose(track.translation.values, [[1.5, 0, 0]])
@@ -504,7 +506,7 @@ def test_good_input_reads():
     ("AnimationKey { 0;", "AnimationKey { 7;", r"line 22: AnimationKey: unknown key type 7"),
     ("1,1,1;", "1,-1,1;", r"line 16: SkinWeights: weight #1 is negative"),
     ("  0;1;0;;", "  0;1;zero;;", r"line 9: unexpected 'zero': not a number"),
-    ("  0;1;0;;", "  0;1;+-0;;", r"line 9: expected a number, found '\+-0'"),
+    ("  0;1;0;;", "  0;1;+-0;;", r"line 9: expected a number, found '\+-'"),
     ("Mesh M {", "42;\nMesh M {", r"line 5: data outside any object"),
 ])
 def test_corruption_is_refused_with_line(old, new, pattern):

@@ -106,13 +106,15 @@ def quat_wxyz_to_x(xyzw: np.ndarray) -> np.ndarray:
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _NAME_CHAR = r'[^\s{};,"<>]'
 _TOKEN_RE = re.compile(
-    r"(?P<comment>(?://|\#)[^\n]*)"
+    # a run of numbers and separators is one token, so a vertex list costs one match, not one per character
+    rf"(?P<data>(?:[\s,;]+|{_NUMBER}(?!{_NAME_CHAR}))+)"
+    r"|(?P<comment>(?://|\#)[^\n]*)"
     r'|(?P<string>"[^"]*")'
     r"|(?P<open>\{)"
     r"|(?P<close>\})"
     r"|(?P<guid><[^>\n]*>)"
     # a name may start with a digit ("3DSMesh") but is never a number, nor the tail of one ("1.5e-3")
-    rf"|(?P<name>(?<![\w.+\-])(?!{_NUMBER}(?!{_NAME_CHAR}))[A-Za-z0-9_]{_NAME_CHAR}*)"
+    rf"|(?P<name>(?<![\w.+\-])(?!{_NUMBER}(?!{_NAME_CHAR}))\w{_NAME_CHAR}*)"
 )
 _DATA_RE = re.compile(r"[^\s;,]")
 _FIELD_RE = re.compile(r"[^\s;,]+")
@@ -249,8 +251,8 @@ def _parse_tree(ctx: _Context, start: int) -> _Object:
     skip = 0  # depth inside a template declaration
     last = start
 
-    def gap(end: int) -> None:
-        found = _DATA_RE.search(text, last, end)
+    def data(begin: int, end: int) -> None:
+        found = _DATA_RE.search(text, begin, end)
         if found is None or skip:
             return
         if reference is not None:
@@ -259,12 +261,16 @@ def _parse_tree(ctx: _Context, start: int) -> _Object:
             raise ctx.error(pending[-1][1], f"unexpected {pending[-1][0]!r}: not a number, and no '{{' follows it")
         if len(stack) == 1:
             raise ctx.error(found.start(), f"data outside any object: {text[found.start():found.start() + 20]!r}")
-        stack[-1].items.append(("num", last, end))
+        stack[-1].items.append(("num", begin, end))
 
     for m in _TOKEN_RE.finditer(text, start):
         kind = m.lastgroup
-        gap(m.start())
+        if m.start() > last and not skip:  # text no token matches: not a number, name, string or brace
+            raise ctx.error(last, f"expected a number, found {text[last:m.start() + 1].split()[0][:40]!r}")
         last = m.end()
+        if kind == "data":
+            data(m.start(), m.end())
+            continue
         if kind == "comment" or (skip and kind not in ("open", "close")):
             continue
         if kind == "name":
@@ -318,7 +324,8 @@ def _parse_tree(ctx: _Context, start: int) -> _Object:
                 raise ctx.error(m.start(), "unbalanced braces: '}' without a matching '{'")
             else:
                 stack.pop()
-    gap(len(text))
+    if last < len(text) and not skip:
+        raise ctx.error(last, f"expected a number, found {text[last:].split()[0][:40]!r}")
     if skip:
         raise ctx.error(len(text), "unbalanced braces: a template declaration is never closed")
     if reference is not None:
@@ -782,9 +789,13 @@ def _build_geometry(ctx: _Context, meshes: list[_Mesh], corrections, skeleton: S
     materials: list[Material] = []
     bind = np.linalg.inv(skeleton.inverse_bind)
     any_normals = any(m.normals is not None for m in meshes)
+    any_materials = any(m.materials for m in meshes)
     uv_sets = max(len(m.uvs) for m in meshes)
     vertex_offset = 0
     for mesh, correction in zip(meshes, corrections):
+        if not mesh.materials and any_materials:  # keep material indices valid for the meshes that have none
+            mesh.materials = [Material("")]
+            mesh.face_materials = np.zeros(len(mesh.counts), dtype=np.int64)
         source, normal_source, material, triangles = _weld(mesh, len(materials))
         if mesh.materials:
             for mat in mesh.materials:
@@ -1039,7 +1050,7 @@ def _x_names(names: list[str], messages: list[str], what: str) -> list[str]:
     out, seen = [], set()
     for name in names:
         clean = _INVALID_NAME.sub("_", name) or "_"
-        if not re.match(r"[A-Za-z0-9_]", clean) or _NUMBER_ONLY.match(clean) or clean.lower() == "template":
+        if not re.match(r"\w", clean) or _NUMBER_ONLY.match(clean) or clean.lower() == "template":
             clean = "_" + clean
         base, k = clean, 1
         while clean in seen:

@@ -186,7 +186,14 @@ def geometry_from_meshes(armature_obj, meshes: list, skeleton: Skeleton, report:
     bone_index = {name: i for i, name in enumerate(skeleton.names)}
     deforming = {b.name for b in armature_obj.data.bones if b.use_deform}
     bone_index = {name: i for name, i in bone_index.items() if name in deforming}
-    to_armature = np.linalg.inv(np.array(armature_obj.matrix_world, dtype=np.float64))
+    import bpy
+
+    depsgraph = bpy.context.evaluated_depsgraph_get()  # evaluated matrices: what the Armature modifier uses
+
+    def world(obj):
+        return np.array(obj.evaluated_get(depsgraph).matrix_world, dtype=np.float64)
+
+    to_armature = np.linalg.inv(world(armature_obj))
     materials: list[Material] = []
     material_slot: dict = {}
     parts = []
@@ -198,7 +205,7 @@ def geometry_from_meshes(armature_obj, meshes: list, skeleton: Skeleton, report:
         if v_count == 0:
             report.warn(f"mesh {obj.name!r} has no vertices; skipped")
             continue
-        matrix = to_armature @ np.array(obj.matrix_world, dtype=np.float64)
+        matrix = to_armature @ world(obj)
         shear, non_uniform = shear_and_scale(matrix[:3, :3])
         if shear > 1e-6 or non_uniform:
             report.warn(f"mesh {obj.name!r}: object transform has {'shear' if shear > 1e-6 else 'non-uniform scale'}"
@@ -241,12 +248,24 @@ def geometry_from_meshes(armature_obj, meshes: list, skeleton: Skeleton, report:
         corner_loop = tri_loops
         corner_vertex = loop_vertex[corner_loop]
         corner_material = slot_to_global[np.clip(np.repeat(tri_material, 3), 0, len(slot_to_global) - 1)]
-        columns = [corner_vertex[:, None].astype(np.float64), corner_material[:, None].astype(np.float64),
-                   normals[corner_loop]] + [uv[corner_loop] for uv in uvs]
-        key = np.ascontiguousarray(np.concatenate(columns, axis=1))
-        # Split vertices where corners differ (UV seams, sharp edges, material borders): unique corner rows.
-        rows = key.view(np.dtype((np.void, key.dtype.itemsize * key.shape[1]))).reshape(-1)
-        _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+        columns = [corner_vertex[:, None].astype(np.float64), corner_material[:, None].astype(np.float64)]
+        columns += [uv[corner_loop] for uv in uvs]
+        # Split vertices where corners differ (UV seams, material borders, sharp edges): unique corner rows.
+        # Normals split only when they really differ: custom normals come back from Blender's compressed
+        # storage a little different per corner, and must not split a smooth vertex.
+        _, group_first, group = np.unique(_rows(np.concatenate(columns, axis=1)), return_index=True,
+                                          return_inverse=True)
+        corner_normal = normals[corner_loop]
+        reference = corner_normal[group_first][group.reshape(-1)]
+        sharp = np.einsum("ci,ci->c", corner_normal, reference) < 1.0 - 1e-5
+        split = np.where(sharp[:, None], np.round(corner_normal, 3), 0.0)
+        _, first, inverse = np.unique(_rows(np.concatenate(columns + [split], axis=1)), return_index=True,
+                                      return_inverse=True)
+        # np.unique orders the byte strings, not the numbers: order new vertices by source vertex, then corner
+        order = np.lexsort((first, corner_vertex[first]))
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))
+        first, inverse = first[order], rank[inverse.reshape(-1)]
         new_vertex = corner_vertex[first]
         positions = co[new_vertex] @ matrix[:3, :3].T + matrix[:3, 3]
         normal_matrix = np.linalg.inv(matrix[:3, :3]).T
@@ -308,6 +327,11 @@ def geometry_from_meshes(armature_obj, meshes: list, skeleton: Skeleton, report:
         extra_joints=joints[:, 4:] if width > 4 else None, extra_weights=weights[:, 4:] if width > 4 else None,
         material_indices=np.concatenate([p["material"] for p in parts]))
     return geometry, materials
+
+
+def _rows(key: np.ndarray) -> np.ndarray:
+    key = np.ascontiguousarray(key, dtype=np.float64)
+    return key.view(np.dtype((np.void, key.dtype.itemsize * key.shape[1]))).reshape(-1)
 
 
 def _check_modifiers(obj, armature_obj, report: ConversionReport) -> None:

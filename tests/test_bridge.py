@@ -1,0 +1,402 @@
+"""The Blender bridge: API, bad input, round trips (core -> scene -> core, .dfly -> Blender -> .dfly), the File menu
+operators, the FBX light workaround and the Khronos glTF validator on an exported bridged model."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from blender_fixtures import (  # noqa: E402
+    ASSETS, build_rig, chain_bones, clean_blender, evaluated_positions, grid_mesh, key_pose, probe_frames,
+    record_error, reset_blender, skin_to_rig,
+)
+
+from dragonfly_addon.core import (  # noqa: E402
+    AnimatedModel, Channel, Geometry, Interpolation, Material, Skeleton, Take, Track, dfly, pose_palette, sample,
+    skin, to_root,
+)
+from dragonfly_addon.core.errors import DragonflyError  # noqa: E402
+from dragonfly_addon.io import export_file, import_file  # noqa: E402
+from dragonfly_addon.io import core_to_scene, fbx_workaround  # noqa: E402
+from dragonfly_addon.io.blender_math import wxyz_to_xyzw, xyzw_to_wxyz  # noqa: E402
+from dragonfly_addon.io.scene_to_core import armature_to_model, find_armature  # noqa: E402
+
+__all__ = ["clean_blender"]
+pytestmark = pytest.mark.blender
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _datablock_counts():
+    return {kind: len(getattr(bpy.data, kind)) for kind in ("objects", "armatures", "meshes", "materials", "actions")}
+
+
+def _skinned_rig(frames=(1, 10, 24)):
+    rig = build_rig(chain_bones(4))
+    mesh = grid_mesh("Skin", size=(0.5, 0.5, 5.0), segments=(2, 2, 10))
+    skin_to_rig(mesh, rig)
+    rng = np.random.default_rng(7)
+    for frame in frames:
+        key_pose(rig, frame, {pb.name: {"rotation": (0.9, *rng.normal(size=3) * 0.4), "location": (0.0, 0.1, 0.0)}
+                              for pb in rig.pose.bones}, interpolation="LINEAR")
+    return rig, mesh
+
+
+def _core_model(rest_scale=(1.0, 1.0, 1.0)):
+    """A generated core model: two roots, a branch, non-uniform rest scale on one bone, three interpolations."""
+    names = ["hip", "spine", "head", "arm", "tail_root"]
+    parents = [-1, 0, 1, 1, -1]
+    rest_t = np.array([[0, 0, 1], [0, 0, 1], [0, 0, 1], [0.5, 0, 0.5], [2, 0, 0]], dtype=float)
+    angle = 0.3
+    rest_q = np.tile([0.0, 0.0, 0.0, 1.0], (5, 1))
+    rest_q[3] = [np.sin(angle / 2), 0, 0, np.cos(angle / 2)]
+    rest_s = np.ones((5, 3))
+    rest_s[2] = rest_scale
+    skeleton = Skeleton(names, parents, rest_t, rest_q, rest_s)
+    # a rigid bind (Blender bones are rigid), the rest pose keeps its scale through constant keys
+    from dragonfly_addon.core import rest_to_root
+    from dragonfly_addon.core.transforms import compose, decompose
+    t, q, _ = decompose(rest_to_root(skeleton))
+    skeleton = Skeleton(names, parents, rest_t, rest_q, rest_s, inverse_bind=np.linalg.inv(compose(t, q, np.ones((5, 3)))))
+    times = np.array([0.0, 0.5, 1.0, 1.5])
+    qs = np.array([[0, 0, 0, 1], [0.2, 0, 0, 0.98], [0, 0.3, 0, 0.95], [0, 0, 0.1, 0.99]], dtype=float)
+    tracks = [
+        Track("spine", rotation=Channel(times, qs, Interpolation.LINEAR)),
+        Track("head", rotation=Channel(times, qs[::-1], Interpolation.STEP),
+              translation=Channel(times[:2], [[0, 0, 1], [0, 0.2, 1]], Interpolation.LINEAR)),
+        Track("arm", rotation=Channel(times, qs, Interpolation.CUBICSPLINE, np.zeros((4, 4)), np.full((4, 4), 0.1))),
+        Track("tail_root", translation=Channel(times, [[2, 0, 0], [2, 0.5, 0], [2, 0.5, 0.5], [2, 0, 0]],
+                                               Interpolation.NEAREST), scale=Channel(times[:2], [[1, 1, 1], [1.2, 0.8, 1]])),
+    ]
+    take = Take("walk", tracks)
+    take2 = Take("idle", [Track("hip", translation=Channel([0.0, 1.0], [[0, 0, 1], [0, 0, 1.2]]))])
+    from dragonfly_addon.core import rest_to_root as r2r
+    heads = r2r(skeleton)[:, :3, 3]
+    rng = np.random.default_rng(1)
+    positions = heads[rng.integers(0, 5, 200)] + rng.normal(scale=0.3, size=(200, 3))
+    joints = rng.integers(0, 5, (200, 4))
+    weights = rng.uniform(0, 1, (200, 4))
+    indices = np.stack([np.arange(198), np.arange(1, 199), np.arange(2, 200)], axis=1)
+    normals = rng.normal(size=(200, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    geometry = Geometry(positions, indices, normals=normals, uv0=rng.uniform(size=(200, 2)), joints=joints,
+                        weights=weights, material_indices=(np.arange(200) >= 100).astype(int))
+    materials = [Material("red", diffuse=(1, 0, 0, 1)), Material("blue", diffuse=(0, 0, 1, 1))]
+    return AnimatedModel(skeleton, geometry, materials, [take, take2], name="generated")
+
+
+def _pose_error(model_a, take_a, model_b, take_b, times) -> float:
+    a = to_root(sample(take_a, model_a.skeleton, times), model_a.skeleton)
+    b = to_root(sample(take_b, model_b.skeleton, times), model_b.skeleton)
+    perm = [model_b.skeleton.index(n) for n in model_a.skeleton.names]
+    return float(np.abs(a - b[:, perm]).max())
+
+
+# --- small pieces ----------------------------------------------------------------------------------------------
+
+def test_wxyz_round_trip():
+    q = np.random.default_rng(0).normal(size=(5, 4))
+    assert np.array_equal(xyzw_to_wxyz(wxyz_to_xyzw(q)), q)
+    assert np.array_equal(wxyz_to_xyzw([1.0, 2.0, 3.0, 4.0]), [2.0, 3.0, 4.0, 1.0])
+
+
+def test_find_armature(clean_blender):
+    context = clean_blender
+    with pytest.raises(DragonflyError, match="no active object"):
+        find_armature(context)
+    rig, mesh = _skinned_rig()
+    context.view_layer.objects.active = mesh
+    assert find_armature(context) == rig
+    context.view_layer.objects.active = rig
+    assert find_armature(context) == rig
+    lonely = grid_mesh("Lonely")
+    context.view_layer.objects.active = lonely
+    with pytest.raises(DragonflyError, match="'Lonely' is not deformed"):
+        find_armature(context)
+    empty = bpy.data.objects.new("Empty", None)
+    context.scene.collection.objects.link(empty)
+    context.view_layer.objects.active = empty
+    with pytest.raises(DragonflyError, match="'Empty' is a empty"):
+        find_armature(context)
+    with pytest.raises(DragonflyError, match="expected an armature"):
+        armature_to_model(lonely)
+
+
+# --- bad input -------------------------------------------------------------------------------------------------
+
+def test_armature_without_mesh_is_skeleton_only(clean_blender):
+    rig = build_rig(chain_bones(3))
+    before = _datablock_counts()
+    model, report = armature_to_model(rig)
+    assert model.geometry is None and model.skeleton.bone_count == 3
+    assert any("deforms no mesh" in w and "'Rig'" in w for w in report.warnings)
+    assert _datablock_counts() == before
+
+
+def test_mesh_without_weights_and_zero_weight_vertices(clean_blender):
+    context = clean_blender
+    rig, mesh = _skinned_rig()
+    unweighted = grid_mesh("NoWeights", size=(0.3, 0.3, 1.0), segments=(1, 1, 2), origin=(3, 0, 0))
+    unweighted.modifiers.new("Armature", "ARMATURE").object = rig
+    zero = [0, 1, 2, 3, 4]
+    for group in mesh.vertex_groups:
+        group.remove(zero)
+    model, report = armature_to_model(rig)
+    assert any("'NoWeights' has no weights" in w and f"{len(unweighted.data.vertices)} vertices" in w
+               for w in report.warnings)
+    assert any(f"{len(zero)} of {len(mesh.data.vertices)} vertices have no weight" in w for w in report.warnings)
+    # and those vertices stay at rest in both
+    take = model.takes[0]
+    context.scene.frame_set(10)
+    core = skin(pose_palette(sample(take, model.skeleton, 10 / 24), model.skeleton), model.geometry)[0]
+    for m, obj in enumerate((bpy.data.objects[n] for n in report.meshes)):
+        rows = report.vertex_object == m
+        blender = evaluated_positions(context, obj, rig)[report.vertex_source[rows]]
+        assert np.abs(core[rows] - blender).max() < 1e-5
+
+
+def test_non_uniform_object_scale_and_shear_are_baked(clean_blender):
+    context = clean_blender
+    rig, mesh = _skinned_rig()
+    holder = bpy.data.objects.new("Holder", None)  # shear comes from a rotated child of a non-uniform parent
+    context.scene.collection.objects.link(holder)
+    holder.scale = (1.5, 0.6, 1.1)
+    mesh.parent = holder
+    mesh.rotation_euler = (0.4, 0.3, 0.2)
+    context.view_layer.update()
+    model, report = armature_to_model(rig)
+    assert any("'Skin'" in w and "shear" in w for w in report.warnings)
+    context.scene.frame_set(17)
+    core = skin(pose_palette(sample(model.takes[0], model.skeleton, 17 / 24), model.skeleton), model.geometry)[0]
+    blender = evaluated_positions(context, mesh, rig)[report.vertex_source]
+    assert np.abs(core - blender).max() < 1e-5
+
+
+def test_more_than_four_influences_kept(clean_blender):
+    rig = build_rig(chain_bones(6))
+    mesh = grid_mesh("Skin", size=(0.5, 0.5, 6.0), segments=(2, 2, 8))
+    skin_to_rig(mesh, rig, max_influences=6, falloff=0.2)
+    model, report = armature_to_model(rig)
+    assert any("more than 4 influences" in w for w in report.warnings)
+    assert model.geometry.extra_joints is not None and model.geometry.extra_joints.shape[1] == 4
+
+
+def test_conversion_leaves_blend_unchanged(clean_blender):
+    rig, mesh = _skinned_rig()
+    rig.pose.bones["b1"].constraints.new("COPY_ROTATION").target = rig  # forces an evaluated bake
+    context = clean_blender
+    context.scene.frame_set(5)
+    before = (_datablock_counts(), context.scene.frame_current, rig.animation_data.action.name)
+    model, report = armature_to_model(rig)
+    assert any("constraint" in w for w in report.warnings) and model.takes[0].metadata["baked"]
+    assert (_datablock_counts(), context.scene.frame_current, rig.animation_data.action.name) == before
+
+
+def test_failed_model_to_scene_removes_everything(clean_blender, monkeypatch):
+    before = _datablock_counts()
+
+    def broken(*args, **kwargs):
+        raise DragonflyError("boom")
+
+    monkeypatch.setattr(core_to_scene, "take_to_action", broken)
+    with pytest.raises(DragonflyError, match="boom"):
+        core_to_scene.model_to_scene(clean_blender, _core_model())
+    assert _datablock_counts() == before
+
+
+def test_import_refuses_unknown_and_corrupt_files(clean_blender, tmp_path):
+    with pytest.raises(DragonflyError, match="cannot import .xyz"):
+        import_file(clean_blender, tmp_path / "model.xyz")
+    with pytest.raises(DragonflyError, match="no such file"):
+        import_file(clean_blender, tmp_path / "missing.dfly")
+    bad = tmp_path / "bad.dfly"
+    bad.write_bytes(b"not a dragonfly file at all" * 10)
+    before = _datablock_counts()
+    with pytest.raises(DragonflyError):
+        import_file(clean_blender, bad)
+    assert _datablock_counts() == before
+
+
+# --- core -> scene ---------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("rest_scale", [(1.0, 1.0, 1.0), (1.5, 0.7, 1.2)], ids=["uniform", "nonuniform_rest_scale"])
+def test_core_to_scene_plays_like_the_core(clean_blender, rest_scale):
+    context = clean_blender
+    model = _core_model(rest_scale)
+    armature = core_to_scene.model_to_scene(context, model)
+    anim = armature.animation_data
+    assert anim.action.name == "walk" and anim.action_slot is not None
+    assert bpy.data.actions["idle"].use_fake_user
+    mesh = next(o for o in bpy.data.objects if o.type == "MESH")
+    assert [g.name for g in mesh.vertex_groups] and mesh.modifiers[0].object == armature
+    diagonal = np.linalg.norm(np.ptp(model.geometry.positions, axis=0))
+    worst = 0.0
+    take = model.takes[0]
+    for frame in (0, 5, 6.5, 12, 17.25, 30, 40):
+        whole = int(np.floor(frame))
+        context.scene.frame_set(whole, subframe=frame - whole)
+        core = skin(pose_palette(sample(take, model.skeleton, frame / 24), model.skeleton), model.geometry)[0]
+        worst = max(worst, np.abs(core - evaluated_positions(context, mesh, armature)).max() / diagonal)
+    record_error(f"core_to_scene:{'uniform' if rest_scale == (1.0, 1.0, 1.0) else 'nonuniform_rest_scale'}", worst)
+    assert worst <= 1e-5
+
+
+def test_core_scene_core_round_trip(clean_blender):
+    context = clean_blender
+    model = _core_model((1.5, 0.7, 1.2))
+    armature = core_to_scene.model_to_scene(context, model)
+    back, report = armature_to_model(armature)
+    assert [t.name for t in back.takes] == ["walk", "idle"]
+    times = np.linspace(-0.2, 2.0, 45)
+    for take in model.takes:
+        err = _pose_error(model, take, back, back.take(take.name), times)
+        assert err <= 1e-6, (take.name, err)
+    # vertices shared by triangles of both materials are split (Blender's materials are per face)
+    assert model.geometry.vertex_count <= back.geometry.vertex_count <= model.geometry.vertex_count + 4
+    source = report.vertex_source
+    assert np.allclose(back.geometry.positions, model.geometry.positions[source], atol=1e-6)
+    def dense(g):
+        out = np.zeros((g.vertex_count, 5))
+        np.add.at(out, (np.arange(g.vertex_count)[:, None].repeat(4, 1), g.joints), g.normalized_weights())
+        return out
+
+    assert np.allclose(dense(back.geometry), dense(model.geometry)[source], atol=1e-6)
+    assert [m.name for m in back.materials] == ["red", "blue"]
+    assert np.mean(back.geometry.material_indices == model.geometry.material_indices[source]) > 0.99
+
+
+def test_pose_armature_sets_a_core_pose(clean_blender):
+    context = clean_blender
+    model = _core_model()
+    armature = core_to_scene.model_to_scene(context, model)
+    armature.animation_data.action = None
+    pose = sample(model.takes[0], model.skeleton, 0.77)
+    core_to_scene.pose_armature(armature, pose, model.skeleton)
+    context.view_layer.update()
+    heads = np.array([armature.pose.bones[n].head for n in model.skeleton.names])
+    assert np.abs(heads - to_root(pose, model.skeleton)[:, :3, 3]).max() < 1e-5
+
+
+def test_take_to_action_overwrites_and_is_bulk(clean_blender):
+    context = clean_blender
+    model = _core_model()
+    armature = core_to_scene.model_to_scene(context, model)
+    action = armature.animation_data.action
+    new = Take("walk", [Track("spine", rotation=Channel([0.0, 2.0], [[0, 0, 0, 1], [0, 0, 0.2, 0.98]]))])
+    core_to_scene.take_to_action(armature, new, model.skeleton, 24.0, action=action)
+    back, _ = armature_to_model(armature, actions=[action], include_geometry=False)
+    assert _pose_error(model, new, back, back.takes[0], np.linspace(0, 2, 9)) < 1e-6
+
+
+# --- .dfly round trip, files and operators ---------------------------------------------------------------------
+
+def _asset(path):
+    full = ASSETS / path
+    if not full.exists():
+        pytest.skip(f"shared asset {path} not found under {ASSETS}")
+    return full
+
+
+def test_dfly_blender_dfly_is_stable(clean_blender, tmp_path):
+    context = clean_blender
+    armature = import_file(context, _asset("gltf/CesiumMan/CesiumMan.glb"))
+    first = tmp_path / "first.dfly"
+    export_file(context, armature, first)
+    model1 = dfly.load(first)
+    context = reset_blender()
+    armature = import_file(context, first)
+    second = tmp_path / "second.dfly"
+    export_file(context, armature, second)
+    model2 = dfly.load(second)
+    context = reset_blender()
+    export_file(context, import_file(context, second), tmp_path / "third.dfly")
+    model3 = dfly.load(tmp_path / "third.dfly")
+    times = np.linspace(0, model1.takes[0].end + 0.5, 40)
+    assert _pose_error(model1, model1.takes[0], model2, model2.takes[0], times) < 1e-6
+    assert _pose_error(model2, model2.takes[0], model3, model3.takes[0], times) < 1e-6
+    assert np.allclose(model1.geometry.positions, model2.geometry.positions, atol=1e-6)
+    assert np.array_equal(model2.geometry.indices, model3.geometry.indices)
+    assert np.allclose(model2.geometry.positions, model3.geometry.positions, atol=1e-6)
+
+
+def test_operators_import_export_headless(clean_blender, tmp_path):
+    from dragonfly_addon.io import operators
+
+    operators.register()
+    try:
+        import_menu = bpy.types.TOPBAR_MT_file_import._dyn_ui_initialize()
+        assert operators._menu_import in import_menu
+        rig, _ = _skinned_rig()
+        clean_blender.view_layer.objects.active = rig
+        path = tmp_path / "rig.dfly"
+        assert bpy.ops.dragonfly.export_dfly(filepath=str(path)) == {"FINISHED"}
+        saved = dfly.load(path)
+        assert saved.skeleton.bone_count == 4 and saved.geometry.vertex_count > 0
+        reset_blender()
+        assert bpy.ops.dragonfly.import_dfly(filepath=str(path)) == {"FINISHED"}
+        assert any(o.type == "ARMATURE" for o in bpy.data.objects)
+        with pytest.raises(RuntimeError, match="no such file"):
+            bpy.ops.dragonfly.import_dfly(filepath=str(tmp_path / "missing.dfly"))
+    finally:
+        operators.unregister()
+
+
+def test_fbx_with_a_light_imports(clean_blender, tmp_path):
+    context = clean_blender
+    rig, _ = _skinned_rig()
+    light = bpy.data.objects.new("Lamp", bpy.data.lights.new("Lamp", "POINT"))
+    context.scene.collection.objects.link(light)
+    path = tmp_path / "with_light.fbx"
+    assert bpy.ops.export_scene.fbx(filepath=str(path), add_leaf_bones=False) == {"FINISHED"}
+    context = reset_blender()
+    if fbx_workaround.needs_workaround():  # the bug is still there: Blender's importer alone fails
+        with pytest.raises(RuntimeError, match="cast_shadow"):
+            bpy.ops.import_scene.fbx(filepath=str(path))
+        context = reset_blender()
+    armature = import_file(context, path)
+    assert armature.type == "ARMATURE" and "Lamp" in bpy.data.lights
+    assert not fbx_workaround.needs_workaround() or "cast_shadow" not in type(
+        bpy.data.lights["Lamp"].cycles).bl_rna.properties.keys()  # patch removed again
+    model, report = armature_to_model(armature)
+    assert model.geometry is not None and model.takes
+
+
+def _validator():
+    candidate = os.environ.get("DRAGONFLY_GLTF_VALIDATOR") or shutil.which("gltf_validator")
+    local = ROOT / ".tools" / "bin" / "gltf_validator"
+    if not candidate and local.exists():
+        candidate = str(local)
+    return candidate
+
+
+@pytest.mark.parametrize("source", ["generated", "gltf/CesiumMan/CesiumMan.glb"])
+def test_exported_gltf_passes_khronos_validator(clean_blender, tmp_path, source):
+    validator = _validator()
+    if not validator:
+        pytest.skip("Khronos glTF-Validator not installed (make tools: npm install --prefix .tools gltf-validator)")
+    context = clean_blender
+    if source == "generated":
+        model = _core_model()
+    else:
+        model, _ = armature_to_model(import_file(context, _asset(source)))
+        context = reset_blender()
+    armature = core_to_scene.model_to_scene(context, model)
+    out = tmp_path / "bridged.glb"
+    export_file(context, armature, out)
+    result = subprocess.run([validator, str(out)], capture_output=True, text=True, timeout=120)
+    report = json.loads(result.stdout)
+    assert report["issues"]["numErrors"] == 0, report["issues"]["messages"][:5]
+    assert result.returncode == 0
+
+
+def test_probe_frames_cover_between_and_past_keys():
+    take = Take("t", [Track("a", translation=Channel([0.0, 1.0], [[0, 0, 0], [1, 0, 0]]))])
+    frames = probe_frames(take, 24.0)
+    assert frames[0] == 0.0 and frames[-1] > 24.0 and any(f != int(f) for f in frames)

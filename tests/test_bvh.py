@@ -126,9 +126,10 @@ def test_rotation_order_is_file_order_intrinsic():
     np.testing.assert_allclose(root.rotation.times, [0.0, 0.5, 1.0])
 
 
-def test_partial_position_channels_keep_the_offset_on_other_axes():
+def test_position_channels_replace_the_offset_as_in_blender():
+    # Blender's importer: location = channels - offset with absent axes read as 0, so the head sits at (0, y, 0)
     take = read_bvh_text(SMALL, "small").takes[0]
-    np.testing.assert_allclose(take.track("root").translation.values, [[1, 10, 3], [1, 11, 3], [1, 12, 3]])
+    np.testing.assert_allclose(take.track("root").translation.values, [[0, 10, 0], [0, 11, 0], [0, 12, 0]])
     assert take.track("arm").translation is None
 
 
@@ -138,9 +139,9 @@ def test_end_sites_skipped_or_kept():
     skeleton = model.skeleton
     assert skeleton.names == ["root", "arm", "arm_end"]
     assert model.takes[0].track("arm_end") is None
-    # at frame 1 every rotation is zero: the end site sits at root(1, 11, 3) + (0, 5, 0) + (0, 2, 0)
+    # at frame 1 every rotation is zero: the end site sits at root (0, 11, 0) + (0, 5, 0) + (0, 2, 0)
     heads = to_root(sample(model.takes[0], skeleton, 0.5), skeleton)[:, :3, 3]
-    np.testing.assert_allclose(heads[2], [1, 18, 3], atol=1e-12)
+    np.testing.assert_allclose(heads[2], [0, 18, 0], atol=1e-12)
 
 
 def test_crlf_and_trailing_blank_lines():
@@ -258,3 +259,40 @@ def test_joint_positions_agree_with_assimp(name, tmp_path):
         # assimp prints 6 significant digits in its JSON; positions reach ~40 units
         np.testing.assert_allclose(ours[:, j], theirs[bone], atol=2e-3, err_msg=bone)
     assert np.ptp(ours[:, 0], axis=0).max() > 0.01  # the frames differ, so the comparison tests the motion
+
+
+# --- Blender's own importer ----------------------------------------------------------------------------------
+
+def blender_heads(path: Path, frames: list[int]) -> dict[str, np.ndarray]:
+    """World-space pose-bone heads (F, 3) per bone after Blender's BVH import (no axis conversion)."""
+    bpy = pytest.importorskip("bpy")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.import_anim.bvh(filepath=str(path), axis_forward="Y", axis_up="Z", global_scale=1.0, frame_start=1)
+    armature = bpy.context.object
+    scene = bpy.context.scene
+    heads: dict[str, list] = {bone.name: [] for bone in armature.pose.bones}
+    for frame in frames:
+        scene.frame_set(frame + 1)
+        for bone in armature.pose.bones:
+            heads[bone.name].append(tuple(armature.matrix_world @ bone.head))
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    return {name: np.array(values) for name, values in heads.items()}
+
+
+@pytest.mark.blender
+@pytest.mark.parametrize("name", [*sorted(CLIPS), "small"])
+def test_joint_positions_agree_with_blender_importer(name, tmp_path):
+    if name == "small":
+        path = tmp_path / "small.bvh"
+        path.write_text(SMALL)
+        frames = [0, 1, 2]
+    else:
+        path = clip(name)
+        frames = [0, 1, CLIPS[name] // 2, CLIPS[name] - 1]
+    theirs = blender_heads(path, frames)
+    model = read_bvh(path)
+    skeleton, take = model.skeleton, model.takes[0]
+    ours = to_root(sample(take, skeleton, np.array(frames) * take.metadata["frame_time"]), skeleton)[..., :3, 3]
+    assert set(theirs) == set(skeleton.names)
+    for j, bone in enumerate(skeleton.names):
+        np.testing.assert_allclose(ours[:, j], theirs[bone], atol=1e-4, err_msg=bone)  # Blender works in float32

@@ -5,8 +5,9 @@ Conventions, chosen to match Blender's own BVH importer and assimp:
 - ``OFFSET`` is the joint's rest translation relative to its parent; rest rotations are identity.
 - Rotation channels (degrees) compose in the order they are listed, as intrinsic rotations: for
   ``Zrotation Xrotation Yrotation`` the local rotation is ``R = Rz @ Rx @ Ry`` acting on column vectors.
-- Position channels *replace* the offset on the axes they name (an axis without a channel keeps the offset's
-  value); such joints get a translation channel, every other joint a rotation channel only.
+- Position channels *replace* the offset: the joint's translation is the channel values, and an axis without a
+  channel is 0 (Blender's importer does exactly this; assimp ignores incomplete position channels). Such joints
+  get a translation channel, every other joint a rotation channel only.
 - Key ``i`` is at ``i * Frame Time`` seconds; every channel is ``LINEAR``; quaternions are made sign-continuous.
 - ``End Site`` blocks are skipped by default (they carry no channels); with ``end_sites=True`` each becomes a
   bone named ``"<parent>_end"`` with no track, so tools can see where the last bone ends.
@@ -141,7 +142,7 @@ def read_bvh_text(text: str, name: str = "bvh", end_sites: bool = False, source:
         positions = [k for k, c in enumerate(joint.channels) if c.endswith("position")]
         rotations = [k for k, c in enumerate(joint.channels) if c.endswith("rotation")]
         if positions:
-            moved = np.broadcast_to(joint.offset, (frames, 3)).copy()
+            moved = np.zeros((frames, 3))
             for k in positions:
                 moved[:, "XYZ".index(axes[k])] = block[:, k]
             translation = Channel(times, moved, Interpolation.LINEAR)

@@ -508,6 +508,17 @@ def test_good_input_reads():
     ("  0;1;0;;", "  0;1;zero;;", r"line 9: unexpected 'zero': not a number"),
     ("  0;1;0;;", "  0;1;+-0;;", r"line 9: expected a number, found '\+-'"),
     ("Mesh M {", "42;\nMesh M {", r"line 5: data outside any object"),
+    ("  0;1;0;;", "  0;1;1e309;;", r"line 9: '1e309' is not a finite number"),
+    ("  SkinWeights {", "  MeshNormals { 1; 0;0;1;; 1; 4;0,0,0,0;; }\n  SkinWeights {",
+     r"line 12: MeshNormals: face #0 has 4 normals for 3 vertices"),
+    ("  SkinWeights {", "  MeshNormals { 1; 0;0;1;; 1; 3;0,0,1;; }\n  SkinWeights {",
+     r"line 12: MeshNormals: normal face #0 refers to vertex 1, out of range \[0, 1\)"),
+    ("  SkinWeights {", "  MeshTextureCoords { 2; 0;0;, 1;1;; }\n  SkinWeights {",
+     r"line 12: MeshTextureCoords: has 2 texture coordinates for 3 vertices"),
+    ("  SkinWeights {", "  MeshMaterialList { 1; 1; 3;; Material { 1;1;1;1;; 0; 0;0;0;; 0;0;0;; } }\n  SkinWeights {",
+     r"line 12: MeshMaterialList: face material index #0 is 3, out of range \[0, 1\)"),
+    ("    1,0,0,0,0,1,0,0,0,0,1,0,0,0,0,1;;", "    0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,1;;",
+     r"line 13: .*inverse bind matrix is singular"),
 ])
 def test_corruption_is_refused_with_line(old, new, pattern):
     assert old in GOOD
@@ -597,3 +608,35 @@ def test_cli_info_reads_x(tmp_path):
     done = subprocess.run([sys.executable, "-m", "dragonfly_addon.core.cli", "info", str(bad)],
                           check=False, capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
     assert done.returncode != 0 and "bad.x: line 2: unbalanced braces" in done.stderr
+
+
+def test_mutated_text_only_ever_raises_format_errors():
+    """Random edits of valid files either read or raise DragonflyFormatError: never another exception."""
+    import random
+    import warnings
+
+    seeds = [GOOD, TOLERANT, dx.write_x_text(generated_model())]
+    pieces = list("{};,\"<>0123456789.-+e #/\nabc") + ["Frame", "Mesh", "SkinWeights", "AnimationKey", "template",
+                                                         "{ }", "-1", "1e309", "nan", "99999999", "4;"]
+    rng = random.Random(2026)
+    outcomes = {"read": 0, "refused": 0}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no numpy warnings either
+        for _ in range(600):
+            text = rng.choice(seeds)
+            for _ in range(rng.randint(1, 4)):
+                p = rng.randrange(16, len(text))
+                op = rng.random()
+                if op < 0.33:
+                    text = text[:p] + text[p + rng.randint(1, 8):]
+                elif op < 0.66:
+                    text = text[:p] + rng.choice(pieces) + text[p:]
+                else:
+                    text = text[:p] + rng.choice(pieces) + text[p + 1:]
+            try:
+                dx.read_x_text(text, strict=rng.random() < 0.5)
+                outcomes["read"] += 1
+            except DragonflyFormatError as exc:
+                assert "line " in str(exc)
+                outcomes["refused"] += 1
+    assert outcomes["read"] > 50 and outcomes["refused"] > 300

@@ -174,9 +174,16 @@ class _Context:
         with warnings.catch_warnings():
             warnings.simplefilter("error")
             try:
-                return np.fromstring(chunk, sep=" ")
+                values = np.fromstring(chunk, sep=" ")
             except (DeprecationWarning, ValueError):
-                pass
+                values = None
+        if values is not None:
+            bad = np.flatnonzero(~np.isfinite(values))
+            if len(bad) == 0:
+                return values
+            for k, m in enumerate(_FIELD_RE.finditer(self.text, start, end)):
+                if k == bad[0]:
+                    raise self.error(m.start(), f"{m.group(0)[:40]!r} is not a finite number")
         for m in _FIELD_RE.finditer(self.text, start, end):
             try:
                 float(m.group(0))
@@ -578,7 +585,8 @@ def _read_take(ctx: _Context, obj: _Object, name: str, ticks: float, bones: set[
         for key in anim.objects("animationkey"):
             key_type, times, values, cur, first = _read_key_block(ctx, key, ticks)
             if key_type in (3, 4):
-                t, r, s = decompose(matrix_from_x(values))
+                with np.errstate(divide="ignore", invalid="ignore"):  # singular keys fail validation below
+                    t, r, s = decompose(matrix_from_x(values))
                 parts = {"translation": t, "rotation": r, "scale": s}
             elif key_type == 0:
                 parts = {"rotation": quat_wxyz_from_x(values)}
@@ -715,7 +723,8 @@ def _build_model(ctx: _Context, root: _Object, name: str) -> AnimatedModel:
                 phantom[skin.bone] = skin.offset
     if not names:
         names, parents, matrices = ["root"], [-1], [np.eye(4)]
-    t, r, s = decompose(np.array(matrices))
+    with np.errstate(divide="ignore", invalid="ignore"):  # singular frames are refused just below
+        t, r, s = decompose(np.array(matrices))
     try:
         skeleton = Skeleton(names, np.array(parents), t, r, s)
     except DragonflyError as exc:

@@ -209,6 +209,22 @@ def test_file_load_ends_loop_and_threads(registered, tmp_path):
     assert bridge.stop_all() == []
 
 
+def test_blender_cancelling_the_operator_ends_loop_and_threads(registered, tmp_path):
+    """Without the load_pre handler, the file load reaches the operator only as Blender's cancel()."""
+    path = str(tmp_path / "empty.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.app.handlers.load_pre.remove(bridge._on_load_pre)
+    try:
+        assert bridge.ensure_loop(bpy.context)
+        loop = bridge._bridge.loop
+        worker = bridge.start_thread(Thread("compute"))
+        bpy.ops.wm.open_mainfile(filepath=path)
+        assert loop.ended and not bridge.loop_running()
+        assert not worker.is_alive and runtime_threads() == []
+    finally:
+        bpy.app.handlers.load_pre.append(bridge._on_load_pre)
+
+
 def test_unregister_stops_everything(registered):
     assert bridge.ensure_loop(bpy.context)
     loop = bridge._bridge.loop

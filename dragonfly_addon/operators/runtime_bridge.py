@@ -312,6 +312,10 @@ class DRAGONFLY_OT_runtime_loop(bpy.types.Operator):
         return self._loop.on_event(context, event.type)
 
     def cancel(self, context):
+        # Blender cancels a modal operator when its window or file goes away: nobody would drain the main
+        # thread's queue any more, so the workers feeding it stop too.
+        if not self._loop.ended:
+            stop_all()
         self._loop.end()
 
 

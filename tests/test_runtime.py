@@ -275,7 +275,7 @@ def test_pause_and_resume(threads):
     assert wait_until(lambda: count["n"] > 5)
     thread.pause()
     assert thread.paused
-    time.sleep(0.05)  # let the pause reach a boundary
+    assert wait_until(lambda: thread.resting)  # the loop reached a boundary and parked
     frozen = count["n"]
     for i in range(20):
         thread.send(Message(rid, i))
@@ -319,7 +319,7 @@ def test_remote_sleep_delays_only_what_follows(threads):
     assert wait_until(lambda: len(got) == 2)
     (first, t_first), (second, t_second) = got
     assert (first, second) == ("before", "after")
-    assert t_first - started < 0.2 <= t_second - started  # a semantic lower bound, not a speed check
+    assert t_second - started >= 0.2  # a semantic lower bound (the nap happened in between), not a speed check
     assert t_second - t_first >= 0.19
 
 

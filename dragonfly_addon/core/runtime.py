@@ -263,6 +263,7 @@ class Thread:
         self._finished = threading.Event()
         self._next_pass = 0.0
         self._warned_rids: set[int] = set()
+        self._in_rest = False
 
     def __repr__(self) -> str:
         return f"Thread({self.name!r}, {self._state.value})"
@@ -306,6 +307,11 @@ class Thread:
     @property
     def paused(self) -> bool:
         return self._paused
+
+    @property
+    def resting(self) -> bool:
+        """True while the loop is parked in a sleep or pause (not merely asked to be)."""
+        return self._in_rest
 
     @property
     def workers(self) -> list[Worker]:
@@ -558,7 +564,9 @@ class Thread:
             else:
                 timeout = min(IDLE_TIMEOUT, self._sleep_until - started)
             if timeout > 0 and not self._stop_requested:
+                self._in_rest = True
                 self._cond.wait(timeout)
+                self._in_rest = False
             if self._sleep_until and time.perf_counter() >= self._sleep_until:
                 self._sleep_until = 0.0
             self.stats.idle_seconds += time.perf_counter() - started

@@ -21,10 +21,10 @@ except ImportError:
     print("bench_bridge: bpy not available, skipped")
     raise SystemExit(0) from None
 
-from dragonfly_addon.core import AnimatedModel, Channel, Geometry, Material, Skeleton, Take, Track  # noqa: E402
-from dragonfly_addon.core.transforms import euler_to_quat  # noqa: E402
-from dragonfly_addon.io.core_to_scene import model_to_scene  # noqa: E402
-from dragonfly_addon.io.scene_to_core import armature_to_model  # noqa: E402
+from dragonfly_addon.core import AnimatedModel, Channel, Geometry, Material, Skeleton, Take, Track
+from dragonfly_addon.core.transforms import euler_to_quat
+from dragonfly_addon.io.core_to_scene import model_to_scene
+from dragonfly_addon.io.scene_to_core import armature_to_model
 
 CHAINS, LINKS, GRID, FRAMES, FPS = 8, 8, 317, 250, 24.0
 

@@ -201,7 +201,7 @@ def probe_frames(take, fps, extra=2.5):
     span = max(last - first, 1.0)
     frames = [first, first + span * 0.137, first + span * 0.5, first + span * 0.5 + 0.5, first + span * 0.77 + 0.33,
               last, last + extra]
-    return sorted(set(round(f, 6) for f in frames))
+    return sorted({round(f, 6) for f in frames})
 
 
 def record_error(name: str, value: float, **extra) -> None:

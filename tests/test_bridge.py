@@ -14,20 +14,39 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from blender_fixtures import (  # noqa: E402
-    ASSETS, build_rig, chain_bones, clean_blender, evaluated_positions, grid_mesh, key_pose, probe_frames,
-    record_error, reset_blender, skin_to_rig,
+from blender_fixtures import (
+    ASSETS,
+    build_rig,
+    chain_bones,
+    clean_blender,
+    evaluated_positions,
+    grid_mesh,
+    key_pose,
+    probe_frames,
+    record_error,
+    reset_blender,
+    skin_to_rig,
 )
 
-from dragonfly_addon.core import (  # noqa: E402
-    AnimatedModel, Channel, Geometry, Interpolation, Material, Skeleton, Take, Track, dfly, pose_palette, sample,
-    skin, to_root,
+from dragonfly_addon.core import (
+    AnimatedModel,
+    Channel,
+    Geometry,
+    Interpolation,
+    Material,
+    Skeleton,
+    Take,
+    Track,
+    dfly,
+    pose_palette,
+    sample,
+    skin,
+    to_root,
 )
-from dragonfly_addon.core.errors import DragonflyError  # noqa: E402
-from dragonfly_addon.io import export_file, import_file  # noqa: E402
-from dragonfly_addon.io import core_to_scene, fbx_workaround  # noqa: E402
-from dragonfly_addon.io.blender_math import wxyz_to_xyzw, xyzw_to_wxyz  # noqa: E402
-from dragonfly_addon.io.scene_to_core import armature_to_model, find_armature  # noqa: E402
+from dragonfly_addon.core.errors import DragonflyError
+from dragonfly_addon.io import core_to_scene, export_file, fbx_workaround, import_file
+from dragonfly_addon.io.blender_math import wxyz_to_xyzw, xyzw_to_wxyz
+from dragonfly_addon.io.scene_to_core import armature_to_model, find_armature
 
 __all__ = ["clean_blender"]
 pytestmark = pytest.mark.blender
@@ -156,7 +175,7 @@ def test_mesh_without_weights_and_zero_weight_vertices(clean_blender):
     take = model.takes[0]
     context.scene.frame_set(10)
     core = skin(pose_palette(sample(take, model.skeleton, 10 / 24), model.skeleton), model.geometry)[0]
-    for m, obj in enumerate((bpy.data.objects[n] for n in report.meshes)):
+    for m, obj in enumerate(bpy.data.objects[n] for n in report.meshes):
         rows = report.vertex_object == m
         blender = evaluated_positions(context, obj, rig)[report.vertex_source[rows]]
         assert np.abs(core[rows] - blender).max() < 1e-5
@@ -189,7 +208,7 @@ def test_more_than_four_influences_kept(clean_blender):
 
 
 def test_conversion_leaves_blend_unchanged(clean_blender):
-    rig, mesh = _skinned_rig()
+    rig, _ = _skinned_rig()
     rig.pose.bones["b1"].constraints.new("COPY_ROTATION").target = rig  # forces an evaluated bake
     context = clean_blender
     context.scene.frame_set(5)
@@ -350,7 +369,7 @@ def test_operators_import_export_headless(clean_blender, tmp_path):
 
 def test_fbx_with_a_light_imports(clean_blender, tmp_path):
     context = clean_blender
-    rig, _ = _skinned_rig()
+    _skinned_rig()
     light = bpy.data.objects.new("Lamp", bpy.data.lights.new("Lamp", "POINT"))
     context.scene.collection.objects.link(light)
     path = tmp_path / "with_light.fbx"
@@ -363,8 +382,8 @@ def test_fbx_with_a_light_imports(clean_blender, tmp_path):
     armature = import_file(context, path)
     assert armature.type == "ARMATURE" and "Lamp" in bpy.data.lights
     assert not fbx_workaround.needs_workaround() or "cast_shadow" not in type(
-        bpy.data.lights["Lamp"].cycles).bl_rna.properties.keys()  # patch removed again
-    model, report = armature_to_model(armature)
+        bpy.data.lights["Lamp"].cycles).bl_rna.properties  # patch removed again
+    model, _ = armature_to_model(armature)
     assert model.geometry is not None and model.takes
 
 
@@ -390,7 +409,7 @@ def test_exported_gltf_passes_khronos_validator(clean_blender, tmp_path, source)
     armature = core_to_scene.model_to_scene(context, model)
     out = tmp_path / "bridged.glb"
     export_file(context, armature, out)
-    result = subprocess.run([validator, str(out)], capture_output=True, text=True, timeout=120)
+    result = subprocess.run([validator, str(out)], capture_output=True, text=True, timeout=120, check=False)
     report = json.loads(result.stdout)
     assert report["issues"]["numErrors"] == 0, report["issues"]["messages"][:5]
     assert result.returncode == 0

@@ -17,14 +17,25 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from blender_fixtures import (  # noqa: E402
-    ASSETS, build_rig, chain_bones, clean_blender, evaluated_positions, grid_mesh, key_pose, parity_error,
-    pose_heads_tails, record_error, set_interpolation, skin_to_rig, probe_frames,
+from blender_fixtures import (
+    ASSETS,
+    build_rig,
+    chain_bones,
+    clean_blender,
+    evaluated_positions,
+    grid_mesh,
+    key_pose,
+    parity_error,
+    pose_heads_tails,
+    probe_frames,
+    record_error,
+    set_interpolation,
+    skin_to_rig,
 )
 
-from dragonfly_addon.core import sample, to_root  # noqa: E402
-from dragonfly_addon.io import import_file  # noqa: E402
-from dragonfly_addon.io.scene_to_core import armature_to_model  # noqa: E402
+from dragonfly_addon.core import sample, to_root
+from dragonfly_addon.io import import_file
+from dragonfly_addon.io.scene_to_core import armature_to_model
 
 __all__ = ["clean_blender"]
 TOLERANCE = 1e-5  # of the bounding-box diagonal

@@ -19,8 +19,7 @@ import numpy as np
 from ..core import AnimatedModel, Interpolation, LocalPose, Skeleton, Take
 from ..core.errors import DragonflyError
 from ..core.pose import bind_pose
-from ..core.transforms import (compose, decompose, quat_conjugate, quat_multiply, quat_rotate, quat_to_euler,
-                               slerp)
+from ..core.transforms import compose, decompose, quat_conjugate, quat_multiply, quat_rotate, quat_to_euler, slerp
 from .blender_math import matrices_from_blender_buffer, xyzw_to_wxyz
 
 _CONSTANT, _LINEAR, _BEZIER = 0, 1, 2
@@ -198,11 +197,11 @@ def take_to_action(armature_obj, take: Take, skeleton: Skeleton, fps: float, *, 
                 frames, values, in_t, out_t, interp = _channel_keys(channel, fps, slerp_tolerance, kind == "rotation")
             if kind == "translation":
                 basis = _to_basis_translation(values, rest_t[bone], rest_q[bone])
-                tangent = (lambda v: quat_rotate(quat_conjugate(rest_q[bone]), v))
+                tangent = (lambda v, q=rest_q[bone]: quat_rotate(quat_conjugate(q), v))
                 identity = np.zeros(3)
             elif kind == "rotation":
                 basis = _to_basis_rotation(values, rest_q[bone])
-                tangent = (lambda v: quat_multiply(quat_conjugate(rest_q[bone]), v))
+                tangent = (lambda v, q=rest_q[bone]: quat_multiply(quat_conjugate(q), v))
                 identity = np.array([0.0, 0.0, 0.0, 1.0])
             else:
                 basis = np.asarray(values, dtype=np.float64)
@@ -422,7 +421,7 @@ def model_to_scene(context, model: AnimatedModel, *, name: str | None = None, co
     before = {kind: set(getattr(bpy.data, kind)) for kind in ("objects", "armatures", "meshes", "materials",
                                                              "actions", "images")}
     try:
-        armature_obj, previous_active = _build_armature(context, model, name, collection, warnings)
+        armature_obj, _ = _build_armature(context, model, name, collection, warnings)
         materials = _build_materials(model)
         if model.geometry is not None and model.geometry.vertex_count:
             _build_mesh(context, model, armature_obj, f"{name}_mesh", collection, materials)

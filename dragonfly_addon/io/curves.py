@@ -38,7 +38,7 @@ class CurveData:
     fcurve: object = None  #: the bpy F-curve, for ``evaluate`` of segments numpy cannot do
 
     @classmethod
-    def from_fcurve(cls, fcurve) -> "CurveData":
+    def from_fcurve(cls, fcurve) -> CurveData:
         points = fcurve.keyframe_points
         count = len(points)
         co = np.empty(2 * count, dtype=np.float32)
@@ -55,7 +55,7 @@ class CurveData:
                    fcurve.extrapolation == "LINEAR", any(not m.mute for m in fcurve.modifiers), fcurve)
 
     @classmethod
-    def constant(cls, value: float) -> "CurveData":
+    def constant(cls, value: float) -> CurveData:
         """A single-key curve holding ``value`` (for channels the action does not animate)."""
         one = np.zeros((1, 2))
         return cls(np.zeros(1), np.array([float(value)]), one, one, np.array([LINEAR], dtype=np.int32))

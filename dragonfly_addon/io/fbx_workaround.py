@@ -23,7 +23,7 @@ def _cycles_light_settings():
 
 def needs_workaround() -> bool:
     cls = _cycles_light_settings()
-    return cls is not None and "cast_shadow" not in cls.bl_rna.properties.keys()
+    return cls is not None and "cast_shadow" not in cls.bl_rna.properties
 
 
 @contextlib.contextmanager
@@ -32,7 +32,7 @@ def fbx_light_workaround():
     import bpy
 
     cls = _cycles_light_settings()
-    patched = cls is not None and "cast_shadow" not in cls.bl_rna.properties.keys()
+    patched = cls is not None and "cast_shadow" not in cls.bl_rna.properties
     if patched:
         cls.cast_shadow = bpy.props.BoolProperty(name="Cast Shadow (Dragonfly FBX import workaround)")
     try:

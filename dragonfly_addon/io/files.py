@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import contextlib
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from ..core.errors import DragonflyError
 from .fbx_workaround import fbx_light_workaround
@@ -188,7 +188,7 @@ def _export_bvh(context, armature_obj, path):
     start, end = context.scene.frame_start, context.scene.frame_end
     if anim is not None and anim.action is not None:
         first, last = anim.action.frame_range
-        start, end = int(first), int(round(last))
+        start, end = int(first), round(last)
     with _selected(context, armature_obj):
         result = bpy.ops.export_anim.bvh(filepath=path, frame_start=start, frame_end=max(end, start + 1))
     _check(result, "BVH", path)

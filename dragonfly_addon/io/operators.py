@@ -26,7 +26,7 @@ class DRAGONFLY_OT_import_dfly(bpy.types.Operator, ImportHelper):
 
     bl_idname = "dragonfly.import_dfly"
     bl_label = "Import Dragonfly (.dfly)"
-    bl_options = {"REGISTER", "UNDO", "PRESET"}
+    bl_options = {"REGISTER", "UNDO", "PRESET"}  # noqa: RUF012 (Blender API)
 
     filename_ext = ".dfly"
     filter_glob: StringProperty(name="File Filter", description="Files shown in the browser",
@@ -47,7 +47,7 @@ class DRAGONFLY_OT_export_dfly(bpy.types.Operator, ExportHelper):
 
     bl_idname = "dragonfly.export_dfly"
     bl_label = "Export Dragonfly (.dfly)"
-    bl_options = {"REGISTER"}
+    bl_options = {"REGISTER"}  # noqa: RUF012 (Blender API)
 
     filename_ext = ".dfly"
     filter_glob: StringProperty(name="File Filter", description="Files shown in the browser",

@@ -521,7 +521,7 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
         bone = index[name]
         base = f'pose.bones["{bpy.utils.escape_identifier(name)}"]'
 
-        def get(prop, count):
+        def get(prop, count, base=base):
             found = [curves.get((f"{base}.{prop}", i)) for i in range(count)]
             return [fc.CurveData.from_fcurve(c) if c is not None else None for c in found]
 

@@ -144,8 +144,11 @@ def _normalise_take(take: Take, skeleton: Skeleton) -> EditTake:
 
 
 def _to_core_take(edit: EditTake, skeleton: Skeleton, values: LocalPose, name: str | None = None,
-                  bones=None, tangents: bool = True) -> Take:
-    """Core take of key values (K, J) with the take's channel masks and modes (only ``bones`` if given)."""
+                  bones=None, tangents: bool = True, columns: dict | None = None) -> Take:
+    """Core take of key values (K, J) with the take's channel masks and modes (only ``bones`` if given).
+
+    ``columns`` maps a bone to its column of ``values`` when ``values`` holds only some bones.
+    """
     tracks = []
     chosen = range(skeleton.bone_count) if bones is None else bones
     for bone in chosen:
@@ -161,7 +164,8 @@ def _to_core_take(edit: EditTake, skeleton: Skeleton, values: LocalPose, name: s
             if mode == Interpolation.CUBICSPLINE:
                 kwargs = {"in_tangents": _delta_tangent(edit, edit.in_tangents[name_c], c, bone),
                           "out_tangents": _delta_tangent(edit, edit.out_tangents[name_c], c, bone)}
-            channels[kind] = Channel(edit.times, getattr(values, name_c)[:, bone], mode, **kwargs)
+            column = bone if columns is None else columns[bone]
+            channels[kind] = Channel(edit.times, getattr(values, name_c)[:, column], mode, **kwargs)
         if channels:
             tracks.append(Track(skeleton.names[bone], **channels))
     return Take(name or edit.name, tracks, edit.start, edit.duration, edit.loop, dict(edit.metadata))
@@ -292,8 +296,10 @@ class ModelAdapter:
         """``original (+) delta`` as a core take (only ``bones``' tracks when given; the full take is cached)."""
         if bones is not None:
             edit = self.edit_take(take)
-            return _to_core_take(edit, self.skeleton, edit.playing(),
-                                 bones=[self.bone_index(b) for b in bones])
+            chosen = [self.bone_index(b) for b in bones]
+            values = combine(edit.original[:, chosen], edit.delta[:, chosen])  # only those bones' columns
+            return _to_core_take(edit, self.skeleton, values, bones=chosen,
+                                 columns={bone: i for i, bone in enumerate(chosen)})
         return self._cached(take, "playing", lambda e: _to_core_take(e, self.skeleton, e.playing()))
 
     def playing_takes(self) -> list[Take]:

@@ -17,9 +17,11 @@ import bpy
 import numpy as np
 
 from ..core.adapter import ModelAdapter, decode_skeleton, decode_take, encode_delta, encode_skeleton, encode_take
+from ..core.animation import Take, Track
 from ..core.errors import DragonflyEditError, DragonflyError
 from ..core.picking import pick
 from ..core.pose import rest_to_root, to_root
+from ..core.skeleton import Skeleton
 from ..core.transforms import quat_to_euler
 
 _cache: dict[str, ModelAdapter] = {}
@@ -93,7 +95,8 @@ def store(obj, adapter: ModelAdapter, takes=None, *, deltas_only: bool = False) 
         existing = {t.take_name: t for t in state.takes}
         for name in names:
             item = existing.get(name)
-            if item is None:
+            new = item is None
+            if new:
                 item = state.takes.add()
                 item.take_name = name
                 item.name = name
@@ -102,7 +105,7 @@ def store(obj, adapter: ModelAdapter, takes=None, *, deltas_only: bool = False) 
             if name not in chosen:
                 continue
             edit = adapter.edit_take(name)
-            if not deltas_only or not item.original:
+            if new or not deltas_only:  # (reading item.original would copy the whole blob: avoid it)
                 item.original = base64.b64encode(encode_take(edit, with_delta=False)).decode("ascii")
                 _mirror_keyframes(item, edit.times, state.fps)
             item.delta = base64.b64encode(encode_delta(edit)).decode("ascii")
@@ -165,6 +168,74 @@ def write_actions(obj, adapter: ModelAdapter, takes, *, progress=None) -> None:
             progress(i + 1, len(takes))
 
 
+_PROPERTIES = {"translation": ("location",), "rotation": ("rotation_quaternion", "rotation_euler",
+                                                             "rotation_axis_angle"), "scale": ("scale",)}
+
+
+def write_bone_channels(obj, adapter: ModelAdapter, take: str, bone: str, kinds=("translation", "rotation", "scale"),
+                        ) -> bool:
+    """Rewrite only ``bone``'s F-curves of ``kinds`` in the take's action (the fast path of a transform edit).
+
+    The bridge's ``take_to_action`` writes a one-track take into a scratch action (so every conversion -- rest
+    space, quaternion hemispheres, interpolation, Bezier handles -- is the bridge's own), then those curves are
+    copied into the take's action, replacing the bone's curves of those channels. Other bones' curves are left as
+    they are: they already play the adapter's animation (a take the adapter has not touched plays the original).
+    Returns False (nothing written) when the take has no action yet; the caller then writes the whole take.
+    """
+    from ..io import core_to_scene
+
+    action = take_action(obj, take)
+    if action is None:
+        return False
+    partial = adapter.playing_take(take, bones=[bone])
+    if partial.tracks:  # only the channels being rewritten
+        track = partial.tracks[0]
+        channels = {kind: getattr(track, kind) for kind in kinds if getattr(track, kind) is not None}
+        partial = Take(partial.name, [Track(bone, **channels)] if channels else [], partial.start, partial.duration,
+                       partial.loop)
+    # The bone and its parent are all the bridge needs to convert the bone's keys into Blender's rest space.
+    skeleton = adapter.skeleton
+    index = skeleton.index(bone)
+    parent = int(skeleton.parents[index])
+    keep = [index] if parent < 0 else [parent, index]
+    local = Skeleton([skeleton.names[i] for i in keep], np.array([-1, 0][:len(keep)]),
+                     skeleton.rest_translations[keep], skeleton.rest_rotations[keep], skeleton.rest_scales[keep],
+                     skeleton.inverse_bind[keep])
+    scratch = bpy.data.actions.new("dragonfly scratch")
+    try:
+        core_to_scene.take_to_action(obj, partial, local, obj.dragonfly.fps, action=scratch, slerp_tolerance=None)
+        source = core_to_scene._channelbag_for(scratch, core_to_scene._slot_for(scratch, obj))
+        target = core_to_scene._channelbag_for(action, core_to_scene._slot_for(action, obj))
+        base = f'pose.bones["{bpy.utils.escape_identifier(bone)}"]'
+        paths = [f"{base}.{prop}" for kind in kinds for prop in _PROPERTIES[kind]]
+        for path in paths:
+            for component in range(4):
+                curve = target.fcurves.find(path, index=component)
+                if curve is not None:
+                    target.fcurves.remove(curve)
+        for curve in source.fcurves:
+            if curve.data_path in paths:
+                _copy_curve(curve, target, bone)
+    finally:
+        bpy.data.actions.remove(scratch)
+    action.update_tag()
+    return True
+
+
+def _copy_curve(curve, bag, group: str) -> None:
+    points = curve.keyframe_points
+    count = len(points)
+    copy = bag.fcurves.new(curve.data_path, index=curve.array_index, group_name=group)
+    copy.keyframe_points.add(count)
+    for name, width, dtype in (("co", 2, np.float32), ("handle_left", 2, np.float32),
+                               ("handle_right", 2, np.float32), ("interpolation", 1, np.int32),
+                               ("handle_left_type", 1, np.int32), ("handle_right_type", 1, np.int32)):
+        buffer = np.empty(count * width, dtype=dtype)
+        points.foreach_get(name, buffer)
+        copy.keyframe_points.foreach_set(name, buffer)
+    copy.update()
+
+
 def show_active_take(obj, adapter: ModelAdapter) -> None:
     """Assign the active take's action to the armature (slot included) so Blender plays it."""
     action = take_action(obj, adapter.active_take)
@@ -178,7 +249,7 @@ def show_active_take(obj, adapter: ModelAdapter) -> None:
     if getattr(ad, "action_slot", None) is None and len(action.slots):
         suitable = list(getattr(ad, "action_suitable_slots", [])) or list(action.slots)
         ad.action_slot = suitable[0]
-    obj.update_tag(refresh={"OBJECT", "DATA", "TIME"})
+    obj.update_tag(refresh={"OBJECT", "DATA", "TIME"})  # re-evaluate the animation with the rewritten curves
 
 
 def active_take_changed(context, obj, state) -> None:
@@ -228,17 +299,20 @@ def resolve_bone(obj, bone: str) -> str:
 
 # ------------------------------------------------------------------------------------------- edits
 
-def run_edit(context, obj, take: str, operation, *, structure: bool) -> ModelAdapter:
+def run_edit(context, obj, take: str, operation, *, structure: bool, bone: str | None = None,
+             kinds=("translation", "rotation", "scale")) -> ModelAdapter:
     """Apply ``operation(adapter, take)`` and write the result into the take's action and the .blend.
 
-    ``operation`` returns the names of the takes it changed (None: just ``take``).
+    ``operation`` returns the names of the takes it changed (None: just ``take``). A transform edit names its
+    ``bone`` (and channel ``kinds``), so only that bone's curves are rewritten.
     """
     adapter = load_adapter(obj)
     name = resolve_take(adapter, take)
     result = operation(adapter, name)
     try:
         changed = [name] if result is None else list(result)
-        write_actions(obj, adapter, [n for n in changed if adapter.has_take(n)])
+        if structure or bone is None or not write_bone_channels(obj, adapter, name, bone, kinds):
+            write_actions(obj, adapter, [n for n in changed if adapter.has_take(n)])
         store(obj, adapter, changed, deltas_only=not structure)
         show_active_take(obj, adapter)
     except Exception:
@@ -255,7 +329,8 @@ def transform_bone(context, obj, kind: str, value, *, take: str = "", bone: str 
 
     def operation(adapter, name):
         getattr(adapter, kind)(name, bone_name, at, value, relative=relative)
-    run_edit(context, obj, take, operation, structure=False)
+    channel = {"rotate": "rotation", "translate": "translation", "scale": "scale"}[kind]
+    run_edit(context, obj, take, operation, structure=False, bone=bone_name, kinds=(channel,))
     return f"{kind} {bone_name!r} at t={at:.4g}s"
 
 
@@ -265,7 +340,7 @@ def reset_bone(context, obj, *, take: str = "", bone: str = "", time: float = -1
 
     def operation(adapter, name):
         adapter.reset(name, bone_name, at)
-    run_edit(context, obj, take, operation, structure=False)
+    run_edit(context, obj, take, operation, structure=False, bone=bone_name)
     return f"reset {bone_name!r}" + ("" if at is None else f" at t={at:.4g}s")
 
 

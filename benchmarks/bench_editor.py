@@ -1,0 +1,149 @@
+"""Editor speed: one edit operator (rotate one bone at one key-frame, written into the take's action) in Blender.
+
+Scene: a 64-bone armature (a branching tree) with 10 takes (actions) of 250 frames, every bone keyed at every frame
+(translation, rotation, scale: 160 000 keys per take), built with the bridge (``core_to_scene.model_to_scene``).
+Measured in the same run:
+
+- ``dragonfly.rotate_bone`` called as a script does (``bpy.ops``, with its undo push, the adapter edit, the action
+  write and the .blend state write), ms per call, at random bones and key-frames of the active take;
+- the same edit without the undo push (what a redo-panel tweak or a panel field costs before Blender's undo step);
+- the baseline: re-importing and re-writing the edited action (``scene_to_core.action_to_take`` +
+  ``core_to_scene.take_to_action`` of the whole take), what an editor without an adapter would do per edit;
+- ``dragonfly.edit_begin`` (snapshot of the 10 actions) and ``dragonfly.apply`` (all 10 takes) once each.
+
+Target (issue 5): an edit under 16 ms (one frame at 60 fps). The machine is shared: each figure is the median of
+the repeats, with the best also printed.
+
+Run: ``python benchmarks/bench_editor.py [--repeats N] [--bones 64] [--takes 10] [--frames 250]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dragonfly_addon.core import AnimatedModel, Channel, Skeleton, Take, Track  # noqa: E402
+from dragonfly_addon.core.transforms import euler_to_quat  # noqa: E402
+
+
+def make_model(bones: int, takes: int, frames: int, fps: float, seed: int = 0) -> AnimatedModel:
+    """A branching tree of ``bones`` bones, ``takes`` takes keyed at every one of ``frames`` frames."""
+    rng = np.random.default_rng(seed)
+    parents = np.array([-1] + [int(rng.integers(max(0, i - 4), i)) for i in range(1, bones)])
+    rest_t = np.zeros((bones, 3))
+    rest_t[1:, 2] = rng.uniform(0.2, 0.5, bones - 1)
+    rest_t[1:, 0] = rng.uniform(-0.1, 0.1, bones - 1)
+    skeleton = Skeleton([f"bone{i:02d}" for i in range(bones)], parents, rest_translations=rest_t)
+    times = np.arange(frames) / fps
+    out = []
+    for t in range(takes):
+        phase = rng.uniform(0, 2 * np.pi, (bones, 3))
+        angles = 0.3 * np.sin(2 * np.pi * times[:, None, None] / times[-1] + phase[None])  # (K, J, 3)
+        rotations = euler_to_quat(angles)
+        tracks = []
+        for j in range(bones):
+            translation = rest_t[j] + 0.01 * np.sin(times[:, None] * (1 + j % 3) + np.arange(3))
+            scale = 1.0 + 0.05 * np.sin(times[:, None] * 2 + j + np.arange(3))
+            tracks.append(Track(skeleton.names[j], translation=Channel(times, translation),
+                                rotation=Channel(times, rotations[:, j]), scale=Channel(times, scale)))
+        out.append(Take(f"take{t}", tracks))
+    return AnimatedModel(skeleton=skeleton, takes=out, name="Bench")
+
+
+def timed(function, repeats: int) -> list[float]:
+    result = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        result.append(time.perf_counter() - start)
+    return result
+
+
+def describe(label: str, seconds: list[float]) -> float:
+    median = statistics.median(seconds)
+    print(f"  {label:<58} {median * 1e3:9.2f} ms  (best {min(seconds) * 1e3:.2f} ms, n={len(seconds)})")
+    return median
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--bones", type=int, default=64)
+    parser.add_argument("--takes", type=int, default=10)
+    parser.add_argument("--frames", type=int, default=250)
+    args = parser.parse_args()
+    try:
+        import bpy
+    except ImportError:
+        print("bench_editor: needs the bpy module (Blender as a Python module); skipped")
+        return
+
+    import dragonfly_addon
+    from dragonfly_addon.io import core_to_scene, scene_to_core
+    from dragonfly_addon.operators import editor_state
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    dragonfly_addon.register()
+    context = bpy.context
+    fps = context.scene.render.fps / context.scene.render.fps_base
+    model = make_model(args.bones, args.takes, args.frames, fps)
+    started = time.perf_counter()
+    armature = core_to_scene.model_to_scene(context, model, slerp_tolerance=None)
+    build = time.perf_counter() - started
+    context.view_layer.objects.active = armature
+    keys = args.bones * 10 * args.frames
+    print(f"bench_editor: {args.bones} bones, {args.takes} takes x {args.frames} frames "
+          f"({keys} keys per take), scene built in {build:.2f}s")
+    bpy.ops.ed.undo_push(message="built")
+
+    begin = timed(lambda: bpy.ops.dragonfly.edit_begin("EXEC_DEFAULT", True), 1)
+    adapter = editor_state.load_adapter(armature)
+    take = adapter.active_take
+    key_times = adapter.key_times(take)
+    rng = np.random.default_rng(1)
+    names = adapter.skeleton.names
+
+    def edit_args():
+        return {"bone": names[int(rng.integers(len(names)))], "time": float(key_times[rng.integers(len(key_times))]),
+                "rotation": tuple(rng.uniform(-0.5, 0.5, 3))}
+
+    with_undo = timed(lambda: bpy.ops.dragonfly.rotate_bone("EXEC_DEFAULT", True, **edit_args()), args.repeats)
+    without_undo = timed(lambda: bpy.ops.dragonfly.rotate_bone("EXEC_DEFAULT", False, **edit_args()), args.repeats)
+
+    def direct():
+        editor_state.transform_bone(context, bpy.data.objects[armature.name], "rotate",
+                                    edit_args()["rotation"], bone=edit_args()["bone"], time=float(key_times[3]))
+    plain = timed(direct, args.repeats)
+
+    obj = bpy.data.objects[armature.name]
+    action = bpy.data.actions[take]
+    skeleton = adapter.skeleton
+
+    def reimport():
+        core_take = scene_to_core.action_to_take(obj, action, skeleton, fps)
+        core_to_scene.take_to_action(obj, core_take, skeleton, fps, action=action, slerp_tolerance=None)
+    baseline = timed(reimport, max(3, args.repeats // 5))
+    apply_all = timed(lambda: bpy.ops.dragonfly.apply("EXEC_DEFAULT", False), 1)
+
+    print("per edit (rotate one bone at one key-frame and write the take's action):")
+    edit = describe("dragonfly.rotate_bone via bpy.ops, undo step pushed", with_undo)
+    describe("dragonfly.rotate_bone via bpy.ops, no undo push", without_undo)
+    describe("editor_state.transform_bone (the operator's work)", plain)
+    base = describe("baseline: action_to_take + take_to_action of the take", baseline)
+    print(f"  speed-up of an edit over the baseline: {base / edit:.1f}x; target < 16 ms: "
+          f"{'met' if edit < 0.016 else 'NOT met'} ({edit * 1e3:.1f} ms)")
+    print("once:")
+    describe(f"dragonfly.edit_begin ({args.takes} actions)", begin)
+    describe(f"dragonfly.apply ({args.takes} takes)", apply_all)
+    dragonfly_addon.unregister()
+
+
+if __name__ == "__main__":
+    main()

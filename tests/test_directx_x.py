@@ -506,7 +506,7 @@ def test_good_input_reads():
     ("AnimationKey { 0;", "AnimationKey { 7;", r"line 22: AnimationKey: unknown key type 7"),
     ("1,1,1;", "1,-1,1;", r"line 16: SkinWeights: weight #1 is negative"),
     ("  0;1;0;;", "  0;1;zero;;", r"line 9: unexpected 'zero': not a number"),
-    ("  0;1;0;;", "  0;1;+-0;;", r"line 9: expected a number, found '\+-'"),
+    ("  0;1;0;;", "  0;1;+-0;;", r"line 9: expected a number, found '\+-0'"),
     ("Mesh M {", "42;\nMesh M {", r"line 5: data outside any object"),
     ("  0;1;0;;", "  0;1;1e309;;", r"line 9: '1e309' is not a finite number"),
     ("  SkinWeights {", "  MeshNormals { 1; 0;0;1;; 1; 4;0,0,0,0;; }\n  SkinWeights {",

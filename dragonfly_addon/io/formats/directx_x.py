@@ -106,8 +106,10 @@ def quat_wxyz_to_x(xyzw: np.ndarray) -> np.ndarray:
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _NAME_CHAR = r'[^\s{};,"<>]'
 _TOKEN_RE = re.compile(
-    # a run of numbers and separators is one token, so a vertex list costs one match, not one per character
-    rf"(?P<data>(?:[\s,;]+|{_NUMBER}(?!{_NAME_CHAR}))+)"
+    # a run of number characters and separators is one token (a vertex list costs one match); it ends on a
+    # separator or before a non-name character, so it never swallows the start of a name ("end", "3DSMesh");
+    # fromstring checks that the run really is numbers
+    rf"(?P<data>[\d\s.,;+\-eE]*[\s,;]|[\d\s.,;+\-eE]+(?!{_NAME_CHAR}))"
     r"|(?P<comment>(?://|\#)[^\n]*)"
     r'|(?P<string>"[^"]*")'
     r"|(?P<open>\{)"

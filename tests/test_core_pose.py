@@ -210,3 +210,25 @@ def test_bone_sphere_of_an_unused_bone_is_marked(rng):
                         weights=np.tile([1.0, 0, 0, 0], (10, 1)))
     _, radii = bone_spheres(geometry.positions, geometry.joints, geometry.weights, 3, skeleton.inverse_bind)
     assert radii[0] >= 0 and (radii[1:] == -1).all()
+
+
+def test_fused_palettes_equal_the_separate_jobs(rng):
+    from dragonfly_addon.core import Channel, Take, Track, sample, sample_palette
+
+    skeleton = random_skeleton(rng, 30)
+    times = np.linspace(0, 2, 12)
+    take = Take("t", [Track(name, translation=Channel(times, rng.normal(size=(12, 3))),
+                            rotation=Channel(times, quat_normalize(rng.normal(size=(12, 4)))))
+                      for name in skeleton.names[::2]])
+    chunk = pose_module.CHUNK_BONES // 30
+    offsets = rng.uniform(0, 2, 3 * chunk + 5)  # several chunks, the last one partial
+    for step in range(4):  # forward playback: each chunk keeps its own key cache
+        t = offsets + step * 0.01
+        expected = final_poses(to_root(sample(take, skeleton, t), skeleton), skeleton)
+        assert np.allclose(sample_palette(take, skeleton, t), expected, atol=1e-12)
+        pose = sample(take, skeleton, t)
+        assert np.allclose(pose_palette(pose, skeleton), expected, atol=1e-12)
+    for t in (0.7, np.array([0.1, 0.2]), rng.uniform(0, 2, (2, 3))):
+        expected = final_poses(to_root(sample(take, skeleton, t), skeleton), skeleton)
+        got = sample_palette(take, skeleton, t)
+        assert got.shape == np.shape(t) + (30, 4, 4) and np.allclose(got, expected, atol=1e-12)

@@ -10,7 +10,7 @@ from .bounds import animated_bounding_sphere, bone_spheres, bounding_sphere
 from .dfly import load, save
 from .errors import DragonflyEditError, DragonflyError, DragonflyFormatError, DragonflyValidationError
 from .model import AnimatedModel, Geometry, Material
-from .pose import bind_pose, final_poses, local_matrices, pose_palette, rest_to_root, to_root
+from .pose import bind_pose, final_poses, local_matrices, pose_palette, rest_to_root, sample_palette, to_root
 from .reduction import ReductionReport, reduce
 from .sampling import LocalPose, compile_take, sample
 from .skeleton import Skeleton, reorder_parent_first
@@ -21,5 +21,5 @@ __all__ = [
     "DragonflyFormatError", "DragonflyValidationError", "Geometry", "Interpolation", "LocalPose", "LoopMode",
     "Material", "ReductionReport", "Skeleton", "Take", "Track", "animated_bounding_sphere", "bind_pose", "blend", "bone_spheres",
     "bounding_sphere", "compile_take", "final_poses", "load", "local_matrices", "make_additive", "pose_palette",
-    "reduce", "reorder_parent_first", "rest_to_root", "sample", "save", "skin", "to_root",
+    "reduce", "reorder_parent_first", "rest_to_root", "sample", "sample_palette", "save", "skin", "to_root",
 ]

@@ -38,21 +38,30 @@ def _jump_plan(skeleton: Skeleton) -> list[np.ndarray]:
     return cached
 
 
+#: bones per chunk when a large batch goes level by level: a chunk's matrices stay in the L2 cache
+CHUNK_BONES = 4096
+
+
 def to_root(local, skeleton: Skeleton) -> np.ndarray:
     """Model-space bone matrices (..., J, 4, 4) from local matrices (..., J, 4, 4) or a :class:`LocalPose`.
 
-    ``to_root[i] = to_root[parent[i]] @ local[i]``. Large batches take one vectorised matrix product per depth
-    level of the hierarchy, computed bone-major (bones on the first axis, so each level gathers contiguous
-    blocks); the result may then be a transposed view. Small batches use pointer jumping (ceil(log2(depth)) steps).
+    ``to_root[i] = to_root[parent[i]] @ local[i]``. Small batches use pointer jumping (ceil(log2(depth)) steps
+    over all bones); large batches take one vectorised matrix product per depth level of the hierarchy, bone-major
+    (bones on the first axis, so each level gathers contiguous blocks), a cache-sized chunk of poses at a time.
     """
+    return _model_space(local, skeleton, None)
+
+
+def _model_space(local, skeleton: Skeleton, inverse_bind: np.ndarray | None) -> np.ndarray:
+    """to_root, and with ``inverse_bind`` the palette ``to_root @ inverse_bind`` computed chunk by chunk."""
     j = skeleton.bone_count
+    parts = None
     if isinstance(local, np.ndarray):
         if local.shape[-3:] != (j, 4, 4):
             raise DragonflyValidationError(f"to_root: expected (..., {j}, 4, 4), got {local.shape}")
         batch = local.shape[:-3]
         count = int(np.prod(batch, dtype=np.int64))
         flat = np.asarray(local, dtype=np.float64).reshape((count, j, 4, 4))
-        bone_major = None
     else:
         translations = np.asarray(local.translations, dtype=np.float64)
         if translations.shape[-2:] != (j, 3):
@@ -64,27 +73,69 @@ def to_root(local, skeleton: Skeleton) -> np.ndarray:
             return np.zeros(batch + (j, 4, 4))
         parts = [np.asarray(a, dtype=np.float64).reshape((count, j, a.shape[-1]))
                  for a in (translations, local.rotations, local.scales)]
-        if count <= JUMP_MAX_BATCH:
-            flat = compose(*parts)
-            bone_major = None
-        else:  # compose straight into the bone-major layout
-            bone_major = compose(*(np.swapaxes(a, 0, 1) for a in parts))
     if j == 0 or count == 0:
         return np.zeros(batch + (j, 4, 4))
-    if count <= JUMP_MAX_BATCH and bone_major is None:
+    if count <= JUMP_MAX_BATCH:
         buffer = np.empty((count, j + 1, 4, 4))
-        buffer[:, :j] = flat
+        buffer[:, :j] = flat if parts is None else compose(*parts)
         buffer[:, j] = np.eye(4)
         for ancestor in _jump_plan(skeleton):
             buffer[:, :j] = np.matmul(np.take(buffer, ancestor, axis=1), buffer[:, :j])
-        return buffer[:, :j].reshape(batch + (j, 4, 4))
-    if bone_major is None:
-        bone_major = np.ascontiguousarray(np.swapaxes(flat, 0, 1))
+        result = buffer[:, :j]
+        if inverse_bind is not None:
+            result = np.matmul(result, inverse_bind)
+        return result.reshape(batch + (j, 4, 4))
+    if parts is None:
+        def chunk(c0: int, c1: int) -> np.ndarray:
+            return np.ascontiguousarray(np.swapaxes(flat[c0:c1], 0, 1))
+    else:
+        def chunk(c0: int, c1: int) -> np.ndarray:  # compose straight into the bone-major layout
+            return compose(*(np.swapaxes(a[c0:c1], 0, 1) for a in parts))
+    return _chunked(chunk, count, skeleton, inverse_bind).reshape(batch + (j, 4, 4))
+
+
+def _chunked(chunk, count: int, skeleton: Skeleton, inverse_bind: np.ndarray | None) -> np.ndarray:
+    """Level-by-level to-root (and palette) of ``count`` poses; ``chunk(c0, c1)`` gives bone-major local matrices."""
+    j = skeleton.bone_count
+    out = np.empty((count, j, 4, 4))
     parents = skeleton.parents
-    for level in skeleton.levels()[1:]:
-        # bones of this level still hold their local matrices: update them in place
-        bone_major[level] = np.matmul(np.take(bone_major, parents[level], axis=0), bone_major[level])
-    return np.swapaxes(bone_major, 0, 1).reshape(batch + (j, 4, 4))
+    levels = skeleton.levels()[1:]
+    step = max(1, CHUNK_BONES // j)
+    for c0 in range(0, count, step):
+        c1 = min(count, c0 + step)
+        bone_major = chunk(c0, c1)
+        for level in levels:
+            # bones of this level still hold their local matrices: update them in place
+            bone_major[level] = np.matmul(np.take(bone_major, parents[level], axis=0), bone_major[level])
+        if inverse_bind is None:
+            out[c0:c1] = np.swapaxes(bone_major, 0, 1)
+        else:
+            np.matmul(np.swapaxes(bone_major, 0, 1), inverse_bind, out=out[c0:c1])
+    return out
+
+
+def sample_palette(take, skeleton: Skeleton, times) -> np.ndarray:
+    """Skinning palettes (..., J, 4, 4) of ``take`` at ``times``: sample, to-root and final fused.
+
+    The same result as ``final_poses(to_root(sample(take, skeleton, times), skeleton), skeleton)``; for a crowd the
+    three jobs run one cache-sized chunk of characters at a time, so the intermediate poses never leave the cache.
+    """
+    from .sampling import compile_take
+
+    compiled = compile_take(take, skeleton)
+    times = np.asarray(times, dtype=np.float64)
+    batch = times.shape
+    flat = compiled.local_times(times.reshape(-1))
+    count = len(flat)
+    j = skeleton.bone_count
+    if count <= JUMP_MAX_BATCH or j == 0:
+        return pose_palette(compiled.sample_local(flat), skeleton).reshape(batch + (j, 4, 4))
+
+    def chunk(c0: int, c1: int) -> np.ndarray:
+        pose = compiled.sample_local(flat[c0:c1], cache_key=(count, c0))
+        return compose(*(np.swapaxes(a, 0, 1) for a in (pose.translations, pose.rotations, pose.scales)))
+
+    return _chunked(chunk, count, skeleton, skeleton.inverse_bind).reshape(batch + (j, 4, 4))
 
 
 def rest_to_root(skeleton: Skeleton) -> np.ndarray:
@@ -105,5 +156,5 @@ def final_poses(to_root_matrices: np.ndarray, inverse_bind: np.ndarray | Skeleto
 
 
 def pose_palette(pose, skeleton: Skeleton) -> np.ndarray:
-    """Local pose -> skinning palette in one call (sample, to-root and final composed)."""
-    return final_poses(to_root(pose, skeleton), skeleton.inverse_bind)
+    """Local pose (or local matrices) -> skinning palette in one call: to-root and final fused, chunk by chunk."""
+    return _model_space(pose, skeleton, skeleton.inverse_bind)

@@ -185,7 +185,7 @@ class _KeyTable:
         self.flat_rot = self.flat[self.flat < self.rotation_slots]
         self.flat_lerp = self.flat[self.flat >= self.rotation_slots]
 
-    def base_keys(self, local_times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def base_keys(self, local_times: np.ndarray, cache_key=None) -> tuple[np.ndarray, np.ndarray]:
         """Clipped times (B, U) and the key of each time base that starts each time's interval (B, U).
 
         Keys are found on the offset axis (``time + base offset``), where a time within rounding of a key lands
@@ -194,7 +194,10 @@ class _KeyTable:
         t = np.clip(local_times[:, None], self.base_t_first, self.base_t_last)
         query = t + self.base_offsets
         batch = t.shape[0]
-        cached = self._cache.get(batch)
+        slot = batch if cache_key is None else cache_key
+        cached = self._cache.get(slot)
+        if cached is not None and cached.shape != t.shape:
+            cached = None
         if cached is not None:
             ok = (self.base_keyed[cached] <= query) & (query < self.base_keyed_hi[cached])
             if ok.all():
@@ -205,18 +208,18 @@ class _KeyTable:
         else:
             keys = self._search(query.reshape(-1), np.tile(np.arange(self.base_count), batch)).reshape(t.shape)
         with self._cache_lock:
-            if len(self._cache) > 8:
+            if len(self._cache) > 64:
                 self._cache.clear()
-            self._cache[batch] = keys
+            self._cache[slot] = keys
         return t, keys
 
     def _search(self, query: np.ndarray, base: np.ndarray) -> np.ndarray:
         keys = np.searchsorted(self.base_keyed, query, side="right") - 1
         return np.clip(keys, self.base_first[base], self.base_last[base])
 
-    def evaluate(self, local_times: np.ndarray) -> np.ndarray:
-        """Values (B, slots, 4) at the flat local times (B,)."""
-        t, base_key = self.base_keys(local_times)
+    def evaluate(self, local_times: np.ndarray, cache_key=None) -> np.ndarray:
+        """Values (B, slots, 4) at the flat local times (B,); ``cache_key`` names the forward-playback slot."""
+        t, base_key = self.base_keys(local_times, cache_key)
         base_alpha = (t - self.base_key_times[base_key]) * self.base_inv_dt[base_key]  # (B, U)
         batch = base_key.shape[0]
         out = np.empty((batch, len(self.first), 4))
@@ -348,6 +351,14 @@ class CompiledTake:
             m = u % (2.0 * d)
             u = m if m <= d else 2.0 * d - m
         return self._start + u
+
+    def sample_local(self, local_times: np.ndarray, cache_key=None) -> LocalPose:
+        """Pose (B, J, C) at flat times already on the take's clock (see :meth:`local_times`)."""
+        j = self.skeleton.bone_count
+        if self.table is None:
+            return LocalPose.rest(self.skeleton, local_times.shape)
+        values = self.table.evaluate(local_times, cache_key).reshape(local_times.shape + (3, j, 4))
+        return LocalPose(values[..., 1, :, :3], values[..., 0, :, :], values[..., 2, :, :3])
 
     def sample(self, times, out: LocalPose | None = None) -> LocalPose:
         """Local pose at ``times`` (scalar or any shape) -> arrays (..., J, C); ``out`` (flat batch) is filled."""

@@ -134,11 +134,13 @@ def compose(translations: np.ndarray, rotations: np.ndarray, scales: np.ndarray)
     rotations = np.asarray(rotations, dtype=np.float64)
     scales = np.asarray(scales, dtype=np.float64)
     shape = np.broadcast_shapes(translations.shape[:-1], rotations.shape[:-1], scales.shape[:-1])
-    outer = rotations[..., :, None] * rotations[..., None, :]
-    rot = outer.reshape(-1, 16) @ _QUAT_OUTER_TO_ROTATION  # 2-D: one BLAS call, not one per batch item
+    q = np.ascontiguousarray(np.broadcast_to(rotations, shape + (4,))).reshape(-1, 4)
+    rot = np.einsum("ni,nj->nij", q, q).reshape(-1, 16) @ _QUAT_OUTER_TO_ROTATION  # 2-D: one BLAS call
     rot += _ROTATION_CONSTANT
+    rot = rot.reshape(shape + (3, 3))
+    rot *= scales[..., None, :]
     out = np.empty(shape + (4, 4))
-    np.multiply(rot.reshape(rotations.shape[:-1] + (3, 3)), scales[..., None, :], out=out[..., :3, :3])
+    out[..., :3, :3] = rot
     out[..., :3, 3] = translations
     out[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
     return out

@@ -208,10 +208,11 @@ def write_bone_channels(obj, adapter: ModelAdapter, take: str, bone: str, kinds=
         target = core_to_scene._channelbag_for(action, core_to_scene._slot_for(action, obj))
         base = f'pose.bones["{bpy.utils.escape_identifier(bone)}"]'
         paths = [f"{base}.{prop}" for kind in kinds for prop in _PROPERTIES[kind]]
-        for path in paths:
+        written = {(c.data_path, c.array_index) for c in source.fcurves if c.data_path in paths}
+        for path in paths:  # curves of these channels the new keys do not have (e.g. Euler after quaternion)
             for component in range(4):
                 curve = target.fcurves.find(path, index=component)
-                if curve is not None:
+                if curve is not None and (path, component) not in written:
                     target.fcurves.remove(curve)
         for curve in source.fcurves:
             if curve.data_path in paths:
@@ -223,10 +224,16 @@ def write_bone_channels(obj, adapter: ModelAdapter, take: str, bone: str, kinds=
 
 
 def _copy_curve(curve, bag, group: str) -> None:
+    """Copy ``curve``'s keys into the curve of the same path in ``bag``, in place when it exists (adding or removing
+    F-curves makes Blender rebuild the depsgraph relations; rewriting keys does not)."""
     points = curve.keyframe_points
     count = len(points)
-    copy = bag.fcurves.new(curve.data_path, index=curve.array_index, group_name=group)
-    copy.keyframe_points.add(count)
+    copy = bag.fcurves.find(curve.data_path, index=curve.array_index)
+    if copy is None:
+        copy = bag.fcurves.new(curve.data_path, index=curve.array_index, group_name=group)
+    if len(copy.keyframe_points) != count:
+        copy.keyframe_points.clear()
+        copy.keyframe_points.add(count)
     for name, width, dtype in (("co", 2, np.float32), ("handle_left", 2, np.float32),
                                ("handle_right", 2, np.float32), ("interpolation", 1, np.int32),
                                ("handle_left_type", 1, np.int32), ("handle_right_type", 1, np.int32)):

@@ -207,26 +207,28 @@ def run_random(seconds: float, inputs: int | None, seed: int) -> Outcome:
 
 
 def run_atheris(seconds: float, inputs: int | None) -> None:
-    import atexit
+    import os
     import tempfile
 
     import atheris
+
     corpus = Path(tempfile.mkdtemp(prefix="dfly-corpus-"))
     for i, data in enumerate(seed_files()):
         (corpus / f"seed{i}.dfly").write_bytes(data)
     outcome = Outcome()
+    deadline = time.perf_counter() + seconds
 
     def one_input(data: bytes) -> None:
         outcome.check(data, verify=False, label="atheris")  # no CRC check: libFuzzer's mutations reach the parser
         outcome.check(dfly.reseal(data), verify=True, label="atheris resealed")
         if outcome["inputs"] % 100_000 < 2:
             print(f"  ... {outcome['inputs']} inputs", flush=True)
+        if time.perf_counter() > deadline or (inputs is not None and outcome["inputs"] >= inputs):
+            report(outcome, f"atheris, corpus {corpus}")
+            sys.stdout.flush()
+            os._exit(0)  # libFuzzer exits without running atexit handlers; stop here, with the counts printed
 
-    atexit.register(lambda: report(outcome, "atheris"))
-    args = [sys.argv[0], f"-max_total_time={int(seconds)}", str(corpus)]
-    if inputs:
-        args.insert(1, f"-runs={inputs // 2}")
-    atheris.Setup(args, one_input)
+    atheris.Setup([sys.argv[0], f"-max_total_time={int(seconds) + 60}", str(corpus)], one_input)
     atheris.Fuzz()
 
 

@@ -53,6 +53,7 @@ _INT_CODES = frozenset({1, 2, 3, 4, 5})
 _SIGNED_CODES = frozenset({4, 5})
 _BYTE_CODES = frozenset({1})
 _CHANNEL_BITS = {"translation": 1, "rotation": 2, "scale": 4}
+_F8 = np.dtype("<f8")
 
 
 def _align(offset: int) -> int:
@@ -83,11 +84,12 @@ class _SectionWriter:
         data = text.encode("utf-8")
         self.raw(struct.pack("<I", len(data)) + data)
 
-    def array(self, array: np.ndarray | None, dtype: np.dtype | None = None) -> None:
+    def array(self, array: np.ndarray | None, dtype: np.dtype = _F8) -> None:
+        """An array record (an absent one for None); floats go in as ``<f8``, indices as the ``dtype`` given."""
         if array is None:
             self.raw(_ARRAY.pack(0, 0, 0))
             return
-        array = np.ascontiguousarray(array, dtype=dtype if dtype is not None else array.dtype.newbyteorder("<"))
+        array = np.ascontiguousarray(array, dtype=dtype)
         header = _ARRAY.pack(_CODES[array.dtype], array.ndim, 0) + struct.pack(f"<{array.ndim}Q", *array.shape)
         self.raw(header + bytes(_align(self.pos + len(header))))
         if array.size:
@@ -126,8 +128,7 @@ def _write_vertices(section: _SectionWriter, g: Geometry) -> None:
         section.array(array)
     section.array(g.joints, _index_dtype(g.joints))
     section.array(g.weights)
-    section.array(None if g.extra_joints is None else g.extra_joints, None if g.extra_joints is None
-                  else _index_dtype(g.extra_joints))
+    section.array(g.extra_joints, None if g.extra_joints is None else _index_dtype(g.extra_joints))
     section.array(g.extra_weights)
 
 
@@ -136,7 +137,7 @@ def _write_materials(section: _SectionWriter, materials: list[Material]) -> None
         section.string(m.name)
         section.pack(f"{_MATERIAL_FLOATS}d", *m.ambient, *m.diffuse, *m.specular, m.specular_power)
         section.string(m.texture)
-        section.array(None if m.image is None else np.frombuffer(m.image, dtype=np.uint8))
+        section.array(None if m.image is None else np.frombuffer(m.image, dtype=np.uint8), np.dtype("<u1"))
 
 
 def _write_skeleton(section: _SectionWriter, skeleton: Skeleton) -> None:

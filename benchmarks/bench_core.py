@@ -7,7 +7,8 @@
    the evaluated positions with ``attributes['position'].data.foreach_get('vector', ...)``.
 2. Pose evaluation (``sample`` + ``to_root`` + ``final_poses``) of a 64-bone humanoid-shaped skeleton with 100 keys
    per channel (translation, rotation, scale on every bone): microseconds per character for one character and
-   for a crowd of 1000 (one batched call), forward playback (time advancing by 1/60 s per call) and random seek.
+   for a crowd of 1000 (one batched call), forward playback (time advancing by 1/60 s per call) and random seek;
+   "fused" is ``sample_palette``, the same three jobs run one cache-sized chunk of characters at a time.
    With ``bpy``, also Blender's ``scene.frame_set`` per character on the same skeleton and keys.
 
 Targets (issue 2): LBS at 1M vertices at least as fast as Blender's Armature modifier; one character under 100 us;
@@ -37,6 +38,7 @@ from dragonfly_addon.core import (
     Track,
     final_poses,
     sample,
+    sample_palette,
     skin,
     to_root,
 )
@@ -318,6 +320,17 @@ def run_pose(crowd: int, use_blender: bool) -> dict:
 
     results["crowd forward"] = best_time(crowd_forward, 20) * 1e6 / crowd
     results["crowd seek"] = best_time(crowd_seek, 20) * 1e6 / crowd
+
+    def fused_forward():
+        state["i"] += 1
+        sample_palette(take, skeleton, offsets + state["i"] * frame)
+
+    def fused_seek():
+        state["i"] += 1
+        sample_palette(take, skeleton, rng.random(crowd) * take.duration * 3)
+
+    results["crowd forward, fused"] = best_time(fused_forward, 20) * 1e6 / crowd
+    results["crowd seek, fused"] = best_time(fused_seek, 20) * 1e6 / crowd
     if use_blender:
         results["blender frame_set"] = blender_frame_set_time(skeleton, take, 300) * 1e6
     return results
@@ -351,7 +364,7 @@ def main(argv: list[str] | None = None) -> int:
     results = run_pose(crowd, use_blender)
     for name, value in results.items():
         label = name.replace("crowd", f"crowd of {crowd}")
-        print(f"  {label:<24} {value:10.1f} us")
+        print(f"  {label:<30} {value:10.1f} us")
     blender = results.get("blender frame_set")
     if blender:
         print(f"  Blender frame_set / one forward: {blender / results['one forward']:.1f}x; "

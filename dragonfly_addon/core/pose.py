@@ -6,6 +6,8 @@ Column vectors: ``to_root[i] = to_root[parent[i]] @ local[i]`` and ``final[i] = 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .errors import DragonflyValidationError
@@ -60,7 +62,7 @@ def _model_space(local, skeleton: Skeleton, inverse_bind: np.ndarray | None) -> 
         if local.shape[-3:] != (j, 4, 4):
             raise DragonflyValidationError(f"to_root: expected (..., {j}, 4, 4), got {local.shape}")
         batch = local.shape[:-3]
-        count = int(np.prod(batch, dtype=np.int64))
+        count = math.prod(batch)
         flat = np.asarray(local, dtype=np.float64).reshape((count, j, 4, 4))
     else:
         translations = np.asarray(local.translations, dtype=np.float64)
@@ -68,7 +70,7 @@ def _model_space(local, skeleton: Skeleton, inverse_bind: np.ndarray | None) -> 
             raise DragonflyValidationError(f"to_root: expected a pose of (..., {j}, 3) translations, "
                                            f"got {translations.shape}")
         batch = translations.shape[:-2]
-        count = int(np.prod(batch, dtype=np.int64))
+        count = math.prod(batch)
         if j == 0 or count == 0:
             return np.zeros(batch + (j, 4, 4))
         parts = [np.asarray(a, dtype=np.float64).reshape((count, j, a.shape[-1]))
@@ -80,17 +82,17 @@ def _model_space(local, skeleton: Skeleton, inverse_bind: np.ndarray | None) -> 
         buffer[:, :j] = flat if parts is None else compose(*parts)
         buffer[:, j] = np.eye(4)
         for ancestor in _jump_plan(skeleton):
-            buffer[:, :j] = np.matmul(np.take(buffer, ancestor, axis=1), buffer[:, :j])
+            buffer[:, :j] = np.matmul(buffer.take(ancestor, axis=1), buffer[:, :j])
         result = buffer[:, :j]
         if inverse_bind is not None:
             result = np.matmul(result, inverse_bind)
         return result.reshape(batch + (j, 4, 4))
     if parts is None:
         def chunk(c0: int, c1: int) -> np.ndarray:
-            return np.ascontiguousarray(np.swapaxes(flat[c0:c1], 0, 1))
+            return np.ascontiguousarray(flat[c0:c1].swapaxes(0, 1))
     else:
         def chunk(c0: int, c1: int) -> np.ndarray:  # compose straight into the bone-major layout
-            return compose(*(np.swapaxes(a[c0:c1], 0, 1) for a in parts))
+            return compose(*(a[c0:c1].swapaxes(0, 1) for a in parts))
     return _chunked(chunk, count, skeleton, inverse_bind).reshape(batch + (j, 4, 4))
 
 
@@ -106,11 +108,11 @@ def _chunked(chunk, count: int, skeleton: Skeleton, inverse_bind: np.ndarray | N
         bone_major = chunk(c0, c1)
         for level in levels:
             # bones of this level still hold their local matrices: update them in place
-            bone_major[level] = np.matmul(np.take(bone_major, parents[level], axis=0), bone_major[level])
+            bone_major[level] = np.matmul(bone_major.take(parents[level], axis=0), bone_major[level])
         if inverse_bind is None:
-            out[c0:c1] = np.swapaxes(bone_major, 0, 1)
+            out[c0:c1] = bone_major.swapaxes(0, 1)
         else:
-            np.matmul(np.swapaxes(bone_major, 0, 1), inverse_bind, out=out[c0:c1])
+            np.matmul(bone_major.swapaxes(0, 1), inverse_bind, out=out[c0:c1])
     return out
 
 
@@ -133,7 +135,7 @@ def sample_palette(take, skeleton: Skeleton, times) -> np.ndarray:
 
     def chunk(c0: int, c1: int) -> np.ndarray:
         pose = compiled.sample_local(flat[c0:c1], cache_key=(count, c0))
-        return compose(*(np.swapaxes(a, 0, 1) for a in (pose.translations, pose.rotations, pose.scales)))
+        return compose(*(a.swapaxes(0, 1) for a in (pose.translations, pose.rotations, pose.scales)))
 
     return _chunked(chunk, count, skeleton, skeleton.inverse_bind).reshape(batch + (j, 4, 4))
 

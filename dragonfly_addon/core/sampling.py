@@ -191,7 +191,7 @@ class _KeyTable:
         Keys are found on the offset axis (``time + base offset``), where a time within rounding of a key lands
         on it; the forward-playback cache checks the previous keys with the same arithmetic, so both paths agree.
         """
-        t = np.clip(local_times[:, None], self.base_t_first, self.base_t_last)
+        t = np.minimum(np.maximum(local_times[:, None], self.base_t_first), self.base_t_last)
         query = t + self.base_offsets
         batch = t.shape[0]
         slot = batch if cache_key is None else cache_key
@@ -215,7 +215,7 @@ class _KeyTable:
 
     def _search(self, query: np.ndarray, base: np.ndarray) -> np.ndarray:
         keys = np.searchsorted(self.base_keyed, query, side="right") - 1
-        return np.clip(keys, self.base_first[base], self.base_last[base])
+        return np.minimum(np.maximum(keys, self.base_first[base]), self.base_last[base])
 
     def evaluate(self, local_times: np.ndarray, cache_key=None) -> np.ndarray:
         """Values (B, slots, 4) at the flat local times (B,); ``cache_key`` names the forward-playback slot."""
@@ -253,9 +253,9 @@ class _KeyTable:
                 a = np.repeat(alpha, len(group["lerp"]), axis=1)
                 a[:, group["lerp_step"]] = 0.0
                 a[:, group["lerp_nearest"]] = a[:, group["lerp_nearest"]] >= 0.5
-            value = np.take(group["lerp_delta"], key, axis=0)  # (B, L, 4)
+            value = group["lerp_delta"].take(key, axis=0)  # (B, L, 4)
             value *= a[..., None]
-            value += np.take(group["lerp_values"], key, axis=0)
+            value += group["lerp_values"].take(key, axis=0)
             target = group["lerp_slice"]
             out[:, group["lerp"] if target is None else target] = value
         if len(group["rot"]):
@@ -264,8 +264,8 @@ class _KeyTable:
                 a = np.repeat(alpha, len(group["rot"]), axis=1)
                 a[:, group["rot_step"]] = 0.0
                 a[:, group["rot_nearest"]] = a[:, group["rot_nearest"]] >= 0.5
-            q = _slerp_keys(np.take(group["rot_values"], key, axis=0), np.take(group["rot_next"], key, axis=0),
-                            np.take(group["rot_theta"], key, axis=0), np.take(group["rot_inv_sin"], key, axis=0), a)
+            q = _slerp_keys(group["rot_values"].take(key, axis=0), group["rot_next"].take(key, axis=0),
+                            group["rot_theta"].take(key, axis=0), group["rot_inv_sin"].take(key, axis=0), a)
             target = group["rot_slice"]
             out[:, group["rot"] if target is None else target] = q
 

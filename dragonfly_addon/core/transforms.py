@@ -133,8 +133,12 @@ def compose(translations: np.ndarray, rotations: np.ndarray, scales: np.ndarray)
     translations = np.asarray(translations, dtype=np.float64)
     rotations = np.asarray(rotations, dtype=np.float64)
     scales = np.asarray(scales, dtype=np.float64)
-    shape = np.broadcast_shapes(translations.shape[:-1], rotations.shape[:-1], scales.shape[:-1])
-    q = np.ascontiguousarray(np.broadcast_to(rotations, shape + (4,))).reshape(-1, 4)
+    shape = rotations.shape[:-1]
+    if not translations.shape[:-1] == scales.shape[:-1] == shape:  # (broadcast_shapes costs microseconds)
+        shape = np.broadcast_shapes(translations.shape[:-1], rotations.shape[:-1], scales.shape[:-1])
+    if rotations.shape[:-1] != shape:
+        rotations = np.broadcast_to(rotations, shape + (4,))
+    q = np.ascontiguousarray(rotations).reshape(-1, 4)
     rot = np.einsum("ni,nj->nij", q, q).reshape(-1, 16) @ _QUAT_OUTER_TO_ROTATION  # 2-D: one BLAS call
     rot += _ROTATION_CONSTANT
     rot = rot.reshape(shape + (3, 3))

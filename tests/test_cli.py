@@ -185,6 +185,12 @@ def test_skin_errors(capsys, tmp_path, model_path):
     code, _, err = call(capsys, "skin", model_path, "--out", tmp_path / "x.npy")
     assert code == 1
     assert_one_error_line(err, "choose a take with --take (the model has 3 takes")
+    code, _, err = call(capsys, "skin", model_path, "--take", "take_clamp", "--time", "nan", "--out", tmp_path / "x")
+    assert code == 1
+    assert_one_error_line(err, "--time must be a finite number of seconds, got nan")
+    code, _, err = call(capsys, "skin", model_path, "--rest", "--out", tmp_path / "no" / "such" / "folder.npy")
+    assert code == 1
+    assert_one_error_line(err, "No such file or directory")
     code, _, err = call(capsys, "skin", model_path, "--take", "nope", "--out", tmp_path / "x.npy")
     assert code == 1
     assert_one_error_line(err, "unknown take 'nope'")

@@ -194,6 +194,8 @@ def cmd_skin(args) -> int:
     from .sampling import sample
     from .skinning import skin
 
+    if not math.isfinite(args.time):
+        raise CommandError(f"--time must be a finite number of seconds, got {args.time}")
     model = load_model(args.model)
     g = model.geometry
     if g is None:

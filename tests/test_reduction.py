@@ -295,7 +295,11 @@ def rigs(draw):
                 values = 1.0 + 0.3 * values
             mode = draw(st.sampled_from([Interpolation.LINEAR, Interpolation.LINEAR, Interpolation.STEP,
                                          Interpolation.NEAREST]))
-            channels[kind] = Channel(times, values, mode)
+            own = np.ones(len(times), dtype=bool)
+            if draw(st.booleans()):  # channels with their own key times: the bound must hold between their keys
+                own = rng.random(len(times)) < 0.6
+                own[0] = True
+            channels[kind] = Channel(times[own], values[own], mode)
         if channels:
             tracks.append(Track(f"b{i}", **channels))
     return skeleton, Take("random", tracks)

@@ -4,7 +4,8 @@ The error that matters is where it shows: at *virtual vertices*, three points at
 z axes of every bone, in model space (ACL's error metric; ozz-animation's optimizer uses the same idea with a
 per-joint "hierarchical" length). A shoulder error therefore counts at the fingertip.
 
-Algorithm (per channel, ozz-style, but with a proof of the model-space bound instead of a hope):
+Algorithm (per channel like ozz's optimizer, with budgets that provably keep the summed model-space error within
+the tolerance, instead of checking each channel against the whole tolerance):
 
 1. **Sensitivity.** From the skeleton and the take's keys, bound how far any virtual vertex can move when one
    channel is off by a unit: a rotation error of angle theta at bone ``j`` moves a vertex ``v`` of ``j``'s subtree
@@ -13,24 +14,34 @@ Algorithm (per channel, ozz-style, but with a proof of the model-space bound ins
    ``|dt| * world_scale[parent]``; a scale error by ``max|ds| * reach[j] / max_scale[j]``.
 2. **Budget.** Replacing the original channels by reduced ones one bone at a time (a telescoping sum), the error
    at a vertex is at most the sum of the per-channel displacements along its chain. Each *active* channel gets
-   ``tolerance / n`` where ``n`` is the largest number of active channels on any chain through it (see
-   ``BUDGET_EXPONENT`` for weighted shares), so every vertex's sum stays within ``tolerance``. (A channel is active unless it equals the rest pose to within
-   ``1e-4 * tolerance`` of displacement; inactive channels are dropped and their tiny error is reserved.)
-3. **Decimation.** LINEAR channels: Ramer-Douglas-Peucker with the sampler's own interpolation (shortest-path
-   slerp for rotations), vectorised over every segment of every channel of a kind at once; each pass splits
-   every segment whose worst key exceeds ``(1 - FOLD_SHARE)`` of its budget at that key. Segments within budget
-   are settled and never looked at again, so a pass costs O(keys in unsettled segments): O(N log N) for
-   balanced splits, O(N * kept) in the worst case. STEP channels: keep a key when it differs from the last kept
-   key by more than the budget (a numpy scan per kept key). NEAREST channels are only folded or dropped.
+   ``tolerance / n``, where ``n`` is the largest number of active channels on any chain through its bone (see
+   ``BUDGET_EXPONENT``), so every vertex's sum stays within ``tolerance``. A channel is active unless it is
+   within ``REST_SHARE * tolerance`` (as displacement) of the rest pose; inactive channels are dropped and that
+   tiny error is reserved out of the tolerance.
+3. **Decimation.** LINEAR channels: Ramer-Douglas-Peucker with the sampler's interpolation (lerp; shortest-path
+   slerp for rotations), vectorised over every open segment of every channel of a kind at once: each pass keeps
+   the worst key of every segment whose worst key exceeds ``(1 - FOLD_SHARE)`` of the channel's budget.
+   Segments within budget are settled and never evaluated again, so a pass costs O(open keys) and the whole
+   run O(N log N) for balanced splits, O(N * kept) at worst (N keys, passes = depth of the RDP recursion).
+   STEP channels: keep a key when it differs from the last kept key by more than that limit (one numpy scan
+   per kept key: O(K * kept) per channel). NEAREST channels are only folded or dropped.
 4. **Folding.** A channel whose kept keys all lie within ``FOLD_SHARE`` of its budget of one of them becomes
    that one key (a constant); an inactive channel (equal to the rest pose) disappears; a track with no channel
    left disappears. CUBICSPLINE channels are first resampled to LINEAR at their keys plus
-   ``CUBIC_SUBSTEPS - 1`` points per segment (listed in ``metadata["resampled_cubic"]``).
+   ``CUBIC_SUBSTEPS - 1`` points per segment (listed in the report and ``metadata["resampled_cubic"]``).
 
-The bound holds at every key time of the input (where the report measures it). Reducing a reduced take changes
-nothing: RDP on a subset of its own output picks the same keys, the budgets depend only on quantities the
-reduction preserves (the key that attains each channel's largest translation / scale / deviation from rest is
-always kept, and reaches are rounded up to a 2**(1/16) grid), and folding looks at kept keys only.
+Where the bound holds: at every key of every channel, hence at every key time of the take when channels share
+their key times (BVH, baked animation). Between a channel's keys the lerp bound still holds (the difference of
+two piecewise-linear curves peaks at a breakpoint) and the slerp bound holds to first order; a resampled
+CUBICSPLINE channel is bounded at its resampled points only. The report measures the error at every distinct
+key time of the input, with the same virtual vertices.
+
+Reducing a reduced take changes nothing. RDP run on any subset of the input that contains its output picks the
+same keys; the budgets depend only on the skeleton and on quantities the reduction preserves (the key with each
+channel's largest translation or scale is always kept, reaches are rounded up to a 2**(1/16) grid, an active
+channel whose kept keys all sit at the rest pose also keeps its key farthest from it), folding looks at kept keys
+only, and the output's quaternions are the input's numbers bit for bit. (The error of a second pass is measured
+against the first pass's output: the tolerance is not spent twice because nothing moves.)
 
 Bytes are raw float32 key storage: ``4 * K * (1 + width)`` per channel (``1 + 3 * width`` for CUBICSPLINE).
 """

@@ -332,3 +332,16 @@ def test_cmu_clip_within_tolerance_and_idempotent():
     assert reduced.track("LHipJoint") is None  # all zero in the file: the rest pose
     again, _ = reduce(reduced, skeleton, tolerance)
     assert same_take(reduced, again)
+
+
+def test_a_reduced_take_saved_and_loaded_reduces_to_itself(skeleton, tmp_path):
+    from dragonfly_addon.core import AnimatedModel, load, save
+
+    take = smooth_take(skeleton, noise=0.003)
+    reduced, _ = reduce(take, skeleton, 1e-3, 0.1)
+    path = tmp_path / "reduced.dfly"
+    save(AnimatedModel(skeleton, takes=[reduced]), path)
+    model = load(path)
+    again, report = reduce(model.takes[0], model.skeleton, 1e-3, 0.1)
+    assert same_take(reduced, again)
+    assert report.keys_after == report.keys_before

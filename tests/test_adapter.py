@@ -345,3 +345,40 @@ def test_random_edit_sequences_keep_the_invariants(steps):
             adapter.reset(name, bone)
         edit = adapter.edit_take(name)
         assert poses_equal(adapter.playing_keys(name), edit.original)
+
+
+@st.composite
+def random_take(draw):
+    """A take on the 4-bone skeleton: random channels, key times and LINEAR / STEP modes."""
+    rng = np.random.default_rng(draw(st.integers(0, 2 ** 31)))
+    tracks = []
+    for bone in ("root", "spine", "arm", "hand"):
+        channels = {}
+        for kind, width in (("translation", 3), ("rotation", 4), ("scale", 3)):
+            if not draw(st.booleans()):
+                continue
+            count = draw(st.integers(1, 6))
+            times = np.sort(rng.choice(np.arange(0, 48), count, replace=False)) / 24.0
+            values = rng.normal(size=(count, width))
+            if kind == "scale":
+                values = np.abs(values) + 0.5
+            mode = draw(st.sampled_from([Interpolation.LINEAR, Interpolation.STEP]))
+            channels[kind] = Channel(times, values, mode)
+        if channels:
+            tracks.append(Track(bone, **channels))
+    return Take("random", tracks)
+
+
+@settings(max_examples=60, deadline=None)
+@given(random_take(), st.lists(st.floats(0, 2.5), min_size=1, max_size=4))
+def test_identity_delta_gives_back_the_original_take(take, inserted):
+    """Normalising to the union of key times and adding key-frames keeps a LINEAR/STEP take's animation."""
+    skeleton = make_skeleton()
+    adapter = ModelAdapter(skeleton, [take])
+    for time in inserted:
+        try:
+            adapter.add_keyframe("random", time)
+        except DragonflyEditError:
+            pass  # an existing key or outside the take
+    grid = np.linspace(-0.2, 2.2, 97)
+    assert poses_equal(adapter.sample("random", grid), sample(take, skeleton, grid), tol=1e-7)

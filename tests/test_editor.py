@@ -216,6 +216,35 @@ def test_rename_take_renames_the_action(editor):
     assert armature().dragonfly.takes[0].name == "Walk" and adapter().take_names == ["Walk"]
 
 
+def test_choosing_a_take_in_the_list_plays_its_action(editor, tmp_path):
+    context = editor
+    assert op("create_take", take=TAKE, name="Run") == {"FINISHED"}
+    assert op("rotate_bone", take="Run", bone=BONE, time=1.25, rotation=(0.7, 0, 0)) == {"FINISHED"}
+    armature().dragonfly.active_take_index = 0  # what clicking the first row of the list does
+    assert adapter().active_take == TAKE
+    assert armature().animation_data.action.name == TAKE
+    assert_blender_plays_the_adapter(context, TAKE)
+    armature().dragonfly.active_take_index = 1
+    assert adapter().active_take == "Run" and armature().animation_data.action.name == "Run"
+    assert_blender_plays_the_adapter(context, "Run")
+    # both takes' actions survive a save and reload, whichever is assigned
+    armature().dragonfly.active_take_index = 0
+    path = tmp_path / "two.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    state()._cache.clear()
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    bpy.context.view_layer.objects.active = armature()
+    assert {TAKE, "Run"} <= set(bpy.data.actions.keys())
+    assert adapter().take_names == [TAKE, "Run"] and adapter().active_take == TAKE
+    armature().dragonfly.active_take_index = 1
+    assert_blender_plays_the_adapter(bpy.context, "Run")
+    # ending the edit keeps every take's action (a fake user where the list was the only one)
+    assert op("edit_end") == {"FINISHED"}
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    assert {TAKE, "Run"} <= set(bpy.data.actions.keys())
+
+
 def test_panel_fields_edit_the_delta(editor):
     context = editor
     context.scene.frame_set(30)

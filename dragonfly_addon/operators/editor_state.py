@@ -565,6 +565,10 @@ def end(obj) -> None:
     """Stop editing: the actions keep the edited animation; the stored state is dropped."""
     forget(obj)
     state = obj.dragonfly
+    for item in state.takes:
+        # the take list's pointer was this action's only user: keep it from being dropped on save
+        if item.action is not None and item.action.users <= 1 and not item.action.use_fake_user:
+            item.action.use_fake_user = True
     state.takes.clear()
     state.skeleton = ""
     state.state_token = ""

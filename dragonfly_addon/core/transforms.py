@@ -6,6 +6,8 @@ quaternions are scalar-last ``(x, y, z, w)``; every function accepts leading bat
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .errors import DragonflyValidationError
@@ -138,6 +140,8 @@ def compose(translations: np.ndarray, rotations: np.ndarray, scales: np.ndarray)
         shape = np.broadcast_shapes(translations.shape[:-1], rotations.shape[:-1], scales.shape[:-1])
     if rotations.shape[:-1] != shape:
         rotations = np.broadcast_to(rotations, shape + (4,))
+    if len(rotations.shape) > 1 and math.prod(shape) >= _COMPOSE_COLUMNS_FROM:
+        return _compose_columns(translations, rotations, scales, shape)
     q = np.ascontiguousarray(rotations).reshape(-1, 4)
     rot = np.einsum("ni,nj->nij", q, q).reshape(-1, 16) @ _QUAT_OUTER_TO_ROTATION  # 2-D: one BLAS call
     rot += _ROTATION_CONSTANT
@@ -145,6 +149,32 @@ def compose(translations: np.ndarray, rotations: np.ndarray, scales: np.ndarray)
     rot *= scales[..., None, :]
     out = np.empty(shape + (4, 4))
     out[..., :3, :3] = rot
+    out[..., :3, 3] = translations
+    out[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
+#: from this many matrices on, :func:`compose` works column by column (long loops beat the per-matrix overhead)
+_COMPOSE_COLUMNS_FROM = 512
+
+
+def _compose_columns(translations, rotations, scales, shape) -> np.ndarray:
+    """:func:`compose` for large batches: each matrix entry as one vectorised expression over all matrices."""
+    x, y, z, w = (rotations[..., i] for i in range(4))
+    scales = np.broadcast_to(scales, shape + (3,))
+    twice = scales * 2.0
+    out = np.empty(shape + (4, 4))
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    for i, (a, b) in enumerate(((yy, zz), (xx, zz), (xx, yy))):  # diagonal: s (1 - 2 (a + b))
+        term = a + b
+        term *= twice[..., i]
+        np.subtract(scales[..., i], term, out=out[..., i, i])
+    for (i, j), (a, b, sign) in {(0, 1): (xy, wz, -1), (1, 0): (xy, wz, 1), (0, 2): (xz, wy, 1),
+                                 (2, 0): (xz, wy, -1), (1, 2): (yz, wx, -1), (2, 1): (yz, wx, 1)}.items():
+        term = a + b if sign > 0 else a - b
+        np.multiply(term, twice[..., j], out=out[..., i, j])  # off-diagonal: 2 (a +- b) s_j
     out[..., :3, 3] = translations
     out[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
     return out

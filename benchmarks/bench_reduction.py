@@ -3,9 +3,10 @@
 For each clip in ``../shared/assets/bvh/``: keys and bytes (raw float32 times + values) before and after
 ``reduce`` at the issue's tolerance, 0.0003 of the skeleton's height; the ratio; the largest and 99th percentile
 virtual-vertex error measured at every frame in the clip's units and relative to the height; the time taken; and a
-second pass on the reduced take (it must change nothing). Then a tolerance sweep, and the *noise floor*: the error
-of dropping just every second key of the root rotation, measured the same way, which says how far below the
-tolerance any key subset can go on this data.
+second pass on the reduced take (it must change nothing). Then a tolerance sweep; the ceiling of key removal when
+judged by measured error alone (the largest tolerance whose measured error still meets the target); and the
+*noise floor*: the error of dropping just every second key of the root rotation, measured the same way, which
+says how much of the data any key subset must keep at this tolerance.
 
 Target (issue 3): at least 10:1 fewer bytes than raw float32 keys with the max virtual-vertex error under
 0.0003 of the skeleton's height. Baseline: the raw keys, as read from the file in this run.
@@ -98,6 +99,23 @@ def main() -> int:
                 _, report = reduce(take, skeleton, level * height)
                 cells.append(f"{report.ratio:6.2f} | {report.max_error / height:.6f}")
             print(row([name] + cells, [8] + [18] * len(levels)))
+
+    print()
+    print(f"Ceiling of key removal judged by measured error alone: the largest tolerance whose *measured* max error "
+          f"stays under {args.tolerance} x height")
+    print("(bisection over the tolerance; this gives up the provable bound, and a rerun would reduce further)")
+    for name, skeleton, take, height in loaded:
+        low, high = 1.0, 64.0
+        best = reduce(take, skeleton, args.tolerance * height)[1]
+        for _ in range(8):
+            middle = (low * high) ** 0.5
+            _, report = reduce(take, skeleton, middle * args.tolerance * height)
+            if report.max_error <= args.tolerance * height:
+                low, best = middle, report
+            else:
+                high = middle
+        print(f"  {name}: tolerance {low * args.tolerance:.6f} x height -> ratio {best.ratio:.2f}, "
+              f"measured max {best.max_error / height:.6f} x height")
 
     print()
     print("Noise floor: drop only every second root-rotation key (nothing else), error at the dropped frames")

@@ -291,10 +291,11 @@ def test_anim_test_round_trip(anim_test, tmp_path):
 
 @needs_asset
 @needs_assimp
-def test_assimp_reads_what_we_write(anim_test, tmp_path):
+@pytest.mark.parametrize("fmt", dx.X_FORMATS)
+def test_assimp_reads_what_we_write(anim_test, tmp_path, fmt):
     model, _ = anim_test
     path = tmp_path / "written.x"
-    dx.write_x(model, path)
+    dx.write_x(model, path, format=fmt)
     scene = assimp_json(path, tmp_path)
     size = model_size(model)
     ours = skinned(model, model.takes[0], SAMPLE_TIMES)[:, model.geometry.indices.ravel()]
@@ -449,12 +450,59 @@ def test_default_ticks_per_second_is_4800():
     assert model.takes[0].tracks[0].translation.times.tolist() == [0.0, 1.0]
 
 
-def test_binary_and_compressed_are_refused():
-    for kind in ("bin ", "tzip", "bzip"):
-        with pytest.raises(DragonflyFormatError, match="line 1: .*not supported"):
-            dx.read_x_text(f"xof 0303{kind}0032" + "\0" * 20)
+def test_bad_headers_are_refused():
     with pytest.raises(DragonflyFormatError, match="not a DirectX .x file"):
         dx.read_x_text("hello world, not a model")
+    with pytest.raises(DragonflyFormatError, match="line 1: float size 16"):
+        dx.read_x_text("xof 0303txt 0016\nFrame A {}\n")
+
+
+@pytest.mark.parametrize("fmt", dx.X_FORMATS)
+def test_every_encoding_round_trips(fmt):
+    model = generated_model()
+    data = dx.write_x_bytes(model, format=fmt)
+    assert data[8:12] == {"text": b"txt ", "binary": b"bin ", "compressed_text": b"tzip",
+                          "compressed_binary": b"bzip"}[fmt]
+    again = dx.read_x_text(data, name="x", strict=True)
+    model.skeleton.names[4] = "arm_R"
+    assert_models_equal(model, again)
+
+
+def test_compressed_files_use_32k_blocks_with_history(tmp_path):
+    model = generated_model()
+    text = dx.write_x_text(model).encode()
+    packed = dx.compress_mszip(text)
+    assert int.from_bytes(packed[16:20], "little") == len(text)
+    assert packed[24:26] == b"CK"
+    big = text + b"//" + b" padding" * 20000 + b"\n"  # several blocks
+    again = dx.read_x_text(dx.compress_mszip(big), strict=True)
+    assert again.skeleton.names == dx.read_x_text(text).skeleton.names
+
+
+def test_binary_and_compressed_corruption_is_refused():
+    model = generated_model()
+    binary = dx.write_x_bytes(model, format="binary")
+    with pytest.raises(DragonflyFormatError, match=r"byte \d+: truncated binary .x"):
+        dx.read_x_text(binary[:len(binary) // 2])
+    with pytest.raises(DragonflyFormatError, match=r"byte 16: unknown binary token 999"):
+        dx.read_x_text(binary[:16] + (999).to_bytes(2, "little") + binary[16:])
+    with pytest.raises(DragonflyFormatError, match=r"byte \d+: unbalanced braces"):
+        dx.read_x_text(binary + (11).to_bytes(2, "little"))
+    packed = dx.write_x_bytes(model, format="compressed_text")
+    with pytest.raises(DragonflyFormatError, match=r"byte 20: bad MSZIP block"):
+        dx.read_x_text(packed[:24] + b"XX" + packed[26:])
+    with pytest.raises(DragonflyFormatError, match=r"byte 20: MSZIP block does not inflate"):
+        dx.read_x_text(packed[:26] + bytes(len(packed) - 26))
+    with pytest.raises(DragonflyFormatError, match=r"byte 16: compressed file inflates to \d+ bytes, its header says 7"):
+        dx.read_x_text(packed[:16] + (7).to_bytes(4, "little") + packed[20:])
+
+
+def test_msvc_nan_strings_read_as_zero():
+    messages: list[str] = []
+    text = GOOD.replace("  0;1;0;;", "  0;1.#QNAN0;-1.#IND00;;")
+    model = dx.read_x_text(text, messages=messages)
+    np.testing.assert_array_equal(model.geometry.positions[2], [0, 0, 0])
+    assert messages == ["model: 2 non-finite numbers (1.#IND, 1.#QNAN) read as 0"]
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -616,6 +664,7 @@ def test_mutated_text_only_ever_raises_format_errors():
     import warnings
 
     seeds = [GOOD, TOLERANT, dx.write_x_text(generated_model())]
+    binaries = [dx.write_x_bytes(generated_model(), format=f) for f in ("binary", "compressed_binary")]
     pieces = list("{};,\"<>0123456789.-+e #/\nabc") + ["Frame", "Mesh", "SkinWeights", "AnimationKey", "template",
                                                          "{ }", "-1", "1e309", "nan", "99999999", "4;"]
     rng = random.Random(2026)
@@ -638,5 +687,22 @@ def test_mutated_text_only_ever_raises_format_errors():
                 outcomes["read"] += 1
             except DragonflyFormatError as exc:
                 assert "line " in str(exc)
+                outcomes["refused"] += 1
+        for _ in range(300):  # binary and compressed: flipped, dropped and inserted bytes
+            data = bytearray(rng.choice(binaries))
+            for _ in range(rng.randint(1, 3)):
+                p = rng.randrange(16, len(data))
+                op = rng.random()
+                if op < 0.33:
+                    del data[p:p + rng.randint(1, 6)]
+                elif op < 0.66:
+                    data[p:p] = bytes([rng.randrange(256)])
+                else:
+                    data[p] = rng.randrange(256)
+            try:
+                dx.read_x_text(bytes(data))
+                outcomes["read"] += 1
+            except DragonflyFormatError as exc:
+                assert "line " in str(exc) or "byte " in str(exc)
                 outcomes["refused"] += 1
     assert outcomes["read"] > 50 and outcomes["refused"] > 300

@@ -137,3 +137,12 @@ def test_whole_addon_registers_the_menu_entries():
     finally:
         dragonfly_addon.unregister()
     assert x_operators.menu_import not in bpy.types.TOPBAR_MT_file_import._dyn_ui_initialize()
+
+
+def test_export_operator_writes_compressed_binary(registered, tmp_path):
+    assert bpy.ops.dragonfly.import_x(filepath=str(ANIM_TEST)) == {"FINISHED"}
+    registered.view_layer.objects.active = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    out = tmp_path / "packed.x"
+    assert bpy.ops.dragonfly.export_x(filepath=str(out), file_format="compressed_binary") == {"FINISHED"}
+    assert out.read_bytes()[8:12] == b"bzip"
+    assert dx.read_x(out, strict=True).skeleton.bone_count == 6

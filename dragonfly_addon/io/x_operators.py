@@ -7,7 +7,7 @@ Blender's FBX and OBJ importers), and export turns back the same way, so import 
 
 import bpy
 import numpy as np
-from bpy.props import BoolProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper, axis_conversion, orientation_helper
 
 from ..core.errors import DragonflyError
@@ -34,7 +34,7 @@ def import_x(context, filepath: str, *, axis_forward: str = "-Z", axis_up: str =
 
 
 def export_x(context, filepath: str, armature_obj=None, *, axis_forward: str = "-Z", axis_up: str = "Y",
-             extras: bool = True, messages: list[str] | None = None):
+             file_format: str = "text", extras: bool = True, messages: list[str] | None = None):
     """Write ``armature_obj`` (default: the active armature or the armature deforming the active mesh) with the
     meshes it deforms and its actions to ``filepath``; returns the model written."""
     from .scene_to_core import armature_to_model, find_armature
@@ -44,7 +44,7 @@ def export_x(context, filepath: str, armature_obj=None, *, axis_forward: str = "
     model, report = armature_to_model(armature_obj, context=context)
     messages.extend(getattr(report, "warnings", []) or [])
     model = directx_x.rotate_model(model, _rotation(axis_forward, axis_up, to_blender=False))
-    directx_x.write_x(model, filepath, extras=extras, messages=messages)
+    directx_x.write_x(model, filepath, format=file_format, extras=extras, messages=messages)
     return model
 
 
@@ -96,6 +96,15 @@ class DRAGONFLY_OT_export_x(bpy.types.Operator, ExportHelper):
 
     filename_ext = ".x"
     filter_glob: StringProperty(default="*.x", options={"HIDDEN"})
+    file_format: EnumProperty(
+        name="Format",
+        description="How the .x file is encoded",
+        items=(("text", "Text", "Readable text (xof txt)"),
+               ("binary", "Binary", "Binary tokens with 64-bit floats (xof bin)"),
+               ("compressed_text", "Compressed Text", "MSZIP-compressed text (xof tzip)"),
+               ("compressed_binary", "Compressed Binary", "MSZIP-compressed binary (xof bzip)")),
+        default="text",
+    )
     extras: BoolProperty(
         name="Dragonfly Extras",
         description="Also store what .x cannot (take start, duration, loop mode, bone order) in an object other "
@@ -118,7 +127,7 @@ class DRAGONFLY_OT_export_x(bpy.types.Operator, ExportHelper):
         messages: list[str] = []
         try:
             export_x(context, self.filepath, axis_forward=self.axis_forward, axis_up=self.axis_up,
-                     extras=self.extras, messages=messages)
+                     file_format=self.file_format, extras=self.extras, messages=messages)
         except DragonflyError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

@@ -1,4 +1,7 @@
-"""DirectX ``.x`` text models <-> :class:`AnimatedModel` (the seed thesis's native format), no bpy.
+"""DirectX ``.x`` models <-> :class:`AnimatedModel` (the seed thesis's native format), no bpy.
+
+Reads text (``xof 0303txt``), binary (``bin``) and MSZIP-compressed (``tzip``, ``bzip``) files as real exporters
+write them; writes all four, and the reader (and assimp) read them back.
 
 Conventions (details and reasons in ``docs/directx-x.md``):
 
@@ -20,9 +23,10 @@ Conventions (details and reasons in ``docs/directx-x.md``):
   ``Animation`` naming a frame that does not exist (assimp's own ``anim_test.x`` has two) gets a static root bone
   (resp. is dropped) with a message; ``strict=True`` refuses it instead.
 
-The text is split by one regular expression into structure tokens (names, braces, strings); the numbers between
-them are converted by numpy in one call per run, so a mesh of any size costs a handful of Python steps. Errors
-raise :class:`DragonflyFormatError` naming the line. Binary and compressed ``.x`` files are refused.
+The text is split by one regular expression into structure tokens (names, braces, strings) and runs of numbers,
+each run converted by numpy in one call, so a mesh of any size costs a handful of Python steps; binary number lists
+are read with ``np.frombuffer``. Errors raise :class:`DragonflyFormatError` naming the line (the byte offset in
+binary data).
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ import re
 import tempfile
 import urllib.parse
 import warnings
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -148,26 +153,32 @@ class _Object:
 
 
 class _Context:
-    """The text being read, line lookup and message collection."""
+    """The text (or binary token data) being read, position lookup and message collection.
 
-    def __init__(self, text: str, source: str, strict: bool, messages: list[str] | None):
+    Positions are character offsets in text files (reported as line numbers) and byte offsets in binary files.
+    """
+
+    def __init__(self, text: str | None, source: str, strict: bool, messages: list[str] | None):
         self.text = text
         self.source = source
         self.strict = strict
         self.messages = messages if messages is not None else []
 
-    def line(self, pos: int) -> int:
-        return self.text.count("\n", 0, pos) + 1
+    def where(self, pos: int) -> str:
+        if self.text is None:
+            return f"byte {pos}"
+        return f"line {self.text.count(chr(10), 0, pos) + 1}"
 
     def error(self, pos: int, message: str) -> DragonflyFormatError:
-        return DragonflyFormatError(f"{self.source}: line {self.line(pos)}: {message}")
+        return DragonflyFormatError(f"{self.source}: {self.where(pos)}: {message}")
 
     def note(self, pos: int, message: str) -> None:
-        self.messages.append(f"{self.source}: line {self.line(pos)}: {message}")
+        self.messages.append(f"{self.source}: {self.where(pos)}: {message}")
 
     def numbers(self, obj: _Object) -> _Cursor:
-        spans = [(i[1], i[2]) for i in obj.items if isinstance(i, tuple) and i[0] == "num"]
-        arrays = [self._parse_span(s, e) for s, e in spans]
+        items = [i for i in obj.items if isinstance(i, tuple) and i[0] in ("num", "arr")]
+        arrays = [self._parse_span(i[1], i[2]) if i[0] == "num" else i[1] for i in items]
+        spans = [(i[1], i[2]) if i[0] == "num" else (i[2], None) for i in items]
         values = np.concatenate(arrays) if arrays else np.zeros(0)
         return _Cursor(self, obj, values, spans, [len(a) for a in arrays])
 
@@ -209,12 +220,17 @@ class _Cursor:
         """Character offset of number ``index`` (for line numbers)."""
         for (start, end), count in zip(self.spans, self.counts):
             if index < count:
+                if end is None:  # a binary number list: the list token's offset
+                    return start
                 for k, m in enumerate(_FIELD_RE.finditer(self.ctx.text, start, end)):
                     if k == index:
                         return m.start()
                 return start
             index -= count
-        return self.spans[-1][1] if self.spans else self.obj.pos
+        if not self.spans:
+            return self.obj.pos
+        start, end = self.spans[-1]
+        return start if end is None else end
 
     def error(self, index: int, message: str) -> DragonflyFormatError:
         return self.ctx.error(self.pos_of(index), f"{self.obj.label()}: {message}")
@@ -337,6 +353,141 @@ def _parse_tree(ctx: _Context, start: int) -> _Object:
         raise ctx.error(last, f"expected a number, found {text[last:].split()[0][:40]!r}")
     if skip:
         raise ctx.error(len(text), "unbalanced braces: a template declaration is never closed")
+    if reference is not None:
+        raise ctx.error(reference_pos, "unbalanced braces: reference '{' is never closed")
+    if pending:
+        raise ctx.error(pending[-1][1], f"{pending[-1][0]!r} is not followed by '{{'")
+    if len(stack) > 1:
+        raise ctx.error(stack[-1].pos, f"unbalanced braces: {stack[-1].label()} is never closed")
+    return root
+
+
+# Binary .x: a stream of little-endian WORD token codes (DirectX's "binary format"), numbers in lists
+_BIN_NAME, _BIN_STRING, _BIN_INTEGER, _BIN_GUID, _BIN_INTEGER_LIST, _BIN_FLOAT_LIST = 1, 2, 3, 5, 6, 7
+_BIN_OPEN, _BIN_CLOSE, _BIN_COMMA, _BIN_SEMICOLON, _BIN_TEMPLATE = 10, 11, 19, 20, 31
+_BIN_PUNCTUATION = frozenset(range(12, 21))  # ( ) [ ] < > . , ;
+_BIN_KEYWORDS = {"WORD": 40, "DWORD": 41, "FLOAT": 42, "DOUBLE": 43, "CHAR": 44, "UCHAR": 45, "SWORD": 46,
+                 "SDWORD": 47, "VOID": 48, "STRING": 49, "UNICODE": 50, "CSTRING": 51, "ARRAY": 52}
+_BIN_KEYWORD_CODES = frozenset(_BIN_KEYWORDS.values())
+
+
+def _parse_binary_tree(ctx: _Context, body: bytes, float_size: int) -> _Object:
+    """Binary tokens -> the same object tree the text tokenizer builds (numbers as arrays, byte offsets)."""
+    base, n, pos = 16, len(body), 0
+    root = _Object("", "file", None, base)
+    stack = [root]
+    pending: list[tuple[str, int]] = []
+    reference: list[str] | None = None
+    reference_pos = 0
+    skip = 0
+    float_dtype = np.dtype("<f4" if float_size == 4 else "<f8")
+
+    def need(count: int, what: str) -> None:
+        if pos + count > n:
+            raise ctx.error(base + pos, f"truncated binary .x: {what} needs {count} bytes, {n - pos} left")
+
+    def u32() -> int:
+        need(4, "a count")
+        return int.from_bytes(body[pos:pos + 4], "little")
+
+    def numbers(array: np.ndarray, at: int) -> None:
+        if skip:
+            return
+        if reference is not None or pending or len(stack) == 1:
+            where = ("inside a reference { Name }" if reference is not None else
+                     f"after {pending[-1][0]!r}" if pending else "outside any object")
+            raise ctx.error(at, f"unexpected numbers {where}")
+        bad = np.flatnonzero(~np.isfinite(array))
+        if len(bad):
+            raise ctx.error(at, f"number #{int(bad[0])} of the list is not finite")
+        stack[-1].items.append(("arr", array, at))
+
+    while pos < n:
+        at = base + pos
+        need(2, "a token")
+        token = int.from_bytes(body[pos:pos + 2], "little")
+        pos += 2
+        if token in (_BIN_NAME, _BIN_STRING):
+            length = u32()
+            pos += 4
+            need(length, "a name" if token == _BIN_NAME else "a string")
+            value = _text_of(body[pos:pos + length])
+            pos += length
+            if token == _BIN_STRING and pos + 2 <= n and body[pos:pos + 2] in (b"\x13\x00", b"\x14\x00"):
+                pos += 2  # the string's terminator token
+            if skip:
+                continue
+            if token == _BIN_STRING:
+                if reference is not None or pending or len(stack) == 1:
+                    raise ctx.error(at, f"unexpected string {value[:40]!r}")
+                stack[-1].items.append(("str", value, at))
+            elif reference is not None:
+                reference.append(value)
+            else:
+                pending.append((value, at))
+                if len(pending) > 2:
+                    raise ctx.error(at, f"unexpected name {value!r} after {' '.join(p[0] for p in pending[:-1])!r}")
+        elif token == _BIN_INTEGER:
+            need(4, "an integer")
+            numbers(np.array([float(int.from_bytes(body[pos:pos + 4], "little"))]), at)
+            pos += 4
+        elif token == _BIN_GUID:
+            need(16, "a GUID")
+            pos += 16
+            if pending and not skip:
+                raise ctx.error(at, f"unexpected GUID after {pending[-1][0]!r}")
+        elif token in (_BIN_INTEGER_LIST, _BIN_FLOAT_LIST):
+            count = u32()
+            pos += 4
+            width = 4 if token == _BIN_INTEGER_LIST else float_size
+            need(count * width, f"a list of {count} numbers")
+            dtype = np.dtype("<u4") if token == _BIN_INTEGER_LIST else float_dtype
+            numbers(np.frombuffer(body, dtype, count, pos).astype(np.float64), at)
+            pos += count * width
+        elif token == _BIN_OPEN:
+            if skip:
+                skip += 1
+            elif pending:
+                display, obj_pos = pending[0]
+                name = pending[1][0] if len(pending) > 1 else None
+                pending = []
+                if display == "template":
+                    skip = 1
+                    continue
+                obj = _Object(display.lower(), display, name, obj_pos)
+                stack[-1].items.append(obj)
+                stack.append(obj)
+            elif reference is not None:
+                raise ctx.error(at, "'{' inside a reference { Name }")
+            elif len(stack) == 1:
+                raise ctx.error(at, "'{' without an object name")
+            else:
+                reference, reference_pos = [], at
+        elif token == _BIN_CLOSE:
+            if skip:
+                skip -= 1
+            elif reference is not None:
+                if len(reference) > 1:
+                    raise ctx.error(reference_pos, f"reference names several objects: {' '.join(reference)}")
+                if reference:
+                    stack[-1].items.append(("ref", reference[0], reference_pos))
+                reference = None
+            elif pending:
+                raise ctx.error(pending[-1][1], f"{pending[-1][0]!r} is not followed by '{{'")
+            elif len(stack) == 1:
+                raise ctx.error(at, "unbalanced braces: '}' without a matching '{'")
+            else:
+                stack.pop()
+        elif token == _BIN_TEMPLATE:
+            if not skip:
+                pending.append(("template", at))
+        elif token in _BIN_PUNCTUATION or token in _BIN_KEYWORD_CODES:
+            if not skip and token in _BIN_KEYWORD_CODES:
+                raise ctx.error(at, f"type keyword token {token} outside a template declaration")
+        else:
+            raise ctx.error(at, f"unknown binary token {token}")
+    if skip:
+        raise ctx.error(base + n, "unbalanced braces: a template declaration is never closed")
     if reference is not None:
         raise ctx.error(reference_pos, "unbalanced braces: reference '{' is never closed")
     if pending:
@@ -522,7 +673,7 @@ def _collect_frames(ctx: _Context, root: _Object, global_meshes: dict):
         name = obj.name or f"Frame{index}"
         if name in seen:
             if ctx.strict:
-                raise ctx.error(obj.pos, f"duplicate frame name {name!r} (first at line {ctx.line(frames[seen[name]].pos)})")
+                raise ctx.error(obj.pos, f"duplicate frame name {name!r} (first at {ctx.where(frames[seen[name]].pos)})")
             unique = next(f"{name}.{k:03d}" for k in range(1, 10**6) if f"{name}.{k:03d}" not in seen)
             ctx.note(obj.pos, f"duplicate frame name {name!r} renamed {unique!r}")
             name = unique
@@ -965,51 +1116,101 @@ def rotate_model(model: AnimatedModel, rotation: np.ndarray) -> AnimatedModel:
 # ----------------------------------------------------------------------------------------------------------------
 # Public reading API
 
-def _check_header(data: bytes, source: str) -> None:
+def _check_header(data: bytes, source: str) -> tuple[str, int]:
+    """``(kind, float bytes)`` of a header ``xof 0303txt 0032``; kind is "txt ", "bin ", "tzip" or "bzip"."""
     header = _HEADER_RE.match(data[:16])
     if header is None:
         raise DragonflyFormatError(f"{source}: line 1: not a DirectX .x file (expected a header like "
                                    f"'xof 0303txt 0032', got {data[:16]!r})")
-    kind = header.group(3)
-    if kind != b"txt ":
-        label = {b"bin ": "binary", b"tzip": "MSZIP-compressed text", b"bzip": "MSZIP-compressed binary"}[kind]
-        raise DragonflyFormatError(f"{source}: line 1: {label} .x files ('xof {header.group(1).decode()}"
-                                   f"{header.group(2).decode()}{kind.decode()}') are not supported; save as text .x "
-                                   "(for example `assimp export in.x out.x`)")
+    float_bits = int(header.group(4))
+    if float_bits not in (32, 64):
+        raise DragonflyFormatError(f"{source}: line 1: float size {float_bits} in the header (expected 0032 or 0064)")
+    return header.group(3).decode(), float_bits // 8
 
 
-def _decode(data: bytes, source: str) -> str:
-    data = data.removeprefix(b"\xef\xbb\xbf")
-    _check_header(data, source)
+def _mszip(data: bytes, source: str) -> bytes:
+    """Inflate an MSZIP-compressed body (after the 16-byte header), as D3DX writes it (layout per Wine's d3dxof):
+    ``DWORD size of the whole uncompressed file``, then blocks ``WORD uncompressed size, WORD compressed size,
+    'CK', raw deflate`` where each block may refer to the previous 32 KiB of output."""
+    if len(data) < 4:
+        raise DragonflyFormatError(f"{source}: byte 16: compressed .x file is truncated")
+    total = int.from_bytes(data[:4], "little")
+    pos, out, history = 4, [], b""
+    while pos < len(data):
+        if pos + 4 > len(data):
+            raise DragonflyFormatError(f"{source}: byte {16 + pos}: truncated MSZIP block header")
+        size = int.from_bytes(data[pos:pos + 2], "little")
+        packed = int.from_bytes(data[pos + 2:pos + 4], "little")
+        block = data[pos + 4:pos + 4 + packed]
+        if len(block) != packed or block[:2] != b"CK":
+            raise DragonflyFormatError(f"{source}: byte {16 + pos}: bad MSZIP block (expected 'CK' and {packed} "
+                                       f"bytes, found {block[:2]!r} and {len(block)})")
+        try:
+            inflater = zlib.decompressobj(-15, zdict=history) if history else zlib.decompressobj(-15)
+            chunk = inflater.decompress(block[2:], size + 1) + inflater.flush()
+        except zlib.error as exc:
+            raise DragonflyFormatError(f"{source}: byte {16 + pos}: MSZIP block does not inflate: {exc}") from None
+        if len(chunk) != size:
+            raise DragonflyFormatError(f"{source}: byte {16 + pos}: MSZIP block inflates to {len(chunk)} bytes, "
+                                       f"its header says {size}")
+        out.append(chunk)
+        history = (history + chunk)[-32768:]
+        pos += 4 + packed
+    body = b"".join(out)
+    if len(body) + 16 != total:
+        raise DragonflyFormatError(f"{source}: byte 16: compressed file inflates to {len(body) + 16} bytes, "
+                                   f"its header says {total}")
+    return body
+
+
+_SPECIAL_FLOATS = re.compile(r"-?1\.#(?:IND|QNAN|INF)0*")
+
+
+def _text_of(data: bytes) -> str:
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError:
         return data.decode("latin-1")
 
 
-def read_x_text(text: str, name: str = "model", *, strict: bool = False, messages: list[str] | None = None,
+def _parse(data: bytes, source: str, strict: bool, messages: list[str] | None) -> tuple[_Context, _Object]:
+    """Header check, decompression, then the text or binary tokenizer: the object tree and its context."""
+    data = data.removeprefix(b"\xef\xbb\xbf")
+    kind, float_size = _check_header(data, source)
+    body = _mszip(data[16:], source) if kind in ("tzip", "bzip") else data[16:]
+    if kind in ("txt ", "tzip"):
+        text = " " * 16 + _text_of(body)  # keep offsets (and so line numbers) of uncompressed files
+        if "#IND" in text or "#QNAN" in text or "#INF" in text:
+            # MSVC's printf of NaN/inf (old Blender exporters write it); assimp reads these as 0, so do we
+            count = len(_SPECIAL_FLOATS.findall(text))
+            text = _SPECIAL_FLOATS.sub(lambda m: "0".ljust(len(m.group(0))), text)
+            if messages is not None:
+                messages.append(f"{source}: {count} non-finite numbers (1.#IND, 1.#QNAN) read as 0")
+        ctx = _Context(text, source, strict, messages)
+        return ctx, _parse_tree(ctx, 16)
+    ctx = _Context(None, source, strict, messages)
+    return ctx, _parse_binary_tree(ctx, body, float_size)
+
+
+def read_x_text(text: str | bytes, name: str = "model", *, strict: bool = False, messages: list[str] | None = None,
                 source: str | None = None) -> AnimatedModel:
-    """Parse the text of a ``.x`` file (header included) into an :class:`AnimatedModel`.
+    """Parse a ``.x`` file's content (header included; text, or bytes of any kind) into an :class:`AnimatedModel`.
 
     ``messages`` (a list) receives notes about what was repaired or dropped; ``strict=True`` raises instead.
     """
     source = source or name
-    text = text.removeprefix("\ufeff")
-    _check_header(text[:16].encode("latin-1", errors="replace"), source)
-    ctx = _Context(text, source, strict, messages)
-    return _build_model(ctx, _parse_tree(ctx, 16), name)
+    ctx, root = _parse(text.encode("utf-8") if isinstance(text, str) else bytes(text), source, strict, messages)
+    return _build_model(ctx, root, name)
 
 
 def read_x(path: str | os.PathLike, *, strict: bool = False, messages: list[str] | None = None) -> AnimatedModel:
-    """Read a text DirectX ``.x`` file; the model is named after the file (see :func:`read_x_text`)."""
+    """Read a DirectX ``.x`` file (text, binary or MSZIP-compressed); the model is named after the file."""
     path = Path(path)
     try:
         data = path.read_bytes()
     except OSError as exc:
         raise DragonflyFormatError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    text = _decode(data, path.name)
-    ctx = _Context(text, path.name, strict, messages)
-    root = _parse_tree(ctx, 16)
+    ctx, root = _parse(data, path.name, strict, messages)
     return _build_model(ctx, root, path.stem)
 
 
@@ -1306,15 +1507,121 @@ def _write_skin(w: _Writer, model: AnimatedModel, names: list[str]) -> None:
         w.line(1, "}")
 
 
-def write_x(model: AnimatedModel, path: str | os.PathLike, *, extras: bool = True,
-            messages: list[str] | None = None) -> None:
-    """Write ``model`` as a text ``.x`` file, atomically (a temporary file in the same folder, then renamed)."""
+_INT_RE = re.compile(r"[-+]?\d+$")
+
+
+def text_to_binary(text: str) -> bytes:
+    """The binary form (``xof 0303bin 0064``) of a text ``.x`` written by :func:`write_x_text`.
+
+    Numbers written without a decimal point or exponent become integer lists, the others float lists (doubles,
+    so nothing is lost); names, strings, GUIDs, braces and template declarations map to their tokens.
+    """
+    import uuid
+
+    if not text.startswith("xof "):
+        raise DragonflyError("text_to_binary: not .x text (no 'xof ' header)")
+    out = [b"xof " + text[4:8].encode() + b"bin 0064"]
+
+    def word(code: int) -> bytes:
+        return code.to_bytes(2, "little")
+
+    def number_tokens(fields: list[str]) -> None:
+        start = 0
+        while start < len(fields):
+            integer = bool(_INT_RE.match(fields[start]))
+            end = start
+            while end < len(fields) and bool(_INT_RE.match(fields[end])) == integer:
+                end += 1
+            group = fields[start:end]
+            if integer:
+                out.append(word(_BIN_INTEGER_LIST) + len(group).to_bytes(4, "little")
+                           + np.array([int(f) for f in group], dtype="<u4").tobytes())
+            else:
+                out.append(word(_BIN_FLOAT_LIST) + len(group).to_bytes(4, "little")
+                           + np.array(group, dtype="<f8").tobytes())
+            start = end
+
+    in_template = 0
+    for m in _TOKEN_RE.finditer(text, 16):
+        kind, value = m.lastgroup, m.group(0)
+        if kind == "comment":
+            continue
+        if kind == "data":
+            fields = value.translate(_SEPARATORS).split()
+            if in_template:
+                out.extend(word(_BIN_SEMICOLON) for _ in range(value.count(";")))
+            elif fields:
+                number_tokens(fields)
+        elif kind == "name":
+            if value == "template":
+                out.append(word(_BIN_TEMPLATE))
+                in_template = -1  # until its '{'
+            elif in_template > 0 and value.upper() in _BIN_KEYWORDS:
+                out.append(word(_BIN_KEYWORDS[value.upper()]))
+            else:
+                raw = value.encode("utf-8")
+                out.append(word(_BIN_NAME) + len(raw).to_bytes(4, "little") + raw)
+        elif kind == "string":
+            raw = value[1:-1].encode("utf-8")
+            out.append(word(_BIN_STRING) + len(raw).to_bytes(4, "little") + raw + word(_BIN_SEMICOLON))
+        elif kind == "guid":
+            out.append(word(_BIN_GUID) + uuid.UUID(value[1:-1]).bytes_le)
+        elif kind == "open":
+            out.append(word(_BIN_OPEN))
+            if in_template:
+                in_template = abs(in_template) + (in_template > 0)
+        else:
+            out.append(word(_BIN_CLOSE))
+            if in_template > 0:
+                in_template -= 1
+    return b"".join(out)
+
+
+def compress_mszip(data: bytes) -> bytes:
+    """MSZIP-compress a ``.x`` file (text or binary): header ``tzip``/``bzip``, 32 KiB blocks as D3DX writes."""
+    kind = data[8:12]
+    packed_kind = {b"txt ": b"tzip", b"bin ": b"bzip"}.get(kind)
+    if packed_kind is None:
+        raise DragonflyError(f"compress_mszip: expected a text or binary .x, got header {data[:16]!r}")
+    body = data[16:]
+    out = [data[:8] + packed_kind + data[12:16], (len(data)).to_bytes(4, "little")]
+    history = b""
+    for start in range(0, len(body), 32768):
+        chunk = body[start:start + 32768]
+        packer = (zlib.compressobj(9, zlib.DEFLATED, -15, zdict=history) if history
+                  else zlib.compressobj(9, zlib.DEFLATED, -15))
+        packed = b"CK" + packer.compress(chunk) + packer.flush()
+        out.append(len(chunk).to_bytes(2, "little") + len(packed).to_bytes(2, "little") + packed)
+        history = (history + chunk)[-32768:]
+    return b"".join(out)
+
+
+#: ``format`` values of :func:`write_x`
+X_FORMATS = ("text", "binary", "compressed_text", "compressed_binary")
+
+
+def write_x_bytes(model: AnimatedModel, *, format: str = "text", extras: bool = True,
+                  messages: list[str] | None = None) -> bytes:
+    """The bytes of a ``.x`` file in ``format`` (see :data:`X_FORMATS`)."""
+    if format not in X_FORMATS:
+        raise DragonflyError(f"unknown .x format {format!r} (use one of {', '.join(X_FORMATS)})")
     text = write_x_text(model, extras=extras, messages=messages)
+    data = text_to_binary(text) if format.endswith("binary") else text.encode("utf-8")
+    return compress_mszip(data) if format.startswith("compressed") else data
+
+
+def write_x(model: AnimatedModel, path: str | os.PathLike, *, format: str = "text",
+            extras: bool = True, messages: list[str] | None = None) -> None:
+    """Write ``model`` as a ``.x`` file, atomically (a temporary file in the same folder, then renamed).
+
+    ``format``: ``"text"`` (default), ``"binary"`` (doubles), ``"compressed_text"`` or ``"compressed_binary"``.
+    """
+    data = write_x_bytes(model, format=format, extras=extras, messages=messages)
     path = Path(path)
     fd, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as stream:
-            stream.write(text)
+        with os.fdopen(fd, "wb") as stream:
+            stream.write(data)
         os.replace(temp, path)
     except BaseException:
         try:

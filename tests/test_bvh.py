@@ -144,6 +144,47 @@ def test_end_sites_skipped_or_kept():
     np.testing.assert_allclose(heads[2], [0, 18, 0], atol=1e-12)
 
 
+def test_names_with_spaces_duplicates_case_and_several_roots():
+    text = """hierarchy
+root Left Hip
+{
+  offset 0 0 0
+  channels 3 zrotation XROTATION Yrotation
+  End Site
+  {
+    OFFSET 0 1 0
+  }
+}
+ROOT arm
+{
+  OFFSET 1 0 0
+  CHANNELS 1 Zrotation
+  JOINT arm
+  {
+    OFFSET 0 1 0
+    CHANNELS 1 Zrotation
+  }
+  JOINT Left_Hip_end
+  {
+    OFFSET 0 1 0
+  }
+}
+motion
+Frames: 1
+Frame Time: 0.1
+10 20 30 40 50
+"""
+    model = read_bvh_text(text, "odd")
+    assert model.skeleton.names == ["Left_Hip", "arm", "arm.001", "Left_Hip_end"]
+    assert model.skeleton.parents.tolist() == [-1, -1, 1, 1]
+    take = model.takes[0]
+    np.testing.assert_allclose(quat_to_matrix3(take.track("Left_Hip").rotation.values[0]),
+                               rot("Z", 10) @ rot("X", 20) @ rot("Y", 30), atol=1e-12)
+    np.testing.assert_allclose(quat_to_matrix3(take.track("arm.001").rotation.values[0]), rot("Z", 50), atol=1e-12)
+    with_ends = read_bvh_text(text, "odd", end_sites=True).skeleton.names
+    assert with_ends == ["Left_Hip", "Left_Hip_end.001", "arm", "arm.001", "Left_Hip_end"]
+
+
 def test_crlf_and_trailing_blank_lines():
     model = read_bvh_text(SMALL.replace("\n", "\r\n") + "\r\n\r\n", "crlf")
     assert model.takes[0].track("root").rotation.key_count == 3

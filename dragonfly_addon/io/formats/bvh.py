@@ -74,10 +74,20 @@ class _Tokens:
         return item
 
     def expect(self, word: str) -> int:
+        """The next token must be ``word`` (keywords compare case-insensitively, as Blender's importer does)."""
         token, line = self.next(repr(word))
-        if token != word:
+        if token.lower() != word.lower():
             raise self.error(f"expected {word!r}, got {token!r}", line)
         return line
+
+    def rest_of_line(self, line: int, what: str) -> str:
+        """The tokens left on ``line``, joined by "_" (Blender's rule for joint names with spaces)."""
+        words = []
+        while (item := self.peek()) is not None and item[1] == line:
+            words.append(self.next(what)[0])
+        if not words:
+            raise self.error(f"missing {what}", line)
+        return "_".join(words)
 
     def number(self, what: str) -> float:
         token, line = self.next(what)
@@ -120,10 +130,6 @@ def read_bvh_text(text: str, name: str = "bvh", end_sites: bool = False, source:
     kept = [i for i, j in enumerate(joints) if end_sites or not j.end_site]
     new_index = {old: new for new, old in enumerate(kept)}
     names = [joints[i].name for i in kept]
-    if len(set(names)) != len(names):
-        dup = next(n for n in names if names.count(n) > 1)
-        line = next(joints[i].line for i in kept if joints[i].name == dup and names.index(dup) != new_index[i])
-        raise DragonflyFormatError(f"{source}: line {line}: duplicate joint name {dup!r}")
     parents = np.array([new_index[joints[i].parent] if joints[i].parent >= 0 else -1 for i in kept])
     offsets = np.array([joints[i].offset for i in kept]).reshape(-1, 3)
     try:
@@ -176,22 +182,40 @@ def _parse_hierarchy(tokens: _Tokens) -> list[_Joint]:
     joints: list[_Joint] = []
     column = 0
     item = tokens.peek()
-    if item is None or item[0] != "ROOT":
+    if item is None or item[0].upper() != "ROOT":
         raise tokens.error(f"expected 'ROOT', got {item[0] if item else 'end of hierarchy'!r}",
                            item[1] if item else None)
-    while tokens.peek() is not None:
+    while tokens.peek() is not None:  # several ROOTs make a forest
         keyword, line = tokens.next("ROOT")
-        if keyword != "ROOT":
+        if keyword.upper() != "ROOT":
             raise tokens.error(f"expected 'ROOT' or 'MOTION', got {keyword!r}", line)
-        column = _parse_joint(tokens, joints, -1, line, column)
+        column = _parse_joint(tokens, joints, line, column)
+    _unique_names(joints)
     return joints
 
 
-def _parse_joint(tokens: _Tokens, joints: list[_Joint], parent: int, line: int, column: int) -> int:
-    """Parse one ROOT/JOINT block (after its keyword); iterative over nesting so deep files cannot overflow."""
+def _unique_names(joints: list[_Joint]) -> None:
+    """Rename repeated joint names ``name.001``, ``name.002``... in file order, as Blender's importer does.
+
+    Joints first, so that an End Site's made-up ``<parent>_end`` name never renames a real joint.
+    """
+    seen: set[str] = set()
+    for joint in [j for j in joints if not j.end_site] + [j for j in joints if j.end_site]:
+        if joint.name in seen:
+            index = 1
+            while f"{joint.name}.{index:03d}" in seen:
+                index += 1
+            joint.name = f"{joint.name}.{index:03d}"
+        seen.add(joint.name)
+
+
+_CANONICAL = {name.lower(): name for name in CHANNEL_NAMES}
+
+
+def _parse_joint(tokens: _Tokens, joints: list[_Joint], line: int, column: int) -> int:
+    """Parse one ROOT block (after its keyword) and everything inside it, with an explicit stack (no recursion)."""
     stack: list[int] = []
-    name, _ = tokens.next("joint name")
-    pending = (name, parent, line, False)
+    pending = (tokens.rest_of_line(line, "joint name"), -1, line, False)
     while True:
         if pending is not None:
             name, parent, line, end_site = pending
@@ -199,15 +223,15 @@ def _parse_joint(tokens: _Tokens, joints: list[_Joint], parent: int, line: int, 
             tokens.expect("{")
             tokens.expect("OFFSET")
             offset = np.array([tokens.number(f"joint {name!r} OFFSET") for _ in range(3)])
-            joint = _Joint(name, parent, offset, line, end_site=end_site)
-            joints.append(joint)
+            joints.append(_Joint(name, parent, offset, line, end_site=end_site))
             stack.append(len(joints) - 1)
         current = joints[stack[-1]]
         if tokens.peek() is None:
             raise tokens.error(f"missing '}}' to close joint {current.name!r} (line {current.line})",
                                tokens.items[-1][1])
         keyword, kline = tokens.next("'}'")
-        if keyword == "CHANNELS":
+        word = keyword.upper()
+        if word == "CHANNELS":
             if current.end_site:
                 raise tokens.error(f"End Site of {joints[current.parent].name!r} cannot have CHANNELS", kline)
             if current.channels:
@@ -216,20 +240,20 @@ def _parse_joint(tokens: _Tokens, joints: list[_Joint], parent: int, line: int, 
             if not count_token.isdigit():
                 raise tokens.error(f"joint {current.name!r}: channel count {count_token!r} is not a number", cline)
             for _ in range(int(count_token)):
-                channel, chline = tokens.next("channel name")
-                if channel not in CHANNEL_NAMES:
-                    raise tokens.error(f"joint {current.name!r}: unknown channel {channel!r}", chline)
+                token, chline = tokens.next("channel name")
+                channel = _CANONICAL.get(token.lower())
+                if channel is None:
+                    raise tokens.error(f"joint {current.name!r}: unknown channel {token!r}", chline)
                 if channel in current.channels:
-                    raise tokens.error(f"joint {current.name!r}: channel {channel!r} listed twice", chline)
+                    raise tokens.error(f"joint {current.name!r}: channel {token!r} listed twice", chline)
                 current.channels.append(channel)
             current.first_column = column
             column += len(current.channels)
-        elif keyword == "JOINT":
+        elif word == "JOINT":
             if current.end_site:
                 raise tokens.error("an End Site cannot have child joints (missing '}'?)", kline)
-            child, _ = tokens.next("joint name")
-            pending = (child, stack[-1], kline, False)
-        elif keyword == "End":
+            pending = (tokens.rest_of_line(kline, "joint name"), stack[-1], kline, False)
+        elif word == "END":
             if current.end_site:
                 raise tokens.error("an End Site cannot have an End Site (missing '}'?)", kline)
             tokens.expect("Site")
@@ -238,7 +262,7 @@ def _parse_joint(tokens: _Tokens, joints: list[_Joint], parent: int, line: int, 
             stack.pop()
             if not stack:
                 return column
-        elif keyword in ("ROOT", "MOTION"):
+        elif word in ("ROOT", "MOTION"):
             raise tokens.error(f"missing '}}' to close joint {current.name!r} (line {current.line})", kline)
         else:
             raise tokens.error(f"unexpected {keyword!r} in joint {current.name!r}", kline)

@@ -706,3 +706,48 @@ def test_mutated_text_only_ever_raises_format_errors():
                 assert "line " in str(exc) or "byte " in str(exc)
                 outcomes["refused"] += 1
     assert outcomes["read"] > 50 and outcomes["refused"] > 300
+
+
+def test_bone_order_that_is_not_depth_first_comes_back():
+    # breadth-first order (root, a, b, a1, b1) is parent-first but not the depth-first order frames are written in
+    skeleton = Skeleton(["root", "a", "b", "a1", "b1"], [-1, 0, 0, 1, 2],
+                        rest_translations=np.arange(15, dtype=float).reshape(5, 3))
+    geometry = Geometry(np.eye(3), [[0, 1, 2]], joints=[[3, 0, 0, 0], [4, 0, 0, 0], [1, 2, 0, 0]],
+                        weights=[[1, 0, 0, 0], [1, 0, 0, 0], [0.5, 0.5, 0, 0]])
+    take = Take("t", [Track("b1", translation=Channel([0.0, 1.0], [[0, 0, 0], [1, 2, 3]]))])
+    model = AnimatedModel(skeleton, geometry, [], [take], name="bfs")
+    again = dx.read_x_text(dx.write_x_text(model), strict=True)
+    assert_models_equal(model, again)
+    plain = dx.read_x_text(dx.write_x_text(model, extras=False))
+    assert plain.skeleton.names == ["root", "a", "a1", "b", "b1"]  # without extras: depth first
+    np.testing.assert_allclose(skinned(plain, plain.takes[0], [0.5]), skinned(model, take, [0.5]), atol=1e-12)
+
+
+TWO_MESHES = """xof 0303txt 0032
+Frame Bone { FrameTransformMatrix { 1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1;; } }
+Mesh A { 1; 1;0;0;; 0;; SkinWeights { "Bone"; 1; 0; 1.0; 1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1;; } }
+Mesh B { 1; 1;0;0;; 0;; SkinWeights { "Bone"; 1; 0; 1.0; 1,0,0,0, 0,1,0,0, 0,0,1,0, 5,0,0,1;; } }
+Animation { { Bone } AnimationKey { 2; 2; 0;3;0,0,0;;, 4800;3;0,1,0;;; } }
+"""
+
+
+def test_meshes_in_different_spaces_are_moved_into_one():
+    model = dx.read_x_text(TWO_MESHES, strict=True)
+    # mesh B's offset puts its vertex 5 further along x: it is moved there so one inverse bind serves both
+    np.testing.assert_allclose(model.geometry.positions, [[1, 0, 0], [6, 0, 0]])
+    np.testing.assert_allclose(model.skeleton.inverse_bind[0], np.eye(4))
+    (take,) = model.takes  # loose Animation objects: one take
+    assert take.name == "AnimationSet0" and take.duration == pytest.approx(1.0)
+    positions = skinned(model, take, [1.0])[0]
+    np.testing.assert_allclose(positions, [[1, 1, 0], [6, 1, 0]])
+
+
+def test_meshes_with_inconsistent_offsets_are_refused():
+    three = TWO_MESHES.replace('Animation {', 'Frame Other { }\nMesh C { 2; 0;0;0;, 1;0;0;; 0;; '
+                               'SkinWeights { "Bone"; 1; 0; 1.0; 1,0,0,0, 0,1,0,0, 0,0,1,0, 5,0,0,1;; } '
+                               'SkinWeights { "Other"; 1; 1; 1.0; 1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1;; } }\n'
+                               'Mesh D { 1; 1;0;0;; 0;; SkinWeights { "Bone"; 1; 0; 1.0; 1,0,0,0, 0,1,0,0, 0,0,1,0, '
+                               '7,0,0,1;; } SkinWeights { "Other"; 1; 0; 1.0; 1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1;; } }\n'
+                               'Animation {')
+    with pytest.raises(DragonflyFormatError, match=r"line 7: SkinWeights 'Other': its offset matrix disagrees"):
+        dx.read_x_text(three, strict=True)

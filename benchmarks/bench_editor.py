@@ -134,6 +134,11 @@ def main() -> None:
         core_to_scene.take_to_action(obj, core_take, skeleton, fps, action=action, slerp_tolerance=None)
     baseline = timed(reimport, max(3, args.repeats // 5))
     undo_alone = timed(lambda: bpy.ops.ed.undo_push(message="bench"), max(3, args.repeats // 2))
+    middle = float(0.5 * (key_times[10] + key_times[11]))
+    add_key = timed(lambda: editor_state.add_keyframe(context, bpy.data.objects[armature.name], time=middle), 1)
+    delete_key = timed(lambda: editor_state.delete_keyframe(context, bpy.data.objects[armature.name], time=middle),
+                       1)
+    copy_take = timed(lambda: editor_state.create_take(context, bpy.data.objects[armature.name]), 1)
     apply_all = timed(lambda: bpy.ops.dragonfly.apply("EXEC_DEFAULT", False), 1)
 
     print("per edit (rotate one bone at one key-frame and write the take's action):")
@@ -148,6 +153,10 @@ def main() -> None:
     print(f"  target < 16 ms: the operator's work {'meets' if work < 0.016 else 'misses'} it ({work * 1e3:.1f} ms); "
           f"a bpy.ops call adds Blender's view-layer update and, with undo, its memfile push ({undo * 1e3:.0f} ms "
           "here, the same for any undoable operator on this .blend)")
+    print("structural edits (the whole take is rewritten; the operator's work):")
+    describe("add a key-frame", add_key)
+    describe("delete a key-frame", delete_key)
+    describe("copy a take (action copied, then written)", copy_take)
     print("once:")
     describe(f"dragonfly.edit_begin ({args.takes} actions)", begin)
     describe(f"dragonfly.apply ({args.takes} takes)", apply_all)

@@ -349,6 +349,11 @@ def test_edit_end_keeps_the_edited_actions(editor):
     # editing again starts from the edited actions with an identity delta
     assert op("edit_begin") == {"FINISHED"}
     assert np.allclose(adapter().bone_values(TAKE, BONE, 1.25)["delta"][1], [0, 0, 0, 1])
+    assert np.allclose(core_deformation(TAKE, 1.25)[BONE], edited[BONE], atol=2e-4)
+    # restart: drop the delta, snapshot the actions again
+    assert op("rotate_bone", bone=BONE, time=1.25, rotation=(0.1, 0, 0)) == {"FINISHED"}
+    assert op("edit_begin", restart=True) == {"FINISHED"}
+    assert np.allclose(adapter().bone_values(TAKE, BONE, 1.25)["delta"][1], [0, 0, 0, 1])
 
 
 def test_play_samples_in_a_worker_and_poses_on_the_main_thread(editor):
@@ -369,6 +374,10 @@ def test_play_samples_in_a_worker_and_poses_on_the_main_thread(editor):
         runtime_bridge.step()  # headless there are no TIMER events: pump the main thread's loop
         changed = not np.allclose(np.array(armature().pose.bones[BONE].matrix_basis), start, atol=1e-6)
     assert changed, "playback never posed the armature"
+    first = runtime_bridge.live_threads()
+    # an edit while playing restarts playback with the edited take
+    assert op("rotate_bone", bone=BONE, time=1.25, rotation=(0.2, 0, 0)) == {"FINISHED"}
+    assert context.scene.dragonfly.playing and runtime_bridge.live_threads() != first
     assert bpy.ops.dragonfly.play() == {"FINISHED"}  # again: stop
     assert not context.scene.dragonfly.playing
     assert runtime_bridge.live_threads() == []
@@ -384,7 +393,7 @@ def test_pick_from_the_3d_view_builds_the_ray_from_the_mouse(editor):
     """
     from bpy_extras import view3d_utils
 
-    from dragonfly_addon.operators.editor import ray_from_region
+    from dragonfly_addon.operators.editor import ray_from_region, region_under_mouse
 
     context = editor
     area = next(a for a in context.screen.areas if a.type == "VIEW_3D")
@@ -393,6 +402,10 @@ def test_pick_from_the_3d_view_builds_the_ray_from_the_mouse(editor):
     context.scene.frame_set(30)
     head, tail = bone_world_segment(context, BONE)
     coord = tuple(view3d_utils.location_3d_to_region_2d(region, rv3d, 0.5 * (head + tail)))
+    # the modal (eyedropper) pick finds the 3D view under a window pixel
+    found = region_under_mouse(context.screen, region.x + int(coord[0]), region.y + int(coord[1]))
+    assert found is not None and found[1] == region and found[2] == (int(coord[0]), int(coord[1]))
+    assert region_under_mouse(context.screen, -5, -5) is None
     origin, direction = ray_from_region(region, rv3d, coord)
     back = view3d_utils.location_3d_to_region_2d(region, rv3d, np.array(origin) + 3.0 * np.array(direction))
     assert np.allclose(tuple(back), coord, atol=0.5)  # pixels (mathutils works in float32)

@@ -135,15 +135,41 @@ class DRAGONFLY_OT_pick_bone(_EditOperator, bpy.types.Operator):
                           description="Pick radius of a bone, relative to its length")
 
     def invoke(self, context, event):
-        region, rv3d = context.region, context.region_data
-        space = context.space_data
-        if rv3d is None and space is not None and space.type == "VIEW_3D":
-            rv3d = space.region_3d
-        if context.area is None or context.area.type != "VIEW_3D" or region is None or rv3d is None:
-            return self.execute(context)
-        origin, direction = ray_from_region(region, rv3d, (event.mouse_region_x, event.mouse_region_y))
-        self.ray_origin, self.ray_direction = origin, direction
         self.radius = context.scene.dragonfly.pick_radius
+        region = context.region
+        if context.area is not None and context.area.type == "VIEW_3D" and region is not None \
+                and region.type == "WINDOW":
+            return self._pick_at(context, context.area, region, (event.mouse_region_x, event.mouse_region_y))
+        if context.window is None:
+            return self.execute(context)
+        # From a button (the sidebar): wait for a click in a 3D view, like an eyedropper.
+        context.window.cursor_modal_set("EYEDROPPER")
+        context.window_manager.modal_handler_add(self)
+        context.workspace.status_text_set("Click a bone in the 3D view (Esc / right click: cancel)")
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if event.type in {"ESC", "RIGHTMOUSE"} and event.value == "PRESS":
+            self._end_modal(context)
+            return {"CANCELLED"}
+        if event.type == "LEFTMOUSE" and event.value == "PRESS":
+            self._end_modal(context)
+            found = region_under_mouse(context.screen, event.mouse_x, event.mouse_y)
+            if found is None:
+                self.report({"ERROR"}, "click in a 3D view to pick a bone")
+                return {"CANCELLED"}
+            area, region, coord = found
+            with context.temp_override(area=area, region=region):
+                return self._pick_at(context, area, region, coord)
+        return {"RUNNING_MODAL"}
+
+    def _end_modal(self, context) -> None:
+        context.window.cursor_modal_restore()
+        context.workspace.status_text_set(None)
+
+    def _pick_at(self, context, area, region, coord):
+        rv3d = area.spaces.active.region_3d
+        self.ray_origin, self.ray_direction = ray_from_region(region, rv3d, coord)
         return self.execute(context)
 
     def work(self, context, obj):
@@ -153,6 +179,18 @@ class DRAGONFLY_OT_pick_bone(_EditOperator, bpy.types.Operator):
         if name is None:
             raise DragonflyError("no bone under the ray")
         return f"picked {name!r} at distance {distance:.4g}"
+
+
+def region_under_mouse(screen, x: int, y: int):
+    """``(area, window region, region coordinates)`` of the 3D view under window pixel ``(x, y)``, or None."""
+    for area in screen.areas:
+        if area.type != "VIEW_3D":
+            continue
+        for region in area.regions:
+            if region.type == "WINDOW" and region.x <= x < region.x + region.width \
+                    and region.y <= y < region.y + region.height:
+                return area, region, (x - region.x, y - region.y)
+    return None
 
 
 def ray_from_region(region, rv3d, coord) -> tuple[tuple, tuple]:
@@ -438,11 +476,20 @@ classes = (DRAGONFLY_OT_edit_begin, DRAGONFLY_OT_edit_end, DRAGONFLY_OT_pick_bon
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
 
 
+def _restart_playback_after_edit(context, obj) -> None:
+    """An edit while the armature plays: play the edited take from now on."""
+    if _Playback.thread is not None and _Playback.object_name == obj.name:
+        start_playback(context, obj)
+
+
 def register() -> None:
     _register_classes()
+    state.after_edit_hooks.append(_restart_playback_after_edit)
 
 
 def unregister() -> None:
+    if _restart_playback_after_edit in state.after_edit_hooks:
+        state.after_edit_hooks.remove(_restart_playback_after_edit)
     try:
         _stop_playback(bpy.context)
     except (AttributeError, RuntimeError, ReferenceError):  # restricted context while Blender quits

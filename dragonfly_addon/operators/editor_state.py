@@ -25,6 +25,8 @@ from ..core.skeleton import Skeleton
 from ..core.transforms import quat_to_euler
 
 _cache: dict[str, ModelAdapter] = {}
+#: callables ``hook(context, obj)`` run after every successful edit (playback restarts with the edited take)
+after_edit_hooks: list = []
 _CACHE_SIZE = 4
 _syncing = False  # set while this module writes properties whose update callbacks would edit again
 
@@ -325,6 +327,8 @@ def run_edit(context, obj, take: str, operation, *, structure: bool, bone: str |
     except Exception:
         forget(obj)  # the adapter changed in place but the .blend may not have: read it back next time
         raise
+    for hook in after_edit_hooks:
+        hook(context, obj)
     return adapter
 
 

@@ -185,6 +185,12 @@ Frame Time: 0.1
     assert with_ends == ["Left_Hip", "Left_Hip_end.001", "arm", "arm.001", "Left_Hip_end"]
 
 
+def test_zero_frames():
+    text = SMALL[:SMALL.index("Frames:")] + "Frames: 0\nFrame Time: 0.5\n"
+    model = read_bvh_text(text, "empty")
+    assert model.takes[0].tracks == [] and model.takes[0].duration == 0.0
+
+
 def test_crlf_and_trailing_blank_lines():
     model = read_bvh_text(SMALL.replace("\n", "\r\n") + "\r\n\r\n", "crlf")
     assert model.takes[0].track("root").rotation.key_count == 3

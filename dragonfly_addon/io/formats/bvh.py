@@ -1,6 +1,6 @@
 """BVH (Biovision hierarchy) motion capture reader: text -> :class:`AnimatedModel` (skeleton + one take), no bpy.
 
-Conventions, chosen to match Blender's own BVH importer and assimp:
+Conventions, chosen to match Blender's own BVH importer (the tests compare joint positions with it and assimp):
 
 - ``OFFSET`` is the joint's rest translation relative to its parent; rest rotations are identity.
 - Rotation channels (degrees) compose in the order they are listed, as intrinsic rotations: for
@@ -11,6 +11,9 @@ Conventions, chosen to match Blender's own BVH importer and assimp:
 - Key ``i`` is at ``i * Frame Time`` seconds; every channel is ``LINEAR``; quaternions are made sign-continuous.
 - ``End Site`` blocks are skipped by default (they carry no channels); with ``end_sites=True`` each becomes a
   bone named ``"<parent>_end"`` with no track, so tools can see where the last bone ends.
+- Keywords and channel names are case-insensitive; a joint name with spaces is joined with "_" and a repeated
+  name becomes ``name.001`` (Blender's rules); several ROOTs make a forest. ``Frames: 0`` gives a take without
+  tracks.
 
 The hierarchy (a few hundred tokens) is parsed token by token with line numbers; the MOTION block is converted
 by numpy in one call. Malformed input raises :class:`DragonflyFormatError` naming the line.
@@ -140,7 +143,7 @@ def read_bvh_text(text: str, name: str = "bvh", end_sites: bool = False, source:
     times = np.arange(frames, dtype=np.float64) * frame_time
     tracks = []
     for joint in (joints[i] for i in kept):
-        if not joint.channels:
+        if not joint.channels or frames == 0:
             continue
         block = values[:, joint.first_column:joint.first_column + len(joint.channels)]
         translation = rotation = None

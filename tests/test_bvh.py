@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dragonfly_addon.core import DragonflyFormatError, sample, to_root
 from dragonfly_addon.core.transforms import quat_to_matrix3
@@ -343,3 +345,19 @@ def test_joint_positions_agree_with_blender_importer(name, tmp_path):
     assert set(theirs) == set(skeleton.names)
     for j, bone in enumerate(skeleton.names):
         np.testing.assert_allclose(ours[:, j], theirs[bone], atol=1e-4, err_msg=bone)  # Blender works in float32
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, len(SMALL) - 1), st.integers(0, 6),
+                          st.sampled_from(["", "{", "}", " ", "\n", "x", "1e999", "-", "JOINT", "End Site",
+                                           "CHANNELS 2", "nan", "0", "MOTION"])), min_size=1, max_size=4))
+def test_mutated_files_parse_or_raise_format_errors(edits):
+    text = SMALL
+    for position, length, insert in edits:
+        position = min(position, len(text))
+        text = text[:position] + insert + text[position + length:]
+    try:
+        model = read_bvh_text(text, "fuzz")
+    except DragonflyFormatError:
+        return
+    assert model.skeleton.bone_count >= 1

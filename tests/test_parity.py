@@ -210,3 +210,96 @@ def test_evaluated_positions_helper_matches_rest(clean_blender):
     model, report = armature_to_model(rig)
     rest = evaluated_positions(clean_blender, mesh, rig)
     assert np.allclose(rest[report.vertex_source], model.geometry.positions, atol=1e-6)
+
+
+def test_weight_rule_matches_blender(clean_blender):
+    """Blender's Armature modifier divides by the weight sum and leaves vertices with a sum <= 1e-4 at rest;
+    groups of non-deforming bones and of no bone do not count. The core does the same."""
+    context = clean_blender
+    rig = build_rig(chain_bones(3))
+    rig.data.bones["b2"].use_deform = False
+    mesh = grid_mesh("Skin", size=(0.5, 0.5, 3.0), segments=(2, 2, 6))
+    count = len(mesh.data.vertices)
+    groups = {name: mesh.vertex_groups.new(name=name) for name in ("b0", "b1", "b2", "not_a_bone")}
+    rng = np.random.default_rng(5)
+    cases = np.array_split(np.arange(count), 6)
+    groups["b0"].add(cases[0].tolist(), 0.3, "REPLACE")  # sum < 1: normalised
+    groups["b1"].add(cases[0].tolist(), 0.2, "REPLACE")
+    groups["b0"].add(cases[1].tolist(), 0.00005, "REPLACE")  # sum 5e-5 <= 1e-4: rest
+    groups["b0"].add(cases[2].tolist(), 0.0002, "REPLACE")  # sum 2e-4 > 1e-4: fully deformed by b0
+    groups["b2"].add(cases[3].tolist(), 1.0, "REPLACE")  # only a non-deforming bone: rest
+    groups["b1"].add(cases[4].tolist(), 0.5, "REPLACE")  # plus non-deforming and non-bone groups: ignored
+    groups["b2"].add(cases[4].tolist(), 1.0, "REPLACE")
+    groups["not_a_bone"].add(cases[4].tolist(), 1.0, "REPLACE")
+    for v in cases[5].tolist():
+        groups["b0"].add([v], float(rng.uniform(0.1, 1)), "REPLACE")
+        groups["b1"].add([v], float(rng.uniform(0.1, 1)), "REPLACE")
+    mesh.modifiers.new("Armature", "ARMATURE").object = rig
+    for frame, angle in ((1, 0.0), (10, 1.0)):
+        key_pose(rig, frame, {"b0": {"rotation": (np.cos(angle / 2), np.sin(angle / 2), 0, 0),
+                                     "location": (0.2 * angle, 0, 0)},
+                              "b1": {"location": (0.3 * angle, 0, 0)}})
+    model, report = armature_to_model(rig, context=context)
+    error = parity_error(context, model, report, rig, model.takes[0], [1, 4.5, 10, 12])
+    record_error("generated:weight_rule", error)
+    assert error <= TOLERANCE
+    context.scene.frame_set(10)
+    moved = np.linalg.norm(evaluated_positions(context, mesh, rig) - evaluated_positions_rest(mesh, rig), axis=1)
+    assert np.all(moved[cases[1]] < 1e-7) and np.all(moved[cases[3]] < 1e-7)  # Blender: at rest
+    assert np.all(moved[cases[2]] > 1e-3)
+
+
+def evaluated_positions_rest(mesh, rig):
+    co = np.empty(3 * len(mesh.data.vertices))
+    mesh.data.vertices.foreach_get("co", co)
+    matrix = np.linalg.inv(np.array(rig.matrix_world)) @ np.array(mesh.matrix_world)
+    return co.reshape(-1, 3) @ matrix[:3, :3].T + matrix[:3, 3]
+
+
+def test_preserve_volume_matches_dual_quaternion_skinning(clean_blender):
+    context = clean_blender
+    rig = _generated("chain")
+    rig_mesh = next(o for o in bpy.data.objects if o.type == "MESH")
+    rig_mesh.modifiers["Armature"].use_deform_preserve_volume = True
+    model, report = armature_to_model(rig, context=context)
+    assert report.skinning_method == "dual_quaternion"
+    error = parity_error(context, model, report, rig, model.takes[0], [1, 6.5, 12, 20, 31],
+                         method="dual_quaternion")
+    record_error("generated:chain_preserve_volume", error)
+    assert error <= TOLERANCE
+
+
+def test_constraints_are_baked_from_the_evaluated_pose(clean_blender):
+    context = clean_blender
+    rig = _generated("chain")
+    constraint = rig.pose.bones["b3"].constraints.new("DAMPED_TRACK")
+    target = bpy.data.objects.new("Target", None)
+    context.scene.collection.objects.link(target)
+    target.location = (2.0, 1.0, 3.0)
+    constraint.target = target
+    model, report = armature_to_model(rig, context=context)
+    assert model.takes[0].metadata["baked"] and any("constraint" in w for w in report.warnings)
+    error = parity_error(context, model, report, rig, model.takes[0], [1, 6, 12, 20, 30, 33])
+    record_error("generated:chain_with_constraint", error)
+    assert error <= TOLERANCE
+
+
+def test_connected_bones_and_local_location(clean_blender):
+    context = clean_blender
+    bones = chain_bones(4)
+    rig = build_rig(bones)
+    bpy.context.view_layer.objects.active = rig
+    bpy.ops.object.mode_set(mode="EDIT")
+    for name in ("b1", "b2"):
+        rig.data.edit_bones[name].use_connect = True
+    bpy.ops.object.mode_set(mode="OBJECT")
+    mesh = grid_mesh("Skin", size=(0.5, 0.5, 5.0), segments=(2, 2, 10))
+    skin_to_rig(mesh, rig)
+    rng = np.random.default_rng(11)
+    for frame in (1, 9, 17):
+        key_pose(rig, frame, {pb.name: {"rotation": _quat(rng.normal(size=3), 0.8), "location": (0.1, 0.2, 0.0),
+                                        "scale": (1.0, 1.2, 0.9)} for pb in rig.pose.bones})
+    model, report = armature_to_model(rig, context=context)
+    error = parity_error(context, model, report, rig, model.takes[0], [1, 4.5, 9, 13.3, 17, 20])
+    record_error("generated:connected_bones", error)
+    assert error <= TOLERANCE

@@ -164,7 +164,7 @@ def _material_from_blender(material) -> Material:
     texture, image = "", None
     specular = (material.specular_intensity,) * 3
     power = (1.0 - material.roughness) * 128.0
-    if material.use_nodes and material.node_tree is not None:
+    if material.node_tree is not None:
         for node in material.node_tree.nodes:
             if node.type == "BSDF_PRINCIPLED":
                 color = node.inputs["Base Color"]
@@ -248,24 +248,9 @@ def geometry_from_meshes(armature_obj, meshes: list, skeleton: Skeleton, report:
         corner_loop = tri_loops
         corner_vertex = loop_vertex[corner_loop]
         corner_material = slot_to_global[np.clip(np.repeat(tri_material, 3), 0, len(slot_to_global) - 1)]
-        columns = [corner_vertex[:, None].astype(np.float64), corner_material[:, None].astype(np.float64)]
-        columns += [uv[corner_loop] for uv in uvs]
-        # Split vertices where corners differ (UV seams, material borders, sharp edges): unique corner rows.
-        # Normals split only when they really differ: custom normals come back from Blender's compressed
-        # storage a little different per corner, and must not split a smooth vertex.
-        _, group_first, group = np.unique(_rows(np.concatenate(columns, axis=1)), return_index=True,
-                                          return_inverse=True)
-        corner_normal = normals[corner_loop]
-        reference = corner_normal[group_first][group.reshape(-1)]
-        sharp = np.einsum("ci,ci->c", corner_normal, reference) < 1.0 - 1e-5
-        split = np.where(sharp[:, None], np.round(corner_normal, 3), 0.0)
-        _, first, inverse = np.unique(_rows(np.concatenate(columns + [split], axis=1)), return_index=True,
-                                      return_inverse=True)
-        # np.unique orders the byte strings, not the numbers: order new vertices by source vertex, then corner
-        order = np.lexsort((first, corner_vertex[first]))
-        rank = np.empty_like(order)
-        rank[order] = np.arange(len(order))
-        first, inverse = first[order], rank[inverse.reshape(-1)]
+        attributes = np.concatenate([corner_material[:, None].astype(np.float64)]
+                                    + [uv[corner_loop] for uv in uvs], axis=1)
+        first, inverse = split_corners(corner_vertex, attributes, normals[corner_loop], v_count)
         new_vertex = corner_vertex[first]
         positions = co[new_vertex] @ matrix[:3, :3].T + matrix[:3, 3]
         normal_matrix = np.linalg.inv(matrix[:3, :3]).T
@@ -327,6 +312,36 @@ def geometry_from_meshes(armature_obj, meshes: list, skeleton: Skeleton, report:
         extra_joints=joints[:, 4:] if width > 4 else None, extra_weights=weights[:, 4:] if width > 4 else None,
         material_indices=np.concatenate([p["material"] for p in parts]))
     return geometry, materials
+
+
+def split_corners(corner_vertex: np.ndarray, attributes: np.ndarray, corner_normal: np.ndarray,
+                  vertex_count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Core vertices from triangle corners: one per source vertex, split where corners differ.
+
+    Corners of one vertex that differ in ``attributes`` (material, UVs: UV seams, material borders) or in normal
+    by more than ~0.26 degrees (sharp edges; smaller differences are Blender's compressed custom normals) become
+    separate vertices. Returns ``first`` (a corner of each new vertex, ordered by source vertex then corner) and
+    ``inverse`` (the new vertex of each corner). Only the differing corners go through a sort.
+    """
+    corners = len(corner_vertex)
+    reference_of_vertex = np.full(vertex_count, -1, dtype=np.int64)
+    reference_of_vertex[corner_vertex[::-1]] = np.arange(corners - 1, -1, -1)  # the first corner of each vertex
+    reference = reference_of_vertex[corner_vertex]
+    same = np.all(attributes == attributes[reference], axis=1)
+    same &= np.einsum("ci,ci->c", corner_normal, corner_normal[reference]) >= 1.0 - 1e-5
+    owner = np.where(same, reference, -1)  # corners equal to their vertex's first corner share its vertex
+    odd = np.flatnonzero(~same)
+    if len(odd):
+        key = np.concatenate([corner_vertex[odd, None].astype(np.float64), attributes[odd],
+                              np.round(corner_normal[odd], 3)], axis=1)
+        _, odd_first, odd_inverse = np.unique(_rows(key), return_index=True, return_inverse=True)
+        owner[odd] = odd[odd_first][odd_inverse.reshape(-1)]
+    first = np.unique(owner)  # representative corners, one per new vertex
+    order = np.lexsort((first, corner_vertex[first]))
+    first = first[order]
+    new_index = np.empty(corners, dtype=np.int64)
+    new_index[first] = np.arange(len(first))
+    return first, new_index[owner]
 
 
 def _rows(key: np.ndarray) -> np.ndarray:
@@ -521,11 +536,17 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
         bone = index[name]
         base = f'pose.bones["{bpy.utils.escape_identifier(name)}"]'
 
-        def get(prop, count, base=base):
-            found = [curves.get((f"{base}.{prop}", i)) for i in range(count)]
-            return [fc.CurveData.from_fcurve(c) if c is not None else None for c in found]
+        read: dict[str, list] = {}
 
-        for prop in ("location", "rotation_quaternion", "rotation_euler", "rotation_axis_angle", "scale"):
+        def get(prop, count, base=base, read=read):
+            if prop not in read:
+                found = [curves.get((f"{base}.{prop}", i)) for i in range(count)]
+                read[prop] = [fc.CurveData.from_fcurve(c) if c is not None else None for c in found]
+            return read[prop]
+
+        rotation_prop = {"QUATERNION": "rotation_quaternion", "AXIS_ANGLE": "rotation_axis_angle"}.get(
+            pose_bone.rotation_mode, "rotation_euler")
+        for prop in ("location", rotation_prop, "scale"):
             for curve in get(prop, 4 if prop in ("rotation_quaternion", "rotation_axis_angle") else 3):
                 if curve is not None and curve.linear_extrapolation:
                     report.warn(f"action {action.name!r}: bone {name!r} {prop} extrapolates linearly past its keys; "
@@ -534,6 +555,11 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
         channels = {}
         loc = get("location", 3)
         current_loc = tuple(pose_bone.location) if use_current else (0.0, 0.0, 0.0)
+        if pose_bone.bone.use_connect:  # Blender ignores the location of a connected bone
+            if any(c is not None for c in loc):
+                report.warn(f"action {action.name!r}: bone {name!r} is connected; its location keys have no effect "
+                            "in Blender and are not converted")
+            loc, current_loc = [None, None, None], (0.0, 0.0, 0.0)
         if any(c is not None for c in loc) or any(abs(x) > 0 for x in current_loc):
             exact, bake = _exact_or_baked(loc, current_loc, length_tolerance)
             channels["translation"] = _translation_channel(exact, bake, rest_t[bone], rest_q[bone], fps)

@@ -62,8 +62,10 @@ from .sampling import compile_take, sample
 from .skeleton import Skeleton
 from .transforms import quat_conjugate, quat_multiply, quat_normalize
 
-#: default virtual-vertex distance as a fraction of :meth:`Skeleton.height` (a bounding-box diagonal of the rest
-#: bone heads): 2 % is 3.5 cm on a 1.75 m character, close to ACL's default 3 cm shell distance.
+#: default virtual-vertex distance as a fraction of :meth:`Skeleton.height` (the bounding-box diagonal of the rest
+#: bone heads): on a human in T-pose (diagonal about 2.3 m for 1.75 m) 2 % is about 4.5 cm, the order of ACL's
+#: default 3 cm shell distance. It sets how much a leaf bone's own rotation counts; inner bones are dominated by
+#: the chains below them.
 DEFAULT_DISTANCE_FRACTION = 0.02
 #: share of a channel's budget reserved for folding near-constant channels to one key (0.1 beat 0.25 by 2-8 %)
 FOLD_SHARE = 0.1
@@ -385,8 +387,9 @@ def reduce(take: Take, skeleton: Skeleton, tolerance: float, distance: float | N
 
     ``tolerance`` (take units, >= 0) bounds the displacement of every virtual vertex (three points at ``distance``
     along each bone's axes, in model space) at every key time of the input. ``distance`` defaults to
-    ``DEFAULT_DISTANCE_FRACTION * skeleton.height()``. Returns the reduced take (same name, start, duration, loop
-    mode, interpolation modes; CUBICSPLINE becomes LINEAR) and a :class:`ReductionReport`.
+    ``DEFAULT_DISTANCE_FRACTION * skeleton.height()`` (1.0 for a skeleton without extent). Returns the reduced take
+    (same name, start, duration, loop mode, metadata and interpolation modes; CUBICSPLINE becomes LINEAR) and a
+    :class:`ReductionReport`. Raises :class:`DragonflyValidationError` naming a bad argument or an unknown bone.
     """
     started = time.perf_counter()
     tolerance, distance = _check_arguments(take, skeleton, tolerance, distance)

@@ -6,7 +6,8 @@ virtual-vertex error measured at every frame in the clip's units and relative to
 second pass on the reduced take (it must change nothing). Then a tolerance sweep; the ceiling of key removal when
 judged by measured error alone (the largest tolerance whose measured error still meets the target); and the
 *noise floor*: the error of dropping just every second key of the root rotation, measured the same way, which
-says how much of the data any key subset must keep at this tolerance.
+says how much of the data any key subset must keep at this tolerance. Last, an experiment outside ``reduce``: keep
+every frame and quantise each channel to the fewest bits its budget allows (ACL's route, much simplified).
 
 Target (issue 3): at least 10:1 fewer bytes than raw float32 keys with the max virtual-vertex error under
 0.0003 of the skeleton's height. Baseline: the raw keys, as read from the file in this run.
@@ -25,7 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dragonfly_addon.core import Channel, Take, Track, reduce
+from dragonfly_addon.core import Channel, Take, Track, reduce, reduction
 from dragonfly_addon.core.reduction import DEFAULT_DISTANCE_FRACTION, key_times, virtual_vertex_error
 from dragonfly_addon.io.formats.bvh import read_bvh
 
@@ -51,6 +52,59 @@ def noise_floor(take: Take, skeleton, distance: float) -> tuple[float, float]:
     dropped = rotation.times[1::2]
     errors = virtual_vertex_error(take, candidate, skeleton, dropped, distance).max(axis=1)
     return float(np.median(errors)), float(errors.max())
+
+
+def quantization_experiment(take: Take, skeleton, tolerance: float, distance: float) -> tuple[float, int, float]:
+    """Not part of ``reduce``: keep every frame but store each channel at the fewest bits per component.
+
+    Each channel is quantised uniformly over its own range with as many bits as ``kappa`` times its reduction budget
+    allows (the same per-channel budgets ``reduce`` uses; four components for rotations); ``kappa`` grows by
+    sqrt(2) while the *measured* virtual-vertex error stays within ``tolerance``. Bytes: per channel a float32
+    minimum and extent per component plus one byte of bit depth, then the bit-packed values; no key times
+    (uniform frames). Returns ``(kappa, bytes, max_error)`` of the best passing try.
+    """
+    entries, _ = reduction._entries(take, skeleton)
+    reduction._sensitivities(entries, skeleton, distance)
+    reduction._budgets(entries, skeleton, tolerance)
+    times = key_times(take)
+
+    def build(kappa: float) -> tuple[Take, int]:
+        tracks: dict[int, dict[str, Channel]] = {}
+        total = 0
+        for entry in (e for e in entries if e.active):
+            limit = kappa * entry.budget / entry.sensitivity
+            values = entry.values
+            if entry.kind == "rotation":
+                values = np.where(values[:, 3:4] < 0, -values, values)
+                step = limit / 2.0  # half a step on each of 4 components moves q by <= step; deviation <= 2 |dq|
+            else:
+                step = 2.0 * limit / np.sqrt(3.0)
+            low, extent = values.min(axis=0), np.ptp(values, axis=0)
+            bits = 0 if extent.max() <= step else min(32, int(np.ceil(np.log2(extent.max() / step + 1))))
+            if bits == 0:
+                channel = Channel(entry.times[:1], values[:1])
+                total += 4 * values.shape[1]
+            else:
+                levels = 2.0 ** bits - 1
+                safe = np.where(extent > 0, extent, 1.0)
+                quantized = low + np.round((values - low) / safe * levels) / levels * safe
+                channel = Channel(entry.times, quantized)
+                total += 8 * values.shape[1] + 1 + int(np.ceil(values.size * bits / 8))
+            tracks.setdefault(entry.track, {})[entry.kind] = channel
+        built = Take(take.name, [Track(take.tracks[t].bone, **c) for t, c in sorted(tracks.items())],
+                     start=take.start, duration=take.duration)
+        return built, total
+
+    best = (0.0, 0, 0.0)
+    kappa = 1.0
+    while kappa < 1024:
+        candidate, total = build(kappa)
+        error = float(virtual_vertex_error(take, candidate, skeleton, times, distance).max())
+        if error > tolerance:
+            break
+        best = (kappa, total, error)
+        kappa *= 2 ** 0.5
+    return best
 
 
 def main() -> int:
@@ -123,6 +177,16 @@ def main() -> int:
         median, worst = noise_floor(take, skeleton, DEFAULT_DISTANCE_FRACTION * height)
         print(f"  {name}: median {median / height:.6f} x height, max {worst / height:.6f} x height "
               f"(tolerance {args.tolerance} x height)")
+
+    print()
+    print("Experiment (not part of reduce): every frame kept, each channel quantised to the fewest bits its budget "
+          "allows, budgets scaled while the measured error stays within the tolerance")
+    for name, skeleton, take, height in loaded:
+        kappa, total, error = quantization_experiment(take, skeleton, args.tolerance * height,
+                                                      DEFAULT_DISTANCE_FRACTION * height)
+        raw = sum(4 * c.key_count * (1 + c.values.shape[1]) for t in take.tracks for _, c in t.channels())
+        print(f"  {name}: {total} bytes, ratio {raw / total:.2f}, measured max {error / height:.6f} x height "
+              f"(budgets x {kappa:.2f})")
 
     print()
     for name, ratio_ok, error_ok in verdicts:

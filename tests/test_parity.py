@@ -303,3 +303,19 @@ def test_connected_bones_and_local_location(clean_blender):
     error = parity_error(context, model, report, rig, model.takes[0], [1, 4.5, 9, 13.3, 17, 20])
     record_error("generated:connected_bones", error)
     assert error <= TOLERANCE
+
+
+def test_bone_parented_mesh_is_rigidly_skinned(clean_blender):
+    context = clean_blender
+    rig = _generated("chain")
+    prop = grid_mesh("Prop", size=(0.3, 0.3, 0.5), segments=(1, 1, 2), origin=(0.5, 0.0, 2.0))
+    context.scene.frame_set(7)  # parent while posed, convert at another frame
+    prop.parent = rig
+    prop.parent_type = "BONE"
+    prop.parent_bone = "b2"
+    context.scene.frame_set(12)
+    model, report = armature_to_model(rig, context=context)
+    assert "Prop" in report.meshes and any("rigid skinning" in w for w in report.warnings)
+    error = parity_error(context, model, report, rig, model.takes[0], [1, 5.5, 7, 12, 20, 31])
+    record_error("generated:bone_parented_prop", error)
+    assert error <= TOLERANCE

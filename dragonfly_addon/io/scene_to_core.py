@@ -97,16 +97,17 @@ def skeleton_from_armature(armature_obj) -> tuple[Skeleton, np.ndarray]:
 # --- geometry ------------------------------------------------------------------------------------------------
 
 def deformed_meshes(armature_obj, scene, report: ConversionReport | None = None) -> list:
-    """Mesh objects of ``scene`` deformed by ``armature_obj`` (an enabled Armature modifier or armature parenting)."""
+    """Mesh objects of ``scene`` deformed by ``armature_obj``: an enabled Armature modifier, armature parenting, or
+    parenting to one of its bones (converted as rigid skinning: every vertex weighted 1 to that bone)."""
     found = []
     for obj in scene.objects:
         if obj.type != "MESH":
             continue
         modifiers = [m for m in obj.modifiers if m.type == "ARMATURE" and m.object == armature_obj]
         legacy_parent = obj.parent == armature_obj and obj.parent_type == "ARMATURE"
-        if not modifiers and not legacy_parent:
-            if obj.parent == armature_obj and obj.parent_type == "BONE" and report is not None:
-                report.warn(f"mesh {obj.name!r} is parented to bone {obj.parent_bone!r}, not skinned: not converted")
+        bone_parent = (obj.parent == armature_obj and obj.parent_type == "BONE"
+                       and obj.parent_bone in armature_obj.data.bones)
+        if not modifiers and not legacy_parent and not bone_parent:
             continue
         if modifiers and not any(m.show_viewport for m in modifiers):
             if report is not None:
@@ -206,6 +207,14 @@ def geometry_from_meshes(armature_obj, meshes: list, skeleton: Skeleton, report:
             report.warn(f"mesh {obj.name!r} has no vertices; skipped")
             continue
         matrix = to_armature @ world(obj)
+        rigid_bone = None
+        if (obj.parent == armature_obj and obj.parent_type == "BONE"
+                and not any(m.type == "ARMATURE" for m in obj.modifiers)):
+            # The object follows the posed bone: take it back to the rest pose, then skin it rigidly to the bone.
+            rigid_bone = obj.parent_bone
+            evaluated_bone = armature_obj.evaluated_get(depsgraph).pose.bones[rigid_bone]
+            matrix = (np.array(armature_obj.data.bones[rigid_bone].matrix_local, dtype=np.float64)
+                      @ np.linalg.inv(np.array(evaluated_bone.matrix, dtype=np.float64)) @ matrix)
         shear, non_uniform = shear_and_scale(matrix[:3, :3])
         if shear > 1e-6 or non_uniform:
             report.warn(f"mesh {obj.name!r}: object transform has {'shear' if shear > 1e-6 else 'non-uniform scale'}"
@@ -259,7 +268,13 @@ def geometry_from_meshes(armature_obj, meshes: list, skeleton: Skeleton, report:
         triangles = inverse.reshape(-1, 3).astype(np.int64)
         if np.linalg.det(matrix[:3, :3]) < 0:
             triangles = triangles[:, ::-1].copy()
-        vertex, bone, weight = _mesh_influences(obj, mesh, bone_index, report)
+        if rigid_bone is not None:
+            vertex = np.arange(v_count)
+            bone = np.full(v_count, skeleton.names.index(rigid_bone))
+            weight = np.ones(v_count)
+            report.warn(f"mesh {obj.name!r} is parented to bone {rigid_bone!r}: converted as rigid skinning")
+        else:
+            vertex, bone, weight = _mesh_influences(obj, mesh, bone_index, report)
         joints, weights = _pack_influences(v_count, vertex, bone, weight)
         totals = weights.sum(axis=1)
         if not len(vertex):

@@ -294,8 +294,10 @@ def test_header_and_alignment():
                 for _ in range(count):
                     reader.string("name")
             while reader.pos < reader.end:
-                if _next_array(reader) is not None:
+                array = _next_array(reader)
+                if array is not None:  # aligned in the file, hence in memory: usable in place, no copy
                     assert reader.last_offset % dfly.ALIGN == 0
+                    assert array.flags.aligned and (array.size == 0 or array.ctypes.data % dfly.ALIGN == 0)
     assert tags == list(dfly.SECTIONS)
 
 

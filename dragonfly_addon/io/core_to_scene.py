@@ -21,6 +21,7 @@ from ..core.errors import DragonflyError
 from ..core.pose import bind_pose
 from ..core.transforms import compose, decompose, quat_conjugate, quat_multiply, quat_rotate, quat_to_euler, slerp
 from .blender_math import matrices_from_blender_buffer, xyzw_to_wxyz
+from .curves import piece_fractions
 
 _CONSTANT, _LINEAR, _BEZIER = 0, 1, 2
 _FREE = 0
@@ -118,7 +119,7 @@ def _subdivide_slerp(times, values, tolerance):
     if np.all(pieces == 1):
         return times, values
     seg = np.repeat(np.arange(len(a)), pieces)
-    local = np.concatenate([np.arange(p) / p for p in pieces.tolist()])
+    local = piece_fractions(pieces)
     new_times = np.concatenate([times[:-1][seg] + (times[1:] - times[:-1])[seg] * local, times[-1:]])
     new_values = np.concatenate([slerp(a[seg], b[seg], local[:, None]), values[-1:]])
     return new_times, new_values

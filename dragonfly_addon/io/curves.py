@@ -211,3 +211,10 @@ def linear_quaternion_deviation(raw_wxyz: np.ndarray, samples: int = 9) -> float
     slerp /= np.linalg.norm(slerp, axis=-1, keepdims=True)
     cos_half = np.clip(np.abs(np.einsum("ski,ski->sk", lerp, slerp)), 0.0, 1.0)
     return float(2.0 * np.arccos(cos_half).max())
+
+
+def piece_fractions(pieces: np.ndarray) -> np.ndarray:
+    """``[0, 1/n, ..., (n-1)/n]`` for each n in ``pieces``, concatenated (no Python loop over segments)."""
+    pieces = np.asarray(pieces, dtype=np.int64)
+    starts = np.repeat(np.cumsum(pieces) - pieces, pieces)
+    return (np.arange(int(pieces.sum())) - starts) / np.repeat(pieces, pieces)

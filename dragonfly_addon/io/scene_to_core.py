@@ -481,7 +481,7 @@ def _adaptive_bake(frames: np.ndarray, evaluate, rotation: bool, tolerance: floa
     if np.all(pieces == 1):
         return frames, values
     seg = np.repeat(np.arange(len(pieces)), pieces)
-    local = np.concatenate([np.arange(n) / n for n in pieces.tolist()])
+    local = fc.piece_fractions(pieces)
     frames = np.concatenate([frames[:-1][seg] + np.diff(frames)[seg] * local, frames[-1:]])
     return frames, evaluate(frames)
 
@@ -520,11 +520,12 @@ def _exact_or_baked(curves: list[fc.CurveData | None], defaults, tolerance: floa
 
 
 def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake_tolerance: float = 1e-5,
-                   slot=None, report: ConversionReport | None = None, context=None) -> Take:
+                   slot=None, report: ConversionReport | None = None, context=None, reduce_baked: bool = True) -> Take:
     """One take from ``action`` as it animates ``armature_obj`` (times in seconds = frame / fps).
 
     ``bake_tolerance`` is in radians for rotations and armature units for translation and scale: it bounds the
-    slerp-vs-Blender difference accepted without baking and the key-frame reduction of baked channels.
+    slerp-vs-Blender difference accepted without baking and the key-frame reduction of baked channels
+    (``reduce_baked=False`` keeps every baked sample: faster, since reduction dominates the cost of baking).
     """
     import bpy
 
@@ -535,7 +536,7 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
     if why is not None:
         take = _bake_evaluated(armature_obj, action, slot, skeleton, fps, context or bpy.context)
         report.warn(f"action {action.name!r}: baked from the evaluated pose because {why}")
-        return _finish_baked(take, bake_tolerance, report, skeleton)
+        return _finish_baked(take, bake_tolerance, report, skeleton, reduce=reduce_baked)
     index = {name: i for i, name in enumerate(skeleton.names)}
     tracks = []
     baked_channels: set[tuple[str, str]] = set()
@@ -633,7 +634,7 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
     tracks.sort(key=lambda t: index[t.bone])
     take = _take_with_range(action, tracks, fps)
     if baked_channels:
-        return _finish_baked(take, bake_tolerance, report, skeleton, baked_channels)
+        return _finish_baked(take, bake_tolerance, report, skeleton, baked_channels, reduce=reduce_baked)
     return take
 
 
@@ -708,19 +709,20 @@ def _quaternion_channel(exact, bake, rest_q, fps, tolerance) -> tuple[Channel, b
 
 
 def _finish_baked(take: Take, tolerance: float, report: ConversionReport, skeleton: Skeleton,
-                  baked_channels: set | None = None) -> Take:
+                  baked_channels: set | None = None, reduce: bool = True) -> Take:
     """Mark ``take`` baked and reduce its baked channels (only those: exact channels stay key for key).
 
     Reduction tolerance: ``0.1 * tolerance * skeleton.height()`` model-space displacement (see core.reduction).
     """
     metadata = dict(take.metadata)
     metadata["baked"] = True
-    try:
-        from ..core.reduction import reduce
-    except ImportError:
-        reduce = None
-        report.warn(f"take {take.name!r}: baked keys kept (no key-frame reduction available)")
-    if reduce is not None:
+    reducer = None
+    if reduce:
+        try:
+            from ..core.reduction import reduce as reducer
+        except ImportError:
+            report.warn(f"take {take.name!r}: baked keys kept (no key-frame reduction available)")
+    if reducer is not None:
         baked_channels = baked_channels if baked_channels is not None else {
             (t.bone, kind) for t in take.tracks for kind, _ in t.channels()}
         sub_tracks = []
@@ -731,7 +733,7 @@ def _finish_baked(take: Take, tolerance: float, report: ConversionReport, skelet
         if sub_tracks:
             sub = Take(take.name, sub_tracks, start=take.start, duration=take.duration, loop=take.loop)
             height = skeleton.height() or 1.0
-            reduced, _ = reduce(sub, skeleton, 0.1 * tolerance * height)
+            reduced, _ = reducer(sub, skeleton, 0.1 * tolerance * height)
             replaced = {t.bone: t for t in reduced.tracks}
             tracks = []
             for track in take.tracks:
@@ -786,7 +788,8 @@ def _bake_evaluated(armature_obj, action, slot, skeleton: Skeleton, fps: float, 
 # --- the whole model -----------------------------------------------------------------------------------------
 
 def armature_to_model(armature_obj, *, context=None, bake_tolerance: float = 1e-5, actions=None,
-                      include_geometry: bool = True) -> tuple[AnimatedModel, ConversionReport]:
+                      include_geometry: bool = True, reduce_baked: bool = True
+                      ) -> tuple[AnimatedModel, ConversionReport]:
     """``armature_obj``, the meshes it deforms and its actions as one AnimatedModel (armature object space).
 
     ``actions``: the Actions to convert (default: every action animating this armature's bones, the assigned one
@@ -825,7 +828,7 @@ def armature_to_model(armature_obj, *, context=None, bake_tolerance: float = 1e-
             report.warn(f"action {action.name!r} has no slot for an object; skipped")
             continue
         take = action_to_take(armature_obj, action, skeleton, fps, bake_tolerance=bake_tolerance, slot=slot,
-                              report=report, context=context)
+                              report=report, context=context, reduce_baked=reduce_baked)
         if not take.tracks:
             report.skipped_actions.append(action.name)
             report.warn(f"action {action.name!r} animates no bone of {armature_obj.name!r}; skipped")

@@ -42,6 +42,8 @@ def _jump_plan(skeleton: Skeleton) -> list[np.ndarray]:
 
 #: bones per chunk when a large batch goes level by level: a chunk's matrices stay in the L2 cache
 CHUNK_BONES = 4096
+#: from this many chunks on, chunks run on the worker threads of :mod:`.skinning`
+THREAD_MIN_CHUNKS = 4
 
 
 def to_root(local, skeleton: Skeleton) -> np.ndarray:
@@ -103,7 +105,8 @@ def _chunked(chunk, count: int, skeleton: Skeleton, inverse_bind: np.ndarray | N
     parents = skeleton.parents
     levels = skeleton.levels()[1:]
     step = max(1, CHUNK_BONES // j)
-    for c0 in range(0, count, step):
+
+    def run(c0: int) -> None:
         c1 = min(count, c0 + step)
         bone_major = chunk(c0, c1)
         for level in levels:
@@ -113,6 +116,15 @@ def _chunked(chunk, count: int, skeleton: Skeleton, inverse_bind: np.ndarray | N
             out[c0:c1] = bone_major.swapaxes(0, 1)
         else:
             np.matmul(bone_major.swapaxes(0, 1), inverse_bind, out=out[c0:c1])
+
+    starts = range(0, count, step)
+    from .skinning import thread_count, thread_pool  # the shared worker pool (numpy releases the GIL here)
+
+    if len(starts) >= THREAD_MIN_CHUNKS and thread_count() > 1:
+        list(thread_pool().map(run, starts))
+    else:
+        for c0 in starts:
+            run(c0)
     return out
 
 

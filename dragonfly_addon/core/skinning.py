@@ -34,12 +34,20 @@ _pool: ThreadPoolExecutor | None = None
 _pool_lock = threading.Lock()
 
 
-def _thread_pool() -> ThreadPoolExecutor:
+def thread_count() -> int:
+    """Worker threads large jobs may use: the CPU count (at most 8), or 1 when ``DRAGONFLY_THREADS=1`` is set."""
+    if os.environ.get("DRAGONFLY_THREADS", "").strip() == "1":
+        return 1
+    return max(1, min(os.cpu_count() or 1, 8))
+
+
+def thread_pool() -> ThreadPoolExecutor:
+    """The shared pool of worker threads (created on first use) for large skinning and crowd pose jobs."""
     global _pool
     with _pool_lock:
         if _pool is None:
             _pool = ThreadPoolExecutor(max_workers=max(1, min(os.cpu_count() or 1, 8)),
-                                       thread_name_prefix="dragonfly-skin")
+                                       thread_name_prefix="dragonfly-core")
         return _pool
 
 
@@ -104,7 +112,8 @@ def skin(palette: np.ndarray, geometry: Geometry | None = None, *, positions=Non
 
     Pass a :class:`Geometry`, or ``positions``/``normals``/``joints``/``weights`` arrays directly.
     ``method`` is ``"linear"`` (LBS) or ``"dual_quaternion"``. ``dtype=np.float32`` halves memory traffic.
-    ``threads`` caps the worker threads of large linear jobs (default: the CPU count; 1 runs on the caller).
+    ``threads``: 1 runs a large linear job on the calling thread, more spreads its blocks over the shared worker
+    pool (default :func:`thread_count`).
     """
     palette = np.asarray(palette)
     if palette.ndim < 3 or palette.shape[-2:] != (4, 4):
@@ -142,9 +151,9 @@ def _skin_linear(palette: np.ndarray, plan: _Plan, threads: int | None):
         v_step = min(v, BLOCK_VERTICES)
         items = [(b0, min(b0 + per_block, b_count), v0, min(v0 + v_step, v))
                  for b0 in range(0, b_count, per_block) for v0 in range(0, v, v_step)]
-        workers = (os.cpu_count() or 1) if threads is None else max(1, int(threads))
+        workers = thread_count() if threads is None else max(1, int(threads))
         if workers > 1 and len(items) > 1 and b_count * v >= THREAD_MIN_VERTICES:
-            list(_thread_pool().map(lambda item: _lbs_block(rows, plan, out_p, out_n, *item), items))
+            list(thread_pool().map(lambda item: _lbs_block(rows, plan, out_p, out_n, *item), items))
         else:
             for item in items:
                 _lbs_block(rows, plan, out_p, out_n, *item)

@@ -232,3 +232,14 @@ def test_fused_palettes_equal_the_separate_jobs(rng):
         expected = final_poses(to_root(sample(take, skeleton, t), skeleton), skeleton)
         got = sample_palette(take, skeleton, t)
         assert got.shape == np.shape(t) + (30, 4, 4) and np.allclose(got, expected, atol=1e-12)
+
+
+def test_crowd_chunks_on_worker_threads_equal_one_thread(rng, monkeypatch):
+    skeleton = random_skeleton(rng, 40)
+    count = (pose_module.THREAD_MIN_CHUNKS + 1) * (pose_module.CHUNK_BONES // 40)
+    pose = random_pose(rng, 40, (count,))
+    threaded = pose_palette(pose, skeleton)
+    monkeypatch.setenv("DRAGONFLY_THREADS", "1")
+    assert np.array_equal(pose_palette(pose, skeleton), threaded)
+    assert np.allclose(threaded, naive_to_root(local_matrices(pose), skeleton.parents) @ skeleton.inverse_bind,
+                       atol=1e-10)

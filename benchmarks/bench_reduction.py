@@ -7,7 +7,8 @@ second pass on the reduced take (it must change nothing). Then a tolerance sweep
 judged by measured error alone (the largest tolerance whose measured error still meets the target); and the
 *noise floor*: the error of dropping just every second key of the root rotation, measured the same way, which
 says how much of the data any key subset must keep at this tolerance. Last, an experiment outside ``reduce``: keep
-every frame and quantise each channel to the fewest bits its budget allows (ACL's route, much simplified).
+every frame and quantise each channel to the fewest bits its budget allows (ACL's route, much simplified); its
+bytes are those of the layout described in ``quantize_segments``, its error is measured on the dequantised take.
 
 Target (issue 3): at least 10:1 fewer bytes than raw float32 keys with the max virtual-vertex error under
 0.0003 of the skeleton's height. Baseline: the raw keys, as read from the file in this run.
@@ -54,46 +55,73 @@ def noise_floor(take: Take, skeleton, distance: float) -> tuple[float, float]:
     return float(np.median(errors)), float(errors.max())
 
 
-def quantization_experiment(take: Take, skeleton, tolerance: float, distance: float) -> tuple[float, int, float]:
-    """Not part of ``reduce``: keep every frame but store each channel at the fewest bits per component.
+SEGMENT = 16  #: frames per segment in the quantisation experiment (ACL's default)
 
-    Each channel is quantised uniformly over its own range with as many bits as ``kappa`` times its reduction budget
-    allows (the same per-channel budgets ``reduce`` uses; four components for rotations); ``kappa`` grows by
-    sqrt(2) while the *measured* virtual-vertex error stays within ``tolerance``. Bytes: per channel a float32
-    minimum and extent per component plus one byte of bit depth, then the bit-packed values; no key times
-    (uniform frames). Returns ``(kappa, bytes, max_error)`` of the best passing try.
+
+def quantize_segments(values: np.ndarray, step: float) -> tuple[np.ndarray, int]:
+    """Dequantised ``values`` (K, C) and the bits an ACL-like layout needs to store them within ``step``.
+
+    Layout: the channel's range (float32 minimum and extent per component); per segment of ``SEGMENT`` frames its
+    own range as two 8-bit fractions of the channel range (rounded outwards) and a 5-bit depth; then every value
+    at that depth, uniform over the segment range (error at most half a quantum, at most ``step / 2``).
     """
-    entries, _ = reduction._entries(take, skeleton)
+    count, width = values.shape
+    segments = -(-count // SEGMENT)
+    padded = np.concatenate([values, np.repeat(values[-1:], segments * SEGMENT - count, axis=0)])
+    blocks = padded.reshape(segments, SEGMENT, width)
+    low, extent = values.min(axis=0), np.ptp(values, axis=0)
+    extent = np.where(extent > 0, extent, 1.0)
+    seg_low = low + np.floor((blocks.min(axis=1) - low) / extent * 255) / 255 * extent  # (S, C)
+    seg_high = low + np.ceil((blocks.max(axis=1) - low) / extent * 255) / 255 * extent
+    seg_extent = seg_high - seg_low
+    widest = seg_extent.max(axis=1)  # (S,)
+    bits = np.where(widest <= step, 0, np.ceil(np.log2(np.maximum(widest / step, 1.0) + 1))).astype(int)
+    bits = np.minimum(bits, 23)
+    levels = (2.0 ** bits - 1)[:, None, None]
+    safe = np.where(seg_extent > 0, seg_extent, 1.0)[:, None, :]
+    quantized = np.where(levels > 0, seg_low[:, None, :] + np.round((blocks - seg_low[:, None, :]) / safe
+                                                                      * np.maximum(levels, 1)) / np.maximum(levels, 1)
+                         * safe, seg_low[:, None, :] + seg_extent[:, None, :] / 2)
+    total = 64 * width + segments * (16 * width + 5) + int((bits * np.minimum(SEGMENT, count - np.arange(
+        segments) * SEGMENT)).sum()) * width
+    return quantized.reshape(-1, width)[:count], total
+
+
+def quantization_experiment(take: Take, skeleton, tolerance: float, distance: float) -> tuple[float, int, float]:
+    """Not part of ``reduce``: keep every frame, store each channel at the fewest bits its budget allows.
+
+    ACL's route, much simplified: per channel and 16-frame segment, uniform quantisation over the segment's range
+    (see :func:`quantize_segments`); rotations store x, y, z with w >= 0 rebuilt when w stays above 0.3, else all
+    four components. The step of each channel is ``kappa`` times its budget from ``reduce`` (the same per-channel
+    shares); ``kappa`` grows by 2**(1/4) while the *measured* virtual-vertex error stays within ``tolerance``.
+    Bytes count that layout (no key times: the frames are uniform). Returns ``(kappa, bytes, max_error)``.
+    """
+    entries, _ = reduction._entries(take, skeleton)  # the reducer's own per-channel budgets and sensitivities
     reduction._sensitivities(entries, skeleton, distance)
     reduction._budgets(entries, skeleton, tolerance)
     times = key_times(take)
 
     def build(kappa: float) -> tuple[Take, int]:
         tracks: dict[int, dict[str, Channel]] = {}
-        total = 0
+        bits = 0
         for entry in (e for e in entries if e.active):
             limit = kappa * entry.budget / entry.sensitivity
             values = entry.values
             if entry.kind == "rotation":
                 values = np.where(values[:, 3:4] < 0, -values, values)
-                step = limit / 2.0  # half a step on each of 4 components moves q by <= step; deviation <= 2 |dq|
+                if values[:, 3].min() > 0.3:
+                    xyz, used = quantize_segments(values[:, :3], limit / (2.0 * np.sqrt(3.0)))
+                    values = np.concatenate([xyz, np.sqrt(np.maximum(0.0, 1.0 - np.sum(xyz ** 2, axis=1,
+                                                                                      keepdims=True)))], axis=1)
+                else:
+                    values, used = quantize_segments(values, limit / 2.0)
             else:
-                step = 2.0 * limit / np.sqrt(3.0)
-            low, extent = values.min(axis=0), np.ptp(values, axis=0)
-            bits = 0 if extent.max() <= step else min(32, int(np.ceil(np.log2(extent.max() / step + 1))))
-            if bits == 0:
-                channel = Channel(entry.times[:1], values[:1])
-                total += 4 * values.shape[1]
-            else:
-                levels = 2.0 ** bits - 1
-                safe = np.where(extent > 0, extent, 1.0)
-                quantized = low + np.round((values - low) / safe * levels) / levels * safe
-                channel = Channel(entry.times, quantized)
-                total += 8 * values.shape[1] + 1 + int(np.ceil(values.size * bits / 8))
-            tracks.setdefault(entry.track, {})[entry.kind] = channel
+                values, used = quantize_segments(values, 2.0 * limit / np.sqrt(3.0))
+            bits += used
+            tracks.setdefault(entry.track, {})[entry.kind] = Channel(entry.times, values)
         built = Take(take.name, [Track(take.tracks[t].bone, **c) for t, c in sorted(tracks.items())],
                      start=take.start, duration=take.duration)
-        return built, total
+        return built, -(-bits // 8)
 
     best = (0.0, 0, 0.0)
     kappa = 1.0
@@ -103,7 +131,7 @@ def quantization_experiment(take: Take, skeleton, tolerance: float, distance: fl
         if error > tolerance:
             break
         best = (kappa, total, error)
-        kappa *= 2 ** 0.5
+        kappa *= 2 ** 0.25
     return best
 
 
@@ -179,8 +207,9 @@ def main() -> int:
               f"(tolerance {args.tolerance} x height)")
 
     print()
-    print("Experiment (not part of reduce): every frame kept, each channel quantised to the fewest bits its budget "
-          "allows, budgets scaled while the measured error stays within the tolerance")
+    print("Experiment (not part of reduce, no codec exists): every frame kept, each channel quantised per 16-frame "
+          "segment to the fewest bits its budget allows;")
+    print("budgets scaled while the measured error stays within the tolerance; bytes of that layout")
     for name, skeleton, take, height in loaded:
         kappa, total, error = quantization_experiment(take, skeleton, args.tolerance * height,
                                                       DEFAULT_DISTANCE_FRACTION * height)

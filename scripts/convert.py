@@ -6,8 +6,8 @@ Run it with the ``bpy`` module or inside Blender (arguments after ``--`` in the 
                               [--overwrite] [--report report.json]
     blender --background --factory-startup --python scripts/convert.py -- IN... --to glb --out DIR
 
-``IN`` are files or folders (searched recursively by extension). Inputs: ``.dfly``, ``.x`` (when the DirectX
-reader is present) and whatever Blender imports (glTF/GLB, FBX, BVH). Each file is converted in a fresh Blender
+``IN`` are files or folders (searched recursively by extension). Inputs: whatever ``dragonfly_addon.io`` imports:
+``.dfly`` and DirectX ``.x`` through the bridge, glTF/GLB, FBX and BVH through Blender's bundled importers. Each file is converted in a fresh Blender
 state (factory settings) by one of ``--jobs`` worker processes; a file that fails (or crashes or hangs its
 worker) is reported with a one-line reason and the rest go on; the exit code is 1 when any file failed.
 Outputs are written to a temporary folder inside ``--out`` and renamed into place, so a partial file never
@@ -40,25 +40,15 @@ if str(ROOT) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(ROOT))
 
 OUTPUT_FORMATS = ("dfly", "glb", "gltf", "fbx", "bvh")
-BLENDER_INPUTS = (".glb", ".gltf", ".fbx", ".bvh")
 PROTOCOL_TAG = "@dragonfly-convert@ "
 
 
 def input_suffixes() -> tuple[str, ...]:
-    """The input extensions this installation can read (``.x`` only once the DirectX reader exists)."""
-    suffixes = (".dfly", *BLENDER_INPUTS)
-    if _directx_module() is not None:
-        suffixes += (".x",)
-    return suffixes
+    """The input extensions the bridge can import (``dragonfly_addon.io.IMPORTERS``: .dfly, glTF/GLB, FBX, BVH,
+    and formats registered by other modules, such as DirectX ``.x``)."""
+    from dragonfly_addon.io import IMPORTERS
 
-
-def _directx_module():
-    """The bpy-free DirectX ``.x`` reader/writer (``dragonfly_addon.io.formats.directx_x``), when present."""
-    try:
-        from dragonfly_addon.io.formats import directx_x
-    except ImportError:
-        return None
-    return directx_x
+    return tuple(sorted(IMPORTERS))
 
 
 # --- planning (main process, no bpy) -----------------------------------------------------------------------
@@ -125,84 +115,18 @@ def _factory_reset():
     return bpy.context
 
 
-def _armatures(context) -> list:
-    return [o for o in context.scene.objects if o.type == "ARMATURE"]
-
-
 def import_model_file(context, source: Path):
-    """Import ``source`` into the (fresh) scene and return its armature object."""
-    from dragonfly_addon import io as dragonfly_io
+    """Import ``source`` into the (fresh) scene and return its armature object (``io.import_file``)."""
+    from dragonfly_addon.io import import_file
 
-    if hasattr(dragonfly_io, "import_file"):
-        result = dragonfly_io.import_file(context, str(source))
-        if getattr(result, "type", None) == "ARMATURE":
-            return result
-    else:
-        _import_fallback(context, source)
-    armatures = _armatures(context)
-    if not armatures:
-        raise ValueError(f"{source.name}: no armature after import")
-    return max(armatures, key=lambda o: len(o.data.bones))  # the main rig when a file has several
+    return import_file(context, str(source))
 
 
-def _import_fallback(context, source: Path) -> None:
-    """Blender's own importers, the .dfly bridge and the DirectX hook, until ``io.import_file`` exists."""
-    import bpy
+def export_model_file(context, armature, target: Path) -> None:
+    """Write ``armature`` (its meshes and actions) to ``target``, in the format its extension names."""
+    from dragonfly_addon.io import export_file
 
-    suffix = source.suffix.lower()
-    if suffix in (".glb", ".gltf"):
-        result = bpy.ops.import_scene.gltf(filepath=str(source))
-    elif suffix == ".fbx":
-        result = bpy.ops.import_scene.fbx(filepath=str(source))
-    elif suffix == ".bvh":
-        result = bpy.ops.import_anim.bvh(filepath=str(source))
-    elif suffix in (".dfly", ".x"):
-        from dragonfly_addon.core import dfly
-        from dragonfly_addon.io import core_to_scene
-
-        model = dfly.load(source) if suffix == ".dfly" else _directx_module().read_x(source)
-        core_to_scene.model_to_scene(context, model)
-        return
-    else:
-        raise ValueError(f"{source.name}: unsupported input type {suffix}")
-    if result != {"FINISHED"}:
-        raise ValueError(f"{source.name}: Blender's importer returned {sorted(result)}")
-
-
-def export_model_file(context, armature, target: Path, to: str) -> None:
-    """Write ``armature`` (its meshes and actions) to ``target`` in format ``to``."""
-    from dragonfly_addon import io as dragonfly_io
-
-    if hasattr(dragonfly_io, "export_file"):
-        dragonfly_io.export_file(context, armature, str(target))
-        return
-    import bpy
-
-    for obj in context.scene.objects:
-        obj.select_set(obj == armature or (obj.type == "MESH" and obj.find_armature() == armature))
-    context.view_layer.objects.active = armature
-    if to == "dfly":
-        from dragonfly_addon.core import dfly
-        from dragonfly_addon.io import scene_to_core
-
-        model, _ = scene_to_core.armature_to_model(armature, context=context)
-        dfly.save(model, target)
-        return
-    if to in ("glb", "gltf"):
-        result = bpy.ops.export_scene.gltf(filepath=str(target), export_format="GLB" if to == "glb" else
-                                           "GLTF_SEPARATE", export_animations=True, export_animation_mode="ACTIONS")
-    elif to == "fbx":
-        result = bpy.ops.export_scene.fbx(filepath=str(target), object_types={"ARMATURE", "MESH"}, bake_anim=True,
-                                          add_leaf_bones=False)
-    elif to == "bvh":
-        frame_range = armature.animation_data.action.frame_range if armature.animation_data \
-            and armature.animation_data.action else (context.scene.frame_start, context.scene.frame_end)
-        result = bpy.ops.export_anim.bvh(filepath=str(target), frame_start=int(frame_range[0]),
-                                         frame_end=int(frame_range[1]))
-    else:
-        raise ValueError(f"unsupported output format {to!r}")
-    if result != {"FINISHED"}:
-        raise ValueError(f"Blender's {to} exporter returned {sorted(result)}")
+    export_file(context, armature, str(target))
 
 
 def reduce_model(model, tolerance: float):
@@ -257,11 +181,9 @@ def convert(job: Job) -> Result:
             else:
                 context = _factory_reset()
                 armature = core_to_scene.model_to_scene(context, model)
-                if isinstance(armature, (list, tuple)):
-                    armature = armature[0]
-                export_model_file(context, armature, staged, job.to)
+                export_model_file(context, armature, staged)
         else:
-            export_model_file(context, armature, staged, job.to)
+            export_model_file(context, armature, staged)
         produced = sorted(staging.iterdir(), key=lambda p: p == staged)  # side files (.bin, textures) first
         if not staged.exists():
             raise ValueError(f"the {job.to} exporter wrote no {target.name}")

@@ -55,10 +55,10 @@ class CurveData:
                    fcurve.extrapolation == "LINEAR", any(not m.mute for m in fcurve.modifiers), fcurve)
 
     @classmethod
-    def constant(cls, value: float) -> CurveData:
-        """A single-key curve holding ``value`` (for channels the action does not animate)."""
-        one = np.zeros((1, 2))
-        return cls(np.zeros(1), np.array([float(value)]), one, one, np.array([LINEAR], dtype=np.int32))
+    def constant(cls, value: float, frame: float = 0.0) -> CurveData:
+        """A single-key curve holding ``value`` at ``frame`` (for channels the action does not animate)."""
+        one = np.array([[float(frame), float(value)]])
+        return cls(np.array([float(frame)]), np.array([float(value)]), one, one, np.array([LINEAR], dtype=np.int32))
 
     @property
     def key_count(self) -> int:

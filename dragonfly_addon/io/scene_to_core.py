@@ -491,8 +491,8 @@ def _short_slerp_half(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a + b  # the normalised sum is the slerp midpoint
 
 
-def _exact_or_baked(curves: list[fc.CurveData | None], defaults, tolerance: float = 1e-5, rotation: bool = False
-                    ) -> tuple[fc.ExactChannel | None, tuple | None]:
+def _exact_or_baked(curves: list[fc.CurveData | None], defaults, tolerance: float = 1e-5, rotation: bool = False,
+                    first_frame: float = 0.0) -> tuple[fc.ExactChannel | None, tuple | None]:
     present = [c for c in curves if c is not None]
     filled = [c if c is not None else fc.CurveData.constant(d) for c, d in zip(curves, defaults)]
     exact = fc.exact_channel(present) if present else None
@@ -504,8 +504,8 @@ def _exact_or_baked(curves: list[fc.CurveData | None], defaults, tolerance: floa
             tangents_out = np.stack([c.evaluate(frames, "right")[1] for c in filled], axis=-1)
             tangents_in = np.stack([c.evaluate(frames, "left")[1] for c in filled], axis=-1)
         exact = fc.ExactChannel(exact.kind, frames, values, tangents_in, tangents_out)
-    if not present:
-        frames = np.zeros(1)
+    if not present:  # a value no curve animates: one key at the action's start
+        frames = np.array([float(first_frame)])
         return fc.ExactChannel(fc.KIND_LINEAR, frames, np.asarray(defaults, dtype=np.float64)[None, :]), None
     if exact is not None:
         return exact, None
@@ -545,6 +545,7 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
     use_current = anim is not None and anim.action == action
     # Baking samples tighter than the tolerance: errors of parent bones add up along chains.
     angle_tolerance = 0.1 * bake_tolerance
+    first_frame = float(action.frame_range[0])
     length_tolerance = 0.1 * bake_tolerance * (skeleton.height() or 1.0)
     rest_t, rest_q = skeleton.rest_translations, skeleton.rest_rotations
     for pose_bone in armature_obj.pose.bones:
@@ -577,14 +578,15 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
                             "in Blender and are not converted")
             loc, current_loc = [None, None, None], (0.0, 0.0, 0.0)
         if any(c is not None for c in loc) or any(abs(x) > 0 for x in current_loc):
-            exact, bake = _exact_or_baked(loc, current_loc, length_tolerance)
+            exact, bake = _exact_or_baked(loc, current_loc, length_tolerance, first_frame=first_frame)
             channels["translation"] = _translation_channel(exact, bake, rest_t[bone], rest_q[bone], fps)
             if bake is not None:
                 baked_channels.add((name, "translation"))
         scale = get("scale", 3)
         current_scale = tuple(pose_bone.scale) if use_current else (1.0, 1.0, 1.0)
         if any(c is not None for c in scale) or any(x != 1.0 for x in current_scale):
-            exact, bake = _exact_or_baked(scale, current_scale, 0.1 * bake_tolerance)
+            exact, bake = _exact_or_baked(scale, current_scale, 0.1 * bake_tolerance,
+                                          first_frame=first_frame)
             channels["scale"] = _vector_channel(exact, bake, fps)
             if bake is not None:
                 baked_channels.add((name, "scale"))
@@ -593,7 +595,8 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
             rot = get("rotation_quaternion", 4)
             current = tuple(pose_bone.rotation_quaternion) if use_current else (1.0, 0.0, 0.0, 0.0)
             if any(c is not None for c in rot) or current != (1.0, 0.0, 0.0, 0.0):
-                exact, bake = _exact_or_baked(rot, current, angle_tolerance, rotation=True)
+                exact, bake = _exact_or_baked(rot, current, angle_tolerance, rotation=True,
+                                              first_frame=first_frame)
                 channel, was_baked = _quaternion_channel(exact, bake, rest_q[bone], fps, bake_tolerance)
                 channels["rotation"] = channel
                 if was_baked:
@@ -602,7 +605,7 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
             rot = get("rotation_axis_angle", 4)
             current = tuple(pose_bone.rotation_axis_angle) if use_current else (0.0, 0.0, 1.0, 0.0)
             if any(c is not None for c in rot) or current[0] != 0.0:
-                frames = fc.bake_frames([c for c in rot if c is not None] or [fc.CurveData.constant(0.0)])
+                frames = fc.bake_frames([c for c in rot if c is not None] or [fc.CurveData.constant(0.0, first_frame)])
                 filled = [c if c is not None else fc.CurveData.constant(d) for c, d in zip(rot, current)]
 
                 def axis_angle(at, filled=filled):
@@ -620,7 +623,7 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
             rot = get("rotation_euler", 3)
             current = tuple(pose_bone.rotation_euler) if use_current else (0.0, 0.0, 0.0)
             if any(c is not None for c in rot) or any(x != 0.0 for x in current):
-                frames = fc.bake_frames([c for c in rot if c is not None] or [fc.CurveData.constant(0.0)])
+                frames = fc.bake_frames([c for c in rot if c is not None] or [fc.CurveData.constant(0.0, first_frame)])
                 filled = [c if c is not None else fc.CurveData.constant(d) for c, d in zip(rot, current)]
 
                 def euler(at, filled=filled, mode=mode):

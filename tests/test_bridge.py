@@ -419,3 +419,18 @@ def test_probe_frames_cover_between_and_past_keys():
     take = Take("t", [Track("a", translation=Channel([0.0, 1.0], [[0, 0, 0], [1, 0, 0]]))])
     frames = probe_frames(take, 24.0)
     assert frames[0] == 0.0 and frames[-1] > 24.0 and any(f != int(f) for f in frames)
+
+
+@pytest.mark.parametrize("extension", [".glb", ".gltf", ".fbx", ".bvh"])
+def test_export_then_import_through_blender_formats(clean_blender, tmp_path, extension):
+    context = clean_blender
+    model = _core_model()
+    armature = core_to_scene.model_to_scene(context, model)
+    path = tmp_path / f"out{extension}"
+    export_file(context, armature, path)
+    assert path.stat().st_size > 0
+    context = reset_blender()
+    back = import_file(context, path)
+    assert back.type == "ARMATURE" and len(back.data.bones) >= model.skeleton.bone_count - 1
+    converted, _ = armature_to_model(back, context=context)
+    assert converted.takes

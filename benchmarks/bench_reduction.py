@@ -27,8 +27,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dragonfly_addon.core import Channel, Take, Track, reduce, reduction
-from dragonfly_addon.core.reduction import DEFAULT_DISTANCE_FRACTION, key_times, virtual_vertex_error
+from dragonfly_addon.core import Channel, Take, Track, reduce, reduction, sample, to_root
+from dragonfly_addon.core.reduction import DEFAULT_DISTANCE_FRACTION, key_times, virtual_vertex_error, virtual_vertices
 from dragonfly_addon.io.formats.bvh import read_bvh
 
 ASSETS = Path(__file__).resolve().parents[1] / ".." / "shared" / "assets" / "bvh"
@@ -87,52 +87,72 @@ def quantize_segments(values: np.ndarray, step: float) -> tuple[np.ndarray, int]
     return quantized.reshape(-1, width)[:count], total
 
 
-def quantization_experiment(take: Take, skeleton, tolerance: float, distance: float) -> tuple[float, int, float]:
+def quantization_experiment(take: Take, skeleton, tolerance: float, distance: float, greedy: bool = True
+                            ) -> tuple[float, int, float, int]:
     """Not part of ``reduce``: keep every frame, store each channel at the fewest bits its budget allows.
 
     ACL's route, much simplified: per channel and 16-frame segment, uniform quantisation over the segment's range
     (see :func:`quantize_segments`); rotations store x, y, z with w >= 0 rebuilt when w stays above 0.3, else all
-    four components. The step of each channel is ``kappa`` times its budget from ``reduce`` (the same per-channel
-    shares); ``kappa`` grows by 2**(1/4) while the *measured* virtual-vertex error stays within ``tolerance``.
-    Bytes count that layout (no key times: the frames are uniform). Returns ``(kappa, bytes, max_error)``.
+    four components. The step of each channel is ``scale`` times its budget from ``reduce`` (the same per-channel
+    shares). First one ``scale`` for all channels grows by 2**(1/4) while the *measured* virtual-vertex error stays
+    within ``tolerance``; then (``greedy``) each channel, largest first, doubles its own step as long as the
+    measured error allows (two sweeps). Bytes count that layout (no key times: the frames are uniform).
+    Returns ``(common scale, bytes, max_error, channels coarsened by the greedy sweeps)``.
     """
     entries, _ = reduction._entries(take, skeleton)  # the reducer's own per-channel budgets and sensitivities
     reduction._sensitivities(entries, skeleton, distance)
     reduction._budgets(entries, skeleton, tolerance)
+    active = [e for e in entries if e.active]
     times = key_times(take)
+    reference = virtual_vertices(to_root(sample(take, skeleton, times), skeleton), distance)
 
-    def build(kappa: float) -> tuple[Take, int]:
+    def encode(entry, scale: float) -> tuple[np.ndarray, int]:
+        limit = scale * entry.budget / entry.sensitivity
+        values = entry.values
+        if entry.kind != "rotation":
+            return quantize_segments(values, 2.0 * limit / np.sqrt(3.0))
+        values = np.where(values[:, 3:4] < 0, -values, values)
+        if values[:, 3].min() <= 0.3:
+            return quantize_segments(values, limit / 2.0)
+        xyz, used = quantize_segments(values[:, :3], limit / (2.0 * np.sqrt(3.0)))
+        w = np.sqrt(np.maximum(0.0, 1.0 - np.sum(xyz ** 2, axis=1, keepdims=True)))
+        return np.concatenate([xyz, w], axis=1), used
+
+    def error(encoded) -> float:
         tracks: dict[int, dict[str, Channel]] = {}
-        bits = 0
-        for entry in (e for e in entries if e.active):
-            limit = kappa * entry.budget / entry.sensitivity
-            values = entry.values
-            if entry.kind == "rotation":
-                values = np.where(values[:, 3:4] < 0, -values, values)
-                if values[:, 3].min() > 0.3:
-                    xyz, used = quantize_segments(values[:, :3], limit / (2.0 * np.sqrt(3.0)))
-                    values = np.concatenate([xyz, np.sqrt(np.maximum(0.0, 1.0 - np.sum(xyz ** 2, axis=1,
-                                                                                      keepdims=True)))], axis=1)
-                else:
-                    values, used = quantize_segments(values, limit / 2.0)
-            else:
-                values, used = quantize_segments(values, 2.0 * limit / np.sqrt(3.0))
-            bits += used
+        for entry, (values, _) in zip(active, encoded):
             tracks.setdefault(entry.track, {})[entry.kind] = Channel(entry.times, values)
         built = Take(take.name, [Track(take.tracks[t].bone, **c) for t, c in sorted(tracks.items())],
                      start=take.start, duration=take.duration)
-        return built, -(-bits // 8)
+        moved = virtual_vertices(to_root(sample(built, skeleton, times), skeleton), distance)
+        return float(np.linalg.norm(moved - reference, axis=-1).max())
 
-    best = (0.0, 0, 0.0)
-    kappa = 1.0
-    while kappa < 1024:
-        candidate, total = build(kappa)
-        error = float(virtual_vertex_error(take, candidate, skeleton, times, distance).max())
-        if error > tolerance:
+    common, best, best_error = 0.0, None, 0.0
+    scale = 1.0
+    while scale < 1024:
+        encoded = [encode(e, scale) for e in active]
+        measured = error(encoded)
+        if measured > tolerance:
             break
-        best = (kappa, total, error)
-        kappa *= 2 ** 0.25
-    return best
+        common, best, best_error = scale, encoded, measured
+        scale *= 2 ** 0.25
+    if best is None:
+        return 0.0, 0, 0.0, 0
+    scales = [common] * len(active)
+    coarsened = 0
+    for _ in range(2 if greedy else 0):
+        for i in np.argsort([-used for _, used in best]):
+            trial = encode(active[i], scales[i] * 2.0)
+            if trial[1] >= best[i][1]:
+                continue
+            candidate = list(best)
+            candidate[i] = trial
+            measured = error(candidate)
+            if measured <= tolerance:
+                best, best_error = candidate, measured
+                scales[i] *= 2.0
+                coarsened += 1
+    return common, -(-sum(used for _, used in best) // 8), best_error, coarsened
 
 
 def main() -> int:
@@ -209,13 +229,17 @@ def main() -> int:
     print()
     print("Experiment (not part of reduce, no codec exists): every frame kept, each channel quantised per 16-frame "
           "segment to the fewest bits its budget allows;")
-    print("budgets scaled while the measured error stays within the tolerance; bytes of that layout")
+    print("budgets scaled while the measured error stays within the tolerance (then per channel); bytes of that "
+          "layout")
     for name, skeleton, take, height in loaded:
-        kappa, total, error = quantization_experiment(take, skeleton, args.tolerance * height,
-                                                      DEFAULT_DISTANCE_FRACTION * height)
         raw = sum(4 * c.key_count * (1 + c.values.shape[1]) for t in take.tracks for _, c in t.channels())
-        print(f"  {name}: {total} bytes, ratio {raw / total:.2f}, measured max {error / height:.6f} x height "
-              f"(budgets x {kappa:.2f})")
+        for greedy in (False, True):
+            started = time.perf_counter()
+            scale, total, error, coarsened = quantization_experiment(take, skeleton, args.tolerance * height,
+                                                                     DEFAULT_DISTANCE_FRACTION * height, greedy)
+            how = f"then {coarsened} channel steps doubled" if greedy else "one scale for all channels"
+            print(f"  {name}: {total} bytes, ratio {raw / total:.2f}, measured max {error / height:.6f} x height "
+                  f"(budgets x {scale:.2f}, {how}; {time.perf_counter() - started:.1f} s)")
 
     print()
     for name, ratio_ok, error_ok in verdicts:

@@ -12,7 +12,7 @@ import numpy as np
 
 from .errors import DragonflyValidationError
 from .skeleton import Skeleton
-from .transforms import compose
+from .transforms import OFF_DIAGONAL_TERMS, compose
 
 
 def local_matrices(pose) -> np.ndarray:
@@ -93,9 +93,37 @@ def _model_space(local, skeleton: Skeleton, inverse_bind: np.ndarray | None) -> 
         def chunk(c0: int, c1: int) -> np.ndarray:
             return np.ascontiguousarray(flat[c0:c1].swapaxes(0, 1))
     else:
-        def chunk(c0: int, c1: int) -> np.ndarray:  # compose straight into the bone-major layout
-            return compose(*(a[c0:c1].swapaxes(0, 1) for a in parts))
+        def chunk(c0: int, c1: int) -> np.ndarray:
+            return _compose_bone_major(*(a[c0:c1] for a in parts))
     return _chunked(chunk, count, skeleton, inverse_bind).reshape(batch + (j, 4, 4))
+
+
+def _compose_bone_major(translations: np.ndarray, rotations: np.ndarray, scales: np.ndarray) -> np.ndarray:
+    """Local matrices (J, n, 4, 4), bone-major, of n poses given as (n, J, 3|4) arrays.
+
+    Each component is first copied into a contiguous (J, n) row, so every entry of the matrices is one long
+    vectorised expression (the same arithmetic as :func:`compose`).
+    """
+    t, q, s = (np.ascontiguousarray(a.transpose(2, 1, 0)) for a in (translations, rotations, scales))
+    x, y, z, w = q
+    twice = s * 2.0
+    out = np.empty(x.shape + (4, 4))
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    for i, (a, b) in enumerate(((yy, zz), (xx, zz), (xx, yy))):  # diagonal: s (1 - 2 (a + b))
+        term = a + b
+        term *= twice[i]
+        np.subtract(s[i], term, out=out[..., i, i])
+    products = {"xy": xy, "xz": xz, "yz": yz, "wx": wx, "wy": wy, "wz": wz}
+    for (i, j), (a, b, sign) in OFF_DIAGONAL_TERMS.items():  # off-diagonal: 2 (a +- b) s_j
+        a, b = products[a], products[b]
+        term = a + b if sign > 0 else a - b
+        np.multiply(term, twice[j], out=out[..., i, j])
+    for i in range(3):
+        out[..., i, 3] = t[i]
+    out[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
+    return out
 
 
 def _chunked(chunk, count: int, skeleton: Skeleton, inverse_bind: np.ndarray | None) -> np.ndarray:
@@ -147,7 +175,7 @@ def sample_palette(take, skeleton: Skeleton, times) -> np.ndarray:
 
     def chunk(c0: int, c1: int) -> np.ndarray:
         pose = compiled.sample_local(flat[c0:c1], cache_key=(count, c0))
-        return compose(*(a.swapaxes(0, 1) for a in (pose.translations, pose.rotations, pose.scales)))
+        return _compose_bone_major(pose.translations, pose.rotations, pose.scales)
 
     return _chunked(chunk, count, skeleton, skeleton.inverse_bind).reshape(batch + (j, 4, 4))
 

@@ -154,6 +154,9 @@ def compose(translations: np.ndarray, rotations: np.ndarray, scales: np.ndarray)
     return out
 
 
+#: rotation matrix entry (i, j) off the diagonal is 2 (a + sign b) for these quaternion products (x, y, z, w)
+OFF_DIAGONAL_TERMS = {(0, 1): ("xy", "wz", -1), (1, 0): ("xy", "wz", 1), (0, 2): ("xz", "wy", 1),
+                      (2, 0): ("xz", "wy", -1), (1, 2): ("yz", "wx", -1), (2, 1): ("yz", "wx", 1)}
 #: from this many matrices on, :func:`compose` works column by column (long loops beat the per-matrix overhead)
 _COMPOSE_COLUMNS_FROM = 512
 
@@ -171,8 +174,9 @@ def _compose_columns(translations, rotations, scales, shape) -> np.ndarray:
         term = a + b
         term *= twice[..., i]
         np.subtract(scales[..., i], term, out=out[..., i, i])
-    for (i, j), (a, b, sign) in {(0, 1): (xy, wz, -1), (1, 0): (xy, wz, 1), (0, 2): (xz, wy, 1),
-                                 (2, 0): (xz, wy, -1), (1, 2): (yz, wx, -1), (2, 1): (yz, wx, 1)}.items():
+    products = {"xy": xy, "xz": xz, "yz": yz, "wx": wx, "wy": wy, "wz": wz}
+    for (i, j), (a, b, sign) in OFF_DIAGONAL_TERMS.items():
+        a, b = products[a], products[b]
         term = a + b if sign > 0 else a - b
         np.multiply(term, twice[..., j], out=out[..., i, j])  # off-diagonal: 2 (a +- b) s_j
     out[..., :3, 3] = translations

@@ -21,6 +21,7 @@ Run: ``python benchmarks/bench_core.py [--quick] [--no-blender]``.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -344,7 +345,9 @@ def main(argv: list[str] | None = None) -> int:
     use_blender = not args.no_blender and blender_available()
     sizes = [10_000, 100_000] if args.quick else [10_000, 100_000, 1_000_000]
     crowd = 100 if args.quick else 1000
-    print(f"numpy {np.__version__}; Blender comparison: {'yes' if use_blender else 'no (bpy not importable)'}")
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+    print(f"numpy {np.__version__}; {os.cpu_count()} CPUs, load average {load} (figures are best of repeats); "
+          f"Blender comparison: {'yes' if use_blender else 'no (bpy not importable)'}")
     print()
     print("LBS, positions + normals, 4 influences, 64 bones (M vertices/s; ratio = skin f32 / other)")
     header = (f"{'vertices':>9} | {'numpy base':>10} | {'skin f32':>8} | {'skin f64':>8} | {'f32 1 thr':>9} | "

@@ -63,12 +63,13 @@ def editor():
         bpy.ops.wm.read_factory_settings(use_empty=True)
 
 
-def blender_deformation(context, frame: float) -> dict[str, np.ndarray]:
+def blender_deformation(context, frame: float, obj=None) -> dict[str, np.ndarray]:
     """Per bone ``pose_bone.matrix @ bone.matrix_local^-1`` of the evaluated armature at ``frame``."""
     whole = math.floor(frame)
     context.scene.frame_set(whole, subframe=frame - whole)
-    evaluated = armature().evaluated_get(context.evaluated_depsgraph_get())
-    return {pb.name: np.array(pb.matrix) @ np.linalg.inv(np.array(armature().data.bones[pb.name].matrix_local))
+    obj = obj or armature()
+    evaluated = obj.evaluated_get(context.evaluated_depsgraph_get())
+    return {pb.name: np.array(pb.matrix) @ np.linalg.inv(np.array(obj.data.bones[pb.name].matrix_local))
             for pb in evaluated.pose.bones}
 
 
@@ -502,3 +503,35 @@ def test_panels_register_poll_and_draw(editor):
     result = json.loads(lines[-1][len("RESULT "):])
     assert result["errors"] == []
     assert result["drawn"] == names * 2 + ["DRAGONFLY_PT_main:not editing"]
+
+
+def test_a_rig_without_animation_gets_a_take():
+    """Begin editing a rig that has no action: one take over the scene range, rest pose at its first frame."""
+    from blender_fixtures import build_rig, chain_bones
+
+    import dragonfly_addon
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    dragonfly_addon.register()
+    try:
+        rig = build_rig(chain_bones(3), name="Rig")
+        bpy.context.view_layer.objects.active = rig
+        scene = bpy.context.scene
+        scene.frame_start, scene.frame_end = 1, 48
+        assert op("edit_begin") == {"FINISHED"}
+        a = state().load_adapter(rig)
+        assert a.take_names == ["RigAction"]
+        fps = rig.dragonfly.fps
+        assert a.key_times("RigAction").tolist() == [1 / fps]
+        assert op("add_keyframe", time=24 / fps) == {"FINISHED"}
+        assert op("rotate_bone", bone="b1", time=24 / fps, rotation=(0.5, 0, 0)) == {"FINISHED"}
+        assert "RigAction" in bpy.data.actions
+        assert rig.animation_data.action.name == "RigAction"
+        deform = blender_deformation(bpy.context, 24.0, rig)
+        core = to_root(a.sample("RigAction", 24 / fps), a.skeleton) @ np.linalg.inv(rest_to_root(a.skeleton))
+        assert np.abs(deform["b1"] - core[1]).max() < 2e-4
+        assert not np.allclose(deform["b1"], np.eye(4), atol=1e-3)
+    finally:
+        state()._cache.clear()
+        dragonfly_addon.unregister()
+        bpy.ops.wm.read_factory_settings(use_empty=True)

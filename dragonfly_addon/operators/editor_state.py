@@ -545,10 +545,47 @@ def begin(context, obj) -> tuple[ModelAdapter, list[str]]:
     """Snapshot the armature's actions as the original and start editing; returns the adapter and warnings."""
     from ..io import scene_to_core
 
-    model, report = scene_to_core.armature_to_model(obj, context=context, include_geometry=False)
-    if not model.takes:
+    actions = scene_to_core.armature_actions(obj)
+    if not actions:
+        # A rig with no animation yet: one take over the scene's frame range, one key-frame (the rest pose) at
+        # its start; its action is created by the first edit.
+        scene = context.scene
+        fps = scene.render.fps / scene.render.fps_base
+        skeleton, _ = scene_to_core.skeleton_from_armature(obj)
+        name = obj.name + "Action"
+        while bpy.data.actions.get(name) is not None:
+            name = _next_free_action_name(name)
+        take = Take(name, [], start=scene.frame_start / fps,
+                    duration=max(0.0, (scene.frame_end - scene.frame_start) / fps))
+        note = f"{obj.name!r} had no action: new take {name!r} with one key-frame"
+        return _start(context, obj, ModelAdapter(skeleton, [take]), [note])
+    takes, warnings, skeleton = [], [], None
+    wm = context.window_manager
+    wm.progress_begin(0, len(actions))
+    try:
+        for done, action in enumerate(actions, 1):  # one action at a time, so the progress bar moves
+            model, report = scene_to_core.armature_to_model(obj, context=context, include_geometry=False,
+                                                            actions=[action])
+            skeleton = skeleton or model.skeleton
+            takes.extend(model.takes)
+            warnings.extend(str(w) for w in getattr(report, "warnings", []))
+            wm.progress_update(done)
+    finally:
+        wm.progress_end()
+    if not takes:
         raise DragonflyEditError(f"{obj.name!r} has no action animating its bones (nothing to edit)")
-    adapter = ModelAdapter.from_model(model)
+    return _start(context, obj, ModelAdapter(skeleton, takes), warnings)
+
+
+def _next_free_action_name(name: str) -> str:
+    stem = name[:-4] if len(name) > 4 and name[-4] == "." and name[-3:].isdigit() else name
+    n = 1
+    while bpy.data.actions.get(f"{stem}.{n:03d}") is not None:
+        n += 1
+    return f"{stem}.{n:03d}"
+
+
+def _start(context, obj, adapter: ModelAdapter, warnings: list[str]) -> tuple[ModelAdapter, list[str]]:
     active = obj.animation_data.action if obj.animation_data is not None else None
     if active is not None and adapter.has_take(active.name):
         adapter.set_active_take(active.name)
@@ -561,8 +598,7 @@ def begin(context, obj) -> tuple[ModelAdapter, list[str]]:
     for item in state.takes:
         item.action = bpy.data.actions.get(item.take_name)
     show_active_take(obj, adapter)
-    warnings = list(getattr(report, "warnings", None) or (report if isinstance(report, list) else []))
-    return adapter, [str(w) for w in warnings]
+    return adapter, list(dict.fromkeys(warnings))
 
 
 def end(obj) -> None:

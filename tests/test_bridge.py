@@ -434,3 +434,24 @@ def test_export_then_import_through_blender_formats(clean_blender, tmp_path, ext
     assert back.type == "ARMATURE" and len(back.data.bones) >= model.skeleton.bone_count - 1
     converted, _ = armature_to_model(back, context=context)
     assert converted.takes
+
+
+def test_armature_without_bones_is_refused(clean_blender):
+    data = bpy.data.armatures.new("Bare")
+    obj = bpy.data.objects.new("Bare", data)
+    clean_blender.scene.collection.objects.link(obj)
+    with pytest.raises(DragonflyError, match="armature 'Bare' has no bones"):
+        armature_to_model(obj)
+
+
+def test_skeleton_only_round_trip(clean_blender):
+    context = clean_blender
+    armature = import_file(context, _asset("bvh/131_01.bvh"))
+    model, _ = armature_to_model(armature, reduce_baked=False)
+    context = reset_blender()
+    rebuilt = core_to_scene.model_to_scene(context, model)
+    assert not [o for o in bpy.data.objects if o.type == "MESH"]
+    back, _ = armature_to_model(rebuilt, reduce_baked=False)
+    times = np.linspace(model.takes[0].start, model.takes[0].end, 97)
+    # Blender keeps F-curves in float32: compare relative to the skeleton's size (about 26 units here)
+    assert _pose_error(model, model.takes[0], back, back.takes[0], times) / model.skeleton.height() < 1e-6

@@ -384,7 +384,7 @@ def _build_mesh(context, model: AnimatedModel, armature_obj, name: str, collecti
     mesh.update()
     mesh.validate(clean_customdata=False)
     if g.normals is not None and len(mesh.vertices) == v:
-        mesh.normals_split_custom_set_from_vertices(g.normals.astype(np.float32).tolist())
+        mesh.normals_split_custom_set_from_vertices(g.normals.astype(np.float32))
     obj = bpy.data.objects.new(name, mesh)
     collection.objects.link(obj)
     obj.parent = armature_obj

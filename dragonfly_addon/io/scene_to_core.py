@@ -815,6 +815,10 @@ def armature_to_model(armature_obj, *, context=None, bake_tolerance: float = 1e-
         report.warn(f"armature {armature_obj.name!r}: object transform has "
                     f"{'shear' if shear > 1e-6 else 'non-uniform scale'}; the model is in armature object space, "
                     "so it is not part of the model")
+    anim = armature_obj.animation_data
+    if anim is not None and any(not track.mute and len(track.strips) for track in anim.nla_tracks):
+        report.warn(f"armature {armature_obj.name!r}: NLA tracks are not converted (each action becomes one take "
+                    "as if played alone)")
     skeleton, _ = skeleton_from_armature(armature_obj)
     geometry, materials = None, []
     if include_geometry:

@@ -164,6 +164,7 @@ def write_actions(obj, adapter: ModelAdapter, takes, *, progress=None) -> None:
                                               action=action, slerp_tolerance=None)
         if action.name != name:
             action.name = name
+        action.update_tag()
         if item is not None:
             item.action = action
         if progress is not None:
@@ -258,7 +259,8 @@ def show_active_take(obj, adapter: ModelAdapter) -> None:
     if getattr(ad, "action_slot", None) is None and len(action.slots):
         suitable = list(getattr(ad, "action_suitable_slots", [])) or list(action.slots)
         ad.action_slot = suitable[0]
-    obj.update_tag(refresh={"OBJECT", "DATA", "TIME"})  # re-evaluate the animation with the rewritten curves
+    # re-evaluate the animation with the rewritten curves (the writers tag the action; this covers the object)
+    obj.update_tag(refresh={"OBJECT"})
 
 
 def active_take_changed(context, obj, state) -> None:

@@ -53,16 +53,32 @@ WEIGHT_PATTERNS = np.array([[0.4, 0.3, 0.2, 0.1], [0.7, 0.1, 0.1, 0.1], [0.25, 0
                             [0.5, 0.25, 0.15, 0.1]])
 
 
-def best_time(function, repeats: int, min_seconds: float = 0.0) -> float:
-    """Best wall time of ``function()`` over ``repeats`` calls (after one warm-up call)."""
-    function()
-    best = float("inf")
+def race_apart(groups: list[dict], rounds: int, min_seconds: float = 0.0, passes: int = 2) -> dict:
+    """:func:`race` within each group, groups in turn (``passes`` times), best per function.
+
+    Blender runs in separate groups: its worker threads keep spinning for a moment after an evaluation, which
+    would slow whatever numpy call came right after it.
+    """
+    best: dict = {}
+    for _ in range(passes):
+        for group in groups:
+            for name, seconds in race(group, rounds, min_seconds / passes).items():
+                best[name] = min(best.get(name, float("inf")), seconds)
+    return best
+
+
+def race(functions: dict, rounds: int, min_seconds: float = 0.0) -> dict:
+    """Best wall time of each function, calling them round-robin so that all see the same machine load."""
+    for function in functions.values():
+        function()  # warm-up: plans, caches, thread pool
+    best = dict.fromkeys(functions, float("inf"))
     start = time.perf_counter()
     done = 0
-    while done < repeats or time.perf_counter() - start < min_seconds:
-        t0 = time.perf_counter()
-        function()
-        best = min(best, time.perf_counter() - t0)
+    while done < rounds or time.perf_counter() - start < min_seconds:
+        for name, function in functions.items():
+            t0 = time.perf_counter()
+            function()
+            best[name] = min(best[name], time.perf_counter() - t0)
         done += 1
     return best
 
@@ -188,8 +204,9 @@ def blender_armature(skeleton: Skeleton):
     return arm_object
 
 
-def blender_skinning_time(skeleton: Skeleton, geometry: Geometry, repeats: int) -> float:
-    """Seconds per Armature-modifier evaluation of ``geometry`` plus reading the positions back."""
+def blender_skinning(skeleton: Skeleton, geometry: Geometry):
+    """A function doing one Armature-modifier evaluation of ``geometry`` (after a pose change) plus reading the
+    evaluated positions back."""
     import bpy
 
     arm_object = blender_armature(skeleton)
@@ -232,11 +249,11 @@ def blender_skinning_time(skeleton: Skeleton, geometry: Geometry, repeats: int) 
     evaluate()
     if np.array_equal(moved, buffer):
         raise RuntimeError("Blender did not re-evaluate the Armature modifier")
-    return best_time(evaluate, repeats)
+    return evaluate
 
 
-def blender_frame_set_time(skeleton: Skeleton, take: Take, frames: int) -> float:
-    """Seconds per ``scene.frame_set`` of one armature playing ``take`` (same keys, linear curves)."""
+def blender_frame_set(skeleton: Skeleton, take: Take):
+    """A function doing one ``scene.frame_set`` (the next frame) of an armature playing ``take`` (same keys)."""
     import bpy
 
     arm_object = blender_armature(skeleton)
@@ -259,11 +276,13 @@ def blender_frame_set_time(skeleton: Skeleton, take: Take, frames: int) -> float
     arm_object.animation_data.action_slot = slot
     scene = bpy.context.scene
     scene.frame_start, scene.frame_end = 0, KEYS
-    count = frames
-    start = time.perf_counter()
-    for frame in range(count):
-        scene.frame_set(frame % KEYS)
-    return (time.perf_counter() - start) / count
+    state = {"frame": 0}
+
+    def next_frame():
+        state["frame"] = (state["frame"] + 1) % KEYS
+        scene.frame_set(state["frame"])
+
+    return next_frame
 
 
 # --- the runs -----------------------------------------------------------------------------------------------------
@@ -275,16 +294,21 @@ def run_skinning(sizes: list[int], use_blender: bool) -> list[tuple]:
     rows = []
     for count in sizes:
         geometry = bench_mesh(count, skeleton)
-        repeats = max(3, min(30, 3_000_000 // count))
-        base = best_time(lambda g=geometry: baseline_lbs(palette, g), repeats)
-        f32 = best_time(lambda g=geometry: skin(palette, g, dtype=np.float32), repeats)
-        f64 = best_time(lambda g=geometry: skin(palette, g, dtype=np.float64), repeats)
-        f32_one = best_time(lambda g=geometry: skin(palette, g, dtype=np.float32, threads=1), repeats)
+        functions = {
+            "base": lambda g=geometry: baseline_lbs(palette, g),
+            "f32": lambda g=geometry: skin(palette, g, dtype=np.float32),
+            "f64": lambda g=geometry: skin(palette, g, dtype=np.float64),
+            "f32 one thread": lambda g=geometry: skin(palette, g, dtype=np.float32, threads=1),
+        }
+        groups = [functions]
+        if use_blender:
+            groups.append({"blender": blender_skinning(skeleton, geometry)})
+        best = race_apart(groups, rounds=3, min_seconds=3.0)
         expected = baseline_lbs(palette, geometry, np.float64)
         got = skin(palette, geometry)
         error = max(float(np.abs(expected[0] - got[0]).max()), float(np.abs(expected[1] - got[1]).max()))
-        blender = blender_skinning_time(skeleton, geometry, max(3, repeats // 2)) if use_blender else None
-        rows.append((count, base, f32, f64, f32_one, blender, error))
+        rows.append((count, best["base"], best["f32"], best["f64"], best["f32 one thread"], best.get("blender"),
+                     error))
     return rows
 
 
@@ -292,48 +316,40 @@ def run_pose(crowd: int, use_blender: bool) -> dict:
     skeleton = humanoid_skeleton()
     take = bench_take(skeleton)
     rng = np.random.default_rng(7)
-    results = {}
     frame = 1.0 / FPS
-    steps = 400
-    state = {"i": 0}
-
-    def one_forward():
-        state["i"] += 1
-        pose_palette_at(take, skeleton, state["i"] * frame)
-
+    state = {"one": 0, "crowd": 0, "fused": 0}
     seeks = rng.random(10_000) * take.duration * 3
-
-    def one_seek():
-        state["i"] += 1
-        pose_palette_at(take, skeleton, seeks[state["i"] % len(seeks)])
-
-    results["one forward"] = best_time(one_forward, steps) * 1e6
-    results["one seek"] = best_time(one_seek, steps) * 1e6
     offsets = rng.random(crowd) * take.duration
 
+    def one_forward():
+        state["one"] += 1
+        pose_palette_at(take, skeleton, state["one"] * frame)
+
+    def one_seek():
+        pose_palette_at(take, skeleton, seeks[rng.integers(len(seeks))])
+
     def crowd_forward():
-        state["i"] += 1
-        pose_palette_at(take, skeleton, offsets + state["i"] * frame)
+        state["crowd"] += 1
+        pose_palette_at(take, skeleton, offsets + state["crowd"] * frame)
 
     def crowd_seek():
-        state["i"] += 1
         pose_palette_at(take, skeleton, rng.random(crowd) * take.duration * 3)
 
-    results["crowd forward"] = best_time(crowd_forward, 20) * 1e6 / crowd
-    results["crowd seek"] = best_time(crowd_seek, 20) * 1e6 / crowd
-
     def fused_forward():
-        state["i"] += 1
-        sample_palette(take, skeleton, offsets + state["i"] * frame)
+        state["fused"] += 1
+        sample_palette(take, skeleton, offsets + state["fused"] * frame)
 
     def fused_seek():
-        state["i"] += 1
         sample_palette(take, skeleton, rng.random(crowd) * take.duration * 3)
 
-    results["crowd forward, fused"] = best_time(fused_forward, 20) * 1e6 / crowd
-    results["crowd seek, fused"] = best_time(fused_seek, 20) * 1e6 / crowd
+    groups = [{"one forward": one_forward, "one seek": one_seek}]
     if use_blender:
-        results["blender frame_set"] = blender_frame_set_time(skeleton, take, 300) * 1e6
+        groups.append({"blender frame_set": blender_frame_set(skeleton, take)})
+    results = {name: seconds * 1e6 for name, seconds in race_apart(groups, rounds=300, min_seconds=2.0).items()}
+    crowds = {"crowd forward": crowd_forward, "crowd seek": crowd_seek, "crowd forward, fused": fused_forward,
+              "crowd seek, fused": fused_seek}
+    results.update({name: seconds * 1e6 / crowd
+                    for name, seconds in race(crowds, rounds=20, min_seconds=3.0).items()})
     return results
 
 

@@ -205,6 +205,18 @@ def test_scale_translate_reset_relative(editor):
     assert_blender_plays_the_adapter(context)
 
 
+def test_the_viewport_shows_an_edit_without_a_frame_change(editor):
+    """After the operator (bpy.ops updates the view layer) the evaluated pose already carries the edit."""
+    context = editor
+    context.scene.frame_set(30)
+    for rotation in ((0.4, 0, 0), (0, 0.3, 0)):
+        assert op("rotate_bone", bone=BONE, time=1.25, rotation=rotation) == {"FINISHED"}
+        evaluated = armature().evaluated_get(context.evaluated_depsgraph_get())
+        pose_bone = evaluated.pose.bones[BONE]
+        shown = np.array(pose_bone.matrix) @ np.linalg.inv(np.array(armature().data.bones[BONE].matrix_local))
+        assert np.abs(shown - core_deformation(TAKE, 1.25)[BONE]).max() < 2e-4
+
+
 def test_rename_take_renames_the_action(editor):
     assert op("rename_take", take=TAKE, name="Idle") == {"FINISHED"}
     assert adapter().take_names == ["Idle"]

@@ -455,3 +455,18 @@ def test_skeleton_only_round_trip(clean_blender):
     times = np.linspace(model.takes[0].start, model.takes[0].end, 97)
     # Blender keeps F-curves in float32: compare relative to the skeleton's size (about 26 units here)
     assert _pose_error(model, model.takes[0], back, back.takes[0], times) / model.skeleton.height() < 1e-6
+
+
+def test_actions_of_another_armature_are_not_taken(clean_blender):
+    first, _ = _skinned_rig()
+    second = build_rig(chain_bones(4), name="Other")
+    key_pose(second, 1, {"b0": {"location": (1.0, 0.0, 0.0)}})
+    model, _ = armature_to_model(first)
+    assert [t.name for t in model.takes] == [first.animation_data.action.name]
+    unused = bpy.data.actions.new("Spare")  # an action nobody uses, animating these bone names, is offered
+    slot = unused.slots.new(id_type="OBJECT", name="Spare")
+    bag = unused.layers.new("Layer").strips.new(type="KEYFRAME").channelbag(slot, ensure=True)
+    curve = bag.fcurves.new('pose.bones["b1"].location', index=0)
+    curve.keyframe_points.insert(1, 0.5)
+    model, _ = armature_to_model(first)
+    assert "Spare" in [t.name for t in model.takes]

@@ -405,6 +405,8 @@ def action_slot_for(armature_obj, action):
     for slot in object_slots:
         if armature_obj in slot.users():
             return slot
+    # other objects' slots are theirs: only unused slots are candidates for this armature
+    object_slots = [s for s in object_slots if not s.users()]
     for slot in object_slots:
         if slot.identifier == "OB" + armature_obj.name:
             return slot

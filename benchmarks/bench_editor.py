@@ -9,7 +9,12 @@ Measured in the same run:
 - the same edit without the undo push (what a redo-panel tweak or a panel field costs before Blender's undo step);
 - the baseline: re-importing and re-writing the edited action (``scene_to_core.action_to_take`` +
   ``core_to_scene.take_to_action`` of the whole take), what an editor without an adapter would do per edit;
+- Blender's undo push alone on the same .blend, for reference;
+- structural edits (add / delete a key-frame, copy a take: the whole take's action is rewritten) once each;
 - ``dragonfly.edit_begin`` (snapshot of the 10 actions) and ``dragonfly.apply`` (all 10 takes) once each.
+
+A ``bpy.ops`` call also updates the view layer after the operator: Blender re-evaluates the edited action (its
+copy-on-evaluation copies all its keys), which is the cost of the edit showing in the viewport.
 
 Target (issue 5): an edit under 16 ms (one frame at 60 fps). The machine is shared: each figure is the median of
 the repeats, with the best also printed.
@@ -151,7 +156,8 @@ def main() -> None:
     print(f"  speed-up over the baseline: {base / work:.0f}x (operator's work), {base / edit:.1f}x (bpy.ops call "
           "with undo)")
     print(f"  target < 16 ms: the operator's work {'meets' if work < 0.016 else 'misses'} it ({work * 1e3:.1f} ms); "
-          f"a bpy.ops call adds Blender's view-layer update and, with undo, its memfile push ({undo * 1e3:.0f} ms "
+          f"a bpy.ops call adds Blender's view-layer update (re-evaluating the edited action) and, with undo, "
+          f"its memfile push ({undo * 1e3:.0f} ms "
           "here, the same for any undoable operator on this .blend)")
     print("structural edits (the whole take is rewritten; the operator's work):")
     describe("add a key-frame", add_key)

@@ -243,3 +243,12 @@ def test_crowd_chunks_on_worker_threads_equal_one_thread(rng, monkeypatch):
     assert np.array_equal(pose_palette(pose, skeleton), threaded)
     assert np.allclose(threaded, naive_to_root(local_matrices(pose), skeleton.parents) @ skeleton.inverse_bind,
                        atol=1e-10)
+
+
+def test_to_root_broadcasts_pose_components(rng):
+    skeleton = random_skeleton(rng, 6)
+    pose = random_pose(rng, 6, (3,))
+    mixed = LocalPose(pose.translations, pose.rotations[0], pose.scales[0])  # rotations/scales shared
+    expected = naive_to_root(local_matrices(mixed), skeleton.parents)
+    assert expected.shape == (3, 6, 4, 4)
+    assert np.allclose(to_root(mixed, skeleton), expected, atol=1e-10)

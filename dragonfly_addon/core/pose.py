@@ -71,12 +71,16 @@ def _model_space(local, skeleton: Skeleton, inverse_bind: np.ndarray | None) -> 
         if translations.shape[-2:] != (j, 3):
             raise DragonflyValidationError(f"to_root: expected a pose of (..., {j}, 3) translations, "
                                            f"got {translations.shape}")
+        arrays = [translations, np.asarray(local.rotations, dtype=np.float64),
+                  np.asarray(local.scales, dtype=np.float64)]
         batch = translations.shape[:-2]
+        if not arrays[1].shape[:-2] == arrays[2].shape[:-2] == batch:  # components with different batch shapes
+            batch = np.broadcast_shapes(*(a.shape[:-2] for a in arrays))
+            arrays = [np.broadcast_to(a, batch + a.shape[-2:]) for a in arrays]
         count = math.prod(batch)
         if j == 0 or count == 0:
             return np.zeros(batch + (j, 4, 4))
-        parts = [np.asarray(a, dtype=np.float64).reshape((count, j, a.shape[-1]))
-                 for a in (translations, local.rotations, local.scales)]
+        parts = [a.reshape((count, j, a.shape[-1])) for a in arrays]
     if j == 0 or count == 0:
         return np.zeros(batch + (j, 4, 4))
     if count <= JUMP_MAX_BATCH:

@@ -345,7 +345,8 @@ def _build_materials(model: AnimatedModel):
         blender.diffuse_color = material.diffuse
         blender.specular_intensity = float(np.mean(material.specular))
         blender.roughness = float(np.clip(1.0 - material.specular_power / 128.0, 0.0, 1.0))
-        blender.use_nodes = True
+        if blender.node_tree is None:  # Blender < 5 creates materials without nodes
+            blender.use_nodes = True
         bsdf = next((n for n in blender.node_tree.nodes if n.type == "BSDF_PRINCIPLED"), None)
         if bsdf is not None:
             bsdf.inputs["Base Color"].default_value = material.diffuse

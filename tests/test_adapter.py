@@ -382,3 +382,12 @@ def test_identity_delta_gives_back_the_original_take(take, inserted):
             pass  # an existing key or outside the take
     grid = np.linspace(-0.2, 2.2, 97)
     assert poses_equal(adapter.sample("random", grid), sample(take, skeleton, grid), tol=1e-7)
+
+
+def test_metadata_that_is_not_json_is_kept_as_text():
+    take = make_takes()[1]
+    take.metadata = {"baked": True, "source": np.float32(2.5), "path": object}
+    adapter = ModelAdapter(make_skeleton(), [take])
+    restored = ModelAdapter.from_bytes(adapter.to_bytes())
+    assert restored.edit_take("wave").metadata["baked"] is True
+    assert restored.edit_take("wave").metadata["source"] == "2.5"

@@ -139,8 +139,9 @@ def _normalise_take(take: Take, skeleton: Skeleton) -> EditTake:
             if channel.interpolation == Interpolation.CUBICSPLINE:
                 in_tangents[name][at, bone] = channel.in_tangents
                 out_tangents[name][at, bone] = channel.out_tangents
+    metadata = json.loads(json.dumps(take.metadata, default=str))  # stored as JSON with the take
     return EditTake(take.name, times, original, _identity_delta(len(times), j), animated, interpolation,
-                    take.start, float(take.duration), take.loop, dict(take.metadata), in_tangents, out_tangents)
+                    take.start, float(take.duration), take.loop, metadata, in_tangents, out_tangents)
 
 
 def _to_core_take(edit: EditTake, skeleton: Skeleton, values: LocalPose, name: str | None = None,

@@ -16,7 +16,7 @@ from bpy.props import BoolProperty, FloatProperty, FloatVectorProperty, StringPr
 from ..core.errors import DragonflyError
 from . import editor_state as state
 
-_FAILURES = (DragonflyError, ValueError, RuntimeError, KeyError, ReferenceError)
+_FAILURES = (DragonflyError, ValueError, RuntimeError, KeyError, IndexError, TypeError, ReferenceError)
 
 
 def _poll_editing(cls, context) -> bool:

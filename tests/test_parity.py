@@ -279,7 +279,7 @@ def test_constraints_are_baked_from_the_evaluated_pose(clean_blender):
     constraint.target = target
     model, report = armature_to_model(rig, context=context)
     assert model.takes[0].metadata["baked"] and any("constraint" in w for w in report.warnings)
-    error = parity_error(context, model, report, rig, model.takes[0], [1, 6, 12, 20, 30, 33])
+    error = parity_error(context, model, report, rig, model.takes[0], [1, 5.5, 6, 12, 17.25, 20, 30, 33])
     record_error("generated:chain_with_constraint", error)
     assert error <= TOLERANCE
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..core import AnimatedModel, Channel, Geometry, Interpolation, Material, Skeleton, Take, Track
 from ..core.errors import DragonflyError
-from ..core.transforms import decompose, euler_to_quat, quat_multiply, quat_normalize, quat_rotate
+from ..core.transforms import compose, decompose, euler_to_quat, quat_multiply, quat_normalize, quat_rotate
 from . import curves as fc
 from .blender_math import matrices_from_blender_buffer, scene_fps, shear_and_scale, wxyz_to_xyzw, xyzw_to_wxyz
 
@@ -536,7 +536,8 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
     curves = _bone_fcurves(armature_obj, action, slot)
     why = _needs_evaluated_bake(armature_obj)
     if why is not None:
-        take = _bake_evaluated(armature_obj, action, slot, skeleton, fps, context or bpy.context)
+        take = _bake_evaluated(armature_obj, action, slot, skeleton, fps, context or bpy.context, bake_tolerance,
+                               report)
         report.warn(f"action {action.name!r}: baked from the evaluated pose because {why}")
         return _finish_baked(take, bake_tolerance, report, skeleton, reduce=reduce_baked)
     index = {name: i for i, name in enumerate(skeleton.names)}
@@ -754,34 +755,64 @@ def _finish_baked(take: Take, tolerance: float, report: ConversionReport, skelet
     return take
 
 
-def _bake_evaluated(armature_obj, action, slot, skeleton: Skeleton, fps: float, context) -> Take:
-    """Bake by letting Blender evaluate the pose (constraints, drivers) at every frame; restores the scene."""
+def _bake_evaluated(armature_obj, action, slot, skeleton: Skeleton, fps: float, context,
+                    tolerance: float = 1e-5, report: ConversionReport | None = None) -> Take:
+    """Bake by letting Blender evaluate the pose (constraints, drivers) at every frame, adding sub-frame samples
+    where the core's interpolation strays from Blender's pose by more than the tolerance; restores the scene."""
     scene = context.scene
     anim = armature_obj.animation_data or armature_obj.animation_data_create()
     saved = (anim.action, anim.action_slot, scene.frame_current, scene.frame_subframe)
     first, last = (float(x) for x in action.frame_range)
-    frames = np.arange(np.floor(first), np.ceil(last) + 1.0)
     count = len(armature_obj.pose.bones)
     order = [armature_obj.pose.bones.find(name) for name in skeleton.names]
     parents = skeleton.parents
     buffer = np.empty(16 * count, dtype=np.float32)
-    poses = np.empty((len(frames), len(order), 4, 4))
+
+    def local_poses(frames):
+        poses = np.empty((len(frames), len(order), 4, 4))
+        for i, frame in enumerate(frames.tolist()):
+            whole = int(np.floor(frame))
+            scene.frame_set(whole, subframe=frame - whole)
+            armature_obj.pose.bones.foreach_get("matrix", buffer)
+            poses[i] = matrices_from_blender_buffer(buffer, count)[order]
+        parent_pose = np.where((parents >= 0)[None, :, None, None], poses[:, np.maximum(parents, 0)], np.eye(4))
+        return np.linalg.inv(parent_pose) @ poses
+
+    angle_tolerance = 0.1 * tolerance
+    length_tolerance = 0.1 * tolerance * (skeleton.height() or 1.0)
     try:
         anim.action = action
         if slot is not None:
             anim.action_slot = slot
-        for i, frame in enumerate(frames.tolist()):
-            scene.frame_set(int(frame))
-            armature_obj.pose.bones.foreach_get("matrix", buffer)
-            poses[i] = matrices_from_blender_buffer(buffer, count)[order]
+        frames = np.arange(np.floor(first), np.ceil(last) + 1.0)
+        local = local_poses(frames)
+        if len(frames) > 1:
+            t, q, sc = decompose(local)
+            mid_t, mid_q, mid_s = decompose(local_poses(0.5 * (frames[:-1] + frames[1:])))
+            q1 = np.where((np.einsum("kji,kji->kj", q[:-1], q[1:]) < 0)[..., None], -q[1:], q[1:])
+            core_q = quat_normalize(q[:-1] + q1)
+            angle = 2 * np.arccos(np.clip(np.abs(np.einsum("kji,kji->kj", core_q, mid_q)), 0, 1)).max(axis=1)
+            shift = np.linalg.norm(0.5 * (t[:-1] + t[1:]) - mid_t, axis=-1).max(axis=1)
+            stretch = np.abs(0.5 * (sc[:-1] + sc[1:]) - mid_s).max(axis=(1, 2))
+            need = np.maximum.reduce([angle / angle_tolerance, shift / length_tolerance, stretch / angle_tolerance])
+            pieces = np.clip(np.ceil(np.sqrt(need)), 1, 16).astype(np.int64)
+            if np.any(pieces > 1):
+                seg = np.repeat(np.arange(len(pieces)), pieces)
+                frames = np.concatenate([frames[:-1][seg] + np.diff(frames)[seg] * fc.piece_fractions(pieces),
+                                         frames[-1:]])
+                local = local_poses(frames)
     finally:
         anim.action = saved[0]
         if saved[0] is not None and saved[1] is not None:
             anim.action_slot = saved[1]
         scene.frame_set(saved[2], subframe=saved[3])
-    parent_pose = np.where((parents >= 0)[None, :, None, None], poses[:, np.maximum(parents, 0)], np.eye(4))
-    local = np.linalg.inv(parent_pose) @ poses
     translations, rotations, scales = decompose(local)
+    rebuilt = compose(translations, rotations, scales)
+    sheared = np.abs(rebuilt[..., :3, :3] - local[..., :3, :3]).max(axis=(0, 2, 3))
+    if report is not None:
+        for bone in np.flatnonzero(sheared > 1e-5)[:3]:
+            report.warn(f"action {action.name!r}: bone {skeleton.names[bone]!r} has shear in its evaluated local "
+                        f"pose (up to {sheared[bone]:.2g}); the core keeps translation, rotation and scale")
     times = frames / fps
     tracks = []
     for bone, name in enumerate(skeleton.names):

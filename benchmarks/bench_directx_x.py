@@ -70,6 +70,13 @@ def main() -> None:
     naive = best_of(lambda: [float(t) for t in number_re.findall(text)], repeat=2)
     print(f"write_x_text: {write:.3f} s ({len(text) / write / 1e6:.0f} MB/s)")
     print(f"read_x_text:  {read:.3f} s ({len(text) / read / 1e6:.0f} MB/s)")
+    binary = dx.write_x_bytes(model, format="binary")
+    read_binary = best_of(lambda: dx.read_x_text(binary))
+    packed = dx.compress_mszip(binary)
+    read_packed = best_of(lambda: dx.read_x_text(packed))
+    print(f"read binary .x ({len(binary) / 1e6:.1f} MB, doubles): {read_binary:.3f} s "
+          f"({read / read_binary:.1f}x faster than text); MSZIP-compressed ({len(packed) / 1e6:.1f} MB): "
+          f"{read_packed:.3f} s")
     print(f"baseline per-number Python tokenizer (no parsing at all): {naive:.3f} s -> reader is "
           f"{naive / read:.1f}x faster")
     if shutil.which("assimp"):

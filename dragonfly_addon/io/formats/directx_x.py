@@ -158,11 +158,14 @@ class _Context:
     Positions are character offsets in text files (reported as line numbers) and byte offsets in binary files.
     """
 
-    def __init__(self, text: str | None, source: str, strict: bool, messages: list[str] | None):
+    def __init__(self, text: str | None, source: str, strict: bool, messages: list[str] | None,
+                 body: bytes | None = None, float_size: int = 4):
         self.text = text
         self.source = source
         self.strict = strict
         self.messages = messages if messages is not None else []
+        self.body = np.frombuffer(body, dtype=np.uint8) if body is not None else None
+        self.float_dtype = np.dtype("<f4" if float_size == 4 else "<f8")
 
     def where(self, pos: int) -> str:
         if self.text is None:
@@ -176,11 +179,34 @@ class _Context:
         self.messages.append(f"{self.source}: {self.where(pos)}: {message}")
 
     def numbers(self, obj: _Object) -> _Cursor:
-        items = [i for i in obj.items if isinstance(i, tuple) and i[0] in ("num", "arr")]
-        arrays = [self._parse_span(i[1], i[2]) if i[0] == "num" else i[1] for i in items]
-        spans = [(i[1], i[2]) if i[0] == "num" else (i[2], None) for i in items]
+        items = [i for i in obj.items if isinstance(i, tuple) and i[0] in ("num", "bin")]
+        if items and items[0][0] == "bin":
+            values, counts = self._binary_numbers(items)
+            return _Cursor(self, obj, values, [(i[4], None) for i in items], counts)
+        arrays = [self._parse_span(i[1], i[2]) for i in items]
         values = np.concatenate(arrays) if arrays else np.zeros(0)
-        return _Cursor(self, obj, values, spans, [len(a) for a in arrays])
+        return _Cursor(self, obj, values, [(i[1], i[2]) for i in items], [len(a) for a in arrays])
+
+    def _binary_numbers(self, items) -> tuple[np.ndarray, list[int]]:
+        """All number lists of one object, gathered from the byte buffer in one vectorised read per kind."""
+        counts = np.array([i[3] for i in items], dtype=np.int64)
+        firsts = np.cumsum(counts) - counts
+        out = np.empty(int(counts.sum()))
+        for kind, dtype in (("i", np.dtype("<u4")), ("f", self.float_dtype)):
+            chosen = np.array([i[1] == kind for i in items])
+            if not chosen.any():
+                continue
+            starts = np.array([i[2] for i in items], dtype=np.int64)[chosen]
+            n = counts[chosen]
+            within = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+            offsets = np.repeat(starts, n) + within * dtype.itemsize
+            raw = self.body[offsets[:, None] + np.arange(dtype.itemsize)]
+            out[np.repeat(firsts[chosen], n) + within] = raw.view(dtype).ravel()
+        bad = np.flatnonzero(~np.isfinite(out))
+        if len(bad):
+            item = int(np.searchsorted(firsts, bad[0], side="right")) - 1
+            raise self.error(items[item][4], f"number #{int(bad[0] - firsts[item])} of the list is not finite")
+        return out, counts.tolist()
 
     def _parse_span(self, start: int, end: int) -> np.ndarray:
         chunk = self.text[start:end].translate(_SEPARATORS)
@@ -380,7 +406,6 @@ def _parse_binary_tree(ctx: _Context, body: bytes, float_size: int) -> _Object:
     reference: list[str] | None = None
     reference_pos = 0
     skip = 0
-    float_dtype = np.dtype("<f4" if float_size == 4 else "<f8")
 
     def need(count: int, what: str) -> None:
         if pos + count > n:
@@ -390,17 +415,14 @@ def _parse_binary_tree(ctx: _Context, body: bytes, float_size: int) -> _Object:
         need(4, "a count")
         return int.from_bytes(body[pos:pos + 4], "little")
 
-    def numbers(array: np.ndarray, at: int) -> None:
+    def numbers(kind: str, start: int, count: int, at: int) -> None:
         if skip:
             return
         if reference is not None or pending or len(stack) == 1:
             where = ("inside a reference { Name }" if reference is not None else
                      f"after {pending[-1][0]!r}" if pending else "outside any object")
             raise ctx.error(at, f"unexpected numbers {where}")
-        bad = np.flatnonzero(~np.isfinite(array))
-        if len(bad):
-            raise ctx.error(at, f"number #{int(bad[0])} of the list is not finite")
-        stack[-1].items.append(("arr", array, at))
+        stack[-1].items.append(("bin", kind, start, count, at))  # read later, per object, in one gather
 
     while pos < n:
         at = base + pos
@@ -429,7 +451,7 @@ def _parse_binary_tree(ctx: _Context, body: bytes, float_size: int) -> _Object:
                     raise ctx.error(at, f"unexpected name {value!r} after {' '.join(p[0] for p in pending[:-1])!r}")
         elif token == _BIN_INTEGER:
             need(4, "an integer")
-            numbers(np.array([float(int.from_bytes(body[pos:pos + 4], "little"))]), at)
+            numbers("i", pos, 1, at)
             pos += 4
         elif token == _BIN_GUID:
             need(16, "a GUID")
@@ -441,8 +463,7 @@ def _parse_binary_tree(ctx: _Context, body: bytes, float_size: int) -> _Object:
             pos += 4
             width = 4 if token == _BIN_INTEGER_LIST else float_size
             need(count * width, f"a list of {count} numbers")
-            dtype = np.dtype("<u4") if token == _BIN_INTEGER_LIST else float_dtype
-            numbers(np.frombuffer(body, dtype, count, pos).astype(np.float64), at)
+            numbers("i" if token == _BIN_INTEGER_LIST else "f", pos, count, at)
             pos += count * width
         elif token == _BIN_OPEN:
             if skip:
@@ -1188,7 +1209,7 @@ def _parse(data: bytes, source: str, strict: bool, messages: list[str] | None) -
                 messages.append(f"{source}: {count} non-finite numbers (1.#IND, 1.#QNAN) read as 0")
         ctx = _Context(text, source, strict, messages)
         return ctx, _parse_tree(ctx, 16)
-    ctx = _Context(None, source, strict, messages)
+    ctx = _Context(None, source, strict, messages, body=body, float_size=float_size)
     return ctx, _parse_binary_tree(ctx, body, float_size)
 
 

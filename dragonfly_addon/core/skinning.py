@@ -25,8 +25,10 @@ from .errors import DragonflyValidationError
 from .model import ZERO_WEIGHT_SUM, Geometry
 from .transforms import matrix3_to_quat, quat_multiply, quat_rotate
 
-#: vertices per block: the gathered (block, 4, 12) influences and the blended (block, 12) stay in L2 cache
-BLOCK_VERTICES = 16384
+#: most vertices per block (float32, four influences); wider influences or float64 make blocks smaller so that
+#: a block's gathered influences (block, K, 12) stay within BLOCK_BYTES, in the L2 cache of a shared machine
+BLOCK_VERTICES = 8192
+BLOCK_BYTES = 3 << 19
 #: below this many skinned vertices (batch x V) everything is done in one vectorised pass on the calling thread
 THREAD_MIN_VERTICES = 2 * BLOCK_VERTICES
 
@@ -147,8 +149,10 @@ def _skin_linear(palette: np.ndarray, plan: _Plan, threads: int | None):
     out_n = None if plan.normals is None else np.empty((b_count, v, 3), dtype=dtype)
     if v and b_count:
         # Work items: (batch range, vertex range) blocks of about BLOCK_VERTICES skinned vertices.
-        per_block = max(1, BLOCK_VERTICES // v) if v < BLOCK_VERTICES else 1
-        v_step = min(v, BLOCK_VERTICES)
+        block = BLOCK_BYTES // (max(plan.joints.shape[1], 1) * 12 * dtype.itemsize)
+        block = max(1024, min(BLOCK_VERTICES, block))
+        per_block = max(1, block // v) if v < block else 1
+        v_step = min(v, block)
         items = [(b0, min(b0 + per_block, b_count), v0, min(v0 + v_step, v))
                  for b0 in range(0, b_count, per_block) for v0 in range(0, v, v_step)]
         workers = thread_count() if threads is None else max(1, int(threads))

@@ -150,14 +150,19 @@ class _KeyTable:
         Sampling a base then gathers whole rows (one memcpy per time) instead of one small row per slot; slots of
         small bases and CUBICSPLINE slots go through the flat per-slot path.
         """
-        sizes = np.bincount(self.base_of, minlength=self.base_count)
-        order = np.argsort(-sizes, kind="stable")
         cubic = np.zeros(slots, dtype=bool)
         cubic[self.cubic] = True
+        # single-key slots (missing channels hold the rest value, static channels) are constants: one broadcast
+        constant = (self.first == self.last) & ~cubic
+        self.constant = np.flatnonzero(constant)
+        self.constant_slice = _as_slice(self.constant)
+        self.constant_values = self.values[self.first[self.constant]]
+        sizes = np.bincount(self.base_of[~constant], minlength=self.base_count)
+        order = np.argsort(-sizes, kind="stable")
         self.groups = []
-        grouped = np.zeros(slots, dtype=bool)
+        grouped = constant.copy()
         for base in order[:8]:
-            members = np.flatnonzero((self.base_of == base) & ~cubic)
+            members = np.flatnonzero((self.base_of == base) & ~cubic & ~constant)
             if len(members) < max(4, slots // 16):
                 break
             grouped[members] = True
@@ -223,6 +228,8 @@ class _KeyTable:
         base_alpha = (t - self.base_key_times[base_key]) * self.base_inv_dt[base_key]  # (B, U)
         batch = base_key.shape[0]
         out = np.empty((batch, len(self.first), 4))
+        if len(self.constant):
+            out[:, self.constant if self.constant_slice is None else self.constant_slice] = self.constant_values
         for group in self.groups:
             self._evaluate_group(group, base_key, base_alpha, out)
         if len(self.flat) or len(self.cubic):

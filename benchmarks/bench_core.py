@@ -326,7 +326,8 @@ def run_pose(crowd: int, use_blender: bool) -> dict:
         pose_palette_at(take, skeleton, state["one"] * frame)
 
     def one_seek():
-        pose_palette_at(take, skeleton, seeks[rng.integers(len(seeks))])
+        state["one"] += 1
+        pose_palette_at(take, skeleton, seeks[state["one"] % len(seeks)])
 
     def crowd_forward():
         state["crowd"] += 1

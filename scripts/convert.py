@@ -23,6 +23,7 @@ cost that file only, not the pool.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import selectors
@@ -36,7 +37,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # run from a checkout without installing
+if importlib.util.find_spec("dragonfly_addon") is None:  # e.g. inside the Blender binary: use this checkout
     sys.path.insert(0, str(ROOT))
 
 OUTPUT_FORMATS = ("dfly", "glb", "gltf", "fbx", "bvh")

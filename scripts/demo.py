@@ -16,6 +16,7 @@ Runs as ``python scripts/demo.py [--out out/demo]`` with the ``bpy`` module, or 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
 import struct
 import subprocess
@@ -27,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # run from a checkout without installing
+if importlib.util.find_spec("dragonfly_addon") is None:  # e.g. inside the Blender binary: use this checkout
     sys.path.insert(0, str(ROOT))
 
 from dragonfly_addon import core

@@ -317,7 +317,7 @@ def run_pose(crowd: int, use_blender: bool) -> dict:
     take = bench_take(skeleton)
     rng = np.random.default_rng(7)
     frame = 1.0 / FPS
-    state = {"one": 0, "crowd": 0, "fused": 0}
+    state = {"one": 0, "seek": 0, "crowd": 0, "fused": 0}
     seeks = rng.random(10_000) * take.duration * 3
     offsets = rng.random(crowd) * take.duration
 
@@ -326,8 +326,8 @@ def run_pose(crowd: int, use_blender: bool) -> dict:
         pose_palette_at(take, skeleton, state["one"] * frame)
 
     def one_seek():
-        state["one"] += 1
-        pose_palette_at(take, skeleton, seeks[state["one"] % len(seeks)])
+        state["seek"] += 1
+        pose_palette_at(take, skeleton, seeks[state["seek"] % len(seeks)])
 
     def crowd_forward():
         state["crowd"] += 1

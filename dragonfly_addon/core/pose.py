@@ -40,6 +40,7 @@ def _jump_plan(skeleton: Skeleton) -> list[np.ndarray]:
     return cached
 
 
+_IDENTITY = np.eye(4)
 #: bones per chunk when a large batch goes level by level: a chunk's matrices stay in the L2 cache
 CHUNK_BONES = 4096
 #: from this many chunks on, chunks run on the worker threads of :mod:`.skinning`
@@ -86,7 +87,7 @@ def _model_space(local, skeleton: Skeleton, inverse_bind: np.ndarray | None) -> 
     if count <= JUMP_MAX_BATCH:
         buffer = np.empty((count, j + 1, 4, 4))
         buffer[:, :j] = flat if parts is None else compose(*parts)
-        buffer[:, j] = np.eye(4)
+        buffer[:, j] = _IDENTITY
         for ancestor in _jump_plan(skeleton):
             buffer[:, :j] = np.matmul(buffer.take(ancestor, axis=1), buffer[:, :j])
         result = buffer[:, :j]

@@ -200,10 +200,7 @@ def test_round_trip_without_geometry():
 
 def test_round_trip_empty_geometry_stays_geometry():
     skeleton = build_skeleton(2)
-    try:
-        empty = Geometry(positions=np.zeros((0, 3)), indices=np.zeros((0, 3), int))
-    except ValueError as error:  # core.model._array reshapes (0, -1): reported, not this module's to fix
-        pytest.skip(f"the core cannot build a geometry with no vertices yet: {error}")
+    empty = Geometry(positions=np.zeros((0, 3)), indices=np.zeros((0, 3), int))
     model = AnimatedModel(skeleton, empty, [], [])
     loaded = dfly.loads(dfly.dumps(model))
     assert loaded.geometry is not None and loaded.geometry.vertex_count == 0
@@ -350,27 +347,25 @@ def test_compact_index_types_round_trip_exactly():
 
 
 def test_real_bvh_clip_round_trips():
-    bvh = pytest.importorskip("dragonfly_addon.io.formats.bvh", reason="the BVH reader is not in this checkout")
+    from dragonfly_addon.io.formats import bvh
     clips = sorted((ASSETS / "bvh").glob("*.bvh"))
     if not clips:
         pytest.skip(f"no BVH clips in {ASSETS / 'bvh'}")
     for clip in clips:
         model = bvh.read_bvh(clip)
-        if not isinstance(model, AnimatedModel):
-            pytest.skip(f"read_bvh returned {type(model).__name__}, not an AnimatedModel")
+        assert isinstance(model, AnimatedModel)
         loaded = dfly.loads(dfly.dumps(model))
         assert_models_equal(model, loaded)
         assert loaded.skeleton.bone_count > 10 and loaded.takes and loaded.takes[0].key_count > 100
 
 
 def test_real_directx_model_round_trips():
-    directx = pytest.importorskip("dragonfly_addon.io.formats.directx_x", reason="the .x reader is not here yet")
+    from dragonfly_addon.io.formats import directx_x as directx
     path = ASSETS / "x" / "anim_test.x"
     if not path.exists():
         pytest.skip(f"{path} is absent")
     model = directx.read_x(path)
-    if not isinstance(model, AnimatedModel):
-        pytest.skip(f"read_x returned {type(model).__name__}, not an AnimatedModel")
+    assert isinstance(model, AnimatedModel)
     assert_models_equal(model, dfly.loads(dfly.dumps(model)))
 
 

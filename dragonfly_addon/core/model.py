@@ -33,7 +33,7 @@ def _array(label, value, shape_tail, dtype, count=None, allow_none=True):
         raise DragonflyValidationError(f"geometry: {label} has {array.shape[0]} rows for {count} vertices")
     if np.issubdtype(np.dtype(dtype), np.floating):
         array = array.astype(dtype, copy=True)
-        bad = np.flatnonzero(~np.isfinite(array.reshape(len(array), -1)).all(axis=-1))
+        bad = np.flatnonzero(~np.isfinite(array).all(axis=tuple(range(1, array.ndim))))
         if len(bad):
             raise DragonflyValidationError(f"geometry: {label} of vertex {bad[0]} is not finite")
     else:

@@ -101,8 +101,12 @@ class Skeleton:
             self.inverse_bind = np.linalg.inv(rest_to_root(self))
         else:
             self.inverse_bind = self._array("inverse_bind", self.inverse_bind, (4, 4), None)
-            dets = np.linalg.det(self.inverse_bind[:, :3, :3]) if count else np.zeros(0)
-            for i in np.flatnonzero(np.abs(dets) < 1e-12):
+            basis = self.inverse_bind[:, :3, :3]
+            dets = np.linalg.det(basis) if count else np.zeros(0)
+            # Relative test: |det| against the product of the column lengths, so a long chain of scaled bones
+            # (tiny but well-conditioned matrices) is not mistaken for a singular one.
+            lengths = np.prod(np.linalg.norm(basis, axis=-2), axis=-1) if count else np.zeros(0)
+            for i in np.flatnonzero(np.abs(dets) <= 1e-12 * lengths + 1e-300):
                 raise DragonflyValidationError(f"bone {self.names[i]!r}: inverse bind matrix is singular "
                                                f"(determinant {dets[i]:.3g})")
             bottom = self.inverse_bind[:, 3, :] if count else np.zeros((0, 4))

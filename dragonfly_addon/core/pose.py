@@ -150,14 +150,17 @@ def _chunked(chunk, count: int, skeleton: Skeleton, inverse_bind: np.ndarray | N
         else:
             np.matmul(bone_major.swapaxes(0, 1), inverse_bind, out=out[c0:c1])
 
-    starts = range(0, count, step)
-    from .skinning import thread_count, thread_pool  # the shared worker pool (numpy releases the GIL here)
+    starts = list(range(0, count, step))
+    from .skinning import run_shared, thread_count  # the shared worker pool (numpy releases the GIL here)
+
+    def run_all(share) -> None:
+        for c0 in share:
+            run(c0)
 
     if len(starts) >= THREAD_MIN_CHUNKS and thread_count() > 1:
-        list(thread_pool().map(run, starts))
+        run_shared(run_all, starts, thread_count())
     else:
-        for c0 in starts:
-            run(c0)
+        run_all(starts)
     return out
 
 

@@ -53,6 +53,20 @@ def thread_pool() -> ThreadPoolExecutor:
         return _pool
 
 
+def run_shared(run, items: list, workers: int) -> None:
+    """``run(share)`` for ``workers`` contiguous shares of ``items``: one on the calling thread, the rest on the pool.
+
+    One task per worker (not per item) keeps hand-offs between threads few, which matters on a busy machine.
+    """
+    workers = min(workers, len(items))
+    bounds = [len(items) * k // workers for k in range(workers + 1)]
+    shares = [items[bounds[k]:bounds[k + 1]] for k in range(workers)]
+    futures = [thread_pool().submit(run, share) for share in shares[1:]]
+    run(shares[0])
+    for future in futures:
+        future.result()
+
+
 def _influences(geometry: Geometry, joints, weights):
     if joints is None:
         joints, weights = geometry.all_influences()
@@ -156,11 +170,14 @@ def _skin_linear(palette: np.ndarray, plan: _Plan, threads: int | None):
         items = [(b0, min(b0 + per_block, b_count), v0, min(v0 + v_step, v))
                  for b0 in range(0, b_count, per_block) for v0 in range(0, v, v_step)]
         workers = thread_count() if threads is None else max(1, int(threads))
-        if workers > 1 and len(items) > 1 and b_count * v >= THREAD_MIN_VERTICES:
-            list(thread_pool().map(lambda item: _lbs_block(rows, plan, out_p, out_n, *item), items))
-        else:
-            for item in items:
+        def run(share) -> None:
+            for item in share:
                 _lbs_block(rows, plan, out_p, out_n, *item)
+
+        if workers > 1 and len(items) > 1 and b_count * v >= THREAD_MIN_VERTICES:
+            run_shared(run, items, workers)
+        else:
+            run(items)
         if len(plan.unweighted):
             out_p[:, plan.unweighted] = plan.positions[plan.unweighted]
             if out_n is not None:

@@ -295,12 +295,12 @@ def run_skinning(sizes: list[int], use_blender: bool) -> list[tuple]:
     for count in sizes:
         geometry = bench_mesh(count, skeleton)
         functions = {
-            "base": lambda g=geometry: baseline_lbs(palette, g),
             "f32": lambda g=geometry: skin(palette, g, dtype=np.float32),
             "f64": lambda g=geometry: skin(palette, g, dtype=np.float64),
             "f32 one thread": lambda g=geometry: skin(palette, g, dtype=np.float32, threads=1),
         }
-        groups = [functions]
+        # the baseline in its own rounds too: freeing its large temporaries would bill page faults to the next call
+        groups = [functions, {"base": lambda g=geometry: baseline_lbs(palette, g)}]
         if use_blender:
             groups.append({"blender": blender_skinning(skeleton, geometry)})
         best = race_apart(groups, rounds=3, min_seconds=3.0)

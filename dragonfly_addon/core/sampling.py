@@ -175,8 +175,9 @@ class _KeyTable:
             group = {
                 "base": int(base), "base_first": int(self.base_first[base]), "rot": rot, "lerp": lerp,
                 "rot_slice": _as_slice(rot), "lerp_slice": _as_slice(lerp),
-                "rot_values": np.ascontiguousarray(self.values[rot_keys]),
-                "rot_next": np.ascontiguousarray(self.rot_next[rot_keys]),
+                # rotations component-major (K, 4, R): the slerp's per-slot weights then broadcast along long rows
+                "rot_values": np.ascontiguousarray(self.values[rot_keys].transpose(0, 2, 1)),
+                "rot_next": np.ascontiguousarray(self.rot_next[rot_keys].transpose(0, 2, 1)),
                 "rot_theta": np.ascontiguousarray(self.rot_theta[rot_keys]),
                 "rot_inv_sin": np.ascontiguousarray(self.rot_inv_sin[rot_keys]),
                 "lerp_values": np.ascontiguousarray(self.values[lerp_keys]),
@@ -271,10 +272,22 @@ class _KeyTable:
                 a = np.repeat(alpha, len(group["rot"]), axis=1)
                 a[:, group["rot_step"]] = 0.0
                 a[:, group["rot_nearest"]] = a[:, group["rot_nearest"]] >= 0.5
-            q = _slerp_keys(group["rot_values"].take(key, axis=0), group["rot_next"].take(key, axis=0),
-                            group["rot_theta"].take(key, axis=0), group["rot_inv_sin"].take(key, axis=0), a)
+            q0 = group["rot_values"].take(key, axis=0)  # (B, 4, R)
+            q1 = group["rot_next"].take(key, axis=0)
+            theta = group["rot_theta"].take(key, axis=0)  # (B, R)
+            inv_sin = group["rot_inv_sin"].take(key, axis=0)
+            wa = np.sin((1.0 - a) * theta)
+            wa *= inv_sin
+            wb = np.sin(a * theta)
+            wb *= inv_sin
+            q0 *= wa[:, None, :]
+            q1 *= wb[:, None, :]
+            q0 += q1
+            norm = np.einsum("bir,bir->br", q0, q0)
+            np.sqrt(norm, out=norm)
+            q0 /= norm[:, None, :]
             target = group["rot_slice"]
-            out[:, group["rot"] if target is None else target] = q
+            out[:, group["rot"] if target is None else target] = q0.transpose(0, 2, 1)
 
     def _cubic(self, out: np.ndarray, keys: np.ndarray, alpha: np.ndarray) -> None:
         """glTF's cubic Hermite spline for the CUBICSPLINE slots (rotations normalised)."""

@@ -286,3 +286,19 @@ def test_linear_slerp_agrees_with_transforms_slerp(rng):
     expected = slerp(q[k], q[k + 1], (ts - k)[:, None])
     assert same_rotation(got, expected, atol=1e-12)
     assert np.allclose(quat_multiply(q[0], [0, 0, 0, 1]), q[0])
+
+
+def test_compiled_sample_fills_an_output_pose(rng):
+    from dragonfly_addon.core import LocalPose
+
+    skeleton = Skeleton([f"b{i}" for i in range(5)], np.array([-1, 0, 1, 1, 0]))
+    take = random_take(rng, skeleton, shared_times=True)
+    compiled = compile_take(take, skeleton)
+    assert compile_take(take, skeleton) is compiled  # cached on the take
+    times = np.array([0.1, 1.7, 2.9])
+    out = LocalPose.rest(skeleton, (3,))
+    assert compiled.sample(times, out=out) is out
+    expected = sample(take, skeleton, times)
+    assert np.array_equal(out.translations, expected.translations)
+    assert np.array_equal(out.rotations, expected.rotations)
+    assert np.array_equal(out.scales, expected.scales)

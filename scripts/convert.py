@@ -232,8 +232,13 @@ def worker_command() -> list[str]:
 class Worker:
     """One worker process; reads its tagged result lines without blocking (its stdout may carry other lines)."""
 
-    def __init__(self, command: list[str], log) -> None:
+    def __init__(self, command: list[str], log, threads: int | None = None) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        if threads is not None:  # N workers on N cores: one compute thread each, unless the caller chose otherwise
+            for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+                env.setdefault(name, str(threads))
+            if threads == 1:
+                env.setdefault("DRAGONFLY_THREADS", "1")
         self.process = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, env=env)
         os.set_blocking(self.process.stdout.fileno(), False)
         self.buffer = b""
@@ -309,7 +314,7 @@ def run_pool(jobs: list[Job], workers: int, timeout: float, log_dir: Path, progr
     def start(index: int) -> Worker:
         log = open(log_dir / f"worker-{index}.log", "a", encoding="utf-8")  # noqa: SIM115 (closed below)
         logs.append(log)
-        worker = Worker(command, log)
+        worker = Worker(command, log, threads=max(1, (os.cpu_count() or 1) // workers) if workers > 1 else None)
         selector.register(worker.process.stdout, selectors.EVENT_READ, (index, worker))
         return worker
 

@@ -83,7 +83,7 @@ test-core: $(CORE_VENV)/.stamp $(TOOLS)/.stamp
 
 test-blender: $(VENV)/.stamp $(TOOLS)/.stamp extension
 	@echo "== all tests, with the bpy module =="
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+	DRAGONFLY_EXTENSION_ZIP=$(CURDIR)/$(EXTENSION_ZIP) $(PY) -m pytest -q $(PYTEST_ARGS)
 
 demo: $(VENV)/.stamp
 	$(PY) scripts/demo.py

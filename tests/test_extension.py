@@ -4,6 +4,7 @@ registered, used for one import/edit/export, then disabled and uninstalled witho
 from __future__ import annotations
 
 import importlib
+import os
 import subprocess
 import sys
 import tomllib
@@ -49,9 +50,15 @@ def run_tool(*args: str) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def extension_zip(tmp_path_factory) -> Path:
-    """The zip exactly as `make extension` builds it (same tool, same source directory), validated."""
-    out = tmp_path_factory.mktemp("dist") / f"{MANIFEST['id']}-{MANIFEST['version']}.zip"
-    run_tool("build", "--source-dir", str(ROOT), "--output-filepath", str(out))
+    """The zip `make extension` built (`make test` passes it in DRAGONFLY_EXTENSION_ZIP), or one built here the
+    same way (same tool, same source directory); validated either way."""
+    given = os.environ.get("DRAGONFLY_EXTENSION_ZIP")
+    if given:
+        out = Path(given)
+        assert out.name == f"{MANIFEST['id']}-{MANIFEST['version']}.zip" and out.is_file(), out
+    else:
+        out = tmp_path_factory.mktemp("dist") / f"{MANIFEST['id']}-{MANIFEST['version']}.zip"
+        run_tool("build", "--source-dir", str(ROOT), "--output-filepath", str(out))
     run_tool("validate", str(out))
     return out
 

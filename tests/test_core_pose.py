@@ -252,3 +252,21 @@ def test_to_root_broadcasts_pose_components(rng):
     expected = naive_to_root(local_matrices(mixed), skeleton.parents)
     assert expected.shape == (3, 6, 4, 4)
     assert np.allclose(to_root(mixed, skeleton), expected, atol=1e-10)
+
+
+def test_fused_palettes_of_a_fully_keyed_take(rng):
+    """Every channel of every bone on one time base: the crowd path reads key rows component-major."""
+    from dragonfly_addon.core import Channel, Take, Track, compile_take, sample, sample_palette
+
+    skeleton = random_skeleton(rng, 20)
+    times = np.linspace(0, 1, 7)
+    take = Take("baked", [Track(name, translation=Channel(times, rng.normal(size=(7, 3))),
+                                rotation=Channel(times, quat_normalize(rng.normal(size=(7, 4)))),
+                                scale=Channel(times, rng.uniform(0.5, 2, size=(7, 3))))
+                          for name in skeleton.names])
+    assert compile_take(take, skeleton).sample_components(np.array([0.5])) is not None
+    offsets = rng.uniform(0, 1, 2 * pose_module.CHUNK_BONES // 20 + 3)
+    for step in range(3):
+        t = offsets + step * 0.02
+        expected = final_poses(to_root(sample(take, skeleton, t), skeleton), skeleton)
+        assert np.allclose(sample_palette(take, skeleton, t), expected, atol=1e-12)

@@ -109,7 +109,11 @@ def _compose_bone_major(translations: np.ndarray, rotations: np.ndarray, scales:
     Each component is first copied into a contiguous (J, n) row, so every entry of the matrices is one long
     vectorised expression (the same arithmetic as :func:`compose`).
     """
-    t, q, s = (np.ascontiguousarray(a.transpose(2, 1, 0)) for a in (translations, rotations, scales))
+    return _compose_components(*(np.ascontiguousarray(a.transpose(2, 1, 0)) for a in (translations, rotations, scales)))
+
+
+def _compose_components(t: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Bone-major local matrices (J, n, 4, 4) from component-major (3|4, J, n) translations, rotations, scales."""
     x, y, z, w = q
     twice = s * 2.0
     out = np.empty(x.shape + (4, 4))
@@ -182,6 +186,9 @@ def sample_palette(take, skeleton: Skeleton, times) -> np.ndarray:
         return pose_palette(compiled.sample_local(flat), skeleton).reshape(batch + (j, 4, 4))
 
     def chunk(c0: int, c1: int) -> np.ndarray:
+        components = compiled.sample_components(flat[c0:c1], cache_key=(count, c0))
+        if components is not None:
+            return _compose_components(*components)
         pose = compiled.sample_local(flat[c0:c1], cache_key=(count, c0))
         return _compose_bone_major(pose.translations, pose.rotations, pose.scales)
 

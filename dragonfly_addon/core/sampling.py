@@ -188,6 +188,13 @@ class _KeyTable:
             }
             self.groups.append(group)
         self.flat = np.flatnonzero(~grouped & ~cubic)
+        j = self.rotation_slots
+        whole = self.groups[0] if len(self.groups) == 1 else None
+        if (whole is not None and whole["rot_slice"] == slice(0, j) and whole["lerp_slice"] == slice(j, 3 * j)
+                and not len(self.flat) and not len(self.cubic) and not len(self.constant)):
+            self.whole = whole
+        else:
+            self.whole = None
         self.flat_rot = self.flat[self.flat < self.rotation_slots]
         self.flat_lerp = self.flat[self.flat >= self.rotation_slots]
 
@@ -252,9 +259,21 @@ class _KeyTable:
 
     @staticmethod
     def _evaluate_group(group: dict, base_key: np.ndarray, base_alpha: np.ndarray, out: np.ndarray) -> None:
+        value, rotation = _KeyTable._group_values(group, base_key, base_alpha)
+        if value is not None:
+            target = group["lerp_slice"]
+            out[:, group["lerp"] if target is None else target] = value
+        if rotation is not None:
+            target = group["rot_slice"]
+            out[:, group["rot"] if target is None else target] = rotation.transpose(0, 2, 1)
+
+    @staticmethod
+    def _group_values(group: dict, base_key: np.ndarray, base_alpha: np.ndarray):
+        """A group's lerped values (B, L, 4) and slerped rotations, component-major (B, 4, R) (None if absent)."""
         base = group["base"]
         key = base_key[:, base] - group["base_first"]  # (B,) key of this base per time
         alpha = base_alpha[:, base, None]  # (B, 1)
+        value = q0 = None
         if len(group["lerp"]):
             a = alpha
             if len(group["lerp_step"]) or len(group["lerp_nearest"]):
@@ -264,8 +283,6 @@ class _KeyTable:
             value = group["lerp_delta"].take(key, axis=0)  # (B, L, 4)
             value *= a[..., None]
             value += group["lerp_values"].take(key, axis=0)
-            target = group["lerp_slice"]
-            out[:, group["lerp"] if target is None else target] = value
         if len(group["rot"]):
             a = alpha
             if len(group["rot_step"]) or len(group["rot_nearest"]):
@@ -286,8 +303,23 @@ class _KeyTable:
             norm = np.einsum("bir,bir->br", q0, q0)
             np.sqrt(norm, out=norm)
             q0 /= norm[:, None, :]
-            target = group["rot_slice"]
-            out[:, group["rot"] if target is None else target] = q0.transpose(0, 2, 1)
+        return value, q0
+
+    def evaluate_components(self, local_times: np.ndarray, cache_key=None):
+        """``(translations (3, J, B), rotations (4, J, B), scales (3, J, B))`` component-major, or None.
+
+        Only when one time base animates every channel of every bone (baked or exported animation): then the
+        values go straight from the key rows to the layout the crowd's matrix build wants, without ``out``.
+        """
+        group = self.whole
+        if group is None:
+            return None
+        t, base_key = self.base_keys(local_times, cache_key)
+        base_alpha = (t - self.base_key_times[base_key]) * self.base_inv_dt[base_key]
+        value, rotation = self._group_values(group, base_key, base_alpha)
+        j = self.rotation_slots
+        lerped = np.ascontiguousarray(value.transpose(2, 1, 0))  # (4, 2J, B)
+        return lerped[:3, :j], np.ascontiguousarray(rotation.transpose(1, 2, 0)), lerped[:3, j:]
 
     def _cubic(self, out: np.ndarray, keys: np.ndarray, alpha: np.ndarray) -> None:
         """glTF's cubic Hermite spline for the CUBICSPLINE slots (rotations normalised)."""
@@ -371,6 +403,13 @@ class CompiledTake:
             m = u % (2.0 * d)
             u = m if m <= d else 2.0 * d - m
         return self._start + u
+
+    def sample_components(self, local_times: np.ndarray, cache_key=None):
+        """Component-major ``(translations (3, J, B), rotations (4, J, B), scales (3, J, B))`` at flat times on
+        the take's clock, when every channel shares one time base; otherwise None (use :meth:`sample_local`)."""
+        if self.table is None:
+            return None
+        return self.table.evaluate_components(local_times, cache_key)
 
     def sample_local(self, local_times: np.ndarray, cache_key=None) -> LocalPose:
         """Pose (B, J, C) at flat times already on the take's clock (see :meth:`local_times`)."""

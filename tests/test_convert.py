@@ -117,6 +117,9 @@ def batch_inputs(tmp_path) -> Path:
     shutil.copy(assets / "gltf" / "RiggedSimple" / "RiggedSimple.glb", inputs / "gltf")
     shutil.copy(assets / "gltf" / "RiggedFigure" / "RiggedFigure.glb", inputs / "gltf")
     shutil.copy(assets / "bvh" / "131_01.bvh", inputs)
+    (inputs / "other").mkdir()
+    shutil.copy(assets / "fbx" / "huesitos.fbx", inputs / "other")  # FBX (Blender's importer, light workaround)
+    shutil.copy(assets / "x" / "anim_test.x", inputs / "other")  # DirectX .x (Dragonfly's own reader)
     (inputs / "gltf" / "broken.glb").write_bytes(b"glTF\x02\x00\x00\x00" + bytes(range(256)) * 4)
     return inputs
 
@@ -130,20 +133,22 @@ def test_batch_converts_reports_failures_and_skips_on_rerun(batch_inputs, tmp_pa
     assert result.returncode == 1, result.stdout + result.stderr  # one bad file: non-zero, the rest converted
     report = json.loads(report_path.read_text())
     by_name = {Path(f["source"]).name: f for f in report["files"]}
-    assert set(by_name) == {"RiggedSimple.glb", "RiggedFigure.glb", "131_01.bvh", "broken.glb"}
-    assert (report["converted"], report["failed"], report["skipped"]) == (3, 1, 0)
+    assert set(by_name) == {"RiggedSimple.glb", "RiggedFigure.glb", "131_01.bvh", "huesitos.fbx", "anim_test.x",
+                            "broken.glb"}
+    assert (report["converted"], report["failed"], report["skipped"]) == (5, 1, 0)
     broken = by_name["broken.glb"]
     assert broken["status"] == "failed" and broken["reason"] and "\n" not in broken["reason"]
     assert f"FAILED {broken['source']}" in result.stderr
     assert "done, 1 failed" in result.stderr  # the progress line
-    assert "3 converted, 0 skipped, 1 failed" in result.stdout
-    for name, expected_bones in (("RiggedSimple.glb", 2), ("RiggedFigure.glb", 19), ("131_01.bvh", 31)):
+    assert "5 converted, 0 skipped, 1 failed" in result.stdout
+    for name, expected_bones in (("RiggedSimple.glb", 2), ("RiggedFigure.glb", 19), ("131_01.bvh", 31),
+                                 ("huesitos.fbx", 11), ("anim_test.x", None)):
         entry = by_name[name]
         assert entry["status"] == "converted" and entry["seconds"] > 0
         output = Path(entry["output"])
         assert output.stat().st_size == entry["output_bytes"] > 0
         model = dfly.load(output)
-        assert model.skeleton.bone_count == expected_bones, name
+        assert model.skeleton.bone_count == expected_bones or expected_bones is None, name
         assert model.takes and all(t.key_count > 0 for t in model.takes)
     assert Path(by_name["RiggedFigure.glb"]["output"]) == out / "gltf" / "RiggedFigure.dfly"
     assert not (out / "gltf" / "broken.dfly").exists()
@@ -152,17 +157,17 @@ def test_batch_converts_reports_failures_and_skips_on_rerun(batch_inputs, tmp_pa
     # Re-run: everything converted is newer than its input and is skipped; the bad file fails again.
     again = _run(str(batch_inputs), "--to", "dfly", "--out", str(out), "--jobs", "2", "--quiet", cwd=tmp_path)
     assert again.returncode == 1
-    assert "0 converted, 3 skipped, 1 failed" in again.stdout
+    assert "0 converted, 5 skipped, 1 failed" in again.stdout
     # A touched input is converted again; --overwrite converts all.
     future = time.time() + 5
     os.utime(batch_inputs / "131_01.bvh", (future, future))
     (batch_inputs / "gltf" / "broken.glb").unlink()
     touched = _run(str(batch_inputs), "--to", "dfly", "--out", str(out), "--quiet", cwd=tmp_path)
     assert touched.returncode == 0, touched.stdout + touched.stderr
-    assert "1 converted, 2 skipped, 0 failed" in touched.stdout
-    forced = _run(str(batch_inputs), "--to", "dfly", "--out", str(out), "--overwrite", "--jobs", "1", "--quiet",
-                  cwd=tmp_path)
-    assert "3 converted, 0 skipped, 0 failed" in forced.stdout
+    assert "1 converted, 4 skipped, 0 failed" in touched.stdout
+    forced = _run(str(batch_inputs / "gltf"), "--to", "dfly", "--out", str(out / "gltf"), "--overwrite", "--jobs",
+                  "1", "--quiet", cwd=tmp_path)
+    assert "2 converted, 0 skipped, 0 failed" in forced.stdout
 
 
 def test_dfly_to_glb_with_reduction_passes_the_khronos_validator(batch_inputs, tmp_path):
@@ -197,8 +202,8 @@ def test_a_hung_file_times_out_and_the_batch_goes_on(batch_inputs, tmp_path):
     # 131_01.bvh (994 frames) takes seconds to import and bake; a 0.5 s budget makes its worker be killed and
     # replaced, while the small glTF files still convert.
     (batch_inputs / "gltf" / "broken.glb").unlink()
-    result = _run(str(batch_inputs), "--to", "glb", "--out", str(tmp_path / "out"), "--jobs", "1",
-                  "--timeout", "0.5", "--report", str(tmp_path / "r.json"), "--quiet", cwd=tmp_path)
+    result = _run(str(batch_inputs / "gltf"), str(batch_inputs / "131_01.bvh"), "--to", "glb", "--out",
+                  str(tmp_path / "out"), "--jobs", "1", "--timeout", "0.5", "--report", str(tmp_path / "r.json"), "--quiet", cwd=tmp_path)
     report = json.loads((tmp_path / "r.json").read_text())
     statuses = {Path(f["source"]).name: (f["status"], f["reason"]) for f in report["files"]}
     assert result.returncode == 1

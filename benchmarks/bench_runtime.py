@@ -12,13 +12,15 @@ computes the palette (``pose_palette``) and skins a ~20k-vertex mesh (``skin``).
 - **coarse lock**: the same shared state with the straightforward critical section: the compute thread holds
   the lock for the whole frame (rebuild, sample, skin, write).
 
-Two UI paces: ``paced`` (one edit per millisecond, as a fast drag) and ``flood`` (edits back to back).
-Figures: edits/s, frames computed and shown per second, latency from issuing an edit to showing the first frame
+Paces: ``paced`` (the user's edits arrive one per millisecond, a fast drag, whatever the UI is doing; the UI reads
+them at each of its ticks), ``flood`` (one new edit each time the UI reads its input, ``sleep(0)`` between) and
+``hot`` (``--hot``: flood without ever handing the GIL over).
+Figures: edits/s, frames computed and shown per second, latency from the edit's arrival to showing the first frame
 that includes it (median, p99), time blocked on locks (lock variants: ``acquire``; messages: ``send`` plus the
-queue swap), and process CPU per wall second. Then 1,000,000 messages across 4 threads (exactly-once and order
-checked) for messages/s.
+queue swap), the longest gap between two UI iterations (a freeze), and process CPU per wall second. Rates are
+over the measured window. Then 1,000,000 messages across 4 threads (exactly-once and order checked): messages/s.
 
-Run: ``python benchmarks/bench_runtime.py [--duration 3] [--messages 1000000] [--vertices 20000]``.
+Run: ``python benchmarks/bench_runtime.py [--duration 2] [--rounds 3] [--hot] [--messages 1000000]``.
 """
 
 from __future__ import annotations
@@ -87,6 +89,15 @@ class Result:
     wait_ui: float = 0.0
     wait_compute: float = 0.0
     cpu: float = 0.0
+    ui_gaps: list = field(default_factory=list)  # seconds between the starts of consecutive UI iterations
+
+    def tick(self) -> None:
+        """Called at the start of every UI iteration."""
+        self.ui_gaps.append(time.perf_counter())
+
+    def max_gap(self) -> float:
+        stamps = np.asarray(self.ui_gaps)
+        return float(np.max(np.diff(stamps))) * 1e3 if len(stamps) > 1 else 0.0
 
     def latency(self, q: float) -> float:
         values = np.concatenate(self.latencies) if self.latencies else np.zeros(1)
@@ -112,6 +123,32 @@ class Shower:
             issued = np.asarray(self.edit_times[self.shown_upto:edit_seq + 1])
             self.result.latencies.append(now - issued)
             self.shown_upto = edit_seq + 1
+
+
+class Inputs:
+    """The user's edits as the UI reads them.
+
+    Paced (``interval > 0``): edit k arrives at ``start + k * interval`` whatever the UI is doing (an OS queues
+    mouse events while the UI is busy), so time the UI spends blocked shows up as latency. Flood: one new edit
+    each time the UI reads its input, stamped with that moment.
+    """
+
+    def __init__(self, start: float, end: float, interval: float):
+        self.start, self.end, self.interval = start, end, interval
+        self.next = 0
+
+    def read(self, shower: Shower) -> range:
+        """The edits that arrived since the last read; their arrival times go into ``shower.edit_times``."""
+        now = time.perf_counter()
+        if self.interval > 0:
+            upto = int((min(now, self.end) - self.start) / self.interval) + 1
+            shower.edit_times.extend(self.start + k * self.interval for k in range(self.next, upto))
+        else:
+            upto = self.next + 1 if now < self.end else self.next
+            shower.edit_times.extend([now] * (upto - self.next))
+        arrived = range(self.next, max(upto, self.next))
+        self.next = arrived.stop
+        return arrived
 
 
 def pace(next_tick: float, interval: float) -> float:
@@ -187,31 +224,32 @@ class ComputeSide(Receiver, Worker):
 
 
 class UISide(Receiver, Worker):
-    """Keeps the latest frame that arrived; each update shows it, then issues the next edit."""
+    """Keeps the latest frame that arrived; each update shows it, then sends every edit that came in since."""
 
     name = "ui"
 
-    def __init__(self, work: Workload, result: Result, shower: Shower, compute: tuple[Thread, int], end: float):
-        self.work, self.result, self.shower, self.compute, self.end = work, result, shower, compute, end
+    def __init__(self, work: Workload, result: Result, shower: Shower, compute: tuple[Thread, int], inputs: Inputs):
+        self.work, self.result, self.shower, self.compute, self.inputs = work, result, shower, compute, inputs
         self.latest: FrameData | None = None
-        self.seq = 0
         self.yield_gil = False  # flood pace: sleep(0) after each update, like the lock variant's loop
 
     def receive(self, message: Message) -> None:
         self.latest = message.data
 
-    def update(self) -> bool:
+    def show(self) -> None:
         frame, self.latest = self.latest, None
         if frame is not None:
             self.shower.show(frame.positions, frame.normals, frame.edit_seq)
-        if time.perf_counter() < self.end:
-            bone, key, rotation = self.work.edit(self.seq)
-            thread, rid = self.compute
+
+    def update(self) -> bool:
+        self.result.tick()
+        self.show()
+        thread, rid = self.compute
+        for seq in self.inputs.read(self.shower):
+            bone, key, rotation = self.work.edit(seq)
             asked = time.perf_counter()
-            self.shower.edit_times.append(asked)
-            thread.send(Message(rid, EditData(self.seq, bone, key, rotation), thread))
+            thread.send(Message(rid, EditData(seq, bone, key, rotation), thread))
             self.result.wait_ui += time.perf_counter() - asked
-            self.seq += 1
             self.result.edits += 1
         if self.yield_gil:
             time.sleep(0)
@@ -228,6 +266,7 @@ class BatchingUISide(UISide):
     def __init__(self, *args):
         super().__init__(*args)
         self.pending: dict[tuple[int, int], np.ndarray] = {}
+        self.last_seq = -1
         self.in_flight = -1  # seq of the last batch sent
         self.acked = -1  # highest edit seq included in a frame that arrived
 
@@ -236,18 +275,16 @@ class BatchingUISide(UISide):
         self.acked = max(self.acked, message.data.edit_seq)
 
     def update(self) -> bool:
-        frame, self.latest = self.latest, None
-        if frame is not None:
-            self.shower.show(frame.positions, frame.normals, frame.edit_seq)
-        if time.perf_counter() < self.end:
-            bone, key, rotation = self.work.edit(self.seq)
-            self.shower.edit_times.append(time.perf_counter())
+        self.result.tick()
+        self.show()
+        for seq in self.inputs.read(self.shower):
+            bone, key, rotation = self.work.edit(seq)
             self.pending[bone, key] = rotation
-            self.seq += 1
+            self.last_seq = seq
             self.result.edits += 1
         if self.pending and self.acked >= self.in_flight:
             bones, keys = (np.array(axis) for axis in zip(*self.pending))
-            batch = EditBatchData(self.seq - 1, bones, keys, np.stack(list(self.pending.values())))
+            batch = EditBatchData(self.last_seq, bones, keys, np.stack(list(self.pending.values())))
             self.pending = {}
             self.in_flight = batch.seq
             thread, rid = self.compute
@@ -269,8 +306,8 @@ def run_messages(work: Workload, duration: float, interval: float, batch: bool =
     compute_rid = compute_thread.register_receiver(compute)
     compute_thread.register_worker(compute)
     shower = Shower(work, result)
-    ui = (BatchingUISide if batch else UISide)(work, result, shower, (compute_thread, compute_rid),
-                                                started + duration)
+    inputs = Inputs(started, started + duration, max(interval, 0.0))
+    ui = (BatchingUISide if batch else UISide)(work, result, shower, (compute_thread, compute_rid), inputs)
     compute.ui = (ui_thread, ui_thread.register_receiver(ui))
     ui.yield_gil = interval == 0
     ui_thread.register_worker(ui)
@@ -281,8 +318,8 @@ def run_messages(work: Workload, duration: float, interval: float, batch: bool =
     ui_thread.stop()
     compute_thread.stop()
     assert wait_for([ui_thread, compute_thread], 10.0)
-    result.wall = time.perf_counter() - started
-    result.cpu = (time.process_time() - cpu) / result.wall
+    result.cpu = (time.process_time() - cpu) / (time.perf_counter() - started)
+    result.wall = duration  # rates over the measured window
     result.wait_ui += ui_thread.stats.lock_seconds
     result.wait_compute += compute_thread.stats.lock_seconds
     return result
@@ -340,21 +377,25 @@ def run_locks(work: Workload, duration: float, interval: float, coarse: bool) ->
     ui_lock = TimedLock(shared.lock, add_ui)
     compute_lock = TimedLock(shared.lock, add_compute)
 
+    inputs = Inputs(started, end, max(interval, 0.0))
+
     def ui_loop():
-        seq, last_frame, next_tick = 0, 0, time.perf_counter()
+        last_frame, next_tick = 0, time.perf_counter()
         while time.perf_counter() < end:
+            result.tick()
             with ui_lock:
                 if shared.frame_id != last_frame:
                     last_frame = shared.frame_id
                     shower.show(shared.positions, shared.normals, shared.frame_edit_seq)  # copy out, under the lock
-            bone, key, rotation = work.edit(seq)
-            shower.edit_times.append(time.perf_counter())
-            with ui_lock:
-                shared.values[bone, key] = rotation
-                shared.edit_seq = seq
-                shared.dirty = True
-            seq += 1
-            result.edits += 1
+            arrived = inputs.read(shower)
+            if len(arrived):
+                edits = [work.edit(seq) for seq in arrived]
+                with ui_lock:
+                    for bone, key, rotation in edits:
+                        shared.values[bone, key] = rotation
+                    shared.edit_seq = arrived[-1]
+                    shared.dirty = True
+                result.edits += len(arrived)
             next_tick = pace(next_tick, interval)
 
     def compute_loop():
@@ -395,8 +436,8 @@ def run_locks(work: Workload, duration: float, interval: float, coarse: bool) ->
     threads[0].join()
     stop.set()
     threads[1].join()
-    result.wall = time.perf_counter() - started
-    result.cpu = (time.process_time() - cpu) / result.wall
+    result.cpu = (time.process_time() - cpu) / (time.perf_counter() - started)
+    result.wall = duration  # rates over the measured window (a UI stuck past its end shows in the max gap)
     return result
 
 
@@ -473,18 +514,18 @@ def delivery_stress(total: int, count: int = 4) -> tuple[float, int, int]:
 def figures(r: Result) -> dict[str, float]:
     return {"edits/s": r.edits / r.wall, "frames/s": r.frames_computed / r.wall, "shown/s": r.frames_shown / r.wall,
             "lat p50": r.latency(0.5), "lat p99": r.latency(0.99), "UI wait": 100 * r.wait_ui / r.wall,
-            "comp wait": 100 * r.wait_compute / r.wall, "CPU": 100 * r.cpu}
+            "comp wait": 100 * r.wait_compute / r.wall, "UI gap": r.max_gap(), "CPU": 100 * r.cpu}
 
 
 def print_table(rows: list[tuple[str, str, dict[str, float]]]) -> None:
     header = (f"{'pace':<7} {'variant':<12} {'edits/s':>9} {'frames/s':>9} {'shown/s':>8} {'lat p50':>8} "
-              f"{'lat p99':>8} {'UI wait':>8} {'comp wait':>9} {'CPU':>5}")
+              f"{'lat p99':>8} {'UI wait':>8} {'comp wait':>9} {'UI gap':>8} {'CPU':>5}")
     print(header)
     print("-" * len(header))
     for pace_name, name, f in rows:
         print(f"{pace_name:<7} {name:<12} {f['edits/s']:>9.0f} {f['frames/s']:>9.1f} {f['shown/s']:>8.1f} "
               f"{f['lat p50']:>6.1f}ms {f['lat p99']:>6.1f}ms {f['UI wait']:>7.1f}% {f['comp wait']:>8.1f}% "
-              f"{f['CPU']:>4.0f}%")
+              f"{f['UI gap']:>6.0f}ms {f['CPU']:>4.0f}%")
 
 
 VARIANTS = {
@@ -521,10 +562,11 @@ def main(argv=None) -> None:
           f"rebuild take {timings['rebuild take']:.2f} ms, sample+palette+skin {timings['frame']:.2f} ms; "
           f"Python {sys.version.split()[0]}, GIL switch interval {sys.getswitchinterval() * 1e3:g} ms, "
           f"{os.cpu_count()} CPUs")
-    print(f"medians of {args.rounds} interleaved rounds of {args.duration:g} s; paced = one edit per ms, flood = "
-          "edits back to back (sleep(0) between); wait = time blocked in lock acquire (locks) or send + queue swap "
-          "(messages), GIL hand-over included, in % of wall time; latency = edit issued -> first frame including "
-          "it shown on the UI thread\n")
+    print(f"medians of {args.rounds} interleaved rounds of {args.duration:g} s; paced = edits arrive one per ms "
+          "whatever the UI does, flood = a new edit whenever the UI reads input (sleep(0) between), hot = flood "
+          "without sleep(0); latency = edit arrival -> first frame including it shown on the UI thread; wait = time "
+          "blocked in lock acquire (locks) or send + queue swap (messages), GIL hand-over included, % of wall; UI gap = "
+          "longest time between two UI iterations (a freeze)\n")
     runs: dict[tuple[str, str], list[dict[str, float]]] = {}
     for _ in range(args.rounds):
         for pace_name, interval in paces.items():

@@ -25,10 +25,10 @@ from .errors import DragonflyValidationError
 from .model import ZERO_WEIGHT_SUM, Geometry
 from .transforms import matrix3_to_quat, quat_multiply, quat_rotate
 
-#: most vertices per block (float32, four influences); wider influences or float64 make blocks smaller so that
-#: a block's gathered influences (block, K, 12) stay within BLOCK_BYTES, in the L2 cache of a shared machine
+#: most vertices per block; many influences make blocks smaller so that a block's gathered influences
+#: (block, K, 12) stay within BLOCK_BYTES (measured on the 2-core machine: 8192 vertices beat 4096 and matched 16384)
 BLOCK_VERTICES = 8192
-BLOCK_BYTES = 3 << 19
+BLOCK_BYTES = 3 << 20
 #: below this many skinned vertices (batch x V) everything is done in one vectorised pass on the calling thread
 THREAD_MIN_VERTICES = 2 * BLOCK_VERTICES
 

@@ -73,7 +73,10 @@ tools: $(TOOLS)/.stamp
 # --- the two commands ----------------------------------------------------------------------------------------
 PYTEST_ARGS ?=
 
-test: test-core test-blender
+# Both phases always run (a core failure still shows what the Blender phase says); either failing fails `make test`.
+test:
+	@status=0; $(MAKE) --no-print-directory test-core || status=1; \
+	  $(MAKE) --no-print-directory test-blender || status=1; exit $$status
 
 test-core: $(CORE_VENV)/.stamp $(TOOLS)/.stamp
 	@echo "== core tests, no bpy in this Python (tests needing bpy skip here and run below) =="

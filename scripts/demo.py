@@ -223,12 +223,17 @@ def write_png(path: Path, rgba: np.ndarray) -> None:
                      + chunk(b"IEND", b""))
 
 
-def tile(frames: list[list[np.ndarray]], gap: int = 4, background=(24, 24, 24, 255)) -> np.ndarray:
-    """A contact sheet: one row per list of (H, W, 4) uint8 frames, separated by ``gap`` pixels."""
+def tile(frames: list[list[np.ndarray]], gap: int = 4, background=(24, 24, 24, 255),
+         highlight: set[tuple[int, int]] = frozenset(), highlight_color=(255, 200, 0, 255)) -> np.ndarray:
+    """A contact sheet: one row per list of (H, W, 4) uint8 frames, separated by ``gap`` pixels; the frames at
+    ``highlight`` (row, column) get a coloured border drawn in the gap around them."""
     height, width = frames[0][0].shape[:2]
     columns = max(len(row) for row in frames)
     sheet = np.empty((gap + len(frames) * (height + gap), gap + columns * (width + gap), 4), np.uint8)
     sheet[:] = background
+    for r, c in highlight:
+        y, x = gap + r * (height + gap), gap + c * (width + gap)
+        sheet[y - gap:y + height + gap, x - gap:x + width + gap] = highlight_color
     for r, row in enumerate(frames):
         for c, frame in enumerate(row):
             y, x = gap + r * (height + gap), gap + c * (width + gap)
@@ -376,7 +381,7 @@ def render_contact_sheet(armature, takes: list[tuple[str, float]], out: Path, co
     label = _setup_render(scene, size)
     frames_dir = out / "frames"
     frames_dir.mkdir(parents=True, exist_ok=True)
-    rows = []
+    rows, highlight = [], set()
     for take, duration in takes:
         _show_take(armature, take)
         row = []
@@ -384,10 +389,12 @@ def render_contact_sheet(armature, takes: list[tuple[str, float]], out: Path, co
             frame = t * scene.render.fps
             scene.frame_set(math.floor(frame), subframe=float(frame - math.floor(frame)))
             label.data.body = f"{take}  t={t:.2f}s"
+            if take == EDITED_TAKE and abs(t - EDIT_TIME) < 1e-9:
+                highlight.add((len(rows), column))  # the frame at the edited key
             row.append(_render_frame(scene, frames_dir / f"{take}_{column:02d}.png"))
         rows.append(row)
     sheet_path = out / "preview.png"
-    write_png(sheet_path, tile(rows))
+    write_png(sheet_path, tile(rows, highlight=highlight))
     return sheet_path
 
 

@@ -109,6 +109,9 @@ def test_png_writer_and_contact_sheet_layout(tmp_path):
     sheet = demo.tile(frames, gap=2)
     assert sheet.shape == (2 + 2 * (3 + 2), 2 + 4 * (5 + 2), 4)
     assert (sheet[2 + 5, 2 + 7 * 3] == 70).all()  # row 1, column 3
+    marked = demo.tile(frames, gap=2, highlight={(1, 3)}, highlight_color=(1, 2, 3, 255))
+    np.testing.assert_array_equal(marked[2 + 5 - 1, 2 + 7 * 3], [1, 2, 3, 255])  # border just above that frame
+    assert (marked[2 + 5:2 + 5 + 3, 2 + 7 * 3:2 + 7 * 3 + 5] == 70).all()  # the frame itself is untouched
     path = tmp_path / "sheet.png"
     demo.write_png(path, sheet)
     data = path.read_bytes()

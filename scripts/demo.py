@@ -409,7 +409,6 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     import bpy
 
-    from dragonfly_addon.core import dfly
     from dragonfly_addon.io import scene_to_core
 
     out: Path = args.out.resolve()
@@ -423,7 +422,7 @@ def main(argv: list[str] | None = None) -> int:
     names = [t.name for t in edited.takes]
     if EDITED_TAKE not in names:
         raise SystemExit(f"demo: the edited scene has no take {EDITED_TAKE!r} (takes: {names})")
-    dfly.save(edited, out / "dragonfly.dfly")
+    core.save(edited, out / "dragonfly.dfly")
     bpy.ops.export_scene.gltf(filepath=str(out / "dragonfly.glb"), export_format="GLB", export_animations=True,
                               export_animation_mode="ACTIONS", use_selection=False)
     takes = sorted((t.name, t.duration) for t in edited.takes)  # hover next to hover_edited

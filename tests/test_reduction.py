@@ -23,7 +23,7 @@ from dragonfly_addon.core import (
     sample,
     to_root,
 )
-from dragonfly_addon.core.reduction import DEFAULT_DISTANCE_FRACTION
+from dragonfly_addon.core.reduction import DEFAULT_DISTANCE_FRACTION, key_times
 from dragonfly_addon.core.transforms import euler_to_quat, quat_multiply
 
 ASSETS = Path(__file__).resolve().parents[1] / ".." / "shared" / "assets" / "bvh"
@@ -190,18 +190,77 @@ def test_zero_tolerance_is_exact_and_drops_collinear_keys(skeleton):
 
 
 def test_cubicspline_is_resampled_to_linear_and_recorded(skeleton):
-    times = np.linspace(0, 1, 6)
-    values = np.stack([np.sin(times * 3), np.cos(times * 2), times ** 2], -1)
-    tangents = np.stack([3 * np.cos(times * 3), -2 * np.sin(times * 2), 2 * times], -1)
+    times = np.linspace(0, 1, 41)
+    values = np.stack([0.2 * np.sin(times * 3), 0.1 * np.cos(times * 2), 0.1 * times ** 2], -1)
+    tangents = np.stack([0.6 * np.cos(times * 3), -0.2 * np.sin(times * 2), 0.2 * times], -1)
     take = Take("cubic", [Track("root", translation=Channel(times, values, Interpolation.CUBICSPLINE,
                                                              tangents, tangents))])
     reduced, report = reduce(take, skeleton, 1e-3, 0.1)
     channel = reduced.track("root").translation
     assert channel.interpolation == Interpolation.LINEAR
+    assert 2 <= channel.key_count < 41
     assert report.resampled == ["root/translation"]
     assert reduced.metadata["resampled_cubic"] == ["root/translation"]
     assert model_error(take, reduced, skeleton, 0.1) <= 1e-3
-    assert report.bytes_before == 4 * 6 * (1 + 3 * 3)
+    # between the cubic's keys too: the bound covers the curve, not only the points it was resampled at
+    dense = np.linspace(0, 1, 2001)
+    a, b = vertices(take, skeleton, dense, 0.1), vertices(reduced, skeleton, dense, 0.1)
+    assert np.linalg.norm(a - b, axis=-1).max() <= 1e-3
+    assert report.bytes_before == 4 * 41 * (1 + 3 * 3)
+    again, second = reduce(reduced, skeleton, 1e-3, 0.1)
+    assert same_take(reduced, again) and second.resampled == []
+
+
+def test_cubicspline_that_resampling_cannot_beat_stays_cubic(skeleton):
+    """Six keys of a fast curve need more than six LINEAR keys at this tolerance: the channel is kept as it is."""
+    times = np.linspace(0, 1, 6)
+    values = np.stack([np.sin(times * 3), np.cos(times * 2), times ** 2], -1)
+    tangents = np.stack([3 * np.cos(times * 3), -2 * np.sin(times * 2), 2 * times], -1)
+    source = Channel(times, values, Interpolation.CUBICSPLINE, tangents, tangents)
+    take = Take("cubic", [Track("root", translation=source)])
+    reduced, report = reduce(take, skeleton, 1e-3, 0.1)
+    channel = reduced.track("root").translation
+    assert channel.interpolation == Interpolation.CUBICSPLINE
+    for field in ("times", "values", "in_tangents", "out_tangents"):
+        np.testing.assert_array_equal(getattr(channel, field), getattr(source, field))
+    assert report.resampled == [] and "resampled_cubic" not in reduced.metadata
+    assert report.keys_after == report.keys_before and report.max_error == 0.0
+
+
+def test_model_with_every_mode_stays_within_tolerance():
+    """The .dfly test model: every interpolation mode, CUBICSPLINE with wild tangents, animated translations and
+    scales, every loop mode, keys outside the clip. It used to overshoot 0.01 by up to 50 times and to grow."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_dfly import build_model
+
+    model = build_model(vertices=30, bones=5)
+    for tolerance in (1e-3, 1e-2, 1e-1, 1.0):
+        for take in model.takes:
+            reduced, report = reduce(take, model.skeleton, tolerance)
+            error = model_error(take, reduced, model.skeleton, report.distance)
+            assert error <= tolerance, (take.name, tolerance, error)
+            assert report.max_error <= tolerance
+            np.testing.assert_allclose(report.max_error, error, rtol=1e-9, atol=1e-15)
+            assert report.keys_after <= report.keys_before and report.bytes_after <= report.bytes_before
+            again, _ = reduce(reduced, model.skeleton, tolerance)
+            assert same_take(reduced, again), (take.name, tolerance)
+
+
+def test_key_times_outside_a_looping_clip_are_measured_where_they_play(skeleton):
+    """A REPEAT clip whose keys start before it: those key times play wrapped into the clip, between keys."""
+    times = np.linspace(0, 1, 11)
+    rotation = euler_to_quat(np.stack([np.zeros(11), np.zeros(11), np.sin(4 * times)], -1), "XYZ")
+    take = Take("loop", [Track("arm", rotation=Channel(times, rotation))], start=0.33, duration=0.47,
+                loop=LoopMode.REPEAT)
+    measured = key_times(take)
+    wrapped = take.local_time(times[times < 0.33])
+    assert not np.isin(wrapped, times).any() and np.isin(wrapped, measured).all()
+    assert np.isin(times[(times >= 0.33) & (times <= 0.8)], measured).all() and 0.33 in measured
+    reduced, report = reduce(take, skeleton, 1e-2, 0.1)
+    np.testing.assert_allclose(report.max_error, model_error(take, reduced, skeleton, 0.1), rtol=1e-9, atol=1e-15)
+    assert report.max_error <= 1e-2
 
 
 def test_report_counts_bytes_of_float32_keys(skeleton):
@@ -345,3 +404,68 @@ def test_a_reduced_take_saved_and_loaded_reduces_to_itself(skeleton, tmp_path):
     again, report = reduce(model.takes[0], model.skeleton, 1e-3, 0.1)
     assert same_take(reduced, again)
     assert report.keys_after == report.keys_before
+
+
+# --- random rigs with animated offsets and scales, every interpolation and loop mode --------------------------
+
+@st.composite
+def animated_rigs(draw):
+    """Rigs whose bone lengths and scales move (so the reach must use the animation, not the rest pose), with
+    STEP, NEAREST, LINEAR and CUBICSPLINE channels (smooth or wild tangents), own key times and any loop mode."""
+    count = draw(st.integers(1, 6))
+    parents = [-1] + [draw(st.integers(-1, i - 1)) for i in range(1, count)]
+    rng = np.random.default_rng(draw(st.integers(0, 2 ** 31)))
+    scales = rng.uniform(0.5, 2.0, (count, 3)) if draw(st.booleans()) else None
+    skeleton = Skeleton([f"b{i}" for i in range(count)], parents, rest_translations=rng.normal(0, 1, (count, 3)),
+                        rest_scales=scales)
+    times = np.unique(np.round(np.sort(rng.uniform(0, 2, draw(st.integers(2, 30)))), 6))
+    tracks = []
+    for i in range(count):
+        channels = {}
+        for kind in ("translation", "rotation", "scale"):
+            if draw(st.booleans()) and draw(st.booleans()):
+                continue
+            frequency, phase = rng.uniform(0.5, 6, 3), rng.uniform(0, 6, 3)
+            amplitude = draw(st.sampled_from([0.01, 0.5, 2.0]))
+            wave = amplitude * np.sin(times[:, None] * frequency + phase)
+            slope = amplitude * frequency * np.cos(times[:, None] * frequency + phase)
+            values = wave + rng.normal(0, draw(st.sampled_from([0.0, 0.02, 0.3])), wave.shape)
+            if kind == "translation":
+                values = values + rng.normal(0, 1, 3)  # bone lengths change with the animation
+            elif kind == "scale":  # wild scales, negative ones too
+                factor = rng.uniform(0.3, 3.0) * draw(st.sampled_from([1.0, -1.0]))
+                values, slope = factor * (1.0 + 0.5 * np.tanh(values)), 0.5 * factor * slope
+            else:
+                values = euler_to_quat(values, "XYZ")
+                slope = np.zeros((len(times), 4))
+            mode = draw(st.sampled_from(list(Interpolation)))
+            own = np.ones(len(times), dtype=bool)
+            if draw(st.booleans()):
+                own = rng.random(len(times)) < 0.6
+                own[0] = True
+            tangents = {}
+            if mode == Interpolation.CUBICSPLINE:
+                if draw(st.booleans()):  # wild tangents: a curve far from its keys
+                    slope = rng.normal(0, 3, values.shape)
+                tangents = {"in_tangents": slope[own], "out_tangents": slope[own]}
+            channels[kind] = Channel(times[own], values[own], mode, **tangents)
+        if channels:
+            tracks.append(Track(f"b{i}", **channels))
+    loop = draw(st.sampled_from(list(LoopMode)))
+    start, duration = draw(st.sampled_from([0.0, -0.3, 0.4])), draw(st.sampled_from([None, 0.7, 1.5]))
+    return skeleton, Take("animated", tracks, start=start, duration=duration, loop=loop)
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(animated_rigs(), st.sampled_from([0.0, 1e-4, 1e-3, 1e-2, 1e-1]), st.sampled_from([None, 0.05, 0.5]))
+def test_animated_rigs_with_every_mode_stay_within_tolerance(rig, tolerance, distance):
+    skeleton, take = rig
+    reduced, report = reduce(take, skeleton, tolerance, distance)
+    assert model_error(take, reduced, skeleton, report.distance) <= tolerance * (1 + 1e-9) + 1e-12
+    assert report.keys_after <= report.keys_before and report.bytes_after <= report.bytes_before
+    for track in reduced.tracks:
+        for kind, channel in track.channels():
+            assert channel.key_count <= getattr(take.track(track.bone), kind).key_count
+    again, second = reduce(reduced, skeleton, tolerance, distance)
+    assert same_take(reduced, again)
+    assert second.keys_after == second.keys_before

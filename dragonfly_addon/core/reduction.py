@@ -27,20 +27,30 @@ the tolerance, instead of checking each channel against the whole tolerance):
    per kept key: O(K * kept) per channel). NEAREST channels are only folded or dropped.
 4. **Folding.** A channel whose kept keys all lie within ``FOLD_SHARE`` of its budget of one of them becomes
    that one key (a constant); an inactive channel (equal to the rest pose) disappears; a track with no channel
-   left disappears. CUBICSPLINE channels are first resampled to LINEAR at their keys plus
-   ``CUBIC_SUBSTEPS - 1`` points per segment (listed in the report and ``metadata["resampled_cubic"]``).
+   left disappears.
+5. **CUBICSPLINE.** A CUBICSPLINE channel is measured on its finest grid (``CUBIC_MAX_SUBSTEPS`` points per
+   segment) for its reach figures, and its rest deviation is bounded by its Bezier control points. Once budgets
+   are known it is resampled on the coarsest grid (``2**k`` points per segment) whose piecewise-linear curve
+   provably stays within ``CUBIC_GRID_SHARE`` of its limit *between* grid points (``h'' `` bounds the lerp gap;
+   for rotations also the normalisation and the nlerp/slerp gap), that share being reserved out of every take's
+   tolerance. RDP then runs on the grid with the channel's usual limit. If no grid is fine enough, or the result
+   has more keys than the original, the channel stays CUBICSPLINE, bit for bit (so a take never grows).
+   Resampled channels are listed in the report and ``metadata["resampled_cubic"]``.
 
-Where the bound holds: at every key of every channel, hence at every key time of the take when channels share
-their key times (BVH, baked animation). Between a channel's keys the lerp bound still holds (the difference of
-two piecewise-linear curves peaks at a breakpoint) and the slerp bound holds to first order; a resampled
-CUBICSPLINE channel is bounded at its resampled points only. The report measures the error at every distinct
-key time of the input, with the same virtual vertices.
+Where the bound holds: at every time for translations, scales and STEP/NEAREST channels (the difference of two
+piecewise-linear curves peaks at a breakpoint), and for LINEAR rotations to first order between keys; hence at
+every key time of the take, including key times that fall outside the clip and play wrapped into it (REPEAT,
+PING_PONG). The one sampled figure is a resampled CUBICSPLINE curve's largest offset or scale (its finest grid,
+not a hull), which feeds the reach; should the measured error ever exceed the tolerance, those channels are put
+back as CUBICSPLINE (a safety net). The report measures the error at every time :func:`key_times` lists.
 
 Reducing a reduced take changes nothing. RDP run on any subset of the input that contains its output picks the
 same keys; the budgets depend only on the skeleton and on quantities the reduction preserves (the key with each
 channel's largest translation or scale is always kept, reaches are rounded up to a 2**(1/16) grid, an active
 channel whose kept keys all sit at the rest pose also keeps its key farthest from it), folding looks at kept keys
-only, and the output's quaternions are the input's numbers bit for bit. (The error of a second pass is measured
+only, and the output's quaternions are the input's numbers bit for bit. A resampled CUBICSPLINE channel is an
+ordinary LINEAR channel to the second pass: the same limit (the grid share is reserved for every take), its peak
+and farthest grid points kept; one that stayed CUBICSPLINE meets the same decision again. (The error of a second pass is measured
 against the first pass's output: the tolerance is not spent twice because nothing moves.)
 
 Bytes are raw float32 key storage: ``4 * K * (1 + width)`` per channel (``1 + 3 * width`` for CUBICSPLINE).
@@ -60,7 +70,7 @@ from .errors import DragonflyValidationError
 from .pose import to_root
 from .sampling import compile_take, sample
 from .skeleton import Skeleton
-from .transforms import quat_conjugate, quat_multiply, quat_normalize
+from .transforms import quat_conjugate, quat_multiply
 
 #: default virtual-vertex distance as a fraction of :meth:`Skeleton.height` (the bounding-box diagonal of the rest
 #: bone heads): on a human in T-pose (diagonal about 2.3 m for 1.75 m) 2 % is about 4.5 cm, the order of ACL's
@@ -74,8 +84,16 @@ REST_SHARE = 1e-4
 #: budgets are shared in proportion to sensitivity ** BUDGET_EXPONENT along the heaviest chain. 0 (equal shares)
 #: is within 3 % of the best exponent tried on the CMU clips (-0.5 .. 0.5); a skeleton-only rule, stable on a rerun
 BUDGET_EXPONENT = 0.0
-#: CUBICSPLINE channels are resampled with this many LINEAR segments per original segment
-CUBIC_SUBSTEPS = 4
+#: CUBICSPLINE channels are resampled to LINEAR on a grid of ``2**k`` points per original segment, at most this many
+#: (the curve is also measured there for the reach bounds); a channel that needs a finer grid stays CUBICSPLINE
+CUBIC_MAX_SUBSTEPS = 256
+#: share of the tolerance reserved for the gap between a CUBICSPLINE curve and the piecewise-linear curve through its
+#: grid points. Reserved for every take (a skeleton-only figure), so a second pass, which sees the resampled channel
+#: as an ordinary LINEAR one, shares the tolerance exactly as the first did
+CUBIC_GRID_SHARE = 0.01
+#: max over theta in (0, pi/2] and w in [0, 1] of |angle(nlerp(w)) - w theta| / theta**3 is 0.01835 (measured on a
+#: fine grid); rounded up
+NLERP_ANGLE_CUBE = 0.02
 #: times evaluated per batch when measuring model-space error (bounds memory on long takes)
 MEASURE_BATCH = 2048
 
@@ -151,6 +169,20 @@ def _interpolate(kind: str, a: np.ndarray, b: np.ndarray, alpha: np.ndarray) -> 
 # --- the reducer ---------------------------------------------------------------------------------------------
 
 @dataclass
+class _Cubic:
+    """A CUBICSPLINE channel, measured on its finest grid, that may be resampled to LINEAR."""
+
+    channel: Channel
+    curvature: np.ndarray  #: (S,) bound on |h''| (segment units) over each segment; max |component| for scale
+    rest_bound: float  #: bound on the deviation of the whole curve from the rest value (Bezier control points)
+    fine_peak: int  #: finest-grid point of the largest translation norm / scale component (kept when resampled)
+    fine_farthest: int  #: finest-grid point farthest from the rest value
+    peak: float = 0.0
+    farthest_deviation: float = 0.0
+    keep: bool = False  #: stays CUBICSPLINE: no grid close enough, or resampling would not shrink it
+
+
+@dataclass
 class _Entry:
     track: int
     bone: int
@@ -164,6 +196,8 @@ class _Entry:
     active: bool = True
     farthest: int = 0  #: the key farthest from the rest pose
     kept: np.ndarray | None = None
+    cubic: _Cubic | None = None  #: a CUBICSPLINE channel: keys are set by :func:`_resample` once budgets are known
+    was_cubic: bool = False
 
 
 def _round_up(x: np.ndarray) -> np.ndarray:
@@ -198,35 +232,181 @@ def _check_arguments(take, skeleton, tolerance, distance) -> tuple[float, float]
     return tolerance, distance
 
 
-def _resample_cubic(channel: Channel, kind: str) -> tuple[np.ndarray, np.ndarray]:
-    """LINEAR keys reproducing a CUBICSPLINE channel at its keys and ``CUBIC_SUBSTEPS - 1`` points between."""
+def _hermite(channel: Channel, segment: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """glTF's cubic Hermite value (P, C) at position ``s`` (P,) of ``segment`` (P,), before normalisation."""
+    times, values = channel.times, channel.values
+    span = (times[segment + 1] - times[segment])[:, None]
+    s = s[:, None]
+    s2, s3 = s * s, s * s * s
+    return ((2 * s3 - 3 * s2 + 1) * values[segment] + (s3 - 2 * s2 + s) * span * channel.out_tangents[segment]
+            + (-2 * s3 + 3 * s2) * values[segment + 1] + (s3 - s2) * span * channel.in_tangents[segment + 1])
+
+
+def _grid(channel: Channel, substeps: int, first: int = 0, stop: int | None = None
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """Segment and position of the points of the ``substeps``-per-segment grid of segments ``first..stop - 1``.
+
+    Point ``substeps * i + j`` is ``s = j / substeps`` of segment ``i``; the channel's last key closes the grid.
+    """
+    segments = len(channel.times) - 1
+    stop = segments if stop is None else stop
+    segment = np.repeat(np.arange(first, stop), substeps)
+    s = np.tile(np.arange(substeps) / substeps, stop - first)
+    if stop == segments:
+        segment, s = np.append(segment, segments - 1), np.append(s, 1.0)
+    return segment, s
+
+
+def _grid_times(channel: Channel, segment: np.ndarray, s: np.ndarray) -> np.ndarray:
     times = channel.times
-    if len(times) < 2:
-        return times.copy(), channel.values.copy()
-    steps = np.arange(CUBIC_SUBSTEPS) / CUBIC_SUBSTEPS
-    dense = (times[:-1, None] + np.diff(times)[:, None] * steps).reshape(-1)
-    dense = np.append(dense, times[-1])
-    probe = Take("resample", [Track("bone", **{kind: channel})])
-    values = getattr(sample(probe, Skeleton(["bone"], [-1]), dense), {
-        "translation": "translations", "rotation": "rotations", "scale": "scales"}[kind])[:, 0]
-    if kind == "rotation":
-        values = quat_normalize(values)
-    return dense, values
+    out = times[segment] + (times[segment + 1] - times[segment]) * s
+    out[s == 1.0] = times[segment[s == 1.0] + 1]  # the keys themselves, bit for bit
+    return out
+
+
+def _unit(kind: str, h: np.ndarray) -> np.ndarray:
+    return h / np.linalg.norm(h, axis=-1, keepdims=True) if kind == "rotation" else h
+
+
+def _measure_cubic(channel: Channel, kind: str, rest_value: np.ndarray) -> _Cubic:
+    """Bound the curvature and the rest deviation of a CUBICSPLINE channel; scan its finest grid for peaks."""
+    times, values = channel.times, channel.values
+    span = np.diff(times)[:, None]
+    p0, p1 = values[:-1], values[1:]
+    m0, m1 = span * channel.out_tangents[:-1], span * channel.in_tangents[1:]
+    second = np.stack([-6 * p0 - 4 * m0 + 6 * p1 - 2 * m1, 6 * p0 + 2 * m0 - 6 * p1 + 4 * m1])  # h'' at s = 0, 1
+    if kind == "scale":
+        curvature = np.abs(second).max(axis=(0, 2))
+    else:
+        curvature = np.linalg.norm(second, axis=-1).max(axis=0)
+    # Bezier control points: the curve (before normalisation) lies in their convex hull, segment by segment
+    control = np.stack([p0, p0 + m0 / 3.0, p1 - m1 / 3.0, p1], axis=1)  # (S, 4, C)
+    if kind == "translation":
+        rest_bound = float(np.linalg.norm(control - rest_value, axis=-1).max())
+    elif kind == "scale":
+        rest_bound = float(np.abs(control - rest_value).max())
+    else:
+        # q = h / |h|: 2 |im(r* h)| / |h| <= 2 max |im(r* c)| / min re(r* c) when re(r* c) keeps one sign
+        relative = quat_multiply(quat_conjugate(rest_value), control)
+        real = relative[..., 3]
+        same_sign = (real > 0).all(axis=1) | (real < 0).all(axis=1)
+        low = np.abs(real).min(axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            per_segment = 2.0 * np.linalg.norm(relative[..., :3], axis=-1).max(axis=1) / low
+        rest_bound = float(np.where(same_sign & (low > 0), per_segment, np.inf).max())
+    cubic = _Cubic(channel, curvature, rest_bound, 0, 0, -np.inf, -np.inf)
+    segments = len(times) - 1
+    chunk = max(1, MEASURE_BATCH * 8 // CUBIC_MAX_SUBSTEPS)
+    for first in range(0, segments, chunk):  # the finest grid, a chunk of segments at a time (bounded memory)
+        stop = min(segments, first + chunk)
+        points = _unit(kind, _hermite(channel, *_grid(channel, CUBIC_MAX_SUBSTEPS, first, stop)))
+        offset = first * CUBIC_MAX_SUBSTEPS
+        if kind != "rotation":
+            size = np.linalg.norm(points, axis=-1) if kind == "translation" else np.abs(points).max(axis=-1)
+            top = int(np.argmax(size))
+            if size[top] > cubic.peak:
+                cubic.peak, cubic.fine_peak = float(size[top]), offset + top
+        deviation = _deviation(kind, points, rest_value)
+        top = int(np.argmax(deviation))
+        if deviation[top] > cubic.farthest_deviation:
+            cubic.farthest_deviation, cubic.fine_farthest = float(deviation[top]), offset + top
+    return cubic
+
+
+def _cell_errors(kind: str, cubic: _Cubic, fine: np.ndarray) -> np.ndarray:
+    """Bound (deviation units) on the gap between the curve and the linear curve through ``fine`` grid points."""
+    channel = cubic.channel
+    segment, s = _grid_points(channel, fine)
+    h = _hermite(channel, segment, s)
+    a, b = slice(None, -1), slice(1, None)
+    cell = segment[a]
+    s_end = np.where(segment[b] == cell, s[b], 1.0)  # a cell ending on the next key ends at s = 1 of its own segment
+    width = s_end - s[a]
+    gap = width * width * cubic.curvature[cell] / 8.0  # |h - lerp| <= u (1 - u) / 2 max |h''|
+    if kind != "rotation":
+        return gap
+    with np.errstate(divide="ignore", invalid="ignore"):
+        norm = np.linalg.norm(h, axis=-1)
+        unit = h / norm[:, None]
+        cosine = np.einsum("ki,ki->k", unit[a], unit[b])
+        low = np.minimum(norm[a], norm[b])
+        # |lerp(h)| >= min |h| / sqrt(2) while the ends are less than 90 degrees apart on the 4-sphere
+        floor = low / math.sqrt(2.0) - gap
+        angle = np.arccos(np.minimum(cosine, 1.0))
+        to_nlerp = 2.0 * gap / floor  # |h/|h| - lerp/|lerp|| <= 2 |h - lerp| / |h|
+        to_slerp = NLERP_ANGLE_CUBE * angle ** 3 + angle * 0.25 * np.abs(norm[b] - norm[a]) / low
+        bound = 2.0 * (to_nlerp + to_slerp)  # chord of the relative rotation <= 2 |q - g|
+    return np.where((cosine > 0) & (floor > 0) & np.isfinite(bound), bound, np.inf)
+
+
+def _grid_points(channel: Channel, fine: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Segment and position of finest-grid points ``fine``."""
+    segments = len(channel.times) - 1
+    segment = np.minimum(fine // CUBIC_MAX_SUBSTEPS, segments - 1)
+    s = np.where(fine >= segments * CUBIC_MAX_SUBSTEPS, 1.0, (fine % CUBIC_MAX_SUBSTEPS) / CUBIC_MAX_SUBSTEPS)
+    return segment, s
+
+
+def _resample(entry: _Entry) -> None:
+    """Replace a CUBICSPLINE entry's keys by the coarsest grid whose linear curve is within its grid share.
+
+    The grid's points become the entry's LINEAR keys (with the finest-grid peak and farthest points added); RDP then
+    runs on them with the channel's usual limit. No grid fine enough: the channel stays CUBICSPLINE.
+    """
+    cubic = entry.cubic
+    channel = cubic.channel
+    segments = len(channel.times) - 1
+    allowed = CUBIC_GRID_SHARE * entry.budget / entry.sensitivity
+    extra = [cubic.fine_farthest] + ([cubic.fine_peak] if entry.kind != "rotation" else [])
+    substeps = 1
+    while substeps <= CUBIC_MAX_SUBSTEPS:
+        stride = CUBIC_MAX_SUBSTEPS // substeps
+        fine = np.union1d(np.arange(0, segments * CUBIC_MAX_SUBSTEPS + 1, stride), extra)
+        if _cell_errors(entry.kind, cubic, fine).max() <= allowed:
+            break
+        substeps *= 2
+    else:
+        cubic.keep = True
+        return
+    segment, s = _grid_points(channel, fine)
+    times = _grid_times(channel, segment, s)
+    if not (np.diff(times) > 0).all():  # keys closer than the grid's rounding: no grid of distinct times
+        cubic.keep = True
+        return
+    entry.times = times
+    entry.values = _unit(entry.kind, _hermite(channel, segment, s))
+    entry.forced = [int(np.searchsorted(fine, cubic.fine_peak))] if entry.kind != "rotation" else []
+    entry.farthest = int(np.searchsorted(fine, cubic.fine_farthest))
+    entry.mode = Interpolation.LINEAR
 
 
 def _entries(take: Take, skeleton: Skeleton) -> tuple[list[_Entry], list[str]]:
     index = {name: i for i, name in enumerate(skeleton.names)}
-    entries, resampled = [], []
+    rest = {"translation": skeleton.rest_translations, "rotation": skeleton.rest_rotations,
+            "scale": skeleton.rest_scales}
+    entries, cubic_names = [], []
     for t, track in enumerate(take.tracks):
+        bone = index[track.bone]
         for kind, channel in track.channels():
-            if channel.interpolation == Interpolation.CUBICSPLINE:
-                times, values = _resample_cubic(channel, kind)
-                mode = Interpolation.LINEAR
-                resampled.append(f"{track.bone}/{kind}")
-            else:
-                times, values, mode = channel.times, channel.values, Interpolation(channel.interpolation)
-            entries.append(_Entry(t, index[track.bone], kind, times, values, mode))
-    return entries, resampled
+            mode = Interpolation(channel.interpolation)
+            times, values, cubic = channel.times, channel.values, None
+            if mode == Interpolation.CUBICSPLINE:
+                cubic_names.append(f"{track.bone}/{kind}")
+                if len(times) == 1:
+                    mode, values = Interpolation.LINEAR, _unit(kind, values)  # one key: a constant
+                else:
+                    cubic = _measure_cubic(channel, kind, rest[kind][bone])
+            entries.append(_Entry(t, bone, kind, times, values, mode, cubic=cubic,
+                                  was_cubic=channel.interpolation == Interpolation.CUBICSPLINE))
+    return entries, cubic_names
+
+
+def _peak(entry: _Entry, sizes: np.ndarray) -> float:
+    if entry.cubic is not None:
+        return entry.cubic.peak
+    top = int(np.argmax(sizes))
+    entry.forced.append(top)
+    return float(sizes[top])
 
 
 def _sensitivities(entries: list[_Entry], skeleton: Skeleton, distance: float) -> None:
@@ -236,16 +416,12 @@ def _sensitivities(entries: list[_Entry], skeleton: Skeleton, distance: float) -
     lengths = np.linalg.norm(skeleton.rest_translations, axis=-1)
     max_scale = np.max(np.abs(skeleton.rest_scales), axis=-1)
     for entry in entries:
+        # the largest offset / scale over the whole animation (a CUBICSPLINE curve: over its finest grid); that key
+        # is always kept, so a second pass sees the same figure
         if entry.kind == "translation":
-            norms = np.linalg.norm(entry.values, axis=-1)
-            top = int(np.argmax(norms))
-            entry.forced.append(top)
-            lengths[entry.bone] = max(lengths[entry.bone], float(norms[top]))
+            lengths[entry.bone] = max(lengths[entry.bone], _peak(entry, np.linalg.norm(entry.values, axis=-1)))
         elif entry.kind == "scale":
-            norms = np.max(np.abs(entry.values), axis=-1)
-            top = int(np.argmax(norms))
-            entry.forced.append(top)
-            max_scale[entry.bone] = max(max_scale[entry.bone], float(norms[top]))
+            max_scale[entry.bone] = max(max_scale[entry.bone], _peak(entry, np.max(np.abs(entry.values), axis=-1)))
     lengths = _round_up(lengths)
     max_scale = _round_up(max_scale)
     world = max_scale.copy()  # bound on the norm of each bone's model-space linear part
@@ -276,10 +452,16 @@ def _budgets(entries: list[_Entry], skeleton: Skeleton, tolerance: float) -> flo
     count = skeleton.bone_count
     weight_per_bone = np.zeros(count)
     for entry in entries:
-        deviation = _deviation(entry.kind, entry.values, rest[entry.kind][entry.bone]) * entry.sensitivity
-        top = int(np.argmax(deviation))
-        entry.active = bool(deviation[top] > threshold)
-        entry.farthest = top
+        if entry.cubic is not None:
+            # the whole curve, not only its keys, must be near the rest value to drop it; if its finest grid is
+            # that near, a resampled LINEAR channel would be dropped by a second pass: keep it CUBICSPLINE
+            entry.active = bool(entry.cubic.rest_bound * entry.sensitivity > threshold)
+            entry.cubic.keep = not entry.cubic.farthest_deviation * entry.sensitivity > threshold
+        else:
+            deviation = _deviation(entry.kind, entry.values, rest[entry.kind][entry.bone]) * entry.sensitivity
+            top = int(np.argmax(deviation))
+            entry.active = bool(deviation[top] > threshold)
+            entry.farthest = top
         if entry.active:
             weight_per_bone[entry.bone] += entry.sensitivity ** BUDGET_EXPONENT
     parents = skeleton.parents.astype(np.int64)
@@ -294,6 +476,7 @@ def _budgets(entries: list[_Entry], skeleton: Skeleton, tolerance: float) -> flo
     # reserve the dropped channels' error (up to three per bone on the longest chain; a skeleton-only figure, so
     # dropping them does not change the budgets of a second pass) and a hair for rounding in the sampler's slerp
     usable = max(0.0, tolerance * (1.0 - 1e-6) - threshold * 3.0 * (int(skeleton.depth.max(initial=0)) + 1))
+    usable *= 1.0 - CUBIC_GRID_SHARE
     for entry in entries:
         if entry.active:
             entry.budget = usable * entry.sensitivity ** BUDGET_EXPONENT / heaviest[entry.bone]
@@ -388,50 +571,45 @@ def reduce(take: Take, skeleton: Skeleton, tolerance: float, distance: float | N
     ``tolerance`` (take units, >= 0) bounds the displacement of every virtual vertex (three points at ``distance``
     along each bone's axes, in model space) at every key time of the input. ``distance`` defaults to
     ``DEFAULT_DISTANCE_FRACTION * skeleton.height()`` (1.0 for a skeleton without extent). Returns the reduced take
-    (same name, start, duration, loop mode, metadata and interpolation modes; CUBICSPLINE becomes LINEAR) and a
-    :class:`ReductionReport`. Raises :class:`DragonflyValidationError` naming a bad argument or an unknown bone.
+    (same name, start, duration, loop mode, metadata and interpolation modes; a CUBICSPLINE channel becomes LINEAR
+    when that takes fewer keys, else stays as it is; never more keys than the input) and a :class:`ReductionReport`. Raises :class:`DragonflyValidationError` naming a bad argument or an unknown bone.
     """
     started = time.perf_counter()
     tolerance, distance = _check_arguments(take, skeleton, tolerance, distance)
     compile_take(take, skeleton)  # resolves bone names, raising on unknown ones
-    entries, resampled = _entries(take, skeleton)
+    entries, _ = _entries(take, skeleton)
     _sensitivities(entries, skeleton, distance)
     threshold = _budgets(entries, skeleton, tolerance)
     rest = {"translation": skeleton.rest_translations, "rotation": skeleton.rest_rotations,
             "scale": skeleton.rest_scales}
     active = [e for e in entries if e.active]
-    for kind in ("translation", "rotation", "scale"):
-        _rdp(kind, [e for e in active if e.kind == kind and e.mode == Interpolation.LINEAR])
     for entry in active:
+        if entry.cubic is not None and not entry.cubic.keep:
+            _resample(entry)
+    reducible = [e for e in active if e.cubic is None or not e.cubic.keep]
+    for kind in ("translation", "rotation", "scale"):
+        _rdp(kind, [e for e in reducible if e.kind == kind and e.mode == Interpolation.LINEAR])
+    for entry in reducible:
         if entry.mode == Interpolation.STEP:
             _step(entry)
         elif entry.mode == Interpolation.NEAREST:
             entry.kept = np.arange(len(entry.times))
         _fold(entry, rest[entry.kind][entry.bone], threshold)
-
-    tracks = []
-    folded = 0
-    by_track: dict[int, list[_Entry]] = {}
-    for entry in active:
-        folded += len(entry.kept) == 1 and len(entry.times) > 1
-        by_track.setdefault(entry.track, []).append(entry)
-    for t, track in enumerate(take.tracks):
-        if t not in by_track:
-            continue
-        kept = {e.kind: (e.times[e.kept].copy(), e.values[e.kept].copy(), e.mode) for e in by_track[t]}
-        reduced_track = Track(track.bone, **{kind: Channel(*keys) for kind, keys in kept.items()})
-        for kind, (_, values, _) in kept.items():
-            # Channel re-normalised the (already unit) quaternions, which can move the last bit; keep the input's
-            # exact numbers so that reducing the result again sees the same values and keeps the same keys.
-            getattr(reduced_track, kind).values = values
-        tracks.append(reduced_track)
-    metadata = copy.deepcopy(take.metadata)
-    if resampled:
-        metadata["resampled_cubic"] = sorted(set(metadata.get("resampled_cubic", [])) | set(resampled))
-    reduced = Take(take.name, tracks, start=take.start, duration=take.duration, loop=take.loop, metadata=metadata)
+        if entry.cubic is not None and len(entry.kept) > entry.cubic.channel.key_count:
+            entry.cubic.keep = True  # resampling cannot beat the original: never make a channel bigger
 
     times = key_times(take)
+    reduced = _assemble(take, active)
     errors = virtual_vertex_error(take, reduced, skeleton, times, distance)
+    resampled_entries = [e for e in active if e.cubic is not None and not e.cubic.keep]
+    if errors.max(initial=0.0) > tolerance and resampled_entries:
+        # safety net: the CUBICSPLINE grid bounds are the only ones computed from sampled curves (the reach uses
+        # the curve's largest value on its finest grid); should they ever fall short, keep those channels exact
+        for entry in resampled_entries:
+            entry.cubic.keep = True
+        reduced = _assemble(take, active)
+        errors = virtual_vertex_error(take, reduced, skeleton, times, distance)
+    folded = sum(len(e.kept) == 1 and len(e.times) > 1 for e in active if e.cubic is None or not e.cubic.keep)
     report = ReductionReport(
         take=take.name, tolerance=tolerance, distance=distance,
         keys_before=take.key_count, keys_after=reduced.key_count,
@@ -439,18 +617,54 @@ def reduce(take: Take, skeleton: Skeleton, tolerance: float, distance: float | N
         max_error=float(errors.max(initial=0.0)),
         p99_error=float(np.percentile(errors, 99)) if errors.size else 0.0,
         channels_before=len(entries), channels_after=len(active), folded=int(folded),
-        dropped=len(entries) - len(active), resampled=resampled, seconds=time.perf_counter() - started)
+        dropped=len(entries) - len(active),
+        resampled=[f"{take.tracks[e.track].bone}/{e.kind}" for e in active if e.was_cubic and
+                   (e.cubic is None or not e.cubic.keep)],
+        seconds=time.perf_counter() - started)
     return reduced, report
 
 
+def _assemble(take: Take, active: list[_Entry]) -> Take:
+    """The reduced take: each active entry's kept keys (a CUBICSPLINE channel that stays so: its input, verbatim)."""
+    tracks = []
+    resampled = []
+    by_track: dict[int, list[_Entry]] = {}
+    for entry in active:
+        by_track.setdefault(entry.track, []).append(entry)
+    for t, track in enumerate(take.tracks):
+        if t not in by_track:
+            continue
+        channels, exact = {}, {}
+        for e in by_track[t]:
+            if e.cubic is not None and e.cubic.keep:
+                source = e.cubic.channel
+                channels[e.kind] = Channel(source.times.copy(), source.values.copy(), Interpolation.CUBICSPLINE,
+                                           source.in_tangents.copy(), source.out_tangents.copy())
+                continue
+            if e.was_cubic:
+                resampled.append(f"{track.bone}/{e.kind}")
+            exact[e.kind] = e.values[e.kept].copy()
+            channels[e.kind] = Channel(e.times[e.kept].copy(), exact[e.kind], e.mode)
+        reduced_track = Track(track.bone, **channels)
+        for kind, values in exact.items():
+            # Channel re-normalised the (already unit) quaternions, which can move the last bit; keep the input's
+            # exact numbers so that reducing the result again sees the same values and keeps the same keys.
+            getattr(reduced_track, kind).values = values
+        tracks.append(reduced_track)
+    metadata = copy.deepcopy(take.metadata)
+    if resampled:
+        metadata["resampled_cubic"] = sorted(set(metadata.get("resampled_cubic", [])) | set(resampled))
+    return Take(take.name, tracks, start=take.start, duration=take.duration, loop=take.loop, metadata=metadata)
+
+
 def key_times(take: Take) -> np.ndarray:
-    """Every distinct key time of ``take`` inside its clip (sorted), or the start time if it has none."""
-    times = [c.times for track in take.tracks for _, c in track.channels()]
-    if not times:
-        return np.array([take.start])
-    merged = np.unique(np.concatenate(times))
-    inside = merged[(merged >= take.start) & (merged <= take.end)]
-    return inside if len(inside) else np.array([take.start])
+    """The clip's start and every distinct time at which the take plays one of its key times (sorted).
+
+    A key time outside the clip plays through the loop mode (:meth:`Take.local_time`): clamped to the clip's ends,
+    or wrapped into it (REPEAT, PING_PONG), where it lands between keys. Key times inside the clip are unchanged.
+    """
+    times = [np.array([take.start])] + [c.times for track in take.tracks for _, c in track.channels()]
+    return np.unique(take.local_time(np.concatenate(times)))
 
 
 def virtual_vertices(model_matrices: np.ndarray, distance: float) -> np.ndarray:

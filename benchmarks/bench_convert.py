@@ -13,6 +13,7 @@ import argparse
 import importlib.util
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -45,27 +46,36 @@ def make_batch(folder: Path, count: int) -> list[Path]:
     return files
 
 
-def run_pool(inputs: Path, out: Path, to: str, jobs: int) -> tuple[float, dict]:
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def run_pool(inputs: Path, out: Path, to: str, jobs: int) -> tuple[float, dict, float]:
+    """Wall seconds, the JSON report, and the CPU seconds the main process and its workers used."""
     report = out.with_suffix(".json")
+    cpu = _children_cpu()
     started = time.perf_counter()
     result = subprocess.run([sys.executable, str(SCRIPT), str(inputs), "--to", to, "--out", str(out), "--jobs",
                              str(jobs), "--overwrite", "--quiet", "--report", str(report)],
                             capture_output=True, text=True, check=False)
     seconds = time.perf_counter() - started
+    cpu = _children_cpu() - cpu
     summary = json.loads(report.read_text()) if report.exists() else {}
     if result.returncode not in (0, 1) or not summary:
         raise SystemExit(f"convert.py failed ({result.returncode}):\n{result.stdout}\n{result.stderr}")
-    return seconds, summary
+    return seconds, summary, cpu
 
 
-def run_in_process(files: list[Path], out: Path, to: str) -> tuple[float, int]:
+def run_in_process(files: list[Path], out: Path, to: str) -> tuple[float, int, float]:
     convert = _convert_module()
+    cpu = time.process_time()
     started = time.perf_counter()
     failed = 0
     for source in files:
         result = convert.convert(convert.Job(str(source), str(out / f"{source.stem}.{to}"), to))
         failed += result.status == "failed"
-    return time.perf_counter() - started, failed
+    return time.perf_counter() - started, failed, time.process_time() - cpu
 
 
 def main() -> int:
@@ -81,6 +91,7 @@ def main() -> int:
     if not ASSETS.is_dir():
         print(f"bench_convert: shared assets not found at {ASSETS}; skipped")
         return 0
+    load = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="dragonfly-bench-convert-") as tmp:
         tmp = Path(tmp)
         inputs = tmp / "in"
@@ -90,17 +101,20 @@ def main() -> int:
               f"{os.cpu_count()} cores")
         base_out = tmp / "baseline"
         base_out.mkdir()
-        base_seconds, base_failed = run_in_process(files, base_out, args.to)
+        base_seconds, base_failed, base_cpu = run_in_process(files, base_out, args.to)
         base_rate = len(files) / base_seconds * 60
-        print(f"{'run':34} {'seconds':>8} {'files/min':>10} {'vs baseline':>12} {'failed':>7}")
-        print(f"{'baseline: in-process loop':34} {base_seconds:8.2f} {base_rate:10.1f} {1.0:11.2f}x {base_failed:7d}")
+        # cores busy = CPU seconds / wall seconds: near 1 with 2 jobs means the other core was not free
+        print(f"{'run':30} {'seconds':>8} {'files/min':>10} {'vs baseline':>12} {'cores busy':>11} {'failed':>7}")
+        print(f"{'baseline: in-process loop':30} {base_seconds:8.2f} {base_rate:10.1f} {1.0:11.2f}x "
+              f"{base_cpu / base_seconds:11.2f} {base_failed:7d}")
         rates = {}
         for jobs in (1, 2):
-            seconds, summary = run_pool(inputs, tmp / f"out{jobs}", args.to, jobs)
+            seconds, summary, cpu = run_pool(inputs, tmp / f"out{jobs}", args.to, jobs)
             rates[jobs] = len(files) / seconds * 60
-            print(f"{f'convert.py --jobs {jobs}':34} {seconds:8.2f} {rates[jobs]:10.1f} {rates[jobs] / base_rate:11.2f}x "
-                  f"{summary['failed']:7d}")
-        print(f"speed-up of 2 jobs over 1 job: {rates[2] / rates[1]:.2f}x")
+            print(f"{f'convert.py --jobs {jobs}':30} {seconds:8.2f} {rates[jobs]:10.1f} {rates[jobs] / base_rate:11.2f}x "
+                  f"{cpu / seconds:11.2f} {summary['failed']:7d}")
+        print(f"speed-up of 2 jobs over 1 job: {rates[2] / rates[1]:.2f}x; load average before the run: "
+              f"{load[0]:.2f} on {os.cpu_count()} cores")
     return 0
 
 

@@ -89,6 +89,19 @@ def test_arguments_are_checked():
     assert (args.inputs, args.jobs, args.reduce, args.overwrite) == (["x.glb", "y"], 3, 0.001, False)
 
 
+def test_workers_are_started_like_the_main_process(monkeypatch):
+    import types
+
+    # With this Python (bpy as a module, or no bpy imported yet): the same interpreter runs the workers.
+    monkeypatch.setitem(sys.modules, "bpy", types.SimpleNamespace(app=types.SimpleNamespace(binary_path="")))
+    assert convert.worker_command() == [sys.executable, str(SCRIPT), "--worker"]
+    # Inside the Blender binary: workers are Blender in the background, arguments after `--`.
+    blender = "/opt/blender/blender"
+    monkeypatch.setitem(sys.modules, "bpy", types.SimpleNamespace(app=types.SimpleNamespace(binary_path=blender)))
+    assert convert.worker_command() == [blender, "--background", "--factory-startup", "--python", str(SCRIPT), "--",
+                                        "--worker"]
+
+
 def test_progress_reports_done_failed_and_eta(tmp_path):
     log = tmp_path / "progress.txt"
     with log.open("w") as stream:

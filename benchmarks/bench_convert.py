@@ -69,13 +69,27 @@ def run_pool(inputs: Path, out: Path, to: str, jobs: int) -> tuple[float, dict, 
 
 def run_in_process(files: list[Path], out: Path, to: str) -> tuple[float, int, float]:
     convert = _convert_module()
-    cpu = time.process_time()
-    started = time.perf_counter()
-    failed = 0
-    for source in files:
-        result = convert.convert(convert.Job(str(source), str(out / f"{source.stem}.{to}"), to))
-        failed += result.status == "failed"
-    return time.perf_counter() - started, failed, time.process_time() - cpu
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = os.dup(1), os.dup(2)
+    quiet = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(quiet, 1)  # Blender's importers talk; the workers' logs swallow that, so do the same here
+    os.dup2(quiet, 2)
+    try:
+        cpu = time.process_time()
+        started = time.perf_counter()
+        failed = 0
+        for source in files:
+            result = convert.convert(convert.Job(str(source), str(out / f"{source.stem}.{to}"), to))
+            failed += result.status == "failed"
+        return time.perf_counter() - started, failed, time.process_time() - cpu
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, quiet):
+            os.close(fd)
 
 
 def main() -> int:

@@ -80,7 +80,8 @@ def find_inputs(paths: list[str], suffixes: tuple[str, ...]) -> list[tuple[Path,
         path = Path(raw)
         if path.is_dir():
             for file in sorted(path.rglob("*")):
-                if file.is_file() and file.suffix.lower() in suffixes and not file.name.startswith("."):
+                hidden = any(part.startswith(".") for part in file.relative_to(path).parts)  # incl. staging
+                if file.is_file() and file.suffix.lower() in suffixes and not hidden:
                     found.setdefault(file.resolve(), path.resolve())
         elif path.is_file():
             found.setdefault(path.resolve(), path.resolve().parent)

@@ -40,7 +40,8 @@ def _assets() -> Path:
 
 def test_find_inputs_recurses_folders_by_suffix_and_keeps_named_files(tmp_path):
     (tmp_path / "a" / "b").mkdir(parents=True)
-    for name in ("a/x.glb", "a/b/y.BVH", "a/b/notes.txt", "a/.hidden.glb", "z.fbx"):
+    (tmp_path / "a" / ".out.glb.converting").mkdir()
+    for name in ("a/x.glb", "a/b/y.BVH", "a/b/notes.txt", "a/.hidden.glb", "a/.out.glb.converting/out.glb", "z.fbx"):
         (tmp_path / name).write_bytes(b"")
     found = convert.find_inputs([str(tmp_path / "a"), str(tmp_path / "z.fbx")], (".glb", ".bvh", ".fbx"))
     assert [f.relative_to(tmp_path).as_posix() for f, _ in found] == ["a/b/y.BVH", "a/x.glb", "z.fbx"]

@@ -406,6 +406,22 @@ def test_a_reduced_take_saved_and_loaded_reduces_to_itself(skeleton, tmp_path):
     assert report.keys_after == report.keys_before
 
 
+def test_rotation_keys_near_half_a_turn_apart_are_both_kept():
+    """Near half a turn apart, another short path is within reach of two keys: no reduced segment may span them.
+
+    (A random rig had a 151 degree step that a reduced segment spanned: within budget at the keys, it turned the
+    other way in between, where a wrapped key time of another channel measured 1.6 times the tolerance.)"""
+    chain = Skeleton(["root", "tip"], [-1, 0], rest_translations=[[0, 0, 0], [1, 0, 0]])
+    degrees = np.array([0.0, 20.0, 120.0, 130.0])  # constant speed: RDP alone keeps only the ends
+    rotation = euler_to_quat(np.radians(np.stack([np.zeros(4), np.zeros(4), degrees], -1)), "XYZ")
+    take = Take("swing", [Track("root", rotation=Channel([0.0, 0.2, 1.2, 1.3], rotation))])
+    reduced, _ = reduce(take, chain, 0.05, 0.1)
+    np.testing.assert_array_equal(reduced.track("root").rotation.times, [0.0, 0.2, 1.2, 1.3])
+    quarter = euler_to_quat(np.radians([[0, 0, 0], [0, 0, 20], [0, 0, 40], [0, 0, 50]]), "XYZ")
+    gentle = Take("gentle", [Track("root", rotation=Channel([0.0, 0.2, 0.4, 0.5], quarter))])
+    np.testing.assert_array_equal(reduce(gentle, chain, 0.05, 0.1)[0].track("root").rotation.times, [0.0, 0.5])
+
+
 # --- random rigs with animated offsets and scales, every interpolation and loop mode --------------------------
 
 @st.composite
@@ -418,7 +434,10 @@ def animated_rigs(draw):
     scales = rng.uniform(0.5, 2.0, (count, 3)) if draw(st.booleans()) else None
     skeleton = Skeleton([f"b{i}" for i in range(count)], parents, rest_translations=rng.normal(0, 1, (count, 3)),
                         rest_scales=scales)
-    times = np.unique(np.round(np.sort(rng.uniform(0, 2, draw(st.integers(2, 30)))), 6))
+    # key times, start and duration on a binary grid (like frames at 1024 fps), so that the clip's end is exactly
+    # its last key: a clamped time one rounding step off a STEP key can play either side of it, and which side
+    # depends on the sampler's time-base layout, which reduction changes (see the report of issue 3, part 2)
+    times = np.unique(np.round(rng.uniform(0, 2, draw(st.integers(2, 30))) * 1024) / 1024)
     tracks = []
     for i in range(count):
         channels = {}
@@ -452,7 +471,7 @@ def animated_rigs(draw):
         if channels:
             tracks.append(Track(f"b{i}", **channels))
     loop = draw(st.sampled_from(list(LoopMode)))
-    start, duration = draw(st.sampled_from([0.0, -0.3, 0.4])), draw(st.sampled_from([None, 0.7, 1.5]))
+    start, duration = draw(st.sampled_from([0.0, -0.25, 0.375])), draw(st.sampled_from([None, 0.75, 1.5]))
     return skeleton, Take("animated", tracks, start=start, duration=duration, loop=loop)
 
 

@@ -21,6 +21,8 @@ the tolerance, instead of checking each channel against the whole tolerance):
 3. **Decimation.** LINEAR channels: Ramer-Douglas-Peucker with the sampler's interpolation (lerp; shortest-path
    slerp for rotations), vectorised over every open segment of every channel of a kind at once: each pass keeps
    the worst key of every segment whose worst key exceeds ``(1 - FOLD_SHARE)`` of the channel's budget.
+   Rotation keys more than ``WIDE_ROTATION`` apart are both kept: near half a turn the short path between two keys
+   is ill-conditioned, and a reduced segment within budget at the keys could turn the other way between them.
    Segments within budget are settled and never evaluated again, so a pass costs O(open keys) and the whole
    run O(N log N) for balanced splits, O(N * kept) at worst (N keys, passes = depth of the RDP recursion).
    STEP channels: keep a key when it differs from the last kept key by more than that limit (one numpy scan
@@ -43,6 +45,9 @@ every key time of the take, including key times that fall outside the clip and p
 PING_PONG). The one sampled figure is a resampled CUBICSPLINE curve's largest offset or scale (its finest grid,
 not a hull), which feeds the reach; should the measured error ever exceed the tolerance, those channels are put
 back as CUBICSPLINE (a safety net). The report measures the error at every time :func:`key_times` lists.
+One gap is the sampler's: a time within a rounding step of a STEP or NEAREST key (a clamped clip end that misses
+its last key by one ulp) may play either neighbouring key, depending on the take's time-base layout, which a
+reduction changes; there the error can be a whole key step.
 
 Reducing a reduced take changes nothing. RDP run on any subset of the input that contains its output picks the
 same keys; the budgets depend only on the skeleton and on quantities the reduction preserves (the key with each
@@ -84,9 +89,14 @@ REST_SHARE = 1e-4
 #: budgets are shared in proportion to sensitivity ** BUDGET_EXPONENT along the heaviest chain. 0 (equal shares)
 #: is within 3 % of the best exponent tried on the CMU clips (-0.5 .. 0.5); a skeleton-only rule, stable on a rerun
 BUDGET_EXPONENT = 0.0
+#: LINEAR rotation keys further apart than this angle (radians) keep both ends, so no reduced segment spans them
+WIDE_ROTATION = math.pi / 2.0
 #: CUBICSPLINE channels are resampled to LINEAR on a grid of ``2**k`` points per original segment, at most this many
 #: (the curve is also measured there for the reach bounds); a channel that needs a finer grid stays CUBICSPLINE
 CUBIC_MAX_SUBSTEPS = 256
+#: a grid of more points than this per original key is not tried (the channel stays CUBICSPLINE): an RDP segment
+#: spans about sqrt(0.9 / CUBIC_GRID_SHARE), under ten, grid cells of a smooth curve, so it would keep more keys
+CUBIC_GRID_PER_KEY = 16
 #: share of the tolerance reserved for the gap between a CUBICSPLINE curve and the piecewise-linear curve through its
 #: grid points. Reserved for every take (a skeleton-only figure), so a second pass, which sees the resampled channel
 #: as an ordinary LINEAR one, shares the tolerance exactly as the first did
@@ -242,21 +252,6 @@ def _hermite(channel: Channel, segment: np.ndarray, s: np.ndarray) -> np.ndarray
             + (-2 * s3 + 3 * s2) * values[segment + 1] + (s3 - s2) * span * channel.in_tangents[segment + 1])
 
 
-def _grid(channel: Channel, substeps: int, first: int = 0, stop: int | None = None
-          ) -> tuple[np.ndarray, np.ndarray]:
-    """Segment and position of the points of the ``substeps``-per-segment grid of segments ``first..stop - 1``.
-
-    Point ``substeps * i + j`` is ``s = j / substeps`` of segment ``i``; the channel's last key closes the grid.
-    """
-    segments = len(channel.times) - 1
-    stop = segments if stop is None else stop
-    segment = np.repeat(np.arange(first, stop), substeps)
-    s = np.tile(np.arange(substeps) / substeps, stop - first)
-    if stop == segments:
-        segment, s = np.append(segment, segments - 1), np.append(s, 1.0)
-    return segment, s
-
-
 def _grid_times(channel: Channel, segment: np.ndarray, s: np.ndarray) -> np.ndarray:
     times = channel.times
     out = times[segment] + (times[segment + 1] - times[segment]) * s
@@ -295,11 +290,19 @@ def _measure_cubic(channel: Channel, kind: str, rest_value: np.ndarray) -> _Cubi
             per_segment = 2.0 * np.linalg.norm(relative[..., :3], axis=-1).max(axis=1) / low
         rest_bound = float(np.where(same_sign & (low > 0), per_segment, np.inf).max())
     cubic = _Cubic(channel, curvature, rest_bound, 0, 0, -np.inf, -np.inf)
+    # the finest grid, a chunk of segments at a time (bounded memory): one basis for every segment
+    u = np.arange(CUBIC_MAX_SUBSTEPS) / CUBIC_MAX_SUBSTEPS
+    basis = np.stack([2 * u ** 3 - 3 * u ** 2 + 1, u ** 3 - 2 * u ** 2 + u, -2 * u ** 3 + 3 * u ** 2, u ** 3 - u ** 2],
+                     axis=-1)  # (N, 4)
+    coefficients = np.stack([p0, m0, p1, m1], axis=1)  # (S, 4, C)
     segments = len(times) - 1
     chunk = max(1, MEASURE_BATCH * 8 // CUBIC_MAX_SUBSTEPS)
-    for first in range(0, segments, chunk):  # the finest grid, a chunk of segments at a time (bounded memory)
+    for first in range(0, segments, chunk):
         stop = min(segments, first + chunk)
-        points = _unit(kind, _hermite(channel, *_grid(channel, CUBIC_MAX_SUBSTEPS, first, stop)))
+        points = np.matmul(basis, coefficients[first:stop]).reshape(-1, values.shape[1])
+        if stop == segments:
+            points = np.concatenate([points, values[-1:]])
+        points = _unit(kind, points)
         offset = first * CUBIC_MAX_SUBSTEPS
         if kind != "rotation":
             size = np.linalg.norm(points, axis=-1) if kind == "translation" else np.abs(points).max(axis=-1)
@@ -310,6 +313,9 @@ def _measure_cubic(channel: Channel, kind: str, rest_value: np.ndarray) -> _Cubi
         top = int(np.argmax(deviation))
         if deviation[top] > cubic.farthest_deviation:
             cubic.farthest_deviation, cubic.fine_farthest = float(deviation[top]), offset + top
+    if kind != "rotation":  # the peak as the resampled key will hold it, so a second pass sees the same figure
+        point = _unit(kind, _hermite(channel, *_grid_points(channel, np.array([cubic.fine_peak]))))
+        cubic.peak = float(np.linalg.norm(point) if kind == "translation" else np.abs(point).max())
     return cubic
 
 
@@ -358,16 +364,23 @@ def _resample(entry: _Entry) -> None:
     segments = len(channel.times) - 1
     allowed = CUBIC_GRID_SHARE * entry.budget / entry.sensitivity
     extra = [cubic.fine_farthest] + ([cubic.fine_peak] if entry.kind != "rotation" else [])
-    substeps = 1
-    while substeps <= CUBIC_MAX_SUBSTEPS:
-        stride = CUBIC_MAX_SUBSTEPS // substeps
-        fine = np.union1d(np.arange(0, segments * CUBIC_MAX_SUBSTEPS + 1, stride), extra)
-        if _cell_errors(entry.kind, cubic, fine).max() <= allowed:
+    # points per segment, powers of two: the lerp gap is curvature / (8 n**2), the rotation bound adds to it
+    with np.errstate(divide="ignore", invalid="ignore"):
+        needed = np.nan_to_num(np.sqrt(cubic.curvature / (8.0 * allowed)), nan=1.0)
+    substeps = np.exp2(np.ceil(np.log2(np.clip(needed, 1.0, 2.0 * CUBIC_MAX_SUBSTEPS)))).astype(np.int64)
+    while True:
+        if substeps.max() > CUBIC_MAX_SUBSTEPS or substeps.sum() > CUBIC_GRID_PER_KEY * len(channel.times):
+            cubic.keep = True
+            return
+        stride = np.repeat(CUBIC_MAX_SUBSTEPS // substeps, substeps)
+        first = np.repeat(np.cumsum(substeps) - substeps, substeps)
+        fine = (np.repeat(np.arange(segments) * CUBIC_MAX_SUBSTEPS, substeps)
+                + (np.arange(len(stride)) - first) * stride)
+        fine = np.union1d(np.append(fine, segments * CUBIC_MAX_SUBSTEPS), extra)
+        failing = _cell_errors(entry.kind, cubic, fine) > allowed
+        if not failing.any():
             break
-        substeps *= 2
-    else:
-        cubic.keep = True
-        return
+        substeps[np.unique(_grid_points(channel, fine[:-1][failing])[0])] *= 2
     segment, s = _grid_points(channel, fine)
     times = _grid_times(channel, segment, s)
     if not (np.diff(times) > 0).all():  # keys closer than the grid's rounding: no grid of distinct times
@@ -486,7 +499,11 @@ def _budgets(entries: list[_Entry], skeleton: Skeleton, tolerance: float) -> flo
 
 
 def _rdp(kind: str, entries: list[_Entry]) -> None:
-    """Ramer-Douglas-Peucker over all LINEAR channels of one kind at once; sets ``entry.kept``."""
+    """Ramer-Douglas-Peucker over all LINEAR channels of one kind at once; sets ``entry.kept``.
+
+    A resampled CUBICSPLINE channel stops splitting once it keeps more keys than its original has (it will stay
+    CUBICSPLINE, and RDP only ever adds keys): its ``kept`` is then that partial, too long, list.
+    """
     if not entries:
         return
     counts = np.array([len(e.times) for e in entries], dtype=np.int64)
@@ -503,7 +520,18 @@ def _rdp(kind: str, entries: list[_Entry]) -> None:
     kept[last] = True
     for e, offset in zip(entries, first):
         kept[offset + np.asarray(e.forced, dtype=np.int64)] = True
+    if kind == "rotation" and total > 1:
+        # keys more than WIDE_ROTATION apart keep both ends: near half a turn the shortest path is ill-conditioned
+        # (a reduced segment through keys within budget can swing the other way round between them)
+        cosine = np.abs(np.einsum("ki,ki->k", values[:-1], values[1:]))
+        wide = np.flatnonzero(cosine < math.cos(WIDE_ROTATION / 2.0))
+        wide = wide[~np.isin(wide, last)]  # pairs inside one channel
+        kept[wide] = True
+        kept[wide + 1] = True
     open_keys = np.flatnonzero(~kept)  # keys in segments that may still need a split, ascending
+    owner = np.repeat(np.arange(len(entries)), counts)
+    cap = np.array([e.cubic.channel.key_count if e.cubic is not None else total for e in entries])
+    kept_count = np.bincount(owner[kept], minlength=len(entries))
     while len(open_keys):
         kept_keys = np.flatnonzero(kept)
         slot = np.searchsorted(kept_keys, open_keys)
@@ -521,9 +549,12 @@ def _rdp(kind: str, entries: list[_Entry]) -> None:
             break
         candidates = np.where(excess == worst[run], np.arange(len(prev)), len(prev))
         first_worst = np.minimum.reduceat(candidates, starts)[splitting]
-        kept[open_keys[first_worst]] = True
+        added = open_keys[first_worst]
+        kept[added] = True
         still = splitting[run]
         still[first_worst] = False
+        kept_count += np.bincount(owner[added], minlength=len(entries))
+        still &= kept_count[owner[open_keys]] <= cap[owner[open_keys]]
         open_keys = open_keys[still]
     for e, offset, n in zip(entries, first, counts):
         e.kept = np.flatnonzero(kept[offset:offset + n])
@@ -594,9 +625,10 @@ def reduce(take: Take, skeleton: Skeleton, tolerance: float, distance: float | N
             _step(entry)
         elif entry.mode == Interpolation.NEAREST:
             entry.kept = np.arange(len(entry.times))
-        _fold(entry, rest[entry.kind][entry.bone], threshold)
         if entry.cubic is not None and len(entry.kept) > entry.cubic.channel.key_count:
             entry.cubic.keep = True  # resampling cannot beat the original: never make a channel bigger
+            continue
+        _fold(entry, rest[entry.kind][entry.bone], threshold)
 
     times = key_times(take)
     reduced = _assemble(take, active)

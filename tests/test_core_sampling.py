@@ -302,3 +302,101 @@ def test_compiled_sample_fills_an_output_pose(rng):
     assert np.array_equal(out.translations, expected.translations)
     assert np.array_equal(out.rotations, expected.rotations)
     assert np.array_equal(out.scales, expected.scales)
+
+
+# --- key choice by exact key times: a clip end one rounding step off its last key ----------------------------------
+
+def end_missing_last_key(rng) -> tuple[float, np.ndarray]:
+    """A start and key times whose last key is not ``start + (last - start)`` in float (the default duration)."""
+    for _ in range(10_000):
+        times = np.unique(rng.uniform(-1, 5, 6))
+        start = float(rng.uniform(-2, times[0]))
+        if start + (times[-1] - start) != times[-1]:
+            return start, times
+    raise AssertionError("no start/key pair found whose end misses the last key")
+
+
+def stepped_take(times, start, modes, others: int, seed: int, loop=LoopMode.CLAMP) -> tuple[Skeleton, Take]:
+    """Bone 0 carries the checked STEP/NEAREST channels (x = key index); ``others`` bones get their own key times,
+    in front of or behind it, so the checked channel's time base lands anywhere in the sampler's layout."""
+    rng = np.random.default_rng(seed)
+    names = [f"o{i}" for i in range(others)]
+    at = int(rng.integers(0, others + 1))
+    names.insert(at, "checked")
+    skeleton = Skeleton(names, np.array([-1] * len(names)))
+    values = np.zeros((len(times), 3))
+    values[:, 0] = np.arange(len(times))
+    rotations = np.array([quat_z(10.0 * k) for k in range(len(times))])
+    checked = Track("checked", translation=Channel(times, values, modes[0]),
+                    rotation=Channel(times, rotations, modes[1]), scale=Channel(times, values + 1.0, modes[0]))
+    tracks = []
+    for name in names:
+        if name == "checked":
+            tracks.append(checked)
+            continue
+        own = np.unique(np.sort(rng.uniform(times[0], times[-1], int(rng.integers(1, 9)))))
+        if rng.random() < 0.3:
+            own = times  # share the checked channel's time base
+        tracks.append(Track(name, translation=Channel(own, rng.normal(size=(len(own), 3)),
+                                                      [STEP, NEAREST, LINEAR][int(rng.integers(0, 3))])))
+    order = rng.permutation(len(tracks))
+    take = Take("end", [tracks[i] for i in order], start=start, loop=loop)
+    return skeleton, take
+
+
+@pytest.mark.parametrize("modes", [(STEP, STEP), (NEAREST, NEAREST), (STEP, NEAREST), (NEAREST, STEP)])
+def test_clip_end_a_rounding_step_before_the_last_key_plays_the_last_key(rng, modes):
+    start, times = end_missing_last_key(rng)
+    last = len(times) - 1
+    for seed in range(25):
+        skeleton, take = stepped_take(times, start, modes, others=int(seed % 7) * 3, seed=seed)
+        assert take.start + take.duration != times[-1]  # the clamped end misses the last key by a rounding step
+        bone = skeleton.index("checked")
+        ends = np.array([take.start + take.duration, times[-1] + 1.0, np.nextafter(times[-1], -np.inf)])
+        for t in list(ends) + [ends]:  # one character, and a batch
+            pose = sample(take, skeleton, t)
+            assert np.all(pose.translations[..., bone, 0] == last), (seed, t)
+            assert np.all(pose.scales[..., bone, 0] == last + 1.0), (seed, t)
+            assert same_rotation(pose.rotations[..., bone, :], quat_z(10.0 * last), atol=1e-15), (seed, t)
+        palette_bone = compile_take(take, skeleton).sample(ends).translations[:, bone, 0]
+        assert np.array_equal(palette_bone, [last] * 3)
+
+
+@pytest.mark.parametrize("mode", [STEP, NEAREST])
+def test_times_within_rounding_of_a_key_are_that_key_whatever_shares_the_take(rng, mode):
+    start, times = end_missing_last_key(rng)
+    below = np.nextafter(times, -np.inf)  # a rounding step before each key: that key
+    above = np.nextafter(times[:-1], np.inf)  # (past the last key the REPEAT clip wraps to its start)
+    clearly_before = times[1:] - 1e-6  # well before a key: STEP holds the previous one
+    results = []
+    for seed in range(30):
+        skeleton, take = stepped_take(times, start, (mode, mode), others=seed % 10, seed=100 + seed,
+                                      loop=LoopMode.REPEAT)
+        bone = skeleton.index("checked")
+        compiled = compile_take(take, skeleton)
+        got = []
+        for probe in (below, above, clearly_before):
+            batch = compiled.sample(probe).translations[:, bone, 0]
+            singles = [compiled.sample(t).translations[bone, 0] for t in probe]
+            # forward playback through the key cache: each key's neighbourhood, in time order
+            order = np.argsort(probe)
+            forward = np.array([compiled.sample(t).translations[bone, 0] for t in probe[order]])
+            assert np.array_equal(batch, singles)
+            assert np.array_equal(batch[order], forward)
+            got.append(batch)
+        np.testing.assert_array_equal(got[0], np.arange(len(times)))
+        np.testing.assert_array_equal(got[1], np.arange(len(times) - 1))
+        if mode == STEP:
+            np.testing.assert_array_equal(got[2], np.arange(len(times) - 1))
+        results.append(np.concatenate(got))
+    for result in results[1:]:  # independent of which other channels share the take, and how they are grouped
+        np.testing.assert_array_equal(result, results[0])
+
+
+def test_linear_at_a_snapped_key_is_the_key_value(rng):
+    start, times = end_missing_last_key(rng)
+    values = np.zeros((len(times), 3))
+    values[:, 0] = rng.normal(size=len(times))
+    take = Take("t", [Track("bone", translation=Channel(times, values, LINEAR))], start=start)
+    got = x_at(take, np.concatenate([np.nextafter(times, -np.inf), [start + take.duration]]))
+    np.testing.assert_array_equal(got, np.concatenate([values[:, 0], values[-1:, 0]]))

@@ -434,10 +434,9 @@ def animated_rigs(draw):
     scales = rng.uniform(0.5, 2.0, (count, 3)) if draw(st.booleans()) else None
     skeleton = Skeleton([f"b{i}" for i in range(count)], parents, rest_translations=rng.normal(0, 1, (count, 3)),
                         rest_scales=scales)
-    # key times, start and duration on a binary grid (like frames at 1024 fps), so that the clip's end is exactly
-    # its last key: a clamped time one rounding step off a STEP key can play either side of it, and which side
-    # depends on the sampler's time-base layout, which reduction changes (see the report of issue 3, part 2)
-    times = np.unique(np.round(rng.uniform(0, 2, draw(st.integers(2, 30))) * 1024) / 1024)
+    # any float key times: a clip end ``start + (last - start)`` one rounding step off the last key plays that key
+    # whatever the sampler's time-base layout (which reduction changes), see sampling's key snapping
+    times = np.unique(rng.uniform(0, 2, draw(st.integers(2, 30))))
     tracks = []
     for i in range(count):
         channels = {}

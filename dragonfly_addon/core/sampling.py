@@ -22,6 +22,8 @@ from .errors import DragonflyValidationError
 from .skeleton import Skeleton
 from .transforms import quat_normalize
 
+#: a time within this many ulps (of the larger magnitude) of a key time is that key time
+KEY_SNAP_ULPS = 4
 #: slerp angle used for intervals whose two keys are the same rotation: sin(a * tiny) / sin(tiny) == a exactly
 _TINY_ANGLE = 1e-150
 
@@ -117,8 +119,9 @@ class _KeyTable:
         interval = self.base_key_times[nxt] - self.base_key_times
         self.base_inv_dt = np.where(interval > 0, 1.0 / np.where(interval > 0, interval, 1.0), 0.0)
         self.base_dt = interval
-        # upper end of each key's interval on the offset axis (the last key's is +inf)
-        self.base_keyed_hi = np.where(nxt > np.arange(len(nxt)), self.base_keyed[nxt], np.inf)
+        self.base_next = nxt
+        # upper end of each key's interval (the next key's time; the last key's is +inf)
+        self.base_t_hi = np.where(nxt > np.arange(len(nxt)), self.base_key_times[nxt], np.inf)
         self.local_first = self.first - self.base_first[self.base_of]  # global key = local_first + base key
 
         # Rotation slots are the first ``rotation_slots``: precompute per key the aligned next key and the angle.
@@ -199,36 +202,66 @@ class _KeyTable:
         self.flat_lerp = self.flat[self.flat >= self.rotation_slots]
 
     def base_keys(self, local_times: np.ndarray, cache_key=None) -> tuple[np.ndarray, np.ndarray]:
-        """Clipped times (B, U) and the key of each time base that starts each time's interval (B, U).
+        """Clipped (and key-snapped) times (B, U) and the key of each time base starting each time's interval (B, U).
 
-        Keys are found on the offset axis (``time + base offset``), where a time within rounding of a key lands
-        on it; the forward-playback cache checks the previous keys with the same arithmetic, so both paths agree.
+        The key is chosen by exact comparison with the base's real key times: the fast search on the offset axis
+        (``time + base offset``) rounds, so its answer is corrected against ``base_key_times`` and a time a hair
+        before a key never plays that key on one time base and the previous one on another. Then a time within
+        rounding of a key (``|t - key| <= KEY_SNAP_ULPS`` ulps of ``max(|t|, |key|)``, e.g. a clamped clip end
+        ``start + (last_key - start)`` that misses the last key by one rounding step) is that key: its index, and
+        the key's own time, so STEP and NEAREST play that key and LINEAR gives its value exactly. The
+        forward-playback cache holds the exact (unsnapped) keys, so cached and searched paths agree.
         """
         t = np.minimum(np.maximum(local_times[:, None], self.base_t_first), self.base_t_last)
-        query = t + self.base_offsets
         batch = t.shape[0]
         slot = batch if cache_key is None else cache_key
         cached = self._cache.get(slot)
         if cached is not None and cached.shape != t.shape:
             cached = None
         if cached is not None:
-            ok = (self.base_keyed[cached] <= query) & (query < self.base_keyed_hi[cached])
+            ok = (self.base_key_times[cached] <= t) & (t < self.base_t_hi[cached])
             if ok.all():
-                return t, cached
+                return self._snap(t, cached)
             keys = cached.copy()
             miss = np.flatnonzero(~ok.reshape(-1))
-            keys.reshape(-1)[miss] = self._search(query.reshape(-1)[miss], miss % self.base_count)
+            keys.reshape(-1)[miss] = self._search(t.reshape(-1)[miss], miss % self.base_count)
         else:
-            keys = self._search(query.reshape(-1), np.tile(np.arange(self.base_count), batch)).reshape(t.shape)
+            keys = self._search(t.reshape(-1), np.tile(np.arange(self.base_count), batch)).reshape(t.shape)
         with self._cache_lock:
             if len(self._cache) > 64:
                 self._cache.clear()
             self._cache[slot] = keys
-        return t, keys
+        return self._snap(t, keys)
 
-    def _search(self, query: np.ndarray, base: np.ndarray) -> np.ndarray:
-        keys = np.searchsorted(self.base_keyed, query, side="right") - 1
-        return np.minimum(np.maximum(keys, self.base_first[base]), self.base_last[base])
+    def _search(self, t: np.ndarray, base: np.ndarray) -> np.ndarray:
+        """The last key of ``base`` whose time is <= ``t`` (flat arrays; ``t`` already clipped to the base)."""
+        keys = np.searchsorted(self.base_keyed, t + self.base_offsets[base], side="right") - 1
+        first, last = self.base_first[base], self.base_last[base]
+        keys = np.minimum(np.maximum(keys, first), last)
+        # the offset axis rounds: step to the exact key (a rounding error moves the answer by a key at most,
+        # but dense keys could be several, so loop until no time is on the wrong side)
+        while True:
+            low = (self.base_key_times[keys] > t) & (keys > first)
+            high = t >= self.base_t_hi[keys]
+            if not (low.any() or high.any()):
+                return keys
+            keys = keys - low + high
+
+    def _snap(self, t: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Times within rounding of a key become that key (see :meth:`base_keys`); returns ``(t, keys)``."""
+        upper = self.base_t_hi[keys]  # the next key's time (+inf after the last key)
+        lower = self.base_key_times[keys]
+        scale = np.maximum(np.abs(t), np.abs(lower))
+        limit = np.spacing(np.maximum(scale, np.where(np.isfinite(upper), np.abs(upper), 0.0))) * KEY_SNAP_ULPS
+        up = upper - t <= limit
+        down = t - lower <= limit
+        if up.any():
+            keys = np.where(up, self.base_next[keys], keys)
+            lower = np.where(up, upper, lower)
+            down |= up
+        if down.any():
+            t = np.where(down, lower, t)
+        return t, keys
 
     def evaluate(self, local_times: np.ndarray, cache_key=None) -> np.ndarray:
         """Values (B, slots, 4) at the flat local times (B,); ``cache_key`` names the forward-playback slot."""

@@ -317,7 +317,7 @@ def run_pose(crowd: int, use_blender: bool) -> dict:
     take = bench_take(skeleton)
     rng = np.random.default_rng(7)
     frame = 1.0 / FPS
-    state = {"one": 0, "seek": 0, "crowd": 0, "fused": 0}
+    state = {"one": 0, "seek": 0, "crowd": 0, "fused": 0, "fused32": 0}
     seeks = rng.random(10_000) * take.duration * 3
     offsets = rng.random(crowd) * take.duration
 
@@ -343,14 +343,29 @@ def run_pose(crowd: int, use_blender: bool) -> dict:
     def fused_seek():
         sample_palette(take, skeleton, rng.random(crowd) * take.duration * 3)
 
+    def fused32_forward():
+        state["fused32"] += 1
+        sample_palette(take, skeleton, offsets + state["fused32"] * frame, dtype=np.float32)
+
+    def fused32_seek():
+        sample_palette(take, skeleton, rng.random(crowd) * take.duration * 3, dtype=np.float32)
+
     groups = [{"one forward": one_forward, "one seek": one_seek}]
     if use_blender:
         groups.append({"blender frame_set": blender_frame_set(skeleton, take)})
     results = {name: seconds * 1e6 for name, seconds in race_apart(groups, rounds=300, min_seconds=2.0).items()}
     crowds = {"crowd forward": crowd_forward, "crowd seek": crowd_seek, "crowd forward, fused": fused_forward,
-              "crowd seek, fused": fused_seek}
+              "crowd seek, fused": fused_seek, "crowd forward, fused f32": fused32_forward,
+              "crowd seek, fused f32": fused32_seek}
     results.update({name: seconds * 1e6 / crowd
                     for name, seconds in race(crowds, rounds=20, min_seconds=3.0).items()})
+    # accuracy of the fused paths against the separate jobs, over many times (model-space units; bones ~0.15 long)
+    times = rng.random(crowd) * take.duration * 3
+    reference = pose_palette_at(take, skeleton, times)
+    results["fused f64 max |error|"] = float(np.abs(sample_palette(take, skeleton, times) - reference).max())
+    results["fused f32 max |error|"] = float(np.abs(sample_palette(take, skeleton, times, dtype=np.float32)
+                                                    - reference).max())
+    results["model extent"] = float(np.abs(reference[..., :3, 3]).max())
     return results
 
 
@@ -358,6 +373,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="10k and 100k vertices only, crowd of 100")
     parser.add_argument("--no-blender", action="store_true", help="skip the Blender comparisons")
+    parser.add_argument("--pose-only", action="store_true", help="pose evaluation figures only (no LBS)")
     args = parser.parse_args(argv)
     use_blender = not args.no_blender and blender_available()
     sizes = [10_000, 100_000] if args.quick else [10_000, 100_000, 1_000_000]
@@ -366,6 +382,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"numpy {np.__version__}; {os.cpu_count()} CPUs, load average {load} (figures are best of repeats); "
           f"Blender comparison: {'yes' if use_blender else 'no (bpy not importable)'}")
     print()
+    if args.pose_only:
+        sizes = []
     print("LBS, positions + normals, 4 influences, 64 bones (M vertices/s; ratio = skin f32 / other)")
     header = (f"{'vertices':>9} | {'numpy base':>10} | {'skin f32':>8} | {'skin f64':>8} | {'f32 1 thr':>9} | "
               f"{'Blender':>8} | {'f32/base':>8} | {'f64/base':>8} | {'f32/Blend':>9} | {'f64/Blend':>9} | max err")
@@ -384,7 +402,12 @@ def main(argv: list[str] | None = None) -> int:
     results = run_pose(crowd, use_blender)
     for name, value in results.items():
         label = name.replace("crowd", f"crowd of {crowd}")
-        print(f"  {label:<30} {value:10.1f} us")
+        if "error" in name or "extent" in name:
+            print(f"  {label:<36} {value:10.2e}")
+        else:
+            print(f"  {label:<36} {value:10.1f} us")
+    print(f"  crowd forward / fused: {results['crowd forward'] / results['crowd forward, fused']:.2f}x; "
+          f"/ fused f32: {results['crowd forward'] / results['crowd forward, fused f32']:.2f}x")
     blender = results.get("blender frame_set")
     if blender:
         print(f"  Blender frame_set / one forward: {blender / results['one forward']:.1f}x; "

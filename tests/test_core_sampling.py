@@ -400,3 +400,62 @@ def test_linear_at_a_snapped_key_is_the_key_value(rng):
     take = Take("t", [Track("bone", translation=Channel(times, values, LINEAR))], start=start)
     got = x_at(take, np.concatenate([np.nextafter(times, -np.inf), [start + take.duration]]))
     np.testing.assert_array_equal(got, np.concatenate([values[:, 0], values[-1:, 0]]))
+
+
+# --- the float32 crowd palette path --------------------------------------------------------------------------------
+
+def baked_take(rng, skeleton: Skeleton, modes=(LINEAR,), keys: int = 12, hold: bool = False) -> Take:
+    """Every channel of every bone on one time base (the whole-take float32 sampler's case)."""
+    times = np.sort(rng.uniform(0, 2, keys))
+    tracks = []
+    for i, name in enumerate(skeleton.names):
+        rotation = quat_normalize(np.concatenate([0.4 * rng.normal(size=(keys, 3)), np.ones((keys, 1))], axis=1))
+        if hold:
+            rotation[1:4] = rotation[1]  # equal neighbouring keys: a zero slerp angle
+        tracks.append(Track(name, translation=Channel(times, rng.normal(size=(keys, 3)), modes[i % len(modes)]),
+                            rotation=Channel(times, rotation, modes[(i + 1) % len(modes)]),
+                            scale=Channel(times, 1.0 + 0.2 * rng.normal(size=(keys, 3)), modes[(i + 2) % len(modes)])))
+    return Take("baked", tracks, loop=LoopMode.REPEAT)
+
+
+def chain_skeleton(rng, count: int = 30) -> Skeleton:
+    parents = [-1] + [int(rng.integers(0, i)) for i in range(1, count)]
+    return Skeleton([f"b{i}" for i in range(count)], np.array(parents), rest_translations=rng.normal(size=(count, 3)))
+
+
+@pytest.mark.parametrize("kind", ["linear", "step and nearest", "held keys", "separate bases", "cubic"])
+def test_float32_crowd_palette_matches_float64(rng, kind):
+    from dragonfly_addon.core import sample_palette
+
+    skeleton = chain_skeleton(rng)
+    if kind == "separate bases":
+        take = random_take(rng, skeleton, shared_times=False, modes=(STEP, NEAREST, LINEAR))
+    elif kind == "cubic":
+        take = random_take(rng, skeleton, shared_times=True)
+    else:
+        modes = (STEP, NEAREST, LINEAR) if kind == "step and nearest" else (LINEAR,)
+        take = baked_take(rng, skeleton, modes, hold=kind == "held keys")
+    offsets = rng.uniform(-1, 4, 700)  # several float32 chunks
+    for frame in range(6):  # forward playback through the key cache
+        times = offsets + frame / 60.0
+        expected = sample_palette(take, skeleton, times)
+        got = sample_palette(take, skeleton, times, dtype=np.float32)
+        assert got.dtype == np.float32 and got.shape == expected.shape
+        scale = max(1.0, float(np.abs(expected).max()))
+        assert np.all(np.isfinite(got))
+        np.testing.assert_allclose(got, expected, rtol=0, atol=2e-5 * scale)
+
+
+def test_float32_crowd_palette_shapes_and_refusals(rng):
+    from dragonfly_addon.core import DragonflyError, sample_palette
+
+    skeleton = chain_skeleton(rng, 5)
+    take = baked_take(rng, skeleton)
+    times = rng.uniform(0, 2, (2, 3))
+    got = sample_palette(take, skeleton, times, dtype=np.float32)
+    assert got.shape == (2, 3, 5, 4, 4)
+    np.testing.assert_allclose(got, sample_palette(take, skeleton, times), atol=1e-5)
+    assert sample_palette(take, skeleton, 0.5, dtype=np.float32).shape == (5, 4, 4)
+    assert sample_palette(take, skeleton, np.zeros(0), dtype=np.float32).shape == (0, 5, 4, 4)
+    with pytest.raises(DragonflyError, match="int32"):
+        sample_palette(take, skeleton, times, dtype=np.int32)

@@ -7,6 +7,7 @@ Column vectors: ``to_root[i] = to_root[parent[i]] @ local[i]`` and ``final[i] = 
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 
@@ -168,11 +169,16 @@ def _chunked(chunk, count: int, skeleton: Skeleton, inverse_bind: np.ndarray | N
     return out
 
 
-def sample_palette(take, skeleton: Skeleton, times) -> np.ndarray:
+def sample_palette(take, skeleton: Skeleton, times, dtype=np.float64) -> np.ndarray:
     """Skinning palettes (..., J, 4, 4) of ``take`` at ``times``: sample, to-root and final fused.
 
     The same result as ``final_poses(to_root(sample(take, skeleton, times), skeleton), skeleton)``; for a crowd the
     three jobs run one cache-sized chunk of characters at a time, so the intermediate poses never leave the cache.
+
+    ``dtype=np.float32`` is the crowd path (:func:`_palette32`): the same key choice and interpolation weights
+    (computed from float64 times), then values, slerp, matrices, to-root and final in float32 arithmetic on
+    component planes; palettes come back float32. Its error against the float64 result is a few float32 rounding
+    steps of the model-space extent (``benchmarks/bench_core.py`` prints the measured maximum).
     """
     from .sampling import compile_take
 
@@ -182,6 +188,12 @@ def sample_palette(take, skeleton: Skeleton, times) -> np.ndarray:
     flat = compiled.local_times(times.reshape(-1))
     count = len(flat)
     j = skeleton.bone_count
+    if np.dtype(dtype) == np.float32:
+        if j == 0 or count == 0:
+            return np.zeros(batch + (j, 4, 4), dtype=np.float32)
+        return _palette32(compiled, flat, skeleton).reshape(batch + (j, 4, 4))
+    if np.dtype(dtype) != np.float64:
+        raise DragonflyValidationError(f"sample_palette: dtype must be float64 or float32, got {np.dtype(dtype)}")
     if count <= JUMP_MAX_BATCH or j == 0:
         return pose_palette(compiled.sample_local(flat), skeleton).reshape(batch + (j, 4, 4))
 
@@ -193,6 +205,127 @@ def sample_palette(take, skeleton: Skeleton, times) -> np.ndarray:
         return _compose_bone_major(pose.translations, pose.rotations, pose.scales)
 
     return _chunked(chunk, count, skeleton, skeleton.inverse_bind).reshape(batch + (j, 4, 4))
+
+
+#: characters per chunk of the float32 crowd path: its planes (12 x J x chunk floats) stay in the L2 cache
+CHUNK_CHARACTERS_32 = 256
+
+
+def _level_plan(skeleton: Skeleton) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int, np.ndarray]]]:
+    """Bones in level order (``order``; ``inverse`` undoes it) and per non-root level ``(first, end, parents)``
+    in that order, so each level's bones are one contiguous run of the planes (cached on the skeleton)."""
+    cached = skeleton.__dict__.get("_level_plan")
+    if cached is None:
+        levels = skeleton.levels()
+        order = np.concatenate(levels).astype(np.intp) if levels else np.zeros(0, dtype=np.intp)
+        inverse = np.empty_like(order)
+        inverse[order] = np.arange(len(order))
+        steps = []
+        first = len(levels[0]) if levels else 0
+        for level in levels[1:]:
+            steps.append((first, first + len(level), inverse[skeleton.parents[level]]))
+            first += len(level)
+        cached = order, inverse, steps
+        skeleton.__dict__["_level_plan"] = cached
+    return cached
+
+
+def _compose_planes(t: np.ndarray, q: np.ndarray, s: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Rows 0..2 of local matrices as planes ``out`` (3, 4, J, n) from (3|4, J, n) translations, rotations, scales."""
+    x, y, z, w = q
+    twice = s + s
+    xx, yy, zz = x * x, y * y, z * z
+    products = {"xy": x * y, "xz": x * z, "yz": y * z, "wx": w * x, "wy": w * y, "wz": w * z}
+    for i, (a, b) in enumerate(((yy, zz), (xx, zz), (xx, yy))):  # diagonal: s (1 - 2 (a + b))
+        term = np.add(a, b, out=out[i, i])
+        term *= twice[i]
+        np.subtract(s[i], term, out=term)
+    for (i, j), (a, b, sign) in OFF_DIAGONAL_TERMS.items():  # off-diagonal: 2 (a +- b) s_j
+        term = np.add(products[a], products[b], out=out[i, j]) if sign > 0 else \
+            np.subtract(products[a], products[b], out=out[i, j])
+        term *= twice[j]
+    out[:, 3] = t
+    return out
+
+
+def _palette32(compiled, flat: np.ndarray, skeleton: Skeleton) -> np.ndarray:
+    """The float32 crowd palettes (n, J, 4, 4) at flat take-clock times (see :func:`sample_palette`).
+
+    Works on component planes: every matrix entry of every bone of a chunk of characters is one contiguous
+    (J, n) float32 array, bones in level order, so compose, each to-root level (a contiguous run of bones times
+    the gathered parents) and the final product with ``inverse_bind`` are a few long vectorised expressions over
+    the whole chunk (about 150 numpy calls per chunk), written once into the character-major palette.
+    """
+    j = skeleton.bone_count
+    count = len(flat)
+    out = np.empty((count, j, 4, 4), dtype=np.float32)
+    step = CHUNK_CHARACTERS_32
+    starts = iter(range(0, count, step))
+    lock = threading.Lock()
+
+    def run_chunks() -> None:
+        # work sharing by pulling chunks: on a busy machine a worker that gets no CPU takes fewer chunks
+        while True:
+            with lock:
+                c0 = next(starts, None)
+            if c0 is None:
+                return
+            c1 = min(count, c0 + step)
+            _palette32_chunk(compiled, flat[c0:c1], skeleton, out[c0:c1], cache_key=("f32", count, c0))
+
+    from .skinning import thread_count, thread_pool
+
+    workers = min(thread_count(), -(-count // step)) - 1
+    futures = [thread_pool().submit(run_chunks) for _ in range(workers)]
+    run_chunks()
+    for future in futures:
+        future.result()
+    return out
+
+
+def _bind_planes32(skeleton: Skeleton) -> np.ndarray:
+    """``inverse_bind[bone, k, col]`` as float32 planes (4, 4, J, 1), cached on the skeleton."""
+    planes = skeleton.__dict__.get("_bind_planes32")
+    if planes is None:
+        planes = np.ascontiguousarray(skeleton.inverse_bind.transpose(1, 2, 0)[..., None], dtype=np.float32)
+        skeleton.__dict__["_bind_planes32"] = planes
+    return planes
+
+
+def _palette32_chunk(compiled, flat: np.ndarray, skeleton: Skeleton, out: np.ndarray, cache_key) -> None:
+    """One chunk of :func:`_palette32`: palettes of the characters at ``flat`` into ``out`` (n, J, 4, 4)."""
+    j = skeleton.bone_count
+    n = len(flat)
+    order, inverse, steps = _level_plan(skeleton)
+    table = compiled.table
+    components = None if table is None else table.components32(flat, order, cache_key=cache_key)
+    if components is None:  # several time bases, cubic or constant channels: float64 sampling, then float32
+        pose = compiled.sample_local(flat, cache_key=cache_key)
+        components = [np.ascontiguousarray(a[:, order].transpose(2, 1, 0), dtype=np.float32)
+                      for a in (pose.translations, pose.rotations, pose.scales)]
+    planes = _compose_planes(*components, out=np.empty((3, 4, j, n), dtype=np.float32))
+    final = np.empty((4, 4, j, n), dtype=np.float32)  # rows 0..2 are scratch for the levels first
+    term = np.empty((3, 4, j, n), dtype=np.float32)
+    for first, end, parents in steps:
+        size = end - first
+        parent = planes.take(parents, axis=2)  # (3, 4, L, n)
+        local = planes[:, :, first:end]
+        result, scratch = final[:3, :, :size], term[:, :, :size]
+        np.multiply(parent[:, 0:1], local[None, 0], out=result)
+        for k in (1, 2):
+            np.multiply(parent[:, k:k + 1], local[None, k], out=scratch)
+            result += scratch
+        result[:, 3] += parent[:, 3]
+        local[...] = result
+    model = planes.take(inverse, axis=2)  # back to bone order
+    bind = _bind_planes32(skeleton)
+    rows = final[:3]
+    np.multiply(model[:, 0:1], bind[None, 0], out=rows)
+    for k in (1, 2, 3):
+        np.multiply(model[:, k:k + 1], bind[None, k], out=term)
+        rows += term
+    final[3] = bind[3]  # row 3 of to_root is (0, 0, 0, 1)
+    out[...] = final.transpose(3, 2, 0, 1)
 
 
 def rest_to_root(skeleton: Skeleton) -> np.ndarray:

@@ -22,7 +22,9 @@ from .errors import DragonflyValidationError
 from .skeleton import Skeleton
 from .transforms import quat_normalize
 
-#: a time within this many ulps (of the larger magnitude) of a key time is that key time
+#: the float32 crowd path's floor for slerp angles (sin(a x) / sin(x) is a to float32 precision below it)
+_TINY_ANGLE_32 = 1e-12
+#: a time within this many ulps (of the key's magnitude) of a key time is that key time (STEP, NEAREST, LINEAR alike)
 KEY_SNAP_ULPS = 4
 #: slerp angle used for intervals whose two keys are the same rotation: sin(a * tiny) / sin(tiny) == a exactly
 _TINY_ANGLE = 1e-150
@@ -122,6 +124,11 @@ class _KeyTable:
         self.base_next = nxt
         # upper end of each key's interval (the next key's time; the last key's is +inf)
         self.base_t_hi = np.where(nxt > np.arange(len(nxt)), self.base_key_times[nxt], np.inf)
+        # snap windows: a time within KEY_SNAP_ULPS ulps of a key is that key; per key interval, times at or below
+        # ``base_snap_lo`` are its own key, times at or above ``base_snap_hi`` the next key
+        window = KEY_SNAP_ULPS * np.spacing(np.abs(self.base_key_times))
+        self.base_snap_lo = self.base_key_times + window
+        self.base_snap_hi = np.where(nxt > np.arange(len(nxt)), self.base_key_times[nxt] - window[nxt], np.inf)
         self.local_first = self.first - self.base_first[self.base_of]  # global key = local_first + base key
 
         # Rotation slots are the first ``rotation_slots``: precompute per key the aligned next key and the angle.
@@ -207,7 +214,7 @@ class _KeyTable:
         The key is chosen by exact comparison with the base's real key times: the fast search on the offset axis
         (``time + base offset``) rounds, so its answer is corrected against ``base_key_times`` and a time a hair
         before a key never plays that key on one time base and the previous one on another. Then a time within
-        rounding of a key (``|t - key| <= KEY_SNAP_ULPS`` ulps of ``max(|t|, |key|)``, e.g. a clamped clip end
+        rounding of a key (``|t - key| <= KEY_SNAP_ULPS`` ulps of ``|key|``, e.g. a clamped clip end
         ``start + (last_key - start)`` that misses the last key by one rounding step) is that key: its index, and
         the key's own time, so STEP and NEAREST play that key and LINEAR gives its value exactly. The
         forward-playback cache holds the exact (unsnapped) keys, so cached and searched paths agree.
@@ -219,6 +226,9 @@ class _KeyTable:
         if cached is not None and cached.shape != t.shape:
             cached = None
         if cached is not None:
+            # fast path: every time strictly inside its cached interval and clear of both keys' snap windows
+            if ((self.base_snap_lo[cached] < t) & (t < self.base_snap_hi[cached])).all():
+                return t, cached
             ok = (self.base_key_times[cached] <= t) & (t < self.base_t_hi[cached])
             if ok.all():
                 return self._snap(t, cached)
@@ -249,18 +259,13 @@ class _KeyTable:
 
     def _snap(self, t: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Times within rounding of a key become that key (see :meth:`base_keys`); returns ``(t, keys)``."""
-        upper = self.base_t_hi[keys]  # the next key's time (+inf after the last key)
-        lower = self.base_key_times[keys]
-        scale = np.maximum(np.abs(t), np.abs(lower))
-        limit = np.spacing(np.maximum(scale, np.where(np.isfinite(upper), np.abs(upper), 0.0))) * KEY_SNAP_ULPS
-        up = upper - t <= limit
-        down = t - lower <= limit
+        up = t >= self.base_snap_hi[keys]  # within the next key's window: that key
+        down = t <= self.base_snap_lo[keys]
         if up.any():
             keys = np.where(up, self.base_next[keys], keys)
-            lower = np.where(up, upper, lower)
             down |= up
         if down.any():
-            t = np.where(down, lower, t)
+            t = np.where(down, self.base_key_times[keys], t)
         return t, keys
 
     def evaluate(self, local_times: np.ndarray, cache_key=None) -> np.ndarray:
@@ -354,6 +359,78 @@ class _KeyTable:
         lerped = np.ascontiguousarray(value.transpose(2, 1, 0))  # (4, 2J, B)
         return lerped[:3, :j], np.ascontiguousarray(rotation.transpose(1, 2, 0)), lerped[:3, j:]
 
+    def components32(self, local_times: np.ndarray, order: np.ndarray, cache_key=None):
+        """float32 ``(translations (3, J, B), rotations (4, J, B), scales (3, J, B))``, bones in ``order``, or None.
+
+        The crowd's float32 path (see :func:`.pose.sample_palette`): only when one time base animates every channel
+        (as :meth:`evaluate_components`). Keys and interpolation weights come from float64 times (the same key
+        search and forward cache as the float64 path); the values, slerp and normalisation are float32.
+        """
+        group = self.whole
+        if group is None:
+            return None
+        tables = self._tables32(group, order)
+        t, base_key = self.base_keys(local_times, cache_key)
+        alpha = ((t - self.base_key_times[base_key]) * self.base_inv_dt[base_key]).astype(np.float32)  # (B, 1)
+        key = base_key[:, group["base"]] - group["base_first"]
+        a_lerp = a_rot = alpha[:, 0]  # (B,): broadcasts along the planes' last axis
+        if tables["modes"] is not None:
+            a_lerp, a_rot = _mode_alpha(a_rot, tables["modes"])
+        values = tables["lerp_delta"].take(key, axis=2)  # (6, J, B): translations x y z, scales x y z
+        values *= a_lerp
+        values += tables["lerp_values"].take(key, axis=2)
+        q0 = tables["rot_values"].take(key, axis=2)  # (4, J, B)
+        q1 = tables["rot_next"].take(key, axis=2)
+        theta = tables["rot_theta"].take(key, axis=1)  # (J, B)
+        inv_sin = tables["rot_inv_sin"].take(key, axis=1)
+        wa = np.multiply(np.subtract(np.float32(1.0), a_rot), theta)
+        np.sin(wa, out=wa)
+        wa *= inv_sin
+        wb = np.multiply(a_rot, theta, out=theta)
+        np.sin(wb, out=wb)
+        wb *= inv_sin
+        q0 *= wa
+        q1 *= wb
+        q0 += q1
+        norm = np.einsum("cjb,cjb->jb", q0, q0)
+        np.sqrt(norm, out=norm)
+        q0 /= norm
+        return values[:3], q0, values[3:]
+
+    def _tables32(self, group: dict, order: np.ndarray) -> dict:
+        """float32 key tables of the whole-take group, (C, J, K) (keys last: a gather yields planes), bones in
+        ``order`` (cached)."""
+        cache = group.setdefault("f32", {})
+        tag = order.tobytes()
+        tables = cache.get(tag)
+        if tables is not None:
+            return tables
+        j = self.rotation_slots
+        f32 = np.float32
+
+        def lerp_table(array: np.ndarray) -> np.ndarray:  # (K, 2J, 4) -> (6, J, K)
+            both = np.concatenate([array[:, :j, :3], array[:, j:, :3]], axis=2)  # (K, J, 6)
+            return np.ascontiguousarray(both[:, order].transpose(2, 1, 0), dtype=f32)
+
+        modes = np.zeros(3 * j, dtype=np.int8)  # slots: rotations, translations, scales (group member order)
+        modes[group["rot"][group["rot_step"]]] = 1
+        modes[group["rot"][group["rot_nearest"]]] = 2
+        modes[group["lerp"][group["lerp_step"]]] = 1
+        modes[group["lerp"][group["lerp_nearest"]]] = 2
+        per_bone = modes.reshape(3, j)[:, order]
+        # equal keys' slerp angle (1e-150) underflows float32: any angle this small gives the same weights
+        theta = np.maximum(np.ascontiguousarray(group["rot_theta"][:, order]), _TINY_ANGLE_32)
+        tables = {
+            "lerp_values": lerp_table(group["lerp_values"]), "lerp_delta": lerp_table(group["lerp_delta"]),
+            "rot_values": np.ascontiguousarray(group["rot_values"][:, :, order].transpose(1, 2, 0), dtype=f32),
+            "rot_next": np.ascontiguousarray(group["rot_next"][:, :, order].transpose(1, 2, 0), dtype=f32),
+            "rot_theta": np.ascontiguousarray(theta.T, dtype=f32),
+            "rot_inv_sin": np.ascontiguousarray((1.0 / np.sin(theta)).T, dtype=f32),
+            "modes": per_bone if per_bone.any() else None,
+        }
+        cache[tag] = tables
+        return tables
+
     def _cubic(self, out: np.ndarray, keys: np.ndarray, alpha: np.ndarray) -> None:
         """glTF's cubic Hermite spline for the CUBICSPLINE slots (rotations normalised)."""
         c = self.cubic
@@ -369,6 +446,15 @@ class _KeyTable:
         if rotation.any():
             hermite[:, rotation] = quat_normalize(hermite[:, rotation])
         out[:, c] = hermite
+
+
+def _mode_alpha(alpha: np.ndarray, modes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-slot float32 weights for the lerp (6, J, B) and slerp (J, B) planes of a group with STEP (1) and
+    NEAREST (2) slots; ``modes`` is (3, J): rotations, translations, scales per bone; ``alpha`` is (B,)."""
+    nearest = (alpha >= 0.5).astype(np.float32)
+    mode = modes[:, :, None]
+    a = np.where(mode == 1, np.float32(0.0), np.where(mode == 2, nearest, alpha))  # (3, J, B)
+    return np.repeat(a[1:], 3, axis=0), a[0]
 
 
 def _as_slice(indices: np.ndarray) -> slice | None:

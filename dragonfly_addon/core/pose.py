@@ -42,10 +42,10 @@ def _jump_plan(skeleton: Skeleton) -> list[np.ndarray]:
 
 
 _IDENTITY = np.eye(4)
-#: bones per chunk when a large batch goes level by level: a chunk's matrices stay in the L2 cache
-CHUNK_BONES = 4096
+#: bones per chunk when a large batch goes level by level: a chunk's matrices (2 MB) stay in the L2 cache (per core)
+CHUNK_BONES = 16384
 #: from this many chunks on, chunks run on the worker threads of :mod:`.skinning`
-THREAD_MIN_CHUNKS = 4
+THREAD_MIN_CHUNKS = 2
 
 
 def to_root(local, skeleton: Skeleton) -> np.ndarray:
@@ -155,18 +155,36 @@ def _chunked(chunk, count: int, skeleton: Skeleton, inverse_bind: np.ndarray | N
         else:
             np.matmul(bone_major.swapaxes(0, 1), inverse_bind, out=out[c0:c1])
 
-    starts = list(range(0, count, step))
-    from .skinning import run_shared, thread_count  # the shared worker pool (numpy releases the GIL here)
+    starts = range(0, count, step)
+    if len(starts) >= THREAD_MIN_CHUNKS:
+        _pull_chunks(run, starts)
+    else:
+        for c0 in starts:
+            run(c0)
+    return out
 
-    def run_all(share) -> None:
-        for c0 in share:
+
+def _pull_chunks(run, starts) -> None:
+    """``run(c0)`` for every chunk start, on the calling thread and the shared pool's workers (numpy releases the
+    GIL), each pulling the next chunk when done: on a busy machine a worker that gets no CPU takes fewer chunks,
+    instead of the call waiting for a fixed share. Every chunk's arithmetic is the same whichever thread runs it."""
+    from .skinning import thread_count, thread_pool
+
+    pending = iter(starts)
+    lock = threading.Lock()
+
+    def pull() -> None:
+        while True:
+            with lock:
+                c0 = next(pending, None)
+            if c0 is None:
+                return
             run(c0)
 
-    if len(starts) >= THREAD_MIN_CHUNKS and thread_count() > 1:
-        run_shared(run_all, starts, thread_count())
-    else:
-        run_all(starts)
-    return out
+    futures = [thread_pool().submit(pull) for _ in range(min(thread_count(), len(starts)) - 1)]
+    pull()
+    for future in futures:
+        future.result()
 
 
 def sample_palette(take, skeleton: Skeleton, times, dtype=np.float64) -> np.ndarray:
@@ -260,26 +278,11 @@ def _palette32(compiled, flat: np.ndarray, skeleton: Skeleton) -> np.ndarray:
     count = len(flat)
     out = np.empty((count, j, 4, 4), dtype=np.float32)
     step = CHUNK_CHARACTERS_32
-    starts = iter(range(0, count, step))
-    lock = threading.Lock()
+    def run(c0: int) -> None:
+        c1 = min(count, c0 + step)
+        _palette32_chunk(compiled, flat[c0:c1], skeleton, out[c0:c1], cache_key=("f32", count, c0))
 
-    def run_chunks() -> None:
-        # work sharing by pulling chunks: on a busy machine a worker that gets no CPU takes fewer chunks
-        while True:
-            with lock:
-                c0 = next(starts, None)
-            if c0 is None:
-                return
-            c1 = min(count, c0 + step)
-            _palette32_chunk(compiled, flat[c0:c1], skeleton, out[c0:c1], cache_key=("f32", count, c0))
-
-    from .skinning import thread_count, thread_pool
-
-    workers = min(thread_count(), -(-count // step)) - 1
-    futures = [thread_pool().submit(run_chunks) for _ in range(workers)]
-    run_chunks()
-    for future in futures:
-        future.result()
+    _pull_chunks(run, range(0, count, step))
     return out
 
 

@@ -153,6 +153,7 @@ class _KeyTable:
         self._build_groups(slots)
         self._cache_lock = threading.Lock()
         self._cache: dict[int, np.ndarray] = {}
+        self._bases_cache: dict[int, np.ndarray] = {}
 
     def _build_groups(self, slots: int) -> None:
         """Frame-major copies for the big time bases: one contiguous row of every slot's values per key.
@@ -229,19 +230,27 @@ class _KeyTable:
             # fast path: every time strictly inside its cached interval and clear of both keys' snap windows
             if ((self.base_snap_lo[cached] < t) & (t < self.base_snap_hi[cached])).all():
                 return t, cached
-            ok = (self.base_key_times[cached] <= t) & (t < self.base_t_hi[cached])
-            if ok.all():
-                return self._snap(t, cached)
-            keys = cached.copy()
-            miss = np.flatnonzero(~ok.reshape(-1))
-            keys.reshape(-1)[miss] = self._search(t.reshape(-1)[miss], miss % self.base_count)
+            # forward playback: a time past its interval's end most often lies in the next interval
+            keys = cached + (t >= self.base_t_hi[cached])  # (the last key's interval never ends)
+            if not ((self.base_key_times[keys] <= t) & (t < self.base_t_hi[keys])).all():
+                keys = self._search(t.reshape(-1), self._bases(batch)).reshape(t.shape)
         else:
-            keys = self._search(t.reshape(-1), np.tile(np.arange(self.base_count), batch)).reshape(t.shape)
+            keys = self._search(t.reshape(-1), self._bases(batch)).reshape(t.shape)
         with self._cache_lock:
             if len(self._cache) > 64:
                 self._cache.clear()
             self._cache[slot] = keys
         return self._snap(t, keys)
+
+    def _bases(self, batch: int) -> np.ndarray:
+        """The time base of each flat (batch, base) entry."""
+        bases = self._bases_cache.get(batch)
+        if bases is None:
+            bases = np.tile(np.arange(self.base_count), batch)
+            if len(self._bases_cache) > 16:
+                self._bases_cache.clear()
+            self._bases_cache[batch] = bases
+        return bases
 
     def _search(self, t: np.ndarray, base: np.ndarray) -> np.ndarray:
         """The last key of ``base`` whose time is <= ``t`` (flat arrays; ``t`` already clipped to the base)."""

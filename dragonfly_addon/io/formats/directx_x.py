@@ -291,101 +291,130 @@ class _Cursor:
             raise self.error(self.position, f"{self.remaining} numbers left over (a count does not match the data)")
 
 
+class _TreeBuilder:
+    """The brace structure both tokenizers share: pending names, ``{ Name }`` references, skipped templates.
+
+    ``fold_template_case``: the text tokenizer skips ``Template``/``TEMPLATE`` declarations too; the binary one
+    only the lower-case keyword (its template token, or a name spelled exactly ``template``).
+    """
+
+    __slots__ = ("fold_template_case", "pending", "reference", "reference_pos", "root", "skip", "stack")
+
+    def __init__(self, start: int, fold_template_case: bool):
+        self.root = _Object("", "file", None, start)
+        self.stack = [self.root]
+        self.pending: list[tuple[str, int]] = []
+        self.reference: list[str] | None = None
+        self.reference_pos = 0
+        self.skip = 0  # depth inside a template declaration
+        self.fold_template_case = fold_template_case
+
+    def name(self, ctx: _Context, value: str, at: int) -> None:
+        if self.reference is not None:
+            self.reference.append(value)
+            return
+        pending = self.pending
+        pending.append((value, at))
+        if len(pending) > 2:
+            raise ctx.error(at, f"unexpected name {value!r} after {' '.join(p[0] for p in pending[:-1])!r}")
+
+    def open(self, ctx: _Context, at: int) -> None:
+        if self.skip:
+            self.skip += 1
+        elif self.pending:
+            pending = self.pending
+            display, obj_pos = pending[0]
+            name = pending[1][0] if len(pending) > 1 else None
+            self.pending = []
+            if (display.lower() if self.fold_template_case else display) == "template":
+                self.skip = 1
+                return
+            obj = _Object(display.lower(), display, name, obj_pos)
+            self.stack[-1].items.append(obj)
+            self.stack.append(obj)
+        elif self.reference is not None:
+            raise ctx.error(at, "'{' inside a reference { Name }")
+        elif len(self.stack) == 1:
+            raise ctx.error(at, "'{' without an object name")
+        else:
+            self.reference, self.reference_pos = [], at
+
+    def close(self, ctx: _Context, at: int) -> None:
+        if self.skip:
+            self.skip -= 1
+        elif self.reference is not None:
+            reference = self.reference
+            if len(reference) > 1:
+                raise ctx.error(self.reference_pos, f"reference names several objects: {' '.join(reference)}")
+            if reference:
+                self.stack[-1].items.append(("ref", reference[0], self.reference_pos))
+            self.reference = None
+        elif self.pending:
+            raise ctx.error(self.pending[-1][1], f"{self.pending[-1][0]!r} is not followed by '{{'")
+        elif len(self.stack) == 1:
+            raise ctx.error(at, "unbalanced braces: '}' without a matching '{'")
+        else:
+            self.stack.pop()
+
+    def finish(self, ctx: _Context, end: int) -> _Object:
+        if self.skip:
+            raise ctx.error(end, "unbalanced braces: a template declaration is never closed")
+        if self.reference is not None:
+            raise ctx.error(self.reference_pos, "unbalanced braces: reference '{' is never closed")
+        if self.pending:
+            raise ctx.error(self.pending[-1][1], f"{self.pending[-1][0]!r} is not followed by '{{'")
+        if len(self.stack) > 1:
+            raise ctx.error(self.stack[-1].pos, f"unbalanced braces: {self.stack[-1].label()} is never closed")
+        return self.root
+
+
 def _parse_tree(ctx: _Context, start: int) -> _Object:
     """Structure tokens -> object tree; the text between tokens is kept as spans of numbers."""
     text = ctx.text
-    root = _Object("", "file", None, start)
-    stack = [root]
-    pending: list[tuple[str, int]] = []
-    reference: list[str] | None = None
-    reference_pos = 0
-    skip = 0  # depth inside a template declaration
+    tree = _TreeBuilder(start, fold_template_case=True)
     last = start
 
     def data(begin: int, end: int) -> None:
         found = _DATA_RE.search(text, begin, end)
-        if found is None or skip:
+        if found is None or tree.skip:
             return
-        if reference is not None:
+        if tree.reference is not None:
             raise ctx.error(found.start(), "unexpected data inside a reference { Name }")
+        pending = tree.pending
         if pending:
             raise ctx.error(pending[-1][1], f"unexpected {pending[-1][0]!r}: not a number, and no '{{' follows it")
-        if len(stack) == 1:
+        if len(tree.stack) == 1:
             raise ctx.error(found.start(), f"data outside any object: {text[found.start():found.start() + 20]!r}")
-        stack[-1].items.append(("num", begin, end))
+        tree.stack[-1].items.append(("num", begin, end))
 
     for m in _TOKEN_RE.finditer(text, start):
         kind = m.lastgroup
-        if m.start() > last and not skip:  # text no token matches: not a number, name, string or brace
+        if m.start() > last and not tree.skip:  # text no token matches: not a number, name, string or brace
             raise ctx.error(last, f"expected a number, found {text[last:m.start() + 1].split()[0][:40]!r}")
         last = m.end()
         if kind == "data":
             data(m.start(), m.end())
             continue
-        if kind == "comment" or (skip and kind not in ("open", "close")):
+        if kind == "comment" or (tree.skip and kind not in ("open", "close")):
             continue
         if kind == "name":
-            if reference is not None:
-                reference.append(m.group(0))
-            else:
-                pending.append((m.group(0), m.start()))
-                if len(pending) > 2:
-                    raise ctx.error(m.start(), f"unexpected name {m.group(0)!r} after "
-                                               f"{' '.join(p[0] for p in pending[:-1])!r}")
+            tree.name(ctx, m.group(0), m.start())
         elif kind == "guid":
-            if pending:
-                raise ctx.error(m.start(), f"unexpected {m.group(0)} after {pending[-1][0]!r}")
+            if tree.pending:
+                raise ctx.error(m.start(), f"unexpected {m.group(0)} after {tree.pending[-1][0]!r}")
         elif kind == "string":
-            if reference is not None or pending:
+            if tree.reference is not None or tree.pending:
                 raise ctx.error(m.start(), f"unexpected string {m.group(0)[:40]}")
-            if len(stack) == 1:
+            if len(tree.stack) == 1:
                 raise ctx.error(m.start(), "string outside any object")
-            stack[-1].items.append(("str", m.group(0)[1:-1], m.start()))
+            tree.stack[-1].items.append(("str", m.group(0)[1:-1], m.start()))
         elif kind == "open":
-            if skip:
-                skip += 1
-            elif pending:
-                display, pos = pending[0]
-                name = pending[1][0] if len(pending) > 1 else None
-                pending = []
-                if display.lower() == "template":
-                    skip = 1
-                    continue
-                obj = _Object(display.lower(), display, name, pos)
-                stack[-1].items.append(obj)
-                stack.append(obj)
-            elif reference is not None:
-                raise ctx.error(m.start(), "'{' inside a reference { Name }")
-            else:
-                if len(stack) == 1:
-                    raise ctx.error(m.start(), "'{' without an object name")
-                reference, reference_pos = [], m.start()
+            tree.open(ctx, m.start())
         else:  # close
-            if skip:
-                skip -= 1
-            elif reference is not None:
-                if len(reference) > 1:
-                    raise ctx.error(reference_pos, f"reference names several objects: {' '.join(reference)}")
-                if reference:
-                    stack[-1].items.append(("ref", reference[0], reference_pos))
-                reference = None
-            elif pending:
-                raise ctx.error(pending[-1][1], f"{pending[-1][0]!r} is not followed by '{{'")
-            elif len(stack) == 1:
-                raise ctx.error(m.start(), "unbalanced braces: '}' without a matching '{'")
-            else:
-                stack.pop()
-    if last < len(text) and not skip:
+            tree.close(ctx, m.start())
+    if last < len(text) and not tree.skip:
         raise ctx.error(last, f"expected a number, found {text[last:].split()[0][:40]!r}")
-    if skip:
-        raise ctx.error(len(text), "unbalanced braces: a template declaration is never closed")
-    if reference is not None:
-        raise ctx.error(reference_pos, "unbalanced braces: reference '{' is never closed")
-    if pending:
-        raise ctx.error(pending[-1][1], f"{pending[-1][0]!r} is not followed by '{{'")
-    if len(stack) > 1:
-        raise ctx.error(stack[-1].pos, f"unbalanced braces: {stack[-1].label()} is never closed")
-    return root
+    return tree.finish(ctx, len(text))
 
 
 # Binary .x: a stream of little-endian WORD token codes (DirectX's "binary format"), numbers in lists
@@ -400,12 +429,7 @@ _BIN_KEYWORD_CODES = frozenset(_BIN_KEYWORDS.values())
 def _parse_binary_tree(ctx: _Context, body: bytes, float_size: int) -> _Object:
     """Binary tokens -> the same object tree the text tokenizer builds (numbers as arrays, byte offsets)."""
     base, n, pos = 16, len(body), 0
-    root = _Object("", "file", None, base)
-    stack = [root]
-    pending: list[tuple[str, int]] = []
-    reference: list[str] | None = None
-    reference_pos = 0
-    skip = 0
+    tree = _TreeBuilder(base, fold_template_case=False)
 
     def need(count: int, what: str) -> None:
         if pos + count > n:
@@ -416,13 +440,13 @@ def _parse_binary_tree(ctx: _Context, body: bytes, float_size: int) -> _Object:
         return int.from_bytes(body[pos:pos + 4], "little")
 
     def numbers(kind: str, start: int, count: int, at: int) -> None:
-        if skip:
+        if tree.skip:
             return
-        if reference is not None or pending or len(stack) == 1:
-            where = ("inside a reference { Name }" if reference is not None else
-                     f"after {pending[-1][0]!r}" if pending else "outside any object")
+        if tree.reference is not None or tree.pending or len(tree.stack) == 1:
+            where = ("inside a reference { Name }" if tree.reference is not None else
+                     f"after {tree.pending[-1][0]!r}" if tree.pending else "outside any object")
             raise ctx.error(at, f"unexpected numbers {where}")
-        stack[-1].items.append(("bin", kind, start, count, at))  # read later, per object, in one gather
+        tree.stack[-1].items.append(("bin", kind, start, count, at))  # read later, per object, in one gather
 
     while pos < n:
         at = base + pos
@@ -437,18 +461,14 @@ def _parse_binary_tree(ctx: _Context, body: bytes, float_size: int) -> _Object:
             pos += length
             if token == _BIN_STRING and pos + 2 <= n and body[pos:pos + 2] in (b"\x13\x00", b"\x14\x00"):
                 pos += 2  # the string's terminator token
-            if skip:
+            if tree.skip:
                 continue
             if token == _BIN_STRING:
-                if reference is not None or pending or len(stack) == 1:
+                if tree.reference is not None or tree.pending or len(tree.stack) == 1:
                     raise ctx.error(at, f"unexpected string {value[:40]!r}")
-                stack[-1].items.append(("str", value, at))
-            elif reference is not None:
-                reference.append(value)
+                tree.stack[-1].items.append(("str", value, at))
             else:
-                pending.append((value, at))
-                if len(pending) > 2:
-                    raise ctx.error(at, f"unexpected name {value!r} after {' '.join(p[0] for p in pending[:-1])!r}")
+                tree.name(ctx, value, at)
         elif token == _BIN_INTEGER:
             need(4, "an integer")
             numbers("i", pos, 1, at)
@@ -456,8 +476,8 @@ def _parse_binary_tree(ctx: _Context, body: bytes, float_size: int) -> _Object:
         elif token == _BIN_GUID:
             need(16, "a GUID")
             pos += 16
-            if pending and not skip:
-                raise ctx.error(at, f"unexpected GUID after {pending[-1][0]!r}")
+            if tree.pending and not tree.skip:
+                raise ctx.error(at, f"unexpected GUID after {tree.pending[-1][0]!r}")
         elif token in (_BIN_INTEGER_LIST, _BIN_FLOAT_LIST):
             count = u32()
             pos += 4
@@ -466,56 +486,18 @@ def _parse_binary_tree(ctx: _Context, body: bytes, float_size: int) -> _Object:
             numbers("i" if token == _BIN_INTEGER_LIST else "f", pos, count, at)
             pos += count * width
         elif token == _BIN_OPEN:
-            if skip:
-                skip += 1
-            elif pending:
-                display, obj_pos = pending[0]
-                name = pending[1][0] if len(pending) > 1 else None
-                pending = []
-                if display == "template":
-                    skip = 1
-                    continue
-                obj = _Object(display.lower(), display, name, obj_pos)
-                stack[-1].items.append(obj)
-                stack.append(obj)
-            elif reference is not None:
-                raise ctx.error(at, "'{' inside a reference { Name }")
-            elif len(stack) == 1:
-                raise ctx.error(at, "'{' without an object name")
-            else:
-                reference, reference_pos = [], at
+            tree.open(ctx, at)
         elif token == _BIN_CLOSE:
-            if skip:
-                skip -= 1
-            elif reference is not None:
-                if len(reference) > 1:
-                    raise ctx.error(reference_pos, f"reference names several objects: {' '.join(reference)}")
-                if reference:
-                    stack[-1].items.append(("ref", reference[0], reference_pos))
-                reference = None
-            elif pending:
-                raise ctx.error(pending[-1][1], f"{pending[-1][0]!r} is not followed by '{{'")
-            elif len(stack) == 1:
-                raise ctx.error(at, "unbalanced braces: '}' without a matching '{'")
-            else:
-                stack.pop()
+            tree.close(ctx, at)
         elif token == _BIN_TEMPLATE:
-            if not skip:
-                pending.append(("template", at))
+            if not tree.skip:
+                tree.pending.append(("template", at))
         elif token in _BIN_PUNCTUATION or token in _BIN_KEYWORD_CODES:
-            if not skip and token in _BIN_KEYWORD_CODES:
+            if not tree.skip and token in _BIN_KEYWORD_CODES:
                 raise ctx.error(at, f"type keyword token {token} outside a template declaration")
         else:
             raise ctx.error(at, f"unknown binary token {token}")
-    if skip:
-        raise ctx.error(base + n, "unbalanced braces: a template declaration is never closed")
-    if reference is not None:
-        raise ctx.error(reference_pos, "unbalanced braces: reference '{' is never closed")
-    if pending:
-        raise ctx.error(pending[-1][1], f"{pending[-1][0]!r} is not followed by '{{'")
-    if len(stack) > 1:
-        raise ctx.error(stack[-1].pos, f"unbalanced braces: {stack[-1].label()} is never closed")
-    return root
+    return tree.finish(ctx, base + n)
 
 
 # ----------------------------------------------------------------------------------------------------------------

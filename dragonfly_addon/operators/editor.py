@@ -202,73 +202,80 @@ def ray_from_region(region, rv3d, coord) -> tuple[tuple, tuple]:
     return tuple(origin), tuple(direction)
 
 
-class DRAGONFLY_OT_rotate_bone(_EditOperator, bpy.types.Operator):
+class _AtKeyOperator(_EditOperator):
+    """Mixin: an edit at one key-frame of a take (the inputs ``take`` and ``time``, first and in that order)."""
+
+    take: _take_prop()
+    time: _time_prop()
+
+
+class _BoneAtKeyOperator(_AtKeyOperator):
+    """Mixin: an edit of one bone at one key-frame (``bone`` follows ``take`` and ``time``)."""
+
+    bone: _bone_prop()
+
+
+class _TransformBoneOperator(_BoneAtKeyOperator):
+    """Mixin: set or compose one delta component.
+
+    A subclass names the component (``_kind``) and its vector property, and declares that property and then
+    ``relative`` itself: Blender lists a mixin's properties first, and this keeps each operator's order.
+    """
+
+    _kind = ""  # "rotate" | "scale" | "translate", as :func:`.editor_state.transform_bone` takes it
+    _value_property = ""
+
+    def work(self, context, obj):
+        return state.transform_bone(context, obj, self._kind, tuple(getattr(self, self._value_property)),
+                                    take=self.take, bone=self.bone, time=self.time, relative=self.relative)
+
+
+class DRAGONFLY_OT_rotate_bone(_TransformBoneOperator, bpy.types.Operator):
     """Set the delta rotation (Euler XYZ, from the original) of a bone at a key-frame"""
 
     bl_idname = "dragonfly.rotate_bone"
     bl_label = "Rotate Bone"
     bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+    _kind, _value_property = "rotate", "rotation"
 
-    take: _take_prop()
-    time: _time_prop()
-    bone: _bone_prop()
     rotation: FloatVectorProperty(name="Rotation", size=3, subtype="EULER", unit="ROTATION",
                                   description="Euler XYZ rotation in radians (bone space, after the original)")
     relative: _relative_prop()
 
-    def work(self, context, obj):
-        return state.transform_bone(context, obj, "rotate", tuple(self.rotation), take=self.take, bone=self.bone,
-                                    time=self.time, relative=self.relative)
 
-
-class DRAGONFLY_OT_scale_bone(_EditOperator, bpy.types.Operator):
+class DRAGONFLY_OT_scale_bone(_TransformBoneOperator, bpy.types.Operator):
     """Set the delta scale (multiplying the original) of a bone at a key-frame"""
 
     bl_idname = "dragonfly.scale_bone"
     bl_label = "Scale Bone"
     bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+    _kind, _value_property = "scale", "scale"
 
-    take: _take_prop()
-    time: _time_prop()
-    bone: _bone_prop()
     scale: FloatVectorProperty(name="Scale", size=3, subtype="XYZ", default=(1.0, 1.0, 1.0),
                                description="Scale factors (bone space, multiplying the original)")
     relative: _relative_prop()
 
-    def work(self, context, obj):
-        return state.transform_bone(context, obj, "scale", tuple(self.scale), take=self.take, bone=self.bone,
-                                    time=self.time, relative=self.relative)
 
-
-class DRAGONFLY_OT_translate_bone(_EditOperator, bpy.types.Operator):
+class DRAGONFLY_OT_translate_bone(_TransformBoneOperator, bpy.types.Operator):
     """Set the delta translation (added to the original, parent space) of a bone at a key-frame"""
 
     bl_idname = "dragonfly.translate_bone"
     bl_label = "Translate Bone"
     bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+    _kind, _value_property = "translate", "translation"
 
-    take: _take_prop()
-    time: _time_prop()
-    bone: _bone_prop()
     translation: FloatVectorProperty(name="Translation", size=3, subtype="TRANSLATION", unit="LENGTH",
                                      description="Offset added to the original translation")
     relative: _relative_prop()
 
-    def work(self, context, obj):
-        return state.transform_bone(context, obj, "translate", tuple(self.translation), take=self.take,
-                                    bone=self.bone, time=self.time, relative=self.relative)
 
-
-class DRAGONFLY_OT_reset_bone(_EditOperator, bpy.types.Operator):
+class DRAGONFLY_OT_reset_bone(_BoneAtKeyOperator, bpy.types.Operator):
     """Reset a bone to its original pose at a key-frame (or at every key-frame)"""
 
     bl_idname = "dragonfly.reset_bone"
     bl_label = "Reset Bone"
     bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
 
-    take: _take_prop()
-    time: _time_prop()
-    bone: _bone_prop()
     all_keys: BoolProperty(name="All Key-frames", default=False, description="Reset at every key-frame of the take")
 
     def work(self, context, obj):
@@ -276,30 +283,24 @@ class DRAGONFLY_OT_reset_bone(_EditOperator, bpy.types.Operator):
                                 all_keys=self.all_keys)
 
 
-class DRAGONFLY_OT_add_keyframe(_EditOperator, bpy.types.Operator):
+class DRAGONFLY_OT_add_keyframe(_AtKeyOperator, bpy.types.Operator):
     """Add a key-frame to a take: a copy of the pose at that time"""
 
     bl_idname = "dragonfly.add_keyframe"
     bl_label = "Add Key-frame"
     bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
 
-    take: _take_prop()
-    time: _time_prop()
-
     def work(self, context, obj):
         at = state.add_keyframe(context, obj, take=self.take, time=self.time)
         return f"added a key-frame at t={at:.4g}s"
 
 
-class DRAGONFLY_OT_delete_keyframe(_EditOperator, bpy.types.Operator):
+class DRAGONFLY_OT_delete_keyframe(_AtKeyOperator, bpy.types.Operator):
     """Delete a key-frame of a take (a take keeps at least one)"""
 
     bl_idname = "dragonfly.delete_keyframe"
     bl_label = "Delete Key-frame"
     bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
-
-    take: _take_prop()
-    time: _time_prop()
 
     def work(self, context, obj):
         at = state.delete_keyframe(context, obj, take=self.take, time=self.time)

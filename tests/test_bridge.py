@@ -249,7 +249,9 @@ def test_import_refuses_unknown_and_corrupt_files(clean_blender, tmp_path):
 def test_core_to_scene_plays_like_the_core(clean_blender, rest_scale):
     context = clean_blender
     model = _core_model(rest_scale)
-    armature = core_to_scene.model_to_scene(context, model)
+    # parity between keys needs Blender's lerp of quaternion keys within 1e-7 rad of the core's slerp (the default,
+    # core_to_scene.SLERP_TOLERANCE, is 1e-4 rad: test_default_slerp_tolerance_bounds_playback)
+    armature = core_to_scene.model_to_scene(context, model, slerp_tolerance=1e-7)
     anim = armature.animation_data
     assert anim.action.name == "walk" and anim.action_slot is not None
     assert bpy.data.actions["idle"].use_fake_user
@@ -470,3 +472,120 @@ def test_actions_of_another_armature_are_not_taken(clean_blender):
     curve.keyframe_points.insert(1, 0.5)
     model, _ = armature_to_model(first)
     assert "Spare" in [t.name for t in model.takes]
+
+
+# --- what a .dfly shows in Blender: its own keys, its loop mode and framing ------------------------------------
+
+def _wide_swing_model(loop=None, start=0.0, duration=None, metadata=None):
+    """``_core_model`` with a take whose LINEAR rotation segments are 80 degrees (Blender's lerp is far off slerp)."""
+    from dragonfly_addon.core import LoopMode
+    from dragonfly_addon.core.transforms import quat_multiply
+
+    model = _core_model()
+    times = np.linspace(0.0, 2.0, 9)
+    angle = 1.4 * np.sin(np.pi * times)  # up to 80 degrees between keys
+    swing = np.stack([np.sin(angle / 2), np.zeros_like(angle), np.zeros_like(angle), np.cos(angle / 2)], axis=1)
+    spine = model.skeleton.index("spine")
+    rotation = quat_multiply(model.skeleton.rest_rotations[spine], swing)
+    take = Take("swing", [Track("spine", rotation=Channel(times, rotation, Interpolation.LINEAR)),
+                          Track("arm", rotation=Channel(times, rotation[::-1], Interpolation.NEAREST))],
+                start=start, duration=duration, loop=loop if loop is not None else LoopMode.CLAMP,
+                metadata=metadata or {})
+    return AnimatedModel(model.skeleton, model.geometry, model.materials, [take], name="swing")
+
+
+def _key_points(action):
+    bag = action.layers[0].strips[0].channelbag(action.slots[0])
+    return sum(len(c.keyframe_points) for c in bag.fcurves)
+
+
+def test_default_slerp_tolerance_bounds_playback(clean_blender):
+    """Default densification (1e-4 rad) adds far fewer keys than 1e-7 rad, and Blender plays within its bound."""
+    context = clean_blender
+    model = _wide_swing_model()
+    counts = {}
+    for tolerance in (None, core_to_scene.SLERP_TOLERANCE, 1e-7):
+        context = reset_blender()
+        armature = core_to_scene.model_to_scene(context, model, slerp_tolerance=tolerance)
+        counts[tolerance] = _key_points(armature.animation_data.action)
+    assert counts[None] < counts[core_to_scene.SLERP_TOLERANCE] < counts[1e-7] / 2
+    take = model.takes[0]
+    worst = 0.0
+    for frame in (3.0, 4.5, 9.0, 16.5, 25.0, 31.0, 44.0):  # keys every 6 frames: mostly between keys
+        whole = int(np.floor(frame))
+        context.scene.frame_set(whole, subframe=frame - whole)
+        pose = to_root(sample(take, model.skeleton, frame / 24), model.skeleton)
+        for bone, name in enumerate(model.skeleton.names):
+            matrix = np.array(armature.pose.bones[name].matrix)
+            rotation = matrix[:3, :3] / np.linalg.norm(matrix[:3, :3], axis=0)
+            core = pose[bone, :3, :3] / np.linalg.norm(pose[bone, :3, :3], axis=0)
+            cos = np.clip((np.trace(rotation.T @ core) - 1) / 2, -1.0, 1.0)
+            worst = max(worst, float(np.arccos(cos)))
+    assert worst <= 1.5 * core_to_scene.SLERP_TOLERANCE, worst  # one animated bone per chain; float32 keys
+
+
+def test_round_trip_returns_the_takes_own_keys(clean_blender):
+    """core -> scene -> core gives the take's keys back: same times, LINEAR stays LINEAR, NEAREST stays NEAREST."""
+    context = clean_blender
+    model = _wide_swing_model()
+    armature = core_to_scene.model_to_scene(context, model)
+    action = armature.animation_data.action
+    assert _key_points(action) > 8 * 4  # densified for Blender's playback
+    back, _ = armature_to_model(armature, include_geometry=False)
+    take, got = model.takes[0], back.takes[0]
+    for bone in ("spine", "arm"):
+        original, read = take.track(bone).rotation, got.track(bone).rotation
+        assert read.interpolation == original.interpolation
+        assert np.allclose(read.times, original.times, rtol=0, atol=1e-12)
+        assert np.abs(np.abs(np.einsum("ki,ki->k", read.values, original.values)) - 1).max() < 1e-6
+    # identical keys: the same poses everywhere, not only at the keys
+    assert _pose_error(model, take, back, got, np.linspace(-0.2, 2.3, 101)) <= 1e-6
+    # a channel edited in Blender is read from its curves (the record no longer matches)
+    curve = action.layers[0].strips[0].channelbag(action.slots[0]).fcurves.find(
+        'pose.bones["spine"].rotation_quaternion', index=1)
+    curve.keyframe_points[3].co.y += 0.05
+    curve.update()
+    edited, _ = armature_to_model(armature, include_geometry=False)
+    assert len(edited.takes[0].track("spine").rotation.times) > len(take.track("spine").rotation.times)
+
+
+@pytest.mark.parametrize("loop", ["CLAMP", "REPEAT", "PING_PONG"])
+def test_loop_mode_and_framing_survive_blender_and_a_saved_blend(clean_blender, tmp_path, loop):
+    from dragonfly_addon.core import LoopMode
+
+    context = clean_blender
+    metadata = {"author": "test", "beats": [1, 2, 3], "nested": {"fps": 30}}
+    model = _wide_swing_model(LoopMode[loop], start=0.25, duration=2.5, metadata=metadata)
+    armature = core_to_scene.model_to_scene(context, model)
+    action = armature.animation_data.action
+    assert action.use_cyclic == (loop == "REPEAT") and action["dragonfly_loop"] == loop
+    path = tmp_path / "saved.blend"
+    name = armature.name
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    back, _ = armature_to_model(bpy.data.objects[name], include_geometry=False)
+    take = back.takes[0]
+    assert take.loop == LoopMode[loop]
+    assert take.start == 0.25 and take.duration == 2.5
+    assert take.metadata == metadata
+    original = model.takes[0]
+    assert _pose_error(model, original, back, take, np.linspace(-1.0, 6.0, 71)) <= 1e-6  # loops past the end too
+
+
+def test_blender_settings_changed_after_import_win(clean_blender):
+    """A user who makes the action cyclic (or changes its frame range) in Blender gets that, not the record."""
+    from dragonfly_addon.core import LoopMode
+
+    context = clean_blender
+    armature = core_to_scene.model_to_scene(context, _wide_swing_model(LoopMode.CLAMP, start=0.25, duration=2.5))
+    action = armature.animation_data.action
+    action.use_cyclic = True
+    action.frame_end = 48.0
+    take = armature_to_model(armature, include_geometry=False)[0].takes[0]
+    assert take.loop == LoopMode.REPEAT
+    assert take.start == pytest.approx(0.0) and take.duration == pytest.approx(2.0)
+    # a Blender-authored cyclic action (no Dragonfly record) is REPEAT too
+    rig, _ = _skinned_rig()
+    rig.animation_data.action.use_cyclic = True
+    assert armature_to_model(rig, include_geometry=False)[0].takes[0].loop == LoopMode.REPEAT

@@ -16,15 +16,19 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core import AnimatedModel, Interpolation, LocalPose, Skeleton, Take
+from ..core import AnimatedModel, Interpolation, LocalPose, LoopMode, Skeleton, Take
 from ..core.errors import DragonflyError
 from ..core.pose import bind_pose
 from ..core.transforms import compose, decompose, quat_conjugate, quat_multiply, quat_rotate, quat_to_euler, slerp
 from .blender_math import matrices_from_blender_buffer, xyzw_to_wxyz
-from .curves import piece_fractions
+from .curves import LOOP_PROPERTY, MARK_VERSION, TAKE_PROPERTY, curves_fingerprint, piece_fractions
 
 _CONSTANT, _LINEAR, _BEZIER = 0, 1, 2
 _FREE = 0
+#: Default bound (radians) on Blender's component lerp of quaternion keys vs the core's slerp, between keys: 1e-4 rad
+#: (0.006 degree, 1e-4 of a bone's length at its tip). nlerp differs from slerp by about 2e-5 rad on a 10 degree
+#: segment and 1.7e-4 rad on a 20 degree one, so only segments over ~17 degrees get extra keys.
+SLERP_TOLERANCE = 1e-4
 
 
 def _bone_lengths(bind: np.ndarray, parents: np.ndarray) -> np.ndarray:
@@ -98,31 +102,35 @@ def _slot_for(action, armature_obj):
 
 
 def _subdivide_slerp(times, values, tolerance):
-    """Extra slerp keys so Blender's component lerp stays within ``tolerance`` radians of the core's slerp."""
+    """Extra slerp keys so Blender's component lerp stays within ``tolerance`` radians of the core's slerp.
+
+    Returns ``(times, values, keep)``: ``keep`` indexes the original keys among the new ones (None: none added).
+    """
     from .curves import linear_quaternion_deviation
 
     if len(times) < 2 or tolerance is None:
-        return times, values
+        return times, values, None
     a, b = values[:-1], values[1:]
     dot = np.abs(np.einsum("ki,ki->k", a, b))
     omega = np.arccos(np.clip(dot, -1.0, 1.0))
     # the difference grows like omega^3; measure it once on a reference segment of the largest angle
     big = float(omega.max())
     if big < 1e-4:
-        return times, values
+        return times, values, None
     ref = np.array([[0.0, 0.0, 0.0, 1.0], [np.sin(big), 0.0, 0.0, np.cos(big)]])
     worst = linear_quaternion_deviation(ref)
     if worst <= tolerance:
-        return times, values
+        return times, values, None
     pieces = np.maximum(1, np.ceil((worst * (omega / big) ** 3 / tolerance) ** (1 / 3))).astype(np.int64)
     pieces = np.minimum(pieces, 256)
     if np.all(pieces == 1):
-        return times, values
+        return times, values, None
     seg = np.repeat(np.arange(len(a)), pieces)
     local = piece_fractions(pieces)
     new_times = np.concatenate([times[:-1][seg] + (times[1:] - times[:-1])[seg] * local, times[-1:]])
     new_values = np.concatenate([slerp(a[seg], b[seg], local[:, None]), values[-1:]])
-    return new_times, new_values
+    keep = np.concatenate([[0], np.cumsum(pieces)])
+    return new_times, new_values, keep
 
 
 def _fill_curve(bag, data_path, index, group, frames, values, interpolation, left=None, right=None):
@@ -149,28 +157,38 @@ def _fill_curve(bag, data_path, index, group, frames, values, interpolation, lef
 
 
 def _channel_keys(channel, fps, slerp_tolerance, is_rotation):
-    """(frames, values, in_tangents/s, out_tangents/s, blender interpolation) of a core channel."""
+    """(frames, values, in_tangents/s, out_tangents/s, blender interpolation, keep) of a core channel.
+
+    ``keep`` indexes the channel's own keys among the written ones when slerp keys were added (else None).
+    """
     times = channel.times
     values = channel.values
     mode = channel.interpolation
     if mode == Interpolation.CUBICSPLINE:
-        return times * fps, values, channel.in_tangents, channel.out_tangents, _BEZIER
+        return times * fps, values, channel.in_tangents, channel.out_tangents, _BEZIER, None
     if mode == Interpolation.STEP:
-        return times * fps, values, None, None, _CONSTANT
+        return times * fps, values, None, None, _CONSTANT, None
     if mode == Interpolation.NEAREST:
         mid = np.concatenate([times[:1], 0.5 * (times[:-1] + times[1:])])
-        return mid * fps, values, None, None, _CONSTANT
+        return mid * fps, values, None, None, _CONSTANT, None
+    keep = None
     if is_rotation:
-        times, values = _subdivide_slerp(times, values, slerp_tolerance)
-    return times * fps, values, None, None, _LINEAR
+        times, values, keep = _subdivide_slerp(times, values, slerp_tolerance)
+    return times * fps, values, None, None, _LINEAR, keep
 
 
 def take_to_action(armature_obj, take: Take, skeleton: Skeleton, fps: float, *, action=None,
-                   slerp_tolerance: float | None = 1e-7):
+                   slerp_tolerance: float | None = SLERP_TOLERANCE):
     """Create (or overwrite) ``action``'s F-curves for ``armature_obj``'s slot from ``take``; returns the action.
 
     Key times: frame = seconds * fps. Every bone whose core pose differs from the Blender rest is keyed, so the
     action plays the core pose. Bulk: ``keyframe_points.add`` + ``foreach_set``; no per-key Python.
+    ``slerp_tolerance`` (radians, None: never) bounds Blender's lerp of quaternion keys against the core's slerp;
+    LINEAR rotation segments beyond it get extra slerp keys.
+
+    The take itself is recorded on the action (:func:`mark_action`): loop mode, start, duration, metadata, and per
+    channel a fingerprint of the written keys plus which of them are the take's own, so ``action_to_take`` returns
+    the take's keys (not the added ones) for every channel not edited in Blender since.
     """
     import bpy
 
@@ -182,6 +200,7 @@ def take_to_action(armature_obj, take: Take, skeleton: Skeleton, fps: float, *, 
     start_frame = take.start * fps
     by_bone = {track.bone: track for track in take.tracks}
     written = set()
+    channels_record: dict[str, dict] = {}
     for bone, name in enumerate(skeleton.names):
         pose_bone = armature_obj.pose.bones.get(name)
         if pose_bone is None:
@@ -194,8 +213,10 @@ def take_to_action(armature_obj, take: Take, skeleton: Skeleton, fps: float, *, 
                 rest_value = {"translation": skeleton.rest_translations, "rotation": skeleton.rest_rotations,
                               "scale": skeleton.rest_scales}[kind][bone]
                 frames, values, in_t, out_t, interp = np.array([start_frame]), rest_value[None, :], None, None, _LINEAR
+                keep = None
             else:
-                frames, values, in_t, out_t, interp = _channel_keys(channel, fps, slerp_tolerance, kind == "rotation")
+                frames, values, in_t, out_t, interp, keep = _channel_keys(channel, fps, slerp_tolerance,
+                                                                          kind == "rotation")
             if kind == "translation":
                 basis = _to_basis_translation(values, rest_t[bone], rest_q[bone])
                 tangent = (lambda v, q=rest_q[bone]: quat_rotate(quat_conjugate(q), v))
@@ -243,6 +264,13 @@ def take_to_action(armature_obj, take: Take, skeleton: Skeleton, fps: float, *, 
                                       basis_b[:, component] + out_b[:, component] * after / 3], axis=-1)
                 _fill_curve(bag, f"{base}.{prop}", component, name, frames, basis_b[:, component], interp, left, right)
                 written.add((f"{base}.{prop}", component))
+            if channel is not None and kind == "rotation":
+                record = {"hash": curves_fingerprint(frames, basis_b, np.full(len(frames), interp)),
+                          "interpolation": channel.interpolation.name}
+                if keep is not None or channel.interpolation == Interpolation.NEAREST:
+                    record["keep"] = (keep if keep is not None else np.arange(len(channel.times))).tolist()
+                    record["times"] = channel.times.tolist()
+                channels_record[name] = record
     for curve in list(bag.fcurves):  # overwrite: drop this slot's bone curves the take no longer has
         if curve.data_path.startswith("pose.bones[") and (curve.data_path, curve.array_index) not in written:
             bag.fcurves.remove(curve)
@@ -253,7 +281,43 @@ def take_to_action(armature_obj, take: Take, skeleton: Skeleton, fps: float, *, 
     if last > first:
         action.frame_start, action.frame_end = first, last
         action.use_frame_range = True
+    mark_action(action, take, fps, channels_record)
     return action
+
+
+def mark_action(action, take: Take, fps: float, rotations: dict[str, dict] | None = None) -> None:
+    """Record ``take``'s framing on ``action`` so that ``scene_to_core.action_to_take`` restores it.
+
+    ``action["dragonfly_loop"]`` is the loop mode's name (REPEAT also sets Blender's ``use_cyclic``, which is what a
+    cyclic action is in Blender; the F-curves get no Cycles modifiers, so Blender still holds the ends past the frame
+    range). ``action["dragonfly_take"]`` is JSON: start, duration, metadata, the frame range and ``use_cyclic`` as
+    written (a user changing them in Blender wins over the record) and, per bone rotation, the fingerprint of the
+    written keys and the indices/times of the take's own keys when slerp keys were added or NEAREST was shifted.
+    """
+    import json
+
+    metadata = take.metadata
+    try:
+        metadata_json = json.dumps(metadata, default=_jsonable)
+    except (TypeError, ValueError):
+        metadata_json = None
+    action.use_cyclic = take.loop == LoopMode.REPEAT
+    record = {"version": MARK_VERSION, "name": take.name, "start": take.start, "duration": take.duration,
+              "loop": take.loop.name, "fps": fps, "frame_range": [float(x) for x in action.frame_range],
+              "use_frame_range": bool(action.use_frame_range), "use_cyclic": bool(action.use_cyclic),
+              "metadata": metadata_json, "rotations": rotations or {}}
+    action[TAKE_PROPERTY] = json.dumps(record)
+    action[LOOP_PROPERTY] = take.loop.name
+
+
+def _jsonable(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, (set, tuple)):
+        return list(value)
+    raise TypeError(type(value).__name__)
 
 
 def pose_armature(armature_obj, local_pose: LocalPose, skeleton: Skeleton) -> None:
@@ -408,7 +472,7 @@ def _build_mesh(context, model: AnimatedModel, armature_obj, name: str, collecti
 
 
 def model_to_scene(context, model: AnimatedModel, *, name: str | None = None, collection=None,
-                   warnings: list[str] | None = None, slerp_tolerance: float | None = 1e-7):
+                   warnings: list[str] | None = None, slerp_tolerance: float | None = SLERP_TOLERANCE):
     """Build ``model`` in Blender: armature, skinned mesh (vertex groups + Armature modifier), materials and one
     action per take (the first assigned through its slot, the others kept with a fake user). Returns the armature.
 

@@ -218,3 +218,42 @@ def piece_fractions(pieces: np.ndarray) -> np.ndarray:
     pieces = np.asarray(pieces, dtype=np.int64)
     starts = np.repeat(np.cumsum(pieces) - pieces, pieces)
     return (np.arange(int(pieces.sum())) - starts) / np.repeat(pieces, pieces)
+
+
+# --- what Dragonfly wrote into an action (read back so core -> scene -> core returns the original keys) -----------
+
+TAKE_PROPERTY = "dragonfly_take"  #: action custom property: JSON record of the take written (see core_to_scene)
+LOOP_PROPERTY = "dragonfly_loop"  #: action custom property: the take's loop mode by name (REPEAT also sets use_cyclic)
+MARK_VERSION = 1
+
+
+def curves_fingerprint(frames: np.ndarray, values: np.ndarray, interpolation: np.ndarray) -> str:
+    """Digest of F-curve keys as Blender stores them (float32 ``co``, int interpolation).
+
+    ``frames`` (K,) are shared, ``values`` (K, C) one column per component, ``interpolation`` (K,) or (K, C).
+    A channel whose curves still hash to what was written has not been edited in Blender since.
+    """
+    import hashlib
+
+    values = np.asarray(values)
+    interpolation = np.broadcast_to(np.asarray(interpolation, dtype=np.int32).reshape(len(frames), -1),
+                                    values.shape)
+    digest = hashlib.blake2b(digest_size=12)
+    frames32 = np.ascontiguousarray(frames, dtype=np.float32)
+    for component in range(values.shape[1]):
+        digest.update(frames32.tobytes())
+        digest.update(np.ascontiguousarray(values[:, component], dtype=np.float32).tobytes())
+        digest.update(np.ascontiguousarray(interpolation[:, component], dtype=np.int32).tobytes())
+    return digest.hexdigest()
+
+
+def read_fingerprint(curves: list[CurveData | None]) -> str | None:
+    """:func:`curves_fingerprint` of one channel's component curves, or None when they differ in key frames."""
+    if not curves or any(c is None for c in curves):
+        return None
+    frames = curves[0].frames.astype(np.float32)
+    if any(c.key_count != len(frames) or not np.array_equal(c.frames.astype(np.float32), frames) for c in curves):
+        return None
+    values = np.stack([c.values for c in curves], axis=-1)
+    interpolation = np.stack([c.interpolation for c in curves], axis=-1)
+    return curves_fingerprint(frames, values, interpolation)

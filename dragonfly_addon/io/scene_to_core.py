@@ -23,7 +23,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..core import AnimatedModel, Channel, Geometry, Interpolation, Material, Skeleton, Take, Track
+from ..core import AnimatedModel, Channel, Geometry, Interpolation, LoopMode, Material, Skeleton, Take, Track
 from ..core.errors import DragonflyError
 from ..core.transforms import compose, decompose, euler_to_quat, quat_multiply, quat_normalize, quat_rotate
 from . import curves as fc
@@ -541,6 +541,8 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
         report.warn(f"action {action.name!r}: baked from the evaluated pose because {why}")
         return _finish_baked(take, bake_tolerance, report, skeleton, reduce=reduce_baked)
     index = {name: i for i, name in enumerate(skeleton.names)}
+    mark = _read_mark(action, fps, report)
+    marked_rotations = mark.get("rotations", {}) if mark else {}
     tracks = []
     baked_channels: set[tuple[str, str]] = set()
     # Blender keeps the current value of a channel no action keys: part of what the assigned action plays.
@@ -597,7 +599,10 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
         if mode == "QUATERNION":
             rot = get("rotation_quaternion", 4)
             current = tuple(pose_bone.rotation_quaternion) if use_current else (1.0, 0.0, 0.0, 0.0)
-            if any(c is not None for c in rot) or current != (1.0, 0.0, 0.0, 0.0):
+            own = _marked_rotation(marked_rotations.get(name), rot, rest_q[bone], fps)
+            if own is not None:
+                channels["rotation"] = own
+            elif any(c is not None for c in rot) or current != (1.0, 0.0, 0.0, 0.0):
                 exact, bake = _exact_or_baked(rot, current, angle_tolerance, rotation=True,
                                               first_frame=first_frame)
                 channel, was_baked = _quaternion_channel(exact, bake, rest_q[bone], fps, bake_tolerance)
@@ -638,19 +643,83 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
         if channels:
             tracks.append(Track(name, **channels))
     tracks.sort(key=lambda t: index[t.bone])
-    take = _take_with_range(action, tracks, fps)
+    take = _take_with_range(action, tracks, fps, mark)
     if baked_channels:
         return _finish_baked(take, bake_tolerance, report, skeleton, baked_channels, reduce=reduce_baked)
     return take
 
 
-def _take_with_range(action, tracks, fps):
+def _take_with_range(action, tracks, fps, mark: dict | None = None):
+    """The take of ``tracks``: framing from Dragonfly's record on the action where Blender's settings still match it,
+    else from the action's frame range (widened to the keys) and ``use_cyclic`` (REPEAT)."""
     first, last = (float(x) for x in action.frame_range)
     ranges = [t.time_range() for t in tracks if t.time_range() is not None]
     start = min([first / fps] + [r[0] for r in ranges])
     end = max([last / fps] + [r[1] for r in ranges])
-    return Take(action.name, tracks, start=start, duration=max(0.0, end - start),
-                metadata={"fps": fps, "frame_range": [first, last]})
+    duration = max(0.0, end - start)
+    loop = LoopMode.REPEAT if action.use_cyclic else LoopMode.CLAMP
+    metadata = {"fps": fps, "frame_range": [first, last]}
+    if mark:
+        same_range = (bool(action.use_frame_range) == mark.get("use_frame_range")
+                      and np.allclose([first, last], mark.get("frame_range", [np.nan, np.nan]), rtol=0, atol=1e-4))
+        if same_range and abs(float(mark.get("fps", fps)) - fps) < 1e-9:
+            start, duration = float(mark["start"]), float(mark["duration"])
+        if bool(action.use_cyclic) == mark.get("use_cyclic") and mark.get("loop") in LoopMode.__members__:
+            loop = LoopMode[mark["loop"]]
+        if mark.get("metadata_value") is not None:
+            metadata = mark["metadata_value"]
+    return Take(action.name, tracks, start=start, duration=duration, loop=loop, metadata=metadata)
+
+
+def _read_mark(action, fps: float, report: ConversionReport) -> dict | None:
+    """Dragonfly's record of the take written into ``action`` (``core_to_scene.mark_action``), or None."""
+    import json
+
+    raw = action.get(fc.TAKE_PROPERTY)
+    if not isinstance(raw, str):
+        return None
+    try:
+        mark = json.loads(raw)
+    except ValueError:
+        report.warn(f"action {action.name!r}: unreadable {fc.TAKE_PROPERTY!r} property ignored")
+        return None
+    if not isinstance(mark, dict) or mark.get("version") != fc.MARK_VERSION:
+        return None
+    if abs(float(mark.get("fps", fps)) - fps) > 1e-9:  # scene fps changed: key times no longer mean the same
+        mark["rotations"] = {}
+    loop_name = action.get(fc.LOOP_PROPERTY)
+    if isinstance(loop_name, str) and loop_name in LoopMode.__members__ and loop_name != mark.get("loop"):
+        mark["loop"] = loop_name  # the user set the visible property
+        mark["use_cyclic"] = bool(action.use_cyclic)
+    if isinstance(mark.get("metadata"), str):
+        try:
+            mark["metadata_value"] = json.loads(mark["metadata"])
+        except ValueError:
+            pass
+    return mark
+
+
+def _marked_rotation(record: dict | None, curves: list, rest_q, fps: float) -> Channel | None:
+    """The take's own rotation keys when ``curves`` are still exactly what Dragonfly wrote (fingerprint), else None.
+
+    LINEAR stays LINEAR (slerp) with the take's key times, without the slerp keys added for Blender; NEAREST gets
+    its key times back. Other interpolations read exactly from the curves anyway (None).
+    """
+    if not record or record.get("interpolation") not in ("LINEAR", "NEAREST"):
+        return None
+    data = [fc.CurveData.from_fcurve(c) if c is not None and not isinstance(c, fc.CurveData) else c for c in curves]
+    if any(c is None or c.has_modifiers for c in data) or fc.read_fingerprint(data) != record.get("hash"):
+        return None
+    frames = data[0].frames
+    keep = np.asarray(record.get("keep", np.arange(len(frames))), dtype=np.int64)
+    if len(keep) == 0 or keep.max() >= len(frames) or keep.min() < 0:
+        return None
+    times = np.asarray(record["times"], dtype=np.float64) if "times" in record else frames[keep] / fps
+    if len(times) != len(keep):
+        return None
+    values = np.stack([c.values for c in data], axis=-1)[keep]
+    q = _rotation_from_basis(frames[keep], wxyz_to_xyzw(values), rest_q, fps).values
+    return Channel(times, q, Interpolation[record["interpolation"]])
 
 
 def _translation_channel(exact, bake, rest_t, rest_q, fps) -> Channel:
@@ -818,7 +887,7 @@ def _bake_evaluated(armature_obj, action, slot, skeleton: Skeleton, fps: float, 
     for bone, name in enumerate(skeleton.names):
         rotation = _rotation_from_basis(frames, rotations[:, bone], np.array([0.0, 0.0, 0.0, 1.0]), fps)
         tracks.append(Track(name, Channel(times, translations[:, bone]), rotation, Channel(times, scales[:, bone])))
-    return _take_with_range(action, tracks, fps)
+    return _take_with_range(action, tracks, fps, _read_mark(action, fps, report or ConversionReport(fps=fps)))
 
 
 # --- the whole model -----------------------------------------------------------------------------------------

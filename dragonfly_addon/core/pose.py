@@ -114,26 +114,16 @@ def _compose_bone_major(translations: np.ndarray, rotations: np.ndarray, scales:
 
 
 def _compose_components(t: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Bone-major local matrices (J, n, 4, 4) from component-major (3|4, J, n) translations, rotations, scales."""
-    x, y, z, w = q
-    twice = s * 2.0
-    out = np.empty(x.shape + (4, 4))
-    xx, yy, zz = x * x, y * y, z * z
-    xy, xz, yz = x * y, x * z, y * z
-    wx, wy, wz = w * x, w * y, w * z
-    for i, (a, b) in enumerate(((yy, zz), (xx, zz), (xx, yy))):  # diagonal: s (1 - 2 (a + b))
-        term = a + b
-        term *= twice[i]
-        np.subtract(s[i], term, out=out[..., i, i])
-    products = {"xy": xy, "xz": xz, "yz": yz, "wx": wx, "wy": wy, "wz": wz}
-    for (i, j), (a, b, sign) in OFF_DIAGONAL_TERMS.items():  # off-diagonal: 2 (a +- b) s_j
-        a, b = products[a], products[b]
-        term = a + b if sign > 0 else a - b
-        np.multiply(term, twice[j], out=out[..., i, j])
-    for i in range(3):
-        out[..., i, 3] = t[i]
-    out[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
-    return out
+    """Bone-major local matrices (J, n, 4, 4) from component-major (3|4, J, n) translations, rotations, scales.
+
+    Every entry is computed into its own contiguous (J, n) plane, then one transposing copy lays the matrices
+    out (sixteen strided passes over a chunk larger than the cache cost more than that copy).
+    """
+    planes = np.empty((4, 4) + q.shape[1:])
+    _compose_planes(t, q, s, planes)
+    planes[3, :3] = 0.0
+    planes[3, 3] = 1.0
+    return np.ascontiguousarray(planes.transpose(2, 3, 0, 1))
 
 
 def _chunked(chunk, count: int, skeleton: Skeleton, inverse_bind: np.ndarray | None) -> np.ndarray:
@@ -215,8 +205,12 @@ def sample_palette(take, skeleton: Skeleton, times, dtype=np.float64) -> np.ndar
     if count <= JUMP_MAX_BATCH or j == 0:
         return pose_palette(compiled.sample_local(flat), skeleton).reshape(batch + (j, 4, 4))
 
+    table = compiled.table
+    bone_order = np.arange(j)
+
     def chunk(c0: int, c1: int) -> np.ndarray:
-        components = compiled.sample_components(flat[c0:c1], cache_key=(count, c0))
+        # planes straight from keys-last tables: the same arithmetic as sample_components, without its transposes
+        components = table.component_planes(flat[c0:c1], bone_order, np.float64, cache_key=(count, c0))
         if components is not None:
             return _compose_components(*components)
         pose = compiled.sample_local(flat[c0:c1], cache_key=(count, c0))
@@ -249,9 +243,10 @@ def _level_plan(skeleton: Skeleton) -> tuple[np.ndarray, np.ndarray, list[tuple[
 
 
 def _compose_planes(t: np.ndarray, q: np.ndarray, s: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """Rows 0..2 of local matrices as planes ``out`` (3, 4, J, n) from (3|4, J, n) translations, rotations, scales."""
+    """Rows 0..2 of local matrices as planes ``out`` (3|4, 4, J, n) from (3|4, J, n) translations, rotations,
+    scales: :func:`.transforms.compose`'s arithmetic (``T @ R @ S``), one long expression per matrix entry."""
     x, y, z, w = q
-    twice = s + s
+    twice = s * 2.0
     xx, yy, zz = x * x, y * y, z * z
     products = {"xy": x * y, "xz": x * z, "yz": y * z, "wx": w * x, "wy": w * y, "wz": w * z}
     for i, (a, b) in enumerate(((yy, zz), (xx, zz), (xx, yy))):  # diagonal: s (1 - 2 (a + b))
@@ -262,7 +257,7 @@ def _compose_planes(t: np.ndarray, q: np.ndarray, s: np.ndarray, out: np.ndarray
         term = np.add(products[a], products[b], out=out[i, j]) if sign > 0 else \
             np.subtract(products[a], products[b], out=out[i, j])
         term *= twice[j]
-    out[:, 3] = t
+    out[:3, 3] = t
     return out
 
 

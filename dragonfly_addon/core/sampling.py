@@ -375,12 +375,22 @@ class _KeyTable:
         (as :meth:`evaluate_components`). Keys and interpolation weights come from float64 times (the same key
         search and forward cache as the float64 path); the values, slerp and normalisation are float32.
         """
+        return self.component_planes(local_times, order, np.float32, cache_key)
+
+    def component_planes(self, local_times: np.ndarray, order: np.ndarray, dtype, cache_key=None):
+        """:meth:`evaluate_components` as planes gathered straight from keys-last tables, bones in ``order``.
+
+        float64 performs exactly the operations of :meth:`_group_values` (so the same bits) without its
+        transposes; float32 is :meth:`components32`. None unless one time base animates every channel.
+        """
         group = self.whole
         if group is None:
             return None
-        tables = self._tables32(group, order)
+        tables = self._plane_tables(group, order, np.dtype(dtype))
         t, base_key = self.base_keys(local_times, cache_key)
-        alpha = ((t - self.base_key_times[base_key]) * self.base_inv_dt[base_key]).astype(np.float32)  # (B, 1)
+        alpha = (t - self.base_key_times[base_key]) * self.base_inv_dt[base_key]  # (B, 1)
+        if tables["dtype"] == np.float32:
+            alpha = alpha.astype(np.float32)
         key = base_key[:, group["base"]] - group["base_first"]
         a_lerp = a_rot = alpha[:, 0]  # (B,): broadcasts along the planes' last axis
         if tables["modes"] is not None:
@@ -392,7 +402,7 @@ class _KeyTable:
         q1 = tables["rot_next"].take(key, axis=2)
         theta = tables["rot_theta"].take(key, axis=1)  # (J, B)
         inv_sin = tables["rot_inv_sin"].take(key, axis=1)
-        wa = np.multiply(np.subtract(np.float32(1.0), a_rot), theta)
+        wa = np.multiply(np.subtract(tables["one"], a_rot), theta)
         np.sin(wa, out=wa)
         wa *= inv_sin
         wb = np.multiply(a_rot, theta, out=theta)
@@ -406,20 +416,20 @@ class _KeyTable:
         q0 /= norm
         return values[:3], q0, values[3:]
 
-    def _tables32(self, group: dict, order: np.ndarray) -> dict:
-        """float32 key tables of the whole-take group, (C, J, K) (keys last: a gather yields planes), bones in
-        ``order`` (cached)."""
-        cache = group.setdefault("f32", {})
-        tag = order.tobytes()
+    def _plane_tables(self, group: dict, order: np.ndarray, dtype: np.dtype) -> dict:
+        """Key tables of the whole-take group, (C, J, K) (keys last: a gather yields planes), bones in ``order``,
+        in ``dtype`` (cached)."""
+        cache = group.setdefault("planes", {})
+        tag = (order.tobytes(), dtype.str)
         tables = cache.get(tag)
         if tables is not None:
             return tables
         j = self.rotation_slots
-        f32 = np.float32
+        single = dtype == np.float32
 
         def lerp_table(array: np.ndarray) -> np.ndarray:  # (K, 2J, 4) -> (6, J, K)
             both = np.concatenate([array[:, :j, :3], array[:, j:, :3]], axis=2)  # (K, J, 6)
-            return np.ascontiguousarray(both[:, order].transpose(2, 1, 0), dtype=f32)
+            return np.ascontiguousarray(both[:, order].transpose(2, 1, 0), dtype=dtype)
 
         modes = np.zeros(3 * j, dtype=np.int8)  # slots: rotations, translations, scales (group member order)
         modes[group["rot"][group["rot_step"]]] = 1
@@ -427,14 +437,18 @@ class _KeyTable:
         modes[group["lerp"][group["lerp_step"]]] = 1
         modes[group["lerp"][group["lerp_nearest"]]] = 2
         per_bone = modes.reshape(3, j)[:, order]
-        # equal keys' slerp angle (1e-150) underflows float32: any angle this small gives the same weights
-        theta = np.maximum(np.ascontiguousarray(group["rot_theta"][:, order]), _TINY_ANGLE_32)
+        theta = np.ascontiguousarray(group["rot_theta"][:, order])
+        inv_sin = np.ascontiguousarray(group["rot_inv_sin"][:, order])
+        if single:  # equal keys' slerp angle (1e-150) underflows float32: any angle this small gives those weights
+            theta = np.maximum(theta, _TINY_ANGLE_32)
+            inv_sin = 1.0 / np.sin(theta)
         tables = {
+            "dtype": dtype, "one": dtype.type(1.0),
             "lerp_values": lerp_table(group["lerp_values"]), "lerp_delta": lerp_table(group["lerp_delta"]),
-            "rot_values": np.ascontiguousarray(group["rot_values"][:, :, order].transpose(1, 2, 0), dtype=f32),
-            "rot_next": np.ascontiguousarray(group["rot_next"][:, :, order].transpose(1, 2, 0), dtype=f32),
-            "rot_theta": np.ascontiguousarray(theta.T, dtype=f32),
-            "rot_inv_sin": np.ascontiguousarray((1.0 / np.sin(theta)).T, dtype=f32),
+            "rot_values": np.ascontiguousarray(group["rot_values"][:, :, order].transpose(1, 2, 0), dtype=dtype),
+            "rot_next": np.ascontiguousarray(group["rot_next"][:, :, order].transpose(1, 2, 0), dtype=dtype),
+            "rot_theta": np.ascontiguousarray(theta.T, dtype=dtype),
+            "rot_inv_sin": np.ascontiguousarray(inv_sin.T, dtype=dtype),
             "modes": per_bone if per_bone.any() else None,
         }
         cache[tag] = tables
@@ -458,11 +472,11 @@ class _KeyTable:
 
 
 def _mode_alpha(alpha: np.ndarray, modes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-slot float32 weights for the lerp (6, J, B) and slerp (J, B) planes of a group with STEP (1) and
-    NEAREST (2) slots; ``modes`` is (3, J): rotations, translations, scales per bone; ``alpha`` is (B,)."""
-    nearest = (alpha >= 0.5).astype(np.float32)
+    """Per-slot weights for the lerp (6, J, B) and slerp (J, B) planes of a group with STEP (1) and NEAREST (2)
+    slots; ``modes`` is (3, J): rotations, translations, scales per bone; ``alpha`` is (B,)."""
+    nearest = (alpha >= 0.5).astype(alpha.dtype)
     mode = modes[:, :, None]
-    a = np.where(mode == 1, np.float32(0.0), np.where(mode == 2, nearest, alpha))  # (3, J, B)
+    a = np.where(mode == 1, alpha.dtype.type(0.0), np.where(mode == 2, nearest, alpha))  # (3, J, B)
     return np.repeat(a[1:], 3, axis=0), a[0]
 
 

@@ -71,16 +71,21 @@ class DRAGONFLY_PT_main(_DragonflyPanel, bpy.types.Panel):
         row.operator("dragonfly.edit_end", icon="X")
 
 
-class DRAGONFLY_PT_takes(_DragonflyPanel, bpy.types.Panel):
-    """The takes of the edited armature."""
+class _EditingSubPanel(_DragonflyPanel):
+    """A sub-panel of the main one, shown only while Dragonfly edits the active armature."""
 
-    bl_label = "Takes"
-    bl_idname = "DRAGONFLY_PT_takes"
     bl_parent_id = "DRAGONFLY_PT_main"
 
     @classmethod
     def poll(cls, context):
         return _edited(context) is not None
+
+
+class DRAGONFLY_PT_takes(_EditingSubPanel, bpy.types.Panel):
+    """The takes of the edited armature."""
+
+    bl_label = "Takes"
+    bl_idname = "DRAGONFLY_PT_takes"
 
     def draw(self, context):
         layout = self.layout
@@ -94,16 +99,11 @@ class DRAGONFLY_PT_takes(_DragonflyPanel, bpy.types.Panel):
         column.operator("dragonfly.rename_take", text="", icon="GREASEPENCIL")
 
 
-class DRAGONFLY_PT_keyframes(_DragonflyPanel, bpy.types.Panel):
+class DRAGONFLY_PT_keyframes(_EditingSubPanel, bpy.types.Panel):
     """Key-frames of the active take."""
 
     bl_label = "Key-frames"
     bl_idname = "DRAGONFLY_PT_keyframes"
-    bl_parent_id = "DRAGONFLY_PT_main"
-
-    @classmethod
-    def poll(cls, context):
-        return _edited(context) is not None
 
     def draw(self, context):
         layout = self.layout
@@ -126,16 +126,11 @@ class DRAGONFLY_PT_keyframes(_DragonflyPanel, bpy.types.Panel):
         layout.label(text=f"Frame {context.scene.frame_current}: add key-frame adds here")
 
 
-class DRAGONFLY_PT_bone(_DragonflyPanel, bpy.types.Panel):
+class DRAGONFLY_PT_bone(_EditingSubPanel, bpy.types.Panel):
     """The active bone at the key-frame under the current frame: its delta (editable) and the original."""
 
     bl_label = "Active Bone"
     bl_idname = "DRAGONFLY_PT_bone"
-    bl_parent_id = "DRAGONFLY_PT_main"
-
-    @classmethod
-    def poll(cls, context):
-        return _edited(context) is not None
 
     def draw(self, context):
         layout = self.layout

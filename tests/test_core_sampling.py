@@ -459,3 +459,23 @@ def test_float32_crowd_palette_shapes_and_refusals(rng):
     assert sample_palette(take, skeleton, np.zeros(0), dtype=np.float32).shape == (0, 5, 4, 4)
     with pytest.raises(DragonflyError, match="int32"):
         sample_palette(take, skeleton, times, dtype=np.int32)
+
+
+@pytest.mark.parametrize("modes", [(LINEAR,), (STEP, NEAREST, LINEAR)])
+def test_fused_float64_crowd_palette_is_the_separate_jobs_bit_for_bit(rng, modes):
+    from dragonfly_addon.core import final_poses, sample_palette, to_root
+    from dragonfly_addon.core import pose as pose_module
+
+    skeleton = chain_skeleton(rng, 40)
+    take = baked_take(rng, skeleton, modes)
+    compiled = compile_take(take, skeleton)
+    offsets = rng.uniform(-1, 4, 2 * pose_module.CHUNK_BONES // 40 + 7)  # several chunks, a ragged last one
+    order = np.arange(40)
+    for frame in range(4):  # forward playback through the key cache
+        times = offsets + frame / 60.0
+        expected = final_poses(to_root(sample(take, skeleton, times), skeleton), skeleton)
+        np.testing.assert_array_equal(sample_palette(take, skeleton, times), expected)
+        flat = compiled.local_times(times)
+        planes = compiled.table.component_planes(flat, order, np.float64, cache_key="planes")
+        for got, want in zip(planes, compiled.sample_components(flat, cache_key="components")):
+            np.testing.assert_array_equal(got, want)

@@ -7,6 +7,10 @@ slerp angle). Tracks that share the same key times (the usual case for baked or 
 key search: a single ``searchsorted`` finds the keys of every bone at every requested time, and a forward-playback
 cache of the last key indices skips even that when time moves by less than a key interval. So one character costs
 a few dozen numpy calls and a crowd costs one vectorised call.
+
+Keys are chosen by exact comparison with each time base's own key times, and a time within ``KEY_SNAP_ULPS`` ulps
+of a key *is* that key (STEP and NEAREST play it, LINEAR gives its value): a clip end ``start + duration`` that
+misses the last key by a rounding step plays the last key, whichever other channels share the take.
 """
 
 from __future__ import annotations
@@ -595,6 +599,7 @@ def compile_take(take: Take, skeleton: Skeleton) -> CompiledTake:
 def sample(take: Take, skeleton: Skeleton, times) -> LocalPose:
     """Local pose of ``skeleton`` playing ``take`` at ``times`` (scalar or any shape (...)) -> arrays (..., J, C).
 
-    Bones without a track hold their rest transform; times outside the clip follow the take's loop mode.
+    Bones without a track hold their rest transform; times outside the clip follow the take's loop mode; a time
+    within ``KEY_SNAP_ULPS`` ulps of a key time is that key (see the module docstring).
     """
     return compile_take(take, skeleton).sample(times)

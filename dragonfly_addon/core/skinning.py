@@ -188,6 +188,14 @@ def _skin_linear(palette: np.ndarray, plan: _Plan, threads: int | None):
     return out_p, (None if out_n is None else out_n.reshape(batch + (v, 3)))
 
 
+def _unit_into(normal: np.ndarray, out: np.ndarray) -> None:
+    """``out = normal / |normal|`` over the last axis; a zero normal stays zero (its length is clamped to tiny)."""
+    length = np.einsum("...i,...i->...", normal, normal, optimize=False)
+    np.sqrt(length, out=length)
+    np.maximum(length, np.finfo(length.dtype).tiny, out=length)
+    np.divide(normal, length[..., None], out=out)
+
+
 def _lbs_block(rows, plan: _Plan, out_p, out_n, b0: int, b1: int, v0: int, v1: int) -> None:
     """Skin vertices v0:v1 for palettes b0:b1 into ``out_p``/``out_n`` (the hot loop; one block stays in cache)."""
     joints = plan.joints[v0:v1]
@@ -201,10 +209,7 @@ def _lbs_block(rows, plan: _Plan, out_p, out_n, b0: int, b1: int, v0: int, v1: i
         target += blended[..., 3]
         if out_n is not None:
             normal = np.einsum("vij,vj->vi", blended[..., :3], plan.normals[v0:v1], optimize=False)
-            length = np.einsum("vi,vi->v", normal, normal, optimize=False)
-            np.sqrt(length, out=length)
-            np.maximum(length, np.finfo(length.dtype).tiny, out=length)  # a zero normal stays zero
-            np.divide(normal, length[:, None], out=out_n[b0, v0:v1])
+            _unit_into(normal, out_n[b0, v0:v1])
         return
     gathered = np.take(rows[b0:b1], joints, axis=1)  # (nb, n, K, 12)
     blended = np.einsum("vk,bvkc->bvc", weights, gathered, optimize=False).reshape(b1 - b0, n, 3, 4)
@@ -213,10 +218,7 @@ def _lbs_block(rows, plan: _Plan, out_p, out_n, b0: int, b1: int, v0: int, v1: i
     target += blended[..., 3]
     if out_n is not None:
         normal = np.einsum("bvij,vj->bvi", blended[..., :3], plan.normals[v0:v1], optimize=False)
-        length = np.einsum("bvi,bvi->bv", normal, normal, optimize=False)
-        np.sqrt(length, out=length)
-        np.maximum(length, np.finfo(length.dtype).tiny, out=length)
-        np.divide(normal, length[..., None], out=out_n[b0:b1, v0:v1])
+        _unit_into(normal, out_n[b0:b1, v0:v1])
 
 
 def blend_matrices(palette, joints, weights, unweighted, dtype=np.float64) -> np.ndarray:

@@ -500,7 +500,8 @@ def _key_points(action):
 
 
 def test_default_slerp_tolerance_bounds_playback(clean_blender):
-    """Default densification (1e-4 rad) adds far fewer keys than 1e-7 rad, and Blender plays within its bound."""
+    """At the default tolerance (1e-4 rad) Blender shows the take's own keys (slerp as BEZIER arcs), and plays
+    within the bound; 1e-7 rad adds keys only on the widest segments."""
     context = clean_blender
     model = _wide_swing_model()
     counts = {}
@@ -508,7 +509,7 @@ def test_default_slerp_tolerance_bounds_playback(clean_blender):
         context = reset_blender()
         armature = core_to_scene.model_to_scene(context, model, slerp_tolerance=tolerance)
         counts[tolerance] = _key_points(armature.animation_data.action)
-    assert counts[None] < counts[core_to_scene.SLERP_TOLERANCE] < counts[1e-7] / 2
+    assert counts[None] == counts[core_to_scene.SLERP_TOLERANCE] < counts[1e-7] < 2 * counts[None]
     take = model.takes[0]
     worst = 0.0
     for frame in (3.0, 4.5, 9.0, 16.5, 25.0, 31.0, 44.0):  # keys every 6 frames: mostly between keys
@@ -524,13 +525,17 @@ def test_default_slerp_tolerance_bounds_playback(clean_blender):
     assert worst <= 1.5 * core_to_scene.SLERP_TOLERANCE, worst  # one animated bone per chain; float32 keys
 
 
-def test_round_trip_returns_the_takes_own_keys(clean_blender):
+@pytest.mark.parametrize("tolerance", [core_to_scene.SLERP_TOLERANCE, 1e-7], ids=["default", "densified"])
+def test_round_trip_returns_the_takes_own_keys(clean_blender, tolerance):
     """core -> scene -> core gives the take's keys back: same times, LINEAR stays LINEAR, NEAREST stays NEAREST."""
     context = clean_blender
     model = _wide_swing_model()
-    armature = core_to_scene.model_to_scene(context, model)
+    armature = core_to_scene.model_to_scene(context, model, slerp_tolerance=tolerance)
     action = armature.animation_data.action
-    assert _key_points(action) > 8 * 4  # densified for Blender's playback
+    curve = action.layers[0].strips[0].channelbag(action.slots[0]).fcurves.find(
+        'pose.bones["spine"].rotation_quaternion', index=1)
+    assert (len(curve.keyframe_points) == 9) == (tolerance == core_to_scene.SLERP_TOLERANCE)
+    assert curve.keyframe_points[0].interpolation == "BEZIER"
     back, _ = armature_to_model(armature, include_geometry=False)
     take, got = model.takes[0], back.takes[0]
     for bone in ("spine", "arm"):
@@ -540,13 +545,16 @@ def test_round_trip_returns_the_takes_own_keys(clean_blender):
         assert np.abs(np.abs(np.einsum("ki,ki->k", read.values, original.values)) - 1).max() < 1e-6
     # identical keys: the same poses everywhere, not only at the keys
     assert _pose_error(model, take, back, got, np.linspace(-0.2, 2.3, 101)) <= 1e-6
-    # a channel edited in Blender is read from its curves (the record no longer matches)
-    curve = action.layers[0].strips[0].channelbag(action.slots[0]).fcurves.find(
-        'pose.bones["spine"].rotation_quaternion', index=1)
+    # a channel edited in Blender is read from its curves as Blender plays them (the record no longer matches):
+    # a handle dragged in the graph editor, a key moved
+    curve.keyframe_points[3].handle_right.y += 0.05
+    curve.update()
+    edited, _ = armature_to_model(armature, include_geometry=False)
+    assert edited.takes[0].track("spine").rotation.interpolation == Interpolation.CUBICSPLINE
     curve.keyframe_points[3].co.y += 0.05
     curve.update()
     edited, _ = armature_to_model(armature, include_geometry=False)
-    assert len(edited.takes[0].track("spine").rotation.times) > len(take.track("spine").rotation.times)
+    assert edited.takes[0].track("spine").rotation.interpolation == Interpolation.CUBICSPLINE
 
 
 @pytest.mark.parametrize("loop", ["CLAMP", "REPEAT", "PING_PONG"])

@@ -133,6 +133,60 @@ def _subdivide_slerp(times, values, tolerance):
     return new_times, new_values, keep
 
 
+def _hermite_arc_error(omega: np.ndarray, samples: int = 33) -> np.ndarray:
+    """Rotation angle (radians) between slerp over a quaternion angle ``omega`` (K,) and the cubic Hermite through
+    its ends with slerp's end tangents, component-wise then normalised (what Blender plays of BEZIER keys)."""
+    omega = np.asarray(omega, dtype=np.float64)[:, None]
+    u = np.linspace(0.0, 1.0, samples)[None, :]
+    h10, h01, h11 = u ** 3 - 2 * u ** 2 + u, -2 * u ** 3 + 3 * u ** 2, u ** 3 - u ** 2
+    h00 = 1.0 - h01
+    # in the plane of the arc: a = (1, 0), b = (cos w, sin w), tangents w * (0, 1) and w * (-sin w, cos w)
+    x = h00 + h01 * np.cos(omega) - h11 * omega * np.sin(omega)
+    y = h10 * omega + h01 * np.sin(omega) + h11 * omega * np.cos(omega)
+    return 2.0 * np.abs(np.arctan2(y, x) - u * omega).max(axis=1)
+
+
+def _slerp_as_bezier(times, values, tolerance):
+    """LINEAR (slerp) quaternion keys as Blender BEZIER keys: per segment a component-wise cubic Hermite with
+    slerp's own end tangents, which Blender plays within ``tolerance`` radians of the slerp for segments up to
+    ~80 degrees at 1e-4 rad (the error grows like angle^5, nlerp's like angle^3), so the keys stay the take's own;
+    longer segments get slerp keys between. Returns ``(times, values, in_tangents/s, out_tangents/s, keep)``.
+    """
+    q = np.asarray(values, dtype=np.float64)
+    flips = np.concatenate([[False], np.einsum("ki,ki->k", q[1:], q[:-1]) < 0])  # one hemisphere: short arcs
+    q = np.where((np.cumsum(flips) % 2 == 1)[:, None], -q, q)
+    keep = None
+    omega = np.arccos(np.clip(np.einsum("ki,ki->k", q[:-1], q[1:]), -1.0, 1.0))
+    error = _hermite_arc_error(omega)
+    if np.any(error > tolerance):
+        pieces = np.ones(len(omega), dtype=np.int64)
+        for _ in range(12):  # a few rounds over segments only (the error falls like pieces^-5)
+            over = _hermite_arc_error(omega / pieces) > tolerance
+            if not over.any():
+                break
+            pieces[over] = np.minimum(256, np.ceil(pieces[over] * np.maximum(
+                (_hermite_arc_error(omega[over] / pieces[over]) / tolerance) ** 0.2, 1.01))).astype(np.int64)
+        seg = np.repeat(np.arange(len(omega)), pieces)
+        local = piece_fractions(pieces)
+        times = np.concatenate([times[:-1][seg] + (times[1:] - times[:-1])[seg] * local, times[-1:]])
+        q = np.concatenate([slerp(q[:-1][seg], q[1:][seg], local[:, None]), q[-1:]])
+        flips = np.concatenate([[False], np.einsum("ki,ki->k", q[1:], q[:-1]) < 0])
+        q = np.where((np.cumsum(flips) % 2 == 1)[:, None], -q, q)
+        keep = np.concatenate([[0], np.cumsum(pieces)])
+        omega = np.arccos(np.clip(np.einsum("ki,ki->k", q[:-1], q[1:]), -1.0, 1.0))
+    a, b = q[:-1], q[1:]
+    dt = np.diff(times)[:, None]
+    sin = np.sin(omega)[:, None]
+    cos = np.cos(omega)[:, None]
+    small = sin < 1e-9
+    rate = np.where(small, 1.0, omega[:, None] / np.where(small, 1.0, sin)) / dt
+    start = np.where(small, b - a, b - a * cos) * rate  # d slerp / dt at the segment's start
+    end = np.where(small, b - a, b * cos - a) * rate  # ... and at its end
+    out_t = np.concatenate([start, end[-1:]])
+    in_t = np.concatenate([start[:1], end])
+    return times, q, in_t, out_t, keep
+
+
 def _fill_curve(bag, data_path, index, group, frames, values, interpolation, left=None, right=None):
     curve = bag.fcurves.find(data_path, index=index)
     if curve is None:
@@ -172,8 +226,11 @@ def _channel_keys(channel, fps, slerp_tolerance, is_rotation):
         mid = np.concatenate([times[:1], 0.5 * (times[:-1] + times[1:])])
         return mid * fps, values, None, None, _CONSTANT, None
     keep = None
-    if is_rotation:
-        times, values, keep = _subdivide_slerp(times, values, slerp_tolerance)
+    if is_rotation and slerp_tolerance is not None and len(times) > 1:
+        if _subdivide_slerp(times, values, slerp_tolerance)[2] is None:  # Blender's lerp is close enough
+            return times * fps, values, None, None, _LINEAR, None
+        times, values, in_t, out_t, keep = _slerp_as_bezier(times, values, slerp_tolerance)
+        return times * fps, values, in_t, out_t, _BEZIER, keep
     return times * fps, values, None, None, _LINEAR, keep
 
 
@@ -256,16 +313,18 @@ def take_to_action(armature_obj, take: Take, skeleton: Skeleton, fps: float, *, 
                 dt = np.diff(frames) / fps  # seconds
                 before = np.concatenate([dt[:1], dt]) if len(dt) else np.ones(1)
                 after = np.concatenate([dt, dt[-1:]]) if len(dt) else np.ones(1)
+            handles = np.zeros((len(frames), basis_b.shape[1], 4))
             for component in range(basis_b.shape[1]):
                 if interp == _BEZIER:
                     left = np.stack([frames - before * fps / 3, basis_b[:, component] - in_b[:, component] * before / 3],
                                     axis=-1)
                     right = np.stack([frames + after * fps / 3,
                                       basis_b[:, component] + out_b[:, component] * after / 3], axis=-1)
+                    handles[:, component] = np.concatenate([left, right], axis=1)
                 _fill_curve(bag, f"{base}.{prop}", component, name, frames, basis_b[:, component], interp, left, right)
                 written.add((f"{base}.{prop}", component))
             if channel is not None and kind == "rotation":
-                record = {"hash": curves_fingerprint(frames, basis_b, np.full(len(frames), interp)),
+                record = {"hash": curves_fingerprint(frames, basis_b, np.full(len(frames), interp), handles),
                           "interpolation": channel.interpolation.name}
                 if keep is not None or channel.interpolation == Interpolation.NEAREST:
                     record["keep"] = (keep if keep is not None else np.arange(len(channel.times))).tolist()

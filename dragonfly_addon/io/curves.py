@@ -227,8 +227,10 @@ LOOP_PROPERTY = "dragonfly_loop"  #: action custom property: the take's loop mod
 MARK_VERSION = 1
 
 
-def curves_fingerprint(frames: np.ndarray, values: np.ndarray, interpolation: np.ndarray) -> str:
-    """Digest of F-curve keys as Blender stores them (float32 ``co``, int interpolation).
+def curves_fingerprint(frames: np.ndarray, values: np.ndarray, interpolation: np.ndarray,
+                       handles: np.ndarray | None = None) -> str:
+    """Digest of F-curve keys as Blender stores them (float32 ``co``, int interpolation, and the handles of BEZIER
+    curves: ``handles`` (K, C, 4) = left (frame, value), right (frame, value)).
 
     ``frames`` (K,) are shared, ``values`` (K, C) one column per component, ``interpolation`` (K,) or (K, C).
     A channel whose curves still hash to what was written has not been edited in Blender since.
@@ -244,6 +246,8 @@ def curves_fingerprint(frames: np.ndarray, values: np.ndarray, interpolation: np
         digest.update(frames32.tobytes())
         digest.update(np.ascontiguousarray(values[:, component], dtype=np.float32).tobytes())
         digest.update(np.ascontiguousarray(interpolation[:, component], dtype=np.int32).tobytes())
+        if np.any(interpolation[:, component] == BEZIER) and handles is not None:
+            digest.update(np.ascontiguousarray(handles[:, component], dtype=np.float32).tobytes())
     return digest.hexdigest()
 
 
@@ -256,4 +260,5 @@ def read_fingerprint(curves: list[CurveData | None]) -> str | None:
         return None
     values = np.stack([c.values for c in curves], axis=-1)
     interpolation = np.stack([c.interpolation for c in curves], axis=-1)
-    return curves_fingerprint(frames, values, interpolation)
+    handles = np.stack([np.concatenate([c.handle_left, c.handle_right], axis=1) for c in curves], axis=1)
+    return curves_fingerprint(frames, values, interpolation, handles)

@@ -8,8 +8,14 @@ animate but whose core rest differs from the Blender rest get constant keys, so 
 
 Interpolation: STEP -> CONSTANT, LINEAR -> LINEAR, CUBICSPLINE -> BEZIER with handles at 1/3 of each segment
 (exactly glTF's Hermite curve), NEAREST -> CONSTANT keys at the midpoints. Blender lerps quaternion components
-where the core slerps, so LINEAR rotation segments whose difference exceeds ``slerp_tolerance`` (radians) get
-extra keys (slerp samples) until it does not.
+where the core slerps: a LINEAR rotation channel whose lerp strays more than ``slerp_tolerance`` (radians, default
+:data:`SLERP_TOLERANCE` = 1e-4) from the slerp is written as BEZIER keys at the same times whose handles are slerp's
+own end tangents (a cubic arc: 1.4e-6 rad off on a 34 degree segment, 1e-4 on an 80 degree one); only segments the
+arc cannot follow within the tolerance get slerp keys between. ``slerp_tolerance=None`` writes plain LINEAR keys.
+
+Every action records the take it was written from (:func:`mark_action`: loop mode, start, duration, metadata and, per
+rotation, a fingerprint of the keys written and which are the take's own), so ``scene_to_core.action_to_take``
+returns the take's own keys and framing for everything not edited in Blender since.
 """
 
 from __future__ import annotations

@@ -19,12 +19,18 @@ from . import editor_state as state
 _FAILURES = (DragonflyError, ValueError, RuntimeError, KeyError, IndexError, TypeError, ReferenceError)
 
 
-def _poll_editing(cls, context) -> bool:
+def _poll_armature(cls, context) -> bool:
     obj = getattr(context, "active_object", None)
     if obj is None or obj.type != "ARMATURE":
         cls.poll_message_set("The active object must be an armature")
         return False
-    if not obj.dragonfly.editing:
+    return True
+
+
+def _poll_editing(cls, context) -> bool:
+    if not _poll_armature(cls, context):
+        return False
+    if not context.active_object.dragonfly.editing:
         cls.poll_message_set("Dragonfly is not editing this armature (Begin Editing first)")
         return False
     return True
@@ -78,11 +84,7 @@ class DRAGONFLY_OT_edit_begin(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        obj = getattr(context, "active_object", None)
-        if obj is None or obj.type != "ARMATURE":
-            cls.poll_message_set("The active object must be an armature")
-            return False
-        return True
+        return _poll_armature(cls, context)
 
     def execute(self, context):
         obj = context.active_object

@@ -520,9 +520,9 @@ def test_default_slerp_tolerance_bounds_playback(clean_blender):
             matrix = np.array(armature.pose.bones[name].matrix)
             rotation = matrix[:3, :3] / np.linalg.norm(matrix[:3, :3], axis=0)
             core = pose[bone, :3, :3] / np.linalg.norm(pose[bone, :3, :3], axis=0)
-            cos = np.clip((np.trace(rotation.T @ core) - 1) / 2, -1.0, 1.0)
-            worst = max(worst, float(np.arccos(cos)))
-    assert worst <= 1.5 * core_to_scene.SLERP_TOLERANCE, worst  # one animated bone per chain; float32 keys
+            # ||R1 - R2||_F = 2 sqrt(2) sin(angle / 2): well conditioned at small angles (arccos of the trace is not)
+            worst = max(worst, float(2 * np.arcsin(min(1.0, np.linalg.norm(rotation - core) / (2 * np.sqrt(2))))))
+    assert worst <= core_to_scene.SLERP_TOLERANCE + 2e-6, worst  # one animated bone per chain; float32 keys
 
 
 @pytest.mark.parametrize("tolerance", [core_to_scene.SLERP_TOLERANCE, 1e-7], ids=["default", "densified"])

@@ -122,6 +122,10 @@ def _mesh_influences(obj, mesh, bone_index: dict[str, int], report: ConversionRe
 
     Blender 5.0 has no bulk (foreach_get) access to deform weights, so this is the one per-vertex loop of the
     bridge: a flat comprehension over ``vertex.groups`` (about 0.3 s per 100k vertices).
+    Checked in 5.0.1: vertex groups are not in ``mesh.attributes``, nor in the evaluated mesh's; a Geometry Nodes
+    modifier storing each group as a named float attribute (one Store Named Attribute per group, then one
+    ``foreach_get`` each) reads the same weights but took 0.43 s against this loop's 0.33 s (100k vertices,
+    64 groups, 4 weights each), as it copies a dense (groups, vertices) array, so the loop stays.
     """
     group_to_bone = np.full(max(len(obj.vertex_groups), 1), -1, dtype=np.int64)
     for group in obj.vertex_groups:

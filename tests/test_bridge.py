@@ -279,6 +279,13 @@ def test_core_scene_core_round_trip(clean_blender):
     for take in model.takes:
         err = _pose_error(model, take, back, back.take(take.name), times)
         assert err <= 1e-6, (take.name, err)
+    # the take's own keys come back, interpolation included (NEAREST is written as CONSTANT keys at the midpoints)
+    for bone, kind in (("spine", "rotation"), ("head", "rotation"), ("head", "translation"), ("arm", "rotation"),
+                       ("tail_root", "translation"), ("tail_root", "scale")):
+        original = getattr(model.takes[0].track(bone), kind)
+        read = getattr(back.takes[0].track(bone), kind)
+        assert read.interpolation == original.interpolation, (bone, kind)
+        assert np.allclose(read.times, original.times, rtol=0, atol=1e-6), (bone, kind)
     # vertices shared by triangles of both materials are split (Blender's materials are per face)
     assert model.geometry.vertex_count <= back.geometry.vertex_count <= model.geometry.vertex_count + 4
     source = report.vertex_source
@@ -597,3 +604,21 @@ def test_blender_settings_changed_after_import_win(clean_blender):
     rig, _ = _skinned_rig()
     rig.animation_data.action.use_cyclic = True
     assert armature_to_model(rig, include_geometry=False)[0].takes[0].loop == LoopMode.REPEAT
+
+
+def test_dfly_blender_dfly_keeps_keys_loop_and_framing(clean_blender, tmp_path):
+    from dragonfly_addon.core import LoopMode
+
+    context = clean_blender
+    model = _wide_swing_model(LoopMode.REPEAT, start=0.0, duration=2.0, metadata={"source": "test"})
+    first = tmp_path / "first.dfly"
+    dfly.save(model, first)
+    export_file(context, import_file(context, first), tmp_path / "second.dfly")
+    again = dfly.load(tmp_path / "second.dfly")
+    take, got = model.takes[0], again.takes[0]
+    assert (got.name, got.loop, got.start, got.duration) == (take.name, LoopMode.REPEAT, 0.0, 2.0)
+    assert got.metadata == take.metadata
+    for bone in ("spine", "arm"):
+        assert got.track(bone).rotation.interpolation == take.track(bone).rotation.interpolation
+        assert np.allclose(got.track(bone).rotation.times, take.track(bone).rotation.times, rtol=0, atol=1e-6)
+    assert _pose_error(model, take, again, got, np.linspace(-0.5, 5.0, 67)) <= 1e-6

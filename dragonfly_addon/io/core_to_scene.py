@@ -329,13 +329,13 @@ def take_to_action(armature_obj, take: Take, skeleton: Skeleton, fps: float, *, 
                     handles[:, component] = np.concatenate([left, right], axis=1)
                 _fill_curve(bag, f"{base}.{prop}", component, name, frames, basis_b[:, component], interp, left, right)
                 written.add((f"{base}.{prop}", component))
-            if channel is not None and kind == "rotation":
+            if channel is not None and (kind == "rotation" or channel.interpolation == Interpolation.NEAREST):
                 record = {"hash": curves_fingerprint(frames, basis_b, np.full(len(frames), interp), handles),
                           "interpolation": channel.interpolation.name}
                 if keep is not None or channel.interpolation == Interpolation.NEAREST:
                     record["keep"] = (keep if keep is not None else np.arange(len(channel.times))).tolist()
                     record["times"] = channel.times.tolist()
-                channels_record[name] = record
+                channels_record.setdefault(name, {})[kind] = record
     for curve in list(bag.fcurves):  # overwrite: drop this slot's bone curves the take no longer has
         if curve.data_path.startswith("pose.bones[") and (curve.data_path, curve.array_index) not in written:
             bag.fcurves.remove(curve)
@@ -350,14 +350,15 @@ def take_to_action(armature_obj, take: Take, skeleton: Skeleton, fps: float, *, 
     return action
 
 
-def mark_action(action, take: Take, fps: float, rotations: dict[str, dict] | None = None) -> None:
+def mark_action(action, take: Take, fps: float, channels: dict[str, dict] | None = None) -> None:
     """Record ``take``'s framing on ``action`` so that ``scene_to_core.action_to_take`` restores it.
 
     ``action["dragonfly_loop"]`` is the loop mode's name (REPEAT also sets Blender's ``use_cyclic``, which is what a
     cyclic action is in Blender; the F-curves get no Cycles modifiers, so Blender still holds the ends past the frame
     range). ``action["dragonfly_take"]`` is JSON: start, duration, metadata, the frame range and ``use_cyclic`` as
-    written (a user changing them in Blender wins over the record) and, per bone rotation, the fingerprint of the
-    written keys and the indices/times of the take's own keys when slerp keys were added or NEAREST was shifted.
+    written (a user changing them in Blender wins over the record) and ``channels[bone][kind]`` for every rotation
+    and NEAREST channel: the fingerprint of the written keys, the take's interpolation and, when slerp keys were added
+    or NEAREST keys moved to the midpoints, the indices of the take's own keys and their times.
     """
     import json
 
@@ -370,7 +371,7 @@ def mark_action(action, take: Take, fps: float, rotations: dict[str, dict] | Non
     record = {"version": MARK_VERSION, "name": take.name, "start": take.start, "duration": take.duration,
               "loop": take.loop.name, "fps": fps, "frame_range": [float(x) for x in action.frame_range],
               "use_frame_range": bool(action.use_frame_range), "use_cyclic": bool(action.use_cyclic),
-              "metadata": metadata_json, "rotations": rotations or {}}
+              "metadata": metadata_json, "channels": channels or {}}
     action[TAKE_PROPERTY] = json.dumps(record)
     action[LOOP_PROPERTY] = take.loop.name
 

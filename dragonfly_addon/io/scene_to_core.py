@@ -546,7 +546,7 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
         return _finish_baked(take, bake_tolerance, report, skeleton, reduce=reduce_baked)
     index = {name: i for i, name in enumerate(skeleton.names)}
     mark = _read_mark(action, fps, report)
-    marked_rotations = mark.get("rotations", {}) if mark else {}
+    marked_channels = mark.get("channels", {}) if mark else {}
     tracks = []
     baked_channels: set[tuple[str, str]] = set()
     # Blender keeps the current value of a channel no action keys: part of what the assigned action plays.
@@ -579,6 +579,7 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
                                 "the core holds the end keys")
                     break
         channels = {}
+        marked = marked_channels.get(name, {})
         loc = get("location", 3)
         current_loc = tuple(pose_bone.location) if use_current else (0.0, 0.0, 0.0)
         if pose_bone.bone.use_connect:  # Blender ignores the location of a connected bone
@@ -586,14 +587,21 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
                 report.warn(f"action {action.name!r}: bone {name!r} is connected; its location keys have no effect "
                             "in Blender and are not converted")
             loc, current_loc = [None, None, None], (0.0, 0.0, 0.0)
-        if any(c is not None for c in loc) or any(abs(x) > 0 for x in current_loc):
+        own = _marked_channel(marked.get("translation"), loc, fps,
+                              lambda v, t=rest_t[bone], q=rest_q[bone]: t + quat_rotate(q, v))
+        if own is not None:
+            channels["translation"] = own
+        elif any(c is not None for c in loc) or any(abs(x) > 0 for x in current_loc):
             exact, bake = _exact_or_baked(loc, current_loc, length_tolerance, first_frame=first_frame)
             channels["translation"] = _translation_channel(exact, bake, rest_t[bone], rest_q[bone], fps)
             if bake is not None:
                 baked_channels.add((name, "translation"))
         scale = get("scale", 3)
         current_scale = tuple(pose_bone.scale) if use_current else (1.0, 1.0, 1.0)
-        if any(c is not None for c in scale) or any(x != 1.0 for x in current_scale):
+        own = _marked_channel(marked.get("scale"), scale, fps, lambda v: v)
+        if own is not None:
+            channels["scale"] = own
+        elif any(c is not None for c in scale) or any(x != 1.0 for x in current_scale):
             exact, bake = _exact_or_baked(scale, current_scale, 0.1 * bake_tolerance,
                                           first_frame=first_frame)
             channels["scale"] = _vector_channel(exact, bake, fps)
@@ -603,7 +611,9 @@ def action_to_take(armature_obj, action, skeleton: Skeleton, fps: float, *, bake
         if mode == "QUATERNION":
             rot = get("rotation_quaternion", 4)
             current = tuple(pose_bone.rotation_quaternion) if use_current else (1.0, 0.0, 0.0, 0.0)
-            own = _marked_rotation(marked_rotations.get(name), rot, rest_q[bone], fps)
+            own = _marked_channel(marked.get("rotation"), rot, fps,
+                                  lambda v, q=rest_q[bone]: _rotation_from_basis(np.zeros(len(v)), wxyz_to_xyzw(v),
+                                                                                 q, fps).values)
             if own is not None:
                 channels["rotation"] = own
             elif any(c is not None for c in rot) or current != (1.0, 0.0, 0.0, 0.0):
@@ -690,7 +700,7 @@ def _read_mark(action, fps: float, report: ConversionReport) -> dict | None:
     if not isinstance(mark, dict) or mark.get("version") != fc.MARK_VERSION:
         return None
     if abs(float(mark.get("fps", fps)) - fps) > 1e-9:  # scene fps changed: key times no longer mean the same
-        mark["rotations"] = {}
+        mark["channels"] = {}
     loop_name = action.get(fc.LOOP_PROPERTY)
     if isinstance(loop_name, str) and loop_name in LoopMode.__members__ and loop_name != mark.get("loop"):
         mark["loop"] = loop_name  # the user set the visible property
@@ -703,11 +713,12 @@ def _read_mark(action, fps: float, report: ConversionReport) -> dict | None:
     return mark
 
 
-def _marked_rotation(record: dict | None, curves: list, rest_q, fps: float) -> Channel | None:
-    """The take's own rotation keys when ``curves`` are still exactly what Dragonfly wrote (fingerprint), else None.
+def _marked_channel(record: dict | None, curves: list, fps: float, to_core) -> Channel | None:
+    """The take's own keys when ``curves`` are still exactly what Dragonfly wrote (fingerprint), else None.
 
-    LINEAR stays LINEAR (slerp) with the take's key times, without the slerp keys added for Blender; NEAREST gets
-    its key times back. Other interpolations read exactly from the curves anyway (None).
+    LINEAR rotations stay LINEAR (slerp) with the take's key times, without the slerp keys or BEZIER arcs written for
+    Blender; NEAREST gets its key times back. ``to_core`` maps the curves' values (K, C) to core values. Other
+    interpolations read exactly from the curves anyway (None).
     """
     if not record or record.get("interpolation") not in ("LINEAR", "NEAREST"):
         return None
@@ -722,8 +733,7 @@ def _marked_rotation(record: dict | None, curves: list, rest_q, fps: float) -> C
     if len(times) != len(keep):
         return None
     values = np.stack([c.values for c in data], axis=-1)[keep]
-    q = _rotation_from_basis(frames[keep], wxyz_to_xyzw(values), rest_q, fps).values
-    return Channel(times, q, Interpolation[record["interpolation"]])
+    return Channel(times, to_core(values), Interpolation[record["interpolation"]])
 
 
 def _translation_channel(exact, bake, rest_t, rest_q, fps) -> Channel:

@@ -107,36 +107,20 @@ def _slot_for(action, armature_obj):
     return action.slots.new(id_type="OBJECT", name=armature_obj.name)
 
 
-def _subdivide_slerp(times, values, tolerance):
-    """Extra slerp keys so Blender's component lerp stays within ``tolerance`` radians of the core's slerp.
-
-    Returns ``(times, values, keep)``: ``keep`` indexes the original keys among the new ones (None: none added).
-    """
+def _lerp_within(values, tolerance) -> bool:
+    """True when Blender's component lerp of the quaternion keys ``values`` (K, 4), taken in one hemisphere, stays
+    within ``tolerance`` radians of the core's slerp on every segment."""
     from .curves import linear_quaternion_deviation
 
-    if len(times) < 2 or tolerance is None:
-        return times, values, None
-    a, b = values[:-1], values[1:]
-    dot = np.abs(np.einsum("ki,ki->k", a, b))
-    omega = np.arccos(np.clip(dot, -1.0, 1.0))
-    # the difference grows like omega^3; measure it once on a reference segment of the largest angle
-    big = float(omega.max())
+    if len(values) < 2:
+        return True
+    dot = np.abs(np.einsum("ki,ki->k", values[:-1], values[1:]))
+    # the difference grows with the segment angle (like omega^3): measure it once on the widest segment
+    big = float(np.arccos(np.clip(dot, -1.0, 1.0)).max())
     if big < 1e-4:
-        return times, values, None
-    ref = np.array([[0.0, 0.0, 0.0, 1.0], [np.sin(big), 0.0, 0.0, np.cos(big)]])
-    worst = linear_quaternion_deviation(ref)
-    if worst <= tolerance:
-        return times, values, None
-    pieces = np.maximum(1, np.ceil((worst * (omega / big) ** 3 / tolerance) ** (1 / 3))).astype(np.int64)
-    pieces = np.minimum(pieces, 256)
-    if np.all(pieces == 1):
-        return times, values, None
-    seg = np.repeat(np.arange(len(a)), pieces)
-    local = piece_fractions(pieces)
-    new_times = np.concatenate([times[:-1][seg] + (times[1:] - times[:-1])[seg] * local, times[-1:]])
-    new_values = np.concatenate([slerp(a[seg], b[seg], local[:, None]), values[-1:]])
-    keep = np.concatenate([[0], np.cumsum(pieces)])
-    return new_times, new_values, keep
+        return True
+    return linear_quaternion_deviation(np.array([[1.0, 0.0, 0.0, 0.0], [np.cos(big), np.sin(big), 0.0, 0.0]])) \
+        <= tolerance
 
 
 def _hermite_arc_error(omega: np.ndarray, samples: int = 33) -> np.ndarray:
@@ -233,7 +217,7 @@ def _channel_keys(channel, fps, slerp_tolerance, is_rotation):
         return mid * fps, values, None, None, _CONSTANT, None
     keep = None
     if is_rotation and slerp_tolerance is not None and len(times) > 1:
-        if _subdivide_slerp(times, values, slerp_tolerance)[2] is None:  # Blender's lerp is close enough
+        if _lerp_within(values, slerp_tolerance):  # Blender's lerp is close enough
             return times * fps, values, None, None, _LINEAR, None
         times, values, in_t, out_t, keep = _slerp_as_bezier(times, values, slerp_tolerance)
         return times * fps, values, in_t, out_t, _BEZIER, keep

@@ -265,9 +265,9 @@ def _palette32(compiled, flat: np.ndarray, skeleton: Skeleton) -> np.ndarray:
     """The float32 crowd palettes (n, J, 4, 4) at flat take-clock times (see :func:`sample_palette`).
 
     Works on component planes: every matrix entry of every bone of a chunk of characters is one contiguous
-    (J, n) float32 array, bones in level order, so compose, each to-root level (a contiguous run of bones times
-    the gathered parents) and the final product with ``inverse_bind`` are a few long vectorised expressions over
-    the whole chunk (about 150 numpy calls per chunk), written once into the character-major palette.
+    (J, n) float32 array, bones in level order, so compose and each to-root level (a contiguous run of bones times
+    the gathered parents) are a few long vectorised expressions over the whole chunk; the final product with
+    ``inverse_bind`` is one tall matrix product per bone. About 150 numpy calls per chunk of characters.
     """
     j = skeleton.bone_count
     count = len(flat)
@@ -281,13 +281,13 @@ def _palette32(compiled, flat: np.ndarray, skeleton: Skeleton) -> np.ndarray:
     return out
 
 
-def _bind_planes32(skeleton: Skeleton) -> np.ndarray:
-    """``inverse_bind[bone, k, col]`` as float32 planes (4, 4, J, 1), cached on the skeleton."""
-    planes = skeleton.__dict__.get("_bind_planes32")
-    if planes is None:
-        planes = np.ascontiguousarray(skeleton.inverse_bind.transpose(1, 2, 0)[..., None], dtype=np.float32)
-        skeleton.__dict__["_bind_planes32"] = planes
-    return planes
+def _inverse_bind32(skeleton: Skeleton) -> np.ndarray:
+    """``inverse_bind`` as float32 (J, 4, 4), cached on the skeleton."""
+    bind = skeleton.__dict__.get("_inverse_bind32")
+    if bind is None:
+        bind = np.ascontiguousarray(skeleton.inverse_bind, dtype=np.float32)
+        skeleton.__dict__["_inverse_bind32"] = bind
+    return bind
 
 
 def _palette32_chunk(compiled, flat: np.ndarray, skeleton: Skeleton, out: np.ndarray, cache_key) -> None:
@@ -302,28 +302,27 @@ def _palette32_chunk(compiled, flat: np.ndarray, skeleton: Skeleton, out: np.nda
         components = [np.ascontiguousarray(a[:, order].transpose(2, 1, 0), dtype=np.float32)
                       for a in (pose.translations, pose.rotations, pose.scales)]
     planes = _compose_planes(*components, out=np.empty((3, 4, j, n), dtype=np.float32))
-    final = np.empty((4, 4, j, n), dtype=np.float32)  # rows 0..2 are scratch for the levels first
-    term = np.empty((3, 4, j, n), dtype=np.float32)
+    widest = max((end - first for first, end, _ in steps), default=0)
+    product = np.empty((3, 4, widest, n), dtype=np.float32)
+    term = np.empty((3, 4, widest, n), dtype=np.float32)
     for first, end, parents in steps:
         size = end - first
         parent = planes.take(parents, axis=2)  # (3, 4, L, n)
         local = planes[:, :, first:end]
-        result, scratch = final[:3, :, :size], term[:, :, :size]
+        result, scratch = product[:, :, :size], term[:, :, :size]
         np.multiply(parent[:, 0:1], local[None, 0], out=result)
         for k in (1, 2):
             np.multiply(parent[:, k:k + 1], local[None, k], out=scratch)
             result += scratch
         result[:, 3] += parent[:, 3]
         local[...] = result
-    model = planes.take(inverse, axis=2)  # back to bone order
-    bind = _bind_planes32(skeleton)
-    rows = final[:3]
-    np.multiply(model[:, 0:1], bind[None, 0], out=rows)
-    for k in (1, 2, 3):
-        np.multiply(model[:, k:k + 1], bind[None, k], out=term)
-        rows += term
-    final[3] = bind[3]  # row 3 of to_root is (0, 0, 0, 1)
-    out[...] = final.transpose(3, 2, 0, 1)
+    # final = to_root @ inverse_bind: bone-major (J, n, 3, 4) rows in bone order, then per bone one tall matrix
+    # product (3n, 4) @ (4, 4) (a single BLAS call each), then blocks of rows into the character-major palette
+    model = np.take(planes.transpose(2, 3, 0, 1), inverse, axis=0)  # (J, n, 3, 4)
+    bind = _inverse_bind32(skeleton)
+    rows = np.matmul(model.reshape(j, 3 * n, 4), bind).reshape(j, n, 3, 4)
+    out[:, :, :3, :] = rows.transpose(1, 0, 2, 3)
+    out[:, :, 3, :] = bind[:, 3, :]  # row 3 of to_root is (0, 0, 0, 1)
 
 
 def rest_to_root(skeleton: Skeleton) -> np.ndarray:

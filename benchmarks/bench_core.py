@@ -8,14 +8,16 @@
 2. Pose evaluation (``sample`` + ``to_root`` + ``final_poses``) of a 64-bone humanoid-shaped skeleton with 100 keys
    per channel (translation, rotation, scale on every bone): microseconds per character for one character and
    for a crowd of 1000 (one batched call), forward playback (time advancing by 1/60 s per call) and random seek;
-   "fused" is ``sample_palette``, the same three jobs run one cache-sized chunk of characters at a time.
+   "fused" is ``sample_palette``, the same three jobs run one cache-sized chunk of characters at a time (float64:
+   the same bits as the separate jobs); "fused f32" is ``sample_palette(..., dtype=np.float32)``, the float32
+   crowd path, with its largest palette error against the float64 jobs printed alongside.
    With ``bpy``, also Blender's ``scene.frame_set`` per character on the same skeleton and keys.
 
 Targets (issue 2): LBS at 1M vertices at least as fast as Blender's Armature modifier; one character under 100 us;
 the crowd under 10 us per character in forward playback. The machine is shared, so each figure is the best of
 several repeats and every ratio compares timings taken in this run.
 
-Run: ``python benchmarks/bench_core.py [--quick] [--no-blender]``.
+Run: ``python benchmarks/bench_core.py [--quick] [--no-blender] [--pose-only]``.
 """
 
 from __future__ import annotations

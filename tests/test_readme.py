@@ -10,10 +10,10 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 
 def test_readme_core_example_runs_and_bends_the_elbow():
     text = README.read_text(encoding="utf-8")
-    match = re.search(r"## The core library\n\n```python\n(.*?)```", text, re.S)
+    match = re.search(r"## The core library\n\n```python\n(.*?)```", text, re.DOTALL)
     assert match, "README has no core API example under '## The core library'"
     namespace: dict = {}
-    exec(compile(match.group(1), str(README), "exec"), namespace)
+    exec(compile(match.group(1), str(README), "exec"), namespace)  # noqa: S102 (the README is ours)
     positions = namespace["positions"]
     assert positions.shape == (3, 3, 3)
     np.testing.assert_allclose(positions[0], [[0, 0.5, 0], [0, 2, 0], [0.1, 2, 0]], atol=1e-12)

@@ -230,6 +230,17 @@ def test_failed_model_to_scene_removes_everything(clean_blender, monkeypatch):
     assert _datablock_counts() == before
 
 
+def test_export_refuses_unknown_extensions_and_non_armatures(clean_blender, tmp_path):
+    armature = core_to_scene.model_to_scene(clean_blender, _core_model())
+    with pytest.raises(DragonflyError, match=r"cannot export \.xyz \(known: .*\.dfly"):
+        export_file(clean_blender, armature, tmp_path / "model.xyz")
+    with pytest.raises(DragonflyError, match="cannot export files without an extension"):
+        export_file(clean_blender, armature, tmp_path / "model")
+    with pytest.raises(DragonflyError, match="needs an armature object, got nothing"):
+        export_file(clean_blender, None, tmp_path / "model.dfly")
+    assert not any(tmp_path.iterdir())
+
+
 def test_import_refuses_unknown_and_corrupt_files(clean_blender, tmp_path):
     with pytest.raises(DragonflyError, match="cannot import .xyz"):
         import_file(clean_blender, tmp_path / "model.xyz")

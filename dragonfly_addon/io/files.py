@@ -42,6 +42,16 @@ def _extension(path) -> str:
     return Path(path).suffix.lower()
 
 
+def _handler(table: dict, path: str, verb: str):
+    """The importer or exporter registered in ``table`` for ``path``'s extension; refuses unknown extensions."""
+    extension = _extension(path)
+    handler = table.get(extension)
+    if handler is None:
+        raise DragonflyError(f"{path}: cannot {verb} {extension or 'files without an extension'} "
+                             f"(known: {', '.join(sorted(table))})")
+    return handler
+
+
 def import_file(context, path) -> object:
     """Import ``path`` by its extension and return the armature object it created.
 
@@ -49,11 +59,7 @@ def import_file(context, path) -> object:
     datablocks the importer created are removed, so the .blend is not left half-changed.
     """
     path = os.fspath(path)
-    extension = _extension(path)
-    importer = IMPORTERS.get(extension)
-    if importer is None:
-        raise DragonflyError(f"{path}: cannot import {extension or 'files without an extension'} "
-                             f"(known: {', '.join(sorted(IMPORTERS))})")
+    importer = _handler(IMPORTERS, path, "import")
     if not Path(path).is_file():
         raise DragonflyError(f"{path}: no such file")
     import bpy
@@ -69,11 +75,7 @@ def import_file(context, path) -> object:
 def export_file(context, armature_obj, path) -> None:
     """Export ``armature_obj`` (with the meshes it deforms and its actions) to ``path`` by extension."""
     path = os.fspath(path)
-    extension = _extension(path)
-    exporter = EXPORTERS.get(extension)
-    if exporter is None:
-        raise DragonflyError(f"{path}: cannot export {extension or 'files without an extension'} "
-                             f"(known: {', '.join(sorted(EXPORTERS))})")
+    exporter = _handler(EXPORTERS, path, "export")
     if armature_obj is None or armature_obj.type != "ARMATURE":
         raise DragonflyError(f"{path}: export needs an armature object, got "
                              f"{'nothing' if armature_obj is None else repr(armature_obj.name)}")

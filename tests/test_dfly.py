@@ -279,7 +279,7 @@ def test_loaded_arrays_are_writable_copies_not_views_of_the_file():
 def test_header_and_alignment():
     data = dfly.dumps(build_model())
     magic, version, flags, size, sections, _crc = struct.unpack_from("<8sIIQII", data)
-    assert magic == dfly.MAGIC and version == dfly.VERSION and flags == 0 and size == len(data)
+    assert magic == dfly.MAGIC and version == dfly.BASE_VERSION and flags == 0 and size == len(data)
     tags = []
     for i in range(sections):
         tag, _crc, offset, length, count = struct.unpack_from("<4sIQQQ", data, 32 + 32 * i)

@@ -25,13 +25,17 @@ from pathlib import Path
 
 import numpy as np
 
+from . import compression as codec
 from .animation import CHANNEL_WIDTH, CHANNELS, Channel, Interpolation, LoopMode, Take, Track
 from .errors import DragonflyError, DragonflyFormatError
 from .model import AnimatedModel, Geometry, Material
 from .skeleton import Skeleton
 
 MAGIC = b"DFLY\r\n\x1a\n"  #: like PNG's: catches text-mode transfers (CRLF / LF conversion) and truncation to 7 bits
-VERSION = 1  #: the format version this module writes; files with a newer version are refused
+VERSION = 2  #: the newest format version this module reads and writes; files with a newer version are refused
+#: the version written for models without compressed takes (readable by every Dragonfly); version 2 adds a take
+#: encoding byte and the compressed take record (``core.compress``)
+BASE_VERSION = 1
 ALIGN = 16  #: array data starts on a multiple of this many bytes from the start of the file
 
 _HEADER = struct.Struct("<8sIIQII")  # magic, version, flags, file size, section count, CRC-32 of header + table
@@ -148,27 +152,77 @@ def _write_skeleton(section: _SectionWriter, skeleton: Skeleton) -> None:
         section.array(array, np.dtype("<f8"))
 
 
-def _write_takes(section: _SectionWriter, takes: list[Take]) -> None:
+def _write_takes(section: _SectionWriter, takes: list[Take], version: int = BASE_VERSION) -> None:
     for take in takes:
-        try:
-            metadata = json.dumps(take.metadata, default=_json_default, ensure_ascii=False)
-        except (TypeError, ValueError) as error:
-            raise DragonflyFormatError(f"take {take.name!r}: metadata cannot be stored as JSON: {error}") from None
-        section.string(take.name)
-        section.pack("ddB", take.start, take.duration, int(take.loop))
-        section.string(metadata)
-        section.pack("I", len(take.tracks))
-        for track in take.tracks:
-            section.string(track.bone)
-            channels = track.channels()
-            section.pack("B", sum(_CHANNEL_BITS[name] for name, _ in channels))
-            for _name, channel in channels:
-                section.pack("B", int(channel.interpolation))
-                section.array(channel.times, np.dtype("<f8"))
-                section.array(channel.values, np.dtype("<f8"))
-                if channel.interpolation == Interpolation.CUBICSPLINE:
-                    section.array(channel.in_tangents, np.dtype("<f8"))
-                    section.array(channel.out_tangents, np.dtype("<f8"))
+        _write_take(section, take, version)
+
+
+def _write_take(section: _SectionWriter, take: Take, version: int) -> None:
+    try:
+        metadata = json.dumps(take.metadata, default=_json_default, ensure_ascii=False)
+    except (TypeError, ValueError) as error:
+        raise DragonflyFormatError(f"take {take.name!r}: metadata cannot be stored as JSON: {error}") from None
+    section.string(take.name)
+    section.pack("ddB", take.start, take.duration, int(take.loop))
+    section.string(metadata)
+    encoded = codec.encoding(take) if version >= 2 else None
+    if version >= 2:
+        section.pack("B", 0 if encoded is None else 1)
+    if encoded is not None:
+        _write_encoded(section, encoded)
+        return
+    section.pack("I", len(take.tracks))
+    for track in take.tracks:
+        section.string(track.bone)
+        channels = track.channels()
+        section.pack("B", sum(_CHANNEL_BITS[name] for name, _ in channels))
+        for _name, channel in channels:
+            section.pack("B", int(channel.interpolation))
+            section.array(channel.times, np.dtype("<f8"))
+            section.array(channel.values, np.dtype("<f8"))
+            if channel.interpolation == Interpolation.CUBICSPLINE:
+                section.array(channel.in_tangents, np.dtype("<f8"))
+                section.array(channel.out_tangents, np.dtype("<f8"))
+
+
+def _write_encoded(section: _SectionWriter, encoded: codec.EncodedTake) -> None:
+    """A compressed take's record (version 2): time bases, channel codes, block widths, residual stream."""
+    section.pack("ddI", encoded.tolerance, encoded.distance, len(encoded.time_bases))
+    for base in encoded.time_bases:
+        section.pack("BI", base.kind, base.count)
+        if base.kind in (codec.UNIFORM, codec.GRID):
+            section.pack("dd", base.start, base.step)
+        if base.kind == codec.GRID:
+            section.array(base.indices, np.dtype("<u4"))
+        elif base.kind == codec.EXPLICIT:
+            section.array(base.times, np.dtype("<f8"))
+    section.pack("I", len(encoded.tracks))
+    for track in encoded.tracks:
+        section.string(track.bone)
+        section.pack("B", sum(_CHANNEL_BITS[code.kind] for code in track.channels))
+        for code in track.channels:
+            section.pack("BBI", int(code.interpolation), code.codec, code.time_base)
+            if code.codec == codec.RAW:
+                section.array(code.values, np.dtype("<f8"))
+                if code.interpolation == Interpolation.CUBICSPLINE:
+                    section.array(code.in_tangents, np.dtype("<f8"))
+                    section.array(code.out_tangents, np.dtype("<f8"))
+                continue
+            section.pack("Bd", code.form, code.step)
+            section.pack(f"{code.components}d", *code.base)
+            if code.form == codec.RELATIVE:
+                section.pack("4d", *code.reference)
+            for order, (first, second) in zip(code.orders, code.initial):
+                section.pack("Bqq", int(order), int(first), int(second))
+    section.array(codec.pack_widths(encoded.widths), np.dtype("<u1"))
+    section.array(encoded.stream, np.dtype("<u1"))
+
+
+def take_record_size(take: Take) -> int:
+    """Bytes ``take`` occupies in a ``.dfly`` TAKE section (version 2 layout, laid out from an aligned offset)."""
+    section = _SectionWriter(0)
+    _write_take(section, take, VERSION)
+    return section.size
 
 
 def _layout(model: AnimatedModel) -> tuple[bytes, list[_SectionWriter]]:
@@ -183,7 +237,8 @@ def _layout(model: AnimatedModel) -> tuple[bytes, list[_SectionWriter]]:
                  (b"ATTR", g.vertex_count, lambda s: s.array(g.material_indices, _index_dtype(g.material_indices)))]
     plan += [(b"MATL", len(model.materials), lambda s: _write_materials(s, model.materials)),
              (b"BONE", model.skeleton.bone_count, lambda s: _write_skeleton(s, model.skeleton)),
-             (b"TAKE", len(model.takes), lambda s: _write_takes(s, model.takes))]
+             (b"TAKE", len(model.takes), lambda s: _write_takes(s, model.takes, version))]
+    version = VERSION if any(codec.encoding(take) is not None for take in model.takes) else BASE_VERSION
     offset = _HEADER.size + _ENTRY.size * len(plan)
     sections, table = [], b""
     for tag, count, fill in plan:
@@ -193,7 +248,7 @@ def _layout(model: AnimatedModel) -> tuple[bytes, list[_SectionWriter]]:
         sections.append(section)
         table += _ENTRY.pack(tag, section.crc, section.start, section.size, count)
         offset = section.pos
-    head = _HEADER.pack(MAGIC, VERSION, 0, offset, len(plan), 0)[:-4]
+    head = _HEADER.pack(MAGIC, version, 0, offset, len(plan), 0)[:-4]
     return head + struct.pack("<I", zlib.crc32(table, zlib.crc32(head))) + table, sections
 
 
@@ -517,7 +572,98 @@ def _read_channel(r: _SectionReader, kind: str, where: str) -> tuple[Channel, np
     return Channel(copy[0], copy[1], Interpolation(mode), copy[2], copy[3]), copy[1]
 
 
-def _read_takes(r: _SectionReader, count: int, skeleton: Skeleton) -> list[Take]:
+def _read_encoded(r: _SectionReader, name: str, bones: set) -> codec.EncodedTake:
+    """A compressed take's record; the codes are checked together by :func:`codec.check_structure` afterwards."""
+    where = f"take {name!r}"
+    tolerance, distance, base_count = r.unpack("ddI", f"{where} codec header")
+    _min_size(r, base_count, 5, f"time bases of {where}")
+    bases = []
+    for b in range(base_count):
+        at = r.pos
+        kind, keys = r.unpack("BI", f"{where} time base #{b}")
+        label = f"{where} time base #{b}"
+        if kind == codec.EXPLICIT:
+            times = r.array(f"{label} times", _FLOAT_CODES, (), keys)
+            bases.append(codec.TimeBase(kind, keys, times=np.array(times, dtype=np.float64)))
+            continue
+        if kind not in (codec.UNIFORM, codec.GRID):
+            raise r.fail(f"{label}: unknown kind {kind}", at)
+        start, step = r.unpack("dd", f"{label} start and step")
+        if not (np.isfinite(start) and np.isfinite(step) and step > 0):
+            raise r.fail(f"{label}: start {start} and step {step} must be finite, the step positive", at)
+        if keys == 0:
+            raise r.fail(f"{label}: a time base needs at least one key", at)
+        indices = None
+        if kind == codec.GRID:
+            indices = np.array(r.array(f"{label} indices", frozenset({3}), (), keys), dtype=np.uint32)
+            if len(indices) > 1 and not (np.diff(indices.astype(np.int64)) > 0).all():
+                raise r.fail(f"{label}: grid indices must be strictly increasing", r.last_offset)
+        bases.append(codec.TimeBase(kind, keys, float(start), float(step), indices=indices))
+    track_count = r.u32(f"{where} track count")
+    _min_size(r, track_count, 5, f"tracks of {where}")
+    tracks, seen = [], set()
+    for t in range(track_count):
+        track_at = r.pos
+        bone = r.string(f"{where} track #{t} bone name")
+        if bone not in bones:
+            raise r.fail(f"{where}: track for unknown bone {bone!r}", track_at)
+        if bone in seen:
+            raise r.fail(f"{where}: bone {bone!r} has two tracks", track_at)
+        seen.add(bone)
+        mask = r.u8(f"{where} track {bone!r} channel mask")
+        if mask & ~7 or not mask:
+            raise r.fail(f"{where} track {bone!r}: channel mask {mask:#x} (bits 1, 2, 4, at least one)", r.pos - 1)
+        codes = []
+        for kind in CHANNELS:
+            if not mask & _CHANNEL_BITS[kind]:
+                continue
+            label = f"{where} bone {bone!r} {kind}"
+            at = r.pos
+            mode, kind_code, base_index = r.unpack("BBI", f"{label} code")
+            if mode not in Interpolation._value2member_map_:
+                raise r.fail(f"{label}: unknown interpolation mode {mode}", at)
+            if base_index >= base_count:
+                raise r.fail(f"{label}: time base {base_index} out of range (the take has {base_count})", at + 2)
+            keys = bases[base_index].count
+            width = (CHANNEL_WIDTH[kind],)
+            code = codec.ChannelCode(kind, Interpolation(mode), base_index, kind_code)
+            if kind_code == codec.RAW:
+                code.values = np.array(r.array(f"{label} values", _FLOAT_CODES, width, keys), dtype=np.float64)
+                if mode == Interpolation.CUBICSPLINE:
+                    code.in_tangents, code.out_tangents = (
+                        np.array(r.array(f"{label} {side} tangents", _FLOAT_CODES, width, keys), dtype=np.float64)
+                        for side in ("in", "out"))
+            elif kind_code == codec.LATTICE:
+                if mode == Interpolation.CUBICSPLINE:
+                    raise r.fail(f"{label}: a CUBICSPLINE channel cannot be on a lattice", at)
+                form, step = r.unpack("Bd", f"{label} lattice form and step")
+                if form not in (codec.PLAIN, codec.RELATIVE) or (form == codec.RELATIVE and kind != "rotation"):
+                    raise r.fail(f"{label}: lattice form {form} is not valid for {kind}", at + 6)
+                components = 3 if form == codec.RELATIVE else CHANNEL_WIDTH[kind]
+                code.form, code.step = form, float(step)
+                code.base = np.array(r.unpack(f"{components}d", f"{label} lattice base"), dtype=np.float64)
+                if form == codec.RELATIVE:
+                    code.reference = np.array(r.unpack("4d", f"{label} reference rotation"), dtype=np.float64)
+                prediction = [r.unpack("Bqq", f"{label} component {c} prediction") for c in range(components)]
+                code.orders = np.array([p[0] for p in prediction], dtype=np.uint8)
+                code.initial = np.array([p[1:] for p in prediction], dtype=np.int64).reshape(components, 2)
+                numbers = [code.step, *code.base, *([] if code.reference is None else code.reference)]
+                if not np.isfinite(numbers).all():
+                    raise r.fail(f"{label}: lattice step, base or reference is not finite", at)
+            else:
+                raise r.fail(f"{label}: unknown codec {kind_code}", at + 1)
+            codes.append(code)
+        tracks.append(codec.EncodedTrack(bone, codes))
+    packed = r.array(f"{where} block widths", _BYTE_CODES, ())
+    try:
+        widths = codec.unpack_widths(np.asarray(packed), codec.block_count(tracks, bases))
+    except DragonflyFormatError as error:
+        raise r.fail(f"{where}: {error}", r.last_offset) from None
+    stream = np.array(r.array(f"{where} residual stream", _BYTE_CODES, ()), dtype=np.uint8)
+    return codec.EncodedTake(tracks, bases, widths, stream, float(tolerance), float(distance))
+
+
+def _read_takes(r: _SectionReader, count: int, skeleton: Skeleton, version: int = BASE_VERSION) -> list[Take]:
     _min_size(r, count, 4 + 17 + 4 + 4, "takes")
     bones = set(skeleton.names)
     takes, names = [], set()
@@ -538,6 +684,18 @@ def _read_takes(r: _SectionReader, count: int, skeleton: Skeleton) -> list[Take]
             raise r.fail(f"take {name!r}: metadata is not valid JSON ({str(error)[:80]})", metadata_at) from None
         if not isinstance(metadata, dict):
             raise r.fail(f"take {name!r}: metadata must be a JSON object, got {type(metadata).__name__}", metadata_at)
+        encoding = 0
+        if version >= 2:
+            encoding = r.u8(f"take {name!r} encoding")
+            if encoding not in (0, 1):
+                raise r.fail(f"take {name!r}: unknown encoding {encoding} (0 keys, 1 compressed)", r.pos - 1)
+        if encoding == 1:
+            encoded = _read_encoded(r, name, bones)
+            try:
+                takes.append(codec.decode(encoded, name, take_start, duration, LoopMode(loop), metadata))
+            except DragonflyError as error:
+                raise r.fail(f"take {name!r}: {error}", start) from None
+            continue
         track_count = r.u32(f"take {name!r} track count")
         _min_size(r, track_count, 5, f"tracks of take {name!r}")
         tracks, seen = [], set()
@@ -588,8 +746,8 @@ def _parse(data: memoryview, verify_checksums: bool, source: str | None, progres
         hint = " (line endings converted by a text-mode transfer?)" if magic[:4] == MAGIC[:4] else ""
         raise fail("header", 0, f"not a .dfly file: magic {magic!r}, expected {MAGIC!r}{hint}")
     if version > VERSION:
-        raise fail("header", 8, f"format version {version} is newer than this reader (it reads versions 1 to "
-                                f"{VERSION}); upgrade Dragonfly")
+        raise fail("header", 8, f"format version {version} is newer than this reader (it reads versions "
+                                f"{BASE_VERSION} to {VERSION}); upgrade Dragonfly")
     if version == 0:
         raise fail("header", 8, "format version 0 is not valid")
     if flags:
@@ -672,7 +830,7 @@ def _parse(data: memoryview, verify_checksums: bool, source: str | None, progres
     r, count = reader(b"BONE")
     skeleton = _read_skeleton(r, count)
     r, count = reader(b"TAKE")
-    takes = _read_takes(r, count, skeleton)
+    takes = _read_takes(r, count, skeleton, version)
     with _Converting(r, 0, "model"):
         return AnimatedModel(skeleton, geometry, materials, takes, name)
 

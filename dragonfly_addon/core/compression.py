@@ -1,0 +1,722 @@
+"""Compressed takes: every key kept, each channel quantised on its own lattice and stored as bit-packed residuals.
+
+Key removal alone cannot reach high ratios on motion capture (its frame-to-frame jitter is far above a fine
+tolerance, see ``benchmarks/bench_reduction.py``); the best codecs (ACL) keep the samples and spend few bits on each.
+:func:`compress` does that, with the error measured where it shows (virtual vertices in model space, as
+:func:`~dragonfly_addon.core.reduction.reduce` does):
+
+* **Lattice.** A channel's components ``v`` become integers ``q = rint((v - base) / step)`` (``base`` the
+  per-component minimum), played back as ``base + q * step``: at most half a step off per component. Rotations
+  are stored relative to a reference rotation ``r`` of their own (the normalised mean of the keys):
+  ``conj(r) * v`` with ``w >= 0``, only its ``x, y, z`` on the lattice, ``w`` rebuilt as ``sqrt(1 - |xyz|**2)``.
+  A rotation channel that turns more than about 145 degrees away from its reference (where rebuilding ``w``
+  would amplify errors) keeps all four components, signs made continuous, and is renormalised.
+* **Residuals.** Per component the integers are predicted from the previous one or two (order 0, 1 or 2: the
+  value itself, its first or its second difference, whichever needs the fewest bits) and the residuals are
+  zigzag coded (orders 1 and 2) and bit-packed in blocks of ``BLOCK`` keys, each block at the width of its largest
+  residual (``WIDTH_BITS`` bits per block). Prediction is in integers, so decoding (two cumulative sums) is exact and cannot
+  drift. Smooth motion costs a few bits per key; noise costs what it costs.
+* **Steps.** Each active channel's step starts from the share of the tolerance that the reducer's provable budget
+  gives it (:func:`~dragonfly_addon.core.reduction._budgets`, converted from displacement to value units), then
+  one factor for all channels grows by ``2 ** (1/4)`` while the *measured* largest virtual-vertex error at every
+  key time stays within the tolerance (shrinks by halves if the start is already over); with ``effort="best"``
+  each channel, the most expensive first, then tries coarser steps of its own (factors 2, 2**(1/2), 2**(1/4)),
+  kept when the measured error still fits. The result is always measured: its largest error at every key time of
+  the input (:func:`~dragonfly_addon.core.reduction.key_times`) is within ``tolerance``, or the channels are
+  stored verbatim (``tolerance`` 0 gives a lossless take).
+* **Folding.** A channel equal to the rest pose (the reducer's rule) is dropped; one whose lattice values are all
+  equal becomes one key; CUBICSPLINE channels, and channels no lattice of at most ``MAX_WIDTH`` bits per residual
+  serves, are stored verbatim (float64).
+* **Times.** Key times are a time base shared by the channels that use it: a uniform grid (start, step, count),
+  indices into a uniform grid (start, step, uint32 indices), or explicit float64 times, the first of those that
+  reproduces every time bit for bit.
+
+The compressed take is an ordinary :class:`~dragonfly_addon.core.animation.Take` whose keys are the decoded values
+(its arrays are read-only), so every job samples, blends and skins it unchanged. It remembers its encoding
+(:func:`encoding`); ``core.save`` stores that encoding in the ``.dfly`` file (format version 2) and ``core.load``
+decodes it back to the very same numbers. A take built from it (``dataclasses.replace``, the editor) is an
+ordinary take again.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .animation import Channel, Interpolation, Take, Track
+from .errors import DragonflyFormatError
+from .pose import to_root
+from .reduction import (
+    ReductionReport,
+    _budgets,
+    _check_arguments,
+    _entries,
+    _Entry,
+    _sensitivities,
+    key_times,
+    take_bytes,
+    virtual_vertex_error,
+    virtual_vertices,
+)
+from .sampling import compile_take, sample
+from .skeleton import Skeleton
+from .transforms import quat_conjugate, quat_multiply
+
+#: keys per residual block, each block at its own width (16 measured best on the CMU clips, against 8 and 32)
+BLOCK = 16
+#: widest residual, in bits; a channel that would need more is stored verbatim
+MAX_WIDTH = 31
+#: bits per stored block width (0 .. MAX_WIDTH), packed like the residuals
+WIDTH_BITS = 5
+#: largest lattice index; a channel whose range needs more steps is stored verbatim
+MAX_LEVEL = 2 ** 31 - 1
+#: a rotation channel relative to its reference keeps ``w >= ROTATION_MIN_W`` to be stored as x, y, z only
+ROTATION_MIN_W = 0.3
+#: ``effort`` values: "fast" scales all steps together; "best" then coarsens channel by channel
+EFFORTS = ("fast", "best")
+
+RAW = 0  #: codec: values (and tangents) verbatim, float64
+LATTICE = 1  #: codec: bit-packed lattice residuals
+
+PLAIN = 0  #: lattice form: every component on the lattice (translation, scale; rotation: x, y, z, w)
+RELATIVE = 1  #: lattice form: rotation x, y, z relative to ``reference``, w rebuilt
+
+UNIFORM = 0  #: time base: ``start + step * arange(count)``
+GRID = 1  #: time base: ``start + step * indices``
+EXPLICIT = 2  #: time base: ``times`` as stored
+
+_WIDTH = {"translation": 3, "rotation": 4, "scale": 3}
+
+
+@dataclass(eq=False)
+class TimeBase:
+    """Key times shared by channels: see ``UNIFORM``, ``GRID``, ``EXPLICIT``."""
+
+    kind: int
+    count: int
+    start: float = 0.0
+    step: float = 0.0
+    indices: np.ndarray | None = None  #: (count,) uint32, strictly increasing (GRID)
+    times: np.ndarray | None = None  #: (count,) float64 (EXPLICIT)
+
+    def materialise(self) -> np.ndarray:
+        if self.kind == UNIFORM:
+            return self.start + self.step * np.arange(self.count, dtype=np.float64)
+        if self.kind == GRID:
+            return self.start + self.step * self.indices.astype(np.float64)
+        return np.asarray(self.times, dtype=np.float64)
+
+
+@dataclass(eq=False)
+class ChannelCode:
+    """One channel of a compressed take: where its keys are and how they are coded."""
+
+    kind: str  #: "translation", "rotation" or "scale"
+    interpolation: Interpolation
+    time_base: int  #: index into :attr:`EncodedTake.time_bases`
+    codec: int  #: RAW or LATTICE
+    values: np.ndarray | None = None  #: RAW: (K, C) float64
+    in_tangents: np.ndarray | None = None  #: RAW CUBICSPLINE
+    out_tangents: np.ndarray | None = None
+    form: int = PLAIN  #: LATTICE: PLAIN or RELATIVE
+    reference: np.ndarray | None = None  #: LATTICE RELATIVE: (4,) unit quaternion
+    base: np.ndarray | None = None  #: LATTICE: (C',) per-component minimum
+    step: float = 0.0  #: LATTICE: lattice spacing, > 0
+    orders: np.ndarray | None = None  #: LATTICE: (C',) prediction order 0, 1 or 2
+    initial: np.ndarray | None = None  #: LATTICE: (C', 2) int64: first index; first difference (order 2)
+
+    @property
+    def components(self) -> int:
+        return 0 if self.base is None else len(self.base)
+
+
+@dataclass(eq=False)
+class EncodedTrack:
+    bone: str
+    channels: list[ChannelCode]  #: in ``CHANNELS`` order, at most one per kind
+
+
+@dataclass(eq=False)
+class EncodedTake:
+    """A take's compressed keys: time bases, channel codes, the block widths and the packed residual bits.
+
+    Lattice components appear in ``widths`` and ``stream`` in track, channel, component order; component ``c`` of
+    a channel with ``K`` keys and order ``n`` has ``ceil((K - n) / BLOCK)`` blocks. Residual ``i`` occupies bits
+    ``[offset_i, offset_i + width_i)`` of ``stream`` read as one little-endian integer (bit 0 is the lowest bit
+    of byte 0).
+    """
+
+    tracks: list[EncodedTrack]
+    time_bases: list[TimeBase]
+    widths: np.ndarray  #: (blocks,) uint8, each at most MAX_WIDTH (stored packed, see :func:`pack_widths`)
+    stream: np.ndarray  #: (bytes,) uint8, exactly ceil(total bits / 8)
+    tolerance: float = 0.0  #: what the encoder was asked for (take units); informative
+    distance: float = 0.0
+
+
+@dataclass
+class CompressionReport(ReductionReport):
+    """What :func:`compress` did. ``bytes_after`` is the take's record in a ``.dfly`` file (names included)."""
+
+    quantized: int = 0  #: channels stored on a lattice
+    verbatim: int = 0  #: channels stored as float64 (CUBICSPLINE, folded constants, no lattice fine enough)
+    stream_bytes: int = 0  #: packed residual bytes
+    bits_per_value: float = 0.0  #: residual bits (block widths included) per lattice component value
+    evaluations: int = 0  #: measured-error evaluations spent choosing steps
+    effort: str = "best"
+
+
+# ----------------------------------------------------------------------------------------------------- decoding
+
+
+def _fail(where: str, message: str) -> DragonflyFormatError:
+    return DragonflyFormatError(f"{where}: {message}")
+
+
+def _block_layout(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For lattice components with ``counts`` residuals each: block count per component, keys per block."""
+    blocks = -(-counts // BLOCK)
+    owner = np.repeat(np.arange(len(counts)), blocks)
+    first = np.repeat(np.cumsum(blocks) - blocks, blocks)
+    within = np.arange(int(blocks.sum())) - first
+    return blocks, np.minimum(BLOCK, counts[owner] - BLOCK * within)
+
+
+def _unpack(stream: np.ndarray, widths: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """Every residual (uint64): ``sizes[b]`` values of ``widths[b]`` bits per block, LSB first."""
+    per_value = np.repeat(widths.astype(np.int64), sizes)
+    if per_value.size == 0:
+        return np.zeros(0, dtype=np.uint64)
+    offsets = np.cumsum(per_value) - per_value
+    padded = np.concatenate([stream, np.zeros(8, dtype=np.uint8)])
+    gathered = padded[(offsets >> 3)[:, None] + np.arange(8)]  # (N, 8) bytes covering each value
+    words = np.ascontiguousarray(gathered).view("<u8").reshape(-1)
+    masks = (np.uint64(1) << per_value.astype(np.uint64)) - np.uint64(1)
+    return (words >> (offsets & 7).astype(np.uint64)) & masks
+
+
+def _pack(values: np.ndarray, widths: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """The inverse of :func:`_unpack`: ``values`` (uint64, each below 2**width) as bytes."""
+    per_value = np.repeat(widths.astype(np.int64), sizes)
+    total = int(per_value.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.uint8)
+    starts = np.repeat(np.cumsum(per_value) - per_value, per_value)
+    shift = (np.arange(total, dtype=np.int64) - starts).astype(np.uint64)
+    bits = ((np.repeat(values.astype(np.uint64), per_value) >> shift) & np.uint64(1)).astype(np.uint8)
+    return np.packbits(bits, bitorder="little")
+
+
+def _reconstruct(residuals: np.ndarray, order: int, initial: np.ndarray, count: int) -> np.ndarray:
+    """Lattice indices (count,) int64 from one component's residuals (uint64) and initial values."""
+    if order == 0:
+        return residuals.astype(np.int64)
+    signed = (residuals >> np.uint64(1)).astype(np.int64) ^ -(residuals & np.uint64(1)).astype(np.int64)
+    with np.errstate(over="ignore"):
+        if order == 1:
+            steps = signed
+        else:
+            steps = np.concatenate([[initial[1]], initial[1] + np.cumsum(signed)]) if count > 1 else signed[:0]
+        return np.concatenate([[initial[0]], initial[0] + np.cumsum(steps)])[:count]
+
+
+def _dequantize(code: ChannelCode, q: np.ndarray) -> np.ndarray:
+    """Values (K, width) of a lattice channel from its indices (K, C')."""
+    values = code.base + q.astype(np.float64) * code.step
+    if code.form != RELATIVE:
+        return values
+    w = np.sqrt(np.maximum(0.0, 1.0 - np.einsum("ki,ki->k", values, values)))[:, None]
+    relative = np.concatenate([values, w], axis=1)
+    return quat_multiply(np.broadcast_to(code.reference, relative.shape), relative)
+
+
+def _build_track(bone: str, channels: dict[str, tuple]) -> Track:
+    """A track of read-only arrays from ``{kind: (times, values, interpolation, in_tangents, out_tangents)}``.
+
+    Rotation keys that are unit already keep their exact numbers (renormalising can move the last bit), as the
+    ``.dfly`` reader does, so a verbatim channel is stored losslessly.
+    """
+    track = Track(bone, **{kind: Channel(*args) for kind, args in channels.items()})
+    rotation = channels.get("rotation")
+    if rotation is not None and track.rotation.interpolation != Interpolation.CUBICSPLINE:
+        values = np.asarray(rotation[1], dtype=np.float64)
+        if np.max(np.abs(np.linalg.norm(values, axis=-1) - 1.0)) <= 1e-15:
+            track.rotation.values = values.copy()
+    for _, channel in track.channels():
+        for array in (channel.times, channel.values, channel.in_tangents, channel.out_tangents):
+            if array is not None:
+                array.flags.writeable = False
+    return track
+
+
+def lattice_counts(tracks: list[EncodedTrack], time_bases: list[TimeBase]) -> np.ndarray:
+    """Residuals per lattice component (track, channel, component order); codes must reference valid time bases."""
+    counts = []
+    for track in tracks:
+        for code in track.channels:
+            if code.codec == LATTICE and 0 <= code.time_base < len(time_bases):
+                keys = time_bases[code.time_base].count
+                counts.extend(max(0, keys - int(o)) for o in code.orders)
+    return np.asarray(counts, dtype=np.int64)
+
+
+def block_count(tracks: list[EncodedTrack], time_bases: list[TimeBase]) -> int:
+    """Residual blocks the codes call for (no allocation for the keys themselves)."""
+    return int((-(-lattice_counts(tracks, time_bases) // BLOCK)).sum())
+
+
+def pack_widths(widths: np.ndarray) -> np.ndarray:
+    """Block widths as ``WIDTH_BITS``-bit fields, the form stored in a file."""
+    return _pack(widths.astype(np.uint64), np.array([WIDTH_BITS], np.uint8), np.array([len(widths)], np.int64))
+
+
+def unpack_widths(packed: np.ndarray, blocks: int) -> np.ndarray:
+    """The inverse of :func:`pack_widths`; ``packed`` must hold exactly ``ceil(WIDTH_BITS * blocks / 8)`` bytes."""
+    if len(packed) != -(-WIDTH_BITS * blocks // 8):
+        raise _fail("residuals", f"{len(packed)} bytes of block widths stored, {blocks} blocks need "
+                                 f"{-(-WIDTH_BITS * blocks // 8)}")
+    return _unpack(packed, np.array([WIDTH_BITS], np.uint8), np.array([blocks], np.int64)).astype(np.uint8)
+
+
+def check_structure(encoded: EncodedTake) -> None:
+    """Raise :class:`DragonflyFormatError` naming the channel when the codes do not fit together.
+
+    Checked before anything is allocated for the keys: every time base is used, counts fit the widths and stream
+    actually present (so a count field cannot make the decoder allocate more than about 16 values per width byte),
+    orders, widths and steps are in range.
+    """
+    used = np.zeros(len(encoded.time_bases), dtype=bool)
+    counts = []
+    for track in encoded.tracks:
+        for code in track.channels:
+            where = f"bone {track.bone!r} {code.kind}"
+            if not 0 <= code.time_base < len(encoded.time_bases):
+                raise _fail(where, f"time base {code.time_base} out of range (take has {len(encoded.time_bases)})")
+            used[code.time_base] = True
+            keys = encoded.time_bases[code.time_base].count
+            if code.codec == RAW:
+                if code.values is None or len(code.values) != keys:
+                    raise _fail(where, f"{0 if code.values is None else len(code.values)} values for {keys} key times")
+                continue
+            if code.codec != LATTICE:
+                raise _fail(where, f"unknown codec {code.codec}")
+            expected = 3 if code.form == RELATIVE else _WIDTH[code.kind]
+            if code.form not in (PLAIN, RELATIVE) or (code.form == RELATIVE and code.kind != "rotation"):
+                raise _fail(where, f"lattice form {code.form} is not valid for {code.kind}")
+            if code.components != expected:
+                raise _fail(where, f"{code.components} lattice components, expected {expected}")
+            if not (math.isfinite(code.step) and code.step > 0):
+                raise _fail(where, f"lattice step {code.step} must be finite and positive")
+            if keys < 2:
+                raise _fail(where, f"a lattice channel needs at least 2 keys, its time base has {keys}")
+            for c, order in enumerate(code.orders):
+                if order > 2:
+                    raise _fail(where, f"component {c}: prediction order {int(order)} (0, 1 or 2 allowed)")
+                counts.append(keys - int(order))
+    for t, base in enumerate(encoded.time_bases):
+        if not used[t]:
+            raise _fail(f"time base {t}", "is not used by any channel")
+    blocks = -(-np.asarray(counts, dtype=np.int64) // BLOCK)
+    if int(blocks.sum()) != len(encoded.widths):
+        raise _fail("residuals", f"{len(encoded.widths)} block widths stored, the channels need {int(blocks.sum())}")
+    wide = np.flatnonzero(encoded.widths > MAX_WIDTH)
+    if len(wide):
+        raise _fail("residuals", f"block {int(wide[0])} is {int(encoded.widths[wide[0]])} bits wide "
+                                 f"(at most {MAX_WIDTH})")
+    _, sizes = _block_layout(np.asarray(counts, dtype=np.int64))
+    bits = int((encoded.widths.astype(np.int64) * sizes).sum())
+    if len(encoded.stream) != -(-bits // 8):
+        raise _fail("residuals", f"{len(encoded.stream)} stream bytes stored, the block widths need {-(-bits // 8)}")
+
+
+def decode_tracks(encoded: EncodedTake) -> list[Track]:
+    """The tracks (read-only arrays) an encoding stands for; raises :class:`DragonflyFormatError` naming the channel."""
+    check_structure(encoded)
+    counts, lattice = [], []
+    for track in encoded.tracks:
+        for code in track.channels:
+            if code.codec == LATTICE:
+                keys = encoded.time_bases[code.time_base].count
+                lattice.append((track, code, keys))
+                counts.extend(keys - int(o) for o in code.orders)
+    counts = np.asarray(counts, dtype=np.int64)
+    _, sizes = _block_layout(counts)
+    residuals = _unpack(encoded.stream, encoded.widths, sizes)
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    component = 0
+    decoded: dict[int, np.ndarray] = {}
+    for track, code, keys in lattice:
+        where = f"bone {track.bone!r} {code.kind}"
+        q = np.empty((keys, code.components), dtype=np.int64)
+        for c in range(code.components):
+            part = residuals[bounds[component]:bounds[component + 1]]
+            q[:, c] = _reconstruct(part, int(code.orders[c]), code.initial[c], keys)
+            component += 1
+        bad = np.flatnonzero(((q < 0) | (q > MAX_LEVEL)).any(axis=1))
+        if len(bad):
+            raise _fail(where, f"key #{int(bad[0])}: lattice index out of range [0, {MAX_LEVEL}]")
+        values = _dequantize(code, q)
+        if not np.isfinite(values).all():
+            raise _fail(where, "lattice values overflow")
+        decoded[id(code)] = values
+    times = {}
+    tracks = []
+    for track in encoded.tracks:
+        channels = {}
+        for code in track.channels:
+            if code.time_base not in times:
+                t = encoded.time_bases[code.time_base].materialise()
+                if not np.isfinite(t).all() or (len(t) > 1 and not (np.diff(t) > 0).all()):
+                    raise _fail(f"time base {code.time_base}", "key times are not finite and strictly increasing")
+                times[code.time_base] = t
+            values = code.values if code.codec == RAW else decoded[id(code)]
+            channels[code.kind] = (times[code.time_base], values, code.interpolation, code.in_tangents,
+                                   code.out_tangents)
+        try:
+            tracks.append(_build_track(track.bone, channels))
+        except ValueError as error:
+            raise _fail(f"bone {track.bone!r}", str(error)) from None
+    return tracks
+
+
+def decode(encoded: EncodedTake, name: str, start: float = 0.0, duration: float | None = None, loop=0,
+           metadata: dict | None = None) -> Take:
+    """The :class:`Take` an encoding stands for, remembering the encoding (see :func:`encoding`)."""
+    tracks = decode_tracks(encoded)
+    take = Take(name, tracks, start=start, duration=duration, loop=loop, metadata=dict(metadata or {}))
+    _attach(take, encoded)
+    return take
+
+
+def _attach(take: Take, encoded: EncodedTake) -> None:
+    take._encoding = (encoded, tuple(take.tracks), tuple(tuple(c for _, c in t.channels()) for t in take.tracks))
+
+
+def encoding(take: Take) -> EncodedTake | None:
+    """The encoding a compressed take was decoded from, or None (an ordinary take, or one whose tracks changed)."""
+    attached = getattr(take, "_encoding", None)
+    if attached is None:
+        return None
+    encoded, tracks, channels = attached
+    if len(tracks) != len(take.tracks) or any(a is not b for a, b in zip(tracks, take.tracks)):
+        return None
+    for track, kept in zip(take.tracks, channels):
+        now = tuple(c for _, c in track.channels())
+        if len(now) != len(kept) or any(a is not b for a, b in zip(now, kept)):
+            return None
+        if any(c.values.flags.writeable or c.times.flags.writeable for c in now):
+            return None
+    return encoded
+
+
+# ----------------------------------------------------------------------------------------------------- encoding
+
+
+def _time_base(times: np.ndarray) -> TimeBase:
+    """The most compact time base that reproduces ``times`` bit for bit."""
+    count = len(times)
+    if count >= 2:
+        start = float(times[0])
+        for step in (float(times[1] - times[0]), float((times[-1] - times[0]) / (count - 1))):
+            if step > 0 and np.array_equal(start + step * np.arange(count, dtype=np.float64), times):
+                return TimeBase(UNIFORM, count, start, step)
+        step = float(np.min(np.diff(times)))
+        if step > 0:
+            indices = np.rint((times - start) / step)
+            if indices[-1] <= np.iinfo(np.uint32).max and np.array_equal(start + step * indices, times):
+                return TimeBase(GRID, count, start, step, indices=indices.astype(np.uint32))
+    return TimeBase(EXPLICIT, count, times=np.array(times, dtype=np.float64))
+
+
+def _widths_of(residuals: np.ndarray) -> np.ndarray:
+    """Block widths (blocks,) of unsigned residuals (n,): bits of each block's largest value."""
+    blocks = -(-len(residuals) // BLOCK)
+    if blocks == 0:
+        return np.zeros(0, dtype=np.int64)
+    padded = np.zeros(blocks * BLOCK, dtype=np.uint64)
+    padded[:len(residuals)] = residuals
+    top = padded.reshape(blocks, BLOCK).max(axis=1)
+    widths = np.zeros(blocks, dtype=np.int64)
+    nonzero = top > 0
+    widths[nonzero] = np.floor(np.log2(top[nonzero].astype(np.float64))).astype(np.int64) + 1
+    # log2 of a float can round up at 2**k - 1 for large k: correct from the integers themselves
+    too_small = nonzero & (top >> widths.astype(np.uint64) != 0)
+    widths[too_small] += 1
+    return widths
+
+
+def _zigzag(signed: np.ndarray) -> np.ndarray:
+    return np.where(signed >= 0, 2 * signed, -2 * signed - 1).astype(np.uint64)
+
+
+@dataclass(eq=False)
+class _Lattice:
+    """One channel at one step: its code, residual blocks, the channel it plays back and its size in bits."""
+
+    code: ChannelCode
+    residuals: list[np.ndarray] = field(default_factory=list)  #: per component, uint64
+    widths: list[np.ndarray] = field(default_factory=list)  #: per component, block widths
+    values: np.ndarray | None = None  #: decoded (K, width), before Channel validation
+    bits: int = 0
+
+
+def _best_order(q: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """The cheapest prediction for one component's indices: (order, initial (2,), residuals, widths)."""
+    best = None
+    first = np.diff(q)
+    candidates = [(0, np.zeros(2, np.int64), q.astype(np.uint64)),
+                  (1, np.array([q[0], 0], np.int64), _zigzag(first))]
+    if len(q) >= 2:
+        candidates.append((2, np.array([q[0], first[0]], np.int64), _zigzag(np.diff(first))))
+    for order, initial, residuals in candidates:
+        widths = _widths_of(residuals)
+        bits = int((widths * _block_sizes(len(residuals))).sum()) + WIDTH_BITS * len(widths)
+        if best is None or bits < best[0]:
+            best = (bits, order, initial, residuals, widths)
+    return best[1:]
+
+
+def _block_sizes(count: int) -> np.ndarray:
+    sizes = np.full(-(-count // BLOCK), BLOCK, dtype=np.int64)
+    if count % BLOCK:
+        sizes[-1] = count % BLOCK
+    return sizes
+
+
+def _reference(values: np.ndarray) -> np.ndarray:
+    aligned = np.where((values @ values[0] < 0)[:, None], -values, values)
+    mean = aligned.mean(axis=0)
+    norm = np.linalg.norm(mean)
+    return mean / norm if norm > 1e-6 else values[0].copy()
+
+
+def _continuous_signs(values: np.ndarray) -> np.ndarray:
+    flips = np.einsum("ki,ki->k", values[1:], values[:-1]) < 0
+    sign = np.concatenate([[1.0], np.where(np.cumsum(flips) % 2 == 1, -1.0, 1.0)])
+    return values * sign[:, None]
+
+
+def _lattice(entry: _Entry, time_base: int, step: float) -> _Lattice | None:
+    """``entry``'s channel on a lattice of spacing ``step`` (value units), or None when no lattice fits."""
+    values = entry.values
+    form, reference = PLAIN, None
+    if entry.kind == "rotation":
+        reference = _reference(values)
+        relative = quat_multiply(np.broadcast_to(quat_conjugate(reference), values.shape), values)
+        relative = np.where(relative[:, 3:4] < 0, -relative, relative)
+        if relative[:, 3].min() >= ROTATION_MIN_W:
+            form, values = RELATIVE, relative[:, :3]
+        else:
+            reference, values = None, _continuous_signs(values)
+    base = values.min(axis=0)
+    scaled = (values - base) / step
+    if not np.isfinite(scaled).all() or scaled.max() > MAX_LEVEL:
+        return None
+    q = np.rint(scaled).astype(np.int64)
+    orders, initial = np.zeros(q.shape[1], np.uint8), np.zeros((q.shape[1], 2), np.int64)
+    out = _Lattice(ChannelCode(entry.kind, entry.mode, time_base, LATTICE, form=form, reference=reference,
+                               base=base, step=float(step), orders=orders, initial=initial))
+    for c in range(q.shape[1]):
+        order, init, residuals, widths = _best_order(q[:, c])
+        if widths.size and widths.max() > MAX_WIDTH:
+            return None
+        orders[c], initial[c] = order, init
+        out.residuals.append(residuals)
+        out.widths.append(widths)
+        out.bits += int((widths * _block_sizes(len(residuals))).sum()) + WIDTH_BITS * len(widths) + 136
+    out.values = _dequantize(out.code, q)
+    if (q == q[0]).all():  # one key plays the same everywhere
+        out.code = ChannelCode(entry.kind, entry.mode, -1, RAW, values=out.values[:1].copy())
+        out.residuals, out.widths, out.bits = [], [], 64 * out.values.shape[1] + 64
+    return out
+
+
+def _verbatim(entry: _Entry, source: Channel, time_base: int) -> _Lattice:
+    code = ChannelCode(entry.kind, source.interpolation, time_base, RAW, values=np.array(source.values),
+                       in_tangents=None if source.in_tangents is None else np.array(source.in_tangents),
+                       out_tangents=None if source.out_tangents is None else np.array(source.out_tangents))
+    arrays = 3 if source.interpolation == Interpolation.CUBICSPLINE else 1
+    return _Lattice(code, values=code.values, bits=64 * arrays * code.values.size)
+
+
+class _Encoder:
+    """State of one :func:`compress` run: the take's active channels and the measured error of candidates."""
+
+    def __init__(self, take: Take, skeleton: Skeleton, tolerance: float, distance: float):
+        self.take, self.skeleton, self.tolerance, self.distance = take, skeleton, tolerance, distance
+        entries, _ = _entries(take, skeleton)
+        _sensitivities(entries, skeleton, distance)
+        _budgets(entries, skeleton, tolerance)
+        self.entries = entries
+        self.active = [e for e in entries if e.active]
+        self.sources = [getattr(take.tracks[e.track], e.kind) for e in self.active]
+        self.times = key_times(take)
+        self.reference = self._vertices(take)
+        self.bases: list[TimeBase] = []
+        self._base_index: dict[bytes, int] = {}
+        self.base_of = [self._intern(s.times) for s in self.sources]
+        self.unit = [self._unit_step(e) for e in self.active]
+        self.evaluations = 0
+        self._cache: dict[tuple[int, float], _Lattice | None] = {}
+
+    def _intern(self, times: np.ndarray) -> int:
+        key = np.ascontiguousarray(times, dtype=np.float64).tobytes()
+        if key not in self._base_index:
+            self._base_index[key] = len(self.bases)
+            self.bases.append(_time_base(np.asarray(times, dtype=np.float64)))
+        return self._base_index[key]
+
+    def _vertices(self, take: Take) -> np.ndarray:
+        return virtual_vertices(to_root(sample(take, self.skeleton, self.times), self.skeleton), self.distance)
+
+    def _unit_step(self, entry: _Entry) -> float:
+        """A lattice step whose half-step error stays, to first order, within the channel's provable budget."""
+        limit = entry.budget / entry.sensitivity if entry.sensitivity > 0 else 0.0
+        if entry.kind == "translation":
+            return 2.0 * limit / math.sqrt(3.0)
+        if entry.kind == "scale":
+            return 2.0 * limit
+        return limit / (2.0 * math.sqrt(3.0))  # rotation: x, y, z and the rebuilt w (w >= 0.3), doubled to angle
+
+    def candidate(self, i: int, scale: float) -> _Lattice:
+        entry, source = self.active[i], self.sources[i]
+        if source.interpolation == Interpolation.CUBICSPLINE or self.unit[i] <= 0 or scale <= 0:
+            return _verbatim(entry, source, self.base_of[i])
+        key = (i, scale)
+        if key not in self._cache:
+            self._cache[key] = _lattice(entry, self.base_of[i], self.unit[i] * scale)
+        found = self._cache[key]
+        return _verbatim(entry, source, self.base_of[i]) if found is None else found
+
+    def take_of(self, chosen: list[_Lattice]) -> Take:
+        tracks: dict[int, dict[str, tuple]] = {}
+        for i, lattice in enumerate(chosen):
+            entry, source = self.active[i], self.sources[i]
+            code = lattice.code
+            times = source.times[:1] if code.time_base < 0 else source.times
+            values = lattice.values if code.codec == LATTICE else code.values
+            tracks.setdefault(entry.track, {})[entry.kind] = (times, values, code.interpolation, code.in_tangents,
+                                                              code.out_tangents)
+        built = [_build_track(self.take.tracks[t].bone, channels) for t, channels in sorted(tracks.items())]
+        return Take(self.take.name, built, start=self.take.start, duration=self.take.duration, loop=self.take.loop)
+
+    def error(self, chosen: list[_Lattice]) -> float:
+        self.evaluations += 1
+        moved = self._vertices(self.take_of(chosen))
+        return float(np.linalg.norm(moved - self.reference, axis=-1).max(initial=0.0))
+
+    def search(self, effort: str) -> list[_Lattice]:
+        n = len(self.active)
+        exact = [_verbatim(e, s, self.base_of[i]) for i, (e, s) in enumerate(zip(self.active, self.sources))]
+        if n == 0 or self.tolerance <= 0:
+            return exact
+        scale = 1.0
+        chosen = [self.candidate(i, scale) for i in range(n)]
+        shrinks = 0
+        while self.error(chosen) > self.tolerance:
+            shrinks += 1
+            if shrinks > 24:
+                return exact
+            scale /= 2.0
+            chosen = [self.candidate(i, scale) for i in range(n)]
+        if shrinks == 0:
+            for _ in range(48):
+                trial = [self.candidate(i, scale * 2 ** 0.25) for i in range(n)]
+                if self.error(trial) > self.tolerance:
+                    break
+                scale, chosen = scale * 2 ** 0.25, trial
+        if effort == "best":
+            scales = [scale] * n
+            for factor in (2.0, 2 ** 0.5, 2 ** 0.25):
+                for i in sorted(range(n), key=lambda k: -chosen[k].bits):
+                    trial = self.candidate(i, scales[i] * factor)
+                    if trial.bits >= chosen[i].bits:
+                        continue
+                    candidate = list(chosen)
+                    candidate[i] = trial
+                    if self.error(candidate) <= self.tolerance:
+                        chosen, scales[i] = candidate, scales[i] * factor
+        return chosen
+
+    def encode(self, chosen: list[_Lattice]) -> EncodedTake:
+        tracks: dict[int, list[ChannelCode]] = {}
+        residuals, widths = [], []
+        used: dict[int, int] = {}
+        bases: list[TimeBase] = []
+
+        def base_index(original: int, single: float | None) -> int:
+            if single is not None:  # a folded constant: one key at the channel's first time
+                bases.append(TimeBase(EXPLICIT, 1, times=np.array([single], dtype=np.float64)))
+                return len(bases) - 1
+            if original not in used:
+                used[original] = len(bases)
+                bases.append(self.bases[original])
+            return used[original]
+
+        for i, lattice in enumerate(chosen):
+            entry, source = self.active[i], self.sources[i]
+            code = lattice.code
+            single = float(source.times[0]) if code.time_base < 0 else None
+            stored = ChannelCode(**{**code.__dict__, "time_base": base_index(self.base_of[i], single)})
+            tracks.setdefault(entry.track, []).append(stored)
+            residuals.extend(lattice.residuals)
+            widths.extend(lattice.widths)
+        block_widths = np.concatenate(widths).astype(np.uint8) if widths else np.zeros(0, np.uint8)
+        values = np.concatenate(residuals) if residuals else np.zeros(0, np.uint64)
+        counts = np.array([len(r) for r in residuals], dtype=np.int64)
+        _, sizes = _block_layout(counts)
+        stream = _pack(values, block_widths, sizes)
+        order = {"translation": 0, "rotation": 1, "scale": 2}
+        encoded_tracks = [EncodedTrack(self.take.tracks[t].bone, sorted(codes, key=lambda c: order[c.kind]))
+                          for t, codes in sorted(tracks.items())]
+        return EncodedTake(encoded_tracks, bases, block_widths, stream, self.tolerance, self.distance)
+
+
+def compress(take: Take, skeleton: Skeleton, tolerance: float, distance: float | None = None, *,
+             effort: str = "best") -> tuple[Take, CompressionReport]:
+    """``take`` compressed so that no virtual vertex moves more than ``tolerance`` at any of its key times.
+
+    ``tolerance`` and ``distance`` are as for :func:`~dragonfly_addon.core.reduction.reduce` (take units; distance
+    defaults to ``DEFAULT_DISTANCE_FRACTION`` of the skeleton's height). ``effort`` is ``"best"`` (the default;
+    per-channel steps, a few dozen error evaluations per channel) or ``"fast"`` (one step factor for all).
+    Returns the compressed take (same name, start, duration, loop mode, metadata and interpolation modes; its keys
+    are the decoded values, see :func:`encoding`) and a :class:`CompressionReport`. Raises
+    :class:`~dragonfly_addon.core.errors.DragonflyValidationError` naming a bad argument or an unknown bone.
+    """
+    started = time.perf_counter()
+    tolerance, distance = _check_arguments(take, skeleton, tolerance, distance)
+    if effort not in EFFORTS:
+        raise ValueError(f"compress: effort must be one of {', '.join(EFFORTS)}, got {effort!r}")
+    compile_take(take, skeleton)  # resolves bone names, raising on unknown ones
+    encoder = _Encoder(take, skeleton, tolerance, distance)
+    chosen = encoder.search(effort)
+    encoded = encoder.encode(chosen)
+    compressed = decode(encoded, take.name, take.start, take.duration, take.loop, take.metadata)
+    errors = virtual_vertex_error(take, compressed, skeleton, encoder.times, distance)
+    from .dfly import take_record_size  # the file format knows its own layout
+
+    lattice_values = sum(len(r) for lat in chosen for r in lat.residuals)
+    lattice_bits = int(sum((w.astype(np.int64) * _block_sizes(len(r))).sum() + WIDTH_BITS * len(w)
+                           for lat in chosen for r, w in zip(lat.residuals, lat.widths)))
+    codes = [c for t in encoded.tracks for c in t.channels]
+    report = CompressionReport(
+        take=take.name, tolerance=tolerance, distance=distance,
+        keys_before=take.key_count, keys_after=compressed.key_count,
+        bytes_before=take_bytes(take), bytes_after=take_record_size(compressed),
+        max_error=float(errors.max(initial=0.0)),
+        p99_error=float(np.percentile(errors, 99)) if errors.size else 0.0,
+        channels_before=len(encoder.entries), channels_after=len(encoder.active),
+        folded=sum(lat.code.time_base < 0 for lat in chosen),
+        dropped=len(encoder.entries) - len(encoder.active),
+        seconds=time.perf_counter() - started,
+        quantized=sum(c.codec == LATTICE for c in codes), verbatim=sum(c.codec == RAW for c in codes),
+        stream_bytes=len(encoded.stream), bits_per_value=lattice_bits / lattice_values if lattice_values else 0.0,
+        evaluations=encoder.evaluations, effort=effort)
+    return compressed, report
+
+
+__all__ = ["BLOCK", "ChannelCode", "CompressionReport", "EncodedTake", "EncodedTrack", "TimeBase", "block_count",
+           "check_structure", "compress", "decode", "decode_tracks", "encoding", "pack_widths", "unpack_widths"]

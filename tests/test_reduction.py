@@ -59,14 +59,19 @@ def same_take(a: Take, b: Take) -> bool:
     return (a.name, a.start, a.duration, a.loop) == (b.name, b.start, b.duration, b.loop)
 
 
-@pytest.fixture
-def skeleton() -> Skeleton:
+def seven_bones() -> Skeleton:
+    """A spine with a head and an arm, rest rotations on some bones."""
     names = ["root", "spine", "chest", "head", "arm", "forearm", "hand"]
     parents = [-1, 0, 1, 2, 2, 4, 5]
     offsets = [[0, 0, 0], [0, 1, 0], [0, 1, 0], [0, 0.5, 0], [0.3, 0.8, 0], [1, 0, 0], [0.8, 0, 0]]
     rest = euler_to_quat(np.radians([[0, 0, 0], [5, 0, 0], [0, 0, 0], [0, 20, 0], [0, 0, -30], [0, 0, 0],
                                      [10, 0, 0]]), "XYZ")
     return Skeleton(names, parents, rest_translations=offsets, rest_rotations=rest)
+
+
+@pytest.fixture
+def skeleton() -> Skeleton:
+    return seven_bones()
 
 
 def smooth_take(skeleton: Skeleton, seconds: float = 2.0, noise: float = 0.0, seed: int = 0) -> Take:

@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .animation import Channel, Interpolation, Take, Track
-from .errors import DragonflyFormatError
+from .errors import DragonflyFormatError, DragonflyValidationError
 from .pose import to_root
 from .reduction import (
     ReductionReport,
@@ -87,27 +87,32 @@ RELATIVE = 1  #: lattice form: rotation x, y, z relative to ``reference``, w reb
 UNIFORM = 0  #: time base: ``start + step * arange(count)``
 GRID = 1  #: time base: ``start + step * indices``
 EXPLICIT = 2  #: time base: ``times`` as stored
+UNIFORM_RATE = 3  #: time base: ``(start + arange(count)) / step``: frame numbers over a frame rate, as Blender's
+GRID_RATE = 4  #: time base: ``(start + indices) / step``
+GRID_KINDS = (UNIFORM, GRID, UNIFORM_RATE, GRID_RATE)  #: kinds stored as start and step (and indices)
+INDEXED_KINDS = (GRID, GRID_RATE)  #: kinds with a uint32 index per key
 
 _WIDTH = {"translation": 3, "rotation": 4, "scale": 3}
 
 
 @dataclass(eq=False)
 class TimeBase:
-    """Key times shared by channels: see ``UNIFORM``, ``GRID``, ``EXPLICIT``."""
+    """Key times shared by channels: see ``UNIFORM``, ``GRID``, ``UNIFORM_RATE``, ``GRID_RATE``, ``EXPLICIT``."""
 
     kind: int
     count: int
     start: float = 0.0
     step: float = 0.0
-    indices: np.ndarray | None = None  #: (count,) uint32, strictly increasing (GRID)
+    indices: np.ndarray | None = None  #: (count,) uint32, strictly increasing (GRID, GRID_RATE)
     times: np.ndarray | None = None  #: (count,) float64 (EXPLICIT)
 
     def materialise(self) -> np.ndarray:
-        if self.kind == UNIFORM:
-            return self.start + self.step * np.arange(self.count, dtype=np.float64)
-        if self.kind == GRID:
-            return self.start + self.step * self.indices.astype(np.float64)
-        return np.asarray(self.times, dtype=np.float64)
+        if self.kind == EXPLICIT:
+            return np.asarray(self.times, dtype=np.float64)
+        n = self.indices.astype(np.float64) if self.kind in INDEXED_KINDS else np.arange(self.count, dtype=np.float64)
+        if self.kind in (UNIFORM, GRID):
+            return self.start + self.step * n
+        return (self.start + n) / self.step
 
 
 @dataclass(eq=False)
@@ -416,18 +421,38 @@ def encoding(take: Take) -> EncodedTake | None:
 
 
 def _time_base(times: np.ndarray) -> TimeBase:
-    """The most compact time base that reproduces ``times`` bit for bit."""
+    """The most compact time base that reproduces ``times`` bit for bit.
+
+    Tried in turn: a uniform grid ``start + step * i`` (how a BVH reader makes frame times), frames over a rate
+    ``(first frame + i) / fps`` (how Blender's frames become seconds), then the same two with an index per key
+    (a grid with gaps, say after key-frame reduction), then explicit times.
+    """
     count = len(times)
-    if count >= 2:
-        start = float(times[0])
-        for step in (float(times[1] - times[0]), float((times[-1] - times[0]) / (count - 1))):
-            if step > 0 and np.array_equal(start + step * np.arange(count, dtype=np.float64), times):
-                return TimeBase(UNIFORM, count, start, step)
-        step = float(np.min(np.diff(times)))
-        if step > 0:
-            indices = np.rint((times - start) / step)
-            if indices[-1] <= np.iinfo(np.uint32).max and np.array_equal(start + step * indices, times):
-                return TimeBase(GRID, count, start, step, indices=indices.astype(np.uint32))
+    if count < 2:
+        return TimeBase(EXPLICIT, count, times=np.array(times, dtype=np.float64))
+    first, spacing = float(times[0]), float(np.min(np.diff(times)))
+    if not spacing > 0:
+        return TimeBase(EXPLICIT, count, times=np.array(times, dtype=np.float64))
+    steps = [float(times[1] - times[0]), float((times[-1] - times[0]) / (count - 1)), spacing]
+    rates = []
+    for rate in (1.0 / spacing, 1.0 / float(times[1] - times[0])):
+        rates += [rate, *(round(rate, digits) for digits in (0, 1, 2, 3))]
+    limit = float(np.iinfo(np.uint32).max)
+    for indexed in (False, True):
+        for step in dict.fromkeys(steps):
+            n = np.rint((times - first) / step) if indexed else np.arange(count, dtype=np.float64)
+            if step > 0 and n[-1] <= limit and np.array_equal(first + step * n, times):
+                if not indexed:
+                    return TimeBase(UNIFORM, count, first, step)
+                return TimeBase(GRID, count, first, step, indices=n.astype(np.uint32))
+        for rate in dict.fromkeys(r for r in rates if math.isfinite(r) and r > 0):
+            origin = float(np.rint(first * rate))
+            for start in dict.fromkeys((origin, first * rate)):
+                n = np.rint(times * rate - start) if indexed else np.arange(count, dtype=np.float64)
+                if n[-1] <= limit and np.array_equal((start + n) / rate, times):
+                    if not indexed:
+                        return TimeBase(UNIFORM_RATE, count, start, rate)
+                    return TimeBase(GRID_RATE, count, start, rate, indices=n.astype(np.uint32))
     return TimeBase(EXPLICIT, count, times=np.array(times, dtype=np.float64))
 
 
@@ -687,9 +712,9 @@ def compress(take: Take, skeleton: Skeleton, tolerance: float, distance: float |
     :class:`~dragonfly_addon.core.errors.DragonflyValidationError` naming a bad argument or an unknown bone.
     """
     started = time.perf_counter()
-    tolerance, distance = _check_arguments(take, skeleton, tolerance, distance)
+    tolerance, distance = _check_arguments(take, skeleton, tolerance, distance, "compress")
     if effort not in EFFORTS:
-        raise ValueError(f"compress: effort must be one of {', '.join(EFFORTS)}, got {effort!r}")
+        raise DragonflyValidationError(f"compress: effort must be one of {', '.join(EFFORTS)}, got {effort!r}")
     compile_take(take, skeleton)  # resolves bone names, raising on unknown ones
     encoder = _Encoder(take, skeleton, tolerance, distance)
     chosen = encoder.search(effort)

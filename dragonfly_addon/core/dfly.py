@@ -190,9 +190,9 @@ def _write_encoded(section: _SectionWriter, encoded: codec.EncodedTake) -> None:
     section.pack("ddI", encoded.tolerance, encoded.distance, len(encoded.time_bases))
     for base in encoded.time_bases:
         section.pack("BI", base.kind, base.count)
-        if base.kind in (codec.UNIFORM, codec.GRID):
+        if base.kind in codec.GRID_KINDS:
             section.pack("dd", base.start, base.step)
-        if base.kind == codec.GRID:
+        if base.kind in codec.INDEXED_KINDS:
             section.array(base.indices, np.dtype("<u4"))
         elif base.kind == codec.EXPLICIT:
             section.array(base.times, np.dtype("<f8"))
@@ -586,7 +586,7 @@ def _read_encoded(r: _SectionReader, name: str, bones: set) -> codec.EncodedTake
             times = r.array(f"{label} times", _FLOAT_CODES, (), keys)
             bases.append(codec.TimeBase(kind, keys, times=np.array(times, dtype=np.float64)))
             continue
-        if kind not in (codec.UNIFORM, codec.GRID):
+        if kind not in codec.GRID_KINDS:
             raise r.fail(f"{label}: unknown kind {kind}", at)
         start, step = r.unpack("dd", f"{label} start and step")
         if not (np.isfinite(start) and np.isfinite(step) and step > 0):
@@ -594,7 +594,7 @@ def _read_encoded(r: _SectionReader, name: str, bones: set) -> codec.EncodedTake
         if keys == 0:
             raise r.fail(f"{label}: a time base needs at least one key", at)
         indices = None
-        if kind == codec.GRID:
+        if kind in codec.INDEXED_KINDS:
             indices = np.array(r.array(f"{label} indices", frozenset({3}), (), keys), dtype=np.uint32)
             if len(indices) > 1 and not (np.diff(indices.astype(np.int64)) > 0).all():
                 raise r.fail(f"{label}: grid indices must be strictly increasing", r.last_offset)

@@ -217,17 +217,17 @@ def _round_up(x: np.ndarray) -> np.ndarray:
     return np.where(x > 0, np.exp2(np.ceil(np.log2(safe) * 16.0 - 1e-9) / 16.0), 0.0)
 
 
-def _check_arguments(take, skeleton, tolerance, distance) -> tuple[float, float]:
+def _check_arguments(take, skeleton, tolerance, distance, caller: str = "reduce") -> tuple[float, float]:
     if not isinstance(take, Take):
-        raise DragonflyValidationError(f"reduce: take must be a Take, got {type(take).__name__}")
+        raise DragonflyValidationError(f"{caller}: take must be a Take, got {type(take).__name__}")
     if not isinstance(skeleton, Skeleton):
-        raise DragonflyValidationError(f"reduce: skeleton must be a Skeleton, got {type(skeleton).__name__}")
+        raise DragonflyValidationError(f"{caller}: skeleton must be a Skeleton, got {type(skeleton).__name__}")
     try:
         tolerance = float(tolerance)
     except (TypeError, ValueError):
-        raise DragonflyValidationError(f"reduce: tolerance must be a number, got {tolerance!r}") from None
+        raise DragonflyValidationError(f"{caller}: tolerance must be a number, got {tolerance!r}") from None
     if not math.isfinite(tolerance) or tolerance < 0:
-        raise DragonflyValidationError(f"reduce: tolerance must be finite and >= 0, got {tolerance}")
+        raise DragonflyValidationError(f"{caller}: tolerance must be finite and >= 0, got {tolerance}")
     if distance is None:
         distance = DEFAULT_DISTANCE_FRACTION * skeleton.height()
         if not distance > 0:
@@ -236,9 +236,9 @@ def _check_arguments(take, skeleton, tolerance, distance) -> tuple[float, float]
         try:
             distance = float(distance)
         except (TypeError, ValueError):
-            raise DragonflyValidationError(f"reduce: distance must be a number, got {distance!r}") from None
+            raise DragonflyValidationError(f"{caller}: distance must be a number, got {distance!r}") from None
         if not math.isfinite(distance) or distance <= 0:
-            raise DragonflyValidationError(f"reduce: distance must be finite and > 0, got {distance}")
+            raise DragonflyValidationError(f"{caller}: distance must be finite and > 0, got {distance}")
     return tolerance, distance
 
 

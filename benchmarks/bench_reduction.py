@@ -1,4 +1,4 @@
-"""Key-frame reduction on the shared CMU mocap clips (BVH, 120 fps, 31 joints), against their raw float32 keys.
+"""Key-frame reduction and compression on the shared CMU mocap clips (BVH, 120 fps, 31 joints), against raw keys.
 
 For each clip in ``../shared/assets/bvh/``: keys and bytes (raw float32 times + values) before and after
 ``reduce`` at the issue's tolerance, 0.0003 of the skeleton's height; the ratio; the largest and 99th percentile
@@ -6,20 +6,28 @@ virtual-vertex error measured at every frame in the clip's units and relative to
 second pass on the reduced take (it must change nothing). Then a tolerance sweep; the ceiling of key removal when
 judged by measured error alone (the largest tolerance whose measured error still meets the target); and the
 *noise floor*: the error of dropping just every second key of the root rotation, measured the same way, which
-says how much of the data any key subset must keep at this tolerance. Last, an experiment outside ``reduce``: keep
-every frame and quantise each channel to the fewest bits its budget allows (ACL's route, much simplified); its
-bytes are those of the layout described in ``quantize_segments``, its error is measured on the dequantised take.
+says how much of the data any key subset must keep at this tolerance.
+
+Then the codec, ``core.compress`` at the same tolerance with effort ``"fast"`` and ``"best"``, beside ``reduce``'s
+row (key removal only): bytes before (the same raw float32 baseline as reduce's report) and after (the take's
+record in the ``.dfly`` file), ratio, max and p99 error relative to the height (re-measured here on the take read
+back from the file, at every key time), bits per lattice value, error evaluations spent choosing steps, seconds,
+and whether ``dfly.loads(dfly.dumps(model))`` gives back the compressed take bit for bit (keys and encoding). Last,
+whole files: the ``.dfly`` bytes with the compressed (or reduced) take against the same model with the raw take
+(which ``.dfly`` stores as float64, version 1), and the time ``core.load`` takes to read (decode) each file.
 
 Target (issue 3): at least 10:1 fewer bytes than raw float32 keys with the max virtual-vertex error under
-0.0003 of the skeleton's height. Baseline: the raw keys, as read from the file in this run.
+0.0003 of the skeleton's height, judged on the codec's result. Baseline: the raw keys, as read in this run.
 
-Run: ``python benchmarks/bench_reduction.py [--tolerance 0.0003] [--sweep 0.0001,0.0003,...]``.
+Run: ``python benchmarks/bench_reduction.py [--tolerance 0.0003] [--sweep 0.0001,0.0003,...] [--repeat 5]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -27,8 +35,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dragonfly_addon.core import Channel, Take, Track, reduce, reduction, sample, to_root
-from dragonfly_addon.core.reduction import DEFAULT_DISTANCE_FRACTION, key_times, virtual_vertex_error, virtual_vertices
+from dragonfly_addon.core import AnimatedModel, Channel, Take, Track, compress, dfly, encoding, load, reduce, save
+from dragonfly_addon.core.reduction import DEFAULT_DISTANCE_FRACTION, key_times, virtual_vertex_error
 from dragonfly_addon.io.formats.bvh import read_bvh
 
 ASSETS = Path(__file__).resolve().parents[1] / ".." / "shared" / "assets" / "bvh"
@@ -55,104 +63,30 @@ def noise_floor(take: Take, skeleton, distance: float) -> tuple[float, float]:
     return float(np.median(errors)), float(errors.max())
 
 
-SEGMENT = 16  #: frames per segment in the quantisation experiment (ACL's default)
+def same_bits(a: Take, b: Take) -> bool:
+    """Whether two takes hold the very same tracks, key times, values and tangents, bit for bit."""
+    if [t.bone for t in a.tracks] != [t.bone for t in b.tracks]:
+        return False
+    for ta, tb in zip(a.tracks, b.tracks):
+        ca, cb = ta.channels(), tb.channels()
+        if [(n, c.interpolation) for n, c in ca] != [(n, c.interpolation) for n, c in cb]:
+            return False
+        for (_, x), (_, y) in zip(ca, cb):
+            for u, v in ((x.times, y.times), (x.values, y.values), (x.in_tangents, y.in_tangents),
+                         (x.out_tangents, y.out_tangents)):
+                if (u is None) != (v is None) or (u is not None and (u.dtype != v.dtype or u.tobytes() != v.tobytes())):
+                    return False
+    return True
 
 
-def quantize_segments(values: np.ndarray, step: float) -> tuple[np.ndarray, int]:
-    """Dequantised ``values`` (K, C) and the bits an ACL-like layout needs to store them within ``step``.
-
-    Layout: the channel's range (float32 minimum and extent per component); per segment of ``SEGMENT`` frames its
-    own range as two 8-bit fractions of the channel range (rounded outwards) and a 5-bit depth; then every value
-    at that depth, uniform over the segment range (error at most half a quantum, at most ``step / 2``).
-    """
-    count, width = values.shape
-    segments = -(-count // SEGMENT)
-    padded = np.concatenate([values, np.repeat(values[-1:], segments * SEGMENT - count, axis=0)])
-    blocks = padded.reshape(segments, SEGMENT, width)
-    low, extent = values.min(axis=0), np.ptp(values, axis=0)
-    extent = np.where(extent > 0, extent, 1.0)
-    seg_low = low + np.floor((blocks.min(axis=1) - low) / extent * 255) / 255 * extent  # (S, C)
-    seg_high = low + np.ceil((blocks.max(axis=1) - low) / extent * 255) / 255 * extent
-    seg_extent = seg_high - seg_low
-    widest = seg_extent.max(axis=1)  # (S,)
-    bits = np.where(widest <= step, 0, np.ceil(np.log2(np.maximum(widest / step, 1.0) + 1))).astype(int)
-    bits = np.minimum(bits, 23)
-    levels = (2.0 ** bits - 1)[:, None, None]
-    safe = np.where(seg_extent > 0, seg_extent, 1.0)[:, None, :]
-    quantized = np.where(levels > 0, seg_low[:, None, :] + np.round((blocks - seg_low[:, None, :]) / safe
-                                                                      * np.maximum(levels, 1)) / np.maximum(levels, 1)
-                         * safe, seg_low[:, None, :] + seg_extent[:, None, :] / 2)
-    total = 64 * width + segments * (16 * width + 5) + int((bits * np.minimum(SEGMENT, count - np.arange(
-        segments) * SEGMENT)).sum()) * width
-    return quantized.reshape(-1, width)[:count], total
-
-
-def quantization_experiment(take: Take, skeleton, tolerance: float, distance: float, greedy: bool = True
-                            ) -> tuple[float, int, float, int]:
-    """Not part of ``reduce``: keep every frame, store each channel at the fewest bits its budget allows.
-
-    ACL's route, much simplified: per channel and 16-frame segment, uniform quantisation over the segment's range
-    (see :func:`quantize_segments`); rotations store x, y, z with w >= 0 rebuilt when w stays above 0.3, else all
-    four components. The step of each channel is ``scale`` times its budget from ``reduce`` (the same per-channel
-    shares). First one ``scale`` for all channels grows by 2**(1/4) while the *measured* virtual-vertex error stays
-    within ``tolerance``; then (``greedy``) each channel, largest first, doubles its own step as long as the
-    measured error allows (two sweeps). Bytes count that layout (no key times: the frames are uniform).
-    Returns ``(common scale, bytes, max_error, channels coarsened by the greedy sweeps)``.
-    """
-    entries, _ = reduction._entries(take, skeleton)  # the reducer's own per-channel budgets and sensitivities
-    reduction._sensitivities(entries, skeleton, distance)
-    reduction._budgets(entries, skeleton, tolerance)
-    active = [e for e in entries if e.active]
-    times = key_times(take)
-    reference = virtual_vertices(to_root(sample(take, skeleton, times), skeleton), distance)
-
-    def encode(entry, scale: float) -> tuple[np.ndarray, int]:
-        limit = scale * entry.budget / entry.sensitivity
-        values = entry.values
-        if entry.kind != "rotation":
-            return quantize_segments(values, 2.0 * limit / np.sqrt(3.0))
-        values = np.where(values[:, 3:4] < 0, -values, values)
-        if values[:, 3].min() <= 0.3:
-            return quantize_segments(values, limit / 2.0)
-        xyz, used = quantize_segments(values[:, :3], limit / (2.0 * np.sqrt(3.0)))
-        w = np.sqrt(np.maximum(0.0, 1.0 - np.sum(xyz ** 2, axis=1, keepdims=True)))
-        return np.concatenate([xyz, w], axis=1), used
-
-    def error(encoded) -> float:
-        tracks: dict[int, dict[str, Channel]] = {}
-        for entry, (values, _) in zip(active, encoded):
-            tracks.setdefault(entry.track, {})[entry.kind] = Channel(entry.times, values)
-        built = Take(take.name, [Track(take.tracks[t].bone, **c) for t, c in sorted(tracks.items())],
-                     start=take.start, duration=take.duration)
-        moved = virtual_vertices(to_root(sample(built, skeleton, times), skeleton), distance)
-        return float(np.linalg.norm(moved - reference, axis=-1).max())
-
-    common, best, best_error = 0.0, None, 0.0
-    scale = 1.0
-    while scale < 1024:
-        encoded = [encode(e, scale) for e in active]
-        measured = error(encoded)
-        if measured > tolerance:
-            break
-        common, best, best_error = scale, encoded, measured
-        scale *= 2 ** 0.25
-    if best is None:
-        return 0.0, 0, 0.0, 0
-    scales = [common] * len(active)
-    coarsened = 0
-    for _ in range(2 if greedy else 0):
-        for i in np.argsort([-used for _, used in best]):
-            trial = encode(active[i], scales[i] * 2.0)
-            if trial[1] >= best[i][1]:
-                continue
-            candidate = list(best)
-            candidate[i] = trial
-            measured = error(candidate)
-            if measured <= tolerance:
-                best, best_error = candidate, measured
-                scales[i] *= 2.0
-                coarsened += 1
-    return common, -(-sum(used for _, used in best) // 8), best_error, coarsened
+def load_seconds(path: Path, repeat: int) -> float:
+    """Median wall time of ``core.load(path)`` (checksums verified, every take decoded) over ``repeat`` runs."""
+    timings = []
+    for _ in range(repeat):
+        started = time.perf_counter()
+        load(path)
+        timings.append(time.perf_counter() - started)
+    return statistics.median(timings)
 
 
 def main() -> int:
@@ -160,6 +94,7 @@ def main() -> int:
     parser.add_argument("--tolerance", type=float, default=TARGET_ERROR, help="tolerance as a fraction of height")
     parser.add_argument("--sweep", default="0.0001,0.0003,0.001,0.003,0.01,0.03",
                         help="comma-separated tolerances (fractions of height) for the sweep; empty to skip")
+    parser.add_argument("--repeat", type=int, default=5, help="loads per file for the decode timing (median)")
     args = parser.parse_args()
     clips = sorted(ASSETS.glob("*.bvh"))
     if not clips:
@@ -173,7 +108,7 @@ def main() -> int:
     widths = [8, 6, 7, 11, 10, 12, 11, 6, 8, 9, 9, 7, 9]
     print(row(head, widths))
     loaded = []
-    verdicts = []
+    reduced_takes = {}
     for path in clips:
         model = read_bvh(path)
         skeleton, take = model.skeleton, model.takes[0]
@@ -188,7 +123,7 @@ def main() -> int:
                    report.bytes_before, report.bytes_after, f"{report.ratio:.2f}", f"{report.max_error:.5f}",
                    f"{report.max_error / height:.6f}", f"{report.p99_error / height:.6f}", f"{seconds:.2f}",
                    "same" if unchanged else "CHANGED"], widths))
-        verdicts.append((path.stem, report.ratio >= TARGET_RATIO, report.max_error <= TARGET_ERROR * height))
+        reduced_takes[path.stem] = (reduced, report, seconds)
 
     if args.sweep:
         print()
@@ -227,24 +162,77 @@ def main() -> int:
               f"(tolerance {args.tolerance} x height)")
 
     print()
-    print("Experiment (not part of reduce, no codec exists): every frame kept, each channel quantised per 16-frame "
-          "segment to the fewest bits its budget allows;")
-    print("budgets scaled while the measured error stays within the tolerance (then per channel); bytes of that "
-          "layout")
-    for name, skeleton, take, height in loaded:
-        raw = sum(4 * c.key_count * (1 + c.values.shape[1]) for t in take.tracks for _, c in t.channels())
-        for greedy in (False, True):
-            started = time.perf_counter()
-            scale, total, error, coarsened = quantization_experiment(take, skeleton, args.tolerance * height,
-                                                                     DEFAULT_DISTANCE_FRACTION * height, greedy)
-            how = f"then {coarsened} channel steps doubled" if greedy else "one scale for all channels"
-            print(f"  {name}: {total} bytes, ratio {raw / total:.2f}, measured max {error / height:.6f} x height "
-                  f"(budgets x {scale:.2f}, {how}; {time.perf_counter() - started:.1f} s)")
+    print(f"Codec: core.compress at {args.tolerance} x height (every key kept, lattice-quantised, bit-packed residuals)"
+          f" beside reduce (key removal only);")
+    print("bytes before: raw float32 keys (reduce's baseline); after: the take's record in the .dfly file (reduce: "
+          "its float32 keys); errors re-measured")
+    print("on the take read back from the file at every key time; round trip: dfly.loads(dfly.dumps(model)) gives "
+          "the same take bit for bit")
+    head = ["clip", "method", "bytes before", "bytes after", "ratio", "max/h", "p99/h", "bits/value", "evals",
+            "seconds", "round trip"]
+    widths = [8, 24, 12, 11, 6, 9, 9, 10, 5, 7, 10]
+    print(row(head, widths))
+    results, files = [], []
+    with tempfile.TemporaryDirectory() as folder:
+        for name, skeleton, take, height in loaded:
+            tolerance = args.tolerance * height
+            distance = DEFAULT_DISTANCE_FRACTION * height
+            times = key_times(take)
+            raw_path = Path(folder) / f"{name}_raw.dfly"
+            save(AnimatedModel(skeleton, None, [], [take], name=name), raw_path)
+            reduced, report, seconds = reduced_takes[name]
+            methods = [("reduce (key removal only)", reduced, report, seconds, None)]
+            for effort in ("fast", "best"):
+                started = time.perf_counter()
+                compressed, report = compress(take, skeleton, tolerance, effort=effort)
+                methods.append((f"compress, effort {effort}", compressed, report, time.perf_counter() - started,
+                                effort))
+            for label, result, report, seconds, effort in methods:
+                model = AnimatedModel(skeleton, None, [], [result], name=name)
+                data = dfly.dumps(model)
+                back = dfly.loads(data).takes[0]
+                if effort is None:
+                    after, bits, evaluations, trip = report.bytes_after, "-", "-", "-"
+                else:
+                    after, bits, evaluations = report.bytes_after, f"{report.bits_per_value:.2f}", report.evaluations
+                    exact = (same_bits(back, result) and encoding(back) is not None
+                             and dfly.take_record_size(back) == report.bytes_after)
+                    trip = "exact" if exact else "DIFFERS"
+                errors = virtual_vertex_error(take, back, skeleton, times, distance)  # (T, J), as the reports
+                worst, p99 = float(errors.max()), float(np.percentile(errors, 99))
+                ratio = report.bytes_before / after
+                print(row([name, label, report.bytes_before, after, f"{ratio:.2f}", f"{worst / height:.6f}",
+                           f"{p99 / height:.6f}", bits, evaluations, f"{seconds:.2f}", trip], widths))
+                path = Path(folder) / f"{name}_{'reduce' if effort is None else effort}.dfly"
+                path.write_bytes(data)
+                files.append((name, label, len(data), raw_path.stat().st_size, load_seconds(path, args.repeat),
+                              load_seconds(raw_path, args.repeat)))
+                results.append((name, label, effort, ratio, worst <= TARGET_ERROR * height, trip))
 
     print()
-    for name, ratio_ok, error_ok in verdicts:
-        print(f"target {name}: ratio >= {TARGET_RATIO:g}: {'met' if ratio_ok else 'NOT met'}; "
-              f"max error <= {TARGET_ERROR} x height: {'met' if error_ok else 'NOT met'}")
+    print("Whole .dfly files (skeleton + this one take, no geometry) against the same model with the raw take "
+          "(float64 keys, version 1);")
+    print(f"load: median of {args.repeat} core.load calls (checksums verified, compressed takes decoded)")
+    head = ["clip", "method", "file bytes", "raw file", "smaller", "load ms", "raw load ms", "load x raw"]
+    widths = [8, 24, 10, 10, 7, 8, 11, 10]
+    print(row(head, widths))
+    for name, label, size, raw_size, seconds, raw_seconds in files:
+        print(row([name, label, size, raw_size, f"{raw_size / size:.2f}", f"{1000 * seconds:.2f}",
+                   f"{1000 * raw_seconds:.2f}", f"{seconds / raw_seconds:.2f}"], widths))
+
+    print()
+    print(f"Target: bytes ratio >= {TARGET_RATIO:g} against raw float32 keys with max error <= {TARGET_ERROR} x "
+          "height, judged on the codec (compress); reduce's row for reference")
+    for name, label, effort, ratio, error_ok, trip in results:
+        met = ratio >= TARGET_RATIO and error_ok and trip in ("exact", "-")
+        if effort is None:
+            judged, verdict = "reference (not judged)", "key removal alone " + ("reaches it" if met else "falls short")
+        else:
+            judged, verdict = "target", "MET" if met else "NOT met"
+        print(f"{judged} {name} {label}: ratio {ratio:.2f} >= {TARGET_RATIO:g}: "
+              f"{'yes' if ratio >= TARGET_RATIO else 'no'}; max error <= {TARGET_ERROR} x height: "
+              f"{'yes' if error_ok else 'no'}"
+              + (f"; round trip {trip}" if effort is not None else "") + f" -> {verdict}")
     return 0
 
 

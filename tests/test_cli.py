@@ -14,9 +14,11 @@ import pytest
 from test_dfly import ASSETS, build_model, build_skeleton, build_takes
 
 from dragonfly_addon import core
-from dragonfly_addon.core import AnimatedModel, DragonflyFormatError, cli, dfly
+from dragonfly_addon.core import AnimatedModel, Channel, DragonflyFormatError, Take, Track, cli, dfly
 from dragonfly_addon.core.bounds import bounding_sphere
 from dragonfly_addon.core.pose import pose_palette
+from dragonfly_addon.core.reduction import DEFAULT_DISTANCE_FRACTION, key_times, virtual_vertex_error
+from dragonfly_addon.core.transforms import quat_normalize
 
 
 @pytest.fixture
@@ -50,7 +52,8 @@ def assert_one_error_line(err: str, pattern: str) -> None:
 def test_help_of_every_subcommand_in_a_subprocess():
     result = run("--help")
     assert result.returncode == 0 and "info" in result.stdout and "validate" in result.stdout
-    for command in ("info", "skin", "reduce", "validate"):
+    assert "compress" in result.stdout
+    for command in ("info", "skin", "reduce", "compress", "validate"):
         result = run(command, "--help")
         assert result.returncode == 0, result.stderr
         assert f"usage: dragonfly {command}" in result.stdout and "--json" in result.stdout
@@ -131,6 +134,8 @@ def test_info_json(capsys, model_path):
     assert [t["name"] for t in info["takes"]] == [t.name for t in model.takes]
     assert [t["keys"] for t in info["takes"]] == [t.key_count for t in model.takes]
     assert [t["duration"] for t in info["takes"]] == [t.duration for t in model.takes]
+    assert [t["compressed"] for t in info["takes"]] == [False] * len(model.takes)
+    assert [t["stored_bytes"] for t in info["takes"]] == [dfly.take_record_size(t) for t in model.takes]
     assert [m["embedded_image_bytes"] for m in info["materials"]] == [
         None if m.image is None else len(m.image) for m in model.materials]
     center, radius = bounding_sphere(model.geometry.positions)
@@ -255,6 +260,213 @@ def test_reduce_errors(capsys, tmp_path, model_path):
     code, _, err = call(capsys, "reduce", model_path, tmp_path / "out.dfly", "--tolerance", "-1")
     assert code == 1
     assert "Traceback" not in err and err.startswith("dragonfly: error: ")
+
+
+# ----------------------------------------------------------------------------------------------------- compress
+
+
+def smooth_model(bones: int = 5, keys: int = 240) -> AnimatedModel:
+    """Mocap-like takes on the test skeleton: every bone turns and moves smoothly, one key per 1/120 s."""
+    skeleton = build_skeleton(bones)
+    times = np.arange(keys) / 120.0
+    phase = times[:, None] * 2 * np.pi
+
+    def track(b: int, speed: float) -> Track:
+        axis = np.array([np.sin(b + 1.0), np.cos(b + 2.0), 0.5])
+        angle = 0.6 * np.sin(speed * phase + b)
+        rotation = np.concatenate([np.sin(angle / 2) * axis / np.linalg.norm(axis), np.cos(angle / 2)], axis=1)
+        translation = skeleton.rest_translations[b] + 0.1 * np.sin(speed * phase + np.arange(3) + b)
+        return Track(skeleton.names[b], translation=Channel(times, translation),
+                     rotation=Channel(times, quat_normalize(rotation)))
+
+    takes = [Take("walk", [track(b, 1.0) for b in range(bones)]),
+             Take("run", [track(b, 2.5) for b in range(bones)], start=0.5)]
+    return AnimatedModel(skeleton, None, [], takes, name="smooth")
+
+
+def assert_within(original: AnimatedModel, written: AnimatedModel, names, tolerance: float, distance: float):
+    """Every named take of ``written`` is compressed and within ``tolerance`` of ``original``, measured here."""
+    for name in names:
+        before, after = original.take(name), written.take(name)
+        assert core.encoding(after) is not None, name
+        errors = virtual_vertex_error(before, after, original.skeleton, key_times(before), distance)
+        assert errors.max() <= tolerance, (name, errors.max(), tolerance)
+
+
+def test_compress_a_real_bvh_clip(capsys, tmp_path):
+    path = ASSETS / "bvh" / "131_01.bvh"
+    if not path.exists():
+        pytest.skip(f"{path} not found (shared assets)")
+    pytest.importorskip("dragonfly_addon.io.formats.bvh")
+    out = tmp_path / "clip.dfly"
+    code, stdout, err = call(capsys, "compress", path, out, "--tolerance", "0.0003", "--relative", "--effort", "fast",
+                             "--json")
+    assert code == 0, err
+    report = json.loads(stdout)
+    original = cli.load_model(path)
+    written = core.load(out)
+    height = original.skeleton.height()
+    tolerance = 0.0003 * height
+    assert report["tolerance"] == pytest.approx(tolerance, rel=1e-12) and report["effort"] == "fast"
+    assert_within(original, written, [t.name for t in original.takes], tolerance, report["distance"])
+    assert report["distance"] == pytest.approx(DEFAULT_DISTANCE_FRACTION * height, rel=1e-12)
+    for entry, take in zip(report["takes"], written.takes):
+        assert entry["take"] == take.name and entry["effort"] == "fast"
+        assert entry["bytes_after"] == dfly.take_record_size(take)
+        assert entry["bytes_before"] > entry["bytes_after"] and entry["ratio"] > 1
+        assert entry["quantized"] > 0 and 0 < entry["bits_per_value"] < 32
+        assert 0 <= entry["p99_error"] <= entry["max_error"] <= tolerance
+    assert dfly.loads(dfly.dumps(written)).takes[0].key_count == written.takes[0].key_count
+    assert out.read_bytes()[8:12] == (2).to_bytes(4, "little")  # a compressed take makes it format version 2
+
+
+def test_compress_a_synthetic_dfly_text_report(capsys, tmp_path):
+    source = tmp_path / "smooth.dfly"
+    original = smooth_model()
+    core.save(original, source)
+    out = tmp_path / "small.dfly"
+    code, stdout, err = call(capsys, "compress", source, out, "--tolerance", "0.002")
+    assert code == 0 and err == "", err
+    written = core.load(out)
+    distance = DEFAULT_DISTANCE_FRACTION * original.skeleton.height()
+    assert_within(original, written, ["walk", "run"], 0.002, distance)
+    assert "compressed 2 take(s)" in stdout and "effort best" in stdout and "q/v/f/d" in stdout
+    for take in written.takes:
+        record = dfly.take_record_size(take)
+        assert re.search(rf"^  {take.name} +{original.take(take.name).key_count} +{take.key_count} +\d+ +{record} ",
+                         stdout, re.MULTILINE), stdout
+    assert re.search(r"^  total ", stdout, re.MULTILINE)
+    assert out.stat().st_size < source.stat().st_size
+    code, stdout, _ = call(capsys, "info", "--json", out)
+    assert code == 0
+    assert [(t["compressed"], t["stored_bytes"]) for t in json.loads(stdout)["takes"]] == [
+        (True, dfly.take_record_size(t)) for t in written.takes]
+    code, stdout, _ = call(capsys, "info", out)
+    assert code == 0 and re.search(rf"walk .* compressed {dfly.take_record_size(written.take('walk'))} bytes", stdout)
+
+
+def test_compress_take_filter_distance_and_a_compressed_input(capsys, tmp_path):
+    source = tmp_path / "smooth.dfly"
+    original = smooth_model()
+    core.save(original, source)
+    first = tmp_path / "walk.dfly"
+    code, stdout, err = call(capsys, "compress", source, first, "--tolerance", "0.0005", "--relative", "--take",
+                             "walk", "--distance", "0.25", "--json")
+    assert code == 0, err
+    report = json.loads(stdout)
+    assert [r["take"] for r in report["takes"]] == ["walk"] and report["distance"] == 0.25
+    written = core.load(first)
+    assert core.encoding(written.take("run")) is None
+    assert written.take("run").key_count == original.take("run").key_count
+    tolerance = 0.0005 * original.skeleton.height()
+    assert_within(original, written, ["walk"], tolerance, 0.25)
+    assert first.read_bytes()[8:12] == (2).to_bytes(4, "little")
+    # compressing the other take of that file keeps the first one's encoding as it was
+    second = tmp_path / "both.dfly"
+    code, _, err = call(capsys, "compress", first, second, "--tolerance", str(tolerance), "--take", "run",
+                        "--effort", "fast")
+    assert code == 0, err
+    both = core.load(second)
+    assert all(core.encoding(t) is not None for t in both.takes)
+    assert dfly.take_record_size(both.take("walk")) == dfly.take_record_size(written.take("walk"))
+    for a, b in zip(both.take("walk").tracks, written.take("walk").tracks):
+        for (_, ca), (_, cb) in zip(a.channels(), b.channels()):
+            assert ca.values.tobytes() == cb.values.tobytes() and ca.times.tobytes() == cb.times.tobytes()
+
+
+def test_compress_with_tolerance_zero_is_lossless(capsys, tmp_path):
+    source = tmp_path / "smooth.dfly"
+    original = smooth_model(keys=40)
+    core.save(original, source)
+    out = tmp_path / "lossless.dfly"
+    code, stdout, err = call(capsys, "compress", source, out, "--tolerance", "0", "--json")
+    assert code == 0, err
+    assert all(r["max_error"] == 0.0 for r in json.loads(stdout)["takes"])
+    written = core.load(out)
+    for before, after in zip(original.takes, written.takes):
+        assert core.encoding(after) is not None
+        assert np.all(virtual_vertex_error(before, after, original.skeleton, key_times(before), 1.0) == 0.0)
+
+
+def test_compress_without_bpy_in_a_subprocess(tmp_path):
+    source = tmp_path / "smooth.dfly"
+    core.save(smooth_model(keys=60), source)
+    out = tmp_path / "out.dfly"
+    code = ("import sys; sys.modules['bpy'] = None; sys.modules['mathutils'] = None\n"
+            "from dragonfly_addon.core.cli import main\n"
+            f"sys.exit(main(['compress', {str(source)!r}, {str(out)!r}, '--tolerance', '0.001', '--json']))")
+    result = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert [r["take"] for r in json.loads(result.stdout)["takes"]] == ["walk", "run"]
+    assert all(core.encoding(t) is not None for t in core.load(out).takes)
+    result = run("compress", source, tmp_path / "x.dfly", "--tolerance", "-0.5")
+    assert result.returncode == 1 and result.stdout == ""
+    assert_one_error_line(result.stderr, "--tolerance must be a finite number >= 0, got -0.5")
+
+
+def test_compress_errors(capsys, tmp_path, model_path):
+    out = tmp_path / "out.dfly"
+    cases = [
+        (["compress", model_path, tmp_path / "out.bin", "--tolerance", "1"], "compress writes .dfly files"),
+        (["compress", model_path, out, "--tolerance", "1", "--take", "nope"], "unknown take 'nope'"),
+        (["compress", model_path, out, "--tolerance", "-1"], "--tolerance must be a finite number >= 0, got -1.0"),
+        (["compress", model_path, out, "--tolerance", "inf"], "--tolerance must be a finite number >= 0, got inf"),
+        (["compress", model_path, out, "--tolerance", "1", "--distance", "0"],
+         "--distance must be a finite number > 0, got 0.0"),
+        (["compress", tmp_path / "missing.bvh", out, "--tolerance", "1"], "missing.bvh: no such file"),
+        (["compress", model_path, tmp_path / "no" / "folder.dfly", "--tolerance", "1"],
+         "the output folder " + str(tmp_path / "no") + " does not exist"),
+        (["compress", model_path, tmp_path, "--tolerance", "1"], "compress writes .dfly files"),
+    ]
+    for argv, pattern in cases:
+        code, stdout, err = call(capsys, *argv)
+        assert code == 1 and stdout == "", (argv, err)
+        assert_one_error_line(err, pattern)
+    assert not out.exists()
+    folder = tmp_path / "folder.dfly"
+    folder.mkdir()
+    code, _, err = call(capsys, "compress", model_path, folder, "--tolerance", "1")
+    assert code == 1
+    assert_one_error_line(err, "is a folder, not a file")
+    broken = tmp_path / "broken.dfly"
+    broken.write_bytes(model_path.read_bytes()[:100])
+    code, _, err = call(capsys, "compress", broken, out, "--tolerance", "1")
+    assert code == 1
+    assert_one_error_line(err, "broken.dfly: header section, byte")
+    code, _, err = call(capsys, "compress", "--debug", broken, out, "--tolerance", "1")
+    assert code == 1 and "Traceback" in err and "DragonflyFormatError" in err
+    empty = tmp_path / "empty.dfly"
+    skeleton = build_skeleton(3)
+    core.save(AnimatedModel(skeleton, None, [], build_takes(skeleton)[:1]), empty)
+    for argv, message in ((["--effort", "slow"], "invalid choice: 'slow'"), ([], "required: --tolerance"),
+                          (["--tolerance", "abc"], "invalid float value: 'abc'")):
+        code, _, err = call(capsys, "compress", empty, out, *argv)
+        assert code == 2 and message in err, err
+    assert not out.exists()
+
+
+def test_compress_every_interpolation_mode(capsys, tmp_path, model_path):
+    """The test model's takes use STEP, LINEAR, NEAREST and CUBICSPLINE channels and every loop mode."""
+    out = tmp_path / "out.dfly"
+    code, stdout, err = call(capsys, "compress", model_path, out, "--tolerance", "0.01", "--json")
+    assert code == 0, err
+    original, written = core.load(model_path), core.load(out)
+    assert_within(original, written, [t.name for t in original.takes], 0.01, json.loads(stdout)["distance"])
+    assert [t.loop for t in written.takes] == [t.loop for t in original.takes]
+    assert [t.start for t in written.takes] == [t.start for t in original.takes]
+    assert np.array_equal(written.geometry.positions, original.geometry.positions)
+
+
+def test_readme_compression_example_runs(tmp_path, monkeypatch):
+    """The README's compression example (its own section) runs as written, in a scratch folder."""
+    readme = Path(__file__).resolve().parents[1] / "README.md"
+    match = re.search(r"## Compression\n.*?```python\n(.*?)```", readme.read_text(encoding="utf-8"), re.DOTALL)
+    assert match, "README has no Python example under '## Compression'"
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    exec(compile(match.group(1), str(readme), "exec"), namespace)  # noqa: S102 (the README is ours)
+    report = namespace["report"]
+    assert report.max_error <= report.tolerance and core.encoding(namespace["small"]) is not None
 
 
 # ----------------------------------------------------------------------------------------------------- validate

@@ -1,4 +1,5 @@
-"""The ``dragonfly`` command line (also ``python -m dragonfly_addon.core``): inspect, skin, reduce and validate models.
+"""The ``dragonfly`` command line (also ``python -m dragonfly_addon.core``): inspect, skin, reduce, compress and
+validate models.
 
 No Blender needed. Every subcommand has ``--help``, prints plain text (or JSON with ``--json``) on stdout, and
 reports a failure as one line on stderr (``dragonfly: error: ...``) with a non-zero exit status; ``--debug`` adds
@@ -39,7 +40,8 @@ LOADERS: dict[str, Callable[[Path], AnimatedModel]] = {}
 
 
 def register_loader(extension: str, loader: Callable[[Path], AnimatedModel]) -> None:
-    """Make ``info``/``skin``/``reduce``/``validate`` read files ending in ``extension`` with ``loader(path)``."""
+    """Make every subcommand (``info``, ``skin``, ``reduce``, ...) read files ending in ``extension`` with
+    ``loader(path)``."""
     LOADERS[extension.lower() if extension.startswith(".") else "." + extension.lower()] = loader
 
 
@@ -130,6 +132,34 @@ def _pick_take(model: AnimatedModel, name: str | None):
     raise CommandError(f"choose a take with --take (the model has {len(model.takes)} takes: {known})")
 
 
+def _check_tolerance(args) -> None:
+    """Refuse a bad --tolerance or --distance before any file is read (the library would say the same, later)."""
+    if not (math.isfinite(args.tolerance) and args.tolerance >= 0):
+        raise CommandError(f"--tolerance must be a finite number >= 0, got {args.tolerance}")
+    if args.distance is not None and not (math.isfinite(args.distance) and args.distance > 0):
+        raise CommandError(f"--distance must be a finite number > 0, got {args.distance}")
+
+
+def _check_output(output: Path, command: str) -> None:
+    if output.suffix.lower() != ".dfly":
+        raise CommandError(f"{output}: {command} writes .dfly files; give the output a .dfly name")
+    folder = output.parent if str(output.parent) else Path(".")
+    if not folder.is_dir():
+        raise CommandError(f"{output}: the output folder {folder} does not exist")
+    if output.is_dir():
+        raise CommandError(f"{output}: is a folder, not a file")
+
+
+def _selected(model: AnimatedModel, names: list[str] | None, command: str | None = None) -> list[str]:
+    """The take names a command works on: ``names`` (each must exist) or every take of the model (with a
+    ``command`` named, a model without takes is refused)."""
+    if command is not None and not model.takes:
+        raise CommandError(f"the model has no takes to {command}")
+    for name in names or ():
+        model.take(name)  # an unknown name fails before any work, naming the known takes
+    return list(names) if names else [t.name for t in model.takes]
+
+
 def _report_dict(report) -> dict:
     """The reduction report as a dict, whatever its form (dataclass with ``as_dict``, mapping or plain object)."""
     if hasattr(report, "as_dict"):
@@ -143,6 +173,9 @@ def _report_dict(report) -> dict:
 
 
 def cmd_info(args) -> int:
+    from .compression import encoding
+    from .dfly import take_record_size
+
     model = load_model(args.model)
     skeleton = model.skeleton
     g = model.geometry
@@ -160,7 +193,8 @@ def cmd_info(args) -> int:
         "materials": [{"name": m.name, "texture": m.texture or None,
                        "embedded_image_bytes": None if m.image is None else len(m.image)} for m in model.materials],
         "takes": [{"name": t.name, "start": t.start, "duration": t.duration, "keys": t.key_count,
-                   "tracks": len(t.tracks), "loop": t.loop.name.lower()} for t in model.takes],
+                   "tracks": len(t.tracks), "loop": t.loop.name.lower(), "compressed": encoding(t) is not None,
+                   "stored_bytes": take_record_size(t)} for t in model.takes],
         "bounding_sphere": _rest_sphere(model),
     }
     if args.json:
@@ -183,7 +217,8 @@ def cmd_info(args) -> int:
     width = max((len(t["name"]) for t in info["takes"]), default=0)
     for t in info["takes"]:
         lines.append(f"  {t['name']:{width}s}  duration {t['duration']:.6g} s  keys {t['keys']}  "
-                     f"tracks {t['tracks']}  loop {t['loop']}" + (f"  start {t['start']:.6g} s" if t["start"] else ""))
+                     f"tracks {t['tracks']}  loop {t['loop']}  {'compressed' if t['compressed'] else 'raw'} "
+                     f"{t['stored_bytes']} bytes" + (f"  start {t['start']:.6g} s" if t["start"] else ""))
     print("\n".join(lines))
     return EXIT_OK
 
@@ -241,13 +276,11 @@ def cmd_reduce(args) -> int:
     except ImportError as error:
         raise CommandError(f"key-frame reduction (dragonfly_addon.core.reduction) is not available: {error}") from None
 
-    if Path(args.output).suffix.lower() != ".dfly":
-        raise CommandError(f"{args.output}: reduce writes .dfly files; give the output a .dfly name")
+    _check_tolerance(args)
+    _check_output(Path(args.output), "reduce")
     model = load_model(args.input)
     tolerance = args.tolerance * (model.skeleton.height() if args.relative else 1.0)
-    names = args.take or [t.name for t in model.takes]
-    for name in names:
-        model.take(name)  # an unknown name fails before any work
+    names = _selected(model, args.take)
     takes, reports = [], []
     for take in model.takes:
         if take.name in names:
@@ -278,6 +311,54 @@ def cmd_reduce(args) -> int:
         ratio = r["bytes_before"] / r["bytes_after"] if r["bytes_after"] else math.inf
         print(f"  {r['take']:{width}s}  {r['keys_before']:11d}  {r['keys_after']:9d}  {r['bytes_before']:12d}  "
               f"{r['bytes_after']:10d}  {ratio:6.1f}:1  {r['max_error']:10.4g}  {r['p99_error']:10.4g}")
+    return EXIT_OK
+
+
+def cmd_compress(args) -> int:
+    from .compression import compress
+    from .dfly import save
+
+    _check_tolerance(args)
+    _check_output(Path(args.output), "compress")
+    model = load_model(args.input)
+    tolerance = args.tolerance * (model.skeleton.height() if args.relative else 1.0)
+    names = _selected(model, args.take, "compress")
+    takes, reports = [], []
+    for take in model.takes:
+        if take.name in names:
+            compressed, report = compress(take, model.skeleton, tolerance, args.distance, effort=args.effort)
+            takes.append(compressed)
+            reports.append(_report_dict(report))
+        else:
+            takes.append(take)  # as loaded: a take compressed in the input stays compressed
+    save(AnimatedModel(model.skeleton, model.geometry, model.materials, takes, name=model.name), args.output)
+    totals = {key: sum(r[key] for r in reports) for key in ("keys_before", "keys_after", "bytes_before",
+                                                            "bytes_after", "quantized", "verbatim", "folded",
+                                                            "dropped", "stream_bytes", "evaluations", "seconds")}
+    totals["max_error"] = max(r["max_error"] for r in reports)
+    totals["p99_error"] = max(r["p99_error"] for r in reports)
+    totals["ratio"] = totals["bytes_before"] / totals["bytes_after"] if totals["bytes_after"] else math.inf
+    distance = reports[0]["distance"]  # the same for every take: given, or the skeleton's default
+    result = {"input": str(args.input), "output": str(args.output), "tolerance": tolerance, "distance": distance,
+              "effort": args.effort, "takes": reports, "total": totals}
+    if args.json:
+        _print_json(result)
+        return EXIT_OK
+    print(f"compressed {len(reports)} take(s) of {args.input} with tolerance {tolerance:.6g}"
+          + (f" ({args.tolerance:g} of the skeleton's height)" if args.relative else "")
+          + f", virtual vertices at {distance:.6g}, effort {args.effort} -> {args.output}")
+    width = max([len(r["take"]) for r in reports] + [5])
+    print(f"  {'take':{width}s}  {'keys before':>11s}  {'after':>9s}  {'bytes before':>12s}  {'after':>10s}  "
+          f"{'ratio':>7s}  {'max error':>10s}  {'p99 error':>10s}  {'q/v/f/d':>11s}  {'bits/value':>10s}  "
+          f"{'seconds':>7s}")
+    for r in reports + ([totals | {"take": "total", "bits_per_value": None}] if len(reports) > 1 else []):
+        channels = f"{r['quantized']}/{r['verbatim']}/{r['folded']}/{r['dropped']}"
+        bits = "-" if r["bits_per_value"] is None else f"{r['bits_per_value']:.2f}"
+        print(f"  {r['take']:{width}s}  {r['keys_before']:11d}  {r['keys_after']:9d}  {r['bytes_before']:12d}  "
+              f"{r['bytes_after']:10d}  {r['ratio']:6.1f}:1  {r['max_error']:10.4g}  {r['p99_error']:10.4g}  "
+              f"{channels:>11s}  {bits:>10s}  {r['seconds']:7.2f}")
+    print("  q/v/f/d: channels quantised / stored verbatim / folded to one key / dropped (equal to the rest pose)\n"
+          "  bytes before: raw float32 keys; after: the take's record in the .dfly file")
     return EXIT_OK
 
 
@@ -325,7 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="show the traceback of an error")
     parser = argparse.ArgumentParser(
         prog="dragonfly", parents=[common],
-        description="Inspect, skin, reduce and validate Dragonfly animated models (no Blender needed).",
+        description="Inspect, skin, reduce, compress and validate Dragonfly animated models (no Blender needed).",
         epilog=f"Model formats read (by extension): {', '.join(sorted(LOADERS))}. Exit status: 0 success, "
                "1 bad input, 2 bad command line, 3 internal error.")
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
@@ -370,6 +451,29 @@ def build_parser() -> argparse.ArgumentParser:
                         help="T is a fraction of the skeleton's height (e.g. 0.0003) rather than model units")
     reduce.add_argument("--take", action="append", metavar="NAME", help="reduce only this take (repeatable)")
     reduce.set_defaults(run=cmd_reduce)
+
+    compress = commands.add_parser("compress", parents=[common], help="lossy take compression with its report",
+                                   description="Keep every key but store each channel on an integer lattice as "
+                                               "bit-packed residuals, with steps chosen so that no virtual vertex "
+                                               "(DISTANCE from each bone, model space) moves more than TOLERANCE "
+                                               "at any key time, and write the result as .dfly (format version 2). "
+                                               "Prints keys and bytes before (raw float32 keys) and after (the "
+                                               "take's record in the file), the max and 99th percentile error, the "
+                                               "channels quantised / verbatim / folded / dropped, bits per value "
+                                               "and seconds per take.")
+    compress.add_argument("input", type=Path, help="model file (.dfly, .bvh, .x)")
+    compress.add_argument("output", type=Path, help="output .dfly file")
+    compress.add_argument("--tolerance", type=float, required=True, metavar="T",
+                          help="largest allowed virtual-vertex error, in model units (see --relative); 0 is lossless")
+    compress.add_argument("--distance", type=float, default=None, metavar="D",
+                          help="virtual vertex distance from each bone (default: 2%% of the skeleton's height)")
+    compress.add_argument("--relative", action="store_true",
+                          help="T is a fraction of the skeleton's height (e.g. 0.0003) rather than model units")
+    compress.add_argument("--effort", choices=("best", "fast"), default="best",
+                          help="best (default): per-channel steps, smaller files; fast: one step factor for all "
+                               "channels, several times quicker")
+    compress.add_argument("--take", action="append", metavar="NAME", help="compress only this take (repeatable)")
+    compress.set_defaults(run=cmd_compress)
 
     validate = commands.add_parser("validate", parents=[common], help="exit 0 for a valid model, 1 with the error",
                                    description="Read the model with every check (checksums, counts, indices, "

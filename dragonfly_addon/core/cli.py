@@ -357,7 +357,8 @@ def cmd_compress(args) -> int:
         print(f"  {r['take']:{width}s}  {r['keys_before']:11d}  {r['keys_after']:9d}  {r['bytes_before']:12d}  "
               f"{r['bytes_after']:10d}  {r['ratio']:6.1f}:1  {r['max_error']:10.4g}  {r['p99_error']:10.4g}  "
               f"{channels:>11s}  {bits:>10s}  {r['seconds']:7.2f}")
-    print("  q/v/f/d: channels quantised / stored verbatim / folded to one key / dropped (equal to the rest pose)\n"
+    print("  q/v/f/d: channels quantised / stored verbatim as float64 (the folded ones among them) / folded to one "
+          "key / dropped (equal to the rest pose)\n"
           "  bytes before: raw float32 keys; after: the take's record in the .dfly file")
     return EXIT_OK
 

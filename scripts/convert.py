@@ -60,6 +60,7 @@ class Job:
     output: str
     to: str
     reduce: float | None = None
+    compress: float | None = None
 
 
 @dataclass
@@ -145,6 +146,21 @@ def reduce_model(model, tolerance: float):
     return dataclasses.replace(model, takes=takes), notes
 
 
+def compress_model(model, tolerance: float):
+    """Every take of ``model`` compressed (``core.compress``, ``.dfly`` only); returns the model and one note per take."""
+    import dataclasses
+
+    from dragonfly_addon.core.compression import compress
+
+    takes, notes = [], []
+    for take in model.takes:
+        compressed, report = compress(take, model.skeleton, tolerance)
+        takes.append(compressed)
+        notes.append(f"{take.name}: compressed {report.ratio:.1f}:1 ({report.bytes_before} -> {report.bytes_after} "
+                     f"bytes), max error {report.max_error:.3g}")
+    return dataclasses.replace(model, takes=takes), notes
+
+
 def staging_dir(target: Path) -> Path:
     """Where a job writes before renaming into place: beside the target (same file system), hidden, per target."""
     return target.parent / f".{target.name}.converting"
@@ -171,11 +187,15 @@ def convert(job: Job) -> Result:
         context = _factory_reset()
         armature = import_model_file(context, source)
         staged = staging / target.name
-        if job.reduce is not None:
+        if job.reduce is not None or job.compress is not None:
             from dragonfly_addon.io import core_to_scene, scene_to_core
 
             model, _ = scene_to_core.armature_to_model(armature, context=context)
-            model, notes = reduce_model(model, job.reduce)
+            if job.reduce is not None:
+                model, notes = reduce_model(model, job.reduce)
+            if job.compress is not None:
+                model, more = compress_model(model, job.compress)
+                notes += more
             if job.to == "dfly":
                 from dragonfly_addon.core import dfly
 
@@ -390,6 +410,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                         help="worker processes (default: number of cores)")
     parser.add_argument("--reduce", type=float, default=None, metavar="TOL",
                         help="key-frame reduction tolerance (model units) applied to every take")
+    parser.add_argument("--compress", type=float, default=None, metavar="TOL",
+                        help="store every take compressed (core.compress) within this tolerance (model units); "
+                             "--to dfly only")
     parser.add_argument("--overwrite", action="store_true", help="convert even when the output is newer")
     parser.add_argument("--report", type=Path, help="write the summary as JSON to this file")
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds per file before it counts as failed")
@@ -399,6 +422,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         parser.error("--jobs must be at least 1")
     if args.reduce is not None and not args.reduce >= 0:
         parser.error("--reduce must be >= 0")
+    if args.compress is not None and not args.compress >= 0:
+        parser.error("--compress must be >= 0")
+    if args.compress is not None and args.to != "dfly":
+        parser.error(f"--compress stores compressed takes, which only .dfly files hold (not --to {args.to})")
     return args
 
 
@@ -419,7 +446,7 @@ def main(argv: list[str] | None = None) -> int:
             results.append(Result(str(source), str(target), "skipped", output_bytes=target.stat().st_size,
                                   reason="output is newer than the input"))
         else:
-            jobs.append(Job(str(source), str(target), args.to, args.reduce))
+            jobs.append(Job(str(source), str(target), args.to, args.reduce, args.compress))
     progress = Progress(len(jobs), enabled=not args.quiet)
     if jobs:
         with tempfile.TemporaryDirectory(prefix="dragonfly-convert-logs-") as log_dir:
@@ -437,6 +464,7 @@ def main(argv: list[str] | None = None) -> int:
           f"in {elapsed:.1f} s with {args.jobs} job(s)")
     if args.report:
         summary = {"to": args.to, "out": str(out), "jobs": args.jobs, "reduce": args.reduce,
+                   "compress": args.compress,
                    "seconds": elapsed, **counts, "files": [asdict(r) for r in results]}
         args.report.parent.mkdir(parents=True, exist_ok=True)
         temporary = args.report.with_name(f".{args.report.name}.tmp")

@@ -59,11 +59,10 @@ from .reduction import (
     key_times,
     take_bytes,
     virtual_vertex_error,
-    virtual_vertices,
 )
 from .sampling import compile_take, sample
 from .skeleton import Skeleton
-from .transforms import quat_conjugate, quat_multiply
+from .transforms import compose, quat_conjugate, quat_multiply
 
 #: keys per residual block, each block at its own width (16 measured best on the CMU clips, against 8 and 32)
 BLOCK = 16
@@ -75,6 +74,8 @@ WIDTH_BITS = 5
 MAX_LEVEL = 2 ** 31 - 1
 #: a rotation channel relative to its reference keeps ``w >= ROTATION_MIN_W`` to be stored as x, y, z only
 ROTATION_MIN_W = 0.3
+#: times every step shrinks by 2**(-1/4) should the final measurement exceed the tolerance (then: verbatim)
+FINAL_RETRIES = 8
 #: ``effort`` values: "fast" scales all steps together; "best" then coarsens channel by channel
 EFFORTS = ("fast", "best")
 
@@ -486,6 +487,7 @@ class _Lattice:
     widths: list[np.ndarray] = field(default_factory=list)  #: per component, block widths
     values: np.ndarray | None = None  #: decoded (K, width), before Channel validation
     bits: int = 0
+    scale: float = 0.0  #: the step as a multiple of the channel's unit step (0: stored verbatim)
 
 
 def _best_order(q: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
@@ -579,13 +581,22 @@ class _Encoder:
         self.active = [e for e in entries if e.active]
         self.sources = [getattr(take.tracks[e.track], e.kind) for e in self.active]
         self.times = key_times(take)
-        self.reference = self._vertices(take)
+        self.reference = to_root(sample(take, skeleton, self.times), skeleton)[..., :3, :]  # (T, J, 3, 4)
         self.bases: list[TimeBase] = []
         self._base_index: dict[bytes, int] = {}
         self.base_of = [self._intern(s.times) for s in self.sources]
         self.unit = [self._unit_step(e) for e in self.active]
         self.evaluations = 0
         self._cache: dict[tuple[int, float], _Lattice | None] = {}
+        order = np.concatenate(skeleton.levels()) if skeleton.bone_count else np.zeros(0, np.int64)
+        depth_first = {int(b): k for k, b in enumerate(order)}
+        self.subtrees = {}
+        for b in range(skeleton.bone_count):  # each bone with its descendants, parents before children
+            members = [b]
+            for d in order:
+                if int(skeleton.parents[d]) in members and int(d) not in members:
+                    members.append(int(d))
+            self.subtrees[b] = np.array(sorted(members, key=depth_first.get), dtype=np.int64)
 
     def _intern(self, times: np.ndarray) -> int:
         key = np.ascontiguousarray(times, dtype=np.float64).tobytes()
@@ -593,9 +604,6 @@ class _Encoder:
             self._base_index[key] = len(self.bases)
             self.bases.append(_time_base(np.asarray(times, dtype=np.float64)))
         return self._base_index[key]
-
-    def _vertices(self, take: Take) -> np.ndarray:
-        return virtual_vertices(to_root(sample(take, self.skeleton, self.times), self.skeleton), self.distance)
 
     def _unit_step(self, entry: _Entry) -> float:
         """A lattice step whose half-step error stays, to first order, within the channel's provable budget."""
@@ -613,58 +621,134 @@ class _Encoder:
         key = (i, scale)
         if key not in self._cache:
             self._cache[key] = _lattice(entry, self.base_of[i], self.unit[i] * scale)
+            if self._cache[key] is not None:
+                self._cache[key].scale = scale
         found = self._cache[key]
         return _verbatim(entry, source, self.base_of[i]) if found is None else found
+
+    def _track_args(self, i: int, lattice: _Lattice) -> tuple:
+        code, source = lattice.code, self.sources[i]
+        times = source.times[:1] if code.time_base < 0 else source.times
+        values = lattice.values if code.codec == LATTICE else code.values
+        return times, values, code.interpolation, code.in_tangents, code.out_tangents
 
     def take_of(self, chosen: list[_Lattice]) -> Take:
         tracks: dict[int, dict[str, tuple]] = {}
         for i, lattice in enumerate(chosen):
-            entry, source = self.active[i], self.sources[i]
-            code = lattice.code
-            times = source.times[:1] if code.time_base < 0 else source.times
-            values = lattice.values if code.codec == LATTICE else code.values
-            tracks.setdefault(entry.track, {})[entry.kind] = (times, values, code.interpolation, code.in_tangents,
-                                                              code.out_tangents)
+            tracks.setdefault(self.active[i].track, {})[self.active[i].kind] = self._track_args(i, lattice)
         built = [_build_track(self.take.tracks[t].bone, channels) for t, channels in sorted(tracks.items())]
         return Take(self.take.name, built, start=self.take.start, duration=self.take.duration, loop=self.take.loop)
 
-    def error(self, chosen: list[_Lattice]) -> float:
+    # Measuring. The state of the current choice is kept: its local pose and model matrices at every key time,
+    # and each bone's largest virtual-vertex error. Changing one channel only moves its bone's subtree,
+    # so a trial re-evaluates that channel and the subtree's model matrices, not the whole take.
+
+    def _bone_errors(self, model: np.ndarray, bones) -> np.ndarray:
+        """Each bone's largest virtual-vertex displacement (B,) over all key times; ``model`` is (T, B, 4, 4).
+
+        Vertex ``a`` of a bone is ``head + distance * axis_a`` (the model matrix's column ``a``), so its
+        displacement is ``d_head + distance * d_axis_a``: computed from the matrices' difference directly.
+        """
+        delta = model[..., :3, :] - self.reference[:, bones]
+        head = delta[..., 3]
+        worst = np.zeros(delta.shape[1])
+        for axis in range(3):
+            moved = delta[..., axis] * self.distance + head  # (T, B, 3)
+            worst = np.maximum(worst, np.einsum("tbi,tbi->tb", moved, moved).max(axis=0, initial=0.0))
+        return np.sqrt(worst)
+
+    def measure(self, chosen: list[_Lattice]) -> tuple[float, dict]:
+        """The largest error of a whole choice, and the state that :meth:`adopt` makes current."""
         self.evaluations += 1
-        moved = self._vertices(self.take_of(chosen))
-        return float(np.linalg.norm(moved - self.reference, axis=-1).max(initial=0.0))
+        pose = sample(self.take_of(chosen), self.skeleton, self.times)
+        model = to_root(pose, self.skeleton)
+        errors = self._bone_errors(model, slice(None))
+        state = {"pose": pose.copy(), "model": model, "errors": errors, "chosen": list(chosen)}
+        return float(errors.max(initial=0.0)), state
+
+    def adopt(self, state: dict) -> None:
+        self.state = state
+
+    def measure_one(self, i: int, lattice: _Lattice) -> tuple[float, dict]:
+        """The largest error when channel ``i`` of the current choice becomes ``lattice``."""
+        self.evaluations += 1
+        entry, state = self.active[i], self.state
+        bone = entry.bone
+        one = Take(self.take.name, [_build_track(self.take.tracks[entry.track].bone,
+                                                 {entry.kind: self._track_args(i, lattice)})],
+                   start=self.take.start, duration=self.take.duration, loop=self.take.loop)
+        component = getattr(sample(one, self.skeleton, self.times), entry.kind + "s")[:, bone]
+        pose = state["pose"]
+        parts = {kind: getattr(pose, kind + "s")[:, bone] for kind in ("translation", "rotation", "scale")}
+        parts[entry.kind] = component
+        local = compose(parts["translation"], parts["rotation"], parts["scale"])
+        subtree = self.subtrees[bone]
+        model = np.empty((len(self.times), len(subtree), 4, 4))
+        where = {b: k for k, b in enumerate(subtree)}
+        parents = self.skeleton.parents
+        for k, b in enumerate(subtree):
+            own = local if b == bone else compose(pose.translations[:, b], pose.rotations[:, b], pose.scales[:, b])
+            p = int(parents[b])
+            if p < 0:
+                model[:, k] = own
+            else:
+                model[:, k] = np.matmul(model[:, where[p]] if p in where else state["model"][:, p], own)
+        sub_errors = self._bone_errors(model, subtree)
+        errors = state["errors"].copy()
+        errors[subtree] = sub_errors
+        change = {"i": i, "lattice": lattice, "kind": entry.kind, "bone": bone, "component": component,
+                  "subtree": subtree, "model": model, "errors": errors}
+        return float(errors.max(initial=0.0)), change
+
+    def adopt_one(self, change: dict) -> None:
+        state, bone = self.state, change["bone"]
+        getattr(state["pose"], change["kind"] + "s")[:, bone] = change["component"]
+        state["model"][:, change["subtree"]] = change["model"]
+        state["errors"] = change["errors"]
+        state["chosen"][change["i"]] = change["lattice"]
 
     def search(self, effort: str) -> list[_Lattice]:
+        """Steps for every active channel: a common factor, then (``best``) channel by channel; see the module."""
         n = len(self.active)
         exact = [_verbatim(e, s, self.base_of[i]) for i, (e, s) in enumerate(zip(self.active, self.sources))]
         if n == 0 or self.tolerance <= 0:
             return exact
+        # the search keeps a hair of the tolerance for rounding between its incremental products and the final,
+        # independent measurement (which decides)
+        limit = self.tolerance * (1.0 - 1e-9)
+
+        def common(scale: float):
+            return self.measure([self.candidate(i, scale) for i in range(n)])
+
         scale = 1.0
-        chosen = [self.candidate(i, scale) for i in range(n)]
+        error, state = common(scale)
         shrinks = 0
-        while self.error(chosen) > self.tolerance:
+        while error > limit:
             shrinks += 1
             if shrinks > 24:
                 return exact
             scale /= 2.0
-            chosen = [self.candidate(i, scale) for i in range(n)]
-        if shrinks == 0:
-            for _ in range(48):
-                trial = [self.candidate(i, scale * 2 ** 0.25) for i in range(n)]
-                if self.error(trial) > self.tolerance:
-                    break
-                scale, chosen = scale * 2 ** 0.25, trial
+            error, state = common(scale)
+        if shrinks == 0:  # grow: double while it fits, then refine by 2**(1/2) and 2**(1/4)
+            for factor in (2.0, 2 ** 0.5, 2 ** 0.25):
+                for _ in range(40 if factor == 2.0 else 1):
+                    trial_error, trial = common(scale * factor)
+                    if trial_error > limit:
+                        break
+                    scale, state = scale * factor, trial
+        self.adopt(state)
         if effort == "best":
             scales = [scale] * n
             for factor in (2.0, 2 ** 0.5, 2 ** 0.25):
-                for i in sorted(range(n), key=lambda k: -chosen[k].bits):
+                for i in sorted(range(n), key=lambda k: -self.state["chosen"][k].bits):
                     trial = self.candidate(i, scales[i] * factor)
-                    if trial.bits >= chosen[i].bits:
+                    if trial.bits >= self.state["chosen"][i].bits:
                         continue
-                    candidate = list(chosen)
-                    candidate[i] = trial
-                    if self.error(candidate) <= self.tolerance:
-                        chosen, scales[i] = candidate, scales[i] * factor
-        return chosen
+                    error, change = self.measure_one(i, trial)
+                    if error <= limit:
+                        self.adopt_one(change)
+                        scales[i] *= factor
+        return list(self.state["chosen"])
 
     def encode(self, chosen: list[_Lattice]) -> EncodedTake:
         tracks: dict[int, list[ChannelCode]] = {}
@@ -718,9 +802,15 @@ def compress(take: Take, skeleton: Skeleton, tolerance: float, distance: float |
     compile_take(take, skeleton)  # resolves bone names, raising on unknown ones
     encoder = _Encoder(take, skeleton, tolerance, distance)
     chosen = encoder.search(effort)
-    encoded = encoder.encode(chosen)
-    compressed = decode(encoded, take.name, take.start, take.duration, take.loop, take.metadata)
-    errors = virtual_vertex_error(take, compressed, skeleton, encoder.times, distance)
+    for attempt in range(FINAL_RETRIES + 1):
+        encoded = encoder.encode(chosen)
+        compressed = decode(encoded, take.name, take.start, take.duration, take.loop, take.metadata)
+        errors = virtual_vertex_error(take, compressed, skeleton, encoder.times, distance)
+        if errors.max(initial=0.0) <= tolerance:
+            break
+        # the independent measurement decides: should rounding ever put it over, every step shrinks a notch
+        chosen = [encoder.candidate(i, lat.scale * 2 ** -0.25) if lat.scale > 0 and attempt < FINAL_RETRIES
+                  else encoder.candidate(i, 0.0) for i, lat in enumerate(chosen)]
     from .dfly import take_record_size  # the file format knows its own layout
 
     lattice_values = sum(len(r) for lat in chosen for r in lat.residuals)

@@ -72,15 +72,21 @@ def import_file(context, path) -> object:
         raise
 
 
-def export_file(context, armature_obj, path) -> None:
-    """Export ``armature_obj`` (with the meshes it deforms and its actions) to ``path`` by extension."""
+def export_file(context, armature_obj, path, **options):
+    """Export ``armature_obj`` (with the meshes it deforms and its actions) to ``path`` by extension.
+
+    ``options`` go to the format's exporter: ``.dfly`` takes ``compress=`` (a tolerance as a fraction of the
+    skeleton's height, see ``core.compress``) and returns the compression reports; other formats take none.
+    """
     path = os.fspath(path)
     exporter = _handler(EXPORTERS, path, "export")
     if armature_obj is None or armature_obj.type != "ARMATURE":
         raise DragonflyError(f"{path}: export needs an armature object, got "
                              f"{'nothing' if armature_obj is None else repr(armature_obj.name)}")
+    if options and exporter is not _export_dfly:
+        raise DragonflyError(f"{path}: export options {', '.join(sorted(options))} are only for .dfly files")
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    exporter(context, armature_obj, path)
+    return exporter(context, armature_obj, path, **options)
 
 
 def _remove_new(before: dict) -> None:
@@ -135,12 +141,20 @@ def _import_dfly(context, path):
     return model_to_scene(context, model, name=Path(path).stem)
 
 
-def _export_dfly(context, armature_obj, path):
+def _export_dfly(context, armature_obj, path, compress: float | None = None, effort: str = "best"):
+    from ..core import compress as compress_take
     from ..core import dfly
     from .scene_to_core import armature_to_model
 
     model, _ = armature_to_model(armature_obj, context=context)
+    reports = []
+    if compress is not None:
+        tolerance = float(compress) * model.skeleton.height()
+        for i, take in enumerate(model.takes):
+            model.takes[i], report = compress_take(take, model.skeleton, tolerance, effort=effort)
+            reports.append(report)
     dfly.save(model, path)
+    return reports
 
 
 @contextlib.contextmanager

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import bpy
-from bpy.props import StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..core.errors import DragonflyError
@@ -16,9 +16,9 @@ def import_dfly(context, filepath: str):
     return import_file(context, filepath)
 
 
-def export_dfly(context, filepath: str) -> None:
-    """Write the active armature (or the active mesh's armature) to a .dfly file."""
-    export_file(context, find_armature(context), filepath)
+def export_dfly(context, filepath: str, **options) -> list:
+    """Write the active armature (or the active mesh's armature) to a .dfly file; returns compression reports."""
+    return export_file(context, find_armature(context), filepath, **options)
 
 
 class DRAGONFLY_OT_import_dfly(bpy.types.Operator, ImportHelper):
@@ -53,6 +53,21 @@ class DRAGONFLY_OT_export_dfly(bpy.types.Operator, ExportHelper):
     filter_glob: StringProperty(name="File Filter", description="Files shown in the browser",
                                 default="*.dfly", options={"HIDDEN"})
 
+    compress: BoolProperty(
+        name="Compress Takes",
+        description="Store every take quantised and bit-packed (core.compress), within the tolerance below",
+        default=False)
+    tolerance: FloatProperty(
+        name="Tolerance",
+        description="Largest displacement of any bone's virtual vertices at any key, as a fraction of the "
+                    "skeleton's height",
+        default=0.0003, min=0.0, soft_max=0.01, precision=5, step=0.001)
+    effort: EnumProperty(
+        name="Effort",
+        items=[("best", "Best", "Per-channel steps: smallest files, a few seconds per long take"),
+               ("fast", "Fast", "One step factor for all channels")],
+        default="best")
+
     @classmethod
     def poll(cls, context):
         obj = context.active_object
@@ -61,13 +76,29 @@ class DRAGONFLY_OT_export_dfly(bpy.types.Operator, ExportHelper):
             return False
         return True
 
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.prop(self, "compress")
+        column = layout.column()
+        column.enabled = self.compress
+        column.prop(self, "tolerance")
+        column.prop(self, "effort")
+
     def execute(self, context):
+        options = {"compress": self.tolerance, "effort": self.effort} if self.compress else {}
         try:
-            export_dfly(context, self.filepath)
+            reports = export_dfly(context, self.filepath, **options)
         except (DragonflyError, OSError) as error:
             self.report({"ERROR"}, str(error))
             return {"CANCELLED"}
-        self.report({"INFO"}, f"Exported {self.filepath}")
+        if reports:
+            before = sum(r.bytes_before for r in reports)
+            after = sum(r.bytes_after for r in reports)
+            self.report({"INFO"}, f"Exported {self.filepath}: {len(reports)} take(s) compressed "
+                                  f"{before / max(after, 1):.1f}:1")
+        else:
+            self.report({"INFO"}, f"Exported {self.filepath}")
         return {"FINISHED"}
 
 

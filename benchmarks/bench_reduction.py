@@ -172,7 +172,7 @@ def main() -> int:
             "seconds", "round trip"]
     widths = [8, 24, 12, 11, 6, 9, 9, 10, 5, 7, 10]
     print(row(head, widths))
-    results, files = [], []
+    results, files, acl = [], [], []
     with tempfile.TemporaryDirectory() as folder:
         for name, skeleton, take, height in loaded:
             tolerance = args.tolerance * height
@@ -208,6 +208,8 @@ def main() -> int:
                 files.append((name, label, len(data), raw_path.stat().st_size, load_seconds(path, args.repeat),
                               load_seconds(raw_path, args.repeat)))
                 results.append((name, label, effort, ratio, worst <= TARGET_ERROR * height, trip))
+                if effort is not None:
+                    acl.append((name, label, skeleton.bone_count * len(times) * 40, after, worst / height))
 
     print()
     print("Whole .dfly files (skeleton + this one take, no geometry) against the same model with the raw take "
@@ -219,6 +221,15 @@ def main() -> int:
     for name, label, size, raw_size, seconds, raw_seconds in files:
         print(row([name, label, size, raw_size, f"{raw_size / size:.2f}", f"{1000 * seconds:.2f}",
                    f"{1000 * raw_seconds:.2f}", f"{seconds / raw_seconds:.2f}"], widths))
+
+    print()
+    print("Against ACL's way of counting raw size (every bone's rotation, translation and scale as 10 float32 at "
+          "every frame, no key times), for comparison with its published ratios (21.8:1 on CMU at 0.05 cm max error, "
+          "3 cm virtual vertices; here the error limit is 0.0003 x height, about 0.07 cm on a 1.75 m figure, with "
+          f"vertices at {DEFAULT_DISTANCE_FRACTION} x height, about 5 cm)")
+    for name, label, raw_size, after, relative in acl:
+        print(f"  {name} {label}: {raw_size} -> {after} bytes, {raw_size / after:.1f}:1 at max error "
+              f"{relative:.6f} x height")
 
     print()
     print(f"Target: bytes ratio >= {TARGET_RATIO:g} against raw float32 keys with max error <= {TARGET_ERROR} x "

@@ -59,6 +59,11 @@ and farthest grid points kept; one that stayed CUBICSPLINE meets the same decisi
 against the first pass's output: the tolerance is not spent twice because nothing moves.)
 
 Bytes are raw float32 key storage: ``4 * K * (1 + width)`` per channel (``1 + 3 * width`` for CUBICSPLINE).
+
+Key removal is the editable kind of small: the kept keys are the input's own. On motion capture, whose
+frame-to-frame jitter is far above a fine tolerance, it removes little; :func:`~dragonfly_addon.core.compression.
+compress` keeps every key and quantises it instead (13-19:1 on the CMU clips at 0.0003 of the height, against 1.35-1.65:1
+here), using this module's error measure and budgets.
 """
 
 from __future__ import annotations

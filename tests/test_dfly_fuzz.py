@@ -43,6 +43,34 @@ def test_seed_files_are_valid(fuzz, seeds):
         dfly.loads(data)
 
 
+def test_seeds_include_compressed_takes(fuzz, seeds):
+    """Version-2 seeds with a compressed take that uses every time base kind, so that record is fuzzed too."""
+    from dragonfly_addon.core import compression
+
+    versions = [struct.unpack_from("<I", data, 8)[0] for data in seeds]
+    assert versions.count(1) >= 6 and versions.count(2) >= 1, versions
+    kinds = set()
+    for data, version in zip(seeds, versions):
+        if version == 2:
+            encoded = compression.encoding(dfly.loads(data).takes[0])
+            assert encoded is not None
+            kinds |= {base.kind for base in encoded.time_bases}
+    assert kinds == {compression.EXPLICIT, *compression.GRID_KINDS}, kinds
+
+
+def test_mutations_of_compressed_seeds(fuzz, seeds):
+    """Every mutation kind over the version-2 seeds, resealed: the compressed record's checks are reached."""
+    compressed = [data for data in seeds if struct.unpack_from("<I", data, 8)[0] == 2]
+    rng = np.random.default_rng(2)
+    outcome = fuzz.Outcome()
+    for i in range(600):
+        name = list(fuzz.MUTATIONS)[i % len(fuzz.MUTATIONS)]
+        data = fuzz.MUTATIONS[name](rng, compressed[i % len(compressed)], seeds)
+        outcome.check(dfly.reseal(data), verify=True, label=f"{name} resealed")
+        outcome.check(data, verify=False, label=f"{name} unchecked")
+    assert outcome["refused in TAKE"] > 50 and outcome["loaded"] > 0, outcome
+
+
 @pytest.mark.parametrize("mutation", ["truncate", "flip", "overwrite", "grow", "splice", "insert/delete"])
 def test_each_mutation_kind(fuzz, seeds, mutation):
     rng = np.random.default_rng(sum(map(ord, mutation)))
@@ -67,9 +95,9 @@ def test_seeded_mixed_mutations(fuzz):
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(edits=st.lists(st.tuples(st.integers(0, 10**6), st.binary(min_size=1, max_size=9)), min_size=1, max_size=4),
-       reseal=st.booleans(), which=st.integers(0, 5))
+       reseal=st.booleans(), which=st.integers(0, 7))
 def test_hypothesis_edits(fuzz, seeds, edits, reseal, which):
-    data = bytearray(seeds[which])
+    data = bytearray(seeds[which % len(seeds)])
     for at, chunk in edits:
         at %= len(data)
         data[at:at + len(chunk)] = chunk

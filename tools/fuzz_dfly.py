@@ -1,9 +1,12 @@
 """Fuzz the .dfly reader: every mutated file must load or raise DragonflyFormatError, nothing else.
 
     python tools/fuzz_dfly.py --seconds 60                 # seeded structure-aware mutations (no extra packages)
+    python tools/fuzz_dfly.py --seconds 60 --only-compressed  # the same, over the compressed-take seeds only
     python tools/fuzz_dfly.py --engine atheris --seconds 60  # coverage-guided libFuzzer via atheris (pip install)
 
-The random engine mutates valid files five ways (truncate, flip bits, overwrite bytes, grow counts and lengths,
+The seed corpus holds version-1 files (no compressed take) and version-2 files whose first take is compressed
+(``core.compress``: every time base kind, lattice channels of both forms, verbatim and folded channels), so the
+compressed take record is fuzzed too. The random engine mutates valid files five ways (truncate, flip bits, overwrite bytes, grow counts and lengths,
 splice pieces of other files, insert/delete bytes), half of the time recomputing the CRC-32s ("resealing") so the
 structural checks are reached rather than the checksums. It fails (exit 1) on any other exception, on a load that
 takes over a second, and on errors only the reader's safety net caught (``error.unexpected``). It prints how many
@@ -82,12 +85,63 @@ def build_model(vertices: int, bones: int, seed: int = 0, takes: int = 2, keys: 
     return AnimatedModel(skeleton, mesh, materials, clips, name=f"fuzz{seed}")
 
 
-def seed_files(count: int = 6) -> list[bytes]:
-    """Small valid files of different shapes (with and without geometry, UVs, several takes)."""
+def _axis_angle(axes: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    axes = axes / np.linalg.norm(axes)
+    return np.concatenate([np.sin(angles / 2)[:, None] * axes, np.cos(angles / 2)[:, None]], axis=1)
+
+
+def build_compressed_model(seed: int = 0, bones: int = 5, keys: int = 24, geometry: bool = True) -> AnimatedModel:
+    """A valid version-2 model: :func:`build_model` plus a first take compressed by ``core.compress``.
+
+    Its smooth channels use every time base kind (uniform, a grid with gaps, frames over a rate with and without
+    gaps, irregular), every interpolation mode, a constant channel (folded to one key), a CUBICSPLINE channel
+    (stored verbatim) and a half-turn rotation (stored with all four components on the lattice).
+    """
+    from dragonfly_addon.core import compress
+
+    model = build_model(vertices=6, bones=bones, seed=seed, takes=1, keys=4, geometry=geometry)
+    rng = np.random.default_rng(1000 + seed)
+    gaps = np.cumsum(rng.integers(1, 4, keys)) - 1
+    bases = [0.04 * np.arange(keys), gaps / 32.0, (3 + np.arange(keys)) / 24.0, (5 + gaps) / 24.0,
+             np.cumsum(rng.uniform(0.01, 0.06, keys))]
+    tracks = []
+    for b in range(bones):
+        channels = {}
+        for k, (kind, width) in enumerate((("translation", 3), ("rotation", 4), ("scale", 3))):
+            times = bases[(b + k) % len(bases)]
+            phase = rng.uniform(0, 2 * np.pi, width)
+            wave = np.sin(3 * times[:, None] + phase)
+            mode = Interpolation((b + k) % 3)
+            extra = {}
+            if kind == "rotation":
+                angles = np.linspace(0, 1.9 * np.pi, keys) if b == 1 else 0.5 * np.sin(2 * times + phase[0])
+                values = _axis_angle(rng.normal(size=3), angles)
+            elif kind == "scale":
+                values = 1 + 0.1 * wave
+            else:
+                values = model.skeleton.rest_translations[b] + 0.2 * wave
+                if b == 2:
+                    values = np.tile(values[0], (keys, 1))  # constant: folded to one key
+                if b == bones - 1:
+                    mode = Interpolation.CUBICSPLINE
+                    extra = {"in_tangents": 0.1 * wave, "out_tangents": -0.1 * wave}
+            channels[kind] = Channel(times, values, mode, **extra)
+        tracks.append(Track(f"b{b}", **channels))
+    take = Take("compressed", tracks, loop=LoopMode.REPEAT, metadata={"seed": seed})
+    compressed, _report = compress(take, model.skeleton, 1e-3 * max(model.skeleton.height(), 1e-3), effort="fast")
+    model.takes.insert(0, compressed)
+    return model
+
+
+def seed_files(count: int = 6, compressed: int = 2) -> list[bytes]:
+    """Small valid files of different shapes (with and without geometry, UVs, several takes): ``count`` of format
+    version 1, then ``compressed`` of version 2 (a compressed take, see :func:`build_compressed_model`)."""
     shapes = [{"vertices": 6, "bones": 3}, {"vertices": 10, "bones": 5, "uvs": False},
               {"vertices": 1, "bones": 1, "takes": 1}, {"vertices": 4, "bones": 4, "geometry": False, "takes": 3},
               {"vertices": 20, "bones": 2, "takes": 0}, {"vertices": 8, "bones": 6, "keys": 7}]
-    return [dfly.dumps(build_model(seed=i, **shapes[i % len(shapes)])) for i in range(count)]
+    files = [dfly.dumps(build_model(seed=i, **shapes[i % len(shapes)])) for i in range(count)]
+    return files + [dfly.dumps(build_compressed_model(seed=i, bones=4 + i, geometry=i % 2 == 1))
+                    for i in range(compressed)]
 
 
 # ----------------------------------------------------------------------------------------------------- mutations
@@ -155,7 +209,13 @@ MUTATIONS = {"truncate": _truncate, "flip": _flip, "overwrite": _overwrite, "gro
 
 def mutate(rng: np.random.Generator, seeds: list[bytes]) -> tuple[str, bytes, bool]:
     """One mutated file: (mutation name, bytes, resealed?)."""
-    data = seeds[int(rng.integers(0, len(seeds)))]
+    return mutate_seed(rng, seeds)[1:]
+
+
+def mutate_seed(rng: np.random.Generator, seeds: list[bytes]) -> tuple[int, str, bytes, bool]:
+    """One mutated file: (index of the seed it came from, mutation name, bytes, resealed?)."""
+    index = int(rng.integers(0, len(seeds)))
+    data = seeds[index]
     names = list(MUTATIONS)
     applied = []
     for _ in range(int(rng.integers(1, 4))):
@@ -167,7 +227,7 @@ def mutate(rng: np.random.Generator, seeds: list[bytes]) -> tuple[str, bytes, bo
     resealed = bool(rng.uniform() < 0.5)
     if resealed:
         data = dfly.reseal(data)
-    return "+".join(applied), data, resealed
+    return index, "+".join(applied), data, resealed
 
 
 class Outcome(Counter):
@@ -194,15 +254,25 @@ class Outcome(Counter):
         self["inputs"] += 1
 
 
-def run_random(seconds: float, inputs: int | None, seed: int) -> Outcome:
+def _version(data: bytes) -> int:
+    return struct.unpack_from("<I", data, 8)[0]
+
+
+def run_random(seconds: float, inputs: int | None, seed: int, only_compressed: bool = False) -> Outcome:
+    """Mutations of the seed corpus (``only_compressed``: of its version-2 files alone) for ``seconds`` or
+    ``inputs``; counts inputs per mutation kind and per seed version (``from version 2 seeds``)."""
     rng = np.random.default_rng(seed)
     seeds = seed_files()
+    if only_compressed:
+        seeds = [data for data in seeds if _version(data) >= 2]
+    versions = [_version(data) for data in seeds]
     outcome = Outcome()
     deadline = time.perf_counter() + seconds
     while (inputs is None or outcome["inputs"] < inputs) and (inputs is not None or time.perf_counter() < deadline):
-        name, data, resealed = mutate(rng, seeds)
+        index, name, data, resealed = mutate_seed(rng, seeds)
         outcome.check(data, verify=bool(rng.uniform() < 0.2), label=f"{name} (resealed={resealed})")
         outcome[f"mutation {name.split('+')[0]}"] += 1
+        outcome[f"from version {versions[index]} seeds"] += 1
     return outcome
 
 
@@ -235,7 +305,7 @@ def run_atheris(seconds: float, inputs: int | None) -> None:
 def report(outcome: Outcome, engine: str) -> None:
     print(f"fuzz_dfly ({engine}): tried {outcome['inputs']} inputs: {outcome['loaded']} loaded, "
           f"{outcome['refused']} refused with DragonflyFormatError, 0 other exceptions")
-    for key in sorted(k for k in outcome if k.startswith(("refused in", "mutation"))):
+    for key in sorted(k for k in outcome if k.startswith(("refused in", "mutation", "from version"))):
         print(f"  {key:28s} {outcome[key]}")
 
 
@@ -245,14 +315,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=30.0, help="how long to run (default 30)")
     parser.add_argument("--inputs", type=int, default=None, help="stop after this many inputs instead")
     parser.add_argument("--seed", type=int, default=0, help="random engine seed (runs are reproducible)")
+    parser.add_argument("--only-compressed", action="store_true",
+                        help="random engine: mutate only the seeds with a compressed take (format version 2)")
     args = parser.parse_args(argv)
     if args.engine == "atheris":
         with _instrumented():
             run_atheris(args.seconds, args.inputs)
         return 0
     started = time.perf_counter()
-    outcome = run_random(args.seconds, args.inputs, args.seed)
-    report(outcome, f"random, seed {args.seed}")
+    outcome = run_random(args.seconds, args.inputs, args.seed, args.only_compressed)
+    report(outcome, f"random, seed {args.seed}{', compressed seeds only' if args.only_compressed else ''}")
     elapsed = time.perf_counter() - started
     print(f"  {outcome['inputs'] / elapsed:.0f} inputs/s over {elapsed:.1f}s")
     return 0

@@ -572,36 +572,49 @@ def _read_channel(r: _SectionReader, kind: str, where: str) -> tuple[Channel, np
     return Channel(copy[0], copy[1], Interpolation(mode), copy[2], copy[3]), copy[1]
 
 
-def _read_encoded(r: _SectionReader, name: str, bones: set) -> codec.EncodedTake:
-    """A compressed take's record; the codes are checked together by :func:`codec.check_structure` afterwards."""
+def _read_encoded(r: _SectionReader, name: str, bones: set) -> tuple[codec.EncodedTake, dict[str, int]]:
+    """A compressed take's record and the byte offset of each part (``"time base 3"``, ``"bone 'hip' rotation"``,
+    ``"residuals"``) for the errors :func:`codec.decode` raises naming them.
+
+    Every field is checked where it is read, against the bytes present, before anything is allocated for the
+    keys; :func:`codec.check_structure` checks the codes together again when decoding.
+    """
     where = f"take {name!r}"
+    header_at = r.pos
     tolerance, distance, base_count = r.unpack("ddI", f"{where} codec header")
+    for label, value, offset in (("tolerance", tolerance, header_at), ("distance", distance, header_at + 8)):
+        if not (np.isfinite(value) and value >= 0):
+            raise r.fail(f"{where}: codec {label} {value} must be finite and >= 0", offset)
     _min_size(r, base_count, 5, f"time bases of {where}")
+    offsets: dict[str, int] = {}
     bases = []
     for b in range(base_count):
         at = r.pos
         kind, keys = r.unpack("BI", f"{where} time base #{b}")
         label = f"{where} time base #{b}"
+        offsets[f"time base {b}"] = at
+        if kind != codec.EXPLICIT and kind not in codec.GRID_KINDS:
+            raise r.fail(f"{label}: unknown kind {kind} (0 uniform, 1 grid, 2 explicit, 3 uniform over a rate, "
+                         f"4 grid over a rate)", at)
+        if keys == 0:
+            raise r.fail(f"{label}: a time base needs at least one key", at)
         if kind == codec.EXPLICIT:
-            times = r.array(f"{label} times", _FLOAT_CODES, (), keys)
+            times = _counted(r, r.array(f"{label} times", _FLOAT_CODES, ()), keys, f"{label}: times")
+            _increasing(r, times, r.last_offset, f"{label}: key times")
             bases.append(codec.TimeBase(kind, keys, times=np.array(times, dtype=np.float64)))
             continue
-        if kind not in codec.GRID_KINDS:
-            raise r.fail(f"{label}: unknown kind {kind}", at)
         start, step = r.unpack("dd", f"{label} start and step")
         if not (np.isfinite(start) and np.isfinite(step) and step > 0):
             raise r.fail(f"{label}: start {start} and step {step} must be finite, the step positive", at)
-        if keys == 0:
-            raise r.fail(f"{label}: a time base needs at least one key", at)
         indices = None
         if kind in codec.INDEXED_KINDS:
-            indices = np.array(r.array(f"{label} indices", frozenset({3}), (), keys), dtype=np.uint32)
-            if len(indices) > 1 and not (np.diff(indices.astype(np.int64)) > 0).all():
-                raise r.fail(f"{label}: grid indices must be strictly increasing", r.last_offset)
+            indices = _counted(r, r.array(f"{label} indices", frozenset({3}), ()), keys, f"{label}: indices")
+            _increasing(r, indices.astype(np.int64), r.last_offset, f"{label}: grid indices", indices.itemsize)
+            indices = np.array(indices, dtype=np.uint32)
         bases.append(codec.TimeBase(kind, keys, float(start), float(step), indices=indices))
     track_count = r.u32(f"{where} track count")
     _min_size(r, track_count, 5, f"tracks of {where}")
-    tracks, seen = [], set()
+    tracks, seen, used = [], set(), set()
     for t in range(track_count):
         track_at = r.pos
         bone = r.string(f"{where} track #{t} bone name")
@@ -610,6 +623,7 @@ def _read_encoded(r: _SectionReader, name: str, bones: set) -> codec.EncodedTake
         if bone in seen:
             raise r.fail(f"{where}: bone {bone!r} has two tracks", track_at)
         seen.add(bone)
+        offsets[f"bone {bone!r}"] = track_at
         mask = r.u8(f"{where} track {bone!r} channel mask")
         if mask & ~7 or not mask:
             raise r.fail(f"{where} track {bone!r}: channel mask {mask:#x} (bits 1, 2, 4, at least one)", r.pos - 1)
@@ -619,48 +633,100 @@ def _read_encoded(r: _SectionReader, name: str, bones: set) -> codec.EncodedTake
                 continue
             label = f"{where} bone {bone!r} {kind}"
             at = r.pos
+            offsets[f"bone {bone!r} {kind}"] = at
             mode, kind_code, base_index = r.unpack("BBI", f"{label} code")
             if mode not in Interpolation._value2member_map_:
                 raise r.fail(f"{label}: unknown interpolation mode {mode}", at)
+            if kind_code not in (codec.RAW, codec.LATTICE):
+                raise r.fail(f"{label}: unknown codec {kind_code} (0 verbatim, 1 lattice)", at + 1)
             if base_index >= base_count:
                 raise r.fail(f"{label}: time base {base_index} out of range (the take has {base_count})", at + 2)
+            used.add(base_index)
             keys = bases[base_index].count
             width = (CHANNEL_WIDTH[kind],)
             code = codec.ChannelCode(kind, Interpolation(mode), base_index, kind_code)
             if kind_code == codec.RAW:
-                code.values = np.array(r.array(f"{label} values", _FLOAT_CODES, width, keys), dtype=np.float64)
+                arrays = []
+                for part in ("values", "in tangents", "out tangents")[:3 if mode == Interpolation.CUBICSPLINE else 1]:
+                    array = r.array(f"{label} {part}", _FLOAT_CODES, width)
+                    arrays.append(np.array(_counted(r, array, keys, f"{label}: {part}", base_index), np.float64))
+                code.values = arrays[0]
                 if mode == Interpolation.CUBICSPLINE:
-                    code.in_tangents, code.out_tangents = (
-                        np.array(r.array(f"{label} {side} tangents", _FLOAT_CODES, width, keys), dtype=np.float64)
-                        for side in ("in", "out"))
-            elif kind_code == codec.LATTICE:
-                if mode == Interpolation.CUBICSPLINE:
-                    raise r.fail(f"{label}: a CUBICSPLINE channel cannot be on a lattice", at)
-                form, step = r.unpack("Bd", f"{label} lattice form and step")
-                if form not in (codec.PLAIN, codec.RELATIVE) or (form == codec.RELATIVE and kind != "rotation"):
-                    raise r.fail(f"{label}: lattice form {form} is not valid for {kind}", at + 6)
-                components = 3 if form == codec.RELATIVE else CHANNEL_WIDTH[kind]
-                code.form, code.step = form, float(step)
-                code.base = np.array(r.unpack(f"{components}d", f"{label} lattice base"), dtype=np.float64)
-                if form == codec.RELATIVE:
-                    code.reference = np.array(r.unpack("4d", f"{label} reference rotation"), dtype=np.float64)
-                prediction = [r.unpack("Bqq", f"{label} component {c} prediction") for c in range(components)]
-                code.orders = np.array([p[0] for p in prediction], dtype=np.uint8)
-                code.initial = np.array([p[1:] for p in prediction], dtype=np.int64).reshape(components, 2)
-                numbers = [code.step, *code.base, *([] if code.reference is None else code.reference)]
-                if not np.isfinite(numbers).all():
-                    raise r.fail(f"{label}: lattice step, base or reference is not finite", at)
-            else:
-                raise r.fail(f"{label}: unknown codec {kind_code}", at + 1)
+                    code.in_tangents, code.out_tangents = arrays[1:]
+                codes.append(code)
+                continue
+            if mode == Interpolation.CUBICSPLINE:
+                raise r.fail(f"{label}: a CUBICSPLINE channel cannot be on a lattice", at)
+            if keys < 2:
+                raise r.fail(f"{label}: a lattice channel needs at least 2 keys, time base #{base_index} has "
+                             f"{keys}", at + 2)
+            form, step = r.unpack("Bd", f"{label} lattice form and step")
+            if form not in (codec.PLAIN, codec.RELATIVE) or (form == codec.RELATIVE and kind != "rotation"):
+                raise r.fail(f"{label}: lattice form {form} is not valid for {kind}", at + 6)
+            if not (np.isfinite(step) and step > 0):
+                raise r.fail(f"{label}: lattice step {step} must be finite and positive", at + 7)
+            components = 3 if form == codec.RELATIVE else CHANNEL_WIDTH[kind]
+            code.form, code.step = form, float(step)
+            base_at = r.pos
+            code.base = np.array(r.unpack(f"{components}d", f"{label} lattice base"), dtype=np.float64)
+            _finite(r, code.base, base_at, f"{label}: lattice base")
+            if form == codec.RELATIVE:
+                reference_at = r.pos
+                code.reference = np.array(r.unpack("4d", f"{label} reference rotation"), dtype=np.float64)
+                _finite(r, code.reference, reference_at, f"{label}: reference rotation")
+                norm = float(np.linalg.norm(code.reference))
+                if abs(norm - 1.0) > 1e-9:
+                    raise r.fail(f"{label}: reference rotation is not a unit quaternion (norm {norm:.9g})",
+                                 reference_at)
+            prediction = []
+            for c in range(components):
+                order_at = r.pos
+                prediction.append(r.unpack("Bqq", f"{label} component {c} prediction"))
+                if prediction[-1][0] > 2:
+                    raise r.fail(f"{label}: component {c}: prediction order {prediction[-1][0]} (0, 1 or 2 "
+                                 f"allowed)", order_at)
+            code.orders = np.array([p[0] for p in prediction], dtype=np.uint8)
+            code.initial = np.array([p[1:] for p in prediction], dtype=np.int64).reshape(components, 2)
             codes.append(code)
         tracks.append(codec.EncodedTrack(bone, codes))
+    unused = sorted(set(range(base_count)) - used)
+    if unused:
+        raise r.fail(f"{where} time base #{unused[0]}: not used by any channel", offsets[f"time base {unused[0]}"])
     packed = r.array(f"{where} block widths", _BYTE_CODES, ())
     try:
         widths = codec.unpack_widths(np.asarray(packed), codec.block_count(tracks, bases))
     except DragonflyFormatError as error:
         raise r.fail(f"{where}: {error}", r.last_offset) from None
     stream = np.array(r.array(f"{where} residual stream", _BYTE_CODES, ()), dtype=np.uint8)
-    return codec.EncodedTake(tracks, bases, widths, stream, float(tolerance), float(distance))
+    offsets["residuals"] = r.last_offset
+    _, sizes = codec._block_layout(codec.lattice_counts(tracks, bases))
+    bits = int((widths.astype(np.int64) * sizes).sum())
+    if len(stream) != -(-bits // 8):
+        raise r.fail(f"{where}: residuals: {len(stream)} stream bytes stored, the block widths need "
+                     f"{-(-bits // 8)}", r.last_offset)
+    return codec.EncodedTake(tracks, bases, widths, stream, float(tolerance), float(distance)), offsets
+
+
+def _counted(r: _SectionReader, array: np.ndarray, keys: int, what: str, base: int | None = None) -> np.ndarray:
+    """``array`` when it has one row per key of its time base; refused (at the array's record) otherwise."""
+    if len(array) != keys:
+        of = "" if base is None else f" of time base #{base}"
+        raise r.fail(f"{what}: {len(array)} values for {keys} key times{of}", r.last_offset)
+    return array
+
+
+def _increasing(r: _SectionReader, values: np.ndarray, data_offset: int, what: str, itemsize: int = 8) -> None:
+    steps = np.flatnonzero(np.diff(values) <= 0)
+    if len(steps):
+        k = int(steps[0]) + 1
+        raise r.fail(f"{what} must be strictly increasing; #{k} ({values[k]}) follows {values[k - 1]}",
+                     data_offset + k * itemsize)
+
+
+def _finite(r: _SectionReader, numbers: np.ndarray, offset: int, what: str) -> None:
+    bad = np.flatnonzero(~np.isfinite(numbers))
+    if len(bad):
+        raise r.fail(f"{what} component {int(bad[0])} is not finite ({numbers[bad[0]]})", offset + 8 * int(bad[0]))
 
 
 def _read_takes(r: _SectionReader, count: int, skeleton: Skeleton, version: int = BASE_VERSION) -> list[Take]:
@@ -690,11 +756,15 @@ def _read_takes(r: _SectionReader, count: int, skeleton: Skeleton, version: int 
             if encoding not in (0, 1):
                 raise r.fail(f"take {name!r}: unknown encoding {encoding} (0 keys, 1 compressed)", r.pos - 1)
         if encoding == 1:
-            encoded = _read_encoded(r, name, bones)
+            encoded, offsets = _read_encoded(r, name, bones)
             try:
                 takes.append(codec.decode(encoded, name, take_start, duration, LoopMode(loop), metadata))
             except DragonflyError as error:
-                raise r.fail(f"take {name!r}: {error}", start) from None
+                # the decoder names the part ("bone 'hip' rotation: ..."): point at its record
+                message = str(error)
+                named = [part for part in offsets if message.startswith(f"{part}:")]
+                offset = offsets[max(named, key=len)] if named else start
+                raise r.fail(f"take {name!r}: {message}", offset) from None
             continue
         track_count = r.u32(f"take {name!r} track count")
         _min_size(r, track_count, 5, f"tracks of take {name!r}")

@@ -240,6 +240,39 @@ def test_pack_and_unpack_are_inverse(blocks, seed):
     assert np.array_equal(codec.unpack_widths(codec.pack_widths(widths), len(widths)), widths)
 
 
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.integers(0, 2 ** 31 - 1) | st.integers(0, 40), min_size=0, max_size=200), st.booleans())
+def test_rice_coding_round_trips_and_picks_the_cheapest_parameter(values, spiky):
+    residuals = np.array(values, dtype=np.uint64)
+    if spiky and len(residuals):
+        residuals[::7] = 0
+    widths, bits = codec._rice_parameters(residuals)
+    sizes = codec._block_sizes(len(residuals))
+    low, unary = codec._rice_encode(residuals, widths.astype(np.uint8), sizes)
+    encoded = codec.EncodedTake([], [], widths.astype(np.uint8), low, unary)
+    assert np.array_equal(codec._rice_decode(encoded, sizes), residuals)
+    # the chosen parameter is the cheapest of all, block by block; the count matches the streams' real size
+    padded = np.zeros(len(sizes) * codec.BLOCK, dtype=np.int64)
+    padded[:len(residuals)] = residuals.astype(np.int64)
+    blocks = padded.reshape(len(sizes), codec.BLOCK)
+    brute = [min(int((b >> k).sum()) + n * (1 + k) for k in range(32)) for b, n in zip(blocks, sizes)]
+    assert bits == sum(brute) + codec.WIDTH_BITS * len(sizes)
+    assert len(low) + len(unary) == pytest.approx((bits - codec.WIDTH_BITS * len(sizes)) / 8, abs=2)
+
+
+@pytest.mark.parametrize("unary, count, words", [
+    (bytes([0b00000001]), 2, "end after 1 of 2"),
+    (bytes([0b00000111]), 2, "residuals need"),  # a third 1 bit: more parts than residuals
+    (bytes([0b00000011, 0]), 2, "residuals need 1"),  # a whole byte of padding too many
+    (bytes([1]), 0, "no residual"),
+    (bytes(600) + bytes([1]), 1, "unary part of 4800 bits"),
+])
+def test_bad_unary_streams_are_refused(unary, count, words, monkeypatch):
+    monkeypatch.setattr(codec, "MAX_QUOTIENT", 4096)
+    with pytest.raises(codec.DragonflyFormatError, match=words):
+        codec._quotients(np.frombuffer(unary, dtype=np.uint8), count)
+
+
 def test_block_widths_are_exact_at_powers_of_two():
     values = np.array([0, 1, 2, 3, 4, 2 ** 20 - 1, 2 ** 20, 2 ** 31 - 1], dtype=np.uint64)
     widths = np.concatenate([codec._widths_of(np.array([v], dtype=np.uint64)) for v in values])
@@ -314,7 +347,7 @@ def test_report_describes_the_encoding(skeleton):
     codes = [c for t in encoded.tracks for c in t.channels]
     assert report.quantized == sum(c.codec == codec.LATTICE for c in codes)
     assert report.verbatim == sum(c.codec == codec.RAW for c in codes)
-    assert report.stream_bytes == len(encoded.stream)
+    assert report.stream_bytes == len(encoded.stream) + len(encoded.unary)
     assert report.keys_after == compressed.key_count and report.keys_before == take.key_count
     assert report.as_dict()["ratio"] == pytest.approx(report.bytes_before / report.bytes_after)
     assert report.effort == "fast" and report.seconds > 0

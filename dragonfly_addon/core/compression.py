@@ -13,9 +13,11 @@ tolerance, see ``benchmarks/bench_reduction.py``); the best codecs (ACL) keep th
   would amplify errors) keeps all four components, signs made continuous, and is renormalised.
 * **Residuals.** Per component the integers are predicted from the previous one or two (order 0, 1 or 2: the
   value itself, its first or its second difference, whichever needs the fewest bits) and the residuals are
-  zigzag coded (orders 1 and 2) and bit-packed in blocks of ``BLOCK`` keys, each block at the width of its largest
-  residual (``WIDTH_BITS`` bits per block). Prediction is in integers, so decoding (two cumulative sums) is exact and cannot
-  drift. Smooth motion costs a few bits per key; noise costs what it costs.
+  zigzag coded (orders 1 and 2) and Rice coded in blocks of ``BLOCK`` keys: each block has a parameter ``k``
+  (``WIDTH_BITS`` bits) and each residual ``v`` is its ``k`` low bits, bit-packed in one stream, and ``v >> k`` in
+  unary (that many 0 bits, then a 1) in another, so both decode without a sequential scan. Prediction is in
+  integers, so decoding (two cumulative sums) is exact and cannot drift. Smooth motion costs a few bits per key;
+  noise costs what it costs.
 * **Steps.** Each active channel's step starts from the share of the tolerance that the reducer's provable budget
   gives it (:func:`~dragonfly_addon.core.reduction._budgets`, converted from displacement to value units), then
   one factor for all channels grows by ``2 ** (1/4)`` while the *measured* largest virtual-vertex error at every
@@ -64,12 +66,15 @@ from .sampling import compile_take, sample
 from .skeleton import Skeleton
 from .transforms import compose, quat_conjugate, quat_multiply
 
-#: keys per residual block, each block at its own width (16 measured best on the CMU clips, against 8 and 32)
-BLOCK = 16
+#: keys per residual block, each block with its own Rice parameter (32: within 1 % of 64 on the CMU clips, 3 % better
+#: than 16)
+BLOCK = 32
 #: widest residual, in bits; a channel that would need more is stored verbatim
 MAX_WIDTH = 31
-#: bits per stored block width (0 .. MAX_WIDTH), packed like the residuals
+#: bits per stored block parameter (0 .. MAX_WIDTH), packed like the residuals
 WIDTH_BITS = 5
+#: a decoded residual's unary part may not exceed this (a value above 2**63 cannot come from an encoder)
+MAX_QUOTIENT = 2 ** 32
 #: largest lattice index; a channel whose range needs more steps is stored verbatim
 MAX_LEVEL = 2 ** 31 - 1
 #: a rotation channel relative to its reference keeps ``w >= ROTATION_MIN_W`` to be stored as x, y, z only
@@ -147,18 +152,20 @@ class EncodedTrack:
 
 @dataclass(eq=False)
 class EncodedTake:
-    """A take's compressed keys: time bases, channel codes, the block widths and the packed residual bits.
+    """A take's compressed keys: time bases, channel codes, the blocks' Rice parameters and the two bit streams.
 
     Lattice components appear in ``widths`` and ``stream`` in track, channel, component order; component ``c`` of
-    a channel with ``K`` keys and order ``n`` has ``ceil((K - n) / BLOCK)`` blocks. Residual ``i`` occupies bits
-    ``[offset_i, offset_i + width_i)`` of ``stream`` read as one little-endian integer (bit 0 is the lowest bit
-    of byte 0).
+    a channel with ``K`` keys and order ``n`` has ``ceil((K - n) / BLOCK)`` blocks. The low part of residual ``i``
+    occupies bits ``[offset_i, offset_i + k_i)`` of ``stream`` read as one little-endian integer (bit 0 is the
+    lowest bit of byte 0); its high part is the number of 0 bits before the ``i``-th 1 bit of ``unary`` (after the
+    previous one), in the same bit order. Both streams end with zero padding to a whole byte.
     """
 
     tracks: list[EncodedTrack]
     time_bases: list[TimeBase]
-    widths: np.ndarray  #: (blocks,) uint8, each at most MAX_WIDTH (stored packed, see :func:`pack_widths`)
-    stream: np.ndarray  #: (bytes,) uint8, exactly ceil(total bits / 8)
+    widths: np.ndarray  #: (blocks,) uint8 Rice parameters k, each at most MAX_WIDTH (stored packed: :func:`pack_widths`)
+    stream: np.ndarray  #: (bytes,) uint8: every residual's low k bits, exactly ceil(total bits / 8) bytes
+    unary: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint8))  #: (bytes,) uint8: the high parts
     tolerance: float = 0.0  #: what the encoder was asked for (take units); informative
     distance: float = 0.0
 
@@ -338,6 +345,48 @@ def check_structure(encoded: EncodedTake) -> None:
         raise _fail("residuals", f"{len(encoded.stream)} stream bytes stored, the block widths need {-(-bits // 8)}")
 
 
+def _quotients(unary: np.ndarray, count: int) -> np.ndarray:
+    """The ``count`` unary numbers (uint64) in ``unary``: each is its run of 0 bits, ended by a 1 bit.
+
+    After the last 1 bit only zero padding to the end of its byte may follow.
+    """
+    if count == 0:
+        if len(unary):
+            raise _fail("residuals", f"{len(unary)} bytes of unary parts stored where no residual is coded")
+        return np.zeros(0, dtype=np.uint64)
+    ones = np.flatnonzero(np.unpackbits(unary, bitorder="little"))
+    if len(ones) < count:
+        raise _fail("residuals", f"the unary parts end after {len(ones)} of {count} residuals")
+    if len(ones) > count or len(unary) != ones[count - 1] // 8 + 1:
+        raise _fail("residuals", f"{len(unary)} bytes of unary parts stored, {count} residuals need "
+                                 f"{ones[count - 1] // 8 + 1}")
+    quotients = np.diff(ones, prepend=-1) - 1
+    if quotients.max(initial=0) >= MAX_QUOTIENT:
+        raise _fail("residuals", f"a unary part of {int(quotients.max())} bits (at most {MAX_QUOTIENT - 1})")
+    return quotients.astype(np.uint64)
+
+
+def _rice_decode(encoded: EncodedTake, sizes: np.ndarray) -> np.ndarray:
+    """Every residual: its unary high part shifted over its block's ``k`` low bits."""
+    low = _unpack(encoded.stream, encoded.widths, sizes)
+    high = _quotients(encoded.unary, len(low))
+    shift = np.repeat(encoded.widths.astype(np.uint64), sizes)
+    return (high << shift) | low
+
+
+def _rice_encode(values: np.ndarray, widths: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(low stream, unary stream)`` of ``values`` (uint64) with Rice parameters ``widths`` per block."""
+    shift = np.repeat(widths.astype(np.uint64), sizes)
+    low = values & ((np.uint64(1) << shift) - np.uint64(1))
+    high = (values >> shift).astype(np.int64)
+    if len(values) == 0:
+        return _pack(low, widths, sizes), np.zeros(0, dtype=np.uint8)
+    ends = np.cumsum(high + 1) - 1
+    bits = np.zeros(int(ends[-1]) + 1, dtype=np.uint8)
+    bits[ends] = 1
+    return _pack(low, widths, sizes), np.packbits(bits, bitorder="little")
+
+
 def decode_tracks(encoded: EncodedTake) -> list[Track]:
     """The tracks (read-only arrays) an encoding stands for; raises :class:`DragonflyFormatError` naming the channel."""
     check_structure(encoded)
@@ -350,7 +399,7 @@ def decode_tracks(encoded: EncodedTake) -> list[Track]:
                 counts.extend(keys - int(o) for o in code.orders)
     counts = np.asarray(counts, dtype=np.int64)
     _, sizes = _block_layout(counts)
-    residuals = _unpack(encoded.stream, encoded.widths, sizes)
+    residuals = _rice_decode(encoded, sizes)
     bounds = np.concatenate([[0], np.cumsum(counts)])
     component = 0
     decoded: dict[int, np.ndarray] = {}
@@ -474,6 +523,29 @@ def _widths_of(residuals: np.ndarray) -> np.ndarray:
     return widths
 
 
+def _rice_parameters(residuals: np.ndarray) -> tuple[np.ndarray, int]:
+    """Each block's cheapest Rice parameter k (blocks,) and the total bits of the coded residuals (headers too).
+
+    A value ``v`` costs ``(v >> k) + 1 + k`` bits; k runs up to the block's width (where the unary part is empty).
+    """
+    widths = _widths_of(residuals)
+    blocks = len(widths)
+    if blocks == 0:
+        return widths, 0
+    padded = np.zeros(blocks * BLOCK, dtype=np.uint64)
+    padded[:len(residuals)] = residuals
+    padded = padded.reshape(blocks, BLOCK)
+    sizes = _block_sizes(len(residuals))
+    best_k = widths.copy()
+    best = sizes * (1 + widths)  # k = width: every unary part is empty (padding values are 0)
+    for k in range(int(widths.max(initial=0))):
+        cost = (padded >> np.uint64(k)).sum(axis=1).astype(np.int64) + sizes * (1 + k)
+        better = (cost < best) & (k < widths)
+        best = np.where(better, cost, best)
+        best_k = np.where(better, k, best_k)
+    return best_k, int(best.sum()) + WIDTH_BITS * blocks
+
+
 def _zigzag(signed: np.ndarray) -> np.ndarray:
     return np.where(signed >= 0, 2 * signed, -2 * signed - 1).astype(np.uint64)
 
@@ -484,14 +556,14 @@ class _Lattice:
 
     code: ChannelCode
     residuals: list[np.ndarray] = field(default_factory=list)  #: per component, uint64
-    widths: list[np.ndarray] = field(default_factory=list)  #: per component, block widths
+    widths: list[np.ndarray] = field(default_factory=list)  #: per component, block Rice parameters
     values: np.ndarray | None = None  #: decoded (K, width), before Channel validation
     bits: int = 0
     scale: float = 0.0  #: the step as a multiple of the channel's unit step (0: stored verbatim)
 
 
-def _best_order(q: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
-    """The cheapest prediction for one component's indices: (order, initial (2,), residuals, widths)."""
+def _best_order(q: np.ndarray) -> tuple[int, int, np.ndarray, np.ndarray, np.ndarray]:
+    """The cheapest prediction for one component's indices: (bits, order, initial (2,), residuals, parameters)."""
     best = None
     first = np.diff(q)
     candidates = [(0, np.zeros(2, np.int64), q.astype(np.uint64)),
@@ -499,11 +571,10 @@ def _best_order(q: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]
     if len(q) >= 2:
         candidates.append((2, np.array([q[0], first[0]], np.int64), _zigzag(np.diff(first))))
     for order, initial, residuals in candidates:
-        widths = _widths_of(residuals)
-        bits = int((widths * _block_sizes(len(residuals))).sum()) + WIDTH_BITS * len(widths)
+        widths, bits = _rice_parameters(residuals)
         if best is None or bits < best[0]:
             best = (bits, order, initial, residuals, widths)
-    return best[1:]
+    return best
 
 
 def _block_sizes(count: int) -> np.ndarray:
@@ -547,13 +618,13 @@ def _lattice(entry: _Entry, time_base: int, step: float) -> _Lattice | None:
     out = _Lattice(ChannelCode(entry.kind, entry.mode, time_base, LATTICE, form=form, reference=reference,
                                base=base, step=float(step), orders=orders, initial=initial))
     for c in range(q.shape[1]):
-        order, init, residuals, widths = _best_order(q[:, c])
-        if widths.size and widths.max() > MAX_WIDTH:
+        bits, order, init, residuals, widths = _best_order(q[:, c])
+        if residuals.size and residuals.max() >> np.uint64(MAX_WIDTH):
             return None
         orders[c], initial[c] = order, init
         out.residuals.append(residuals)
         out.widths.append(widths)
-        out.bits += int((widths * _block_sizes(len(residuals))).sum()) + WIDTH_BITS * len(widths) + 136
+        out.bits += bits + 136
     out.values = _dequantize(out.code, q)
     if (q == q[0]).all():  # one key plays the same everywhere
         out.code = ChannelCode(entry.kind, entry.mode, -1, RAW, values=out.values[:1].copy())
@@ -777,11 +848,11 @@ class _Encoder:
         values = np.concatenate(residuals) if residuals else np.zeros(0, np.uint64)
         counts = np.array([len(r) for r in residuals], dtype=np.int64)
         _, sizes = _block_layout(counts)
-        stream = _pack(values, block_widths, sizes)
+        stream, unary = _rice_encode(values, block_widths, sizes)
         order = {"translation": 0, "rotation": 1, "scale": 2}
         encoded_tracks = [EncodedTrack(self.take.tracks[t].bone, sorted(codes, key=lambda c: order[c.kind]))
                           for t, codes in sorted(tracks.items())]
-        return EncodedTake(encoded_tracks, bases, block_widths, stream, self.tolerance, self.distance)
+        return EncodedTake(encoded_tracks, bases, block_widths, stream, unary, self.tolerance, self.distance)
 
 
 def compress(take: Take, skeleton: Skeleton, tolerance: float, distance: float | None = None, *,
@@ -814,8 +885,7 @@ def compress(take: Take, skeleton: Skeleton, tolerance: float, distance: float |
     from .dfly import take_record_size  # the file format knows its own layout
 
     lattice_values = sum(len(r) for lat in chosen for r in lat.residuals)
-    lattice_bits = int(sum((w.astype(np.int64) * _block_sizes(len(r))).sum() + WIDTH_BITS * len(w)
-                           for lat in chosen for r, w in zip(lat.residuals, lat.widths)))
+    lattice_bits = 8 * (len(encoded.stream) + len(encoded.unary)) + WIDTH_BITS * len(encoded.widths)
     codes = [c for t in encoded.tracks for c in t.channels]
     report = CompressionReport(
         take=take.name, tolerance=tolerance, distance=distance,
@@ -828,7 +898,7 @@ def compress(take: Take, skeleton: Skeleton, tolerance: float, distance: float |
         dropped=len(encoder.entries) - len(encoder.active),
         seconds=time.perf_counter() - started,
         quantized=sum(c.codec == LATTICE for c in codes), verbatim=sum(c.codec == RAW for c in codes),
-        stream_bytes=len(encoded.stream), bits_per_value=lattice_bits / lattice_values if lattice_values else 0.0,
+        stream_bytes=len(encoded.stream) + len(encoded.unary), bits_per_value=lattice_bits / lattice_values if lattice_values else 0.0,
         evaluations=encoder.evaluations, effort=effort)
     return compressed, report
 

@@ -216,6 +216,7 @@ def _write_encoded(section: _SectionWriter, encoded: codec.EncodedTake) -> None:
                 section.pack("Bqq", int(order), int(first), int(second))
     section.array(codec.pack_widths(encoded.widths), np.dtype("<u1"))
     section.array(encoded.stream, np.dtype("<u1"))
+    section.array(encoded.unary, np.dtype("<u1"))
 
 
 def take_record_size(take: Take) -> int:
@@ -660,7 +661,8 @@ def _read_encoded(r: _SectionReader, name: str, bones: set) -> codec.EncodedTake
     except DragonflyFormatError as error:
         raise r.fail(f"{where}: {error}", r.last_offset) from None
     stream = np.array(r.array(f"{where} residual stream", _BYTE_CODES, ()), dtype=np.uint8)
-    return codec.EncodedTake(tracks, bases, widths, stream, float(tolerance), float(distance))
+    unary = np.array(r.array(f"{where} unary parts", _BYTE_CODES, ()), dtype=np.uint8)
+    return codec.EncodedTake(tracks, bases, widths, stream, unary, float(tolerance), float(distance))
 
 
 def _read_takes(r: _SectionReader, count: int, skeleton: Skeleton, version: int = BASE_VERSION) -> list[Take]:

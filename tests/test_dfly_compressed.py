@@ -73,7 +73,8 @@ def build_take(name: str = "walk", seed: int = 1, keys: int = 40) -> Take:
         Track("spine", translation=Channel(grid, np.tile([0, .31, 0], (len(grid), 1)), linear),  # constant
               rotation=Channel(grid, axis_angle([1, 0, .2], np.linspace(0, .8, len(grid))), step)),
         Track("arm", rotation=Channel(irregular, axis_angle([0, 0, 1], np.linspace(0, 1.9 * np.pi, 25)), nearest),
-              scale=Channel(uniform, 1 + .1 * np.stack([wave, wave ** 2, np.cos(uniform)], 1), linear)),
+              scale=Channel(uniform, 1 + .1 * np.stack([wave, wave ** 2, np.cos(uniform) + np.random.default_rng(
+                  seed + 100).integers(0, 2, keys)], 1), linear)),  # random jumps: order 0 predicts them best
         Track("hand", rotation=Channel(uniform, np.tile([0, 0, 0, 1.0], (keys, 1)), linear),  # the rest pose
               translation=Channel(uniform[:10], np.stack([.25 + .01 * uniform[:10], 0 * uniform[:10],
                                                           .02 * uniform[:10]], 1), cubic,
@@ -205,6 +206,7 @@ class Walker:
                 record["codes"][(bone, kind)] = code
         record["widths"] = self.array()
         record["stream"] = self.array()
+        record["unary"] = self.array()
         return record
 
 
@@ -387,12 +389,17 @@ def test_walker_agrees_with_the_encoding(record, model_and_take):
                 assert stored["order_values"] == [int(o) for o in code.orders]
     assert np.array_equal(codec.unpack_widths(record["widths"]["values"], len(encoded.widths)), encoded.widths)
     assert record["stream"]["values"].tobytes() == encoded.stream.tobytes()
+    assert record["unary"]["values"].tobytes() == encoded.unary.tobytes()
 
 
 def test_bit_layout_of_the_stream(record, model_and_take):
-    """Residual i of the stream is bits [offset_i, offset_i + width_i), LSB first; widths are 5-bit fields."""
+    """Residual i is its low k bits, bits [offset_i, offset_i + k_i) of the stream, LSB first, over its high part,
+    the count of 0 bits before the i-th 1 bit of the unary stream; the blocks' k are 5-bit fields."""
     encoded = core.encoding(model_and_take[1])
     bits = np.unpackbits(record["stream"]["values"], bitorder="little")
+    unary = np.unpackbits(record["unary"]["values"], bitorder="little")
+    ones = np.flatnonzero(unary)
+    high = np.diff(ones, prepend=-1) - 1  # residual i's high part
     width_bits = np.unpackbits(record["widths"]["values"], bitorder="little")
     widths = [int(sum(int(width_bits[5 * b + k]) << k for k in range(5))) for b in range(len(encoded.widths))]
     assert widths == [int(w) for w in encoded.widths]
@@ -407,7 +414,8 @@ def test_bit_layout_of_the_stream(record, model_and_take):
     residuals, position = [], 0
     for b in range(-(-(keys - order) // codec.BLOCK)):
         for _ in range(sizes[b]):
-            residuals.append(sum(int(bits[position + k]) << k for k in range(widths[b])))
+            low = sum(int(bits[position + k]) << k for k in range(widths[b]))
+            residuals.append((int(high[len(residuals)]) << widths[b]) | low)
             position += widths[b]
     signed = [r >> 1 if r % 2 == 0 else -(r >> 1) - 1 for r in residuals]  # zigzag
     if order == 0:
@@ -450,11 +458,10 @@ def test_an_edited_compressed_take_is_saved_as_an_ordinary_take(model_and_take):
     assert core.encoding(loaded.takes[0]) is not None and core.encoding(loaded.takes[1]) is None
 
 
-@pytest.mark.xfail(strict=True, reason="animation.py Channel.validate renormalises rotation keys in place: a Track "
-                   "built from a compressed take's channel changes them and the take loses its encoding")
 def test_building_a_track_keeps_shared_channels():
     """Editing one channel of a compressed take (``dataclasses.replace(track, translation=...)``) must leave the
-    compressed take, which shares the other channels, bit for bit as it was and still compressed."""
+    compressed take, which shares the other channels, bit for bit as it was and still compressed. (Channel
+    validation used to renormalise unit rotation keys into a new, writable array.)"""
     skeleton = build_skeleton()
     take, _ = core.compress(build_take(), skeleton, 0.0005)
     root = take.tracks[0]
@@ -720,17 +727,17 @@ def test_huge_key_count_is_refused_without_allocating(data, record, kind):
     assert str(2**32 - 1) in str(error) or "block widths" in str(error), str(error)
 
 
-@pytest.mark.xfail(strict=True, reason="compression._unpack gathers an (N, 8) int64 index array per residual: "
-                   "decoding peaks near 8x its output, about 2000x the record's bytes for zero-width blocks")
 def test_decoding_memory_stays_near_the_decoded_keys():
-    """A valid record of many zero-width blocks (a constant channel of K keys, 5 bits per 16 keys) decodes
-    without allocating much more than the keys it stands for (K x 3 values and K times, float64)."""
+    """A valid record of many zero-parameter blocks (a constant channel of K keys: 5 bits per block and one unary
+    bit per value) decodes without allocating much more than the keys it stands for (K x 3 values and K times,
+    float64). (The decoder used to gather an (N, 8) int64 index per residual: about 8x its output.)"""
     keys = codec.BLOCK * 20_000
     code = codec.ChannelCode("translation", Interpolation.LINEAR, 0, codec.LATTICE, form=codec.PLAIN,
                              base=np.zeros(3), step=1.0, orders=np.zeros(3, np.uint8),
                              initial=np.zeros((3, 2), np.int64))
     encoded = codec.EncodedTake([codec.EncodedTrack("root", [code])], [codec.TimeBase(codec.UNIFORM, keys, 0.0, 1e-3)],
-                                np.zeros(3 * keys // codec.BLOCK, np.uint8), np.zeros(0, np.uint8), 0.0, 1.0)
+                                np.zeros(3 * keys // codec.BLOCK, np.uint8), np.zeros(0, np.uint8),
+                                np.packbits(np.ones(3 * keys, np.uint8), bitorder="little"), 0.0, 1.0)
     channel = Channel(np.array([0.0, 1.0]), np.zeros((2, 3)))
     for array in (channel.times, channel.values):
         array.flags.writeable = False
@@ -797,7 +804,7 @@ def test_raw_values_nonfinite(data, record):
 def test_truncated_record(data, record):
     """Every cut inside the compressed record (with the sizes fixed up) is refused, never misread."""
     start, _ = take_section(data)
-    stream_end = record["stream"]["end"]
+    stream_end = record["unary"]["end"]
     for cut in range(record["encoding"] + 1, stream_end, 7):
         out = bytearray(data[:cut])
         # shrink the TAKE section to the cut so that the record, not the table, is what is short
@@ -844,7 +851,7 @@ def _mutate(rng: np.random.Generator, data: bytes, lo: int, hi: int) -> bytes:
 @pytest.mark.parametrize("seed", range(3))
 def test_mutation_fuzz_of_the_compressed_record(data, record, seed):
     rng = np.random.default_rng(seed)
-    lo, hi = record["encoding"], record["stream"]["end"]
+    lo, hi = record["encoding"], record["unary"]["end"]
     counts = {"loaded": 0, "refused": 0}
     for i in range(700):
         out = _mutate(rng, data, lo, hi)

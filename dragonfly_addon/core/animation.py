@@ -80,7 +80,10 @@ class Channel:
                 if len(zero):
                     raise DragonflyValidationError(
                         f"{where}: rotation key at t={times[zero[0]]:.6g}s is a zero quaternion")
-                values = quat_normalize(values)
+                # keys that are unit already keep their numbers (and their array: a channel shared by two tracks,
+                # or read-only decoded keys, stay as they are); renormalising them would only move last bits
+                if np.max(np.abs(norms - 1.0)) > 1e-15:
+                    values = quat_normalize(values)
         self.times = times
         self.values = values
 

@@ -216,6 +216,7 @@ def _write_encoded(section: _SectionWriter, encoded: codec.EncodedTake) -> None:
                 section.pack("Bqq", int(order), int(first), int(second))
     section.array(codec.pack_widths(encoded.widths), np.dtype("<u1"))
     section.array(encoded.stream, np.dtype("<u1"))
+    section.array(encoded.unary, np.dtype("<u1"))
 
 
 def take_record_size(take: Take) -> int:
@@ -704,7 +705,9 @@ def _read_encoded(r: _SectionReader, name: str, bones: set) -> tuple[codec.Encod
     if len(stream) != -(-bits // 8):
         raise r.fail(f"{where}: residuals: {len(stream)} stream bytes stored, the block widths need "
                      f"{-(-bits // 8)}", r.last_offset)
-    return codec.EncodedTake(tracks, bases, widths, stream, float(tolerance), float(distance)), offsets
+    unary = np.array(r.array(f"{where} unary parts", _BYTE_CODES, ()), dtype=np.uint8)
+    offsets["unary parts"] = r.last_offset
+    return codec.EncodedTake(tracks, bases, widths, stream, unary, float(tolerance), float(distance)), offsets
 
 
 def _counted(r: _SectionReader, array: np.ndarray, keys: int, what: str, base: int | None = None) -> np.ndarray:

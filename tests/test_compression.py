@@ -125,15 +125,20 @@ def test_animated_rigs_with_every_mode_stay_within_tolerance(rig, tolerance):
     times = key_times(take)
     error = virtual_vertex_error(take, compressed, skeleton, times, report.distance).max(initial=0.0)
     assert error <= tolerance * (1 + 1e-9) + 1e-12
-    for track in take.tracks:  # interpolation modes are kept; CUBICSPLINE channels are stored verbatim
+    for track in take.tracks:  # modes are kept, CUBICSPLINE stored verbatim, unless resampled as LINEAR keys
         out = compressed.track(track.bone)
         for kind, channel in track.channels():
             mine = None if out is None else getattr(out, kind)
-            if mine is not None:
-                assert mine.interpolation == channel.interpolation
-                if channel.interpolation == Interpolation.CUBICSPLINE:
-                    assert np.array_equal(mine.values, channel.values)
-                    assert np.array_equal(mine.out_tangents, channel.out_tangents)
+            if mine is None:
+                continue
+            if f"{track.bone}/{kind}" in report.resampled:
+                assert mine.interpolation == Interpolation.LINEAR and report.sample_rate > 0
+                assert channel.interpolation in (Interpolation.LINEAR, Interpolation.CUBICSPLINE)
+                continue
+            assert mine.interpolation == channel.interpolation
+            if channel.interpolation == Interpolation.CUBICSPLINE and report.encoded:
+                assert np.array_equal(mine.values, channel.values)
+                assert np.array_equal(mine.out_tangents, channel.out_tangents)
     assert arrays_equal(compressed, reloaded(compressed, skeleton))
 
 
@@ -358,6 +363,8 @@ def test_report_describes_the_encoding(skeleton):
     ({"tolerance": float("nan")}, "tolerance"),
     ({"tolerance": 1e-3, "distance": -1.0}, "distance"),
     ({"tolerance": 1e-3, "effort": "extreme"}, "effort"),
+    ({"tolerance": 1e-3, "resample": -5.0}, "resample"),
+    ({"tolerance": 1e-3, "resample": "always"}, "resample"),
 ])
 def test_bad_arguments_raise_naming_them(skeleton, kwargs, words):
     with pytest.raises(DragonflyValidationError, match=words):
@@ -370,7 +377,82 @@ def test_unknown_bone_is_named(skeleton):
         compress(take, skeleton, 1e-3)
 
 
-def test_take_without_tracks(skeleton):
-    compressed, report = compress(Take("empty", [], duration=1.0), skeleton, 1e-3)
-    assert compressed.tracks == [] and report.max_error == 0.0 and compressed.duration == 1.0
-    assert encoding(reloaded(compressed, skeleton)) is not None
+def test_take_without_tracks_comes_back_as_it_was(skeleton):
+    take = Take("empty", [], duration=1.0)
+    compressed, report = compress(take, skeleton, 1e-3)
+    assert compressed is take and not report.encoded and report.max_error == 0.0
+    assert report.bytes_after == dfly.take_record_size(take)
+
+
+def test_a_take_the_codec_cannot_shrink_comes_back_unchanged():
+    """Two hand-set keys: the lattice's headers cost more than the keys themselves."""
+    chain = Skeleton(["root", "tip"], [-1, 0], rest_translations=[[0, 0, 0], [1, 0, 0]])
+    take = Take("pose", [Track("root", rotation=Channel([0.0, 1.0], euler_to_quat(np.radians([[0, 0, 0], [0, 0, 40]]),
+                                                                                       "XYZ")))])
+    compressed, report = compress(take, chain, 1e-3, 0.1)
+    assert compressed is take and encoding(compressed) is None and not report.encoded
+    assert report.keys_after == report.keys_before == 2 and report.quantized == 0
+
+
+# --- resampling: CUBICSPLINE channels and irregular key times ---------------------------------------------------
+
+def _cubic_take(keys: int = 31, seconds: float = 3.0) -> tuple[Skeleton, Take]:
+    """A two-bone arm whose elbow swings on a CUBICSPLINE curve with glTF-style tangents, and a shoulder on LINEAR
+    keys at irregular times (as baked or hand-set keys are)."""
+    arm = Skeleton(["shoulder", "elbow", "hand"], [-1, 0, 1],
+                   rest_translations=[[0, 0, 0], [0.3, 0, 0], [0.25, 0, 0]])
+    times = np.linspace(0.0, seconds, keys)
+    angle = 0.8 * np.sin(2.0 * times)
+    slope = 1.6 * np.cos(2.0 * times)
+    half = angle / 2
+    values = np.stack([0 * half, 0 * half, np.sin(half), np.cos(half)], -1)
+    tangents = np.stack([0 * half, 0 * half, np.cos(half) * slope / 2, -np.sin(half) * slope / 2], -1)
+    elbow = Channel(times, values, Interpolation.CUBICSPLINE, tangents, tangents)
+    rng = np.random.default_rng(5)
+    irregular = np.concatenate([[0.0], np.sort(rng.uniform(0.0, seconds, 60)), [seconds]])
+    irregular = np.unique(irregular)
+    lift = euler_to_quat(np.stack([0.3 * np.sin(irregular), 0 * irregular, 0.2 * np.cos(3 * irregular)], -1), "XYZ")
+    shoulder = Channel(irregular, lift)
+    return arm, Take("swing", [Track("shoulder", rotation=shoulder), Track("elbow", rotation=elbow)],
+                     metadata={"fps": 30})
+
+
+def test_cubic_and_irregular_channels_are_resampled_when_that_is_smaller():
+    arm, take = _cubic_take()
+    tolerance = 1e-3 * arm.height()  # at 3e-4 the irregular keys' kinks would need a grid finer than the cap
+    _, kept = compress(take, arm, tolerance, 0.05, resample=None)
+    resampled, report = compress(take, arm, tolerance, 0.05)
+    assert kept.resampled == [] and kept.sample_rate == 0.0
+    assert sorted(report.resampled) == ["elbow/rotation", "shoulder/rotation"] and report.sample_rate > 0
+    assert report.bytes_after < kept.bytes_after / 3
+    elbow = resampled.track("elbow").rotation
+    assert elbow.interpolation == Interpolation.LINEAR
+    base = codec._time_base(elbow.times)
+    assert base.kind == codec.UNIFORM and base.step == pytest.approx(1.0 / report.sample_rate)
+    # the error is measured at the original's key times and between the grid's points, where a LINEAR resampling
+    # of a curve is farthest off: both within the tolerance, here independently
+    step = 1.0 / report.sample_rate
+    between = elbow.times[:-1] + 0.5 * step
+    times = np.unique(np.concatenate([key_times(take), elbow.times, between, np.linspace(0, 3, 997)]))
+    errors = virtual_vertex_error(take, resampled, arm, times, 0.05)
+    assert errors[np.isin(times, np.concatenate([key_times(take), between]))].max() <= tolerance
+    assert errors.max() <= 1.5 * tolerance  # anywhere else too, to the resolution of the grid
+    assert arrays_equal(resampled, reloaded(resampled, arm))
+
+
+def test_step_channels_are_never_resampled():
+    arm, take = _cubic_take()
+    steps = dataclasses.replace(take.tracks[0], rotation=Channel(take.tracks[0].rotation.times,
+                                                                 take.tracks[0].rotation.values, Interpolation.STEP))
+    take = dataclasses.replace(take, tracks=[steps, take.tracks[1]])
+    compressed, report = compress(take, arm, 3e-4 * arm.height(), 0.05)
+    assert "shoulder/rotation" not in report.resampled
+    assert compressed.track("shoulder").rotation.interpolation == Interpolation.STEP
+    np.testing.assert_array_equal(compressed.track("shoulder").rotation.times, take.tracks[0].rotation.times)
+
+
+def test_a_resampling_rate_can_be_asked_for():
+    arm, take = _cubic_take()
+    _, report = compress(take, arm, 3e-4 * arm.height(), 0.05, resample=240.0)
+    assert report.sample_rate in (0.0, 240.0)  # used only when smaller than the take without resampling
+    assert report.max_error <= 3e-4 * arm.height()

@@ -91,7 +91,8 @@ def build_take(name: str = "walk", seed: int = 1, keys: int = 40) -> Take:
 def compressed_model(tolerance: float = 0.0005) -> tuple[AnimatedModel, Take]:
     """A model whose first take is compressed and whose second is not."""
     skeleton = build_skeleton()
-    take, _report = core.compress(build_take(), skeleton, tolerance)
+    # resample=None: keep every kind of channel code in the record (resampling would turn some into others)
+    take, _report = core.compress(build_take(), skeleton, tolerance, resample=None)
     plain = build_take("idle", seed=2, keys=12)
     return AnimatedModel(skeleton, None, [], [take, plain], "compressed"), take
 
@@ -463,7 +464,7 @@ def test_building_a_track_keeps_shared_channels():
     compressed take, which shares the other channels, bit for bit as it was and still compressed. (Channel
     validation used to renormalise unit rotation keys into a new, writable array.)"""
     skeleton = build_skeleton()
-    take, _ = core.compress(build_take(), skeleton, 0.0005)
+    take, _ = core.compress(build_take(), skeleton, 0.0005, resample=None)
     root = take.tracks[0]
     before = root.rotation.values
     dataclasses.replace(root, translation=Channel(root.translation.times, np.array(root.translation.values) + 1))

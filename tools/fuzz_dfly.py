@@ -128,7 +128,8 @@ def build_compressed_model(seed: int = 0, bones: int = 5, keys: int = 24, geomet
             channels[kind] = Channel(times, values, mode, **extra)
         tracks.append(Track(f"b{b}", **channels))
     take = Take("compressed", tracks, loop=LoopMode.REPEAT, metadata={"seed": seed})
-    compressed, _report = compress(take, model.skeleton, 1e-3 * max(model.skeleton.height(), 1e-3), effort="fast")
+    compressed, _report = compress(take, model.skeleton, 1e-3 * max(model.skeleton.height(), 1e-3), effort="fast",
+                               resample=None)  # keep every kind of time base and channel code
     model.takes.insert(0, compressed)
     return model
 

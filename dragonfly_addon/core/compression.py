@@ -29,6 +29,9 @@ tolerance, see ``benchmarks/bench_reduction.py``); the best codecs (ACL) keep th
 * **Folding.** A channel equal to the rest pose (the reducer's rule) is dropped; one whose lattice values are all
   equal becomes one key; CUBICSPLINE channels, and channels no lattice of at most ``MAX_WIDTH`` bits per residual
   serves, are stored verbatim (float64).
+* **Resampling.** CUBICSPLINE channels, and LINEAR channels whose key times follow no uniform grid (baked or
+  hand-set keys), are also tried resampled as LINEAR keys on one uniform grid (the lowest rate tried whose
+  resampling alone stays within ``RESAMPLE_SHARE`` of the tolerance); whichever encoding is smaller is kept.
 * **Times.** Key times are a time base shared by the channels that use it: a uniform grid (start, step, count),
   indices into a uniform grid (start, step, uint32 indices), or explicit float64 times, the first of those that
   reproduces every time bit for bit.
@@ -79,6 +82,15 @@ MAX_QUOTIENT = 2 ** 32
 MAX_LEVEL = 2 ** 31 - 1
 #: a rotation channel relative to its reference keeps ``w >= ROTATION_MIN_W`` to be stored as x, y, z only
 ROTATION_MIN_W = 0.3
+#: share of the tolerance the resampling of irregular or CUBICSPLINE channels may take (the codec gets the rest;
+#: 0.5 halved the grid of a Blender-baked BVH clip against 0.25, 14.3:1 against 7.7:1, same elsewhere)
+RESAMPLE_SHARE = 0.5
+#: a resampling grid may hold at most this many keys per distinct key time of the resampled channels (or
+#: ``RESAMPLE_MIN_KEYS``), so a sparse take of hand-set keys is not blown up
+RESAMPLE_KEYS_PER_TIME = 8
+RESAMPLE_MIN_KEYS = 64
+#: no resampling grid, even at a rate asked for, has more keys than this
+RESAMPLE_MAX_GRID = 10_000_000
 #: times every step shrinks by 2**(-1/4) should the final measurement exceed the tolerance (then: verbatim)
 FINAL_RETRIES = 8
 #: ``effort`` values: "fast" scales all steps together; "best" then coarsens channel by channel
@@ -180,6 +192,8 @@ class CompressionReport(ReductionReport):
     bits_per_value: float = 0.0  #: residual bits (block widths included) per lattice component value
     evaluations: int = 0  #: measured-error evaluations spent choosing steps
     effort: str = "best"
+    encoded: bool = True  #: False when the take's own keys were smaller: it came back unchanged
+    sample_rate: float = 0.0  #: the uniform rate (Hz) the ``resampled`` channels were resampled at, or 0
 
 
 # ----------------------------------------------------------------------------------------------------- decoding
@@ -652,16 +666,20 @@ def _verbatim(entry: _Entry, source: Channel, time_base: int) -> _Lattice:
 class _Encoder:
     """State of one :func:`compress` run: the take's active channels and the measured error of candidates."""
 
-    def __init__(self, take: Take, skeleton: Skeleton, tolerance: float, distance: float):
+    def __init__(self, take: Take, skeleton: Skeleton, tolerance: float, distance: float,
+                 original: Take | None = None, times: np.ndarray | None = None):
+        """Channels come from ``take``; the error is measured against ``original`` (default ``take``) at
+        ``times`` (default: the original's key times)."""
         self.take, self.skeleton, self.tolerance, self.distance = take, skeleton, tolerance, distance
+        original = take if original is None else original
         entries, _ = _entries(take, skeleton)
         _sensitivities(entries, skeleton, distance)
         _budgets(entries, skeleton, tolerance)
         self.entries = entries
         self.active = [e for e in entries if e.active]
         self.sources = [getattr(take.tracks[e.track], e.kind) for e in self.active]
-        self.times = key_times(take)
-        self.reference = to_root(sample(take, skeleton, self.times), skeleton)[..., :3, :]  # (T, J, 3, 4)
+        self.times = key_times(original) if times is None else times
+        self.reference = to_root(sample(original, skeleton, self.times), skeleton)[..., :3, :]  # (T, J, 3, 4)
         self.bases: list[TimeBase] = []
         self._base_index: dict[bytes, int] = {}
         self.base_of = [self._intern(s.times) for s in self.sources]
@@ -869,12 +887,17 @@ class _Encoder:
 
 
 def compress(take: Take, skeleton: Skeleton, tolerance: float, distance: float | None = None, *,
-             effort: str = "best") -> tuple[Take, CompressionReport]:
+             effort: str = "best", resample: str | float | None = "auto") -> tuple[Take, CompressionReport]:
     """``take`` compressed so that no virtual vertex moves more than ``tolerance`` at any of its key times.
 
     ``tolerance`` and ``distance`` are as for :func:`~dragonfly_addon.core.reduction.reduce` (take units; distance
     defaults to ``DEFAULT_DISTANCE_FRACTION`` of the skeleton's height). ``effort`` is ``"best"`` (the default;
     per-channel steps, a few dozen error evaluations per channel) or ``"fast"`` (one step factor for all).
+    ``resample`` (``"auto"``, a rate in Hz, or None) also tries the take with its CUBICSPLINE channels and its
+    LINEAR channels on irregular key times resampled as LINEAR keys on a uniform grid (see
+    :func:`_resample_plan`); the smaller result is kept, its error measured at the original's key times and at the
+    grid's points and midpoints. If the codec cannot beat the take's own keys (a handful of keys), the take comes
+    back as it was, with ``report.encoded`` False.
     Returns the compressed take (same name, start, duration, loop mode, metadata and interpolation modes; its keys
     are the decoded values, see :func:`encoding`) and a :class:`CompressionReport`. Raises
     :class:`~dragonfly_addon.core.errors.DragonflyValidationError` naming a bad argument or an unknown bone.
@@ -883,37 +906,146 @@ def compress(take: Take, skeleton: Skeleton, tolerance: float, distance: float |
     tolerance, distance = _check_arguments(take, skeleton, tolerance, distance, "compress")
     if effort not in EFFORTS:
         raise DragonflyValidationError(f"compress: effort must be one of {', '.join(EFFORTS)}, got {effort!r}")
+    if resample not in (None, "auto") and not (isinstance(resample, (int, float)) and math.isfinite(resample)
+                                               and resample > 0):
+        raise DragonflyValidationError(f"compress: resample must be None, 'auto' or a rate in Hz > 0, got "
+                                       f"{resample!r}")
     compile_take(take, skeleton)  # resolves bone names, raising on unknown ones
-    encoder = _Encoder(take, skeleton, tolerance, distance)
-    chosen = encoder.search(effort)
-    for attempt in range(FINAL_RETRIES + 1):
-        encoded = encoder.encode(chosen)
-        compressed = decode(encoded, take.name, take.start, take.duration, take.loop, take.metadata)
-        errors = virtual_vertex_error(take, compressed, skeleton, encoder.times, distance)
-        if errors.max(initial=0.0) <= tolerance:
-            break
-        # the independent measurement decides: should rounding ever put it over, every step shrinks a notch
-        chosen = [encoder.candidate(i, lat.scale * 2 ** -0.25) if lat.scale > 0 and attempt < FINAL_RETRIES
-                  else encoder.candidate(i, 0.0) for i, lat in enumerate(chosen)]
     from .dfly import take_record_size  # the file format knows its own layout
 
-    lattice_values = sum(len(r) for lat in chosen for r in lat.residuals)
+    evaluations = 0
+    outcomes = []
+    plans = [None]
+    if resample is not None and tolerance > 0:
+        plan = _resample_plan(take, skeleton, tolerance, distance, None if resample == "auto" else float(resample))
+        if plan is not None:
+            plans.append(plan)
+    for plan in plans:
+        if plan is None:
+            encoder = _Encoder(take, skeleton, tolerance, distance)
+        else:
+            encoder = _Encoder(plan.take, skeleton, tolerance, distance, original=take, times=plan.times)
+        outcome = _finish(encoder, encoder.search(effort), take, plan)
+        evaluations += encoder.evaluations
+        outcome["size"] = take_record_size(outcome["take"])
+        outcomes.append(outcome)
+    best = min(outcomes, key=lambda o: o["size"])
+    encoder, chosen, encoded, compressed, errors = (best[k] for k in ("encoder", "chosen", "encoded", "take",
+                                                                        "errors"))
+    raw_size = take_record_size(_plain(take))
+    stored = best["size"] < raw_size
+    if not stored:  # the codec cannot beat the keys as they are (a handful of keys, say): keep them
+        compressed, errors = take, np.zeros((len(encoder.times), skeleton.bone_count))
+    lattice_values = sum(len(r) for lat in chosen for r in lat.residuals) if stored else 0
     lattice_bits = 8 * (len(encoded.stream) + len(encoded.unary)) + WIDTH_BITS * len(encoded.widths)
-    codes = [c for t in encoded.tracks for c in t.channels]
+    codes = [c for t in encoded.tracks for c in t.channels] if stored else []
+    plan = best["plan"] if stored else None
     report = CompressionReport(
         take=take.name, tolerance=tolerance, distance=distance,
         keys_before=take.key_count, keys_after=compressed.key_count,
-        bytes_before=take_bytes(take), bytes_after=take_record_size(compressed),
+        bytes_before=take_bytes(take), bytes_after=best["size"] if stored else raw_size,
         max_error=float(errors.max(initial=0.0)),
         p99_error=float(np.percentile(errors, 99)) if errors.size else 0.0,
-        channels_before=len(encoder.entries), channels_after=len(encoder.active),
-        folded=sum(lat.code.time_base < 0 for lat in chosen),
-        dropped=len(encoder.entries) - len(encoder.active),
+        channels_before=len(encoder.entries), channels_after=len(encoder.active) if stored else len(encoder.entries),
+        folded=sum(lat.code.time_base < 0 for lat in chosen) if stored else 0,
+        dropped=len(encoder.entries) - len(encoder.active) if stored else 0,
+        resampled=[] if plan is None else plan.names,
         seconds=time.perf_counter() - started,
         quantized=sum(c.codec == LATTICE for c in codes), verbatim=sum(c.codec == RAW for c in codes),
-        stream_bytes=len(encoded.stream) + len(encoded.unary), bits_per_value=lattice_bits / lattice_values if lattice_values else 0.0,
-        evaluations=encoder.evaluations, effort=effort)
+        stream_bytes=len(encoded.stream) + len(encoded.unary) if stored else 0,
+        bits_per_value=lattice_bits / lattice_values if lattice_values else 0.0,
+        evaluations=evaluations, effort=effort, encoded=stored, sample_rate=0.0 if plan is None else plan.rate)
     return compressed, report
+
+
+def _plain(take: Take) -> Take:
+    """``take`` as an ordinary take (what the file stores when it has no encoding)."""
+    return Take(take.name, take.tracks, start=take.start, duration=take.duration, loop=take.loop,
+                metadata=take.metadata)
+
+
+def _finish(encoder: _Encoder, chosen: list[_Lattice], original: Take, plan) -> dict:
+    """Encode, decode and measure against ``original``; should the measurement exceed the tolerance (rounding),
+    shrink every step a notch and try again (at last, channels verbatim)."""
+    for attempt in range(FINAL_RETRIES + 1):
+        encoded = encoder.encode(chosen)
+        compressed = decode(encoded, original.name, original.start, original.duration, original.loop,
+                            original.metadata)
+        errors = virtual_vertex_error(original, compressed, encoder.skeleton, encoder.times, encoder.distance)
+        if errors.max(initial=0.0) <= encoder.tolerance:
+            break
+        chosen = [encoder.candidate(i, lat.scale * 2 ** -0.25) if lat.scale > 0 and attempt < FINAL_RETRIES
+                  else encoder.candidate(i, 0.0) for i, lat in enumerate(chosen)]
+    return {"encoder": encoder, "chosen": chosen, "encoded": encoded, "take": compressed, "errors": errors,
+            "plan": plan}
+
+
+@dataclass
+class _Plan:
+    take: Take  #: the take with its irregular or CUBICSPLINE channels resampled
+    times: np.ndarray  #: where the error is measured: the original's key times, the grid and its midpoints
+    rate: float
+    names: list[str]  #: "bone/kind" of the resampled channels
+
+
+def _resample_plan(take: Take, skeleton: Skeleton, tolerance: float, distance: float, rate: float | None
+                   ) -> _Plan | None:
+    """The take with its CUBICSPLINE channels and LINEAR channels on irregular times resampled as LINEAR keys on
+    one uniform grid: the lowest rate tried whose resampling error alone, measured at the original's key times and
+    at the grid's points and midpoints, is within ``RESAMPLE_SHARE`` of the tolerance; None when none is, or when
+    every channel is uniform already. STEP and NEAREST channels keep their keys."""
+    picked = []
+    for t, track in enumerate(take.tracks):
+        for kind, channel in track.channels():
+            if channel.key_count < 2:
+                continue
+            if channel.interpolation == Interpolation.CUBICSPLINE or (
+                    channel.interpolation == Interpolation.LINEAR
+                    and _time_base(channel.times).kind not in (UNIFORM, UNIFORM_RATE)):
+                picked.append((t, kind))
+    if not picked:
+        return None
+    channels = [getattr(take.tracks[t], kind) for t, kind in picked]
+    first = min(float(c.times[0]) for c in channels)
+    last = max(float(c.times[-1]) for c in channels)
+    distinct = np.unique(np.concatenate([c.times for c in channels]))
+    if last <= first:
+        return None
+    if rate is not None:
+        rates = [rate]
+    else:
+        natural = 1.0 / float(np.median(np.diff(distinct)))
+        fps = take.metadata.get("fps") if isinstance(take.metadata, dict) else None
+        rates = [natural * 2.0 ** m for m in (-2, -1, 0, 1, 2)]
+        if isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0:
+            rates += [float(fps) * 2.0 ** m for m in range(5)]
+        rates = sorted(set(rates))
+    limit = max(RESAMPLE_MIN_KEYS, RESAMPLE_KEYS_PER_TIME * len(distinct))
+    index = {name: i for i, name in enumerate(skeleton.names)}
+    originals = key_times(take)
+    for r in rates:
+        count = math.ceil((last - first) * r - 1e-9) + 1
+        if count > limit and rate is None or count > RESAMPLE_MAX_GRID:
+            break
+        step = 1.0 / r
+        grid = first + step * np.arange(count, dtype=np.float64)
+        clock = Take(take.name, take.tracks, start=first, duration=float(grid[-1] - first))  # no loop mapping
+        pose = sample(clock, skeleton, grid)
+        tracks = []
+        for t, track in enumerate(take.tracks):
+            replaced = {kind: Channel(grid, getattr(pose, kind + "s")[:, index[track.bone]].copy())
+                        for (tt, kind) in picked if tt == t}
+            kept = {kind: c for kind, c in track.channels() if kind not in replaced}
+            tracks.append(Track(track.bone, **kept, **replaced) if replaced else track)
+        resampled = Take(take.name, tracks, start=take.start, duration=take.duration, loop=take.loop,
+                         metadata=take.metadata)
+        middle = grid[:-1] + 0.5 * step
+        times = np.unique(np.concatenate([originals, take.local_time(np.concatenate([grid, middle]))]))
+        error = virtual_vertex_error(take, resampled, skeleton, times, distance).max(initial=0.0)
+        if error <= RESAMPLE_SHARE * tolerance:
+            names = [f"{take.tracks[t].bone}/{kind}" for t, kind in picked]
+            return _Plan(resampled, times, r, names)
+    return None
 
 
 __all__ = ["BLOCK", "ChannelCode", "CompressionReport", "EncodedTake", "EncodedTrack", "TimeBase", "block_count",

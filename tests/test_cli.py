@@ -439,17 +439,26 @@ def test_compress_errors(capsys, tmp_path, model_path):
     skeleton = build_skeleton(3)
     core.save(AnimatedModel(skeleton, None, [], build_takes(skeleton)[:1]), empty)
     for argv, message in ((["--effort", "slow"], "invalid choice: 'slow'"), ([], "required: --tolerance"),
-                          (["--tolerance", "abc"], "invalid float value: 'abc'")):
+                          (["--tolerance", "abc"], "invalid float value: 'abc'"),
+                          (["--tolerance", "1", "--resample", "0"], "a resampling rate must be a positive"),
+                          (["--tolerance", "1", "--resample", "often"], "expected auto, none or a rate in Hz")):
         code, _, err = call(capsys, "compress", empty, out, *argv)
         assert code == 2 and message in err, err
     assert not out.exists()
 
 
-def test_compress_every_interpolation_mode(capsys, tmp_path, model_path):
+@pytest.mark.parametrize("resample", ["auto", "none", "120"])
+def test_compress_every_interpolation_mode(capsys, tmp_path, model_path, resample):
     """The test model's takes use STEP, LINEAR, NEAREST and CUBICSPLINE channels and every loop mode."""
     out = tmp_path / "out.dfly"
-    code, stdout, err = call(capsys, "compress", model_path, out, "--tolerance", "0.01", "--json")
+    code, stdout, err = call(capsys, "compress", model_path, out, "--tolerance", "0.01", "--json",
+                             "--resample", resample)
     assert code == 0, err
+    reports = json.loads(stdout)["takes"]
+    if resample == "none":
+        assert all(r["resampled"] == [] and r["sample_rate"] == 0 for r in reports)
+    elif resample == "120":
+        assert all(r["sample_rate"] in (0, 120) for r in reports)
     original, written = core.load(model_path), core.load(out)
     assert_within(original, written, [t.name for t in original.takes], 0.01, json.loads(stdout)["distance"])
     assert [t.loop for t in written.takes] == [t.loop for t in original.takes]

@@ -314,6 +314,19 @@ def cmd_reduce(args) -> int:
     return EXIT_OK
 
 
+def _resample_rate(text: str):
+    """``--resample``: "auto", "none" or a rate in Hz."""
+    if text in ("auto", "none"):
+        return None if text == "none" else "auto"
+    try:
+        rate = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected auto, none or a rate in Hz, got {text!r}") from None
+    if not (math.isfinite(rate) and rate > 0):
+        raise argparse.ArgumentTypeError(f"a resampling rate must be a positive number of Hz, got {text!r}")
+    return rate
+
+
 def cmd_compress(args) -> int:
     from .compression import compress
     from .dfly import save
@@ -326,7 +339,8 @@ def cmd_compress(args) -> int:
     takes, reports = [], []
     for take in model.takes:
         if take.name in names:
-            compressed, report = compress(take, model.skeleton, tolerance, args.distance, effort=args.effort)
+            compressed, report = compress(take, model.skeleton, tolerance, args.distance, effort=args.effort,
+                                          resample=args.resample)
             takes.append(compressed)
             reports.append(_report_dict(report))
         else:
@@ -357,6 +371,11 @@ def cmd_compress(args) -> int:
         print(f"  {r['take']:{width}s}  {r['keys_before']:11d}  {r['keys_after']:9d}  {r['bytes_before']:12d}  "
               f"{r['bytes_after']:10d}  {r['ratio']:6.1f}:1  {r['max_error']:10.4g}  {r['p99_error']:10.4g}  "
               f"{channels:>11s}  {bits:>10s}  {r['seconds']:7.2f}")
+    for r in reports:
+        if r["resampled"]:
+            print(f"  {r['take']}: {len(r['resampled'])} channel(s) resampled at {r['sample_rate']:g} Hz")
+        if not r["encoded"]:
+            print(f"  {r['take']}: stored as it was (its own keys are smaller than any encoding)")
     print("  q/v/f/d: channels quantised / stored verbatim as float64 (the folded ones among them) / folded to one "
           "key / dropped (equal to the rest pose)\n"
           "  bytes before: raw float32 keys; after: the take's record in the .dfly file")
@@ -473,6 +492,9 @@ def build_parser() -> argparse.ArgumentParser:
     compress.add_argument("--effort", choices=("best", "fast"), default="best",
                           help="best (default): per-channel steps, smaller files; fast: one step factor for all "
                                "channels, several times quicker")
+    compress.add_argument("--resample", type=_resample_rate, default="auto", metavar="auto|none|HZ",
+                          help="auto (default): also try CUBICSPLINE channels and LINEAR ones on irregular key times "
+                               "resampled on a uniform grid, keep the smaller; none: never; HZ: try that rate")
     compress.add_argument("--take", action="append", metavar="NAME", help="compress only this take (repeatable)")
     compress.set_defaults(run=cmd_compress)
 

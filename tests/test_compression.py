@@ -11,6 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_reduction import animated_rigs, model_error, rigs, seven_bones, smooth_take
+from test_reduction import same_keys as arrays_equal
 
 from dragonfly_addon.core import (
     AnimatedModel,
@@ -35,23 +36,6 @@ ASSETS = Path(__file__).resolve().parents[1] / ".." / "shared" / "assets" / "bvh
 @pytest.fixture
 def skeleton() -> Skeleton:
     return seven_bones()
-
-
-def arrays_equal(a: Take, b: Take) -> bool:
-    if [t.bone for t in a.tracks] != [t.bone for t in b.tracks]:
-        return False
-    for ta, tb in zip(a.tracks, b.tracks):
-        if [k for k, _ in ta.channels()] != [k for k, _ in tb.channels()]:
-            return False
-        for kind, ca in ta.channels():
-            cb = getattr(tb, kind)
-            pairs = [(ca.times, cb.times), (ca.values, cb.values), (ca.in_tangents, cb.in_tangents),
-                     (ca.out_tangents, cb.out_tangents)]
-            if ca.interpolation != cb.interpolation or not all(
-                    (x is None and y is None) or (x is not None and y is not None and np.array_equal(x, y))
-                    for x, y in pairs):
-                return False
-    return True
 
 
 def reloaded(take: Take, skeleton: Skeleton) -> Take:

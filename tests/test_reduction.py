@@ -45,7 +45,8 @@ def model_error(original: Take, reduced: Take, skeleton: Skeleton, distance: flo
     return float(np.linalg.norm(a - b, axis=-1).max())
 
 
-def same_take(a: Take, b: Take) -> bool:
+def same_keys(a: Take, b: Take) -> bool:
+    """The same tracks, channels, modes, times, values and tangents, bit for bit."""
     if [t.bone for t in a.tracks] != [t.bone for t in b.tracks]:
         return False
     for ta, tb in zip(a.tracks, b.tracks):
@@ -53,10 +54,17 @@ def same_take(a: Take, b: Take) -> bool:
             return False
         for kind, ca in ta.channels():
             cb = getattr(tb, kind)
-            if (ca.interpolation != cb.interpolation or not np.array_equal(ca.times, cb.times)
-                    or not np.array_equal(ca.values, cb.values)):
+            pairs = [(ca.times, cb.times), (ca.values, cb.values), (ca.in_tangents, cb.in_tangents),
+                     (ca.out_tangents, cb.out_tangents)]
+            if ca.interpolation != cb.interpolation or not all(
+                    (x is None and y is None) or (x is not None and y is not None and np.array_equal(x, y))
+                    for x, y in pairs):
                 return False
-    return (a.name, a.start, a.duration, a.loop) == (b.name, b.start, b.duration, b.loop)
+    return True
+
+
+def same_take(a: Take, b: Take) -> bool:
+    return same_keys(a, b) and (a.name, a.start, a.duration, a.loop) == (b.name, b.start, b.duration, b.loop)
 
 
 def seven_bones() -> Skeleton:

@@ -617,15 +617,8 @@ def _read_encoded(r: _SectionReader, name: str, bones: set) -> tuple[codec.Encod
     _min_size(r, track_count, 5, f"tracks of {where}")
     tracks, seen, used = [], set(), set()
     for t in range(track_count):
-        track_at = r.pos
-        bone = r.string(f"{where} track #{t} bone name")
-        if bone not in bones:
-            raise r.fail(f"{where}: track for unknown bone {bone!r}", track_at)
-        if bone in seen:
-            raise r.fail(f"{where}: bone {bone!r} has two tracks", track_at)
-        seen.add(bone)
+        track_at, bone, mask = _track_header(r, where, t, bones, seen)
         offsets[f"bone {bone!r}"] = track_at
-        mask = r.u8(f"{where} track {bone!r} channel mask")
         if mask & ~7 or not mask:
             raise r.fail(f"{where} track {bone!r}: channel mask {mask:#x} (bits 1, 2, 4, at least one)", r.pos - 1)
         codes = []
@@ -732,6 +725,18 @@ def _finite(r: _SectionReader, numbers: np.ndarray, offset: int, what: str) -> N
         raise r.fail(f"{what} component {int(bad[0])} is not finite ({numbers[bad[0]]})", offset + 8 * int(bad[0]))
 
 
+def _track_header(r: _SectionReader, where: str, t: int, bones: set, seen: set) -> tuple[int, str, int]:
+    """A track's start offset, bone name (a known bone, one track per bone: added to ``seen``) and channel mask."""
+    track_at = r.pos
+    bone = r.string(f"{where} track #{t} bone name")
+    if bone not in bones:
+        raise r.fail(f"{where}: track for unknown bone {bone!r}", track_at)
+    if bone in seen:
+        raise r.fail(f"{where}: bone {bone!r} has two tracks", track_at)
+    seen.add(bone)
+    return track_at, bone, r.u8(f"{where} track {bone!r} channel mask")
+
+
 def _read_takes(r: _SectionReader, count: int, skeleton: Skeleton, version: int = BASE_VERSION) -> list[Take]:
     _min_size(r, count, 4 + 17 + 4 + 4, "takes")
     bones = set(skeleton.names)
@@ -773,14 +778,7 @@ def _read_takes(r: _SectionReader, count: int, skeleton: Skeleton, version: int 
         _min_size(r, track_count, 5, f"tracks of take {name!r}")
         tracks, seen = [], set()
         for t in range(track_count):
-            track_at = r.pos
-            bone = r.string(f"take {name!r} track #{t} bone name")
-            if bone not in bones:
-                raise r.fail(f"take {name!r}: track for unknown bone {bone!r}", track_at)
-            if bone in seen:
-                raise r.fail(f"take {name!r}: bone {bone!r} has two tracks", track_at)
-            seen.add(bone)
-            mask = r.u8(f"take {name!r} track {bone!r} channel mask")
+            track_at, bone, mask = _track_header(r, f"take {name!r}", t, bones, seen)
             if mask & ~7:
                 raise r.fail(f"take {name!r} track {bone!r}: unknown channel bits {mask:#x}", r.pos - 1)
             channels, raw_rotation = {}, None

@@ -378,6 +378,18 @@ def test_a_take_the_codec_cannot_shrink_comes_back_unchanged():
     assert report.keys_after == report.keys_before == 2 and report.quantized == 0
 
 
+def test_a_take_whose_poses_overflow_comes_back_unchanged_with_a_note():
+    """Scales of 1e160 down a chain overflow float64 in model space: no error can be measured there."""
+    chain = Skeleton(["a", "b", "c"], [-1, 0, 1], rest_translations=[[0, 0, 0], [1, 0, 0], [1, 0, 0]])
+    times = np.arange(20) / 10.0
+    huge = np.tile([1e160, 1e160, 1e160], (20, 1)) * (1 + 0.1 * np.sin(times))[:, None]
+    take = Take("wild", [Track("a", scale=Channel(times, huge)), Track("b", scale=Channel(times, huge))])
+    compressed, report = compress(take, chain, 1e-3, 0.1)
+    assert compressed is take and not report.encoded
+    assert "not finite" in report.note and ("'b'" in report.note or "'c'" in report.note)
+    assert report.max_error == 0.0
+
+
 # --- resampling: CUBICSPLINE channels and irregular key times ---------------------------------------------------
 
 def _cubic_take(keys: int = 31, seconds: float = 3.0) -> tuple[Skeleton, Take]:

@@ -375,7 +375,7 @@ def cmd_compress(args) -> int:
         if r["resampled"]:
             print(f"  {r['take']}: {len(r['resampled'])} channel(s) resampled at {r['sample_rate']:g} Hz")
         if not r["encoded"]:
-            print(f"  {r['take']}: stored as it was (its own keys are smaller than any encoding)")
+            print(f"  {r['take']}: {r['note']}")
     print("  q/v/f/d: channels quantised / stored verbatim as float64 (the folded ones among them) / folded to one "
           "key / dropped (equal to the rest pose)\n"
           "  bytes before: raw float32 keys; after: the take's record in the .dfly file")

@@ -194,6 +194,7 @@ class CompressionReport(ReductionReport):
     effort: str = "best"
     encoded: bool = True  #: False when the take's own keys were smaller: it came back unchanged
     sample_rate: float = 0.0  #: the uniform rate (Hz) the ``resampled`` channels were resampled at, or 0
+    note: str = ""  #: why the take came back as it was, when it did
 
 
 # ----------------------------------------------------------------------------------------------------- decoding
@@ -911,6 +912,12 @@ def compress(take: Take, skeleton: Skeleton, tolerance: float, distance: float |
         raise DragonflyValidationError(f"compress: resample must be None, 'auto' or a rate in Hz > 0, got "
                                        f"{resample!r}")
     compile_take(take, skeleton)  # resolves bone names, raising on unknown ones
+    with np.errstate(over="ignore", invalid="ignore"):  # overflowing poses are reported in the note instead
+        return _compress(take, skeleton, tolerance, distance, effort, resample, started)
+
+
+def _compress(take: Take, skeleton: Skeleton, tolerance: float, distance: float, effort: str, resample,
+              started: float) -> tuple[Take, CompressionReport]:
     from .dfly import take_record_size  # the file format knows its own layout
 
     evaluations = 0
@@ -920,11 +927,19 @@ def compress(take: Take, skeleton: Skeleton, tolerance: float, distance: float |
         plan = _resample_plan(take, skeleton, tolerance, distance, None if resample == "auto" else float(resample))
         if plan is not None:
             plans.append(plan)
+    note = ""
     for plan in plans:
         if plan is None:
             encoder = _Encoder(take, skeleton, tolerance, distance)
         else:
             encoder = _Encoder(plan.take, skeleton, tolerance, distance, original=take, times=plan.times)
+        if not np.isfinite(encoder.reference).all():  # no error can be measured: keep the keys as they are
+            where = np.argwhere(~np.isfinite(encoder.reference))[0]
+            note = (f"the take's model-space pose of bone {skeleton.names[where[1]]!r} is not finite at "
+                    f"t={encoder.times[where[0]]:.6g}s (overflowing scales?): stored as it was")
+            outcomes = [{"encoder": encoder, "chosen": [], "encoded": None, "take": take, "plan": None,
+                         "errors": np.zeros((len(encoder.times), skeleton.bone_count)), "size": math.inf}]
+            break
         outcome = _finish(encoder, encoder.search(effort), take, plan)
         evaluations += encoder.evaluations
         outcome["size"] = take_record_size(outcome["take"])
@@ -937,7 +952,7 @@ def compress(take: Take, skeleton: Skeleton, tolerance: float, distance: float |
     if not stored:  # the codec cannot beat the keys as they are (a handful of keys, say): keep them
         compressed, errors = take, np.zeros((len(encoder.times), skeleton.bone_count))
     lattice_values = sum(len(r) for lat in chosen for r in lat.residuals) if stored else 0
-    lattice_bits = 8 * (len(encoded.stream) + len(encoded.unary)) + WIDTH_BITS * len(encoded.widths)
+    lattice_bits = 8 * (len(encoded.stream) + len(encoded.unary)) + WIDTH_BITS * len(encoded.widths) if stored else 0
     codes = [c for t in encoded.tracks for c in t.channels] if stored else []
     plan = best["plan"] if stored else None
     report = CompressionReport(
@@ -954,7 +969,8 @@ def compress(take: Take, skeleton: Skeleton, tolerance: float, distance: float |
         quantized=sum(c.codec == LATTICE for c in codes), verbatim=sum(c.codec == RAW for c in codes),
         stream_bytes=len(encoded.stream) + len(encoded.unary) if stored else 0,
         bits_per_value=lattice_bits / lattice_values if lattice_values else 0.0,
-        evaluations=evaluations, effort=effort, encoded=stored, sample_rate=0.0 if plan is None else plan.rate)
+        evaluations=evaluations, effort=effort, encoded=stored, sample_rate=0.0 if plan is None else plan.rate,
+        note=note or ("" if stored else "stored as it was: its own keys are smaller than any encoding"))
     return compressed, report
 
 

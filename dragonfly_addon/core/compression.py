@@ -920,7 +920,6 @@ def _compress(take: Take, skeleton: Skeleton, tolerance: float, distance: float,
               started: float) -> tuple[Take, CompressionReport]:
     from .dfly import take_record_size  # the file format knows its own layout
 
-    evaluations = 0
     outcomes = []
     plans = [None]
     if resample is not None and tolerance > 0:
@@ -940,11 +939,17 @@ def _compress(take: Take, skeleton: Skeleton, tolerance: float, distance: float,
             outcomes = [{"encoder": encoder, "chosen": [], "encoded": None, "take": take, "plan": None,
                          "errors": np.zeros((len(encoder.times), skeleton.bone_count)), "size": math.inf}]
             break
-        outcome = _finish(encoder, encoder.search(effort), take, plan)
-        evaluations += encoder.evaluations
+        # with a choice to make, each candidate is first encoded fast; only the smaller gets the best effort
+        outcome = _finish(encoder, encoder.search("fast" if len(plans) > 1 else effort), take, plan)
         outcome["size"] = take_record_size(outcome["take"])
         outcomes.append(outcome)
     best = min(outcomes, key=lambda o: o["size"])
+    if len(outcomes) > 1 and effort == "best" and best["chosen"]:
+        encoder = best["encoder"]
+        refined = _finish(encoder, encoder.search("best"), take, best["plan"])
+        refined["size"] = take_record_size(refined["take"])
+        best = min(best, refined, key=lambda o: o["size"])
+    evaluations = sum(o["encoder"].evaluations for o in outcomes)
     encoder, chosen, encoded, compressed, errors = (best[k] for k in ("encoder", "chosen", "encoded", "take",
                                                                         "errors"))
     raw_size = take_record_size(_plain(take))

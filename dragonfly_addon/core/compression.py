@@ -1,4 +1,4 @@
-"""Compressed takes: every key kept, each channel quantised on its own lattice and stored as bit-packed residuals.
+"""Compressed takes: every key kept, each channel quantised on its own lattice and stored as Rice-coded residuals.
 
 Key removal alone cannot reach high ratios on motion capture (its frame-to-frame jitter is far above a fine
 tolerance, see ``benchmarks/bench_reduction.py``); the best codecs (ACL) keep the samples and spend few bits on each.
@@ -20,8 +20,9 @@ tolerance, see ``benchmarks/bench_reduction.py``); the best codecs (ACL) keep th
   noise costs what it costs.
 * **Steps.** Each active channel's step starts from the share of the tolerance that the reducer's provable budget
   gives it (:func:`~dragonfly_addon.core.reduction._budgets`, converted from displacement to value units), then
-  one factor for all channels grows by ``2 ** (1/4)`` while the *measured* largest virtual-vertex error at every
-  key time stays within the tolerance (shrinks by halves if the start is already over); with ``effort="best"``
+  one factor for all channels doubles, then grows by ``2 ** (1/2)`` and ``2 ** (1/4)``, while the *measured*
+  largest virtual-vertex error at every key time stays within the tolerance (shrinks by halves if the start is
+  already over); trials that change one channel re-evaluate only its bone's subtree. With ``effort="best"``
   each channel, the most expensive first, then tries coarser steps of its own (factors 2, 2**(1/2), 2**(1/4)),
   kept when the measured error still fits. The result is always measured: its largest error at every key time of
   the input (:func:`~dragonfly_addon.core.reduction.key_times`) is within ``tolerance``, or the channels are
@@ -31,10 +32,18 @@ tolerance, see ``benchmarks/bench_reduction.py``); the best codecs (ACL) keep th
   serves, are stored verbatim (float64).
 * **Resampling.** CUBICSPLINE channels, and LINEAR channels whose key times follow no uniform grid (baked or
   hand-set keys), are also tried resampled as LINEAR keys on one uniform grid (the lowest rate tried whose
-  resampling alone stays within ``RESAMPLE_SHARE`` of the tolerance); whichever encoding is smaller is kept.
-* **Times.** Key times are a time base shared by the channels that use it: a uniform grid (start, step, count),
-  indices into a uniform grid (start, step, uint32 indices), or explicit float64 times, the first of those that
-  reproduces every time bit for bit.
+  resampling alone stays within ``RESAMPLE_SHARE`` of the tolerance, measured at the original's key times and at
+  the grid's points and midpoints, where the codec's error is then measured too); whichever encoding is smaller
+  is kept. If even that is larger than the take's own keys, or the take's poses overflow (no error can be
+  measured), the take comes back as it was and the report says so (``encoded``, ``note``).
+* **Times.** Key times are a time base shared by the channels that use it: a uniform grid (``start + step * i``
+  or ``(first frame + i) / rate``), indices into such a grid (uint32 per key), or explicit float64 times, the
+  first of those that reproduces every time bit for bit.
+
+Tried and measured, not kept: closing the loop down the hierarchy (quantising each bone's rotation relative to
+its parent's *quantised* model rotation, so errors do not accumulate) let the common step grow 19 % on the CMU
+clips but cost the children as many bits as it saved (the parent's quantisation noise becomes theirs): 31,590
+against 31,522 bytes on 131_01.
 
 The compressed take is an ordinary :class:`~dragonfly_addon.core.animation.Take` whose keys are the decoded values
 (its arrays are read-only), so every job samples, blends and skins it unchanged. It remembers its encoding

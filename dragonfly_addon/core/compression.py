@@ -331,9 +331,9 @@ def unpack_widths(packed: np.ndarray, blocks: int) -> np.ndarray:
 def check_structure(encoded: EncodedTake) -> None:
     """Raise :class:`DragonflyFormatError` naming the channel when the codes do not fit together.
 
-    Checked before anything is allocated for the keys: every time base is used, counts fit the widths and stream
-    actually present (so a count field cannot make the decoder allocate more than about 16 values per width byte),
-    orders, widths and steps are in range.
+    Checked before anything is allocated for the keys: every time base is used, counts fit the block parameters
+    and low-bit stream actually present, orders, parameters and steps are in range. (The unary parts, checked by
+    the decoder, hold at least one bit per residual: a count field cannot make it allocate for more.)
     """
     used = np.zeros(len(encoded.time_bases), dtype=bool)
     counts = []
@@ -423,14 +423,9 @@ def _rice_encode(values: np.ndarray, widths: np.ndarray, sizes: np.ndarray) -> t
 def decode_tracks(encoded: EncodedTake) -> list[Track]:
     """The tracks (read-only arrays) an encoding stands for; raises :class:`DragonflyFormatError` naming the channel."""
     check_structure(encoded)
-    counts, lattice = [], []
-    for track in encoded.tracks:
-        for code in track.channels:
-            if code.codec == LATTICE:
-                keys = encoded.time_bases[code.time_base].count
-                lattice.append((track, code, keys))
-                counts.extend(keys - int(o) for o in code.orders)
-    counts = np.asarray(counts, dtype=np.int64)
+    lattice = [(track, code, encoded.time_bases[code.time_base].count) for track in encoded.tracks
+               for code in track.channels if code.codec == LATTICE]
+    counts = lattice_counts(encoded.tracks, encoded.time_bases)
     _, sizes = _block_layout(counts)
     residuals = _rice_decode(encoded, sizes)
     bounds = np.concatenate([[0], np.cumsum(counts)])

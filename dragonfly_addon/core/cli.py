@@ -456,39 +456,35 @@ def build_parser() -> argparse.ArgumentParser:
                       help="skinning method (default linear blend)")
     skin.set_defaults(run=cmd_skin)
 
-    reduce = commands.add_parser("reduce", parents=[common], help="key-frame reduction with its report",
+    # reduce and compress: a model in, a .dfly out, a model-space tolerance at virtual vertices
+    measured = argparse.ArgumentParser(add_help=False)
+    measured.add_argument("input", type=Path, help="model file (.dfly, .bvh, .x)")
+    measured.add_argument("output", type=Path, help="output .dfly file")
+    measured.add_argument("--tolerance", type=float, required=True, metavar="T",
+                          help="largest allowed virtual-vertex error, in model units (see --relative); 0 is exact")
+    measured.add_argument("--distance", type=float, default=None, metavar="D",
+                          help="virtual vertex distance from each bone (default: 2%% of the skeleton's height)")
+    measured.add_argument("--relative", action="store_true",
+                          help="T is a fraction of the skeleton's height (e.g. 0.0003) rather than model units")
+
+    reduce = commands.add_parser("reduce", parents=[common, measured], help="key-frame reduction with its report",
                                  description="Drop the keys that interpolation reproduces within TOLERANCE, "
                                              "measured at virtual vertices DISTANCE from each bone in model space, "
                                              "and write the result as .dfly. Prints keys and bytes before and after "
                                              "and the max and 99th percentile error per take.")
-    reduce.add_argument("input", type=Path, help="model file (.dfly, .bvh, .x)")
-    reduce.add_argument("output", type=Path, help="output .dfly file")
-    reduce.add_argument("--tolerance", type=float, required=True, metavar="T",
-                        help="largest allowed virtual-vertex error, in model units (see --relative)")
-    reduce.add_argument("--distance", type=float, default=None, metavar="D",
-                        help="virtual vertex distance from each bone (default: 2%% of the skeleton's height)")
-    reduce.add_argument("--relative", action="store_true",
-                        help="T is a fraction of the skeleton's height (e.g. 0.0003) rather than model units")
     reduce.add_argument("--take", action="append", metavar="NAME", help="reduce only this take (repeatable)")
     reduce.set_defaults(run=cmd_reduce)
 
-    compress = commands.add_parser("compress", parents=[common], help="lossy take compression with its report",
+    compress = commands.add_parser("compress", parents=[common, measured],
+                                   help="lossy take compression with its report",
                                    description="Keep every key but store each channel on an integer lattice as "
-                                               "bit-packed residuals, with steps chosen so that no virtual vertex "
+                                               "Rice-coded residuals, with steps chosen so that no virtual vertex "
                                                "(DISTANCE from each bone, model space) moves more than TOLERANCE "
                                                "at any key time, and write the result as .dfly (format version 2). "
                                                "Prints keys and bytes before (raw float32 keys) and after (the "
                                                "take's record in the file), the max and 99th percentile error, the "
                                                "channels quantised / verbatim / folded / dropped, bits per value "
                                                "and seconds per take.")
-    compress.add_argument("input", type=Path, help="model file (.dfly, .bvh, .x)")
-    compress.add_argument("output", type=Path, help="output .dfly file")
-    compress.add_argument("--tolerance", type=float, required=True, metavar="T",
-                          help="largest allowed virtual-vertex error, in model units (see --relative); 0 is lossless")
-    compress.add_argument("--distance", type=float, default=None, metavar="D",
-                          help="virtual vertex distance from each bone (default: 2%% of the skeleton's height)")
-    compress.add_argument("--relative", action="store_true",
-                          help="T is a fraction of the skeleton's height (e.g. 0.0003) rather than model units")
     compress.add_argument("--effort", choices=("best", "fast"), default="best",
                           help="best (default): per-channel steps, smaller files; fast: one step factor for all "
                                "channels, several times quicker")

@@ -283,15 +283,10 @@ def _dequantize(code: ChannelCode, q: np.ndarray) -> np.ndarray:
 def _build_track(bone: str, channels: dict[str, tuple]) -> Track:
     """A track of read-only arrays from ``{kind: (times, values, interpolation, in_tangents, out_tangents)}``.
 
-    Rotation keys that are unit already keep their exact numbers (renormalising can move the last bit), as the
-    ``.dfly`` reader does, so a verbatim channel is stored losslessly.
+    (Rotation keys that are unit already keep their exact numbers, by Channel's own rule, so a verbatim channel is
+    stored losslessly.)
     """
     track = Track(bone, **{kind: Channel(*args) for kind, args in channels.items()})
-    rotation = channels.get("rotation")
-    if rotation is not None and track.rotation.interpolation != Interpolation.CUBICSPLINE:
-        values = np.asarray(rotation[1], dtype=np.float64)
-        if np.max(np.abs(np.linalg.norm(values, axis=-1) - 1.0)) <= 1e-15:
-            track.rotation.values = values.copy()
     for _, channel in track.channels():
         for array in (channel.times, channel.values, channel.in_tangents, channel.out_tangents):
             if array is not None:

@@ -551,7 +551,7 @@ def _read_skeleton(r: _SectionReader, count: int) -> Skeleton:
         return Skeleton(names, parents, **arrays)
 
 
-def _read_channel(r: _SectionReader, kind: str, where: str) -> tuple[Channel, np.ndarray]:
+def _read_channel(r: _SectionReader, kind: str, where: str) -> Channel:
     start = r.pos
     mode = r.u8(f"{where} interpolation")
     if mode not in Interpolation._value2member_map_:
@@ -570,7 +570,7 @@ def _read_channel(r: _SectionReader, kind: str, where: str) -> tuple[Channel, np
         raise r.fail(f"{where}: key times must be strictly increasing; key #{k} at t={times[k]:.6g}s follows "
                      f"t={times[k - 1]:.6g}s", start)
     copy = [None if a is None else np.array(a, dtype=np.float64) for a in (times, values, *tangents)]
-    return Channel(copy[0], copy[1], Interpolation(mode), copy[2], copy[3]), copy[1]
+    return Channel(copy[0], copy[1], Interpolation(mode), copy[2], copy[3])
 
 
 def _read_encoded(r: _SectionReader, name: str, bones: set) -> tuple[codec.EncodedTake, dict[str, int]]:
@@ -781,20 +781,12 @@ def _read_takes(r: _SectionReader, count: int, skeleton: Skeleton, version: int 
             track_at, bone, mask = _track_header(r, f"take {name!r}", t, bones, seen)
             if mask & ~7:
                 raise r.fail(f"take {name!r} track {bone!r}: unknown channel bits {mask:#x}", r.pos - 1)
-            channels, raw_rotation = {}, None
-            for kind in CHANNELS:
-                if mask & _CHANNEL_BITS[kind]:
-                    channels[kind], raw = _read_channel(r, kind, f"take {name!r} bone {bone!r} {kind}")
-                    if kind == "rotation":
-                        raw_rotation = raw
+            # saved rotation keys are unit already: Channel keeps the file's bits (it renormalises only keys whose
+            # norm is more than 1e-15 off)
+            channels = {kind: _read_channel(r, kind, f"take {name!r} bone {bone!r} {kind}")
+                        for kind in CHANNELS if mask & _CHANNEL_BITS[kind]}
             with _Converting(r, track_at, f"take {name!r} track {bone!r}"):
-                track = Track(bone, **channels)
-            rotation = track.rotation
-            # saved keys are unit quaternions already and renormalising can move them by an ulp: keep the file's bits
-            if (raw_rotation is not None and rotation.interpolation != Interpolation.CUBICSPLINE
-                    and np.max(np.abs(np.linalg.norm(raw_rotation, axis=-1) - 1.0)) <= 1e-15):
-                rotation.values = raw_rotation
-            tracks.append(track)
+                tracks.append(Track(bone, **channels))
         with _Converting(r, start, f"take {name!r}"):
             takes.append(Take(name, tracks, start=take_start, duration=duration, loop=LoopMode(loop),
                               metadata=metadata))

@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dragonfly_addon.core import AnimatedModel, Channel, Geometry, Material, Skeleton, Take, Track
 from dragonfly_addon.core.transforms import euler_to_quat
-from dragonfly_addon.io.formats import directx_x as dx
+from dragonfly_addon.core.formats import directx_x as dx
 
 BONES, VERTICES, KEYS, TAKES = 64, 100_000, 250, 3
 

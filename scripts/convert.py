@@ -136,7 +136,7 @@ def reduce_model(model, tolerance: float):
     """Every take of ``model`` through key-frame reduction; returns the model and one note per take."""
     import dataclasses
 
-    from dragonfly_addon.core.reduction import reduce
+    from dragonfly_addon.core.offline.reduction import reduce
 
     takes, notes = [], []
     for take in model.takes:
@@ -150,7 +150,7 @@ def compress_model(model, tolerance: float):
     """Every take of ``model`` compressed (``core.compress``, ``.dfly`` only); returns the model and one note per take."""
     import dataclasses
 
-    from dragonfly_addon.core.compression import compress
+    from dragonfly_addon.core.offline.compression import compress
 
     takes, notes = [], []
     for take in model.takes:

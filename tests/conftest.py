@@ -1,14 +1,40 @@
-"""Shared pytest fixtures (keep small; append new fixtures at the end)."""
+"""Shared pytest fixtures and the layout of the tests (keep small; append new fixtures at the end).
+
+The tests sit in folders by layer: ``core``, ``formats``, ``offline``, ``editor``, ``runtime``, ``cli`` (bpy-free)
+and ``blender`` (everything that needs the bpy module). Every test under ``blender/`` gets the ``blender`` marker
+from its folder, so none is missed; without bpy they skip, saying so. Test modules import each other's builders by
+module name (``from test_dfly import build_model``), so every folder is on ``sys.path``.
+"""
 
 from __future__ import annotations
 
+import importlib.util
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+TESTS = Path(__file__).resolve().parent
+LAYERS = ("core", "formats", "offline", "editor", "runtime", "cli", "blender")
+for _layer in LAYERS:
+    if str(TESTS / _layer) not in sys.path:
+        sys.path.insert(0, str(TESTS / _layer))
+
 #: the real third-party test models, outside the repository (tests skip when absent)
 ASSETS = Path(__file__).resolve().parents[1] / ".." / "shared" / "assets"
+BLENDER_TESTS = TESTS / "blender"
+HAVE_BPY = importlib.util.find_spec("bpy") is not None
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """The ``blender`` marker by folder: every test under ``tests/blender`` has it (and skips without bpy)."""
+    no_bpy = pytest.mark.skip(reason="needs the bpy module (tests/blender); run `make test-blender`")
+    for item in items:
+        if Path(str(item.fspath)).resolve().is_relative_to(BLENDER_TESTS):
+            item.add_marker(pytest.mark.blender)
+            if not HAVE_BPY:
+                item.add_marker(no_bpy)
 
 
 @pytest.fixture

@@ -2,20 +2,28 @@
 
 Conventions: column vectors (``p' = M @ p``, ``M[..., :3, 3]`` is translation), quaternions ``(x, y, z, w)``,
 seconds. Every job accepts leading batch axes, so one call animates a crowd.
+
+The modules directly in this package are the base: data (skeleton, animation, model) and the runtime jobs
+(sampling, blending, pose, skinning, bounds, picking). Above the base, each room imports only downwards:
+``offline/`` (reduction, compression encoder), ``formats/`` (the file-format registry, .dfly, BVH, .x),
+``editor/`` (the model adapter), ``runtime/`` (message-based threads) and ``cli/`` (the ``dragonfly`` command).
+The names below are the library's public face, re-exported from wherever they live.
 """
 
 from .animation import CHANNELS, Channel, Interpolation, LoopMode, Take, Track
 from .blending import AdditiveLayer, BoneOverride, blend, make_additive
 from .bounds import animated_bounding_sphere, bone_spheres, bounding_sphere
-from .compression import CompressionReport, compress, encoding
-from .dfly import load, save
 from .errors import DragonflyEditError, DragonflyError, DragonflyFormatError, DragonflyValidationError
 from .model import AnimatedModel, Geometry, Material
 from .pose import bind_pose, final_poses, local_matrices, pose_palette, rest_to_root, sample_palette, to_root
-from .reduction import ReductionReport, reduce
 from .sampling import LocalPose, compile_take, sample
 from .skeleton import Skeleton, reorder_parent_first
 from .skinning import skin
+from .offline.compression import CompressionReport, compress, encoding
+from .offline.reduction import ReductionReport, reduce
+from .formats import dfly
+from .formats import FORMATS, read_model, register_format, write_model
+from .formats.dfly import load, save
 
 __all__ = [
     "CHANNELS",
@@ -28,6 +36,7 @@ __all__ = [
     "DragonflyError",
     "DragonflyFormatError",
     "DragonflyValidationError",
+    "FORMATS",
     "Geometry",
     "Interpolation",
     "LocalPose",
@@ -44,13 +53,16 @@ __all__ = [
     "bounding_sphere",
     "compile_take",
     "compress",
+    "dfly",
     "encoding",
     "final_poses",
     "load",
     "local_matrices",
     "make_additive",
     "pose_palette",
+    "read_model",
     "reduce",
+    "register_format",
     "reorder_parent_first",
     "rest_to_root",
     "sample",
@@ -58,4 +70,5 @@ __all__ = [
     "save",
     "skin",
     "to_root",
+    "write_model",
 ]

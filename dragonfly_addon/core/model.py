@@ -20,6 +20,16 @@ from .skeleton import Skeleton
 ZERO_WEIGHT_SUM = 1e-4
 
 
+def normalize_weights(weights, total=None) -> tuple[np.ndarray, np.ndarray]:
+    """The weights rule, in one place: ``weights`` (..., K) divided by their sum (or by ``total`` (..., 1), the sum
+    of every influence set), zero where that sum is at most :data:`ZERO_WEIGHT_SUM`. Returns the normalised
+    weights (float64) and the boolean mask (...) of unweighted vertices."""
+    weights = np.asarray(weights, dtype=np.float64)
+    total = weights.sum(axis=-1, keepdims=True) if total is None else np.asarray(total, dtype=np.float64)
+    weighted = total > ZERO_WEIGHT_SUM
+    return np.where(weighted, weights / np.where(total > 0, total, 1.0), 0.0), ~weighted[..., 0]
+
+
 def _array(label, value, shape_tail, dtype, count=None, allow_none=True):
     if value is None:
         if allow_none:
@@ -122,7 +132,7 @@ class Geometry:
     def normalized_weights(self) -> np.ndarray:
         """The four weights skinning uses: divided by the sum of all influences; zero where that sum is ~0."""
         total = self.all_influences()[1].sum(axis=1, keepdims=True)
-        return np.where(total > ZERO_WEIGHT_SUM, self.weights / np.where(total > 0, total, 1.0), 0.0)
+        return normalize_weights(self.weights, total)[0]
 
 
 @dataclass(eq=False)

@@ -7,11 +7,12 @@ Column vectors: ``to_root[i] = to_root[parent[i]] @ local[i]`` and ``final[i] = 
 from __future__ import annotations
 
 import math
-import threading
 
 import numpy as np
 
 from .errors import DragonflyValidationError
+from .parallel import pull_chunks
+from .sampling import compile_take
 from .skeleton import Skeleton
 from .transforms import OFF_DIAGONAL_TERMS, compose
 
@@ -26,25 +27,10 @@ def local_matrices(pose) -> np.ndarray:
 JUMP_MAX_BATCH = 4
 
 
-def _jump_plan(skeleton: Skeleton) -> list[np.ndarray]:
-    """Ancestor indices per pointer-jumping step (``J`` means none: an identity pad)."""
-    cached = skeleton.__dict__.get("_jump_plan")
-    if cached is None:
-        j = skeleton.bone_count
-        ancestor = np.where(skeleton.parents < 0, j, skeleton.parents).astype(np.intp)
-        ancestor = np.append(ancestor, j)
-        cached = []
-        while np.any(ancestor[:j] < j):
-            cached.append(ancestor[:j].copy())
-            ancestor = ancestor[ancestor]
-        skeleton.__dict__["_jump_plan"] = cached
-    return cached
-
-
 _IDENTITY = np.eye(4)
 #: bones per chunk when a large batch goes level by level: a chunk's matrices (2 MB) stay in the L2 cache (per core)
 CHUNK_BONES = 16384
-#: from this many chunks on, chunks run on the worker threads of :mod:`.skinning`
+#: from this many chunks on, chunks run on the worker threads of :mod:`.parallel`
 THREAD_MIN_CHUNKS = 2
 
 
@@ -89,7 +75,7 @@ def _model_space(local, skeleton: Skeleton, inverse_bind: np.ndarray | None) -> 
         buffer = np.empty((count, j + 1, 4, 4))
         buffer[:, :j] = flat if parts is None else compose(*parts)
         buffer[:, j] = _IDENTITY
-        for ancestor in _jump_plan(skeleton):
+        for ancestor in skeleton.jump_plan():
             buffer[:, :j] = np.matmul(buffer.take(ancestor, axis=1), buffer[:, :j])
         result = buffer[:, :j]
         if inverse_bind is not None:
@@ -147,34 +133,11 @@ def _chunked(chunk, count: int, skeleton: Skeleton, inverse_bind: np.ndarray | N
 
     starts = range(0, count, step)
     if len(starts) >= THREAD_MIN_CHUNKS:
-        _pull_chunks(run, starts)
+        pull_chunks(run, starts)
     else:
         for c0 in starts:
             run(c0)
     return out
-
-
-def _pull_chunks(run, starts) -> None:
-    """``run(c0)`` for every chunk start, on the calling thread and the shared pool's workers (numpy releases the
-    GIL), each pulling the next chunk when done: on a busy machine a worker that gets no CPU takes fewer chunks,
-    instead of the call waiting for a fixed share. Every chunk's arithmetic is the same whichever thread runs it."""
-    from .skinning import thread_count, thread_pool
-
-    pending = iter(starts)
-    lock = threading.Lock()
-
-    def pull() -> None:
-        while True:
-            with lock:
-                c0 = next(pending, None)
-            if c0 is None:
-                return
-            run(c0)
-
-    futures = [thread_pool().submit(pull) for _ in range(min(thread_count(), len(starts)) - 1)]
-    pull()
-    for future in futures:
-        future.result()
 
 
 def sample_palette(take, skeleton: Skeleton, times, dtype=np.float64) -> np.ndarray:
@@ -188,8 +151,6 @@ def sample_palette(take, skeleton: Skeleton, times, dtype=np.float64) -> np.ndar
     component planes; palettes come back float32. Its error against the float64 result is a few float32 rounding
     steps of the model-space extent (``benchmarks/bench_core.py`` prints the measured maximum).
     """
-    from .sampling import compile_take
-
     compiled = compile_take(take, skeleton)
     times = np.asarray(times, dtype=np.float64)
     batch = times.shape
@@ -221,25 +182,6 @@ def sample_palette(take, skeleton: Skeleton, times, dtype=np.float64) -> np.ndar
 
 #: characters per chunk of the float32 crowd path: its planes (12 x J x chunk floats) stay in the L2 cache
 CHUNK_CHARACTERS_32 = 256
-
-
-def _level_plan(skeleton: Skeleton) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int, np.ndarray]]]:
-    """Bones in level order (``order``; ``inverse`` undoes it) and per non-root level ``(first, end, parents)``
-    in that order, so each level's bones are one contiguous run of the planes (cached on the skeleton)."""
-    cached = skeleton.__dict__.get("_level_plan")
-    if cached is None:
-        levels = skeleton.levels()
-        order = np.concatenate(levels).astype(np.intp) if levels else np.zeros(0, dtype=np.intp)
-        inverse = np.empty_like(order)
-        inverse[order] = np.arange(len(order))
-        steps = []
-        first = len(levels[0]) if levels else 0
-        for level in levels[1:]:
-            steps.append((first, first + len(level), inverse[skeleton.parents[level]]))
-            first += len(level)
-        cached = order, inverse, steps
-        skeleton.__dict__["_level_plan"] = cached
-    return cached
 
 
 def _compose_planes(t: np.ndarray, q: np.ndarray, s: np.ndarray, out: np.ndarray) -> np.ndarray:
@@ -277,24 +219,15 @@ def _palette32(compiled, flat: np.ndarray, skeleton: Skeleton) -> np.ndarray:
         c1 = min(count, c0 + step)
         _palette32_chunk(compiled, flat[c0:c1], skeleton, out[c0:c1], cache_key=("f32", count, c0))
 
-    _pull_chunks(run, range(0, count, step))
+    pull_chunks(run, range(0, count, step))
     return out
-
-
-def _inverse_bind32(skeleton: Skeleton) -> np.ndarray:
-    """``inverse_bind`` as float32 (J, 4, 4), cached on the skeleton."""
-    bind = skeleton.__dict__.get("_inverse_bind32")
-    if bind is None:
-        bind = np.ascontiguousarray(skeleton.inverse_bind, dtype=np.float32)
-        skeleton.__dict__["_inverse_bind32"] = bind
-    return bind
 
 
 def _palette32_chunk(compiled, flat: np.ndarray, skeleton: Skeleton, out: np.ndarray, cache_key) -> None:
     """One chunk of :func:`_palette32`: palettes of the characters at ``flat`` into ``out`` (n, J, 4, 4)."""
     j = skeleton.bone_count
     n = len(flat)
-    order, inverse, steps = _level_plan(skeleton)
+    order, inverse, steps = skeleton.level_plan()
     table = compiled.table
     components = None if table is None else table.components32(flat, order, cache_key=cache_key)
     if components is None:  # several time bases, cubic or constant channels: float64 sampling, then float32
@@ -319,7 +252,7 @@ def _palette32_chunk(compiled, flat: np.ndarray, skeleton: Skeleton, out: np.nda
     # final = to_root @ inverse_bind: bone-major (J, n, 3, 4) rows in bone order, then per bone one tall matrix
     # product (3n, 4) @ (4, 4) (a single BLAS call each), then blocks of rows into the character-major palette
     model = np.take(planes.transpose(2, 3, 0, 1), inverse, axis=0)  # (J, n, 3, 4)
-    bind = _inverse_bind32(skeleton)
+    bind = skeleton.inverse_bind32()
     rows = np.matmul(model.reshape(j, 3 * n, 4), bind).reshape(j, n, 3, 4)
     out[:, :, :3, :] = rows.transpose(1, 0, 2, 3)
     out[:, :, 3, :] = bind[:, 3, :]  # row 3 of to_root is (0, 0, 0, 1)
@@ -327,7 +260,7 @@ def _palette32_chunk(compiled, flat: np.ndarray, skeleton: Skeleton, out: np.nda
 
 def rest_to_root(skeleton: Skeleton) -> np.ndarray:
     """Model-space matrices of the rest pose (J, 4, 4)."""
-    return to_root(skeleton.rest_local(), skeleton)
+    return skeleton.rest_to_root()
 
 
 def bind_pose(skeleton: Skeleton) -> np.ndarray:

@@ -97,8 +97,7 @@ class Skeleton:
                 depth[i] = depth[p] + 1
         self.depth = depth
         if self.inverse_bind is None:
-            from .pose import rest_to_root  # local import: pose depends on skeleton
-            self.inverse_bind = np.linalg.inv(rest_to_root(self))
+            self.inverse_bind = np.linalg.inv(self.rest_to_root())
         else:
             self.inverse_bind = self._array("inverse_bind", self.inverse_bind, (4, 4), None)
             basis = self.inverse_bind[:, :3, :3]
@@ -167,10 +166,59 @@ class Skeleton:
             self._levels = cached
         return cached
 
+    def jump_plan(self) -> list[np.ndarray]:
+        """Ancestor indices per pointer-jumping step of a to-root pass (``J`` means none: an identity pad)."""
+        cached = getattr(self, "_jump_plan", None)
+        if cached is None:
+            j = self.bone_count
+            ancestor = np.append(np.where(self.parents < 0, j, self.parents).astype(np.intp), j)
+            cached = []
+            while np.any(ancestor[:j] < j):
+                cached.append(ancestor[:j].copy())
+                ancestor = ancestor[ancestor]
+            self._jump_plan = cached
+        return cached
+
+    def level_plan(self) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int, np.ndarray]]]:
+        """Bones in level order (``order``; ``inverse`` undoes it) and per non-root level ``(first, end, parents)``
+        in that order, so each level's bones are one contiguous run of a bone-major array."""
+        cached = getattr(self, "_level_plan", None)
+        if cached is None:
+            levels = self.levels()
+            order = np.concatenate(levels).astype(np.intp) if levels else np.zeros(0, dtype=np.intp)
+            inverse = np.empty_like(order)
+            inverse[order] = np.arange(len(order))
+            steps = []
+            first = len(levels[0]) if levels else 0
+            for level in levels[1:]:
+                steps.append((first, first + len(level), inverse[self.parents[level]]))
+                first += len(level)
+            cached = order, inverse, steps
+            self._level_plan = cached
+        return cached
+
+    def inverse_bind32(self) -> np.ndarray:
+        """``inverse_bind`` as contiguous float32 (J, 4, 4), for the float32 crowd path (cached)."""
+        cached = getattr(self, "_inverse_bind32", None)
+        if cached is None:
+            cached = np.ascontiguousarray(self.inverse_bind, dtype=np.float32)
+            self._inverse_bind32 = cached
+        return cached
+
+    def rest_to_root(self) -> np.ndarray:
+        """Model-space matrices of the rest pose (J, 4, 4): one pointer-jumping pass over the rest local matrices
+        (the same arithmetic as :func:`.pose.to_root` for one pose)."""
+        j = self.bone_count
+        buffer = np.empty((j + 1, 4, 4))
+        buffer[:j] = self.rest_local()
+        buffer[j] = np.eye(4)
+        for ancestor in self.jump_plan():
+            buffer[:j] = np.matmul(buffer[ancestor], buffer[:j])
+        return buffer[:j].copy()
+
     def height(self) -> float:
         """Extent of the rest skeleton (bounding-box diagonal of bone heads), for relative tolerances."""
-        from .pose import rest_to_root
-        heads = rest_to_root(self)[:, :3, 3]
+        heads = self.rest_to_root()[:, :3, 3]
         if len(heads) == 0:
             return 0.0
         return float(np.linalg.norm(heads.max(axis=0) - heads.min(axis=0)))

@@ -15,14 +15,11 @@ arrays: replace an array (``geometry.positions = new``) rather than writing into
 
 from __future__ import annotations
 
-import os
-import threading
-from concurrent.futures import ThreadPoolExecutor
-
 import numpy as np
 
 from .errors import DragonflyValidationError
-from .model import ZERO_WEIGHT_SUM, Geometry
+from .model import Geometry, normalize_weights
+from .parallel import run_shared, thread_count
 from .transforms import matrix3_to_quat, quat_multiply, quat_rotate
 
 #: most vertices per block; many influences make blocks smaller so that a block's gathered influences
@@ -32,49 +29,11 @@ BLOCK_BYTES = 3 << 20
 #: below this many skinned vertices (batch x V) everything is done in one vectorised pass on the calling thread
 THREAD_MIN_VERTICES = 2 * BLOCK_VERTICES
 
-_pool: ThreadPoolExecutor | None = None
-_pool_lock = threading.Lock()
-
-
-def thread_count() -> int:
-    """Worker threads large jobs may use: the CPU count (at most 8), or 1 when ``DRAGONFLY_THREADS=1`` is set."""
-    if os.environ.get("DRAGONFLY_THREADS", "").strip() == "1":
-        return 1
-    return max(1, min(os.cpu_count() or 1, 8))
-
-
-def thread_pool() -> ThreadPoolExecutor:
-    """The shared pool of worker threads (created on first use) for large skinning and crowd pose jobs."""
-    global _pool
-    with _pool_lock:
-        if _pool is None:
-            _pool = ThreadPoolExecutor(max_workers=max(1, min(os.cpu_count() or 1, 8)),
-                                       thread_name_prefix="dragonfly-core")
-        return _pool
-
-
-def run_shared(run, items: list, workers: int) -> None:
-    """``run(share)`` for ``workers`` contiguous shares of ``items``: one on the calling thread, the rest on the pool.
-
-    One task per worker (not per item) keeps hand-offs between threads few, which matters on a busy machine.
-    """
-    workers = min(workers, len(items))
-    bounds = [len(items) * k // workers for k in range(workers + 1)]
-    shares = [items[bounds[k]:bounds[k + 1]] for k in range(workers)]
-    futures = [thread_pool().submit(run, share) for share in shares[1:]]
-    run(shares[0])
-    for future in futures:
-        future.result()
-
-
 def _influences(geometry: Geometry, joints, weights):
     if joints is None:
         joints, weights = geometry.all_influences()
     joints = np.asarray(joints)
-    weights = np.asarray(weights, dtype=np.float64)
-    total = weights.sum(axis=-1, keepdims=True)
-    unweighted = total[..., 0] <= ZERO_WEIGHT_SUM
-    weights = np.where(total > ZERO_WEIGHT_SUM, weights / np.where(total > 0, total, 1.0), 0.0)
+    weights, unweighted = normalize_weights(weights)
     return joints, weights, unweighted
 
 

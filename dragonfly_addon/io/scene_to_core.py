@@ -808,7 +808,7 @@ def _finish_baked(take: Take, tolerance: float, report: ConversionReport, skelet
     reducer = None
     if reduce:
         try:
-            from ..core.reduction import reduce as reducer
+            from ..core.offline.reduction import reduce as reducer
         except ImportError:
             report.warn(f"take {take.name!r}: baked keys kept (no key-frame reduction available)")
     if reducer is not None:

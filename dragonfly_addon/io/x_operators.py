@@ -11,7 +11,7 @@ from bpy.props import BoolProperty, EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper, axis_conversion, orientation_helper
 
 from ..core.errors import DragonflyError
-from .formats import directx_x
+from ..core.formats import directx_x
 
 
 def _rotation(forward: str, up: str, *, to_blender: bool) -> np.ndarray:

@@ -16,7 +16,7 @@ import uuid
 import bpy
 import numpy as np
 
-from ..core.adapter import ModelAdapter, decode_skeleton, decode_take, encode_delta, encode_skeleton, encode_take
+from ..core.editor.adapter import ModelAdapter, decode_skeleton, decode_take, encode_delta, encode_skeleton, encode_take
 from ..core.animation import Take, Track
 from ..core.errors import DragonflyEditError, DragonflyError
 from ..core.picking import pick

@@ -1,0 +1,100 @@
+"""Formats room: bpy-free readers and writers of model files, and the one registry of them by extension.
+
+``dfly`` (Dragonfly's binary model), ``bvh`` (mocap, read only) and ``directx_x`` (the thesis's DirectX .x) turn
+files into :class:`~dragonfly_addon.core.model.AnimatedModel` s and back. The registry below is what the
+``dragonfly`` command, batch conversion and the Blender File menus consult; a program adds a format with
+:func:`register_format`. Inside Blender, formats Blender itself reads (glTF, FBX, BVH) go through Blender's own
+importers instead (``dragonfly_addon.io.files``); every other extension is read with the reader registered here.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..errors import DragonflyFormatError
+from ..model import AnimatedModel
+
+
+@dataclass(frozen=True)
+class FileFormat:
+    """One file format: ``read(path) -> AnimatedModel`` and ``write(model, path)`` (either may be None)."""
+
+    extension: str  #: lower case, with the dot: ".dfly"
+    label: str  #: for messages and menus: "Dragonfly (.dfly)"
+    read: Callable[[Path], AnimatedModel] | None = None
+    write: Callable[[AnimatedModel, Path], None] | None = None
+
+
+#: extension (lower case, with the dot) -> its :class:`FileFormat`
+FORMATS: dict[str, FileFormat] = {}
+
+
+def _normal_extension(extension: str) -> str:
+    extension = extension.lower()
+    return extension if extension.startswith(".") else "." + extension
+
+
+def register_format(extension: str, label: str, read: Callable | None = None, write: Callable | None = None
+                    ) -> FileFormat:
+    """Add (or replace) the reader and writer of files ending in ``extension``; returns the registered format."""
+    entry = FileFormat(_normal_extension(extension), label, read, write)
+    FORMATS[entry.extension] = entry
+    return entry
+
+
+def format_of(path: str | os.PathLike, need: str = "read") -> FileFormat:
+    """The registered format of ``path`` (by extension) that can ``need`` ("read" or "write"); refuses others,
+    naming the extensions that can."""
+    suffix = Path(path).suffix.lower()
+    entry = FORMATS.get(suffix)
+    if entry is None or getattr(entry, need) is None:
+        known = ", ".join(sorted(e for e, f in FORMATS.items() if getattr(f, need) is not None))
+        raise DragonflyFormatError(f"{os.fspath(path)}: cannot {need} {suffix or 'files without an extension'!r} "
+                                   f"files without Blender; known: {known}")
+    return entry
+
+
+def read_model(path: str | os.PathLike) -> AnimatedModel:
+    """Read any file the registry knows (by extension) into an AnimatedModel."""
+    return format_of(path, "read").read(Path(path))
+
+
+def write_model(model: AnimatedModel, path: str | os.PathLike) -> None:
+    """Write ``model`` to ``path`` in the format its extension names (atomically: the writers use a temporary
+    file and a rename)."""
+    format_of(path, "write").write(model, Path(path))
+
+
+def _read_dfly(path: Path) -> AnimatedModel:
+    from .dfly import load
+    return load(path)
+
+
+def _write_dfly(model: AnimatedModel, path: Path) -> None:
+    from .dfly import save
+    save(model, path)
+
+
+def _read_bvh(path: Path) -> AnimatedModel:
+    from .bvh import read_bvh
+    return read_bvh(path)
+
+
+def _read_x(path: Path) -> AnimatedModel:
+    from .directx_x import read_x
+    return read_x(path)
+
+
+def _write_x(model: AnimatedModel, path: Path) -> None:
+    from .directx_x import write_x
+    write_x(model, path)
+
+
+register_format(".dfly", "Dragonfly (.dfly)", _read_dfly, _write_dfly)
+register_format(".bvh", "BVH (.bvh)", _read_bvh)
+register_format(".x", "DirectX (.x)", _read_x, _write_x)
+
+__all__ = ["FORMATS", "FileFormat", "format_of", "read_model", "register_format", "write_model"]

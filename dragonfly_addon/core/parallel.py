@@ -1,0 +1,63 @@
+"""The shared pool of worker threads for large jobs (skinning blocks, crowd pose chunks): numpy releases the GIL
+in the calls these jobs make, so a few threads use a few cores."""
+
+from __future__ import annotations
+
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+_pool: ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
+
+
+def thread_count() -> int:
+    """Worker threads large jobs may use: the CPU count (at most 8), or 1 when ``DRAGONFLY_THREADS=1`` is set."""
+    if os.environ.get("DRAGONFLY_THREADS", "").strip() == "1":
+        return 1
+    return max(1, min(os.cpu_count() or 1, 8))
+
+
+def thread_pool() -> ThreadPoolExecutor:
+    """The shared pool of worker threads (created on first use)."""
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(max_workers=max(1, min(os.cpu_count() or 1, 8)),
+                                       thread_name_prefix="dragonfly-core")
+        return _pool
+
+
+def run_shared(run, items: list, workers: int) -> None:
+    """``run(share)`` for ``workers`` contiguous shares of ``items``: one on the calling thread, the rest on the pool.
+
+    One task per worker (not per item) keeps hand-offs between threads few, which matters on a busy machine.
+    """
+    workers = min(workers, len(items))
+    bounds = [len(items) * k // workers for k in range(workers + 1)]
+    shares = [items[bounds[k]:bounds[k + 1]] for k in range(workers)]
+    futures = [thread_pool().submit(run, share) for share in shares[1:]]
+    run(shares[0])
+    for future in futures:
+        future.result()
+
+
+def pull_chunks(run, starts) -> None:
+    """``run(c0)`` for every chunk start, on the calling thread and the pool's workers, each pulling the next chunk
+    when done: on a busy machine a worker that gets no CPU takes fewer chunks, instead of the call waiting for a
+    fixed share. Every chunk's arithmetic is the same whichever thread runs it."""
+    pending = iter(starts)
+    lock = threading.Lock()
+
+    def pull() -> None:
+        while True:
+            with lock:
+                c0 = next(pending, None)
+            if c0 is None:
+                return
+            run(c0)
+
+    futures = [thread_pool().submit(pull) for _ in range(min(thread_count(), len(starts)) - 1)]
+    pull()
+    for future in futures:
+        future.result()

@@ -1,1 +1,0 @@
-"""File format readers and writers that need no bpy (BVH, DirectX .x)."""

@@ -13,6 +13,9 @@ import numpy as np
 from .errors import DragonflyValidationError
 
 IDENTITY_QUAT = np.array([0.0, 0.0, 0.0, 1.0])
+#: relative size (against the matrix's scale) of the shear or non-uniform scale a decomposition to TRS may drop: above
+#: it the matrix is reported as sheared (one rule for every reader and the Blender bridge)
+SHEAR_TOLERANCE = 1e-6
 
 
 def check_shape(name: str, array: np.ndarray, tail: tuple[int, ...]) -> np.ndarray:

@@ -4,6 +4,7 @@ Like ozz's ``offline/``: nothing in the runtime jobs (the core's base) imports t
 """
 
 from .compression import CompressionReport, compress
+from .models import compress_model, reduce_model
 from .reduction import ReductionReport, reduce
 
-__all__ = ["CompressionReport", "ReductionReport", "compress", "reduce"]
+__all__ = ["CompressionReport", "ReductionReport", "compress", "compress_model", "reduce", "reduce_model"]

@@ -20,14 +20,14 @@ PACKAGE_SOURCES := $(shell find dragonfly_addon -name '*.py' -not -path '*/__pyc
 export PATH := $(CURDIR)/$(TOOLS)/bin:$(PATH)
 export DRAGONFLY_GLTF_VALIDATOR := $(CURDIR)/$(TOOLS)/bin/gltf_validator
 
-.PHONY: help venv core-venv tools test test-core test-blender demo extension bench lint clean
+.PHONY: help venv core-venv tools test test-core test-blender contracts demo extension bench lint clean
 
 help:
 	@echo "make demo       build the demo dragonfly, edit it, write out/demo/{dragonfly.blend,.dfly,.glb,preview.png}"
 	@echo "make test       every test: core tests in a venv without bpy, then all tests with bpy"
 	@echo "make extension  build and validate $(EXTENSION_ZIP) with Blender's own extension builder"
 	@echo "make bench      run every benchmarks/*.py"
-	@echo "make lint       ruff"
+	@echo "make lint       ruff and the layer contracts (import-linter, see pyproject.toml)"
 
 # --- environments --------------------------------------------------------------------------------------------
 # The full environment: pinned deps including bpy, plus this package in editable mode.
@@ -73,10 +73,17 @@ tools: $(TOOLS)/.stamp
 # --- the two commands ----------------------------------------------------------------------------------------
 PYTEST_ARGS ?=
 
-# Both phases always run (a core failure still shows what the Blender phase says); either failing fails `make test`.
+# Every phase always runs (a core failure still shows what the Blender phase says); any failing fails `make test`.
 test:
-	@status=0; $(MAKE) --no-print-directory test-core || status=1; \
+	@status=0; $(MAKE) --no-print-directory contracts || status=1; \
+	  $(MAKE) --no-print-directory test-core || status=1; \
 	  $(MAKE) --no-print-directory test-blender || status=1; exit $$status
+
+# The layer contracts: no upward import, no cycle between siblings, a core that knows nothing of Blender. Checked on
+# the source tree (not an installed copy), from the repository root.
+contracts: $(VENV)/.stamp
+	@echo "== layer contracts (import-linter) =="
+	$(VENV)/bin/lint-imports --no-cache
 
 test-core: $(CORE_VENV)/.stamp $(TOOLS)/.stamp
 	@echo "== core tests, no bpy in this Python (tests needing bpy skip here and run below) =="
@@ -104,6 +111,7 @@ bench: $(VENV)/.stamp
 
 lint: $(VENV)/.stamp
 	$(PY) -m ruff check .
+	$(VENV)/bin/lint-imports --no-cache
 
 clean:
 	rm -rf dist build out .pytest_cache .ruff_cache

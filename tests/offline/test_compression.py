@@ -26,7 +26,10 @@ from dragonfly_addon.core import (
     encoding,
     sample,
 )
-from dragonfly_addon.core.offline import compression as codec
+from dragonfly_addon.core import compressed as fmt  # the compressed-take format
+from dragonfly_addon.core.errors import DragonflyFormatError
+from dragonfly_addon.core.offline.compression import rice
+from dragonfly_addon.core.offline.compression import times as time_bases
 from dragonfly_addon.core.offline.reduction import key_times, take_bytes, virtual_vertex_error
 from dragonfly_addon.core.transforms import euler_to_quat
 
@@ -177,29 +180,29 @@ def test_rotation_that_turns_far_from_its_mean_keeps_four_components():
     take = Take("spin", [Track("root", rotation=Channel(times, euler_to_quat(angles, "XYZ")))])
     compressed, _ = compress(take, chain, 1e-3, 0.1)
     code = encoding(compressed).tracks[0].channels[0]
-    assert code.codec == codec.LATTICE and code.form == codec.PLAIN and code.components == 4
+    assert code.codec == fmt.LATTICE and code.form == fmt.PLAIN and code.components == 4
     assert model_error(take, compressed, chain, 0.1) <= 1e-3
     gentle = Take("nod", [Track("root", rotation=Channel(times, euler_to_quat(angles * 0.2, "XYZ")))])
     nod = encoding(compress(gentle, chain, 1e-3, 0.1)[0]).tracks[0].channels[0]
-    assert nod.form == codec.RELATIVE and nod.components == 3
+    assert nod.form == fmt.RELATIVE and nod.components == 3
 
 
 # --- time bases ---------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("times, kind", [
-    (np.arange(50) * (1 / 120), codec.UNIFORM),  # the BVH reader's frame times
-    (0.25 + np.arange(50) * 0.1, codec.UNIFORM),
-    (np.arange(50) / 30.0, codec.UNIFORM_RATE),  # Blender's: frame / fps
-    (np.arange(1, 51) / 24.0, codec.UNIFORM_RATE),
-    (np.arange(50) / 29.97, codec.UNIFORM_RATE),
-    (np.array([0, 1, 3, 4, 9, 10, 11, 30]) * 0.125, codec.GRID),
-    (np.array([0, 1, 3, 4, 9, 10, 11, 30]) / 24.0, codec.GRID_RATE),
-    (np.array([5, 6, 8, 9, 14]) / 60.0, codec.GRID_RATE),
-    (np.array([0.0, 0.013, 0.4, 0.41, 1.7]), codec.EXPLICIT),
-    (np.array([2.5]), codec.EXPLICIT),
+    (np.arange(50) * (1 / 120), fmt.UNIFORM),  # the BVH reader's frame times
+    (0.25 + np.arange(50) * 0.1, fmt.UNIFORM),
+    (np.arange(50) / 30.0, fmt.UNIFORM_RATE),  # Blender's: frame / fps
+    (np.arange(1, 51) / 24.0, fmt.UNIFORM_RATE),
+    (np.arange(50) / 29.97, fmt.UNIFORM_RATE),
+    (np.array([0, 1, 3, 4, 9, 10, 11, 30]) * 0.125, fmt.GRID),
+    (np.array([0, 1, 3, 4, 9, 10, 11, 30]) / 24.0, fmt.GRID_RATE),
+    (np.array([5, 6, 8, 9, 14]) / 60.0, fmt.GRID_RATE),
+    (np.array([0.0, 0.013, 0.4, 0.41, 1.7]), fmt.EXPLICIT),
+    (np.array([2.5]), fmt.EXPLICIT),
 ])
 def test_time_bases_reproduce_every_time_bit_for_bit(times, kind):
-    base = codec._time_base(times)
+    base = time_bases.time_base(times)
     assert base.kind == kind
     assert np.array_equal(base.materialise(), times)
 
@@ -215,7 +218,7 @@ def test_channels_sharing_key_times_share_one_time_base(skeleton):
 # --- bit packing ----------------------------------------------------------------------------------------------
 
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.tuples(st.integers(0, codec.MAX_WIDTH), st.integers(1, codec.BLOCK)), min_size=0, max_size=40),
+@given(st.lists(st.tuples(st.integers(0, fmt.MAX_WIDTH), st.integers(1, fmt.BLOCK)), min_size=0, max_size=40),
        st.integers(0, 2 ** 32))
 def test_pack_and_unpack_are_inverse(blocks, seed):
     rng = np.random.default_rng(seed)
@@ -223,10 +226,10 @@ def test_pack_and_unpack_are_inverse(blocks, seed):
     sizes = np.array([n for _, n in blocks], dtype=np.int64)
     per_value = np.repeat(widths.astype(np.int64), sizes)
     values = np.array([int(rng.integers(0, 2 ** w)) if w else 0 for w in per_value], dtype=np.uint64)
-    packed = codec._pack(values, widths, sizes)
+    packed = fmt.pack_bits(values, widths, sizes)
     assert len(packed) == -(-int(per_value.sum()) // 8)
-    assert np.array_equal(codec._unpack(packed, widths, sizes), values)
-    assert np.array_equal(codec.unpack_widths(codec.pack_widths(widths), len(widths)), widths)
+    assert np.array_equal(fmt.unpack_bits(packed, widths, sizes), values)
+    assert np.array_equal(fmt.unpack_widths(fmt.pack_widths(widths), len(widths)), widths)
 
 
 @settings(max_examples=150, deadline=None)
@@ -235,18 +238,18 @@ def test_rice_coding_round_trips_and_picks_the_cheapest_parameter(values, spiky)
     residuals = np.array(values, dtype=np.uint64)
     if spiky and len(residuals):
         residuals[::7] = 0
-    widths, bits = codec._rice_parameters(residuals)
-    sizes = codec._block_sizes(len(residuals))
-    low, unary = codec._rice_encode(residuals, widths.astype(np.uint8), sizes)
-    encoded = codec.EncodedTake([], [], widths.astype(np.uint8), low, unary)
-    assert np.array_equal(codec._rice_decode(encoded, sizes), residuals)
+    widths, bits = rice.rice_parameters(residuals)
+    _, sizes = fmt.block_layout(np.array([len(residuals)]))
+    low, unary = rice.rice_encode(residuals, widths.astype(np.uint8), sizes)
+    encoded = fmt.EncodedTake([], [], widths.astype(np.uint8), low, unary)
+    assert np.array_equal(fmt.rice_decode(encoded, sizes), residuals)
     # the chosen parameter is the cheapest of all, block by block; the count matches the streams' real size
-    padded = np.zeros(len(sizes) * codec.BLOCK, dtype=np.int64)
+    padded = np.zeros(len(sizes) * fmt.BLOCK, dtype=np.int64)
     padded[:len(residuals)] = residuals.astype(np.int64)
-    blocks = padded.reshape(len(sizes), codec.BLOCK)
+    blocks = padded.reshape(len(sizes), fmt.BLOCK)
     brute = [min(int((b >> k).sum()) + n * (1 + k) for k in range(32)) for b, n in zip(blocks, sizes)]
-    assert bits == sum(brute) + codec.WIDTH_BITS * len(sizes)
-    assert len(low) + len(unary) == pytest.approx((bits - codec.WIDTH_BITS * len(sizes)) / 8, abs=2)
+    assert bits == sum(brute) + fmt.WIDTH_BITS * len(sizes)
+    assert len(low) + len(unary) == pytest.approx((bits - fmt.WIDTH_BITS * len(sizes)) / 8, abs=2)
 
 
 @pytest.mark.parametrize("unary, count, words", [
@@ -257,14 +260,14 @@ def test_rice_coding_round_trips_and_picks_the_cheapest_parameter(values, spiky)
     (bytes(600) + bytes([1]), 1, "one of 4800 bits"),
 ])
 def test_bad_unary_streams_are_refused(unary, count, words, monkeypatch):
-    monkeypatch.setattr(codec, "MAX_QUOTIENT", 4096)
-    with pytest.raises(codec.DragonflyFormatError, match=words):
-        codec._quotients(np.frombuffer(unary, dtype=np.uint8), count)
+    monkeypatch.setattr(fmt, "MAX_QUOTIENT", 4096)
+    with pytest.raises(DragonflyFormatError, match=words):
+        fmt.quotients(np.frombuffer(unary, dtype=np.uint8), count)
 
 
 def test_block_widths_are_exact_at_powers_of_two():
     values = np.array([0, 1, 2, 3, 4, 2 ** 20 - 1, 2 ** 20, 2 ** 31 - 1], dtype=np.uint64)
-    widths = np.concatenate([codec._widths_of(np.array([v], dtype=np.uint64)) for v in values])
+    widths = np.concatenate([rice.widths_of(np.array([v], dtype=np.uint64)) for v in values])
     assert list(widths) == [0, 1, 2, 2, 3, 20, 21, 31]
 
 
@@ -275,9 +278,12 @@ def test_prediction_reconstructs_the_lattice_exactly(order):
     if order == 0:
         q = q - q.min()
     first = np.diff(q)
-    residuals = {0: q.astype(np.uint64), 1: codec._zigzag(first), 2: codec._zigzag(np.diff(first))}[order]
+    def zigzag(signed):  # 0, -1, 1, -2, 2, ... -> 0, 1, 2, 3, 4, ...
+        return np.where(signed >= 0, 2 * signed, -2 * signed - 1).astype(np.uint64)
+
+    residuals = {0: q.astype(np.uint64), 1: zigzag(first), 2: zigzag(np.diff(first))}[order]
     initial = np.array([q[0], first[0] if order == 2 else 0])
-    assert np.array_equal(codec._reconstruct(residuals, order, initial, len(q)), q)
+    assert np.array_equal(fmt.reconstruct(residuals, order, initial, len(q)), q)
 
 
 # --- the compressed take as a Take ---------------------------------------------------------------------------
@@ -334,8 +340,8 @@ def test_report_describes_the_encoding(skeleton):
     compressed, report = compress(take, skeleton, 1e-3, 0.1, effort="fast")
     encoded = encoding(compressed)
     codes = [c for t in encoded.tracks for c in t.channels]
-    assert report.quantized == sum(c.codec == codec.LATTICE for c in codes)
-    assert report.verbatim == sum(c.codec == codec.RAW for c in codes)
+    assert report.quantized == sum(c.codec == fmt.LATTICE for c in codes)
+    assert report.verbatim == sum(c.codec == fmt.RAW for c in codes)
     assert report.stream_bytes == len(encoded.stream) + len(encoded.unary)
     assert report.keys_after == compressed.key_count and report.keys_before == take.key_count
     assert report.as_dict()["ratio"] == pytest.approx(report.bytes_before / report.bytes_after)
@@ -423,8 +429,11 @@ def test_cubic_and_irregular_channels_are_resampled_when_that_is_smaller():
     assert report.bytes_after < kept.bytes_after / 3
     elbow = resampled.track("elbow").rotation
     assert elbow.interpolation == Interpolation.LINEAR
-    base = codec._time_base(elbow.times)
-    assert base.kind == codec.UNIFORM and base.step == pytest.approx(1.0 / report.sample_rate)
+    stored = encoding(resampled)
+    code = next(c for t in stored.tracks if t.bone == "elbow" for c in t.channels if c.kind == "rotation")
+    base = stored.time_bases[code.time_base]
+    assert np.array_equal(base.materialise(), elbow.times)
+    assert base.kind == fmt.UNIFORM and base.step == pytest.approx(1.0 / report.sample_rate)
     # the error is measured at the original's key times and between the grid's points, where a LINEAR resampling
     # of a curve is farthest off: both within the tolerance, here independently
     step = 1.0 / report.sample_rate

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..offline import compression as codec
+from .. import compressed as codec
 from ..animation import CHANNEL_WIDTH, CHANNELS, Channel, Interpolation, LoopMode, Take, Track
 from ..errors import DragonflyError, DragonflyFormatError
 from ..model import AnimatedModel, Geometry, Material
@@ -693,7 +693,7 @@ def _read_encoded(r: _SectionReader, name: str, bones: set) -> tuple[codec.Encod
         raise r.fail(f"{where}: {error}", r.last_offset) from None
     stream = np.array(r.array(f"{where} residual stream", _BYTE_CODES, ()), dtype=np.uint8)
     offsets["residuals"] = r.last_offset
-    _, sizes = codec._block_layout(codec.lattice_counts(tracks, bases))
+    _, sizes = codec.block_layout(codec.lattice_counts(tracks, bases))
     bits = int((widths.astype(np.int64) * sizes).sum())
     if len(stream) != -(-bits // 8):
         raise r.fail(f"{where}: residuals: {len(stream)} stream bytes stored, the block widths need "

@@ -1,0 +1,484 @@
+"""The compressed-take format and its decoder: what ``core.compress`` produces and ``.dfly`` version 2 stores.
+
+An :class:`EncodedTake` holds a take's keys as time bases, per-channel codes (verbatim float64, or a lattice whose
+integer indices are predicted and Rice coded in blocks) and two bit streams; :func:`decode` turns it back into an
+ordinary read-only :class:`~dragonfly_addon.core.animation.Take` that remembers it (:func:`encoding`).
+Decoding needs nothing from the encoder (``core.offline.compression``) or the file format (``core.formats.dfly``),
+which both build on this module; :func:`take_record_size` is the byte count a take's ``.dfly`` record takes.
+The design is in ``docs/compression.md``, the stored layout in ``docs/dfly-format.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .animation import CHANNEL_WIDTH, Channel, Interpolation, Take, Track
+from .errors import DragonflyFormatError
+from .transforms import quat_multiply
+
+#: keys per residual block, each block with its own Rice parameter (32: within 1 % of 64 on the CMU clips, 3 % better
+#: than 16)
+BLOCK = 32
+#: widest residual, in bits (an encoder stores a channel that would need more verbatim)
+MAX_WIDTH = 31
+#: bits per stored block parameter (0 .. MAX_WIDTH), packed like the residuals
+WIDTH_BITS = 5
+#: a decoded residual's unary part may not exceed this (a value above 2**63 cannot come from an encoder)
+MAX_QUOTIENT = 2 ** 32
+#: largest lattice index (an encoder stores a channel whose range needs more steps verbatim)
+MAX_LEVEL = 2 ** 31 - 1
+
+RAW = 0  #: codec: values (and tangents) verbatim, float64
+LATTICE = 1  #: codec: bit-packed lattice residuals
+
+PLAIN = 0  #: lattice form: every component on the lattice (translation, scale; rotation: x, y, z, w)
+RELATIVE = 1  #: lattice form: rotation x, y, z relative to ``reference``, w rebuilt
+
+UNIFORM = 0  #: time base: ``start + step * arange(count)``
+GRID = 1  #: time base: ``start + step * indices``
+EXPLICIT = 2  #: time base: ``times`` as stored
+UNIFORM_RATE = 3  #: time base: ``(start + arange(count)) / step``: frame numbers over a frame rate, as Blender's
+GRID_RATE = 4  #: time base: ``(start + indices) / step``
+GRID_KINDS = (UNIFORM, GRID, UNIFORM_RATE, GRID_RATE)  #: kinds stored as start and step (and indices)
+INDEXED_KINDS = (GRID, GRID_RATE)  #: kinds with a uint32 index per key
+
+
+@dataclass(eq=False)
+class TimeBase:
+    """Key times shared by channels: see ``UNIFORM``, ``GRID``, ``UNIFORM_RATE``, ``GRID_RATE``, ``EXPLICIT``."""
+
+    kind: int
+    count: int
+    start: float = 0.0
+    step: float = 0.0
+    indices: np.ndarray | None = None  #: (count,) uint32, strictly increasing (GRID, GRID_RATE)
+    times: np.ndarray | None = None  #: (count,) float64 (EXPLICIT)
+
+    def materialise(self) -> np.ndarray:
+        if self.kind == EXPLICIT:
+            return np.asarray(self.times, dtype=np.float64)
+        n = self.indices.astype(np.float64) if self.kind in INDEXED_KINDS else np.arange(self.count, dtype=np.float64)
+        if self.kind in (UNIFORM, GRID):
+            return self.start + self.step * n
+        return (self.start + n) / self.step
+
+
+@dataclass(eq=False)
+class ChannelCode:
+    """One channel of a compressed take: where its keys are and how they are coded."""
+
+    kind: str  #: "translation", "rotation" or "scale"
+    interpolation: Interpolation
+    time_base: int  #: index into :attr:`EncodedTake.time_bases`
+    codec: int  #: RAW or LATTICE
+    values: np.ndarray | None = None  #: RAW: (K, C) float64
+    in_tangents: np.ndarray | None = None  #: RAW CUBICSPLINE
+    out_tangents: np.ndarray | None = None
+    form: int = PLAIN  #: LATTICE: PLAIN or RELATIVE
+    reference: np.ndarray | None = None  #: LATTICE RELATIVE: (4,) unit quaternion
+    base: np.ndarray | None = None  #: LATTICE: (C',) per-component minimum
+    step: float = 0.0  #: LATTICE: lattice spacing, > 0
+    orders: np.ndarray | None = None  #: LATTICE: (C',) prediction order 0, 1 or 2
+    initial: np.ndarray | None = None  #: LATTICE: (C', 2) int64: first index; first difference (order 2)
+
+    @property
+    def components(self) -> int:
+        return 0 if self.base is None else len(self.base)
+
+
+@dataclass(eq=False)
+class EncodedTrack:
+    bone: str
+    channels: list[ChannelCode]  #: in ``CHANNELS`` order, at most one per kind
+
+
+@dataclass(eq=False)
+class EncodedTake:
+    """A take's compressed keys: time bases, channel codes, the blocks' Rice parameters and the two bit streams.
+
+    Lattice components appear in ``widths`` and ``stream`` in track, channel, component order; component ``c`` of
+    a channel with ``K`` keys and order ``n`` has ``ceil((K - n) / BLOCK)`` blocks. The low part of residual ``i``
+    occupies bits ``[offset_i, offset_i + k_i)`` of ``stream`` read as one little-endian integer (bit 0 is the
+    lowest bit of byte 0); its high part is the number of 0 bits before the ``i``-th 1 bit of ``unary`` (after the
+    previous one), in the same bit order. Both streams end with zero padding to a whole byte.
+    """
+
+    tracks: list[EncodedTrack]
+    time_bases: list[TimeBase]
+    widths: np.ndarray  #: (blocks,) uint8 Rice parameters k, each at most MAX_WIDTH (stored packed: :func:`pack_widths`)
+    stream: np.ndarray  #: (bytes,) uint8: every residual's low k bits, exactly ceil(total bits / 8) bytes
+    unary: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint8))  #: (bytes,) uint8: the high parts
+    tolerance: float = 0.0  #: what the encoder was asked for (take units); informative
+    distance: float = 0.0
+
+
+
+# ----------------------------------------------------------------------------------------------------- decoding
+
+
+def _fail(where: str, message: str) -> DragonflyFormatError:
+    return DragonflyFormatError(f"{where}: {message}")
+
+
+def block_layout(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For lattice components with ``counts`` residuals each: block count per component, keys per block."""
+    blocks = -(-counts // BLOCK)
+    owner = np.repeat(np.arange(len(counts)), blocks)
+    first = np.repeat(np.cumsum(blocks) - blocks, blocks)
+    within = np.arange(int(blocks.sum())) - first
+    return blocks, np.minimum(BLOCK, counts[owner] - BLOCK * within)
+
+
+#: residuals decoded per pass: bounds the decoder's temporaries to a few tens of MB whatever the take's size
+UNPACK_CHUNK = 1 << 20
+
+
+def unpack_bits(stream: np.ndarray, widths: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """Every residual (uint64): ``sizes[b]`` values of ``widths[b]`` bits per block, LSB first."""
+    per_value = np.repeat(widths.astype(np.uint8), sizes)
+    out = np.zeros(len(per_value), dtype=np.uint64)
+    if per_value.size == 0 or not per_value.any():
+        return out
+    padded = np.concatenate([stream, np.zeros(8, dtype=np.uint8)])
+    windows = np.lib.stride_tricks.sliding_window_view(padded, 8)  # row i: bytes i .. i + 7, no copy
+    start = 0
+    for begin in range(0, len(per_value), UNPACK_CHUNK):
+        part = per_value[begin:begin + UNPACK_CHUNK].astype(np.int64)
+        offsets = np.cumsum(part) - part + start
+        start = int(offsets[-1] + part[-1])
+        words = np.ascontiguousarray(windows[offsets >> 3]).view("<u8").reshape(-1)  # 8 bytes covering each value
+        masks = (np.uint64(1) << part.astype(np.uint64)) - np.uint64(1)
+        out[begin:begin + len(part)] = (words >> (offsets & 7).astype(np.uint64)) & masks
+    return out
+
+
+def pack_bits(values: np.ndarray, widths: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """The inverse of :func:`unpack_bits`: ``values`` (uint64, each below 2**width) as bytes."""
+    per_value = np.repeat(widths.astype(np.int64), sizes)
+    total = int(per_value.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.uint8)
+    starts = np.repeat(np.cumsum(per_value) - per_value, per_value)
+    shift = (np.arange(total, dtype=np.int64) - starts).astype(np.uint64)
+    bits = ((np.repeat(values.astype(np.uint64), per_value) >> shift) & np.uint64(1)).astype(np.uint8)
+    return np.packbits(bits, bitorder="little")
+
+
+def reconstruct(residuals: np.ndarray, order: int, initial: np.ndarray, count: int) -> np.ndarray:
+    """Lattice indices (count,) int64 from one component's residuals (uint64) and initial values."""
+    if order == 0:
+        return residuals.astype(np.int64)
+    signed = (residuals >> np.uint64(1)).astype(np.int64) ^ -(residuals & np.uint64(1)).astype(np.int64)
+    with np.errstate(over="ignore"):
+        if order == 1:
+            steps = signed
+        else:
+            steps = np.concatenate([[initial[1]], initial[1] + np.cumsum(signed)]) if count > 1 else signed[:0]
+        return np.concatenate([[initial[0]], initial[0] + np.cumsum(steps)])[:count]
+
+
+def dequantize(code: ChannelCode, q: np.ndarray) -> np.ndarray:
+    """Values (K, width) of a lattice channel from its indices (K, C')."""
+    values = code.base + q.astype(np.float64) * code.step
+    if code.form != RELATIVE:
+        return values
+    w = np.sqrt(np.maximum(0.0, 1.0 - np.einsum("ki,ki->k", values, values)))[:, None]
+    relative = np.concatenate([values, w], axis=1)
+    return quat_multiply(np.broadcast_to(code.reference, relative.shape), relative)
+
+
+def build_track(bone: str, channels: dict[str, tuple]) -> Track:
+    """A track of read-only arrays from ``{kind: (times, values, interpolation, in_tangents, out_tangents)}``.
+
+    (Rotation keys that are unit already keep their exact numbers, by Channel's own rule, so a verbatim channel is
+    stored losslessly.)
+    """
+    track = Track(bone, **{kind: Channel(*args) for kind, args in channels.items()})
+    for _, channel in track.channels():
+        for array in (channel.times, channel.values, channel.in_tangents, channel.out_tangents):
+            if array is not None:
+                array.flags.writeable = False
+    return track
+
+
+def lattice_counts(tracks: list[EncodedTrack], time_bases: list[TimeBase]) -> np.ndarray:
+    """Residuals per lattice component (track, channel, component order); codes must reference valid time bases."""
+    counts = []
+    for track in tracks:
+        for code in track.channels:
+            if code.codec == LATTICE and 0 <= code.time_base < len(time_bases):
+                keys = time_bases[code.time_base].count
+                counts.extend(max(0, keys - int(o)) for o in code.orders)
+    return np.asarray(counts, dtype=np.int64)
+
+
+def block_count(tracks: list[EncodedTrack], time_bases: list[TimeBase]) -> int:
+    """Residual blocks the codes call for (no allocation for the keys themselves)."""
+    return int((-(-lattice_counts(tracks, time_bases) // BLOCK)).sum())
+
+
+def pack_widths(widths: np.ndarray) -> np.ndarray:
+    """Block widths as ``WIDTH_BITS``-bit fields, the form stored in a file."""
+    return pack_bits(widths.astype(np.uint64), np.array([WIDTH_BITS], np.uint8), np.array([len(widths)], np.int64))
+
+
+def unpack_widths(packed: np.ndarray, blocks: int) -> np.ndarray:
+    """The inverse of :func:`pack_widths`; ``packed`` must hold exactly ``ceil(WIDTH_BITS * blocks / 8)`` bytes."""
+    if len(packed) != -(-WIDTH_BITS * blocks // 8):
+        raise _fail("residuals", f"{len(packed)} bytes of block widths stored, {blocks} blocks need "
+                                 f"{-(-WIDTH_BITS * blocks // 8)}")
+    return unpack_bits(packed, np.array([WIDTH_BITS], np.uint8), np.array([blocks], np.int64)).astype(np.uint8)
+
+
+def check_structure(encoded: EncodedTake) -> None:
+    """Raise :class:`DragonflyFormatError` naming the channel when the codes do not fit together.
+
+    Checked before anything is allocated for the keys: every time base is used, counts fit the block parameters
+    and low-bit stream actually present, orders, parameters and steps are in range. (The unary parts, checked by
+    the decoder, hold at least one bit per residual: a count field cannot make it allocate for more.)
+    """
+    used = np.zeros(len(encoded.time_bases), dtype=bool)
+    counts = []
+    for track in encoded.tracks:
+        for code in track.channels:
+            where = f"bone {track.bone!r} {code.kind}"
+            if not 0 <= code.time_base < len(encoded.time_bases):
+                raise _fail(where, f"time base {code.time_base} out of range (take has {len(encoded.time_bases)})")
+            used[code.time_base] = True
+            keys = encoded.time_bases[code.time_base].count
+            if code.codec == RAW:
+                if code.values is None or len(code.values) != keys:
+                    raise _fail(where, f"{0 if code.values is None else len(code.values)} values for {keys} key times")
+                continue
+            if code.codec != LATTICE:
+                raise _fail(where, f"unknown codec {code.codec}")
+            expected = 3 if code.form == RELATIVE else CHANNEL_WIDTH[code.kind]
+            if code.form not in (PLAIN, RELATIVE) or (code.form == RELATIVE and code.kind != "rotation"):
+                raise _fail(where, f"lattice form {code.form} is not valid for {code.kind}")
+            if code.components != expected:
+                raise _fail(where, f"{code.components} lattice components, expected {expected}")
+            if not (math.isfinite(code.step) and code.step > 0):
+                raise _fail(where, f"lattice step {code.step} must be finite and positive")
+            if keys < 2:
+                raise _fail(where, f"a lattice channel needs at least 2 keys, its time base has {keys}")
+            for c, order in enumerate(code.orders):
+                if order > 2:
+                    raise _fail(where, f"component {c}: prediction order {int(order)} (0, 1 or 2 allowed)")
+                counts.append(keys - int(order))
+    for t, base in enumerate(encoded.time_bases):
+        if not used[t]:
+            raise _fail(f"time base {t}", "is not used by any channel")
+    blocks = -(-np.asarray(counts, dtype=np.int64) // BLOCK)
+    if int(blocks.sum()) != len(encoded.widths):
+        raise _fail("residuals", f"{len(encoded.widths)} block widths stored, the channels need {int(blocks.sum())}")
+    wide = np.flatnonzero(encoded.widths > MAX_WIDTH)
+    if len(wide):
+        raise _fail("residuals", f"block {int(wide[0])} is {int(encoded.widths[wide[0]])} bits wide "
+                                 f"(at most {MAX_WIDTH})")
+    _, sizes = block_layout(np.asarray(counts, dtype=np.int64))
+    bits = int((encoded.widths.astype(np.int64) * sizes).sum())
+    if len(encoded.stream) != -(-bits // 8):
+        raise _fail("residuals", f"{len(encoded.stream)} stream bytes stored, the block widths need {-(-bits // 8)}")
+
+
+def quotients(unary: np.ndarray, count: int) -> np.ndarray:
+    """The ``count`` unary numbers (uint64) in ``unary``: each is its run of 0 bits, ended by a 1 bit.
+
+    After the last 1 bit only zero padding to the end of its byte may follow.
+    """
+    if count == 0:
+        if len(unary):
+            raise _fail("unary parts", f"{len(unary)} bytes stored where no residual is coded")
+        return np.zeros(0, dtype=np.uint64)
+    ones = np.flatnonzero(np.unpackbits(unary, bitorder="little"))
+    if len(ones) < count:
+        raise _fail("unary parts", f"they end after {len(ones)} of {count} residuals")
+    if len(ones) > count or len(unary) != ones[count - 1] // 8 + 1:
+        raise _fail("unary parts", f"{len(unary)} bytes stored, {count} residuals need {ones[count - 1] // 8 + 1}")
+    quotients = np.diff(ones, prepend=-1) - 1
+    if quotients.max(initial=0) >= MAX_QUOTIENT:
+        raise _fail("unary parts", f"one of {int(quotients.max())} bits (at most {MAX_QUOTIENT - 1})")
+    return quotients.astype(np.uint64)
+
+
+def rice_decode(encoded: EncodedTake, sizes: np.ndarray) -> np.ndarray:
+    """Every residual: its unary high part shifted over its block's ``k`` low bits."""
+    low = unpack_bits(encoded.stream, encoded.widths, sizes)
+    high = quotients(encoded.unary, len(low))
+    shift = np.repeat(encoded.widths.astype(np.uint64), sizes)
+    return (high << shift) | low
+
+
+def decode_tracks(encoded: EncodedTake) -> list[Track]:
+    """The tracks (read-only arrays) an encoding stands for; raises :class:`DragonflyFormatError` naming the channel."""
+    check_structure(encoded)
+    lattice = [(track, code, encoded.time_bases[code.time_base].count) for track in encoded.tracks
+               for code in track.channels if code.codec == LATTICE]
+    counts = lattice_counts(encoded.tracks, encoded.time_bases)
+    _, sizes = block_layout(counts)
+    residuals = rice_decode(encoded, sizes)
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    component = 0
+    decoded: dict[int, np.ndarray] = {}
+    for track, code, keys in lattice:
+        where = f"bone {track.bone!r} {code.kind}"
+        q = np.empty((keys, code.components), dtype=np.int64)
+        for c in range(code.components):
+            part = residuals[bounds[component]:bounds[component + 1]]
+            q[:, c] = reconstruct(part, int(code.orders[c]), code.initial[c], keys)
+            component += 1
+        bad = np.flatnonzero(((q < 0) | (q > MAX_LEVEL)).any(axis=1))
+        if len(bad):
+            raise _fail(where, f"key #{int(bad[0])}: lattice index out of range [0, {MAX_LEVEL}]")
+        values = dequantize(code, q)
+        if not np.isfinite(values).all():
+            raise _fail(where, "lattice values overflow")
+        decoded[id(code)] = values
+    times = {}
+    tracks = []
+    for track in encoded.tracks:
+        channels = {}
+        for code in track.channels:
+            if code.time_base not in times:
+                t = encoded.time_bases[code.time_base].materialise()
+                if not np.isfinite(t).all() or (len(t) > 1 and not (np.diff(t) > 0).all()):
+                    raise _fail(f"time base {code.time_base}", "key times are not finite and strictly increasing")
+                times[code.time_base] = t
+            values = code.values if code.codec == RAW else decoded[id(code)]
+            channels[code.kind] = (times[code.time_base], values, code.interpolation, code.in_tangents,
+                                   code.out_tangents)
+        try:
+            tracks.append(build_track(track.bone, channels))
+        except ValueError as error:
+            raise _fail(f"bone {track.bone!r}", str(error)) from None
+    return tracks
+
+
+def decode(encoded: EncodedTake, name: str, start: float = 0.0, duration: float | None = None, loop=0,
+           metadata: dict | None = None) -> Take:
+    """The :class:`Take` an encoding stands for, remembering the encoding (see :func:`encoding`)."""
+    tracks = decode_tracks(encoded)
+    take = Take(name, tracks, start=start, duration=duration, loop=loop, metadata=dict(metadata or {}))
+    attach(take, encoded)
+    return take
+
+
+def attach(take: Take, encoded: EncodedTake) -> None:
+    take._encoding = (encoded, tuple(take.tracks), tuple(tuple(c for _, c in t.channels()) for t in take.tracks))
+
+
+def encoding(take: Take) -> EncodedTake | None:
+    """The encoding a compressed take was decoded from, or None (an ordinary take, or one whose tracks changed)."""
+    attached = getattr(take, "_encoding", None)
+    if attached is None:
+        return None
+    encoded, tracks, channels = attached
+    if len(tracks) != len(take.tracks) or any(a is not b for a, b in zip(tracks, take.tracks)):
+        return None
+    for track, kept in zip(take.tracks, channels):
+        now = tuple(c for _, c in track.channels())
+        if len(now) != len(kept) or any(a is not b for a, b in zip(now, kept)):
+            return None
+        if any(c.values.flags.writeable or c.times.flags.writeable for c in now):
+            return None
+    return encoded
+
+
+
+
+# ------------------------------------------------------------------------------------------- the stored record
+
+#: array data in a ``.dfly`` file starts on a multiple of this many bytes (``formats.dfly.ALIGN`` is this)
+RECORD_ALIGN = 16
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (tuple, set, frozenset)):
+        return list(value)
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
+def metadata_json(take: Take) -> str:
+    """``take.metadata`` as the JSON text a take record stores; raises :class:`DragonflyFormatError` if it has none."""
+    try:
+        return json.dumps(take.metadata, default=_json_default, ensure_ascii=False)
+    except (TypeError, ValueError) as error:
+        raise DragonflyFormatError(f"take {take.name!r}: metadata cannot be stored as JSON: {error}") from None
+
+
+def _string_size(text: str) -> int:
+    return 4 + len(text.encode("utf-8"))  # u32 byte count, UTF-8
+
+
+def _array_end(pos: int, array, itemsize: int, shape: tuple | None = None) -> int:
+    """Where the record of ``array`` (or of one of ``shape``) starting at byte ``pos`` ends: header, ndim u64
+    dimensions, zero padding to the alignment, data; an absent array (None) is its header alone."""
+    if array is None and shape is None:
+        return pos + 4
+    shape = shape or np.shape(array) or (1,)  # the writer stores at least one dimension
+    pos += 4 + 8 * len(shape)
+    pos += -pos % RECORD_ALIGN
+    return pos + itemsize * math.prod(shape)
+
+
+def _keys_record_end(pos: int, take: Take) -> int:
+    pos += 4  # track count
+    for track in take.tracks:
+        pos += _string_size(track.bone) + 1  # bone, channel mask
+        for _, channel in track.channels():
+            pos = _array_end(pos + 1, channel.times, 8)  # after the interpolation byte
+            pos = _array_end(pos, channel.values, 8)
+            if channel.interpolation == Interpolation.CUBICSPLINE:
+                pos = _array_end(_array_end(pos, channel.in_tangents, 8), channel.out_tangents, 8)
+    return pos
+
+
+def _encoded_record_end(pos: int, encoded: EncodedTake) -> int:
+    pos += 8 + 8 + 4  # tolerance, distance, time base count
+    for base in encoded.time_bases:
+        pos += 1 + 4 + (16 if base.kind in GRID_KINDS else 0)  # kind, count; start and step
+        if base.kind in INDEXED_KINDS:
+            pos = _array_end(pos, base.indices, 4)
+        elif base.kind == EXPLICIT:
+            pos = _array_end(pos, base.times, 8)
+    pos += 4  # track count
+    for track in encoded.tracks:
+        pos += _string_size(track.bone) + 1
+        for code in track.channels:
+            pos += 1 + 1 + 4  # interpolation, codec, time base
+            if code.codec == RAW:
+                pos = _array_end(pos, code.values, 8)
+                if code.interpolation == Interpolation.CUBICSPLINE:
+                    pos = _array_end(_array_end(pos, code.in_tangents, 8), code.out_tangents, 8)
+                continue
+            pos += 1 + 8 + 8 * code.components + (32 if code.form == RELATIVE else 0)  # form, step, base, reference
+            pos += (1 + 8 + 8) * len(code.orders)  # per component: order, initial index and difference
+    pos = _array_end(pos, None, 1, (-(-WIDTH_BITS * len(encoded.widths) // 8),))  # packed widths
+    return _array_end(_array_end(pos, encoded.stream, 1), encoded.unary, 1)
+
+
+def take_record_size(take: Take) -> int:
+    """Bytes ``take`` occupies in a ``.dfly`` TAKE section (format version 2, laid out from an aligned offset):
+    its compressed record when it has an encoding (:func:`encoding`), its keys otherwise.
+
+    ``formats.dfly`` writes exactly this many bytes; the encoder measures its results with it.
+    """
+    pos = _string_size(take.name) + 8 + 8 + 1 + _string_size(metadata_json(take)) + 1  # times, loop; encoding
+    encoded = encoding(take)
+    return _keys_record_end(pos, take) if encoded is None else _encoded_record_end(pos, encoded)
+
+
+__all__ = ["BLOCK", "EXPLICIT", "GRID", "GRID_KINDS", "GRID_RATE", "INDEXED_KINDS", "LATTICE", "MAX_LEVEL",
+           "MAX_QUOTIENT", "MAX_WIDTH", "PLAIN", "RAW", "RECORD_ALIGN", "RELATIVE", "UNIFORM", "UNIFORM_RATE",
+           "WIDTH_BITS", "ChannelCode", "EncodedTake", "EncodedTrack", "TimeBase", "attach", "block_count",
+           "block_layout", "build_track", "check_structure", "decode", "decode_tracks", "dequantize", "encoding",
+           "lattice_counts", "metadata_json", "pack_bits", "pack_widths", "quotients", "reconstruct", "rice_decode",
+           "take_record_size", "unpack_bits", "unpack_widths"]

@@ -1,0 +1,85 @@
+"""Compression stage: one channel on a lattice of a given step (quantised, predicted, Rice coded), or verbatim."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ...animation import Channel, Interpolation
+from ...compressed import LATTICE, MAX_LEVEL, MAX_WIDTH, PLAIN, RAW, RELATIVE, ChannelCode, dequantize
+from ...transforms import quat_conjugate, quat_multiply
+from ..reduction import _Entry
+from .rice import best_order
+
+#: a rotation channel relative to its reference keeps ``w >= ROTATION_MIN_W`` to be stored as x, y, z only
+ROTATION_MIN_W = 0.3
+
+
+@dataclass(eq=False)
+class Lattice:
+    """One channel at one step: its code, residual blocks, the channel it plays back and its size in bits."""
+
+    code: ChannelCode
+    residuals: list[np.ndarray] = field(default_factory=list)  #: per component, uint64
+    widths: list[np.ndarray] = field(default_factory=list)  #: per component, block Rice parameters
+    values: np.ndarray | None = None  #: decoded (K, width), before Channel validation
+    bits: int = 0
+    scale: float = 0.0  #: the step as a multiple of the channel's unit step (0: stored verbatim)
+
+
+
+def reference_rotation(values: np.ndarray) -> np.ndarray:
+    aligned = np.where((values @ values[0] < 0)[:, None], -values, values)
+    mean = aligned.mean(axis=0)
+    norm = np.linalg.norm(mean)
+    return mean / norm if norm > 1e-6 else values[0].copy()
+
+
+def continuous_signs(values: np.ndarray) -> np.ndarray:
+    flips = np.einsum("ki,ki->k", values[1:], values[:-1]) < 0
+    sign = np.concatenate([[1.0], np.where(np.cumsum(flips) % 2 == 1, -1.0, 1.0)])
+    return values * sign[:, None]
+
+
+def quantise(entry: _Entry, time_base: int, step: float) -> Lattice | None:
+    """``entry``'s channel on a lattice of spacing ``step`` (value units), or None when no lattice fits."""
+    values = entry.values
+    form, reference = PLAIN, None
+    if entry.kind == "rotation":
+        reference = reference_rotation(values)
+        relative = quat_multiply(np.broadcast_to(quat_conjugate(reference), values.shape), values)
+        relative = np.where(relative[:, 3:4] < 0, -relative, relative)
+        if relative[:, 3].min() >= ROTATION_MIN_W:
+            form, values = RELATIVE, relative[:, :3]
+        else:
+            reference, values = None, continuous_signs(values)
+    base = values.min(axis=0)
+    scaled = (values - base) / step
+    if not np.isfinite(scaled).all() or scaled.max() > MAX_LEVEL:
+        return None
+    q = np.rint(scaled).astype(np.int64)
+    orders, initial = np.zeros(q.shape[1], np.uint8), np.zeros((q.shape[1], 2), np.int64)
+    out = Lattice(ChannelCode(entry.kind, entry.mode, time_base, LATTICE, form=form, reference=reference,
+                               base=base, step=float(step), orders=orders, initial=initial))
+    for c in range(q.shape[1]):
+        bits, order, init, residuals, widths = best_order(q[:, c])
+        if residuals.size and residuals.max() >> np.uint64(MAX_WIDTH):
+            return None
+        orders[c], initial[c] = order, init
+        out.residuals.append(residuals)
+        out.widths.append(widths)
+        out.bits += bits + 136
+    out.values = dequantize(out.code, q)
+    if (q == q[0]).all():  # one key plays the same everywhere
+        out.code = ChannelCode(entry.kind, entry.mode, -1, RAW, values=out.values[:1].copy())
+        out.residuals, out.widths, out.bits = [], [], 64 * out.values.shape[1] + 64
+    return out
+
+
+def verbatim(entry: _Entry, source: Channel, time_base: int) -> Lattice:
+    code = ChannelCode(entry.kind, source.interpolation, time_base, RAW, values=np.array(source.values),
+                       in_tangents=None if source.in_tangents is None else np.array(source.in_tangents),
+                       out_tangents=None if source.out_tangents is None else np.array(source.out_tangents))
+    arrays = 3 if source.interpolation == Interpolation.CUBICSPLINE else 1
+    return Lattice(code, values=code.values, bits=64 * arrays * code.values.size)

@@ -23,6 +23,7 @@ from dragonfly_addon.core import (
     Track,
     dfly,
 )
+from dragonfly_addon.core.formats.dfly.sections import _SectionReader as SectionReader
 from dragonfly_addon.core.transforms import quat_normalize
 
 ASSETS = Path(__file__).resolve().parents[2] / ".." / "shared" / "assets"
@@ -286,7 +287,7 @@ def test_header_and_alignment():
         tags.append(tag)
         assert offset % dfly.ALIGN == 0
         if tag in (b"VERT", b"BONE"):  # every array's data starts 16-aligned
-            reader = dfly._SectionReader(memoryview(data), tag.decode(), offset, offset + length)
+            reader = SectionReader(memoryview(data), tag.decode(), offset, offset + length)
             if tag == b"BONE":
                 for _ in range(count):
                     reader.string("name")
@@ -315,7 +316,7 @@ def test_save_replaces_atomically_and_leaves_no_temporary(tmp_path, monkeypatch)
         stream.write(b"half a file")
         raise OSError("disk full")
 
-    monkeypatch.setattr(dfly, "_write", crash)
+    monkeypatch.setattr(dfly.writer, "_write", crash)
     with pytest.raises(OSError, match="disk full"):
         core.save(build_model(seed=2), path)
     assert path.read_bytes() == original

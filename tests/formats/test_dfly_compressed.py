@@ -32,7 +32,8 @@ from dragonfly_addon.core import (
     Track,
     dfly,
 )
-from dragonfly_addon.core.offline import compression as codec
+from dragonfly_addon.core import compressed as codec  # the compressed-take format
+from dragonfly_addon.core.formats.dfly import writer as dfly_writer
 
 BVH = Path(__file__).resolve().parents[2] / ".." / "shared" / "assets" / "bvh"
 HEADER, ENTRY = 32, 32
@@ -100,7 +101,7 @@ def compressed_model(tolerance: float = 0.0005) -> tuple[AnimatedModel, Take]:
 def with_encoding(take: Take, encoded: codec.EncodedTake) -> Take:
     """A take that the writer stores with ``encoded`` (which may be damaged: the writer does not re-check it)."""
     out = dataclasses.replace(take)
-    codec._attach(out, encoded)
+    codec.attach(out, encoded)
     assert codec.encoding(out) is encoded
     return out
 
@@ -429,6 +430,47 @@ def test_bit_layout_of_the_stream(record, model_and_take):
     if code.form == codec.PLAIN:
         channel = getattr(next(t for t in model_and_take[1].tracks if t.bone == track.bone), code.kind)
         assert channel.values[:, 0].tobytes() == expected.tobytes()
+
+
+def _written_record_size(take: Take) -> int:
+    """The bytes the .dfly writer itself lays down for ``take`` in a version-2 TAKE section (from an aligned offset)."""
+    section = dfly_writer._SectionWriter(0)
+    dfly_writer._write_take(section, take, dfly.VERSION)
+    return section.size
+
+
+def _sized_takes(take: Take) -> list[Take]:
+    """Takes whose records differ in every way the size depends on: encoded or keys, verbatim CUBICSPLINE codes,
+    names and metadata of every length modulo the alignment (so every padding occurs), multi-byte UTF-8."""
+    skeleton = build_skeleton()
+    lossless, _ = core.compress(build_take("lossless", seed=3), skeleton, 0.0, resample=None)
+    coarse, _ = core.compress(build_take("coarse", seed=4, keys=70), skeleton, 0.01)
+    takes = [take, lossless, coarse, build_take("idle", seed=2, keys=12), Take("empty", []),
+             Take("π ünïcode", build_take().tracks, metadata={"note": "ß" * 5, "array": np.arange(3), "n": np.int64(7),
+                                                           "tuple": (1, 2)})]
+    for pad in range(dfly.ALIGN):
+        renamed = dataclasses.replace(take, name="n" * (pad + 1))
+        codec.attach(renamed, codec.encoding(take))  # the same record under a name of each length
+        takes += [renamed, Take("k" * (pad + 1), take.tracks[:2], metadata={"x": "y" * pad})]
+    assert sum(codec.encoding(t) is not None for t in takes) >= dfly.ALIGN + 3
+    return takes
+
+
+def test_take_record_size_is_what_the_writer_writes(model_and_take):
+    assert dfly.take_record_size is codec.take_record_size  # the base computes it; the format re-exports it
+    for take in _sized_takes(model_and_take[1]):
+        assert codec.take_record_size(take) == _written_record_size(take), take.name
+        if codec.encoding(take) is not None:  # and in a whole file: a TAKE section of that one record
+            start, end = take_section(dfly.dumps(AnimatedModel(build_skeleton(), None, [], [take], "one")))
+            assert end - start == codec.take_record_size(take), take.name
+
+
+def test_take_record_size_refuses_metadata_json_cannot_hold():
+    take = Take("odd", [], metadata={"what": object()})
+    with pytest.raises(DragonflyFormatError, match="take 'odd': metadata cannot be stored as JSON"):
+        codec.take_record_size(take)
+    with pytest.raises(DragonflyFormatError, match="take 'odd': metadata cannot be stored as JSON"):
+        dfly.dumps(AnimatedModel(build_skeleton(), None, [], [take], "m"))
 
 
 def test_a_model_without_compressed_takes_is_version_1(model):

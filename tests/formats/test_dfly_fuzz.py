@@ -45,7 +45,7 @@ def test_seed_files_are_valid(fuzz, seeds):
 
 def test_seeds_include_compressed_takes(fuzz, seeds):
     """Version-2 seeds with a compressed take that uses every time base kind, so that record is fuzzed too."""
-    from dragonfly_addon.core.offline import compression
+    from dragonfly_addon.core import compressed as compression  # the compressed-take format
 
     versions = [struct.unpack_from("<I", data, 8)[0] for data in seeds]
     assert versions.count(1) >= 6 and versions.count(2) >= 1, versions

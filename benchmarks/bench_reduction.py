@@ -36,8 +36,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dragonfly_addon.core import AnimatedModel, Channel, Take, Track, compress, dfly, encoding, load, reduce, save
-from dragonfly_addon.core.offline.reduction import DEFAULT_DISTANCE_FRACTION, key_times, virtual_vertex_error
 from dragonfly_addon.core.formats.bvh import read_bvh
+from dragonfly_addon.core.offline.reduction import DEFAULT_DISTANCE_FRACTION, key_times, virtual_vertex_error
 
 ASSETS = Path(__file__).resolve().parents[1] / ".." / "shared" / "assets" / "bvh"
 TARGET_RATIO = 10.0

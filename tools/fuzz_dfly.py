@@ -10,7 +10,7 @@ compressed take record is fuzzed too. The random engine mutates valid files five
 splice pieces of other files, insert/delete bytes), half of the time recomputing the CRC-32s ("resealing") so the
 structural checks are reached rather than the checksums. It fails (exit 1) on any other exception, on a load that
 takes over a second, and on errors only the reader's safety net caught (``error.unexpected``). It prints how many
-inputs it tried. ``tests/test_dfly_fuzz.py`` runs a few thousand of the same mutations in ``make test``.
+inputs it tried. ``tests/formats/test_dfly_fuzz.py`` runs a few thousand of the same mutations in ``make test``.
 """
 
 from __future__ import annotations

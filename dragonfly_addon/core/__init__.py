@@ -19,7 +19,8 @@ from .pose import bind_pose, final_poses, local_matrices, pose_palette, rest_to_
 from .sampling import LocalPose, compile_take, sample
 from .skeleton import Skeleton, reorder_parent_first
 from .skinning import skin
-from .offline.compression import CompressionReport, compress, encoding
+from .compressed import encoding
+from .offline.compression import CompressionReport, compress
 from .offline.reduction import ReductionReport, reduce
 from .formats import dfly
 from .formats import FORMATS, read_model, register_format, write_model

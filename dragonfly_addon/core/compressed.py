@@ -109,7 +109,8 @@ class EncodedTake:
 
     tracks: list[EncodedTrack]
     time_bases: list[TimeBase]
-    widths: np.ndarray  #: (blocks,) uint8 Rice parameters k, each at most MAX_WIDTH (stored packed: :func:`pack_widths`)
+    #: (blocks,) uint8 Rice parameters k, each at most MAX_WIDTH (stored packed: :func:`pack_widths`)
+    widths: np.ndarray
     stream: np.ndarray  #: (bytes,) uint8: every residual's low k bits, exactly ceil(total bits / 8) bytes
     unary: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint8))  #: (bytes,) uint8: the high parts
     tolerance: float = 0.0  #: what the encoder was asked for (take units); informative

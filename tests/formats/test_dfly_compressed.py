@@ -446,8 +446,8 @@ def _sized_takes(take: Take) -> list[Take]:
     lossless, _ = core.compress(build_take("lossless", seed=3), skeleton, 0.0, resample=None)
     coarse, _ = core.compress(build_take("coarse", seed=4, keys=70), skeleton, 0.01)
     takes = [take, lossless, coarse, build_take("idle", seed=2, keys=12), Take("empty", []),
-             Take("π ünïcode", build_take().tracks, metadata={"note": "ß" * 5, "array": np.arange(3), "n": np.int64(7),
-                                                           "tuple": (1, 2)})]
+             Take("π ünïcode", build_take().tracks,
+                  metadata={"note": "ß" * 5, "array": np.arange(3), "n": np.int64(7), "tuple": (1, 2)})]
     for pad in range(dfly.ALIGN):
         renamed = dataclasses.replace(take, name="n" * (pad + 1))
         codec.attach(renamed, codec.encoding(take))  # the same record under a name of each length

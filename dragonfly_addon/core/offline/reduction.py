@@ -1,69 +1,9 @@
 """Key-frame reduction: drop the keys interpolation reproduces, with the error bounded in model space.
 
-The error that matters is where it shows: at *virtual vertices*, three points at ``distance`` along the x, y and
-z axes of every bone, in model space (ACL's error metric; ozz-animation's optimizer uses the same idea with a
-per-joint "hierarchical" length). A shoulder error therefore counts at the fingertip.
-
-Algorithm (per channel like ozz's optimizer, with budgets that provably keep the summed model-space error within
-the tolerance, instead of checking each channel against the whole tolerance):
-
-1. **Sensitivity.** From the skeleton and the take's keys, bound how far any virtual vertex can move when one
-   channel is off by a unit: a rotation error of angle theta at bone ``j`` moves a vertex ``v`` of ``j``'s subtree
-   by ``2 sin(theta/2) |v - p_j|`` and ``|v - p_j| <= reach[j]`` (the longest offset chain below ``j`` plus
-   ``distance``, times the largest scales met on the way); a translation error moves the subtree by
-   ``|dt| * world_scale[parent]``; a scale error by ``max|ds| * reach[j] / max_scale[j]``.
-2. **Budget.** Replacing the original channels by reduced ones one bone at a time (a telescoping sum), the error
-   at a vertex is at most the sum of the per-channel displacements along its chain. Each *active* channel gets
-   ``tolerance / n``, where ``n`` is the largest number of active channels on any chain through its bone (see
-   ``BUDGET_EXPONENT``), so every vertex's sum stays within ``tolerance``. A channel is active unless it is
-   within ``REST_SHARE * tolerance`` (as displacement) of the rest pose; inactive channels are dropped and that
-   tiny error is reserved out of the tolerance.
-3. **Decimation.** LINEAR channels: Ramer-Douglas-Peucker with the sampler's interpolation (lerp; shortest-path
-   slerp for rotations), vectorised over every open segment of every channel of a kind at once: each pass keeps
-   the worst key of every segment whose worst key exceeds ``(1 - FOLD_SHARE)`` of the channel's budget.
-   Rotation keys more than ``WIDE_ROTATION`` apart are both kept: near half a turn the short path between two keys
-   is ill-conditioned, and a reduced segment within budget at the keys could turn the other way between them.
-   Segments within budget are settled and never evaluated again, so a pass costs O(open keys) and the whole
-   run O(N log N) for balanced splits, O(N * kept) at worst (N keys, passes = depth of the RDP recursion).
-   STEP channels: keep a key when it differs from the last kept key by more than that limit (one numpy scan
-   per kept key: O(K * kept) per channel). NEAREST channels are only folded or dropped.
-4. **Folding.** A channel whose kept keys all lie within ``FOLD_SHARE`` of its budget of one of them becomes
-   that one key (a constant); an inactive channel (equal to the rest pose) disappears; a track with no channel
-   left disappears.
-5. **CUBICSPLINE.** A CUBICSPLINE channel is measured on its finest grid (``CUBIC_MAX_SUBSTEPS`` points per
-   segment) for its reach figures, and its rest deviation is bounded by its Bezier control points. Once budgets
-   are known it is resampled on the coarsest grid (``2**k`` points per segment) whose piecewise-linear curve
-   provably stays within ``CUBIC_GRID_SHARE`` of its limit *between* grid points (``h'' `` bounds the lerp gap;
-   for rotations also the normalisation and the nlerp/slerp gap), that share being reserved out of every take's
-   tolerance. RDP then runs on the grid with the channel's usual limit. If no grid is fine enough, or the result
-   has more keys than the original, the channel stays CUBICSPLINE, bit for bit (so a take never grows).
-   Resampled channels are listed in the report and ``metadata["resampled_cubic"]``.
-
-Where the bound holds: at every time for translations, scales and STEP/NEAREST channels (the difference of two
-piecewise-linear curves peaks at a breakpoint), and for LINEAR rotations to first order between keys; hence at
-every key time of the take, including key times that fall outside the clip and play wrapped into it (REPEAT,
-PING_PONG). The one sampled figure is a resampled CUBICSPLINE curve's largest offset or scale (its finest grid,
-not a hull), which feeds the reach; should the measured error ever exceed the tolerance, those channels are put
-back as CUBICSPLINE (a safety net). The report measures the error at every time :func:`key_times` lists.
-One gap is the sampler's: a time within a rounding step of a STEP or NEAREST key (a clamped clip end that misses
-its last key by one ulp) may play either neighbouring key, depending on the take's time-base layout, which a
-reduction changes; there the error can be a whole key step.
-
-Reducing a reduced take changes nothing. RDP run on any subset of the input that contains its output picks the
-same keys; the budgets depend only on the skeleton and on quantities the reduction preserves (the key with each
-channel's largest translation or scale is always kept, reaches are rounded up to a 2**(1/16) grid, an active
-channel whose kept keys all sit at the rest pose also keeps its key farthest from it), folding looks at kept keys
-only, and the output's quaternions are the input's numbers bit for bit. A resampled CUBICSPLINE channel is an
-ordinary LINEAR channel to the second pass: the same limit (the grid share is reserved for every take), its peak
-and farthest grid points kept; one that stayed CUBICSPLINE meets the same decision again. (The error of a second pass is measured
-against the first pass's output: the tolerance is not spent twice because nothing moves.)
-
-Bytes are raw float32 key storage: ``4 * K * (1 + width)`` per channel (``1 + 3 * width`` for CUBICSPLINE).
-
-Key removal is the editable kind of small: the kept keys are the input's own. On motion capture, whose
-frame-to-frame jitter is far above a fine tolerance, it removes little; :func:`~dragonfly_addon.core.offline.compression.
-compress` keeps every key and quantises it instead (13-19:1 on the CMU clips at 0.0003 of the height, against 1.35-1.65:1
-here), using this module's error measure and budgets.
+The error is measured at virtual vertices (three points at ``distance`` along each bone's axes, in model space);
+each channel gets a provable share of the tolerance and is decimated (Ramer-Douglas-Peucker for LINEAR keys),
+folded or dropped within it. The compression encoder reuses this module's error measure and budgets.
+The algorithm, its bounds and where they hold: ``docs/reduction.md``.
 """
 
 from __future__ import annotations

@@ -81,9 +81,9 @@ def compress(take: Take, skeleton: Skeleton, tolerance: float, distance: float |
              effort: str = "best", resample: str | float | None = "auto") -> tuple[Take, CompressionReport]:
     """``take`` compressed so that no virtual vertex moves more than ``tolerance`` at any of its key times.
 
-    ``tolerance`` and ``distance`` are as for :func:`~dragonfly_addon.core.offline.reduction.reduce` (take units; distance
-    defaults to ``DEFAULT_DISTANCE_FRACTION`` of the skeleton's height). ``effort`` is ``"best"`` (the default;
-    per-channel steps, a few dozen error evaluations per channel) or ``"fast"`` (one step factor for all).
+    ``tolerance`` and ``distance`` are as for :func:`~dragonfly_addon.core.offline.reduction.reduce` (take units;
+    distance defaults to ``DEFAULT_DISTANCE_FRACTION`` of the skeleton's height). ``effort`` is ``"best"`` (the
+    default; per-channel steps, a few dozen error evaluations per channel) or ``"fast"`` (one step factor for all).
     ``resample`` (``"auto"``, a rate in Hz, or None) also tries the take with its CUBICSPLINE channels and its
     LINEAR channels on irregular key times resampled as LINEAR keys on a uniform grid (see
     :func:`resample_plan`); the smaller result is kept, its error measured at the original's key times and at the

@@ -170,7 +170,7 @@ class Encoder:
         state["chosen"][change["i"]] = change["lattice"]
 
     def search(self, effort: str) -> list[Lattice]:
-        """Steps for every active channel: a common factor, then (``best``) channel by channel; see the module."""
+        """Steps for every active channel: a common factor, then (``best``) channel by channel (docs/compression.md)."""
         n = len(self.active)
         exact = [verbatim(e, s, self.base_of[i]) for i, (e, s) in enumerate(zip(self.active, self.sources))]
         if n == 0 or self.tolerance <= 0:

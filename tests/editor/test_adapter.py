@@ -8,7 +8,22 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dragonfly_addon.core import Channel, DragonflyEditError, Interpolation, Skeleton, Take, Track, sample
-from dragonfly_addon.core.editor.adapter import KEY_TOLERANCE, ModelAdapter, combine, decode_take, encode_take
+from dragonfly_addon.core.editor import (
+    KEY_TOLERANCE,
+    ModelAdapter,
+    combine,
+    decode_delta,
+    decode_skeleton,
+    decode_take,
+    delta_to_text,
+    encode_delta,
+    encode_skeleton,
+    encode_take,
+    skeleton_from_text,
+    skeleton_to_text,
+    take_from_text,
+    take_to_text,
+)
 from dragonfly_addon.core.transforms import euler_to_quat, quat_multiply
 
 
@@ -33,6 +48,21 @@ def make_takes() -> list[Take]:
     wave = Take("wave", [Track("hand", rotation=Channel(np.array([0.0, 1.0]),
                                                         euler_to_quat(np.array([[0, 0, 0.5], [0, 0, -0.5]]))))])
     return [walk, wave]
+
+
+def stored(adapter: ModelAdapter) -> bytes:
+    """Everything the .blend stores of ``adapter`` (skeleton, each take with its delta, the active take), as bytes."""
+    parts = [skeleton_to_text(adapter.skeleton).encode(), adapter.active_take.encode()]
+    parts += [encode_take(adapter.edit_take(name)) for name in adapter.take_names]
+    return b"\0".join(parts)
+
+
+def restore(adapter: ModelAdapter) -> ModelAdapter:
+    """A new adapter from the strings the .blend stores of ``adapter`` (what a reload reads)."""
+    skeleton = skeleton_from_text(skeleton_to_text(adapter.skeleton))
+    takes = [take_from_text(take_to_text(adapter.edit_take(n)), delta_to_text(adapter.edit_take(n)),
+                            skeleton.bone_count) for n in adapter.take_names]
+    return ModelAdapter.from_parts(skeleton, takes, adapter.active_take)
 
 
 @pytest.fixture
@@ -223,23 +253,23 @@ def test_take_with_no_tracks_gets_one_key():
     (lambda a: a.set_active_take("ghost"), "no take"),
 ])
 def test_refusals_change_nothing(adapter, edit, message):
-    before = adapter.to_bytes()
+    before = stored(adapter)
     revision = adapter.revision
     with pytest.raises(DragonflyEditError, match=message):
         edit(adapter)
-    assert adapter.to_bytes() == before
+    assert stored(adapter) == before
     assert adapter.revision == revision
 
 
 def test_refuse_deleting_the_last_key_and_the_last_take():
     adapter = ModelAdapter(make_skeleton(), [make_takes()[1]])
     adapter.delete_keyframe("wave", 0.0)
-    before = adapter.to_bytes()
+    before = stored(adapter)
     with pytest.raises(DragonflyEditError, match="at least one key-frame"):
         adapter.delete_keyframe("wave", 1.0)
     with pytest.raises(DragonflyEditError, match="at least one take"):
         adapter.delete_take("wave")
-    assert adapter.to_bytes() == before
+    assert stored(adapter) == before
 
 
 def test_storage_round_trip(adapter):
@@ -247,25 +277,120 @@ def test_storage_round_trip(adapter):
     adapter.translate("wave", "hand", 1.0, [0, 0, 1])
     adapter.add_keyframe("walk", 1.25)
     adapter.set_active_take("wave")
-    restored = ModelAdapter.from_bytes(adapter.to_bytes())
+    restored = restore(adapter)
     assert restored.take_names == adapter.take_names
     assert restored.active_take == "wave"
-    assert restored.to_bytes() == adapter.to_bytes()
-    again = ModelAdapter.from_dict(adapter.to_dict())
+    assert stored(restored) == stored(adapter)
     times = np.linspace(0, 2, 21)
     for name in adapter.take_names:
         assert poses_equal(restored.sample(name, times), adapter.sample(name, times), tol=0)
-        assert poses_equal(again.sample(name, times), adapter.sample(name, times), tol=0)
     edit = adapter.edit_take("walk")
     copy = decode_take(encode_take(edit), 4)
     assert np.array_equal(copy.delta.rotations, edit.delta.rotations)
+    assert not np.array_equal(decode_take(encode_take(edit, with_delta=False), 4).delta.rotations,
+                              edit.delta.rotations)
+    assert np.array_equal(decode_delta(encode_delta(edit), edit.key_count, 4).rotations, edit.delta.rotations)
 
 
-def test_unreadable_state_is_refused():
-    with pytest.raises(DragonflyEditError):
-        ModelAdapter.from_bytes(b"\xff\x00garbage")
-    with pytest.raises(DragonflyEditError):
-        ModelAdapter.from_bytes(b'{"version": 99}')
+def _npz(**arrays) -> bytes:
+    import io
+
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def _take_bytes(edit, **changes) -> bytes:
+    """``encode_take`` of ``edit`` with some of its npz members replaced (None: left out)."""
+    import io
+    import json
+
+    with np.load(io.BytesIO(encode_take(edit, with_delta=False)[8:]), allow_pickle=False) as npz:
+        arrays = {key: npz[key] for key in npz.files}
+    for key, value in changes.items():
+        if value is None:
+            del arrays[key]
+        elif key == "meta":
+            arrays[key] = np.frombuffer(json.dumps(value).encode(), dtype=np.uint8)
+        else:
+            arrays[key] = value
+    body = _npz(**arrays)
+    return len(body).to_bytes(8, "little") + body
+
+
+def _meta(edit) -> dict:
+    return {"name": edit.name, "start": 0.0, "duration": 2.0, "loop": 0, "metadata": {}, "cubic": False}
+
+
+def _unreadable_cases():
+    edit = ModelAdapter(make_skeleton(), make_takes()).edit_take("walk")
+    meta = _meta(edit)
+    skeleton = encode_skeleton(make_skeleton())
+    moved = ModelAdapter(make_skeleton(), make_takes())
+    moved.rotate("walk", "spine", 0.5, [1, 0, 0])
+    delta = encode_delta(moved.edit_take("walk"))
+    return [
+        # (what used to escape as TypeError / KeyError / IndexError / EOFError ...), the decoder, the message
+        ("skeleton missing a key", lambda: decode_skeleton({k: v for k, v in skeleton.items() if k != "parents"}),
+         "skeleton is not readable: missing 'parents'"),
+        ("skeleton not a dict", lambda: decode_skeleton(["names"]), "skeleton is not readable"),
+        ("skeleton names not strings", lambda: decode_skeleton({**skeleton, "names": [1, 2, 3, 4]}),
+         "names must be a list of strings"),
+        ("skeleton array too short", lambda: decode_skeleton({**skeleton, "rest_scales": "AAAA"}),
+         "skeleton is not readable"),
+        ("skeleton text not JSON", lambda: skeleton_from_text("{not json"), "skeleton is not readable"),
+        ("take empty", lambda: decode_take(b"", 4), "stored take is not readable"),
+        ("take truncated", lambda: decode_take(encode_take(edit)[:40], 4), "stored take is not readable"),
+        ("take without times", lambda: decode_take(_take_bytes(edit, times=None), 4), "missing"),
+        ("take without a name", lambda: decode_take(_take_bytes(edit, meta={**meta, "name": None}), 4),
+         "is not a string"),
+        ("take header without start", lambda: decode_take(
+            _take_bytes(edit, meta={k: v for k, v in meta.items() if k != "start"}), 4), "missing 'start'"),
+        ("take header a list", lambda: decode_take(_take_bytes(edit, meta=[1, 2]), 4), "not a JSON object"),
+        ("take unknown loop mode", lambda: decode_take(_take_bytes(edit, meta={**meta, "loop": 99}), 4),
+         "stored take 'walk' is not readable"),
+        ("take of another skeleton", lambda: decode_take(encode_take(edit), 3), "bones of the skeleton: 3"),
+        ("take masks of the wrong shape", lambda: decode_take(
+            _take_bytes(edit, animated=np.zeros((4, 2), bool)), 4), "channel masks"),
+        ("take unknown interpolation", lambda: decode_take(
+            _take_bytes(edit, interpolation=np.full((4, 3), 77, np.int8)), 4), "unknown interpolation"),
+        ("take text not base64", lambda: take_from_text("@@@", "", 4), "stored take is not readable"),
+        ("delta garbage", lambda: decode_delta(b"\xff\x00garbage", 4, 4), "stored delta is not readable"),
+        ("delta of another take", lambda: decode_delta(delta, 5, 4), "stored delta has shape"),
+        ("delta key out of range", lambda: decode_delta(_npz(
+            shape=np.array([4, 4]), keys=np.array([9], np.int32), bones=np.array([0], np.int32),
+            translations=np.zeros((1, 3)), rotations=np.array([[0, 0, 0, 1.0]]), scales=np.ones((1, 3))), 4, 4),
+         "outside the take"),
+        ("delta values of the wrong shape", lambda: decode_delta(_npz(
+            shape=np.array([4, 4]), keys=np.array([1], np.int32), bones=np.array([0], np.int32),
+            translations=np.zeros((2, 3)), rotations=np.array([[0, 0, 0, 1.0]]), scales=np.ones((1, 3))), 4, 4),
+         "translations has shape"),
+        ("delta without scales", lambda: decode_delta(_npz(
+            shape=np.array([4, 4]), keys=np.array([1], np.int32), bones=np.array([0], np.int32),
+            translations=np.zeros((1, 3)), rotations=np.array([[0, 0, 0, 1.0]])), 4, 4), "missing"),
+        ("no stored takes", lambda: ModelAdapter.from_parts(make_skeleton(), []), "at least one take"),
+        ("two stored takes of one name", lambda: ModelAdapter.from_parts(make_skeleton(), [edit, edit.copy()]),
+         "two takes are called 'walk'"),
+    ]
+
+
+@pytest.mark.parametrize("label, decode, message", _unreadable_cases(), ids=lambda v: v if isinstance(v, str) else "")
+def test_unreadable_state_is_refused(label, decode, message):
+    with pytest.raises(DragonflyEditError, match=message):
+        decode()
+
+
+def test_stored_strings_keep_their_layout():
+    """The strings a .blend saved before this layout holds still decode (base64 of the same npz bytes)."""
+    import base64
+
+    adapter = ModelAdapter(make_skeleton(), make_takes())
+    adapter.rotate("walk", "spine", 0.5, [1, 0, 0])
+    edit = adapter.edit_take("walk")
+    assert take_to_text(edit) == base64.b64encode(encode_take(edit, with_delta=False)).decode("ascii")
+    assert delta_to_text(edit) == base64.b64encode(encode_delta(edit)).decode("ascii")
+    import json
+    assert json.loads(skeleton_to_text(adapter.skeleton)) == encode_skeleton(adapter.skeleton)
 
 
 def test_cubic_spline_channels_survive_normalisation():
@@ -316,7 +441,7 @@ def test_random_edit_sequences_keep_the_invariants(steps):
         names = adapter.take_names
         take = names[take_pick % len(names)]
         times = adapter.key_times(take)
-        before = adapter.to_bytes()
+        before = stored(adapter)
         try:
             kind = step[0]
             if kind in ("rotate", "translate", "scale"):
@@ -333,12 +458,12 @@ def test_random_edit_sequences_keep_the_invariants(steps):
             else:
                 adapter.reset(take, step[1], times[step[2] % len(times)])
         except DragonflyEditError:
-            assert adapter.to_bytes() == before  # a refused edit changes nothing
+            assert stored(adapter) == before  # a refused edit changes nothing
         adapter.check_invariants()
         assert len(adapter.take_names) >= 1
         assert all(len(adapter.key_times(n)) >= 1 for n in adapter.take_names)
         # the stored form is a faithful copy
-        assert ModelAdapter.from_bytes(adapter.to_bytes()).to_bytes() == adapter.to_bytes()
+        assert stored(restore(adapter)) == stored(adapter)
     # resetting every delta gives back the original (which structural edits only re-sampled)
     for name in adapter.take_names:
         for bone in range(4):
@@ -388,6 +513,6 @@ def test_metadata_that_is_not_json_is_kept_as_text():
     take = make_takes()[1]
     take.metadata = {"baked": True, "source": np.float32(2.5), "path": object}
     adapter = ModelAdapter(make_skeleton(), [take])
-    restored = ModelAdapter.from_bytes(adapter.to_bytes())
+    restored = restore(adapter)
     assert restored.edit_take("wave").metadata["baked"] is True
     assert restored.edit_take("wave").metadata["source"] == "2.5"

@@ -1,21 +1,24 @@
 """Editor room: the thesis's model adapter (original takes + delta layers) and its serialisation; no bpy.
 
 Operators in the Blender extension edit through :class:`ModelAdapter`; the .blend storage of its state lives in
-``dragonfly_addon.io`` (the Blender side), which calls the ``encode_*`` / ``decode_*`` functions here.
+``dragonfly_addon.io.editor_store`` (the Blender side), which stores the strings of :mod:`.serialisation`.
 """
 
-from .adapter import (
-    KEY_TOLERANCE,
-    EditTake,
-    ModelAdapter,
-    combine,
+from .adapter import KEY_TOLERANCE, EditTake, ModelAdapter, combine
+from .serialisation import (
     decode_delta,
     decode_skeleton,
     decode_take,
+    delta_to_text,
     encode_delta,
     encode_skeleton,
     encode_take,
+    skeleton_from_text,
+    skeleton_to_text,
+    take_from_text,
+    take_to_text,
 )
 
 __all__ = ["KEY_TOLERANCE", "EditTake", "ModelAdapter", "combine", "decode_delta", "decode_skeleton", "decode_take",
-           "encode_delta", "encode_skeleton", "encode_take"]
+           "delta_to_text", "encode_delta", "encode_skeleton", "encode_take", "skeleton_from_text",
+           "skeleton_to_text", "take_from_text", "take_to_text"]

@@ -21,8 +21,6 @@ raises :class:`DragonflyEditError` with a short message naming the take, bone or
 
 from __future__ import annotations
 
-import base64
-import io
 import json
 from dataclasses import dataclass, field
 
@@ -40,10 +38,10 @@ KEY_TOLERANCE = 1e-4
 TRANSLATION, ROTATION, SCALE = 0, 1, 2
 _FIELDS = ("translations", "rotations", "scales")
 _WIDTH = (3, 4, 3)
-_FORMAT_VERSION = 1
 
 
-def _identity_delta(keys: int, bones: int) -> LocalPose:
+def identity_delta(keys: int, bones: int) -> LocalPose:
+    """The identity delta of a take of ``keys`` key-frames on ``bones`` bones."""
     return LocalPose(np.zeros((keys, bones, 3)), np.broadcast_to(IDENTITY_QUAT, (keys, bones, 4)).copy(),
                      np.ones((keys, bones, 3)))
 
@@ -140,7 +138,7 @@ def _normalise_take(take: Take, skeleton: Skeleton) -> EditTake:
                 in_tangents[name][at, bone] = channel.in_tangents
                 out_tangents[name][at, bone] = channel.out_tangents
     metadata = json.loads(json.dumps(take.metadata, default=str))  # stored as JSON with the take
-    return EditTake(take.name, times, original, _identity_delta(len(times), j), animated, interpolation,
+    return EditTake(take.name, times, original, identity_delta(len(times), j), animated, interpolation,
                     take.start, float(take.duration), take.loop, metadata, in_tangents, out_tangents)
 
 
@@ -195,26 +193,21 @@ class ModelAdapter:
             raise DragonflyEditError("adapter: the skeleton has no bones")
         self.skeleton = skeleton
         self._bone_index = {name: i for i, name in enumerate(skeleton.names)}
+        given = list(takes or []) if _edit_takes is None else list(_edit_takes)
+        if not given:
+            raise DragonflyEditError("adapter: a model needs at least one take to edit")
+        names = [t.name for t in given]
+        for name in names:
+            if names.count(name) > 1:
+                raise DragonflyEditError(f"adapter: two takes are called {name!r}")
         if _edit_takes is None:
-            takes = list(takes or [])
-            if not takes:
-                raise DragonflyEditError("adapter: a model needs at least one take to edit")
-            names = [t.name for t in takes]
-            for name in names:
-                if names.count(name) > 1:
-                    raise DragonflyEditError(f"adapter: two takes are called {name!r}")
-            _edit_takes = [_normalise_take(t, skeleton) for t in takes]
+            _edit_takes = [_normalise_take(t, skeleton) for t in given]
         self._takes: dict[str, EditTake] = {t.name: t for t in _edit_takes}
         self.active_take = active_take if active_take in self._takes else next(iter(self._takes))
         self.revision = 0
         self._take_revision: dict[str, int] = {name: 0 for name in self._takes}
         self._cache: dict = {}
         self.check_invariants()
-
-    @classmethod
-    def from_model(cls, model) -> ModelAdapter:
-        """Adapter of an :class:`AnimatedModel` (its skeleton and takes)."""
-        return cls(model.skeleton, list(model.takes))
 
     # ----------------------------------------------------------------------------------------------- queries
 
@@ -231,11 +224,6 @@ class ModelAdapter:
         if take is None:
             raise DragonflyEditError(f"no take called {name!r}")
         return take
-
-    def take_revision(self, name: str) -> int:
-        """Counter bumped whenever take ``name`` changes (for caches of its playing animation)."""
-        self.edit_take(name)
-        return self._take_revision[name]
 
     def key_times(self, take: str) -> np.ndarray:
         return self.edit_take(take).times.copy()
@@ -264,10 +252,6 @@ class ModelAdapter:
             raise DragonflyEditError(f"take {take!r} has no key-frame at t={float(time):.6g}s "
                                      "(add one first)")
         return i
-
-    def nearest_key(self, take: str, time: float) -> int:
-        edit = self.edit_take(take)
-        return int(np.argmin(np.abs(edit.times - _finite_time(time))))
 
     def bone_values(self, take: str, bone: str | int, time: float) -> dict[str, tuple[np.ndarray, ...]]:
         """``{"original"|"delta"|"playing": (translation, rotation, scale)}`` of one bone at one key-frame."""
@@ -302,9 +286,6 @@ class ModelAdapter:
             return _to_core_take(edit, self.skeleton, values, bones=chosen,
                                  columns={bone: i for i, bone in enumerate(chosen)})
         return self._cached(take, "playing", lambda e: _to_core_take(e, self.skeleton, e.playing()))
-
-    def playing_takes(self) -> list[Take]:
-        return [self.playing_take(name) for name in self._takes]
 
     def sample(self, take: str, times) -> LocalPose:
         """Local pose of the playing animation of ``take`` at ``times`` (any shape)."""
@@ -537,41 +518,10 @@ class ModelAdapter:
 
     # ----------------------------------------------------------------------------------------------- storage
 
-    def to_bytes(self) -> bytes:
-        """The whole adapter (skeleton, takes, active take) as bytes (see :meth:`from_bytes`)."""
-        header = {"version": _FORMAT_VERSION, "active_take": self.active_take,
-                  "skeleton": encode_skeleton(self.skeleton),
-                  "takes": [_b64(encode_take(t)) for t in self._takes.values()]}
-        return json.dumps(header).encode("utf-8")
-
-    @classmethod
-    def from_bytes(cls, data: bytes) -> ModelAdapter:
-        try:
-            header = json.loads(bytes(data).decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as error:
-            raise DragonflyEditError(f"adapter state is not readable: {error}") from None
-        if not isinstance(header, dict) or header.get("version") != _FORMAT_VERSION:
-            raise DragonflyEditError("adapter state: unknown format version")
-        skeleton = decode_skeleton(header["skeleton"])
-        takes = [decode_take(base64.b64decode(t), skeleton.bone_count) for t in header["takes"]]
-        return cls.from_parts(skeleton, takes, header.get("active_take"))
-
     @classmethod
     def from_parts(cls, skeleton: Skeleton, takes: list[EditTake], active_take: str | None = None) -> ModelAdapter:
-        """Adapter over already-normalised takes (for example decoded with :func:`decode_take`)."""
+        """Adapter over already-normalised takes (for example decoded with :func:`.serialisation.decode_take`)."""
         return cls(skeleton, active_take=active_take, _edit_takes=list(takes))
-
-    def to_dict(self) -> dict:
-        """A JSON-serialisable dict (base64 inside) of the adapter."""
-        return json.loads(self.to_bytes().decode("utf-8"))
-
-    @classmethod
-    def from_dict(cls, data: dict) -> ModelAdapter:
-        return cls.from_bytes(json.dumps(data).encode("utf-8"))
-
-
-def _b64(data: bytes) -> str:
-    return base64.b64encode(data).decode("ascii")
 
 
 def _check_name(name) -> None:
@@ -601,98 +551,3 @@ def _finite_vector(label: str, value, sizes: tuple[int, ...]) -> np.ndarray:
     if not np.all(np.isfinite(array)):
         raise DragonflyEditError(f"{label} {array.tolist()} is not finite")
     return array
-
-
-# ----------------------------------------------------------------------------------------------- encoding
-
-def encode_skeleton(skeleton: Skeleton) -> dict:
-    """JSON-able dict of a skeleton (float64 arrays as base64)."""
-    def arr(a):
-        return _b64(np.ascontiguousarray(a, dtype="<f8").tobytes())
-    return {"names": list(skeleton.names), "parents": [int(p) for p in skeleton.parents],
-            "rest_translations": arr(skeleton.rest_translations), "rest_rotations": arr(skeleton.rest_rotations),
-            "rest_scales": arr(skeleton.rest_scales), "inverse_bind": arr(skeleton.inverse_bind)}
-
-
-def decode_skeleton(data: dict) -> Skeleton:
-    j = len(data["names"])
-
-    def arr(key, tail):
-        return np.frombuffer(base64.b64decode(data[key]), dtype="<f8").reshape((j,) + tail).copy()
-    return Skeleton(data["names"], np.array(data["parents"], dtype=np.int32),
-                    arr("rest_translations", (3,)), arr("rest_rotations", (4,)), arr("rest_scales", (3,)),
-                    arr("inverse_bind", (4, 4)))
-
-
-def encode_take(edit: EditTake, *, with_delta: bool = True) -> bytes:
-    """Bytes of one take: its original (dense) and, with ``with_delta``, its delta (see :func:`encode_delta`)."""
-    arrays = {"times": edit.times, "animated": edit.animated, "interpolation": edit.interpolation}
-    for name in _FIELDS:
-        arrays["original_" + name] = getattr(edit.original, name)
-        if edit.in_tangents is not None:
-            arrays["in_" + name] = edit.in_tangents[name]
-            arrays["out_" + name] = edit.out_tangents[name]
-    meta = {"name": edit.name, "start": edit.start, "duration": edit.duration, "loop": int(edit.loop),
-            "metadata": edit.metadata, "cubic": edit.in_tangents is not None}
-    buffer = io.BytesIO()
-    np.savez(buffer, meta=np.frombuffer(json.dumps(meta).encode("utf-8"), dtype=np.uint8), **arrays)
-    body = buffer.getvalue()
-    delta = encode_delta(edit) if with_delta else b""
-    return len(body).to_bytes(8, "little") + body + delta
-
-
-def encode_delta(edit: EditTake) -> bytes:
-    """Bytes of a take's delta, sparse: only the (key, bone) entries that are not identity."""
-    d = edit.delta
-    moved = (np.any(d.translations != 0.0, axis=-1) | np.any(d.rotations != IDENTITY_QUAT, axis=-1)
-             | np.any(d.scales != 1.0, axis=-1))
-    keys, bones = np.nonzero(moved)
-    buffer = io.BytesIO()
-    np.savez(buffer, shape=np.array(moved.shape, dtype=np.int64), keys=keys.astype(np.int32),
-             bones=bones.astype(np.int32), translations=d.translations[keys, bones],
-             rotations=d.rotations[keys, bones], scales=d.scales[keys, bones])
-    return buffer.getvalue()
-
-
-def decode_delta(data: bytes, keys: int, bones: int) -> LocalPose:
-    delta = _identity_delta(keys, bones)
-    if not data:
-        return delta
-    try:
-        with np.load(io.BytesIO(bytes(data)), allow_pickle=False) as npz:
-            if tuple(npz["shape"]) != (keys, bones):
-                raise DragonflyEditError(f"stored delta has shape {tuple(npz['shape'])}, the take {(keys, bones)}")
-            k, b = npz["keys"], npz["bones"]
-            delta.translations[k, b] = npz["translations"]
-            delta.rotations[k, b] = npz["rotations"]
-            delta.scales[k, b] = npz["scales"]
-    except (OSError, ValueError, KeyError) as error:
-        if isinstance(error, DragonflyEditError):
-            raise
-        raise DragonflyEditError(f"stored delta is not readable: {error}") from None
-    return delta
-
-
-def decode_take(data: bytes, bone_count: int, delta: bytes | None = None) -> EditTake:
-    """Inverse of :func:`encode_take`; ``delta`` overrides the delta stored with it (None: use the stored one)."""
-    data = bytes(data)
-    try:
-        size = int.from_bytes(data[:8], "little")
-        with np.load(io.BytesIO(data[8:8 + size]), allow_pickle=False) as npz:
-            meta = json.loads(npz["meta"].tobytes().decode("utf-8"))
-            times = npz["times"].astype(np.float64)
-            original = LocalPose(*(npz["original_" + name].astype(np.float64) for name in _FIELDS))
-            animated = npz["animated"].astype(bool)
-            interpolation = npz["interpolation"].astype(np.int8)
-            in_t = out_t = None
-            if meta.get("cubic"):
-                in_t = {name: npz["in_" + name].astype(np.float64) for name in _FIELDS}
-                out_t = {name: npz["out_" + name].astype(np.float64) for name in _FIELDS}
-    except (OSError, ValueError, KeyError, UnicodeDecodeError) as error:
-        raise DragonflyEditError(f"stored take is not readable: {error}") from None
-    if original.translations.shape[1:] != (bone_count, 3):
-        raise DragonflyEditError(f"stored take {meta.get('name')!r} has {original.translations.shape[1]} bones, "
-                                 f"the skeleton {bone_count}")
-    delta_pose = decode_delta(data[8 + size:] if delta is None else delta, len(times), bone_count)
-    return EditTake(meta["name"], times, original, delta_pose, animated, interpolation, float(meta["start"]),
-                    float(meta["duration"]), LoopMode(meta["loop"]), meta.get("metadata", {}), in_t, out_t)

@@ -27,6 +27,7 @@ from ..core.errors import DragonflyError
 from ..core.pose import bind_pose
 from ..core.transforms import compose, decompose, quat_conjugate, quat_multiply, quat_rotate, quat_to_euler, slerp
 from .blender_math import matrices_from_blender_buffer, xyzw_to_wxyz
+from .animation import SLERP_TOLERANCE, armature_action_slot, armature_channelbag, mark_action, take_to_action  # noqa: F401
 from .curves import LOOP_PROPERTY, MARK_VERSION, TAKE_PROPERTY, curves_fingerprint, piece_fractions
 
 _CONSTANT, _LINEAR, _BEZIER = 0, 1, 2
@@ -34,7 +35,6 @@ _FREE = 0
 #: Default bound (radians) on Blender's component lerp of quaternion keys vs the core's slerp, between keys: 1e-4 rad
 #: (0.006 degree, 1e-4 of a bone's length at its tip). nlerp differs from slerp by about 2e-5 rad on a 10 degree
 #: segment and 1.7e-4 rad on a 20 degree one, so only segments over ~17 degrees get extra keys.
-SLERP_TOLERANCE = 1e-4
 
 
 def _bone_lengths(bind: np.ndarray, parents: np.ndarray) -> np.ndarray:
@@ -224,152 +224,6 @@ def _channel_keys(channel, fps, slerp_tolerance, is_rotation):
     return times * fps, values, None, None, _LINEAR, keep
 
 
-def take_to_action(armature_obj, take: Take, skeleton: Skeleton, fps: float, *, action=None,
-                   slerp_tolerance: float | None = SLERP_TOLERANCE):
-    """Create (or overwrite) ``action``'s F-curves for ``armature_obj``'s slot from ``take``; returns the action.
-
-    Key times: frame = seconds * fps. Every bone whose core pose differs from the Blender rest is keyed, so the
-    action plays the core pose. Bulk: ``keyframe_points.add`` + ``foreach_set``; no per-key Python.
-    ``slerp_tolerance`` (radians, None: never) bounds Blender's lerp of quaternion keys against the core's slerp;
-    LINEAR rotation segments beyond it get extra slerp keys.
-
-    The take itself is recorded on the action (:func:`mark_action`): loop mode, start, duration, metadata, and per
-    channel a fingerprint of the written keys plus which of them are the take's own, so ``action_to_take`` returns
-    the take's keys (not the added ones) for every channel not edited in Blender since.
-    """
-    import bpy
-
-    if action is None:
-        action = bpy.data.actions.new(take.name)
-    slot = _slot_for(action, armature_obj)
-    bag = _channelbag_for(action, slot)
-    rest_t, rest_q = _basis_converter(armature_obj, skeleton)
-    start_frame = take.start * fps
-    by_bone = {track.bone: track for track in take.tracks}
-    written = set()
-    channels_record: dict[str, dict] = {}
-    for bone, name in enumerate(skeleton.names):
-        pose_bone = armature_obj.pose.bones.get(name)
-        if pose_bone is None:
-            raise DragonflyError(f"armature {armature_obj.name!r} has no bone {name!r}")
-        base = f'pose.bones["{bpy.utils.escape_identifier(name)}"]'
-        track = by_bone.get(name)
-        for kind in ("translation", "rotation", "scale"):
-            channel = getattr(track, kind) if track is not None else None
-            if channel is None:
-                rest_value = {"translation": skeleton.rest_translations, "rotation": skeleton.rest_rotations,
-                              "scale": skeleton.rest_scales}[kind][bone]
-                frames, values, in_t, out_t, interp = np.array([start_frame]), rest_value[None, :], None, None, _LINEAR
-                keep = None
-            else:
-                frames, values, in_t, out_t, interp, keep = _channel_keys(channel, fps, slerp_tolerance,
-                                                                          kind == "rotation")
-            if kind == "translation":
-                basis = _to_basis_translation(values, rest_t[bone], rest_q[bone])
-                tangent = (lambda v, q=rest_q[bone]: quat_rotate(quat_conjugate(q), v))
-                identity = np.zeros(3)
-            elif kind == "rotation":
-                basis = _to_basis_rotation(values, rest_q[bone])
-                tangent = (lambda v, q=rest_q[bone]: quat_multiply(quat_conjugate(q), v))
-                identity = np.array([0.0, 0.0, 0.0, 1.0])
-            else:
-                basis = np.asarray(values, dtype=np.float64)
-                tangent = (lambda v: v)
-                identity = np.ones(3)
-            if channel is None:
-                if kind == "rotation":
-                    close = abs(abs(float(basis[0] @ identity)) - 1.0) < 1e-12
-                else:
-                    close = np.allclose(basis[0], identity, rtol=0, atol=1e-12)
-                if close:
-                    continue
-            if kind == "rotation":
-                if pose_bone.rotation_mode != "QUATERNION":
-                    pose_bone.rotation_mode = "QUATERNION"
-                if interp != _BEZIER:  # keep neighbours in one hemisphere: Blender lerps components
-                    flips = np.concatenate([[False], np.einsum("ki,ki->k", basis[1:], basis[:-1]) < 0])
-                    basis = np.where((np.cumsum(flips) % 2 == 1)[:, None], -basis, basis)
-                basis_b = xyzw_to_wxyz(basis)
-                prop = "rotation_quaternion"
-            else:
-                basis_b = basis
-                prop = "location" if kind == "translation" else "scale"
-            left = right = None
-            if interp == _BEZIER:
-                in_b = tangent(in_t)
-                out_b = tangent(out_t)
-                if kind == "rotation":
-                    in_b, out_b = xyzw_to_wxyz(in_b), xyzw_to_wxyz(out_b)
-                dt = np.diff(frames) / fps  # seconds
-                before = np.concatenate([dt[:1], dt]) if len(dt) else np.ones(1)
-                after = np.concatenate([dt, dt[-1:]]) if len(dt) else np.ones(1)
-            handles = np.zeros((len(frames), basis_b.shape[1], 4))
-            for component in range(basis_b.shape[1]):
-                if interp == _BEZIER:
-                    left = np.stack([frames - before * fps / 3, basis_b[:, component] - in_b[:, component] * before / 3],
-                                    axis=-1)
-                    right = np.stack([frames + after * fps / 3,
-                                      basis_b[:, component] + out_b[:, component] * after / 3], axis=-1)
-                    handles[:, component] = np.concatenate([left, right], axis=1)
-                _fill_curve(bag, f"{base}.{prop}", component, name, frames, basis_b[:, component], interp, left, right)
-                written.add((f"{base}.{prop}", component))
-            if channel is not None and (kind == "rotation" or channel.interpolation == Interpolation.NEAREST):
-                record = {"hash": curves_fingerprint(frames, basis_b, np.full(len(frames), interp), handles),
-                          "interpolation": channel.interpolation.name}
-                if keep is not None or channel.interpolation == Interpolation.NEAREST:
-                    record["keep"] = (keep if keep is not None else np.arange(len(channel.times))).tolist()
-                    record["times"] = channel.times.tolist()
-                channels_record.setdefault(name, {})[kind] = record
-    for curve in list(bag.fcurves):  # overwrite: drop this slot's bone curves the take no longer has
-        if curve.data_path.startswith("pose.bones[") and (curve.data_path, curve.array_index) not in written:
-            bag.fcurves.remove(curve)
-    first, last = take.start * fps, take.end * fps
-    # Snap float32 key-time noise (50/24 s stored as 2.0833330 s is frame 49.99999): exporters that sample whole
-    # frames up to int(frame_end), such as glTF's, would otherwise drop the last key.
-    first, last = (float(np.round(f)) if abs(f - np.round(f)) < 1e-3 else f for f in (first, last))
-    if last > first:
-        action.frame_start, action.frame_end = first, last
-        action.use_frame_range = True
-    mark_action(action, take, fps, channels_record)
-    return action
-
-
-def mark_action(action, take: Take, fps: float, channels: dict[str, dict] | None = None) -> None:
-    """Record ``take``'s framing on ``action`` so that ``scene_to_core.action_to_take`` restores it.
-
-    ``action["dragonfly_loop"]`` is the loop mode's name (REPEAT also sets Blender's ``use_cyclic``, which is what a
-    cyclic action is in Blender; the F-curves get no Cycles modifiers, so Blender still holds the ends past the frame
-    range). ``action["dragonfly_take"]`` is JSON: start, duration, metadata, the frame range and ``use_cyclic`` as
-    written (a user changing them in Blender wins over the record) and ``channels[bone][kind]`` for every rotation
-    and NEAREST channel: the fingerprint of the written keys, the take's interpolation and, when slerp keys were added
-    or NEAREST keys moved to the midpoints, the indices of the take's own keys and their times.
-    """
-    import json
-
-    metadata = take.metadata
-    try:
-        metadata_json = json.dumps(metadata, default=_jsonable)
-    except (TypeError, ValueError):
-        metadata_json = None
-    action.use_cyclic = take.loop == LoopMode.REPEAT
-    record = {"version": MARK_VERSION, "name": take.name, "start": take.start, "duration": take.duration,
-              "loop": take.loop.name, "fps": fps, "frame_range": [float(x) for x in action.frame_range],
-              "use_frame_range": bool(action.use_frame_range), "use_cyclic": bool(action.use_cyclic),
-              "metadata": metadata_json, "channels": channels or {}}
-    action[TAKE_PROPERTY] = json.dumps(record)
-    action[LOOP_PROPERTY] = take.loop.name
-
-
-def _jsonable(value):
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, (set, tuple)):
-        return list(value)
-    raise TypeError(type(value).__name__)
-
-
 def pose_armature(armature_obj, local_pose: LocalPose, skeleton: Skeleton) -> None:
     """Set every pose bone from one core LocalPose (J,·) (for playback); rotation modes are respected."""
     rest_t, rest_q = _basis_converter(armature_obj, skeleton)
@@ -547,7 +401,7 @@ def model_to_scene(context, model: AnimatedModel, *, name: str | None = None, co
             action.name = take.name
             if i == 0:
                 anim.action = action
-                anim.action_slot = _slot_for(action, armature_obj)
+                anim.action_slot = armature_action_slot(armature_obj, action)
             else:
                 action.use_fake_user = True
         context.view_layer.objects.active = armature_obj

@@ -94,8 +94,7 @@ def main() -> None:
         return
 
     import dragonfly_addon
-    from dragonfly_addon.io import core_to_scene, scene_to_core
-    from dragonfly_addon.operators import editor_state
+    from dragonfly_addon.io import core_to_scene, editor_store, scene_to_core
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     dragonfly_addon.register()
@@ -112,7 +111,7 @@ def main() -> None:
     bpy.ops.ed.undo_push(message="built")
 
     begin = timed(lambda: bpy.ops.dragonfly.edit_begin("EXEC_DEFAULT", True), 1)
-    adapter = editor_state.load_adapter(armature)
+    adapter = editor_store.load_adapter(armature)
     take = adapter.active_take
     key_times = adapter.key_times(take)
     rng = np.random.default_rng(1)
@@ -126,8 +125,8 @@ def main() -> None:
     without_undo = timed(lambda: bpy.ops.dragonfly.rotate_bone("EXEC_DEFAULT", False, **edit_args()), args.repeats)
 
     def direct():
-        editor_state.transform_bone(context, bpy.data.objects[armature.name], "rotate",
-                                    edit_args()["rotation"], bone=edit_args()["bone"], time=float(key_times[3]))
+        editor_store.transform_bone(bpy.data.objects[armature.name], "rotate", edit_args()["rotation"], take="",
+                                    bone=edit_args()["bone"], time=float(key_times[3]))
     plain = timed(direct, args.repeats)
 
     obj = bpy.data.objects[armature.name]
@@ -140,16 +139,16 @@ def main() -> None:
     baseline = timed(reimport, max(3, args.repeats // 5))
     undo_alone = timed(lambda: bpy.ops.ed.undo_push(message="bench"), max(3, args.repeats // 2))
     middle = float(0.5 * (key_times[10] + key_times[11]))
-    add_key = timed(lambda: editor_state.add_keyframe(context, bpy.data.objects[armature.name], time=middle), 1)
-    delete_key = timed(lambda: editor_state.delete_keyframe(context, bpy.data.objects[armature.name], time=middle),
+    add_key = timed(lambda: editor_store.add_keyframe(bpy.data.objects[armature.name], take="", time=middle), 1)
+    delete_key = timed(lambda: editor_store.delete_keyframe(bpy.data.objects[armature.name], take="", time=middle),
                        1)
-    copy_take = timed(lambda: editor_state.create_take(context, bpy.data.objects[armature.name]), 1)
+    copy_take = timed(lambda: editor_store.create_take(bpy.data.objects[armature.name]), 1)
     apply_all = timed(lambda: bpy.ops.dragonfly.apply("EXEC_DEFAULT", False), 1)
 
     print("per edit (rotate one bone at one key-frame and write the take's action):")
     edit = describe("dragonfly.rotate_bone via bpy.ops, undo step pushed", with_undo)
     describe("dragonfly.rotate_bone via bpy.ops, no undo push", without_undo)
-    describe("editor_state.transform_bone (the operator's work)", plain)
+    describe("editor_store.transform_bone (the operator's work)", plain)
     work = statistics.median(plain)
     base = describe("baseline: action_to_take + take_to_action of the take", baseline)
     undo = describe("Blender's undo push alone (ed.undo_push, memfile of this .blend)", undo_alone)

@@ -2,9 +2,10 @@
 
 ``Object.dragonfly`` (:class:`DRAGONFLY_PG_editor`) on the armature object holds the adapter: the skeleton, one
 :class:`DRAGONFLY_PG_take` per take (its original, dense, and its delta, sparse, each as base64 bytes, so an edit of
-one bone rewrites only a small delta string) and the active take. ``state_token`` changes with every write, so a
-Python-side cache of the decoded adapter is valid exactly while the token matches (after ``ed.undo`` it does not, and
-the adapter is decoded again from the restored strings). ``Scene.dragonfly`` holds editor settings.
+one bone rewrites only a small delta string) and the active take; :mod:`.io.editor_store` reads and writes it.
+``state_token`` changes with every write, so the store's decoded adapter is valid exactly while the token matches
+(after ``ed.undo`` it does not, and the adapter is decoded again from the restored strings). ``Scene.dragonfly``
+holds editor settings.
 
 The delta fields of the active bone (``delta_rotation`` / ``delta_translation`` / ``delta_scale``) are computed
 properties: they read the adapter at the key-frame under the current frame, and setting them runs the same edit as
@@ -22,10 +23,7 @@ from bpy.props import (
     StringProperty,
 )
 
-
-def _state():
-    from .operators import editor_state  # late: operators import this module's classes at register time
-    return editor_state
+from .io import editor_store
 
 
 class DRAGONFLY_PG_keyframe(bpy.types.PropertyGroup):
@@ -36,8 +34,7 @@ class DRAGONFLY_PG_keyframe(bpy.types.PropertyGroup):
 
 
 def _take_name_update(self, context) -> None:
-    if self.name != self.take_name and self.take_name:
-        _state().rename_from_ui(context, self)
+    editor_store.take_name_changed(self)
 
 
 class DRAGONFLY_PG_take(bpy.types.PropertyGroup):
@@ -58,18 +55,18 @@ class DRAGONFLY_PG_take(bpy.types.PropertyGroup):
 
 
 def _active_take_update(self, context) -> None:
-    _state().active_take_changed(context, self.id_data, self)
+    editor_store.take_list_changed(self.id_data)
 
 
 def _get_delta(kind: str):
     def getter(self):
-        return _state().delta_for_panel(self.id_data, kind)
+        return editor_store.delta_at_frame(bpy.context.scene, self.id_data, kind)
     return getter
 
 
 def _set_delta(kind: str):
     def setter(self, value):
-        _state().set_delta_from_panel(bpy.context, self.id_data, kind, tuple(value))
+        editor_store.set_delta_at_frame(bpy.context.scene, self.id_data, kind, tuple(value))
     return setter
 
 

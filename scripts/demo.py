@@ -299,9 +299,9 @@ def edit_in_blender(model: core.AnimatedModel):
 
 def time_between_keys(armature, take: str, near: float) -> float:
     """The middle of the two key-frames of ``take`` around ``near`` (what the panel's key list shows)."""
-    from dragonfly_addon.operators import editor_state
+    from dragonfly_addon.io import editor_store
 
-    times = np.asarray(editor_state.load_adapter(armature).key_times(take), dtype=np.float64)
+    times = np.asarray(editor_store.load_adapter(armature).key_times(take), dtype=np.float64)
     after = int(np.searchsorted(times, near, side="right"))
     if not 0 < after < len(times):
         raise SystemExit(f"demo: take {take!r} has no keys on both sides of t={near}s")

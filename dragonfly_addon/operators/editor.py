@@ -3,8 +3,10 @@
 Scripting contract: ``take`` (name; empty = the active take), ``time`` (seconds; negative = the current frame's
 time), ``bone`` (name; empty = the active bone). Rotations are Euler XYZ in radians; ``relative`` composes the
 rotation after the current delta, adds the translation, multiplies the scale; otherwise the delta is set. The
-operators only gather input, call :mod:`.editor_state` and report; a refused edit reports an ERROR and returns
-``{'CANCELLED'}`` (called from Python, Blender turns an ERROR report into a ``RuntimeError`` carrying the message).
+operators only gather input, call :mod:`..io.editor_store` and report; a refused edit (a :class:`DragonflyError`)
+reports an ERROR and returns ``{'CANCELLED'}`` (called from Python, Blender turns an ERROR report into a
+``RuntimeError`` carrying the message). Any other exception is a bug and propagates. A playback of the armature
+restarts with the edited take after every edit.
 """
 
 import time as _time
@@ -14,9 +16,8 @@ import numpy as np
 from bpy.props import BoolProperty, FloatProperty, FloatVectorProperty, StringProperty
 
 from ..core.errors import DragonflyError
-from . import editor_state as state
-
-_FAILURES = (DragonflyError, ValueError, RuntimeError, KeyError, IndexError, TypeError, ReferenceError)
+from ..core.runtime import Worker
+from ..io import editor_store as store
 
 
 def _poll_armature(cls, context) -> bool:
@@ -37,7 +38,7 @@ def _poll_editing(cls, context) -> bool:
 
 
 class _EditOperator:
-    """Mixin: poll for an edited armature, run ``self.work`` and turn failures into reports."""
+    """Mixin: poll for an edited armature, run ``self.work`` and turn refusals into reports."""
 
     @classmethod
     def poll(cls, context):
@@ -47,7 +48,7 @@ class _EditOperator:
         obj = context.active_object
         try:
             message = self.work(context, obj)
-        except _FAILURES as error:
+        except DragonflyError as error:
             self.report({"ERROR"}, str(error))
             return {"CANCELLED"}
         if message:
@@ -95,9 +96,9 @@ class DRAGONFLY_OT_edit_begin(bpy.types.Operator):
             bpy.ops.object.mode_set(mode="POSE")
         try:
             if obj.dragonfly.editing:
-                state.end(obj)
-            adapter, warnings = state.begin(context, obj)
-        except _FAILURES as error:
+                store.end(obj)
+            adapter, warnings = store.begin(context, obj)
+        except DragonflyError as error:
             self.report({"ERROR"}, str(error))
             return {"CANCELLED"}
         for warning in warnings:
@@ -116,9 +117,9 @@ class DRAGONFLY_OT_edit_end(_EditOperator, bpy.types.Operator):
 
     def work(self, context, obj):
         _stop_playback(context)
-        adapter = state.load_adapter(obj)
+        adapter = store.load_adapter(obj)
         _apply_all(context, obj, adapter)
-        state.end(obj)
+        store.end(obj)
         return f"stopped editing {obj.name!r}"
 
 
@@ -177,7 +178,7 @@ class DRAGONFLY_OT_pick_bone(_EditOperator, bpy.types.Operator):
     def work(self, context, obj):
         if np.linalg.norm(np.array(self.ray_direction)) < 1e-12:
             raise DragonflyError("no ray: give ray_direction, or invoke from the 3D view")
-        name, distance = state.pick_bone(context, obj, self.ray_origin, self.ray_direction, self.radius)
+        name, distance = store.pick_bone(context.scene, obj, self.ray_origin, self.ray_direction, self.radius)
         if name is None:
             raise DragonflyError("no bone under the ray")
         return f"picked {name!r} at distance {distance:.4g}"
@@ -224,12 +225,16 @@ class _TransformBoneOperator(_BoneAtKeyOperator):
     ``relative`` itself: Blender lists a mixin's properties first, and this keeps each operator's order.
     """
 
-    _kind = ""  # "rotate" | "scale" | "translate", as :func:`.editor_state.transform_bone` takes it
+    _kind = ""  # "rotate" | "scale" | "translate", as :func:`..io.editor_store.transform_bone` takes it
     _value_property = ""
 
     def work(self, context, obj):
-        return state.transform_bone(context, obj, self._kind, tuple(getattr(self, self._value_property)),
-                                    take=self.take, bone=self.bone, time=self.time, relative=self.relative)
+        bone = store.resolve_bone(obj, self.bone)
+        at = store.resolve_time(context.scene, obj, self.time)
+        store.transform_bone(obj, self._kind, tuple(getattr(self, self._value_property)), take=self.take, bone=bone,
+                             time=at, relative=self.relative)
+        follow_edits(context)
+        return f"{self._kind} {bone!r} at t={at:.4g}s"
 
 
 class DRAGONFLY_OT_rotate_bone(_TransformBoneOperator, bpy.types.Operator):
@@ -281,8 +286,11 @@ class DRAGONFLY_OT_reset_bone(_BoneAtKeyOperator, bpy.types.Operator):
     all_keys: BoolProperty(name="All Key-frames", default=False, description="Reset at every key-frame of the take")
 
     def work(self, context, obj):
-        return state.reset_bone(context, obj, take=self.take, bone=self.bone, time=self.time,
-                                all_keys=self.all_keys)
+        bone = store.resolve_bone(obj, self.bone)
+        at = None if self.all_keys else store.resolve_time(context.scene, obj, self.time)
+        store.reset_bone(obj, take=self.take, bone=bone, time=at)
+        follow_edits(context)
+        return f"reset {bone!r}" + ("" if at is None else f" at t={at:.4g}s")
 
 
 class DRAGONFLY_OT_add_keyframe(_AtKeyOperator, bpy.types.Operator):
@@ -293,7 +301,9 @@ class DRAGONFLY_OT_add_keyframe(_AtKeyOperator, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
 
     def work(self, context, obj):
-        at = state.add_keyframe(context, obj, take=self.take, time=self.time)
+        at = store.resolve_time(context.scene, obj, self.time)
+        store.add_keyframe(obj, take=self.take, time=at)
+        follow_edits(context)
         return f"added a key-frame at t={at:.4g}s"
 
 
@@ -305,7 +315,9 @@ class DRAGONFLY_OT_delete_keyframe(_AtKeyOperator, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
 
     def work(self, context, obj):
-        at = state.delete_keyframe(context, obj, take=self.take, time=self.time)
+        at = store.resolve_time(context.scene, obj, self.time)
+        store.delete_keyframe(obj, take=self.take, time=at)
+        follow_edits(context)
         return f"deleted the key-frame at t={at:.4g}s"
 
 
@@ -336,7 +348,8 @@ class DRAGONFLY_OT_create_take(_EditOperator, bpy.types.Operator):
     name: StringProperty(name="Name", description="Name of the new take (empty: a unique copy name)", default="")
 
     def work(self, context, obj):
-        name = state.create_take(context, obj, take=self.take, name=self.name)
+        name = store.create_take(obj, take=self.take, name=self.name)
+        follow_edits(context)
         return f"created take {name!r}"
 
 
@@ -350,7 +363,9 @@ class DRAGONFLY_OT_delete_take(_EditOperator, bpy.types.Operator):
     take: _take_prop()
 
     def work(self, context, obj):
-        return f"deleted take {state.delete_take(context, obj, take=self.take)!r}"
+        name = store.delete_take(obj, take=self.take)
+        follow_edits(context)
+        return f"deleted take {name!r}"
 
 
 class DRAGONFLY_OT_rename_take(_EditOperator, bpy.types.Operator):
@@ -365,51 +380,77 @@ class DRAGONFLY_OT_rename_take(_EditOperator, bpy.types.Operator):
 
     def invoke(self, context, event):
         if not self.name:
-            self.name = state.load_adapter(context.active_object).active_take
+            self.name = store.load_adapter(context.active_object).active_take
         return context.window_manager.invoke_props_dialog(self)
 
     def work(self, context, obj):
-        return f"renamed to {state.rename_take(context, obj, take=self.take, name=self.name)!r}"
+        return f"renamed to {store.rename_take(obj, take=self.take, name=self.name)!r}"
 
 
 # ----------------------------------------------------------------------------------------------- play / apply
 
 class _Playback:
-    """The running playback (plain Python: nothing of it is saved): its worker thread and pose receiver."""
+    """The running playback (plain Python: nothing of it is saved): its worker thread, pose receiver, the main
+    thread's follower and the armature's edit count it plays."""
 
     thread = None
     receiver = None
+    follower = None
     object_name = ""
+    edits = 0
 
 
-def _stop_playback(context) -> bool:
+class _EditFollower(Worker):
+    """On the main thread's loop: an edit made outside the operators (a panel field) restarts the playback too."""
+
+    def update(self) -> bool:
+        try:
+            follow_edits(bpy.context, drain=False)  # inside the loop's step: no nested step
+        except DragonflyError as error:
+            print(f"Dragonfly: {error}")
+        return True
+
+
+def _stop_playback(context, *, drain: bool = True) -> bool:
     from . import runtime_bridge
 
     was = _Playback.thread is not None
     if _Playback.receiver is not None:
         _Playback.receiver.detach()
+    if _Playback.follower is not None:
+        runtime_bridge.main_thread().unregister_worker(_Playback.follower)
     if _Playback.thread is not None:
         _Playback.thread.stop(timeout=2.0)
-    _Playback.thread = _Playback.receiver = None
+    _Playback.thread = _Playback.receiver = _Playback.follower = None
     scene = getattr(context, "scene", None)
     if scene is not None and hasattr(scene, "dragonfly"):
         scene.dragonfly.playing = False
-    runtime_bridge.step()  # deliver nothing stale later: the receiver is gone
+    if drain:
+        runtime_bridge.step()  # deliver nothing stale later: the receiver is gone
     return was
 
 
-def start_playback(context, obj) -> None:
+def follow_edits(context, *, drain: bool = True) -> None:
+    """If the playing armature was edited since its playback started, play the edited take from now on."""
+    if _Playback.thread is None:
+        return
+    obj = bpy.data.objects.get(_Playback.object_name)
+    if obj is not None and store.is_editing(obj) and store.edit_count(obj) != _Playback.edits:
+        start_playback(context, obj, drain=drain)
+
+
+def start_playback(context, obj, *, drain: bool = True) -> None:
     """Play the active take: a worker thread samples it, the main thread's loop writes the poses."""
     from ..core.runtime import TakePlayer, Thread, Timer
     from . import runtime_bridge
 
-    _stop_playback(context)
-    adapter = state.load_adapter(obj)
+    _stop_playback(context, drain=drain)
+    adapter = store.load_adapter(obj)
     take = adapter.playing_take(adapter.active_take)
     start, duration = take.start, take.duration
     loop = context.scene.dragonfly.loop
     clock = Timer()
-    offset = max(0.0, state.current_time(context, obj) - start)
+    offset = max(0.0, store.current_time(context.scene, obj) - start)
 
     def playback_time() -> float:
         t = clock.since_start() + offset
@@ -420,10 +461,12 @@ def start_playback(context, obj) -> None:
     main = runtime_bridge.main_thread()
     receiver = runtime_bridge.PoseReceiver(obj.name, adapter.skeleton, name="dragonfly playback")
     receiver.attach(main)
+    follower = main.register_worker(_EditFollower())
     worker = Thread("dragonfly playback", period=1.0 / 60.0)
     worker.register_worker(TakePlayer(take, adapter.skeleton, main, receiver.rid, clock=playback_time))
     runtime_bridge.start_thread(worker)
-    _Playback.thread, _Playback.receiver, _Playback.object_name = worker, receiver, obj.name
+    _Playback.thread, _Playback.receiver, _Playback.follower = worker, receiver, follower
+    _Playback.object_name, _Playback.edits = obj.name, store.edit_count(obj)
     context.scene.dragonfly.playing = True
     runtime_bridge.ensure_loop(context)
 
@@ -444,7 +487,7 @@ class DRAGONFLY_OT_play(_EditOperator, bpy.types.Operator):
             scene.frame_set(scene.frame_current, subframe=scene.frame_subframe)  # the action's pose again
             return "stopped" if stopped else ""
         start_playback(context, obj)
-        return f"playing {state.load_adapter(obj).active_take!r}"
+        return f"playing {store.load_adapter(obj).active_take!r}"
 
 
 def _apply_all(context, obj, adapter) -> None:
@@ -452,8 +495,8 @@ def _apply_all(context, obj, adapter) -> None:
     names = adapter.take_names
     wm.progress_begin(0, len(names))
     try:
-        state.write_actions(obj, adapter, names, progress=lambda done, total: wm.progress_update(done))
-        state.show_active_take(obj, adapter)
+        store.write_actions(obj, adapter, names, progress=lambda done, total: wm.progress_update(done))
+        store.show_active_take(obj, adapter)
     finally:
         wm.progress_end()
 
@@ -467,7 +510,7 @@ class DRAGONFLY_OT_apply(_EditOperator, bpy.types.Operator):
 
     def work(self, context, obj):
         started = _time.perf_counter()
-        adapter = state.load_adapter(obj)
+        adapter = store.load_adapter(obj)
         _apply_all(context, obj, adapter)
         return f"applied {len(adapter.take_names)} takes in {_time.perf_counter() - started:.2f}s"
 
@@ -479,20 +522,11 @@ classes = (DRAGONFLY_OT_edit_begin, DRAGONFLY_OT_edit_end, DRAGONFLY_OT_pick_bon
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
 
 
-def _restart_playback_after_edit(context, obj) -> None:
-    """An edit while the armature plays: play the edited take from now on."""
-    if _Playback.thread is not None and _Playback.object_name == obj.name:
-        start_playback(context, obj)
-
-
 def register() -> None:
     _register_classes()
-    state.after_edit_hooks.append(_restart_playback_after_edit)
 
 
 def unregister() -> None:
-    if _restart_playback_after_edit in state.after_edit_hooks:
-        state.after_edit_hooks.remove(_restart_playback_after_edit)
     try:
         _stop_playback(bpy.context)
     except (AttributeError, RuntimeError, ReferenceError):  # restricted context while Blender quits

@@ -2,12 +2,12 @@
 
 import bpy
 
-from ..operators import editor_state as state
+from ..io import editor_store as store
 
 
 def _edited(context):
     obj = getattr(context, "active_object", None)
-    return obj if state.is_editing(obj) else None
+    return obj if store.is_editing(obj) else None
 
 
 def _active_take_item(obj):
@@ -135,7 +135,7 @@ class DRAGONFLY_PT_bone(_EditingSubPanel, bpy.types.Panel):
     def draw(self, context):
         layout = self.layout
         obj = _edited(context)
-        info = state.bone_report(obj, context)
+        info = store.bone_report(context.scene, obj)
         layout.operator("dragonfly.pick_bone", icon="RESTRICT_SELECT_OFF")
         if info is None or info["bone"] is None:
             layout.label(text="No active bone: pick one in the viewport")

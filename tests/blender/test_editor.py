@@ -27,9 +27,9 @@ BONE = "arm_joint_L_2"
 pytestmark = pytest.mark.skipif(not FIGURE.exists(), reason=f"shared asset {FIGURE} not found")
 
 
-def state():
-    from dragonfly_addon.operators import editor_state
-    return editor_state
+def store():
+    from dragonfly_addon.io import editor_store
+    return editor_store
 
 
 def armature():
@@ -37,7 +37,15 @@ def armature():
 
 
 def adapter():
-    return state().load_adapter(armature())
+    return store().load_adapter(armature())
+
+
+def stored(a) -> bytes:
+    """Everything the .blend stores of adapter ``a`` (skeleton, each take with its delta, the active take)."""
+    from dragonfly_addon.core.editor import encode_take, skeleton_to_text
+
+    parts = [skeleton_to_text(a.skeleton).encode(), a.active_take.encode()]
+    return b"\0".join(parts + [encode_take(a.edit_take(name)) for name in a.take_names])
 
 
 def op(operator: str, /, **properties):
@@ -58,7 +66,7 @@ def editor():
         assert op("edit_begin") == {"FINISHED"}
         yield bpy.context
     finally:
-        state()._cache.clear()
+        store().forget()
         dragonfly_addon.unregister()
         bpy.ops.wm.read_factory_settings(use_empty=True)
 
@@ -170,13 +178,13 @@ def test_a_user_session(editor, tmp_path):
     # save and reload: the adapter comes back from the .blend
     path = tmp_path / "edited.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
-    expected = adapter().to_bytes()
+    expected = stored(adapter())
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    state()._cache.clear()
+    store().forget()
     bpy.ops.wm.open_mainfile(filepath=str(path))
     bpy.context.view_layer.objects.active = armature()
     assert armature().dragonfly.editing
-    assert adapter().to_bytes() == expected
+    assert stored(adapter()) == expected
     assert_blender_plays_the_adapter(bpy.context, TAKE)
     # and editing goes on
     assert op("translate_bone", bone=BONE, time=0.625, translation=(0, 0.01, 0)) == {"FINISHED"}
@@ -244,7 +252,7 @@ def test_choosing_a_take_in_the_list_plays_its_action(editor, tmp_path):
     armature().dragonfly.active_take_index = 0
     path = tmp_path / "two.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
-    state()._cache.clear()
+    store().forget()
     bpy.ops.wm.open_mainfile(filepath=str(path))
     bpy.context.view_layer.objects.active = armature()
     assert {TAKE, "Run"} <= set(bpy.data.actions.keys())
@@ -310,13 +318,13 @@ def _refusal_cases():
 def test_refusals_report_and_change_nothing(editor, name, properties, message):
     armature().data.bones.active = None
     token = armature().dragonfly.state_token
-    stored = adapter().to_bytes()
+    before = stored(adapter())
     actions = sorted(a.name for a in bpy.data.actions)
     # Blender turns the operator's ERROR report (with {'CANCELLED'}) into a RuntimeError for Python callers
     with pytest.raises(RuntimeError, match=message.replace("(", r"\(").replace(")", r"\)")):
         op(name, **properties)
     assert armature().dragonfly.state_token == token
-    assert adapter().to_bytes() == stored
+    assert stored(adapter()) == before
     assert sorted(a.name for a in bpy.data.actions) == actions
 
 
@@ -531,7 +539,7 @@ def test_a_rig_without_animation_gets_a_take():
         scene = bpy.context.scene
         scene.frame_start, scene.frame_end = 1, 48
         assert op("edit_begin") == {"FINISHED"}
-        a = state().load_adapter(rig)
+        a = store().load_adapter(rig)
         assert a.take_names == ["RigAction"]
         fps = rig.dragonfly.fps
         assert a.key_times("RigAction").tolist() == [1 / fps]
@@ -544,6 +552,79 @@ def test_a_rig_without_animation_gets_a_take():
         assert np.abs(deform["b1"] - core[1]).max() < 2e-4
         assert not np.allclose(deform["b1"], np.eye(4), atol=1e-3)
     finally:
-        state()._cache.clear()
+        store().forget()
         dragonfly_addon.unregister()
         bpy.ops.wm.read_factory_settings(use_empty=True)
+
+
+def _npz_b64(**arrays) -> str:
+    import base64
+    import io
+
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return base64.b64encode(buffer.getvalue()).decode("ascii")
+
+
+@pytest.mark.parametrize("damage, message", [
+    # each of these used to reach the operators as an IndexError / KeyError / TypeError
+    (lambda state: setattr(state.takes[0], "delta", _npz_b64(
+        shape=np.array([2, len(armature().data.bones)]), keys=np.array([7], np.int32), bones=np.array([0], np.int32),
+        translations=np.zeros((1, 3)), rotations=np.array([[0, 0, 0, 1.0]]), scales=np.ones((1, 3)))),
+     "outside the take"),
+    (lambda state: setattr(state, "skeleton", '{"names": ["a"]}'), "missing 'parents'"),
+    (lambda state: setattr(state, "skeleton", '["names"]'), "skeleton is not readable"),
+    (lambda state: setattr(state.takes[0], "original", ""), "stored take is not readable"),
+    (lambda state: state.takes.clear(), "at least one take"),
+])
+def test_a_damaged_stored_state_is_reported(editor, damage, message):
+    damage(armature().dragonfly)
+    armature().dragonfly.state_token = "damaged"  # what undo to a damaged state would look like
+    with pytest.raises(RuntimeError, match=f"not readable: .*{message}"):
+        op("rotate_bone", bone=BONE, time=0.0, rotation=(0.1, 0, 0))
+
+
+def test_picking_on_a_flattened_armature_is_refused(editor):
+    armature().scale = (1.0, 0.0, 1.0)
+    bpy.context.view_layer.update()
+    with pytest.raises(RuntimeError, match="zero scale"):
+        op("pick_bone", ray_origin=(0, -10, 0), ray_direction=(0, 1, 0))
+
+
+def test_a_bug_is_not_reported_as_a_refusal(editor, monkeypatch):
+    """Only a DragonflyError is a user's mistake; anything else propagates (as a Python error, not an ERROR
+    report), so a bug cannot pass for a refused edit."""
+    from dragonfly_addon.io import editor_store
+
+    def broken(*args, **kwargs):
+        raise KeyError("a bug")
+    monkeypatch.setattr(editor_store, "transform_bone", broken)
+    with pytest.raises(RuntimeError) as caught:
+        op("rotate_bone", bone=BONE, time=0.0, rotation=(0.1, 0, 0))
+    assert "KeyError" in str(caught.value) and "a bug" in str(caught.value)
+
+
+def test_an_edit_in_a_panel_field_restarts_playback_too(editor):
+    import time
+
+    from dragonfly_addon.operators import runtime_bridge
+
+    context = editor
+    context.scene.frame_set(30)
+    armature().data.bones.active = armature().data.bones[BONE]
+    assert bpy.ops.dragonfly.play() == {"FINISHED"}
+    first = runtime_bridge.live_threads()
+    runtime_bridge.step()
+    assert runtime_bridge.live_threads() == first  # no edit: the same playback goes on
+    armature().dragonfly.delta_rotation = (0.0, 0.4, 0.0)  # the panel's field, not an operator
+    deadline = time.perf_counter() + 5.0
+    while runtime_bridge.live_threads() == first and time.perf_counter() < deadline:
+        runtime_bridge.step()  # headless: pump the main thread's loop, as its TIMER events would
+        time.sleep(0.01)
+    assert context.scene.dragonfly.playing and runtime_bridge.live_threads() != first
+    armature().dragonfly.active_take_index = 0  # choosing a take is no edit: playback goes on
+    again = runtime_bridge.live_threads()
+    runtime_bridge.step()
+    assert runtime_bridge.live_threads() == again
+    assert bpy.ops.dragonfly.play() == {"FINISHED"}
+    assert runtime_bridge.live_threads() == []

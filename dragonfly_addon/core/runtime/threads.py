@@ -270,10 +270,6 @@ class Thread:
         return self._state is State.RUNNING and not self._finished.is_set()
 
     @property
-    def is_captured(self) -> bool:
-        return self._captured
-
-    @property
     def paused(self) -> bool:
         return self._paused
 

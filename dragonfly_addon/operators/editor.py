@@ -395,7 +395,7 @@ class _Playback:
 
     thread = None
     receiver = None
-    follower = None
+    follower = None  # on the main thread the receiver is attached to
     object_name = ""
     edits = 0
 
@@ -416,9 +416,9 @@ def _stop_playback(context, *, drain: bool = True) -> bool:
 
     was = _Playback.thread is not None
     if _Playback.receiver is not None:
+        if _Playback.follower is not None and _Playback.receiver.thread is not None:
+            _Playback.receiver.thread.unregister_worker(_Playback.follower)
         _Playback.receiver.detach()
-    if _Playback.follower is not None:
-        runtime_bridge.main_thread().unregister_worker(_Playback.follower)
     if _Playback.thread is not None:
         _Playback.thread.stop(timeout=2.0)
     _Playback.thread = _Playback.receiver = _Playback.follower = None

@@ -223,7 +223,9 @@ def test_failed_model_to_scene_removes_everything(clean_blender, monkeypatch):
     def broken(*args, **kwargs):
         raise DragonflyError("boom")
 
-    monkeypatch.setattr(core_to_scene, "take_to_action", broken)
+    from dragonfly_addon.io import model as bridge_model
+
+    monkeypatch.setattr(bridge_model, "take_to_action", broken)  # model_to_scene writes each take with it
     with pytest.raises(DragonflyError, match="boom"):
         core_to_scene.model_to_scene(clean_blender, _core_model())
     assert _datablock_counts() == before

@@ -4,8 +4,8 @@ Importing this package never imports bpy; Blender calls :func:`register` / :func
 """
 
 # Module names registered in order (and unregistered in reverse); each has register()/unregister().
-_MODULE_NAMES: tuple[str, ...] = ("properties", "operators.runtime_bridge", "operators.editor", "panels.main", "io.operators",
-                                  "io.x_operators")
+_MODULE_NAMES: tuple[str, ...] = ("properties", "operators.runtime_bridge", "operators.editor", "operators.files",
+                                  "panels.main")
 _registered: list = []
 
 

@@ -1,4 +1,4 @@
-"""Conversions at the Blender boundary: quaternion order, matrix layout, frames <-> seconds.
+"""Conversions at the Blender boundary: quaternion order, matrix layout, scene frame rate, shear of a basis.
 
 Blender's mathutils quaternions are scalar-first ``(w, x, y, z)``; the core's are scalar-last ``(x, y, z, w)``.
 This module is the one place that converts between them, in functions whose names say ``wxyz``.
@@ -9,6 +9,8 @@ Blender stores 4x4 matrices column-major in ``foreach_get``/``foreach_set`` buff
 from __future__ import annotations
 
 import numpy as np
+
+from ..core.transforms import SHEAR_TOLERANCE
 
 
 def wxyz_to_xyzw(quaternions) -> np.ndarray:
@@ -28,30 +30,9 @@ def matrices_from_blender_buffer(flat, count: int) -> np.ndarray:
     return np.asarray(flat, dtype=np.float64).reshape(count, 4, 4).transpose(0, 2, 1).copy()
 
 
-def matrices_to_blender_buffer(matrices) -> np.ndarray:
-    """(N, 4, 4) row-major matrices -> a flat float32 column-major buffer for ``foreach_set``."""
-    m = np.asarray(matrices, dtype=np.float64)
-    return np.ascontiguousarray(m.transpose(0, 2, 1), dtype=np.float32).reshape(-1)
-
-
-def matrix_from_mathutils(matrix) -> np.ndarray:
-    """A mathutils 4x4 ``Matrix`` (row-indexable) -> (4, 4) float64 array."""
-    return np.array([list(row) for row in matrix], dtype=np.float64)
-
-
 def scene_fps(scene) -> float:
     """Frames per second of a Blender scene: ``render.fps / render.fps_base``."""
     return float(scene.render.fps) / float(scene.render.fps_base)
-
-
-def frames_to_seconds(frames, fps: float) -> np.ndarray:
-    """Blender frames -> core seconds (frame ``F`` is time ``F / fps``)."""
-    return np.asarray(frames, dtype=np.float64) / float(fps)
-
-
-def seconds_to_frames(seconds, fps: float) -> np.ndarray:
-    """Core seconds -> Blender frames."""
-    return np.asarray(seconds, dtype=np.float64) * float(fps)
 
 
 def shear_and_scale(matrix3) -> tuple[float, bool]:
@@ -62,5 +43,5 @@ def shear_and_scale(matrix3) -> tuple[float, bool]:
     unit = m / safe
     gram = unit.T @ unit
     shear = float(np.max(np.abs(gram - np.eye(3))))
-    non_uniform = bool(np.ptp(lengths) > 1e-6 * max(float(lengths.max()), 1e-300))
+    non_uniform = bool(np.ptp(lengths) > SHEAR_TOLERANCE * max(float(lengths.max()), 1e-300))
     return shear, non_uniform

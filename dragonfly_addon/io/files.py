@@ -1,6 +1,8 @@
-"""Import and export by file extension: ``.dfly`` through the bridge, glTF/GLB, FBX and BVH through Blender's own
-bundled add-ons (the bridge then works on whatever they create). Other formats register with
-:func:`register_format` (for example a bpy-free ``.x`` reader that returns an AnimatedModel).
+"""Import and export by file extension. glTF/GLB, FBX and BVH go through Blender's own bundled add-ons (the bridge
+then works on whatever they create); every other extension is the core's one registry,
+:data:`dragonfly_addon.core.formats.FORMATS`: read into an AnimatedModel and built with the bridge, or converted
+with :func:`.model.armature_to_model` and written. Two of those get more in Blender: ``.x`` its axis conversion
+(:mod:`.directx_x`), ``.dfly`` export its ``compress=`` option. :func:`register_format` adds or replaces a handler.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ..core.errors import DragonflyError
+from ..core.formats import FORMATS
 from .fbx_workaround import fbx_light_workaround
 
 _DATA_KINDS = ("objects", "armatures", "meshes", "materials", "actions", "images", "lights", "cameras")
@@ -33,9 +36,32 @@ def register_format(extension: str, importer: Callable | None = None, exporter: 
 def model_importer(read: Callable) -> Callable:
     """An importer from a bpy-free reader ``read(path) -> AnimatedModel``: builds it with the bridge."""
     def importer(context, path):
-        from .core_to_scene import model_to_scene
+        from .model import model_to_scene
         return model_to_scene(context, read(path), name=Path(path).stem)
     return importer
+
+
+def _core_importer(extension: str) -> Callable:
+    """The importer of a core format: its reader as registered when the file is read."""
+    return model_importer(lambda path: FORMATS[extension].read(Path(path)))
+
+
+def _core_exporter(extension: str) -> Callable:
+    def exporter(context, armature_obj, path):
+        from .model import armature_to_model
+
+        model, _ = armature_to_model(armature_obj, context=context)
+        FORMATS[extension].write(model, Path(path))
+    return exporter
+
+
+def _add_core_formats() -> None:
+    """Handlers for the core's formats that have none yet (formats the core registers later are added on use)."""
+    for extension, entry in FORMATS.items():
+        if entry.read is not None:
+            IMPORTERS.setdefault(extension, _core_importer(extension))
+        if entry.write is not None:
+            EXPORTERS.setdefault(extension, _core_exporter(extension))
 
 
 def _extension(path) -> str:
@@ -44,6 +70,7 @@ def _extension(path) -> str:
 
 def _handler(table: dict, path: str, verb: str):
     """The importer or exporter registered in ``table`` for ``path``'s extension; refuses unknown extensions."""
+    _add_core_formats()
     extension = _extension(path)
     handler = table.get(extension)
     if handler is None:
@@ -76,7 +103,8 @@ def export_file(context, armature_obj, path, **options):
     """Export ``armature_obj`` (with the meshes it deforms and its actions) to ``path`` by extension.
 
     ``options`` go to the format's exporter: ``.dfly`` takes ``compress=`` (a tolerance as a fraction of the
-    skeleton's height, see ``core.compress``) and returns the compression reports; other formats take none.
+    skeleton's height, see ``core.compress``) and ``effort=``, and returns the compression reports; other formats
+    take none.
     """
     path = os.fspath(path)
     exporter = _handler(EXPORTERS, path, "export")
@@ -98,6 +126,8 @@ def _remove_new(before: dict) -> None:
             with contextlib.suppress(ReferenceError, RuntimeError):
                 data.remove(block)
 
+
+# --- Blender's own importers and exporters ---------------------------------------------------------------------
 
 def _new_armature(before_objects: set, path: str):
     import bpy
@@ -133,34 +163,10 @@ def _via_operator(operator_name: str, **kwargs) -> Callable:
     return importer
 
 
-def _import_dfly(context, path):
-    from ..core import dfly
-    from .core_to_scene import model_to_scene
-
-    model = dfly.load(path)
-    return model_to_scene(context, model, name=Path(path).stem)
-
-
-def _export_dfly(context, armature_obj, path, compress: float | None = None, effort: str = "best"):
-    from ..core import compress as compress_take
-    from ..core import dfly
-    from .scene_to_core import armature_to_model
-
-    model, _ = armature_to_model(armature_obj, context=context)
-    reports = []
-    if compress is not None:
-        tolerance = float(compress) * model.skeleton.height()
-        for i, take in enumerate(model.takes):
-            model.takes[i], report = compress_take(take, model.skeleton, tolerance, effort=effort)
-            reports.append(report)
-    dfly.save(model, path)
-    return reports
-
-
 @contextlib.contextmanager
 def _selected(context, armature_obj):
     """Select the armature and the meshes it deforms (restoring selection and the active object afterwards)."""
-    from .scene_to_core import deformed_meshes
+    from .mesh import deformed_meshes
 
     view_layer = context.view_layer
     previous_selection = [o for o in context.scene.objects if o.select_get()]
@@ -210,17 +216,33 @@ def _export_bvh(context, armature_obj, path):
     _check(result, "BVH", path)
 
 
+# --- core formats with more to do in Blender -------------------------------------------------------------------
+
+def _export_dfly(context, armature_obj, path, compress: float | None = None, effort: str = "best"):
+    """The model as .dfly; ``compress``: every take compressed within that fraction of the skeleton's height."""
+    from ..core.offline.models import compress_model
+    from .model import armature_to_model
+
+    model, _ = armature_to_model(armature_obj, context=context)
+    reports = []
+    if compress is not None:
+        model, reports = compress_model(model, compress, relative=True, effort=effort)
+    FORMATS[".dfly"].write(model, Path(path))
+    return reports
+
+
 def _import_x(context, path):
-    from .x_operators import import_x  # DirectX .x: bpy-free reader, Y-up turned Z-up (see x_operators)
+    from .directx_x import import_x
     return import_x(context, path)
 
 
 def _export_x(context, armature_obj, path):
-    from .x_operators import export_x
+    from .directx_x import export_x
     export_x(context, path, armature_obj)
 
 
-register_format(".dfly", _import_dfly, _export_dfly)
+_add_core_formats()
+register_format(".dfly", exporter=_export_dfly)
 register_format(".x", _import_x, _export_x)
 register_format(".glb", _via_operator("import_scene.gltf"), _export_gltf)
 register_format(".gltf", _via_operator("import_scene.gltf"), _export_gltf)

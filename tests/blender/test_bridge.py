@@ -367,12 +367,12 @@ def test_dfly_blender_dfly_is_stable(clean_blender, tmp_path):
 
 
 def test_operators_import_export_headless(clean_blender, tmp_path):
-    from dragonfly_addon.io import operators
+    from dragonfly_addon.operators import files as operators
 
     operators.register()
     try:
         import_menu = bpy.types.TOPBAR_MT_file_import._dyn_ui_initialize()
-        assert operators._menu_import in import_menu
+        assert operators.menu_import_dfly in import_menu
         rig, _ = _skinned_rig()
         clean_blender.view_layer.objects.active = rig
         path = tmp_path / "rig.dfly"

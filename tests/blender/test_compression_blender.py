@@ -39,7 +39,7 @@ def _max_error(reference, candidate, skeleton) -> float:
 
 
 def test_export_operator_compresses_every_take_within_the_tolerance(clean_blender, tmp_path):
-    from dragonfly_addon.io import operators
+    from dragonfly_addon.operators import files as operators
 
     armature = import_file(clean_blender, str(_need(FIGURE)))
     plain, _ = armature_to_model(armature, context=clean_blender)

@@ -10,8 +10,9 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 from dragonfly_addon.core import final_poses, sample, skin, to_root
-from dragonfly_addon.io import x_operators
 from dragonfly_addon.core.formats import directx_x as dx
+from dragonfly_addon.io.directx_x import axis_rotation
+from dragonfly_addon.operators import files as file_operators
 
 ANIM_TEST = Path(__file__).resolve().parents[2] / ".." / "shared" / "assets" / "x" / "anim_test.x"
 pytestmark = [pytest.mark.blender,
@@ -22,9 +23,9 @@ TIMES = (0.0, 0.25, 0.5, 0.75, 1.0)
 @pytest.fixture
 def registered():
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    x_operators.register()
+    file_operators.register()
     yield bpy.context
-    x_operators.unregister()
+    file_operators.unregister()
 
 
 def core_corners(model, take, times) -> np.ndarray:
@@ -45,8 +46,8 @@ def evaluated_world_positions(obj, context) -> np.ndarray:
 
 
 def test_menu_entries_are_registered(registered):
-    assert x_operators.menu_import in bpy.types.TOPBAR_MT_file_import._dyn_ui_initialize()
-    assert x_operators.menu_export in bpy.types.TOPBAR_MT_file_export._dyn_ui_initialize()
+    assert file_operators.menu_import_x in bpy.types.TOPBAR_MT_file_import._dyn_ui_initialize()
+    assert file_operators.menu_export_x in bpy.types.TOPBAR_MT_file_export._dyn_ui_initialize()
 
 
 def test_import_plays_like_the_core_and_exports_back(registered, tmp_path):
@@ -61,7 +62,7 @@ def test_import_plays_like_the_core_and_exports_back(registered, tmp_path):
     assert any(m.type == "ARMATURE" and m.object == armature for m in mesh_obj.modifiers)
 
     # Blender plays what the core computes for the model turned Z-up (the operator's default axes)
-    turned = dx.rotate_model(core, x_operators._rotation("-Z", "Y", to_blender=True))
+    turned = dx.rotate_model(core, axis_rotation("-Z", "Y", to_blender=True))
     size = float(np.linalg.norm(np.ptp(turned.geometry.positions, axis=0)))
     fps = context.scene.render.fps / context.scene.render.fps_base
     frames = (1, 13)
@@ -132,11 +133,11 @@ def test_whole_addon_registers_the_menu_entries():
     bpy.ops.wm.read_factory_settings(use_empty=True)
     dragonfly_addon.register()
     try:
-        assert x_operators.menu_import in bpy.types.TOPBAR_MT_file_import._dyn_ui_initialize()
+        assert file_operators.menu_import_x in bpy.types.TOPBAR_MT_file_import._dyn_ui_initialize()
         assert hasattr(bpy.ops.dragonfly, "import_x") and hasattr(bpy.ops.dragonfly, "export_x")
     finally:
         dragonfly_addon.unregister()
-    assert x_operators.menu_import not in bpy.types.TOPBAR_MT_file_import._dyn_ui_initialize()
+    assert file_operators.menu_import_x not in bpy.types.TOPBAR_MT_file_import._dyn_ui_initialize()
 
 
 def test_export_operator_writes_compressed_binary(registered, tmp_path):

@@ -335,6 +335,59 @@ def test_take_to_action_overwrites_and_is_bulk(clean_blender):
     assert _pose_error(model, new, back, back.takes[0], np.linspace(0, 2, 9)) < 1e-6
 
 
+def test_write_bone_channels_rewrites_only_the_named_bones(clean_blender):
+    from dragonfly_addon.io.animation import armature_channelbag, mark_bone_channels, write_bone_channels
+
+    context = clean_blender
+    model = _core_model()
+    armature = core_to_scene.model_to_scene(context, model)
+    action = armature.animation_data.action
+    bag = armature_channelbag(armature, action)
+    assert bag is not None and bag == armature_channelbag(armature, action, ensure=True)
+
+    def keys(name):
+        path = f'pose.bones["{name}"].'
+        return {(c.data_path, c.array_index): np.array([k.co[:] for k in c.keyframe_points])
+                for c in bag.fcurves if c.data_path.startswith(path)}
+
+    others = {name: keys(name) for name in model.skeleton.names if name != "spine"}
+    swing = Channel([0.0, 1.0, 2.0], [[0, 0, 0, 1], [0, 0, 0.6, 0.8], [0, 0.6, 0, 0.8]])
+    edited = Take("walk", [Track("spine", rotation=swing)], start=model.takes[0].start,
+                  duration=model.takes[0].duration, loop=model.takes[0].loop)
+    records = write_bone_channels(bag, model.skeleton, edited, ["spine"], 24.0, armature_obj=armature)
+    mark_bone_channels(action, records, ["spine"])
+    for name, before in others.items():  # untouched, key for key
+        after = keys(name)
+        assert after.keys() == before.keys() and all(np.array_equal(after[k], before[k]) for k in before), name
+    assert {path.rsplit(".", 1)[1] for path, _ in keys("spine")} == {"rotation_quaternion"}  # rest keys dropped
+    back, _ = armature_to_model(armature, actions=[action], include_geometry=False)
+    spine = next(t for t in back.takes[0].tracks if t.bone == "spine")
+    assert spine.rotation.interpolation == Interpolation.LINEAR and len(spine.rotation.times) == 3  # the take's keys
+    assert np.abs(np.abs(np.einsum("ki,ki->k", spine.rotation.values, swing.values)) - 1).max() < 1e-6
+
+
+def test_reader_and_writer_share_the_slot_rule(clean_blender):
+    from dragonfly_addon.io.animation import armature_action_slot
+
+    context = clean_blender
+    model = _core_model()
+    armature = core_to_scene.model_to_scene(context, model)
+    action = bpy.data.actions[model.takes[1].name]  # kept with a fake user, not assigned
+    slot = armature_action_slot(armature, action)
+    assert slot is not None and slot.identifier == "OB" + armature.name
+    # another object using that slot makes it theirs: the writer then adds a slot, and the reader finds that one
+    other = bpy.data.objects.new("Other", None)
+    context.scene.collection.objects.link(other)
+    other.animation_data_create().action = action
+    other.animation_data.action_slot = slot
+    assert armature_action_slot(armature, action) is None
+    core_to_scene.take_to_action(armature, model.takes[1], model.skeleton, 24.0, action=action)
+    written = armature_action_slot(armature, action)
+    assert written is not None and written != slot
+    back, _ = armature_to_model(armature, actions=[action], include_geometry=False)
+    assert _pose_error(model, model.takes[1], back, back.takes[0], np.linspace(0, 1, 5)) < 1e-6
+
+
 # --- .dfly round trip, files and operators ---------------------------------------------------------------------
 
 def _asset(path):

@@ -23,8 +23,7 @@ except ImportError:
 
 from dragonfly_addon.core import AnimatedModel, Channel, Geometry, Material, Skeleton, Take, Track
 from dragonfly_addon.core.transforms import euler_to_quat
-from dragonfly_addon.io.core_to_scene import model_to_scene
-from dragonfly_addon.io.scene_to_core import armature_to_model
+from dragonfly_addon.io.model import armature_to_model, model_to_scene
 
 CHAINS, LINKS, GRID, FRAMES, FPS = 8, 8, 317, 250, 24.0
 

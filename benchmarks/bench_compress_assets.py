@@ -39,7 +39,7 @@ def main() -> int:
         return 0
     from dragonfly_addon.core import compress
     from dragonfly_addon.io import import_file
-    from dragonfly_addon.io.scene_to_core import armature_to_model
+    from dragonfly_addon.io.model import armature_to_model
 
     print(f"core.compress at {args.tolerance} x height, effort {args.effort}; takes as read back from Blender")
     head = ["file", "take", "keys", "times", "modes", "bytes before", "no resample", "ratio", "auto", "ratio",

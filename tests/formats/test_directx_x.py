@@ -587,6 +587,59 @@ def test_atomic_write_leaves_no_partial_file(tmp_path):
     assert dx.read_x(path).skeleton.bone_count == 6
 
 
+def test_write_goes_through_a_temporary_file_in_the_same_folder(tmp_path, monkeypatch):
+    import os
+
+    model = generated_model()
+    path = tmp_path / "model.x"
+    path.write_text("old")
+    real_replace, replaced = os.replace, []
+
+    def replace(source, target):
+        assert Path(target) == path and path.read_text() == "old"  # the file is untouched until the rename
+        replaced.append(Path(source))
+        real_replace(source, target)
+
+    monkeypatch.setattr(os, "replace", replace)
+    dx.write_x(model, path, format="binary")
+    assert [p.parent for p in replaced] == [tmp_path] and replaced[0].name.startswith(".model.x.")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.x"]
+    assert dx.read_x(path, strict=True).skeleton.bone_count == 6
+
+
+def test_a_write_failing_on_disk_leaves_the_old_file_and_no_temporary(tmp_path, monkeypatch):
+    import os
+
+    model = generated_model()
+    path = tmp_path / "model.x"
+    path.write_text("old")
+
+    def fsync(fd):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", fsync)  # the temporary file is written, then the disk fails
+    with pytest.raises(OSError, match="No space left"):
+        dx.write_x(model, path)
+    assert path.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["model.x"]
+
+
+def test_written_files_get_ordinary_permissions(tmp_path):
+    import os
+
+    model = generated_model()
+    umask = os.umask(0o022)
+    try:
+        dx.write_x(model, tmp_path / "new.x")  # not mkstemp's 0600
+        assert (tmp_path / "new.x").stat().st_mode & 0o777 == 0o644
+        kept = tmp_path / "kept.x"
+        kept.write_text("old")
+        kept.chmod(0o640)
+        dx.write_x(model, kept)  # a replaced file keeps its mode
+        assert kept.stat().st_mode & 0o777 == 0o640
+    finally:
+        os.umask(umask)
+
+
 def test_rotate_model_turns_every_pose():
     model = generated_model()
     rotation = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # Y-up -> Z-up

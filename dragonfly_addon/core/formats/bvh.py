@@ -1,22 +1,15 @@
 """BVH (Biovision hierarchy) motion capture reader: text -> :class:`AnimatedModel` (skeleton + one take), no bpy.
 
-Conventions, chosen to match Blender's own BVH importer (the tests compare joint positions with it and assimp):
+Conventions match Blender's own BVH importer (details, reasons and the checks against it in ``docs/bvh.md``):
 
-- ``OFFSET`` is the joint's rest translation relative to its parent; rest rotations are identity.
-- Rotation channels (degrees) compose in the order they are listed, as intrinsic rotations: for
-  ``Zrotation Xrotation Yrotation`` the local rotation is ``R = Rz @ Rx @ Ry`` acting on column vectors.
-- Position channels *replace* the offset: the joint's translation is the channel values, and an axis without a
-  channel is 0 (Blender's importer does exactly this; assimp ignores incomplete position channels). Such joints
-  get a translation channel, every other joint a rotation channel only.
-- Key ``i`` is at ``i * Frame Time`` seconds; every channel is ``LINEAR``; quaternions are made sign-continuous.
-- ``End Site`` blocks are skipped by default (they carry no channels); with ``end_sites=True`` each becomes a
-  bone named ``"<parent>_end"`` with no track, so tools can see where the last bone ends.
-- Keywords and channel names are case-insensitive; a joint name with spaces is joined with "_" and a repeated
-  name becomes ``name.001`` (Blender's rules); several ROOTs make a forest. ``Frames: 0`` gives a take without
-  tracks.
+- ``OFFSET`` is the rest translation; rest rotations are identity.
+- Rotation channels (degrees) compose in the order listed, intrinsically: ``Zrotation Xrotation Yrotation`` is
+  ``R = Rz @ Rx @ Ry`` on column vectors.
+- Position channels replace the offset (a missing axis is 0).
+- Key ``i`` is at ``i * Frame Time``; channels are ``LINEAR``; quaternions are sign-continuous.
+- ``End Site`` blocks are skipped unless ``end_sites=True`` (then bones ``"<parent>_end"``).
 
-The hierarchy (a few hundred tokens) is parsed token by token with line numbers; the MOTION block is converted
-by numpy in one call. Malformed input raises :class:`DragonflyFormatError` naming the line.
+Malformed input raises :class:`DragonflyFormatError` naming the line.
 """
 
 from __future__ import annotations

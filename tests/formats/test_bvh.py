@@ -13,8 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dragonfly_addon.core import DragonflyFormatError, sample, to_root
-from dragonfly_addon.core.transforms import quat_to_matrix3
 from dragonfly_addon.core.formats.bvh import read_bvh, read_bvh_text
+from dragonfly_addon.core.transforms import quat_to_matrix3
 
 ASSETS = Path(__file__).resolve().parents[2] / ".." / "shared" / "assets" / "bvh"
 CLIPS = {"01_01": 2752, "131_01": 994}

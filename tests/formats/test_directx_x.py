@@ -26,8 +26,8 @@ from dragonfly_addon.core import (
     skin,
     to_root,
 )
-from dragonfly_addon.core.transforms import euler_to_quat
 from dragonfly_addon.core.formats import directx_x as dx
+from dragonfly_addon.core.transforms import euler_to_quat
 
 ASSETS = Path(__file__).resolve().parents[2] / ".." / "shared" / "assets"
 ANIM_TEST = ASSETS / "x" / "anim_test.x"

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ...animation import Take
 from ...errors import DragonflyError, DragonflyFormatError
 from ...model import AnimatedModel, Material
 from ...skeleton import Skeleton
@@ -20,7 +21,7 @@ from .binary import parse_binary
 from .extras import EXTRAS_TEMPLATE, apply_extras
 from .geometry import build_geometry
 from .mszip import inflate_mszip
-from .objects import collect_frames, read_material, read_mesh, read_take
+from .objects import Frame, Mesh, collect_frames, read_material, read_mesh, read_take
 from .text import parse_text
 from .tree import Context, DataObject
 
@@ -30,6 +31,24 @@ _HEADER_RE = re.compile(rb"xof (\d\d)(\d\d)(txt |bin |tzip|bzip)(\d{4})")
 
 
 def _build_model(ctx: Context, root: DataObject, name: str) -> AnimatedModel:
+    """The object tree -> the model: frames -> bones, skin offsets -> inverse binds, meshes, animation sets."""
+    ticks, global_meshes, global_materials = _read_top_level(ctx, root)
+    frames, frame_meshes, used_global = collect_frames(ctx, root, global_meshes)
+    mesh_objects = list(frame_meshes)
+    mesh_objects += [(o, -1) for o in root.objects("mesh") if not (o.name and o.name in used_global)]
+    meshes = [read_mesh(ctx, obj, frame, global_materials) for obj, frame in mesh_objects]
+    skeleton, index, rest = _rest_skeleton(ctx, frames, meshes)
+    skeleton, corrections = _bind_skeleton(ctx, skeleton, rest, meshes, index)
+    geometry, materials = build_geometry(ctx, meshes, corrections, skeleton, index)
+    takes = _read_takes(ctx, root, ticks, set(skeleton.names))
+    model = AnimatedModel(skeleton, geometry, materials, takes, name=name)
+    for obj in root.objects(EXTRAS_TEMPLATE.lower()):
+        model = apply_extras(ctx, obj, model)
+    return model
+
+
+def _read_top_level(ctx: Context, root: DataObject) -> tuple[float, dict[str, DataObject], dict[str, Material]]:
+    """Ticks per second, and the top-level meshes and materials that ``{ Name }`` references may name."""
     ticks = float(DEFAULT_TICKS_PER_SECOND)
     global_meshes: dict[str, DataObject] = {}
     global_materials: dict[str, Material] = {}
@@ -44,16 +63,18 @@ def _build_model(ctx: Context, root: DataObject, name: str) -> AnimatedModel:
         elif obj.kind == "material":
             material = read_material(ctx, obj)
             global_materials[obj.name or f"material{len(global_materials)}"] = material
-    frames, frame_meshes, used_global = collect_frames(ctx, root, global_meshes)
-    mesh_objects = list(frame_meshes)
-    mesh_objects += [(o, -1) for o in root.objects("mesh") if not (o.name and o.name in used_global)]
-    meshes = [read_mesh(ctx, obj, frame, global_materials) for obj, frame in mesh_objects]
+    return ticks, global_meshes, global_materials
 
+
+def _rest_skeleton(ctx: Context, frames: list[Frame], meshes: list[Mesh]):
+    """Frames (and the static root bones that skin weights naming no frame need) -> the rest skeleton.
+
+    Returns the skeleton, the bone index by name and the rest ``(translations, rotations, scales)``.
+    """
     names = [f.name for f in frames]
     parents = [f.parent for f in frames]
     matrices = [f.matrix for f in frames]
     index = {n: i for i, n in enumerate(names)}
-    phantom: dict[str, np.ndarray] = {}
     for mesh in meshes:
         for skin in mesh.skins:
             if skin.bone not in index:
@@ -64,7 +85,6 @@ def _build_model(ctx: Context, root: DataObject, name: str) -> AnimatedModel:
                 names.append(skin.bone)
                 parents.append(-1)
                 matrices.append(_inverse(ctx, skin.offset, skin.pos))
-                phantom[skin.bone] = skin.offset
     if not names:
         names, parents, matrices = ["root"], [-1], [np.eye(4)]
     with np.errstate(divide="ignore", invalid="ignore"):  # singular frames are refused just below
@@ -79,11 +99,17 @@ def _build_model(ctx: Context, root: DataObject, name: str) -> AnimatedModel:
     sheared = np.flatnonzero(np.abs(rest_back - original)[:, :3, :3].max(axis=(-1, -2)) > SHEAR_TOLERANCE * scale)
     for i in sheared:
         ctx.note(frames[i].pos if i < len(frames) else 0, f"frame {names[i]!r}: shear in its matrix dropped")
+    return skeleton, index, (t, r, s)
 
-    # inverse bind matrices from the offsets; meshes whose offsets disagree with earlier meshes by one common
-    # matrix C (a mesh stored in another space) get their vertices moved by C
+
+def _bind_skeleton(ctx: Context, skeleton: Skeleton, rest, meshes: list[Mesh], index: dict[str, int]):
+    """The skeleton with the skin offsets as inverse binds, and per mesh the matrix its vertices move by (or None).
+
+    A mesh whose offsets disagree with earlier meshes' by one common matrix C (a mesh stored in another space)
+    gets its vertices moved by C; any other disagreement is refused (the core keeps one inverse bind per bone).
+    """
     inverse_bind = skeleton.inverse_bind.copy()
-    assigned = np.zeros(len(names), dtype=bool)
+    assigned = np.zeros(skeleton.bone_count, dtype=bool)
     corrections = []
     for mesh in meshes:
         correction = None
@@ -103,17 +129,19 @@ def _build_model(ctx: Context, root: DataObject, name: str) -> AnimatedModel:
                 assigned[b] = True
         corrections.append(correction)
     try:
-        skeleton = Skeleton(names, skeleton.parents, t, r, s, inverse_bind=inverse_bind)
+        skeleton = Skeleton(skeleton.names, skeleton.parents, *rest, inverse_bind=inverse_bind)
     except DragonflyError as exc:
         raise ctx.error(meshes[0].skins[0].pos if meshes and meshes[0].skins else 0, str(exc)) from None
+    return skeleton, corrections
 
-    geometry, materials = build_geometry(ctx, meshes, corrections, skeleton, index)
-    takes = []
-    bone_set = set(names)
+
+def _read_takes(ctx: Context, root: DataObject, ticks: float, bones: set[str]) -> list[Take]:
+    """One take per ``AnimationSet`` (and one for ``Animation`` objects outside any), names made unique."""
     set_objects = root.objects("animationset")
     loose = root.objects("animation")
-    if loose:  # Animation objects outside any AnimationSet: one take
+    if loose:
         set_objects.append(DataObject("animationset", "AnimationSet", None, loose[0].pos, list(loose)))
+    takes = []
     used_names: set[str] = set()
     for k, obj in enumerate(set_objects):
         take_name = obj.name or f"AnimationSet{k}"
@@ -122,11 +150,8 @@ def _build_model(ctx: Context, root: DataObject, name: str) -> AnimatedModel:
             ctx.note(obj.pos, f"duplicate AnimationSet name {take_name!r} renamed {unique!r}")
             take_name = unique
         used_names.add(take_name)
-        takes.append(read_take(ctx, obj, take_name, ticks, bone_set))
-    model = AnimatedModel(skeleton, geometry, materials, takes, name=name)
-    for obj in root.objects(EXTRAS_TEMPLATE.lower()):
-        model = apply_extras(ctx, obj, model)
-    return model
+        takes.append(read_take(ctx, obj, take_name, ticks, bones))
+    return takes
 
 
 def _inverse(ctx: Context, matrix: np.ndarray, pos: int) -> np.ndarray:

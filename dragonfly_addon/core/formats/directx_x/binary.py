@@ -1,6 +1,6 @@
 """Binary ``.x`` (``bin``, and ``bzip`` once inflated): little-endian WORD token codes, numbers in lists.
 
-:func:`parse_binary_tree` builds the same object tree as the text tokeniser (number lists are gathered later with
+:func:`parse_binary_tree` builds the same object tree as the text tokenizer (number lists are gathered later with
 one vectorised read per object); :func:`text_to_binary` converts text the writer wrote into this form.
 """
 

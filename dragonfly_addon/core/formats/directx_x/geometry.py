@@ -85,6 +85,10 @@ def _influences(skins_resolved, vertex_count: int):
 
 
 def build_geometry(ctx: Context, meshes: list[Mesh], corrections, skeleton: Skeleton, index: dict):
+    """All meshes merged into one geometry (None without meshes) and the model's material list.
+
+    ``corrections``: per mesh, the matrix its vertices move by (see ``reader._bind_skeleton``) or None.
+    """
     if not meshes:
         return None, []
     parts = []

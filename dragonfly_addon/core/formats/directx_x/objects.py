@@ -83,6 +83,7 @@ def _faces(cur: Cursor, face_count: int, vertex_count: int, what: str) -> tuple[
 
 
 def _check_indices(cur: Cursor, raw: np.ndarray, limit: int, what: str, stride: int, lead: int) -> np.ndarray:
+    """Corner indices as integers, the first one out of range refused naming its face."""
     values = raw.astype(np.int64)
     bad = np.flatnonzero((raw != values) | (values < 0) | (values >= limit))
     if len(bad):
@@ -94,6 +95,7 @@ def _check_indices(cur: Cursor, raw: np.ndarray, limit: int, what: str, stride: 
 
 
 def read_material(ctx: Context, obj: DataObject) -> Material:
+    """A ``Material`` object -> :class:`Material` (the file's emissive colour goes to the ambient slot)."""
     cur = ctx.numbers(obj)
     diffuse = cur.take(4, "faceColor")
     power = float(cur.take(1, "power")[0])
@@ -114,6 +116,7 @@ def read_material(ctx: Context, obj: DataObject) -> Material:
 
 
 def read_mesh(ctx: Context, obj: DataObject, frame: int, global_materials: dict) -> Mesh:
+    """A ``Mesh`` object and its normals, texture coordinates, material list and skin weights."""
     cur = ctx.numbers(obj)
     nv = cur.count("vertex count")
     positions = cur.take(3 * nv, "vertices").reshape(nv, 3)
@@ -186,6 +189,10 @@ def read_mesh(ctx: Context, obj: DataObject, frame: int, global_materials: dict)
 
 
 def collect_frames(ctx: Context, root: DataObject, global_meshes: dict):
+    """Frames depth first (parents first), duplicate names made unique, and the meshes each holds.
+
+    Returns ``(frames, [(mesh object, frame index)], names of top-level meshes referenced by a frame)``.
+    """
     frames: list[Frame] = []
     meshes: list[tuple[DataObject, int]] = []
     used_global: set[str] = set()
@@ -197,7 +204,8 @@ def collect_frames(ctx: Context, root: DataObject, global_meshes: dict):
         name = obj.name or f"Frame{index}"
         if name in seen:
             if ctx.strict:
-                raise ctx.error(obj.pos, f"duplicate frame name {name!r} (first at {ctx.where(frames[seen[name]].pos)})")
+                first = ctx.where(frames[seen[name]].pos)
+                raise ctx.error(obj.pos, f"duplicate frame name {name!r} (first at {first})")
             unique = next(f"{name}.{k:03d}" for k in range(1, 10**6) if f"{name}.{k:03d}" not in seen)
             ctx.note(obj.pos, f"duplicate frame name {name!r} renamed {unique!r}")
             name = unique
@@ -220,6 +228,7 @@ def collect_frames(ctx: Context, root: DataObject, global_meshes: dict):
 
 
 def _read_key_block(ctx: Context, key: DataObject, ticks: float):
+    """One ``AnimationKey``: ``(key type, times in seconds, values, cursor, index of the first key)``."""
     cur = ctx.numbers(key)
     key_type = cur.count("key type")
     count = cur.count("key count")
@@ -242,7 +251,8 @@ def _read_key_block(ctx: Context, key: DataObject, ticks: float):
     return key_type, times, records[:, 2:], cur, first
 
 
-def read_take(ctx: Context, obj: DataObject, name: str, ticks: float, bones: set[str]) -> Take | None:
+def read_take(ctx: Context, obj: DataObject, name: str, ticks: float, bones: set[str]) -> Take:
+    """An ``AnimationSet`` -> a take of LINEAR channels; matrix keys are decomposed into the three channels."""
     tracks: dict[str, dict] = {}
     loops = []
     for anim in obj.objects("animation"):

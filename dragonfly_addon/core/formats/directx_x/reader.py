@@ -1,4 +1,4 @@
-"""Reading ``.x``: header, decompression, tokeniser, then the records joined into one :class:`AnimatedModel`.
+"""Reading ``.x``: header, decompression, tokenizer, then the records joined into one :class:`AnimatedModel`.
 
 Frames become bones in file order, ``SkinWeights`` offsets the inverse bind matrices, meshes one geometry, each
 ``AnimationSet`` a take; what a real exporter gets wrong is repaired with a message, or refused with ``strict``.
@@ -155,6 +155,7 @@ def _read_takes(ctx: Context, root: DataObject, ticks: float, bones: set[str]) -
 
 
 def _inverse(ctx: Context, matrix: np.ndarray, pos: int) -> np.ndarray:
+    """The bind matrix of a bone that only an offset matrix defines; a singular offset is refused."""
     if abs(np.linalg.det(matrix[:3, :3])) < 1e-12:
         raise ctx.error(pos, "offset matrix is singular")
     return np.linalg.inv(matrix)

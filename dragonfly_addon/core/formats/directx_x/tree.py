@@ -1,4 +1,4 @@
-"""The object tree both tokenisers build, and the reading context its numbers are read through.
+"""The object tree both tokenizers build, and the reading context its numbers are read through.
 
 A :class:`DataObject` is one ``Name [name] { ... }`` of the file; its numbers stay unparsed spans (text) or byte
 ranges (binary) until :meth:`Context.numbers` converts all of one object's numbers in one numpy call.
@@ -28,7 +28,8 @@ class DataObject:
     display: str
     name: str | None
     pos: int
-    items: list = field(default_factory=list)  # ("num", start, end) | ("str", text, pos) | ("ref", name, pos) | DataObject
+    #: ("num", start, end) | ("bin", kind, start, count, pos) | ("str", text, pos) | ("ref", name, pos) | DataObject
+    items: list = field(default_factory=list)
 
     def objects(self, kind: str | None = None) -> list[DataObject]:
         return [i for i in self.items if isinstance(i, DataObject) and (kind is None or i.kind == kind)]

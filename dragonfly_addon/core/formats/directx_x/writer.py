@@ -31,6 +31,7 @@ TICK_RATES = (24, 25, 30, 48, 50, 60, 100, 120, 240, 480, 1000, 2400, 4800, 9600
 
 
 def _number_strings(values: np.ndarray) -> list[str]:
+    """Integers as integers, floats as the shortest text that reads back exactly."""
     if np.issubdtype(values.dtype, np.integer):
         return list(map(str, values.ravel().tolist()))
     return list(map(repr, values.astype(np.float64).ravel().tolist()))  # shortest text that reads back exactly
@@ -53,6 +54,8 @@ def _rows(values: np.ndarray, separators: list[str], last: str, indent: str) -> 
 
 
 class _Writer:
+    """The text being written, as a list of parts joined once at the end."""
+
     def __init__(self):
         self.parts: list[str] = []
 
@@ -89,6 +92,7 @@ def _x_names(names: list[str], messages: list[str], what: str) -> list[str]:
 
 
 def _choose_ticks(times: np.ndarray, messages: list[str]) -> int:
+    """The smallest of :data:`TICK_RATES` at which every key time is whole, else the default (with a message)."""
     if times.size == 0:
         return DEFAULT_TICKS_PER_SECOND
     for rate in TICK_RATES:
@@ -240,6 +244,7 @@ def _write_animation_key(w: _Writer, key_type: int, kind: str, times: np.ndarray
 
 
 def _write_mesh(w: _Writer, model: AnimatedModel, names: list[str], messages: list[str]) -> None:
+    """The geometry as one top-level ``Mesh`` with normals, texture coordinates, materials and skin."""
     g = model.geometry
     mesh_name = _x_names([f"{model.name}_mesh"], [], "mesh")[0]
     v, f = g.vertex_count, g.triangle_count
@@ -295,6 +300,7 @@ def _write_mesh(w: _Writer, model: AnimatedModel, names: list[str], messages: li
 
 
 def _write_skin(w: _Writer, model: AnimatedModel, names: list[str]) -> None:
+    """``XSkinMeshHeader`` and one ``SkinWeights`` per bone with weights or a non-default inverse bind."""
     g, skeleton = model.geometry, model.skeleton
     joints, weights = g.all_influences()
     v = g.vertex_count

@@ -220,28 +220,7 @@ def dumps(model: AnimatedModel) -> bytes:
 
 def save(model: AnimatedModel, path: str | os.PathLike) -> None:
     """Write ``model`` to ``path`` as ``.dfly``: into a temporary file in the same folder, then renamed over it."""
-    path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            _write(stream, model)
-            stream.flush()
-            os.fsync(stream.fileno())
-        try:
-            mode = path.stat().st_mode & 0o7777
-        except FileNotFoundError:
-            umask = os.umask(0)
-            os.umask(umask)
-            mode = 0o666 & ~umask
-        os.chmod(temporary, mode)
-        os.replace(temporary, path)
-    except BaseException:
-        try:
-            os.unlink(temporary)
-        except OSError:
-            pass
-        raise
+    replace_file(path, lambda stream: _write(stream, model))
 
 
 def reseal(data: bytes) -> bytes:

@@ -360,28 +360,4 @@ def write_x(model: AnimatedModel, path: str | os.PathLike, *, format: str = "tex
     The whole file is built before anything touches the disk, so an error leaves an existing file as it was.
     """
     data = write_x_bytes(model, format=format, extras=extras, messages=messages)
-    _replace_file(Path(path), data)
-
-
-def _replace_file(path: Path, data: bytes) -> None:
-    """``path`` holds ``data`` or, after any error, what it held before; never a partial file (as ``dfly.save``)."""
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            stream.write(data)
-            stream.flush()
-            os.fsync(stream.fileno())  # the data is on disk before the rename makes it the file
-        try:
-            mode = path.stat().st_mode & 0o7777  # a replaced file keeps its permissions
-        except FileNotFoundError:
-            umask = os.umask(0)
-            os.umask(umask)
-            mode = 0o666 & ~umask  # mkstemp's 0600 would hide a new file from other users
-        os.chmod(temporary, mode)
-        os.replace(temporary, path)
-    except BaseException:
-        try:
-            os.unlink(temporary)
-        except OSError:
-            pass
-        raise
+    replace_file(path, lambda stream: stream.write(data))

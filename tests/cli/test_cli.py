@@ -16,8 +16,8 @@ from test_dfly import ASSETS, build_model, build_skeleton, build_takes
 from dragonfly_addon import core
 from dragonfly_addon.core import AnimatedModel, Channel, DragonflyFormatError, Take, Track, cli, dfly
 from dragonfly_addon.core.bounds import bounding_sphere
-from dragonfly_addon.core.pose import pose_palette
 from dragonfly_addon.core.offline.reduction import DEFAULT_DISTANCE_FRACTION, key_times, virtual_vertex_error
+from dragonfly_addon.core.pose import pose_palette
 from dragonfly_addon.core.transforms import quat_normalize
 
 

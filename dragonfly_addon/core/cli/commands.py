@@ -16,7 +16,6 @@ import json
 import math
 import sys
 import traceback
-from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -128,29 +127,19 @@ def _selected(model: AnimatedModel, names: list[str] | None, command: str | None
     return list(names) if names else [t.name for t in model.takes]
 
 
-def _report_dict(report) -> dict:
-    """The reduction report as a dict, whatever its form (dataclass with ``as_dict``, mapping or plain object)."""
-    if hasattr(report, "as_dict"):
-        return dict(report.as_dict())
-    if isinstance(report, Mapping):
-        return dict(report)
-    return dict(vars(report))
-
-
 # ----------------------------------------------------------------------------------------------------- commands
 
 
-def cmd_info(args) -> int:
-    from ..offline.compression import encoding
+def _info(args, model: AnimatedModel) -> dict:
+    """What ``info`` reports, as the JSON it prints."""
     from ..formats.dfly import take_record_size
+    from ..offline.compression import encoding
 
-    model = load_model(args.model)
     skeleton = model.skeleton
     g = model.geometry
-    roots = [skeleton.names[i] for i in np.flatnonzero(skeleton.parents < 0)]
-    info = {
+    return {
         "file": str(args.model), "format": Path(args.model).suffix.lower().lstrip("."), "name": model.name,
-        "bones": skeleton.bone_count, "roots": roots,
+        "bones": skeleton.bone_count, "roots": [skeleton.names[i] for i in np.flatnonzero(skeleton.parents < 0)],
         "depth": int(skeleton.depth.max(initial=-1)) + 1,
         "bone_names": list(skeleton.names),
         "vertices": None if g is None else g.vertex_count,
@@ -165,11 +154,12 @@ def cmd_info(args) -> int:
                    "stored_bytes": take_record_size(t)} for t in model.takes],
         "bounding_sphere": _rest_sphere(model),
     }
-    if args.json:
-        _print_json(info)
-        return EXIT_OK
+
+
+def _info_text(info: dict, model: AnimatedModel) -> list[str]:
+    g = model.geometry
     lines = [f"{info['file']}: {model.name!r} ({info['format']})",
-             f"bones: {skeleton.bone_count} (depth {info['depth']}; roots: {', '.join(roots) or 'none'})"]
+             f"bones: {info['bones']} (depth {info['depth']}; roots: {', '.join(info['roots']) or 'none'})"]
     if g is None:
         lines.append("geometry: none (skeleton and takes only)")
     else:
@@ -187,14 +177,41 @@ def cmd_info(args) -> int:
         lines.append(f"  {t['name']:{width}s}  duration {t['duration']:.6g} s  keys {t['keys']}  "
                      f"tracks {t['tracks']}  loop {t['loop']}  {'compressed' if t['compressed'] else 'raw'} "
                      f"{t['stored_bytes']} bytes" + (f"  start {t['start']:.6g} s" if t["start"] else ""))
-    print("\n".join(lines))
+    return lines
+
+
+def cmd_info(args) -> int:
+    model = load_model(args.model)
+    info = _info(args, model)
+    if args.json:
+        _print_json(info)
+    else:
+        print("\n".join(_info_text(info, model)))
     return EXIT_OK
+
+
+def _skin_palette(args, model: AnimatedModel):
+    """The take ``skin`` poses (None for --rest) and its palette."""
+    from ..pose import bind_pose, final_poses, pose_palette
+    from ..sampling import sample
+
+    if args.rest:
+        if args.take is not None:
+            raise CommandError("--rest skins the bind pose; it takes no --take")
+        return None, final_poses(bind_pose(model.skeleton), model.skeleton)
+    take = _pick_take(model, args.take)
+    return take, pose_palette(sample(take, model.skeleton, args.time), model.skeleton)
+
+
+def _skin_outputs(args) -> tuple[Path, Path | None]:
+    out = Path(args.out)
+    if out.suffix.lower() != ".npy":
+        out = out.with_name(out.name + ".npy")  # what numpy.save would do anyway; said so in the output
+    return out, out.with_name(out.stem + "_normals.npy") if args.normals else None
 
 
 def cmd_skin(args) -> int:
     from ..bounds import bounding_sphere
-    from ..pose import bind_pose, final_poses, pose_palette
-    from ..sampling import sample
     from ..skinning import skin
 
     if not math.isfinite(args.time):
@@ -203,21 +220,11 @@ def cmd_skin(args) -> int:
     g = model.geometry
     if g is None:
         raise CommandError(f"{args.model}: the model has no geometry to skin (it holds a skeleton and takes only)")
-    if args.rest:
-        if args.take is not None:
-            raise CommandError("--rest skins the bind pose; it takes no --take")
-        take = None
-        palette = final_poses(bind_pose(model.skeleton), model.skeleton)
-    else:
-        take = _pick_take(model, args.take)
-        palette = pose_palette(sample(take, model.skeleton, args.time), model.skeleton)
+    take, palette = _skin_palette(args, model)
     if args.normals and g.normals is None:
         raise CommandError(f"{args.model}: --normals asked for, but the model has no normals")
     positions, normals = skin(palette, g, method=args.method)
-    out = Path(args.out)
-    if out.suffix.lower() != ".npy":
-        out = out.with_name(out.name + ".npy")  # what numpy.save would do anyway; said so in the output
-    normals_out = out.with_name(out.stem + "_normals.npy") if args.normals else None
+    out, normals_out = _skin_outputs(args)
     np.save(out, np.ascontiguousarray(positions, dtype=np.float64))
     if normals_out is not None:
         np.save(normals_out, np.ascontiguousarray(normals, dtype=np.float64))
@@ -237,40 +244,53 @@ def cmd_skin(args) -> int:
     return EXIT_OK
 
 
-def cmd_reduce(args) -> int:
+def _measured_job(args, command: str, model_job) -> tuple[AnimatedModel, float, list[dict]]:
+    """What reduce and compress share: check the arguments, read the input, run ``model_job`` (``reduce_model`` or
+    ``compress_model`` of :mod:`..offline.models`) on the chosen takes, write the .dfly. Returns the input model,
+    the tolerance in model units and one report dict per take worked on."""
     from ..formats.dfly import save
-    try:
-        from ..offline.reduction import reduce
-    except ImportError as error:
-        raise CommandError(f"key-frame reduction (dragonfly_addon.core.offline.reduction) is not available: {error}") from None
 
     _check_tolerance(args)
-    _check_output(Path(args.output), "reduce")
+    _check_output(Path(args.output), command)
     model = load_model(args.input)
     tolerance = args.tolerance * (model.skeleton.height() if args.relative else 1.0)
-    names = _selected(model, args.take)
-    takes, reports = [], []
-    for take in model.takes:
-        if take.name in names:
-            reduced, report = reduce(take, model.skeleton, tolerance, args.distance)
-            takes.append(reduced)
-            reports.append(_report_dict(report) | {"take": take.name})
-        else:
-            takes.append(take)
-    result_model = AnimatedModel(model.skeleton, model.geometry, model.materials, takes, name=model.name)
-    save(result_model, args.output)
-    totals = {key: sum(r[key] for r in reports) for key in ("keys_before", "keys_after", "bytes_before",
-                                                            "bytes_after")}
+    # compress refuses a model without takes; either refuses an unknown --take with model.take's own message
+    names = _selected(model, args.take, "compress" if command == "compress" else None)
+    result, reports = model_job(model, tolerance, names)
+    save(result, args.output)
+    return model, tolerance, [r.as_dict() for r in reports]
+
+
+def _totals(reports: list[dict], keys: tuple[str, ...]) -> dict:
+    totals = {key: sum(r[key] for r in reports) for key in keys}
     totals["max_error"] = max((r["max_error"] for r in reports), default=0.0)
     totals["p99_error"] = max((r["p99_error"] for r in reports), default=0.0)
     totals["ratio"] = totals["bytes_before"] / totals["bytes_after"] if totals["bytes_after"] else math.inf
-    result = {"input": str(args.input), "output": str(args.output), "tolerance": tolerance,
-              "distance": args.distance, "takes": reports, "total": totals}
+    return totals
+
+
+def _measured_header(args, verb: str, count: int, tolerance: float) -> str:
+    return (f"{verb} {count} take(s) of {args.input} with tolerance {tolerance:.6g}"
+            + (f" ({args.tolerance:g} of the skeleton's height)" if args.relative else ""))
+
+
+def cmd_reduce(args) -> int:
+    try:
+        from ..offline.models import reduce_model
+    except ImportError as error:
+        raise CommandError(f"key-frame reduction (dragonfly_addon.core.offline.reduction) is not available: "
+                           f"{error}") from None
+
+    def job(model, tolerance, names):
+        return reduce_model(model, tolerance, distance=args.distance, takes=names)
+
+    _, tolerance, reports = _measured_job(args, "reduce", job)
+    totals = _totals(reports, ("keys_before", "keys_after", "bytes_before", "bytes_after"))
     if args.json:
-        _print_json(result)
+        _print_json({"input": str(args.input), "output": str(args.output), "tolerance": tolerance,
+                     "distance": args.distance, "takes": reports, "total": totals})
         return EXIT_OK
-    print(f"reduced {len(reports)} take(s) of {args.input} with tolerance {tolerance:.6g}"
-          + (f" ({args.tolerance:g} of the skeleton's height)" if args.relative else "")
+    print(_measured_header(args, "reduced", len(reports), tolerance)
           + (f", virtual vertices at {args.distance:g}" if args.distance is not None else "") + f" -> {args.output}")
     width = max([len(r["take"]) for r in reports] + [5])
     print(f"  {'take':{width}s}  {'keys before':>11s}  {'after':>9s}  {'bytes before':>12s}  {'after':>10s}  "
@@ -295,40 +315,7 @@ def _resample_rate(text: str):
     return rate
 
 
-def cmd_compress(args) -> int:
-    from ..offline.compression import compress
-    from ..formats.dfly import save
-
-    _check_tolerance(args)
-    _check_output(Path(args.output), "compress")
-    model = load_model(args.input)
-    tolerance = args.tolerance * (model.skeleton.height() if args.relative else 1.0)
-    names = _selected(model, args.take, "compress")
-    takes, reports = [], []
-    for take in model.takes:
-        if take.name in names:
-            compressed, report = compress(take, model.skeleton, tolerance, args.distance, effort=args.effort,
-                                          resample=args.resample)
-            takes.append(compressed)
-            reports.append(_report_dict(report))
-        else:
-            takes.append(take)  # as loaded: a take compressed in the input stays compressed
-    save(AnimatedModel(model.skeleton, model.geometry, model.materials, takes, name=model.name), args.output)
-    totals = {key: sum(r[key] for r in reports) for key in ("keys_before", "keys_after", "bytes_before",
-                                                            "bytes_after", "quantized", "verbatim", "folded",
-                                                            "dropped", "stream_bytes", "evaluations", "seconds")}
-    totals["max_error"] = max(r["max_error"] for r in reports)
-    totals["p99_error"] = max(r["p99_error"] for r in reports)
-    totals["ratio"] = totals["bytes_before"] / totals["bytes_after"] if totals["bytes_after"] else math.inf
-    distance = reports[0]["distance"]  # the same for every take: given, or the skeleton's default
-    result = {"input": str(args.input), "output": str(args.output), "tolerance": tolerance, "distance": distance,
-              "effort": args.effort, "takes": reports, "total": totals}
-    if args.json:
-        _print_json(result)
-        return EXIT_OK
-    print(f"compressed {len(reports)} take(s) of {args.input} with tolerance {tolerance:.6g}"
-          + (f" ({args.tolerance:g} of the skeleton's height)" if args.relative else "")
-          + f", virtual vertices at {distance:.6g}, effort {args.effort} -> {args.output}")
+def _print_compress_table(reports: list[dict], totals: dict) -> None:
     width = max([len(r["take"]) for r in reports] + [5])
     print(f"  {'take':{width}s}  {'keys before':>11s}  {'after':>9s}  {'bytes before':>12s}  {'after':>10s}  "
           f"{'ratio':>7s}  {'max error':>10s}  {'p99 error':>10s}  {'q/v/f/d':>11s}  {'bits/value':>10s}  "
@@ -347,6 +334,26 @@ def cmd_compress(args) -> int:
     print("  q/v/f/d: channels quantised / stored verbatim as float64 (the folded ones among them) / folded to one "
           "key / dropped (equal to the rest pose)\n"
           "  bytes before: raw float32 keys; after: the take's record in the .dfly file")
+
+
+def cmd_compress(args) -> int:
+    from ..offline.models import compress_model
+
+    def job(model, tolerance, names):
+        return compress_model(model, tolerance, distance=args.distance, effort=args.effort, resample=args.resample,
+                              takes=names)
+
+    _, tolerance, reports = _measured_job(args, "compress", job)
+    totals = _totals(reports, ("keys_before", "keys_after", "bytes_before", "bytes_after", "quantized", "verbatim",
+                               "folded", "dropped", "stream_bytes", "evaluations", "seconds"))
+    distance = reports[0]["distance"]  # the same for every take: given, or the skeleton's default
+    if args.json:
+        _print_json({"input": str(args.input), "output": str(args.output), "tolerance": tolerance,
+                     "distance": distance, "effort": args.effort, "takes": reports, "total": totals})
+        return EXIT_OK
+    print(_measured_header(args, "compressed", len(reports), tolerance)
+          + f", virtual vertices at {distance:.6g}, effort {args.effort} -> {args.output}")
+    _print_compress_table(reports, totals)
     return EXIT_OK
 
 
@@ -387,19 +394,7 @@ def _version() -> str:
         return "unknown (not installed)"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="print JSON instead of text")
-    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
-                        help="show the traceback of an error")
-    parser = argparse.ArgumentParser(
-        prog="dragonfly", parents=[common],
-        description="Inspect, skin, reduce, compress and validate Dragonfly animated models (no Blender needed).",
-        epilog=f"Model formats read (by extension): {', '.join(sorted(e for e, f in FORMATS.items() if f.read))}. Exit status: 0 success, "
-               "1 bad input, 2 bad command line, 3 internal error.")
-    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
-    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-
+def _add_info(commands, common) -> None:
     info = commands.add_parser("info", parents=[common], help="bones, takes, vertices, materials, bounding sphere",
                                description="Summarise a model: bones, takes (name, duration, keys), vertices, "
                                            "materials and the bounding sphere of the rest mesh (of the rest "
@@ -407,6 +402,8 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("model", type=Path, help="model file (.dfly, .bvh, .x)")
     info.set_defaults(run=cmd_info)
 
+
+def _add_skin(commands, common) -> None:
     skin = commands.add_parser("skin", parents=[common], help="skinned vertex positions at a time of a take",
                                description="Skin the mesh at TIME seconds of a take (or in the bind pose with "
                                            "--rest) and save the positions, (V, 3) float64 in model space, as a "
@@ -424,7 +421,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="skinning method (default linear blend)")
     skin.set_defaults(run=cmd_skin)
 
-    # reduce and compress: a model in, a .dfly out, a model-space tolerance at virtual vertices
+
+def _measured_parent() -> argparse.ArgumentParser:
+    """reduce and compress: a model in, a .dfly out, a model-space tolerance at virtual vertices."""
     measured = argparse.ArgumentParser(add_help=False)
     measured.add_argument("input", type=Path, help="model file (.dfly, .bvh, .x)")
     measured.add_argument("output", type=Path, help="output .dfly file")
@@ -434,7 +433,10 @@ def build_parser() -> argparse.ArgumentParser:
                           help="virtual vertex distance from each bone (default: 2%% of the skeleton's height)")
     measured.add_argument("--relative", action="store_true",
                           help="T is a fraction of the skeleton's height (e.g. 0.0003) rather than model units")
+    return measured
 
+
+def _add_reduce(commands, common, measured) -> None:
     reduce = commands.add_parser("reduce", parents=[common, measured], help="key-frame reduction with its report",
                                  description="Drop the keys that interpolation reproduces within TOLERANCE, "
                                              "measured at virtual vertices DISTANCE from each bone in model space, "
@@ -443,6 +445,8 @@ def build_parser() -> argparse.ArgumentParser:
     reduce.add_argument("--take", action="append", metavar="NAME", help="reduce only this take (repeatable)")
     reduce.set_defaults(run=cmd_reduce)
 
+
+def _add_compress(commands, common, measured) -> None:
     compress = commands.add_parser("compress", parents=[common, measured],
                                    help="lossy take compression with its report",
                                    description="Keep every key but store each channel on an integer lattice as "
@@ -462,12 +466,35 @@ def build_parser() -> argparse.ArgumentParser:
     compress.add_argument("--take", action="append", metavar="NAME", help="compress only this take (repeatable)")
     compress.set_defaults(run=cmd_compress)
 
+
+def _add_validate(commands, common) -> None:
     validate = commands.add_parser("validate", parents=[common], help="exit 0 for a valid model, 1 with the error",
                                    description="Read the model with every check (checksums, counts, indices, "
                                                "finite values, core rules) and compile its takes; print 'valid' "
                                                "and exit 0, or one error line on stderr and exit 1.")
     validate.add_argument("model", type=Path, help="model file (.dfly, .bvh, .x)")
     validate.set_defaults(run=cmd_validate)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="print JSON instead of text")
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show the traceback of an error")
+    readable = ", ".join(sorted(e for e, f in FORMATS.items() if f.read))
+    parser = argparse.ArgumentParser(
+        prog="dragonfly", parents=[common],
+        description="Inspect, skin, reduce, compress and validate Dragonfly animated models (no Blender needed).",
+        epilog=f"Model formats read (by extension): {readable}. Exit status: 0 success, "
+               "1 bad input, 2 bad command line, 3 internal error.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    _add_info(commands, common)
+    _add_skin(commands, common)
+    measured = _measured_parent()
+    _add_reduce(commands, common, measured)
+    _add_compress(commands, common, measured)
+    _add_validate(commands, common)
     return parser
 
 

@@ -6,18 +6,21 @@ Run it with the ``bpy`` module or inside Blender (arguments after ``--`` in the 
                               [--overwrite] [--report report.json]
     blender --background --factory-startup --python scripts/convert.py -- IN... --to glb --out DIR
 
-``IN`` are files or folders (searched recursively by extension). Inputs: whatever ``dragonfly_addon.io`` imports:
-``.dfly`` and DirectX ``.x`` through the bridge, glTF/GLB, FBX and BVH through Blender's bundled importers. Each file is converted in a fresh Blender
-state (factory settings) by one of ``--jobs`` worker processes; a file that fails (or crashes or hangs its
-worker) is reported with a one-line reason and the rest go on; the exit code is 1 when any file failed.
-Outputs are written to a temporary folder inside ``--out`` and renamed into place, so a partial file never
-carries the final name; a re-run skips outputs newer than their inputs unless ``--overwrite``.
+``IN`` are files or folders (searched recursively by extension). Inputs: whatever the core's format registry
+(``dragonfly_addon.core.formats``: ``.dfly``, DirectX ``.x``, BVH) or Blender (``dragonfly_addon.io``: glTF/GLB,
+FBX, ...) reads; outputs likewise. A file whose input and output formats the core both reads and writes (``.x`` or
+``.dfly`` or ``.bvh`` to ``.dfly`` or ``.x``) is converted without Blender: in this process with ``--jobs 1``, in
+plain-Python worker processes otherwise. Every other file is converted in a fresh Blender state (factory settings)
+by one of ``--jobs`` Blender worker processes. A file that fails (or crashes or hangs its worker) is reported with a
+one-line reason and the rest go on; the exit code is 1 when any file failed. Outputs are written to a temporary
+folder inside ``--out`` and renamed into place, so a partial file never carries the final name; a re-run skips
+outputs newer than their inputs unless ``--overwrite``.
 
-Workers are separate processes that speak one JSON object per line over their stdin/stdout (their Blender
-chatter goes to a log), started with the same interpreter as the main process: the Blender binary
-(``--background --factory-startup --python convert.py -- --worker``) or this Python with the ``bpy`` module.
-Python's multiprocessing cannot start Blender-binary workers, and a worker that segfaults on a bad file must
-cost that file only, not the pool.
+Workers are separate processes that speak one JSON object per line over their stdin/stdout (their chatter goes to
+a log), started with the same interpreter as the main process: the Blender binary (``--background
+--factory-startup --python convert.py -- --worker``) or this Python with the ``bpy`` module; bpy-free workers are
+this Python (``convert.py --worker --core``). Python's multiprocessing cannot start Blender-binary workers, and a
+worker that segfaults on a bad file must cost that file only, not the pool.
 """
 
 from __future__ import annotations
@@ -28,9 +31,11 @@ import json
 import os
 import selectors
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
@@ -40,16 +45,41 @@ ROOT = Path(__file__).resolve().parents[1]
 if importlib.util.find_spec("dragonfly_addon") is None:  # e.g. inside the Blender binary: use this checkout
     sys.path.insert(0, str(ROOT))
 
-OUTPUT_FORMATS = ("dfly", "glb", "gltf", "fbx", "bvh")
 PROTOCOL_TAG = "@dragonfly-convert@ "
+
+#: Blender's importers turn these Y-up formats to its Z-up (Blender's BVH importer and ``io.x_operators``, both
+#: with their default -Z forward, Y up) and its .x exporter turns back; the bpy-free route does the same turn
+#: (+90 degrees about X), so a file converts to the same model by either route. .dfly files hold Blender's axes.
+Y_UP = frozenset({".x", ".bvh"})
+Y_UP_TO_Z_UP = ((1.0, 0.0, 0.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0))
+
+
+# --- formats: the core's registry and Blender's importers/exporters ----------------------------------------
+
+def _core_formats(need: str) -> set[str]:
+    from dragonfly_addon.core.formats import FORMATS
+
+    return {extension for extension, entry in FORMATS.items() if getattr(entry, need) is not None}
 
 
 def input_suffixes() -> tuple[str, ...]:
-    """The input extensions the bridge can import (``dragonfly_addon.io.IMPORTERS``: .dfly, glTF/GLB, FBX, BVH,
-    and formats registered by other modules, such as DirectX ``.x``)."""
+    """The input extensions: what the core's registry reads (``.dfly``, ``.x``, ``.bvh``, and formats registered
+    by other modules) and what the bridge imports through Blender (``dragonfly_addon.io.IMPORTERS``)."""
     from dragonfly_addon.io import IMPORTERS
 
-    return tuple(sorted(IMPORTERS))
+    return tuple(sorted(_core_formats("read") | set(IMPORTERS)))
+
+
+def output_formats() -> tuple[str, ...]:
+    """The ``--to`` choices (no dot): what the core's registry writes and what the bridge exports."""
+    from dragonfly_addon.io import EXPORTERS
+
+    return tuple(sorted(extension.lstrip(".") for extension in _core_formats("write") | set(EXPORTERS)))
+
+
+def core_route(source: Path, target: Path) -> bool:
+    """True when the core both reads ``source`` and writes ``target``: the file converts without Blender."""
+    return source.suffix.lower() in _core_formats("read") and target.suffix.lower() in _core_formats("write")
 
 
 # --- planning (main process, no bpy) -----------------------------------------------------------------------
@@ -61,6 +91,7 @@ class Job:
     to: str
     reduce: float | None = None
     compress: float | None = None
+    route: str = "blender"  # blender | core (bpy-free)
 
 
 @dataclass
@@ -109,7 +140,7 @@ def up_to_date(source: Path, target: Path) -> bool:
     return target.exists() and target.stat().st_mtime >= source.stat().st_mtime
 
 
-# --- the conversion itself (worker process, bpy) -----------------------------------------------------------
+# --- the conversion itself (worker process or, bpy-free, this one) -----------------------------------------
 
 def _factory_reset():
     import bpy
@@ -132,33 +163,20 @@ def export_model_file(context, armature, target: Path) -> None:
     export_file(context, armature, str(target))
 
 
-def reduce_model(model, tolerance: float):
-    """Every take of ``model`` through key-frame reduction; returns the model and one note per take."""
-    import dataclasses
+def transform_model(model, job: Job):
+    """``--reduce`` then ``--compress`` on every take (``core.offline.models``); returns the model and one note per
+    take and job."""
+    from dragonfly_addon.core.offline.models import compress_model, reduce_model
 
-    from dragonfly_addon.core.offline.reduction import reduce
-
-    takes, notes = [], []
-    for take in model.takes:
-        reduced, report = reduce(take, model.skeleton, tolerance)
-        takes.append(reduced)
-        notes.append(f"{take.name}: {report.keys_before} -> {report.keys_after} keys, max error {report.max_error:.3g}")
-    return dataclasses.replace(model, takes=takes), notes
-
-
-def compress_model(model, tolerance: float):
-    """Every take of ``model`` compressed (``core.compress``, ``.dfly`` only); returns the model and one note per take."""
-    import dataclasses
-
-    from dragonfly_addon.core.offline.compression import compress
-
-    takes, notes = [], []
-    for take in model.takes:
-        compressed, report = compress(take, model.skeleton, tolerance)
-        takes.append(compressed)
-        notes.append(f"{take.name}: compressed {report.ratio:.1f}:1 ({report.bytes_before} -> {report.bytes_after} "
-                     f"bytes), max error {report.max_error:.3g}")
-    return dataclasses.replace(model, takes=takes), notes
+    notes: list[str] = []
+    if job.reduce is not None:
+        model, reports = reduce_model(model, job.reduce)
+        notes += [f"{r.take}: {r.keys_before} -> {r.keys_after} keys, max error {r.max_error:.3g}" for r in reports]
+    if job.compress is not None:
+        model, reports = compress_model(model, job.compress)
+        notes += [f"{r.take}: compressed {r.ratio:.1f}:1 ({r.bytes_before} -> {r.bytes_after} bytes), max error "
+                  f"{r.max_error:.3g}" for r in reports]
+    return model, notes
 
 
 def staging_dir(target: Path) -> Path:
@@ -174,38 +192,19 @@ def one_line_reason(error: BaseException) -> str:
     return f"{type(error).__name__}: {' '.join(lines)}"[:300]
 
 
-def convert(job: Job) -> Result:
-    """Convert one file in a fresh Blender state; writes through a temp folder then renames into place."""
+def _staged(job: Job, write, log: bool = True) -> Result:
+    """Run ``write(staged_path) -> notes`` in a fresh staging folder beside the target, then rename what it wrote
+    into place (side files first, the target last); any failure becomes a failed Result with a one-line reason
+    (and, with ``log``, its traceback on stderr: a worker's log)."""
     started = time.perf_counter()
-    source, target = Path(job.source), Path(job.output)
-    notes: list[str] = []
+    target = Path(job.output)
     target.parent.mkdir(parents=True, exist_ok=True)
     staging = staging_dir(target)
     shutil.rmtree(staging, ignore_errors=True)  # left by a worker that was killed mid-file
     staging.mkdir()
     try:
-        context = _factory_reset()
-        armature = import_model_file(context, source)
         staged = staging / target.name
-        if job.reduce is not None or job.compress is not None:
-            from dragonfly_addon.io import core_to_scene, scene_to_core
-
-            model, _ = scene_to_core.armature_to_model(armature, context=context)
-            if job.reduce is not None:
-                model, notes = reduce_model(model, job.reduce)
-            if job.compress is not None:
-                model, more = compress_model(model, job.compress)
-                notes += more
-            if job.to == "dfly":
-                from dragonfly_addon.core import dfly
-
-                dfly.save(model, staged)
-            else:
-                context = _factory_reset()
-                armature = core_to_scene.model_to_scene(context, model)
-                export_model_file(context, armature, staged)
-        else:
-            export_model_file(context, armature, staged)
+        notes = write(staged)
         produced = sorted(staging.iterdir(), key=lambda p: p == staged)  # side files (.bin, textures) first
         if not staged.exists():
             raise ValueError(f"the {job.to} exporter wrote no {target.name}")
@@ -216,38 +215,97 @@ def convert(job: Job) -> Result:
         return Result(job.source, job.output, "converted", time.perf_counter() - started, size, notes=notes)
     except Exception as error:  # noqa: BLE001 (one bad file must not stop the batch: report it in one line)
         reason = one_line_reason(error)
-        traceback.print_exc()  # into the worker log
+        if log:
+            traceback.print_exc()  # into the worker log
         return Result(job.source, job.output, "failed", time.perf_counter() - started, reason=reason)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
 
 
-def worker_main() -> int:
+def _write_through_blender(job: Job, staged: Path) -> list[str]:
+    context = _factory_reset()
+    armature = import_model_file(context, Path(job.source))
+    if job.reduce is None and job.compress is None:
+        export_model_file(context, armature, staged)
+        return []
+    from dragonfly_addon.io import core_to_scene, scene_to_core
+
+    model, _ = scene_to_core.armature_to_model(armature, context=context)
+    model, notes = transform_model(model, job)
+    if job.to == "dfly":
+        from dragonfly_addon.core import dfly
+
+        dfly.save(model, staged)
+    else:
+        context = _factory_reset()
+        armature = core_to_scene.model_to_scene(context, model)
+        export_model_file(context, armature, staged)
+    return notes
+
+
+def _write_with_core(job: Job, staged: Path) -> list[str]:
+    import numpy as np
+
+    from dragonfly_addon.core.formats import read_model, write_model
+    from dragonfly_addon.core.formats.directx_x import rotate_model
+
+    source_suffix, target_suffix = Path(job.source).suffix.lower(), staged.suffix.lower()
+    model = read_model(job.source)
+    if source_suffix in Y_UP:
+        model = rotate_model(model, np.array(Y_UP_TO_Z_UP))
+    model, notes = transform_model(model, job)
+    if target_suffix in Y_UP:
+        model = rotate_model(model, np.array(Y_UP_TO_Z_UP).T)
+    write_model(model, staged)
+    return notes
+
+
+def convert(job: Job) -> Result:
+    """Convert one file in a fresh Blender state; writes through a temp folder then renames into place."""
+    return _staged(job, lambda staged: _write_through_blender(job, staged))
+
+
+def convert_core(job: Job, log: bool = True) -> Result:
+    """Convert one file the core reads and writes, without Blender (same staging and rename as :func:`convert`)."""
+    return _staged(job, lambda staged: _write_with_core(job, staged), log)
+
+
+def worker_main(core: bool = False) -> int:
     """Serve jobs: one JSON job per stdin line, one JSON result per stdout line (tagged; Blender's prints go to
-    stderr, which the main process sends to a log)."""
+    stderr, which the main process sends to a log). A ``core`` worker never imports bpy."""
     protocol = os.fdopen(os.dup(1), "w", buffering=1)
     os.dup2(2, 1)  # everything else printed (Python or C) lands in the log
     sys.stdout = sys.stderr
-    import bpy  # noqa: F401  (fail here, loudly, if this Python has no Blender)
+    if core:
+        sys.modules["bpy"] = None  # a Blender job sent here by mistake fails loudly instead of starting Blender
+    else:
+        import bpy  # noqa: F401  (fail here, loudly, if this Python has no Blender)
 
     protocol.write(PROTOCOL_TAG + json.dumps({"ready": True}) + "\n")
     for line in sys.stdin:
         if not line.strip():
             continue
-        result = convert(Job(**json.loads(line)))
+        job = Job(**json.loads(line))
+        result = convert_core(job) if core else convert(job)
         protocol.write(PROTOCOL_TAG + json.dumps(asdict(result)) + "\n")
     return 0
 
 
-# --- the pool (main process) -------------------------------------------------------------------------------
+# --- the pools (main process) ------------------------------------------------------------------------------
 
 def worker_command() -> list[str]:
+    """How to start a Blender worker."""
     script = str(Path(__file__).resolve())
     bpy = sys.modules.get("bpy")
     binary = getattr(getattr(bpy, "app", None), "binary_path", "") if bpy else ""
     if binary:  # inside the Blender binary: workers are Blender too
         return [binary, "--background", "--factory-startup", "--python", script, "--", "--worker"]
     return [sys.executable, script, "--worker"]
+
+
+def core_worker_command() -> list[str]:
+    """How to start a bpy-free worker: this Python, never Blender."""
+    return [sys.executable, str(Path(__file__).resolve()), "--worker", "--core"]
 
 
 class Worker:
@@ -322,18 +380,70 @@ class Progress:
         self.stream.write(("\r" + line + ("\n" if final else "")) if self.tty else line + "\n")
         self.stream.flush()
 
+    def finish(self, results: list[Result], result: Result) -> None:
+        """Record one file's result: count it, say FAILED on its own line, redraw."""
+        results.append(result)
+        self.done += 1
+        self.failed += result.status == "failed"
+        if result.status == "failed":
+            message = f"FAILED {result.source}: {result.reason}"
+            self.stream.write(("\r\x1b[K" if self.tty else "") + message + "\n")
+        self.update()
 
-def run_pool(jobs: list[Job], workers: int, timeout: float, log_dir: Path, progress: Progress) -> list[Result]:
-    """Run ``jobs`` on ``workers`` processes; a worker that dies or exceeds ``timeout`` fails its file only."""
-    command = worker_command()
+
+def _timed_out(timeout: float) -> str:
+    return f"timed out after {timeout:g} s"
+
+
+class _TimedOut(BaseException):
+    """Raised by SIGALRM in the in-process loop (a BaseException, so the conversion's own handler lets it by)."""
+
+
+def _alarm(signum, frame) -> None:
+    raise _TimedOut
+
+
+def run_in_process(jobs: list[Job], timeout: float, progress: Progress) -> list[Result]:
+    """The bpy-free jobs one after another in this process; ``timeout`` applies where Python has an interval timer
+    (POSIX, on the main thread: a SIGALRM ends the file, its staging folder goes with it)."""
+    results: list[Result] = []
+    timed = hasattr(signal, "setitimer") and threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGALRM, _alarm) if timed else None
+    try:
+        for job in jobs:
+            started = time.monotonic()
+            try:
+                if timed:
+                    signal.setitimer(signal.ITIMER_REAL, timeout)
+                result = convert_core(job, log=False)  # the one-line reason is the report; no traceback
+            except _TimedOut:
+                shutil.rmtree(staging_dir(Path(job.output)), ignore_errors=True)
+                result = Result(job.source, job.output, "failed", time.monotonic() - started,
+                                reason=_timed_out(timeout))
+            finally:
+                if timed:
+                    signal.setitimer(signal.ITIMER_REAL, 0)
+            progress.finish(results, result)
+    finally:
+        if timed:
+            signal.signal(signal.SIGALRM, previous)
+    return results
+
+
+def run_pool(jobs: list[Job], workers: int, timeout: float, log_dir: Path, progress: Progress,
+             command: list[str] | None = None) -> list[Result]:
+    """Run ``jobs`` on ``workers`` processes started with ``command`` (default: Blender workers); a worker that
+    dies or exceeds ``timeout`` fails its file only."""
+    command = command or worker_command()
     pending = list(reversed(jobs))
     results: list[Result] = []
     selector = selectors.DefaultSelector()
     pool: list[Worker] = []
     logs = []
+    kind = "core-worker" if command[-1] == "--core" else "worker"
 
     def start(index: int) -> Worker:
-        log = open(log_dir / f"worker-{index}.log", "a", encoding="utf-8")  # noqa: SIM115 (closed below)
+        log = open(log_dir / f"{kind}-{index}.log", "a", encoding="utf-8")  # noqa: SIM115 (closed below)
         logs.append(log)
         worker = Worker(command, log, threads=max(1, (os.cpu_count() or 1) // workers) if workers > 1 else None)
         selector.register(worker.process.stdout, selectors.EVENT_READ, (index, worker))
@@ -345,21 +455,9 @@ def run_pool(jobs: list[Job], workers: int, timeout: float, log_dir: Path, progr
         worker.process.wait()
         if worker.job is not None:
             shutil.rmtree(staging_dir(Path(worker.job.output)), ignore_errors=True)
-            finish(Result(worker.job.source, worker.job.output, "failed",
-                          time.monotonic() - worker.started, reason=reason))
-        if pending:
-            pool[index] = start(index)
-        else:
-            pool[index] = None
-
-    def finish(result: Result) -> None:
-        results.append(result)
-        progress.done += 1
-        progress.failed += result.status == "failed"
-        if result.status == "failed":
-            message = f"FAILED {result.source}: {result.reason}"
-            progress.stream.write(("\r\x1b[K" if progress.tty else "") + message + "\n")
-        progress.update()
+            progress.finish(results, Result(worker.job.source, worker.job.output, "failed",
+                                            time.monotonic() - worker.started, reason=reason))
+        pool[index] = start(index) if pending else None
 
     try:
         for index in range(min(workers, len(jobs))):
@@ -375,7 +473,7 @@ def run_pool(jobs: list[Job], workers: int, timeout: float, log_dir: Path, progr
                     code = worker.process.wait()
                     if worker.job is None and not worker.ready:
                         raise SystemExit(f"convert: a worker could not start (exit code {code}); see "
-                                         f"{log_dir / f'worker-{index}.log'}")
+                                         f"{log_dir / f'{kind}-{index}.log'}")
                     replace(index, worker, f"worker crashed (exit code {code})")
                     continue
                 for message in messages:
@@ -383,11 +481,11 @@ def run_pool(jobs: list[Job], workers: int, timeout: float, log_dir: Path, progr
                         worker.ready = True
                     else:
                         worker.job = None
-                        finish(Result(**message))
+                        progress.finish(results, Result(**message))
             now = time.monotonic()
             for index, worker in enumerate(pool):
                 if worker is not None and worker.job is not None and now - worker.started > timeout:
-                    replace(index, worker, f"timed out after {timeout:g} s")
+                    replace(index, worker, _timed_out(timeout))
             progress.update()
     finally:
         for worker in pool:
@@ -398,13 +496,29 @@ def run_pool(jobs: list[Job], workers: int, timeout: float, log_dir: Path, progr
     return results
 
 
+def run_jobs(jobs: list[Job], workers: int, timeout: float, log_dir: Path, progress: Progress) -> list[Result]:
+    """The bpy-free jobs first (in this process with one job, else on plain-Python workers), then the Blender
+    ones on Blender workers; no Blender starts when every file converts without it."""
+    core = [job for job in jobs if job.route == "core"]
+    blender = [job for job in jobs if job.route != "core"]
+    results: list[Result] = []
+    if core:
+        if workers == 1 or len(core) == 1:
+            results += run_in_process(core, timeout, progress)
+        else:
+            results += run_pool(core, workers, timeout, log_dir, progress, core_worker_command())
+    if blender:
+        results += run_pool(blender, workers, timeout, log_dir, progress)
+    return results
+
+
 # --- command line ------------------------------------------------------------------------------------------
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="convert.py", description=__doc__.split("\n\n")[0],
                                      epilog="Inside Blender, put these arguments after `--`.")
     parser.add_argument("inputs", nargs="+", metavar="IN", help="model files or folders (recursive)")
-    parser.add_argument("--to", required=True, choices=OUTPUT_FORMATS, help="output format")
+    parser.add_argument("--to", required=True, choices=output_formats(), help="output format")
     parser.add_argument("--out", required=True, type=Path, help="output folder")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
                         help="worker processes (default: number of cores)")
@@ -417,6 +531,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--report", type=Path, help="write the summary as JSON to this file")
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds per file before it counts as failed")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--via-blender", action="store_true",
+                        help="convert every file through Blender, also those the core reads and writes (to compare "
+                             "the two routes)")
     args = parser.parse_args(argv)
     if args.jobs < 1:
         parser.error("--jobs must be at least 1")
@@ -429,33 +546,23 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     return args
 
 
-def main(argv: list[str] | None = None) -> int:
-    if argv is None:
-        argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
-    if argv[:1] == ["--worker"]:
-        return worker_main()
-    args = parse_args(argv)
-    started = time.monotonic()
-    out: Path = args.out.resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    planned = plan(find_inputs(args.inputs, input_suffixes()), out, args.to)
-    results: list[Result] = []
+def make_jobs(args, planned: list[tuple[Path, Path]]) -> tuple[list[Job], list[Result]]:
+    """The jobs to run, each on its route, and the skipped files' results (outputs newer than their inputs)."""
     jobs: list[Job] = []
+    skipped: list[Result] = []
     for source, target in planned:
         if not args.overwrite and up_to_date(source, target):
-            results.append(Result(str(source), str(target), "skipped", output_bytes=target.stat().st_size,
+            skipped.append(Result(str(source), str(target), "skipped", output_bytes=target.stat().st_size,
                                   reason="output is newer than the input"))
         else:
-            jobs.append(Job(str(source), str(target), args.to, args.reduce, args.compress))
-    progress = Progress(len(jobs), enabled=not args.quiet)
-    if jobs:
-        with tempfile.TemporaryDirectory(prefix="dragonfly-convert-logs-") as log_dir:
-            results += run_pool(jobs, args.jobs, args.timeout, Path(log_dir), progress)
-            progress.update(final=True)
-    order = {str(source): i for i, (source, _) in enumerate(planned)}
-    results.sort(key=lambda r: order[r.source])
+            route = "blender" if args.via_blender or not core_route(source, target) else "core"
+            jobs.append(Job(str(source), str(target), args.to, args.reduce, args.compress, route))
+    return jobs, skipped
+
+
+def report(args, out: Path, results: list[Result], elapsed: float) -> dict:
+    """Print the table and the totals; write ``--report``; returns the counts."""
     counts = {status: sum(r.status == status for r in results) for status in ("converted", "skipped", "failed")}
-    elapsed = time.monotonic() - started
     print(f"{'status':9} {'seconds':>8} {'bytes':>11}  file")
     for r in results:
         tail = f"  ({r.reason})" if r.status == "failed" else ""
@@ -470,12 +577,35 @@ def main(argv: list[str] | None = None) -> int:
         temporary = args.report.with_name(f".{args.report.name}.tmp")
         temporary.write_text(json.dumps(summary, indent=2) + "\n")
         os.replace(temporary, args.report)
+    return counts
+
+
+def main(argv: list[str] | None = None) -> int:
+    if argv is None:
+        argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    if argv[:1] == ["--worker"]:
+        return worker_main(core=argv[1:2] == ["--core"])
+    args = parse_args(argv)
+    started = time.monotonic()
+    out: Path = args.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    planned = plan(find_inputs(args.inputs, input_suffixes()), out, args.to)
+    jobs, results = make_jobs(args, planned)
+    progress = Progress(len(jobs), enabled=not args.quiet)
+    if jobs:
+        with tempfile.TemporaryDirectory(prefix="dragonfly-convert-logs-") as log_dir:
+            results += run_jobs(jobs, args.jobs, args.timeout, Path(log_dir), progress)
+            progress.update(final=True)
+    order = {str(source): i for i, (source, _) in enumerate(planned)}
+    results.sort(key=lambda r: order[r.source])
+    counts = report(args, out, results, time.monotonic() - started)
     return 1 if counts["failed"] else 0
 
 
 if __name__ == "__main__":
     code = main()
-    if "bpy" in sys.modules and getattr(sys.modules["bpy"].app, "binary_path", ""):
+    if "bpy" in sys.modules and getattr(sys.modules["bpy"], "app", None) \
+            and getattr(sys.modules["bpy"].app, "binary_path", ""):
         sys.stdout.flush()
         os._exit(code)  # inside Blender, sys.exit would only end the script, not Blender's exit code
     sys.exit(code)

@@ -1,10 +1,13 @@
-"""scripts/convert.py: planning (no bpy) and real batch runs on the shared assets (bpy, worker processes)."""
+"""scripts/convert.py without Blender: planning, the format lists, and real batches of .x / .bvh / .dfly files by the
+bpy-free route (run in a subprocess whose ``bpy`` import fails, so Blender cannot have been used). The batches that
+need Blender are in ``tests/blender/test_convert_blender.py``."""
 
 from __future__ import annotations
 
 import importlib.util
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -13,6 +16,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from dragonfly_addon import core
+from dragonfly_addon.core.formats import read_model
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "convert.py"
@@ -115,133 +121,178 @@ def test_progress_reports_done_failed_and_eta(tmp_path):
     assert "2/4 done, 1 failed" in lines[1] and "ETA " in lines[1] and "ETA --" not in lines[1]
 
 
-# --- real batches (worker processes with the bpy module) ---------------------------------------------------
+def test_format_lists_come_from_the_core_registry_and_blenders_importers(monkeypatch):
+    from dragonfly_addon.core import formats
+    from dragonfly_addon.io import EXPORTERS, IMPORTERS
 
-def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    assert set(convert.input_suffixes()) == {e for e, f in formats.FORMATS.items() if f.read} | set(IMPORTERS)
+    assert set(convert.output_formats()) == {e.lstrip(".") for e, f in formats.FORMATS.items() if f.write} \
+        | {e.lstrip(".") for e in EXPORTERS}
+    assert {"dfly", "x", "glb", "fbx", "bvh"} <= set(convert.output_formats())
+    monkeypatch.setattr(formats, "FORMATS", dict(formats.FORMATS))
+    formats.register_format(".dfx", "test (.dfx)", read=lambda path: None, write=lambda model, path: None)
+    assert ".dfx" in convert.input_suffixes() and "dfx" in convert.output_formats()
+    assert convert.parse_args(["a.x", "--to", "dfx", "--out", "o"]).to == "dfx"
+
+
+def test_the_route_is_bpy_free_exactly_when_the_core_reads_and_writes():
+    route = convert.core_route
+    assert route(Path("a.x"), Path("a.dfly")) and route(Path("a.BVH"), Path("a.x")) and route(Path("a.dfly"), Path("b.x"))
+    assert not route(Path("a.glb"), Path("a.dfly"))  # Blender reads glTF
+    assert not route(Path("a.x"), Path("a.glb"))  # and writes it
+    assert not route(Path("a.dfly"), Path("a.bvh"))  # the core reads .bvh but has no writer
+
+
+def test_a_failed_write_leaves_no_file_under_the_final_name(tmp_path):
+    target = tmp_path / "out" / "model.dfly"
+    job = convert.Job(str(tmp_path / "model.x"), str(target), "dfly", route="core")
+
+    def half_written(staged: Path):
+        staged.write_bytes(b"DFLY partial")
+        raise OSError("disk full")
+
+    result = convert._staged(job, half_written, log=False)
+    assert (result.status, result.reason) == ("failed", "OSError: disk full")
+    assert not target.exists() and not list((tmp_path / "out").iterdir())
+
+
+# --- real batches by the bpy-free route ----------------------------------------------------------------------
+
+#: run the script with ``import bpy`` failing in this process and in every Python it starts (sitecustomize)
+NO_BPY = "import sys\nsys.modules['bpy'] = None\nsys.modules['mathutils'] = None\n"
+
+
+def _run_without_bpy(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    site = cwd / "no-bpy-site"
+    site.mkdir(exist_ok=True)
+    (site / "sitecustomize.py").write_text(NO_BPY)
+    path = [str(site), str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(path))
     return subprocess.run([sys.executable, str(SCRIPT), *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=900, check=False)
+                          timeout=600, check=False, env=env)
+
+
+def _rotated(points: np.ndarray) -> np.ndarray:
+    return points @ np.array(convert.Y_UP_TO_Z_UP).T
+
+
+def _joints(model, times=None) -> np.ndarray:
+    """Model-space joint positions (times, bones, 3) over the first take (or the rest pose)."""
+    take = model.takes[0]
+    times = np.linspace(take.start, take.end, 5) if times is None else times
+    return core.to_root(core.local_matrices(core.sample(take, model.skeleton, times)), model.skeleton)[..., :3, 3]
 
 
 @pytest.fixture
-def batch_inputs(tmp_path) -> Path:
-    pytest.importorskip("bpy")
+def core_inputs(tmp_path) -> Path:
     assets = _assets()
     inputs = tmp_path / "in"
-    (inputs / "gltf").mkdir(parents=True)
-    shutil.copy(assets / "gltf" / "RiggedSimple" / "RiggedSimple.glb", inputs / "gltf")
-    shutil.copy(assets / "gltf" / "RiggedFigure" / "RiggedFigure.glb", inputs / "gltf")
-    shutil.copy(assets / "bvh" / "131_01.bvh", inputs)
-    (inputs / "other").mkdir()
-    shutil.copy(assets / "fbx" / "huesitos.fbx", inputs / "other")  # FBX (Blender's importer, light workaround)
-    shutil.copy(assets / "x" / "anim_test.x", inputs / "other")  # DirectX .x (Dragonfly's own reader)
-    (inputs / "gltf" / "broken.glb").write_bytes(b"glTF\x02\x00\x00\x00" + bytes(range(256)) * 4)
+    (inputs / "bvh").mkdir(parents=True)
+    shutil.copy(assets / "x" / "anim_test.x", inputs)
+    shutil.copy(assets / "bvh" / "01_01.bvh", inputs / "bvh")
+    shutil.copy(assets / "bvh" / "131_01.bvh", inputs / "bvh")
+    from test_dfly import build_model
+
+    core.save(build_model(), inputs / "built.dfly")
+    clip = (assets / "bvh" / "131_01.bvh").read_bytes()
+    (inputs / "bvh" / "truncated.bvh").write_bytes(clip[:clip.index(b"MOTION") + 20000])  # 29 of 994 frames
+    (inputs / "garbage.x").write_bytes(bytes(range(7, 256)) * 3)
     return inputs
 
 
-def test_batch_converts_reports_failures_and_skips_on_rerun(batch_inputs, tmp_path):
-    from dragonfly_addon.core import dfly
-
+@pytest.mark.parametrize("jobs", [1, 2])  # in this process; on plain-Python worker processes
+def test_bpy_free_batch_converts_reports_bad_files_and_skips_on_rerun(core_inputs, tmp_path, jobs):
     out, report_path = tmp_path / "out", tmp_path / "report.json"
-    result = _run(str(batch_inputs), "--to", "dfly", "--out", str(out), "--jobs", "2", "--report", str(report_path),
-                  cwd=tmp_path)
-    assert result.returncode == 1, result.stdout + result.stderr  # one bad file: non-zero, the rest converted
+    result = _run_without_bpy(str(core_inputs), "--to", "dfly", "--out", str(out), "--jobs", str(jobs), "--report",
+                              str(report_path), cwd=tmp_path)
+    assert result.returncode == 1, result.stdout + result.stderr
     report = json.loads(report_path.read_text())
     by_name = {Path(f["source"]).name: f for f in report["files"]}
-    assert set(by_name) == {"RiggedSimple.glb", "RiggedFigure.glb", "131_01.bvh", "huesitos.fbx", "anim_test.x",
-                            "broken.glb"}
-    assert (report["converted"], report["failed"], report["skipped"]) == (5, 1, 0)
-    broken = by_name["broken.glb"]
-    assert broken["status"] == "failed" and broken["reason"] and "\n" not in broken["reason"]
-    assert f"FAILED {broken['source']}" in result.stderr
-    assert "done, 1 failed" in result.stderr  # the progress line
-    assert "5 converted, 0 skipped, 1 failed" in result.stdout
-    for name, expected_bones in (("RiggedSimple.glb", 2), ("RiggedFigure.glb", 19), ("131_01.bvh", 31),
-                                 ("huesitos.fbx", 11), ("anim_test.x", None)):
-        entry = by_name[name]
-        assert entry["status"] == "converted" and entry["seconds"] > 0
-        output = Path(entry["output"])
-        assert output.stat().st_size == entry["output_bytes"] > 0
-        model = dfly.load(output)
-        assert model.skeleton.bone_count == expected_bones or expected_bones is None, name
-        assert model.takes and all(t.key_count > 0 for t in model.takes)
-    assert Path(by_name["RiggedFigure.glb"]["output"]) == out / "gltf" / "RiggedFigure.dfly"
-    assert not (out / "gltf" / "broken.dfly").exists()
+    assert (report["converted"], report["failed"], report["skipped"]) == (4, 2, 0)
+    assert "4 converted, 0 skipped, 2 failed" in result.stdout
+    assert "done, 2 failed" in result.stderr  # the progress line
+    # the readers' own messages: the file and the line
+    truncated, garbage = by_name["truncated.bvh"], by_name["garbage.x"]
+    assert truncated["status"] == garbage["status"] == "failed"
+    assert truncated["reason"] == (f"DragonflyFormatError: {core_inputs / 'bvh' / 'truncated.bvh'}: line 217: "
+                                   "'Frames: 994' but the file has 29 frame lines")
+    assert garbage["reason"].startswith("DragonflyFormatError: garbage.x: line 1: not a DirectX .x file")
+    assert f"FAILED {truncated['source']}: {truncated['reason']}" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert not (out / "bvh" / "truncated.dfly").exists() and not (out / "garbage.dfly").exists()
     assert not [p for p in out.rglob(".*")], "a staging folder was left behind"
 
-    # Re-run: everything converted is newer than its input and is skipped; the bad file fails again.
-    again = _run(str(batch_inputs), "--to", "dfly", "--out", str(out), "--jobs", "2", "--quiet", cwd=tmp_path)
-    assert again.returncode == 1
-    assert "0 converted, 5 skipped, 1 failed" in again.stdout
-    # A touched input is converted again; --overwrite converts all.
-    future = time.time() + 5
-    os.utime(batch_inputs / "131_01.bvh", (future, future))
-    (batch_inputs / "gltf" / "broken.glb").unlink()
-    touched = _run(str(batch_inputs), "--to", "dfly", "--out", str(out), "--quiet", cwd=tmp_path)
-    assert touched.returncode == 0, touched.stdout + touched.stderr
-    assert "1 converted, 4 skipped, 0 failed" in touched.stdout
-    forced = _run(str(batch_inputs / "gltf"), "--to", "dfly", "--out", str(out / "gltf"), "--overwrite", "--jobs",
-                  "1", "--quiet", cwd=tmp_path)
-    assert "2 converted, 0 skipped, 0 failed" in forced.stdout
+    for name in ("anim_test.x", "01_01.bvh", "131_01.bvh", "built.dfly"):
+        entry = by_name[name]
+        source, output = Path(entry["source"]), Path(entry["output"])
+        assert entry["status"] == "converted" and output.stat().st_size == entry["output_bytes"] > 0
+        assert output == out / source.relative_to(core_inputs).with_suffix(".dfly")
+        original, written = read_model(source), core.load(output)
+        assert written.skeleton.names == original.skeleton.names
+        assert [(t.name, t.key_count) for t in written.takes] == [(t.name, t.key_count) for t in original.takes]
+        # .x and .bvh are Y-up: turned to Blender's Z-up as the Blender route turns them; .dfly stays as it is
+        expected = _rotated(_joints(original)) if source.suffix in (".x", ".bvh") else _joints(original)
+        np.testing.assert_allclose(_joints(written), expected, atol=1e-5)
+
+    again = _run_without_bpy(str(core_inputs), "--to", "dfly", "--out", str(out), "--jobs", str(jobs), "--quiet",
+                             cwd=tmp_path)
+    assert again.returncode == 1 and "0 converted, 4 skipped, 2 failed" in again.stdout
 
 
-def test_dfly_to_glb_with_reduction_passes_the_khronos_validator(batch_inputs, tmp_path):
-    from dragonfly_addon.core import dfly
-
-    first = _run(str(batch_inputs / "gltf" / "RiggedFigure.glb"), "--to", "dfly", "--out", str(tmp_path / "a"),
-                 "--quiet", cwd=tmp_path)
-    assert first.returncode == 0, first.stdout + first.stderr
-    source = tmp_path / "a" / "RiggedFigure.dfly"
-    reduced_run = _run(str(source), "--to", "dfly", "--out", str(tmp_path / "b"), "--reduce", "0.001",
-                       "--report", str(tmp_path / "b.json"), "--quiet", cwd=tmp_path)
-    assert reduced_run.returncode == 0, reduced_run.stdout + reduced_run.stderr
-    original, reduced = dfly.load(source), dfly.load(tmp_path / "b" / "RiggedFigure.dfly")
-    assert [t.name for t in reduced.takes] == [t.name for t in original.takes]
-    assert sum(t.key_count for t in reduced.takes) < sum(t.key_count for t in original.takes)
-    notes = json.loads((tmp_path / "b.json").read_text())["files"][0]["notes"]
-    assert notes and "keys" in notes[0]
-
-    glb_run = _run(str(source), "--to", "glb", "--out", str(tmp_path / "c"), "--quiet", cwd=tmp_path)
-    assert glb_run.returncode == 0, glb_run.stdout + glb_run.stderr
-    glb = tmp_path / "c" / "RiggedFigure.glb"
-    assert glb.read_bytes()[:4] == b"glTF"
-    validator = os.environ.get("DRAGONFLY_GLTF_VALIDATOR") or str(ROOT / ".tools" / "bin" / "gltf_validator")
-    if not Path(validator).exists():
-        pytest.skip("Khronos glTF-Validator not installed (make tools)")
-    checked = subprocess.run([validator, str(glb)], capture_output=True, text=True, check=False)
-    issues = json.loads(checked.stdout)["issues"]
-    assert checked.returncode == 0 and issues["numErrors"] == 0, issues["messages"][:5]
+def test_bpy_free_batch_to_x_round_trips_and_the_no_bpy_wrapper_bites(core_inputs, tmp_path):
+    out = tmp_path / "x"
+    core.save(read_model(core_inputs / "anim_test.x"), core_inputs / "from_x.dfly")  # what .x holds, in a .dfly
+    result = _run_without_bpy(str(core_inputs / "anim_test.x"), str(core_inputs / "from_x.dfly"), "--to", "x",
+                              "--out", str(out), "--jobs", "2", "--quiet", cwd=tmp_path)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "2 converted, 0 skipped, 0 failed" in result.stdout
+    # .x -> .x: turned to Z-up and back, the same model
+    original, written = read_model(core_inputs / "anim_test.x"), read_model(out / "anim_test.x")
+    np.testing.assert_allclose(_joints(written), _joints(original), atol=1e-5)
+    np.testing.assert_allclose(written.geometry.positions, original.geometry.positions, atol=1e-5)
+    # .dfly (Z-up) -> .x (Y-up): turned back
+    dfly_model, dfly_x = core.load(core_inputs / "from_x.dfly"), read_model(out / "from_x.x")
+    np.testing.assert_allclose(_rotated(_joints(dfly_x)), _joints(dfly_model), atol=1e-5)
+    # A file only Blender converts, under the same wrapper: its Blender worker cannot start, so the runs above did
+    # not use Blender without failing.
+    glb = tmp_path / "model.glb"
+    glb.write_bytes(b"glTF")
+    blocked = _run_without_bpy(str(glb), "--to", "dfly", "--out", str(tmp_path / "glb"), "--quiet", cwd=tmp_path)
+    assert blocked.returncode != 0 and "a worker could not start" in blocked.stderr + blocked.stdout
 
 
-def test_a_hung_file_times_out_and_the_batch_goes_on(batch_inputs, tmp_path):
-    # 131_01.bvh (994 frames) takes seconds to import and bake; a 0.5 s budget makes its worker be killed and
-    # replaced, while the small glTF files still convert.
-    (batch_inputs / "gltf" / "broken.glb").unlink()
-    result = _run(str(batch_inputs / "gltf"), str(batch_inputs / "131_01.bvh"), "--to", "glb", "--out",
-                  str(tmp_path / "out"), "--jobs", "1", "--timeout", "0.5", "--report", str(tmp_path / "r.json"), "--quiet", cwd=tmp_path)
-    report = json.loads((tmp_path / "r.json").read_text())
-    statuses = {Path(f["source"]).name: (f["status"], f["reason"]) for f in report["files"]}
-    assert result.returncode == 1
-    assert statuses["131_01.bvh"] == ("failed", "timed out after 0.5 s")
-    assert not list((tmp_path / "out").rglob(".*"))
-    # Which glTF files finish inside 0.5 s depends on the machine; at least the worker restarts and answers.
-    assert any(status == "converted" or reason == "timed out after 0.5 s" for status, reason in statuses.values())
+def test_bpy_free_reduce_and_compress_notes(core_inputs, tmp_path):
+    report_path = tmp_path / "r.json"
+    result = _run_without_bpy(str(core_inputs / "anim_test.x"), str(core_inputs / "built.dfly"), "--to", "dfly",
+                              "--out", str(tmp_path / "out"), "--reduce", "0.001", "--compress", "0.001", "--jobs",
+                              "1", "--quiet", "--report", str(report_path), cwd=tmp_path)
+    assert result.returncode == 0, result.stdout + result.stderr
+    files = {Path(f["source"]).name: f for f in json.loads(report_path.read_text())["files"]}
+    built = core.load(core_inputs / "built.dfly")
+    notes = files["built.dfly"]["notes"]
+    assert len(notes) == 2 * len(built.takes)
+    for take, reduced, compressed in zip(built.takes, notes[:len(built.takes)], notes[len(built.takes):], strict=True):
+        assert re.fullmatch(rf"{re.escape(take.name)}: {take.key_count} -> \d+ keys, max error \S+", reduced)
+        assert re.fullmatch(rf"{re.escape(take.name)}: compressed \d+\.\d:1 \(\d+ -> \d+ bytes\), max error \S+",
+                            compressed)
+    written = core.load(tmp_path / "out" / "built.dfly")
+    assert all(core.encoding(t) is not None for t in written.takes if t.key_count)
+    np.testing.assert_allclose(_joints(written), _joints(built), atol=0.01)
 
 
-def test_conversion_round_trip_keeps_the_animation(batch_inputs, tmp_path):
-    """glb -> dfly -> glb -> dfly: the second .dfly poses like the first (same bones, same take, same poses)."""
-    from dragonfly_addon import core
-    from dragonfly_addon.core import dfly
-
-    assert _run(str(batch_inputs / "gltf" / "RiggedSimple.glb"), "--to", "dfly", "--out", str(tmp_path / "1"),
-                "--quiet", cwd=tmp_path).returncode == 0
-    assert _run(str(tmp_path / "1" / "RiggedSimple.dfly"), "--to", "glb", "--out", str(tmp_path / "2"), "--quiet",
-                cwd=tmp_path).returncode == 0
-    assert _run(str(tmp_path / "2" / "RiggedSimple.glb"), "--to", "dfly", "--out", str(tmp_path / "3"), "--quiet",
-                cwd=tmp_path).returncode == 0
-    first, second = dfly.load(tmp_path / "1" / "RiggedSimple.dfly"), dfly.load(tmp_path / "3" / "RiggedSimple.dfly")
-    assert first.skeleton.names == second.skeleton.names
-    take_a, take_b = first.takes[0], second.takes[0]
-    times = np.linspace(take_a.start, take_a.end, 7)
-    pose_a = core.to_root(core.local_matrices(core.sample(take_a, first.skeleton, times)), first.skeleton)
-    pose_b = core.to_root(core.local_matrices(core.sample(take_b, second.skeleton, times)), second.skeleton)
-    np.testing.assert_allclose(pose_a, pose_b, atol=1e-4)
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_bpy_free_timeout_fails_the_file_and_leaves_nothing(core_inputs, tmp_path, jobs):
+    # compressing the 994-frame clip at a tight tolerance takes seconds: a 0.3 s budget ends it, in this process
+    # (SIGALRM) or by killing its worker; the small .x still converts (given a budget it can meet).
+    clips = tmp_path / "clips"
+    clips.mkdir()
+    shutil.copy(core_inputs / "bvh" / "131_01.bvh", clips / "a.bvh")
+    shutil.copy(core_inputs / "bvh" / "131_01.bvh", clips / "b.bvh")
+    report_path = tmp_path / "r.json"
+    result = _run_without_bpy(str(clips), "--to", "dfly", "--out", str(tmp_path / "out"), "--compress", "0.0001",
+                              "--timeout", "0.3", "--jobs", str(jobs), "--quiet", "--report", str(report_path),
+                              cwd=tmp_path)
+    assert result.returncode == 1, result.stdout + result.stderr
+    files = json.loads(report_path.read_text())["files"]
+    assert [(f["status"], f["reason"]) for f in files] == [("failed", "timed out after 0.3 s")] * 2
+    assert not list((tmp_path / "out").iterdir())

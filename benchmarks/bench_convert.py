@@ -1,10 +1,14 @@
 """Batch conversion throughput: files per minute with 1 and 2 worker processes (scripts/convert.py).
 
-The shared assets that Blender's importers and the bridge read (glTF/GLB, one BVH clip) are copied until the
-batch holds a few dozen files, then converted to ``--to`` (default dfly) with ``--jobs 1`` and ``--jobs 2``. The
-baseline, measured in the same run, is the same files converted one after another in this process (one Blender,
-factory settings per file, no workers): the pool's cost (process start, a Blender per worker) and its gain show
-as ratios against it. Run: ``python benchmarks/bench_convert.py [--files 36] [--to dfly]``.
+Blender pool: the shared assets that Blender's importers and the bridge read (glTF/GLB, one BVH clip) are copied
+until the batch holds a few dozen files, then converted to ``--to`` (default dfly) with ``--jobs 1`` and ``--jobs
+2``. The baseline, measured in the same run, is the same files converted one after another in this process (one
+Blender, factory settings per file, no workers): the pool's cost and its gain show as ratios against it.
+
+Routes: a batch of files the core reads and writes (.x, two BVH clips, a .dfly) converted to .dfly by the
+bpy-free route and, with ``--via-blender``, by Blender workers, with 1 and 2 jobs; the runs go round-robin for
+``--rounds`` rounds and each figure is the median. Run: ``python benchmarks/bench_convert.py [--files 36]
+[--to dfly] [--route-files 12] [--rounds 3] [--only routes|pool]``.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import json
 import os
 import resource
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -26,6 +31,8 @@ SCRIPT = ROOT / "scripts" / "convert.py"
 ASSETS = ROOT.parent / "shared" / "assets"
 SOURCES = ["gltf/RiggedSimple/RiggedSimple.glb", "gltf/RiggedFigure/RiggedFigure.glb", "gltf/CesiumMan/CesiumMan.glb",
            "gltf/SimpleSkin/SimpleSkin.gltf", "bvh/131_01.bvh"]
+#: files both routes convert (the .dfly is written from the .x by make_route_batch)
+ROUTE_SOURCES = ["x/anim_test.x", "bvh/131_01.bvh", "bvh/01_01.bvh", "anim_test.dfly"]
 
 
 def _convert_module():
@@ -36,10 +43,10 @@ def _convert_module():
     return module
 
 
-def make_batch(folder: Path, count: int) -> list[Path]:
+def make_batch(folder: Path, count: int, sources: list[str] = SOURCES, assets: Path = ASSETS) -> list[Path]:
     files = []
     for i in range(count):
-        source = ASSETS / SOURCES[i % len(SOURCES)]
+        source = assets / sources[i % len(sources)]
         target = folder / f"{i:03d}_{source.name}"
         shutil.copy(source, target)
         files.append(target)
@@ -51,13 +58,27 @@ def _children_cpu() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def run_pool(inputs: Path, out: Path, to: str, jobs: int) -> tuple[float, dict, float]:
+def make_route_batch(folder: Path, count: int) -> list[Path]:
+    from dragonfly_addon.core import read_model, save
+
+    assets = folder / "assets"
+    (assets / "x").mkdir(parents=True)
+    (assets / "bvh").mkdir()
+    for name in ROUTE_SOURCES[:3]:
+        shutil.copy(ASSETS / name, assets / name)
+    save(read_model(ASSETS / "x" / "anim_test.x"), assets / "anim_test.dfly")
+    inputs = folder / "in"
+    inputs.mkdir()
+    return make_batch(inputs, count, ROUTE_SOURCES, assets)
+
+
+def run_pool(inputs: Path, out: Path, to: str, jobs: int, *extra: str) -> tuple[float, dict, float]:
     """Wall seconds, the JSON report, and the CPU seconds the main process and its workers used."""
     report = out.with_suffix(".json")
     cpu = _children_cpu()
     started = time.perf_counter()
     result = subprocess.run([sys.executable, str(SCRIPT), str(inputs), "--to", to, "--out", str(out), "--jobs",
-                             str(jobs), "--overwrite", "--quiet", "--report", str(report)],
+                             str(jobs), "--overwrite", "--quiet", "--report", str(report), *extra],
                             capture_output=True, text=True, check=False)
     seconds = time.perf_counter() - started
     cpu = _children_cpu() - cpu
@@ -92,10 +113,58 @@ def run_in_process(files: list[Path], out: Path, to: str) -> tuple[float, int, f
             os.close(fd)
 
 
+def bench_pool(tmp: Path, count: int, to: str) -> None:
+    inputs = tmp / "in"
+    inputs.mkdir()
+    files = make_batch(inputs, count)
+    print(f"Blender pool: {len(files)} files ({', '.join(Path(s).name for s in SOURCES)} repeated) -> .{to}, "
+          f"{os.cpu_count()} cores")
+    base_out = tmp / "baseline"
+    base_out.mkdir()
+    base_seconds, base_failed, base_cpu = run_in_process(files, base_out, to)
+    base_rate = len(files) / base_seconds * 60
+    # cores busy = CPU seconds / wall seconds: near 1 with 2 jobs means the other core was not free
+    print(f"{'run':30} {'seconds':>8} {'files/min':>10} {'vs baseline':>12} {'cores busy':>11} {'failed':>7}")
+    print(f"{'baseline: in-process loop':30} {base_seconds:8.2f} {base_rate:10.1f} {1.0:11.2f}x "
+          f"{base_cpu / base_seconds:11.2f} {base_failed:7d}")
+    rates = {}
+    for jobs in (1, 2):
+        seconds, summary, cpu = run_pool(inputs, tmp / f"out{jobs}", to, jobs)
+        rates[jobs] = len(files) / seconds * 60
+        print(f"{f'convert.py --jobs {jobs}':30} {seconds:8.2f} {rates[jobs]:10.1f} {rates[jobs] / base_rate:11.2f}x "
+              f"{cpu / seconds:11.2f} {summary['failed']:7d}")
+    print(f"speed-up of 2 jobs over 1 job: {rates[2] / rates[1]:.2f}x")
+
+
+def bench_routes(tmp: Path, count: int, rounds: int) -> None:
+    """The same bpy-free-convertible files by both routes, round-robin, medians."""
+    files = make_route_batch(tmp / "routes", count)
+    runs = {(route, jobs): [] for route in ("Blender", "bpy-free") for jobs in (1, 2)}
+    for _ in range(rounds):
+        for (route, jobs), seconds_list in runs.items():
+            extra = ("--via-blender",) if route == "Blender" else ()
+            seconds, summary, _ = run_pool(files[0].parent, tmp / "routes" / f"out-{route}-{jobs}", "dfly", jobs,
+                                           *extra)
+            if summary["failed"]:
+                raise SystemExit(f"bench_convert: {summary['failed']} file(s) failed by the {route} route")
+            seconds_list.append(seconds)
+    print(f"routes: {len(files)} files ({', '.join(Path(s).name for s in ROUTE_SOURCES)} repeated) -> .dfly, "
+          f"median of {rounds} round-robin rounds")
+    print(f"{'route':10} {'jobs':>4} {'median s':>9} {'min s':>7} {'max s':>7} {'files/min':>10} {'vs Blender':>11}")
+    for (route, jobs), seconds in runs.items():
+        median = statistics.median(seconds)
+        blender = statistics.median(runs["Blender", jobs])
+        print(f"{route:10} {jobs:4d} {median:9.2f} {min(seconds):7.2f} {max(seconds):7.2f} "
+              f"{len(files) / median * 60:10.1f} {blender / median:10.1f}x")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--files", type=int, default=36, help="batch size (shared assets repeated)")
-    parser.add_argument("--to", default="dfly", help="output format (dfly, glb, ...)")
+    parser.add_argument("--files", type=int, default=36, help="Blender pool batch size (shared assets repeated)")
+    parser.add_argument("--to", default="dfly", help="Blender pool output format (dfly, glb, ...)")
+    parser.add_argument("--route-files", type=int, default=12, help="routes batch size (.x, .bvh, .dfly repeated)")
+    parser.add_argument("--rounds", type=int, default=3, help="round-robin rounds of the routes comparison")
+    parser.add_argument("--only", choices=("pool", "routes"), help="run one part only")
     args = parser.parse_args()
     try:
         import bpy  # noqa: F401
@@ -108,27 +177,11 @@ def main() -> int:
     load = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="dragonfly-bench-convert-") as tmp:
         tmp = Path(tmp)
-        inputs = tmp / "in"
-        inputs.mkdir()
-        files = make_batch(inputs, args.files)
-        print(f"batch: {len(files)} files ({', '.join(Path(s).name for s in SOURCES)} repeated) -> .{args.to}, "
-              f"{os.cpu_count()} cores")
-        base_out = tmp / "baseline"
-        base_out.mkdir()
-        base_seconds, base_failed, base_cpu = run_in_process(files, base_out, args.to)
-        base_rate = len(files) / base_seconds * 60
-        # cores busy = CPU seconds / wall seconds: near 1 with 2 jobs means the other core was not free
-        print(f"{'run':30} {'seconds':>8} {'files/min':>10} {'vs baseline':>12} {'cores busy':>11} {'failed':>7}")
-        print(f"{'baseline: in-process loop':30} {base_seconds:8.2f} {base_rate:10.1f} {1.0:11.2f}x "
-              f"{base_cpu / base_seconds:11.2f} {base_failed:7d}")
-        rates = {}
-        for jobs in (1, 2):
-            seconds, summary, cpu = run_pool(inputs, tmp / f"out{jobs}", args.to, jobs)
-            rates[jobs] = len(files) / seconds * 60
-            print(f"{f'convert.py --jobs {jobs}':30} {seconds:8.2f} {rates[jobs]:10.1f} {rates[jobs] / base_rate:11.2f}x "
-                  f"{cpu / seconds:11.2f} {summary['failed']:7d}")
-        print(f"speed-up of 2 jobs over 1 job: {rates[2] / rates[1]:.2f}x; load average before the run: "
-              f"{load[0]:.2f} on {os.cpu_count()} cores")
+        if args.only != "routes":
+            bench_pool(tmp, args.files, args.to)
+        if args.only != "pool":
+            bench_routes(tmp, args.route_files, args.rounds)
+    print(f"load average before the run: {load[0]:.2f} on {os.cpu_count()} cores")
     return 0
 
 

@@ -137,7 +137,8 @@ def test_format_lists_come_from_the_core_registry_and_blenders_importers(monkeyp
 
 def test_the_route_is_bpy_free_exactly_when_the_core_reads_and_writes():
     route = convert.core_route
-    assert route(Path("a.x"), Path("a.dfly")) and route(Path("a.BVH"), Path("a.x")) and route(Path("a.dfly"), Path("b.x"))
+    assert route(Path("a.x"), Path("a.dfly")) and route(Path("a.BVH"), Path("a.x"))
+    assert route(Path("a.dfly"), Path("b.x"))
     assert not route(Path("a.glb"), Path("a.dfly"))  # Blender reads glTF
     assert not route(Path("a.x"), Path("a.glb"))  # and writes it
     assert not route(Path("a.dfly"), Path("a.bvh"))  # the core reads .bvh but has no writer

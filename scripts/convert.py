@@ -47,11 +47,6 @@ if importlib.util.find_spec("dragonfly_addon") is None:  # e.g. inside the Blend
 
 PROTOCOL_TAG = "@dragonfly-convert@ "
 
-#: Blender's importers turn these Y-up formats to its Z-up (Blender's BVH importer and ``io.x_operators``, both
-#: with their default -Z forward, Y up) and its .x exporter turns back; the bpy-free route does the same turn
-#: (+90 degrees about X), so a file converts to the same model by either route. .dfly files hold Blender's axes.
-Y_UP = frozenset({".x", ".bvh"})
-Y_UP_TO_Z_UP = ((1.0, 0.0, 0.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0))
 
 
 # --- formats: the core's registry and Blender's importers/exporters ----------------------------------------
@@ -246,15 +241,16 @@ def _write_through_blender(job: Job, staged: Path) -> list[str]:
 def _write_with_core(job: Job, staged: Path) -> list[str]:
     import numpy as np
 
-    from dragonfly_addon.core.formats import read_model, write_model
+    from dragonfly_addon.core.formats import Y_UP_TO_Z_UP, format_of, read_model, write_model
     from dragonfly_addon.core.formats.directx_x import rotate_model
 
-    source_suffix, target_suffix = Path(job.source).suffix.lower(), staged.suffix.lower()
+    # Blender's importers turn Y-up formats to its Z-up and its exporters turn back; the bpy-free route does the
+    # same turn, so a file converts to the same model by either route
     model = read_model(job.source)
-    if source_suffix in Y_UP:
+    if format_of(job.source, "read").up_axis == "Y":
         model = rotate_model(model, np.array(Y_UP_TO_Z_UP))
     model, notes = transform_model(model, job)
-    if target_suffix in Y_UP:
+    if format_of(staged, "write").up_axis == "Y":
         model = rotate_model(model, np.array(Y_UP_TO_Z_UP).T)
     write_model(model, staged)
     return notes

@@ -13,21 +13,21 @@ The names below are the library's public face, re-exported from wherever they li
 from .animation import CHANNELS, Channel, Interpolation, LoopMode, Take, Track
 from .blending import AdditiveLayer, BoneOverride, blend, make_additive
 from .bounds import animated_bounding_sphere, bone_spheres, bounding_sphere
+from .compressed import encoding
 from .errors import DragonflyEditError, DragonflyError, DragonflyFormatError, DragonflyValidationError
+from .formats import FORMATS, dfly, read_model, register_format, write_model
+from .formats.dfly import load, save
 from .model import AnimatedModel, Geometry, Material
+from .offline.compression import CompressionReport, compress
+from .offline.reduction import ReductionReport, reduce
 from .pose import bind_pose, final_poses, local_matrices, pose_palette, rest_to_root, sample_palette, to_root
 from .sampling import LocalPose, compile_take, sample
 from .skeleton import Skeleton, reorder_parent_first
 from .skinning import skin
-from .compressed import encoding
-from .offline.compression import CompressionReport, compress
-from .offline.reduction import ReductionReport, reduce
-from .formats import dfly
-from .formats import FORMATS, read_model, register_format, write_model
-from .formats.dfly import load, save
 
 __all__ = [
     "CHANNELS",
+    "FORMATS",
     "AdditiveLayer",
     "AnimatedModel",
     "BoneOverride",
@@ -37,7 +37,6 @@ __all__ = [
     "DragonflyError",
     "DragonflyFormatError",
     "DragonflyValidationError",
-    "FORMATS",
     "Geometry",
     "Interpolation",
     "LocalPose",

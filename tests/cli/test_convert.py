@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from dragonfly_addon import core
-from dragonfly_addon.core.formats import read_model
+from dragonfly_addon.core.formats import Y_UP_TO_Z_UP, read_model
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "scripts" / "convert.py"
@@ -174,7 +174,7 @@ def _run_without_bpy(*args: str, cwd: Path) -> subprocess.CompletedProcess:
 
 
 def _rotated(points: np.ndarray) -> np.ndarray:
-    return points @ np.array(convert.Y_UP_TO_Z_UP).T
+    return points @ np.array(Y_UP_TO_Z_UP).T
 
 
 def _joints(model, times=None) -> np.ndarray:

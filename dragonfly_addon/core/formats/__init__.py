@@ -26,6 +26,9 @@ class FileFormat:
     label: str  #: for messages and menus: "Dragonfly (.dfly)"
     read: Callable[[Path], AnimatedModel] | None = None
     write: Callable[[AnimatedModel, Path], None] | None = None
+    #: the file's up axis as its reader gives it: "Y" (DirectX .x, BVH) or "Z" (.dfly holds Blender's axes); a
+    #: program moving models between formats turns Y-up to Z-up with :data:`Y_UP_TO_Z_UP`, as Blender's importers do
+    up_axis: str = "Z"
 
 
 #: extension (lower case, with the dot) -> its :class:`FileFormat`
@@ -37,10 +40,17 @@ def _normal_extension(extension: str) -> str:
     return extension if extension.startswith(".") else "." + extension
 
 
-def register_format(extension: str, label: str, read: Callable | None = None, write: Callable | None = None
-                    ) -> FileFormat:
+#: +90 degrees about X: a Y-up model (DirectX .x, BVH) in Blender's Z-up axes, as Blender's importers turn them with
+#: their default -Z forward, Y up; its transpose turns back
+Y_UP_TO_Z_UP = ((1.0, 0.0, 0.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0))
+
+
+def register_format(extension: str, label: str, read: Callable | None = None, write: Callable | None = None,
+                    up_axis: str = "Z") -> FileFormat:
     """Add (or replace) the reader and writer of files ending in ``extension``; returns the registered format."""
-    entry = FileFormat(_normal_extension(extension), label, read, write)
+    if up_axis not in ("Y", "Z"):
+        raise ValueError(f"up_axis must be 'Y' or 'Z', got {up_axis!r}")
+    entry = FileFormat(_normal_extension(extension), label, read, write, up_axis)
     FORMATS[entry.extension] = entry
     return entry
 
@@ -94,7 +104,7 @@ def _write_x(model: AnimatedModel, path: Path) -> None:
 
 
 register_format(".dfly", "Dragonfly (.dfly)", _read_dfly, _write_dfly)
-register_format(".bvh", "BVH (.bvh)", _read_bvh)
-register_format(".x", "DirectX (.x)", _read_x, _write_x)
+register_format(".bvh", "BVH (.bvh)", _read_bvh, up_axis="Y")
+register_format(".x", "DirectX (.x)", _read_x, _write_x, up_axis="Y")
 
-__all__ = ["FORMATS", "FileFormat", "format_of", "read_model", "register_format", "write_model"]
+__all__ = ["FORMATS", "Y_UP_TO_Z_UP", "FileFormat", "format_of", "read_model", "register_format", "write_model"]

@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import os
 import struct
-import tempfile
 import zlib
-from pathlib import Path
 
 import numpy as np
 
@@ -16,6 +14,7 @@ from ...compressed import take_record_size
 from ...errors import DragonflyFormatError
 from ...model import AnimatedModel, Geometry, Material
 from ...skeleton import Skeleton
+from ..atomic import replace_file
 from .layout import (
     _ARRAY,
     _CHANNEL_BITS,

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
-from pathlib import Path
 
 import numpy as np
 
@@ -19,6 +17,7 @@ from ...model import AnimatedModel
 from ...pose import rest_to_root
 from ...sampling import sample
 from ...skeleton import Skeleton
+from ..atomic import replace_file
 from .axes import matrix_to_x, quat_wxyz_to_x, vectors_to_x
 from .binary import text_to_binary
 from .extras import extras_declaration, extras_object

@@ -1,14 +1,14 @@
 """Editor speed: one edit operator (rotate one bone at one key-frame, written into the take's action) in Blender.
 
 Scene: a 64-bone armature (a branching tree) with 10 takes (actions) of 250 frames, every bone keyed at every frame
-(translation, rotation, scale: 160 000 keys per take), built with the bridge (``core_to_scene.model_to_scene``).
+(translation, rotation, scale: 160 000 keys per take), built with the bridge (``io.model.model_to_scene``).
 Measured in the same run:
 
 - ``dragonfly.rotate_bone`` called as a script does (``bpy.ops``, with its undo push, the adapter edit, the action
   write and the .blend state write), ms per call, at random bones and key-frames of the active take;
 - the same edit without the undo push (what a redo-panel tweak or a panel field costs before Blender's undo step);
-- the baseline: re-importing and re-writing the edited action (``scene_to_core.action_to_take`` +
-  ``core_to_scene.take_to_action`` of the whole take), what an editor without an adapter would do per edit;
+- the baseline: re-importing and re-writing the edited action (``io.animation_reader.action_to_take`` +
+  ``io.animation.take_to_action`` of the whole take), what an editor without an adapter would do per edit;
 - Blender's undo push alone on the same .blend, for reference;
 - structural edits (add / delete a key-frame, copy a take: the whole take's action is rewritten) once each;
 - ``dragonfly.edit_begin`` (snapshot of the 10 actions) and ``dragonfly.apply`` (all 10 takes) once each.
@@ -94,7 +94,10 @@ def main() -> None:
         return
 
     import dragonfly_addon
-    from dragonfly_addon.io import core_to_scene, editor_store, scene_to_core
+    from dragonfly_addon.io import editor_store
+    from dragonfly_addon.io.animation import take_to_action
+    from dragonfly_addon.io.animation_reader import action_to_take
+    from dragonfly_addon.io.model import model_to_scene
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     dragonfly_addon.register()
@@ -102,7 +105,7 @@ def main() -> None:
     fps = context.scene.render.fps / context.scene.render.fps_base
     model = make_model(args.bones, args.takes, args.frames, fps)
     started = time.perf_counter()
-    armature = core_to_scene.model_to_scene(context, model, slerp_tolerance=None)
+    armature = model_to_scene(context, model, slerp_tolerance=None)
     build = time.perf_counter() - started
     context.view_layer.objects.active = armature
     keys = args.bones * 10 * args.frames
@@ -134,8 +137,8 @@ def main() -> None:
     skeleton = adapter.skeleton
 
     def reimport():
-        core_take = scene_to_core.action_to_take(obj, action, skeleton, fps)
-        core_to_scene.take_to_action(obj, core_take, skeleton, fps, action=action, slerp_tolerance=None)
+        core_take = action_to_take(obj, action, skeleton, fps)
+        take_to_action(obj, core_take, skeleton, fps, action=action, slerp_tolerance=None)
     baseline = timed(reimport, max(3, args.repeats // 5))
     undo_alone = timed(lambda: bpy.ops.ed.undo_push(message="bench"), max(3, args.repeats // 2))
     middle = float(0.5 * (key_times[10] + key_times[11]))

@@ -223,9 +223,9 @@ def _write_through_blender(job: Job, staged: Path) -> list[str]:
     if job.reduce is None and job.compress is None:
         export_model_file(context, armature, staged)
         return []
-    from dragonfly_addon.io import core_to_scene, scene_to_core
+    from dragonfly_addon.io.model import armature_to_model, model_to_scene
 
-    model, _ = scene_to_core.armature_to_model(armature, context=context)
+    model, _ = armature_to_model(armature, context=context)
     model, notes = transform_model(model, job)
     if job.to == "dfly":
         from dragonfly_addon.core import dfly
@@ -233,7 +233,7 @@ def _write_through_blender(job: Job, staged: Path) -> list[str]:
         dfly.save(model, staged)
     else:
         context = _factory_reset()
-        armature = core_to_scene.model_to_scene(context, model)
+        armature = model_to_scene(context, model)
         export_model_file(context, armature, staged)
     return notes
 

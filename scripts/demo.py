@@ -5,7 +5,7 @@ Runs as ``python scripts/demo.py [--out out/demo]`` with the ``bpy`` module, or 
 
 1. build a rigged, skinned dragonfly (body chain, head, four wings; an ellipsoid per part, skinned to its bone)
    with two takes, ``hover`` and ``turn``, as a core :class:`AnimatedModel` (no Blender needed for this part);
-2. bring it into Blender (``io.core_to_scene.model_to_scene``);
+2. bring it into Blender (``io.model.model_to_scene``);
 3. edit it as a user would, through the operators: begin editing, pick a front wing by a ray, copy the ``hover``
    take to ``hover_edited``, rotate the wing at one key of the copy, add a key, apply;
 4. write ``dragonfly.blend``, ``dragonfly.dfly`` (the edited scene through the bridge), ``dragonfly.glb``
@@ -267,7 +267,7 @@ def edit_in_blender(model: core.AnimatedModel):
     """Bring the model into a fresh scene and edit it through the operators; returns the armature object."""
     import bpy
 
-    from dragonfly_addon.io import core_to_scene
+    from dragonfly_addon.io.model import model_to_scene
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     import dragonfly_addon
@@ -275,7 +275,7 @@ def edit_in_blender(model: core.AnimatedModel):
     dragonfly_addon.register()
     scene = bpy.context.scene
     scene.render.fps = FPS
-    armature = core_to_scene.model_to_scene(bpy.context, model)
+    armature = model_to_scene(bpy.context, model)
     if isinstance(armature, (list, tuple)):
         armature = armature[0]
     bpy.context.view_layer.objects.active = armature
@@ -409,7 +409,7 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     import bpy
 
-    from dragonfly_addon.io import scene_to_core
+    from dragonfly_addon.io.model import armature_to_model
 
     out: Path = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -418,7 +418,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{model.geometry.triangle_count} triangles, takes {[t.name for t in model.takes]}")
     armature = edit_in_blender(model)
 
-    edited, _report = scene_to_core.armature_to_model(armature)
+    edited, _report = armature_to_model(armature)
     names = [t.name for t in edited.takes]
     if EDITED_TAKE not in names:
         raise SystemExit(f"demo: the edited scene has no take {EDITED_TAKE!r} (takes: {names})")

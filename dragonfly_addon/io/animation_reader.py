@@ -316,7 +316,7 @@ def _take_with_range(action, tracks, fps, mark: dict | None = None):
 
 
 def _read_mark(action, fps: float, report: ConversionReport) -> dict | None:
-    """Dragonfly's record of the take written into ``action`` (``core_to_scene.mark_action``), or None."""
+    """Dragonfly's record of the take written into ``action`` (:func:`.animation.mark_action`), or None."""
     import json
 
     raw = action.get(fc.TAKE_PROPERTY)

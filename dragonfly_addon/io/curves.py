@@ -222,7 +222,7 @@ def piece_fractions(pieces: np.ndarray) -> np.ndarray:
 
 # --- what Dragonfly wrote into an action (read back so core -> scene -> core returns the original keys) -----------
 
-TAKE_PROPERTY = "dragonfly_take"  #: action custom property: JSON record of the take written (see core_to_scene)
+TAKE_PROPERTY = "dragonfly_take"  #: action custom property: JSON record of the take written (see animation.mark_action)
 LOOP_PROPERTY = "dragonfly_loop"  #: action custom property: the take's loop mode by name (REPEAT also sets use_cyclic)
 MARK_VERSION = 1
 

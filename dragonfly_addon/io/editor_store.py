@@ -491,9 +491,10 @@ def bone_report(scene, obj) -> dict | None:
 
 def begin(context, obj) -> tuple[ModelAdapter, list[str]]:
     """Snapshot the armature's actions as the original and start editing; returns the adapter and warnings."""
-    from . import scene_to_core
+    from .animation_reader import armature_actions
+    from .model import armature_to_model
 
-    actions = scene_to_core.armature_actions(obj)
+    actions = armature_actions(obj)
     if not actions:
         # A rig with no animation yet: one take over the scene's frame range, one key-frame (the rest pose) at
         # its start; its action is created by the first edit.
@@ -512,7 +513,7 @@ def begin(context, obj) -> tuple[ModelAdapter, list[str]]:
     wm.progress_begin(0, len(actions))
     try:
         for done, action in enumerate(actions, 1):  # one action at a time, so the progress bar moves
-            model, report = scene_to_core.armature_to_model(obj, context=context, include_geometry=False,
+            model, report = armature_to_model(obj, context=context, include_geometry=False,
                                                             actions=[action])
             skeleton = skeleton or model.skeleton
             takes.extend(model.takes)

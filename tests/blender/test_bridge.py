@@ -44,9 +44,11 @@ from dragonfly_addon.core import (
     to_root,
 )
 from dragonfly_addon.core.errors import DragonflyError
-from dragonfly_addon.io import core_to_scene, export_file, fbx_workaround, import_file
+from dragonfly_addon.io import export_file, fbx_workaround, import_file
+from dragonfly_addon.io.animation import SLERP_TOLERANCE, take_to_action
+from dragonfly_addon.io.armature import find_armature, pose_armature
 from dragonfly_addon.io.blender_math import wxyz_to_xyzw, xyzw_to_wxyz
-from dragonfly_addon.io.scene_to_core import armature_to_model, find_armature
+from dragonfly_addon.io.model import armature_to_model, model_to_scene
 
 __all__ = ["clean_blender"]
 ROOT = Path(__file__).resolve().parents[2]
@@ -227,12 +229,12 @@ def test_failed_model_to_scene_removes_everything(clean_blender, monkeypatch):
 
     monkeypatch.setattr(bridge_model, "take_to_action", broken)  # model_to_scene writes each take with it
     with pytest.raises(DragonflyError, match="boom"):
-        core_to_scene.model_to_scene(clean_blender, _core_model())
+        model_to_scene(clean_blender, _core_model())
     assert _datablock_counts() == before
 
 
 def test_export_refuses_unknown_extensions_and_non_armatures(clean_blender, tmp_path):
-    armature = core_to_scene.model_to_scene(clean_blender, _core_model())
+    armature = model_to_scene(clean_blender, _core_model())
     with pytest.raises(DragonflyError, match=r"cannot export \.xyz \(known: .*\.dfly"):
         export_file(clean_blender, armature, tmp_path / "model.xyz")
     with pytest.raises(DragonflyError, match="cannot export files without an extension"):
@@ -262,8 +264,8 @@ def test_core_to_scene_plays_like_the_core(clean_blender, rest_scale):
     context = clean_blender
     model = _core_model(rest_scale)
     # parity between keys needs Blender's lerp of quaternion keys within 1e-7 rad of the core's slerp (the default,
-    # core_to_scene.SLERP_TOLERANCE, is 1e-4 rad: test_default_slerp_tolerance_bounds_playback)
-    armature = core_to_scene.model_to_scene(context, model, slerp_tolerance=1e-7)
+    # SLERP_TOLERANCE, is 1e-4 rad: test_default_slerp_tolerance_bounds_playback)
+    armature = model_to_scene(context, model, slerp_tolerance=1e-7)
     anim = armature.animation_data
     assert anim.action.name == "walk" and anim.action_slot is not None
     assert bpy.data.actions["idle"].use_fake_user
@@ -284,7 +286,7 @@ def test_core_to_scene_plays_like_the_core(clean_blender, rest_scale):
 def test_core_scene_core_round_trip(clean_blender):
     context = clean_blender
     model = _core_model((1.5, 0.7, 1.2))
-    armature = core_to_scene.model_to_scene(context, model)
+    armature = model_to_scene(context, model)
     back, report = armature_to_model(armature)
     assert [t.name for t in back.takes] == ["walk", "idle"]
     times = np.linspace(-0.2, 2.0, 45)
@@ -315,10 +317,10 @@ def test_core_scene_core_round_trip(clean_blender):
 def test_pose_armature_sets_a_core_pose(clean_blender):
     context = clean_blender
     model = _core_model()
-    armature = core_to_scene.model_to_scene(context, model)
+    armature = model_to_scene(context, model)
     armature.animation_data.action = None
     pose = sample(model.takes[0], model.skeleton, 0.77)
-    core_to_scene.pose_armature(armature, pose, model.skeleton)
+    pose_armature(armature, pose, model.skeleton)
     context.view_layer.update()
     heads = np.array([armature.pose.bones[n].head for n in model.skeleton.names])
     assert np.abs(heads - to_root(pose, model.skeleton)[:, :3, 3]).max() < 1e-5
@@ -327,10 +329,10 @@ def test_pose_armature_sets_a_core_pose(clean_blender):
 def test_take_to_action_overwrites_and_is_bulk(clean_blender):
     context = clean_blender
     model = _core_model()
-    armature = core_to_scene.model_to_scene(context, model)
+    armature = model_to_scene(context, model)
     action = armature.animation_data.action
     new = Take("walk", [Track("spine", rotation=Channel([0.0, 2.0], [[0, 0, 0, 1], [0, 0, 0.2, 0.98]]))])
-    core_to_scene.take_to_action(armature, new, model.skeleton, 24.0, action=action)
+    take_to_action(armature, new, model.skeleton, 24.0, action=action)
     back, _ = armature_to_model(armature, actions=[action], include_geometry=False)
     assert _pose_error(model, new, back, back.takes[0], np.linspace(0, 2, 9)) < 1e-6
 
@@ -340,7 +342,7 @@ def test_write_bone_channels_rewrites_only_the_named_bones(clean_blender):
 
     context = clean_blender
     model = _core_model()
-    armature = core_to_scene.model_to_scene(context, model)
+    armature = model_to_scene(context, model)
     action = armature.animation_data.action
     bag = armature_channelbag(armature, action)
     assert bag is not None and bag == armature_channelbag(armature, action, ensure=True)
@@ -371,7 +373,7 @@ def test_reader_and_writer_share_the_slot_rule(clean_blender):
 
     context = clean_blender
     model = _core_model()
-    armature = core_to_scene.model_to_scene(context, model)
+    armature = model_to_scene(context, model)
     action = bpy.data.actions[model.takes[1].name]  # kept with a fake user, not assigned
     slot = armature_action_slot(armature, action)
     assert slot is not None and slot.identifier == "OB" + armature.name
@@ -381,7 +383,7 @@ def test_reader_and_writer_share_the_slot_rule(clean_blender):
     other.animation_data_create().action = action
     other.animation_data.action_slot = slot
     assert armature_action_slot(armature, action) is None
-    core_to_scene.take_to_action(armature, model.takes[1], model.skeleton, 24.0, action=action)
+    take_to_action(armature, model.takes[1], model.skeleton, 24.0, action=action)
     written = armature_action_slot(armature, action)
     assert written is not None and written != slot
     back, _ = armature_to_model(armature, actions=[action], include_geometry=False)
@@ -480,7 +482,7 @@ def test_exported_gltf_passes_khronos_validator(clean_blender, tmp_path, source)
     else:
         model, _ = armature_to_model(import_file(context, _asset(source)))
         context = reset_blender()
-    armature = core_to_scene.model_to_scene(context, model)
+    armature = model_to_scene(context, model)
     out = tmp_path / "bridged.glb"
     export_file(context, armature, out)
     result = subprocess.run([validator, str(out)], capture_output=True, text=True, timeout=120, check=False)
@@ -499,7 +501,7 @@ def test_probe_frames_cover_between_and_past_keys():
 def test_export_then_import_through_blender_formats(clean_blender, tmp_path, extension):
     context = clean_blender
     model = _core_model()
-    armature = core_to_scene.model_to_scene(context, model)
+    armature = model_to_scene(context, model)
     path = tmp_path / f"out{extension}"
     export_file(context, armature, path)
     assert path.stat().st_size > 0
@@ -523,7 +525,7 @@ def test_skeleton_only_round_trip(clean_blender):
     armature = import_file(context, _asset("bvh/131_01.bvh"))
     model, _ = armature_to_model(armature, reduce_baked=False)
     context = reset_blender()
-    rebuilt = core_to_scene.model_to_scene(context, model)
+    rebuilt = model_to_scene(context, model)
     assert not [o for o in bpy.data.objects if o.type == "MESH"]
     back, _ = armature_to_model(rebuilt, reduce_baked=False)
     times = np.linspace(model.takes[0].start, model.takes[0].end, 97)
@@ -577,11 +579,11 @@ def test_default_slerp_tolerance_bounds_playback(clean_blender):
     context = clean_blender
     model = _wide_swing_model()
     counts = {}
-    for tolerance in (None, core_to_scene.SLERP_TOLERANCE, 1e-7):
+    for tolerance in (None, SLERP_TOLERANCE, 1e-7):
         context = reset_blender()
-        armature = core_to_scene.model_to_scene(context, model, slerp_tolerance=tolerance)
+        armature = model_to_scene(context, model, slerp_tolerance=tolerance)
         counts[tolerance] = _key_points(armature.animation_data.action)
-    assert counts[None] == counts[core_to_scene.SLERP_TOLERANCE] < counts[1e-7] < 2 * counts[None]
+    assert counts[None] == counts[SLERP_TOLERANCE] < counts[1e-7] < 2 * counts[None]
     take = model.takes[0]
     worst = 0.0
     for frame in (3.0, 4.5, 9.0, 16.5, 25.0, 31.0, 44.0):  # keys every 6 frames: mostly between keys
@@ -594,19 +596,19 @@ def test_default_slerp_tolerance_bounds_playback(clean_blender):
             core = pose[bone, :3, :3] / np.linalg.norm(pose[bone, :3, :3], axis=0)
             # ||R1 - R2||_F = 2 sqrt(2) sin(angle / 2): well conditioned at small angles (arccos of the trace is not)
             worst = max(worst, float(2 * np.arcsin(min(1.0, np.linalg.norm(rotation - core) / (2 * np.sqrt(2))))))
-    assert worst <= core_to_scene.SLERP_TOLERANCE + 2e-6, worst  # one animated bone per chain; float32 keys
+    assert worst <= SLERP_TOLERANCE + 2e-6, worst  # one animated bone per chain; float32 keys
 
 
-@pytest.mark.parametrize("tolerance", [core_to_scene.SLERP_TOLERANCE, 1e-7], ids=["default", "densified"])
+@pytest.mark.parametrize("tolerance", [SLERP_TOLERANCE, 1e-7], ids=["default", "densified"])
 def test_round_trip_returns_the_takes_own_keys(clean_blender, tolerance):
     """core -> scene -> core gives the take's keys back: same times, LINEAR stays LINEAR, NEAREST stays NEAREST."""
     context = clean_blender
     model = _wide_swing_model()
-    armature = core_to_scene.model_to_scene(context, model, slerp_tolerance=tolerance)
+    armature = model_to_scene(context, model, slerp_tolerance=tolerance)
     action = armature.animation_data.action
     curve = action.layers[0].strips[0].channelbag(action.slots[0]).fcurves.find(
         'pose.bones["spine"].rotation_quaternion', index=1)
-    assert (len(curve.keyframe_points) == 9) == (tolerance == core_to_scene.SLERP_TOLERANCE)
+    assert (len(curve.keyframe_points) == 9) == (tolerance == SLERP_TOLERANCE)
     assert curve.keyframe_points[0].interpolation == "BEZIER"
     back, _ = armature_to_model(armature, include_geometry=False)
     take, got = model.takes[0], back.takes[0]
@@ -636,7 +638,7 @@ def test_loop_mode_and_framing_survive_blender_and_a_saved_blend(clean_blender, 
     context = clean_blender
     metadata = {"author": "test", "beats": [1, 2, 3], "nested": {"fps": 30}}
     model = _wide_swing_model(LoopMode[loop], start=0.25, duration=2.5, metadata=metadata)
-    armature = core_to_scene.model_to_scene(context, model)
+    armature = model_to_scene(context, model)
     action = armature.animation_data.action
     assert action.use_cyclic == (loop == "REPEAT") and action["dragonfly_loop"] == loop
     path = tmp_path / "saved.blend"
@@ -658,7 +660,7 @@ def test_blender_settings_changed_after_import_win(clean_blender):
     from dragonfly_addon.core import LoopMode
 
     context = clean_blender
-    armature = core_to_scene.model_to_scene(context, _wide_swing_model(LoopMode.CLAMP, start=0.25, duration=2.5))
+    armature = model_to_scene(context, _wide_swing_model(LoopMode.CLAMP, start=0.25, duration=2.5))
     action = armature.animation_data.action
     action.use_cyclic = True
     action.frame_end = 48.0

@@ -18,7 +18,7 @@ from dragonfly_addon.core import AnimatedModel, compress, dfly, encoding
 from dragonfly_addon.core.errors import DragonflyError
 from dragonfly_addon.core.offline.reduction import key_times, virtual_vertex_error
 from dragonfly_addon.io import export_file, import_file
-from dragonfly_addon.io.scene_to_core import armature_to_model
+from dragonfly_addon.io.model import armature_to_model
 
 __all__ = ["clean_blender"]
 ROOT = Path(__file__).resolve().parents[2]

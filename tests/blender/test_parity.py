@@ -35,7 +35,7 @@ from blender_fixtures import (
 
 from dragonfly_addon.core import sample, to_root
 from dragonfly_addon.io import import_file
-from dragonfly_addon.io.scene_to_core import armature_to_model
+from dragonfly_addon.io.model import armature_to_model
 
 __all__ = ["clean_blender"]
 TOLERANCE = 1e-5  # of the bounding-box diagonal

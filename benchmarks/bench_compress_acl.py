@@ -1,0 +1,112 @@
+"""``core.compress`` measured on ACL's own CMU protocol, beside ACL's published figures.
+
+ACL (nfrechette/acl, ``docs/cmu_performance.md`` and ``docs/error_metrics.md``) measures its CMU figures so:
+clips at 24 fps (the BVH files are 120 fps: every 5th frame is kept), the raw size 10 float32 per bone per sample
+(40 bytes: rotation, translation, scale) and no key times, the error the displacement of virtual vertices 3 cm from
+each joint (the "shell"), in object space, at every bone and every sample. CMU BVH units: 1 unit = 1/0.45 inch =
+5.644 cm, so 3 cm is 0.5315 units. ACL targets 0.01 cm and overshoots it (its max is 0.0495 cm); here the
+tolerance is a hard bound of 0.01 cm (0.0017718 units), proven by the encoder's final independent measurement.
+
+Per clip in ``../shared/assets/bvh/``: bones, samples, raw bytes, the take's stored bytes (its record in the
+``.dfly`` file) and the ratio, the whole ``.dfly`` file (skeleton, names, header) and its ratio, max and 99th
+percentile error in cm (re-measured here, independently, on the take read back from the file), encode seconds;
+then the totals over every clip, and ACL 2.1's published figures.
+
+Run: ``python benchmarks/bench_compress_acl.py [--effort fast|best] [--tolerance-cm 0.01]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dragonfly_addon.core import AnimatedModel, Channel, Take, Track, compress, dfly
+from dragonfly_addon.core.compressed import take_record_size
+from dragonfly_addon.core.formats.bvh import read_bvh
+from dragonfly_addon.core.offline.reduction import key_times, virtual_vertex_error
+
+ASSETS = Path(__file__).resolve().parents[1] / ".." / "shared" / "assets" / "bvh"
+CM_PER_UNIT = 2.54 / 0.45  #: CMU BVH units: 1 unit = 1/0.45 inch
+SHELL_CM = 3.0  #: ACL's virtual-vertex distance
+RAW_BYTES_PER_BONE = 40  #: ACL's raw size: 10 float32 per bone per sample
+KEEP_EVERY = 5  #: 120 fps -> 24 fps
+ACL = [("ACL 2.1, CMU", "21.77:1", "0.0495", "0.0089"), ("ACL 2.1, Paragon", "23.59:1", "", ""),
+       ("ACL 2.1, Matinee", "7.74:1", "", ""), ("ACL decompression", "about 1 us per pose (x64)", "", "")]
+
+
+def at_24_fps(take: Take, keep: int = KEEP_EVERY) -> Take:
+    """``take`` with every ``keep``-th key of each channel kept, on a uniform 24 fps clock (``start + i / 24``)."""
+    tracks = []
+    for track in take.tracks:
+        channels = {}
+        for kind, c in track.channels():
+            count = len(c.times[::keep])
+            step = float(c.times[keep] - c.times[0]) if len(c.times) > keep else 1.0
+            times = float(c.times[0]) + step * np.arange(count, dtype=np.float64)
+            channels[kind] = Channel(times, c.values[::keep].copy(), c.interpolation)
+        tracks.append(Track(track.bone, **channels))
+    last = max(float(c.times[-1]) for t in tracks for _, c in t.channels())
+    return Take(take.name, tracks, start=take.start, duration=last - take.start, loop=take.loop,
+                metadata=dict(take.metadata))
+
+
+def row(cells, widths):
+    return "  ".join(str(c).rjust(w) for c, w in zip(cells, widths))
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--effort", choices=("fast", "best"), default="best")
+    parser.add_argument("--tolerance-cm", type=float, default=0.01, help="hard max error in cm (ACL's target)")
+    args = parser.parse_args()
+    clips = sorted(ASSETS.glob("*.bvh"))
+    if not clips:
+        print(f"no BVH clips in {ASSETS}: nothing to measure")
+        return 0
+    tolerance, distance = args.tolerance_cm / CM_PER_UNIT, SHELL_CM / CM_PER_UNIT
+    print(f"ACL's CMU protocol: 24 fps, raw = {RAW_BYTES_PER_BONE} bytes per bone per sample, shell {SHELL_CM} cm "
+          f"({distance:.4f} units), object space, every bone and sample; hard max {args.tolerance_cm} cm "
+          f"({tolerance:.7f} units); effort {args.effort}")
+    head = ["clip", "bones", "samples", "raw bytes", "take bytes", "ratio", "file bytes", "ratio", "max cm",
+            "p99 cm", "seconds"]
+    widths = [8, 5, 7, 10, 10, 7, 10, 7, 8, 8, 7]
+    print(row(head, widths))
+    totals = np.zeros(3)
+    worst, p99s = 0.0, []
+    for path in clips:
+        model = read_bvh(path)
+        skeleton = model.skeleton
+        take = at_24_fps(model.takes[0])
+        samples = len(key_times(take))
+        raw = RAW_BYTES_PER_BONE * skeleton.bone_count * samples
+        started = time.perf_counter()
+        compressed, _ = compress(take, skeleton, tolerance, distance, effort=args.effort, resample=None)
+        seconds = time.perf_counter() - started
+        stored = take_record_size(compressed)
+        data = dfly.dumps(AnimatedModel(skeleton, takes=[compressed], name=path.stem))
+        back = dfly.loads(data).takes[0]
+        errors = virtual_vertex_error(take, back, skeleton, key_times(take), distance) * CM_PER_UNIT
+        worst = max(worst, float(errors.max()))
+        p99s.append(errors.reshape(-1))
+        totals += (raw, stored, len(data))
+        print(row([path.stem, skeleton.bone_count, samples, raw, stored, f"{raw / stored:.2f}", len(data),
+                   f"{raw / len(data):.2f}", f"{errors.max():.5f}", f"{np.percentile(errors, 99):.5f}",
+                   f"{seconds:.2f}"], widths))
+    p99 = float(np.percentile(np.concatenate(p99s), 99))
+    print(row(["all", "", "", int(totals[0]), int(totals[1]), f"{totals[0] / totals[1]:.2f}", int(totals[2]),
+               f"{totals[0] / totals[2]:.2f}", f"{worst:.5f}", f"{p99:.5f}", ""], widths))
+    print()
+    print("ACL's published figures (nfrechette/acl docs; its target 0.01 cm, its max over it):")
+    for name, ratio, max_cm, p99_cm in ACL:
+        print(f"  {name:18s} {ratio:26s} " + (f"max {max_cm} cm, p99 {p99_cm} cm" if max_cm else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

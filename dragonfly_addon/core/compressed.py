@@ -374,6 +374,9 @@ def attach(take: Take, encoded: EncodedTake) -> None:
 
 def encoding(take: Take) -> EncodedTake | None:
     """The encoding a compressed take was decoded from, or None (an ordinary take, or one whose tracks changed)."""
+    pending = getattr(take, "pending_encoding", None)  # a CompressedTake whose keys were never decoded
+    if pending is not None and pending() is not None:
+        return pending()
     attached = getattr(take, "_encoding", None)
     if attached is None:
         return None

@@ -591,7 +591,8 @@ def compile_take(take: Take, skeleton: Skeleton) -> CompiledTake:
     cached = getattr(take, "_compiled", None)
     if cached is not None and cached.skeleton is skeleton:
         return cached
-    compiled = CompiledTake(take, skeleton)
+    build = getattr(take, "compile_for", None)  # a compressed take brings its own sampler (compressed_sampling)
+    compiled = CompiledTake(take, skeleton) if build is None else build(skeleton)
     take._compiled = compiled
     return compiled
 

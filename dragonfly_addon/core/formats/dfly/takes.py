@@ -12,6 +12,7 @@ import numpy as np
 
 from ... import compressed as codec
 from ...animation import CHANNEL_WIDTH, CHANNELS, Channel, Interpolation, LoopMode, Take, Track
+from ...compressed_sampling import lazy_take
 from ...errors import DragonflyError, DragonflyFormatError
 from ...skeleton import Skeleton
 from .layout import _BYTE_CODES, _CHANNEL_BITS, _FLOAT_CODES, BASE_VERSION
@@ -289,7 +290,7 @@ def _read_compressed_take(r: _SectionReader, start: int, name: str, bones: set, 
     """A compressed take's record, decoded; a decoding error points at the record of the part it names."""
     encoded, offsets = _read_encoded(r, name, bones)
     try:
-        return codec.decode(encoded, name, take_start, duration, LoopMode(loop), metadata)
+        return lazy_take(encoded, name, take_start, duration, LoopMode(loop), metadata)
     except DragonflyError as error:
         # the decoder names the part ("bone 'hip' rotation: ..."): point at its record
         message = str(error)

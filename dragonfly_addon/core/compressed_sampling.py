@@ -76,7 +76,9 @@ class CompressedTake(Take):
         if duration is None:
             ends = [_time_base_end(encoded, b) for b in range(len(encoded.time_bases))]
             duration = max(0.0, max(ends, default=float(start)) - float(start))
+        self._decoded = []  # Take's own checks see no tracks (the encoding's were checked above)
         Take.__init__(self, name, [], start=start, duration=duration, loop=loop, metadata=dict(metadata or {}))
+        self._decoded = None
 
     @property
     def tracks(self):
@@ -89,15 +91,17 @@ class CompressedTake(Take):
         return self._decoded
 
     @tracks.setter
-    def tracks(self, value):  # Take.__init__ sets the empty list; anything else replaces the keys
-        if getattr(self, "_pending", None) is not None and not value and self._decoded is None:
-            return
+    def tracks(self, value):  # replaces the keys (Take.__init__ sets its empty list)
         self._decoded = list(value)
 
     @property
     def key_count(self) -> int:
         encoded = self._pending
         return sum(encoded.time_bases[code.time_base].count for track in encoded.tracks for code in track.channels)
+
+    def bones(self) -> list[str]:
+        """The animated bones' names, in track order (without decoding the keys)."""
+        return [track.bone for track in self._pending.tracks]
 
     def compile_for(self, skeleton: Skeleton) -> CompressedSampler:
         return CompressedSampler(self, skeleton)
@@ -279,8 +283,9 @@ class CompressedSampler:
                 i = np.searchsorted(t, local_times, side="right") - 1.0
             i = np.clip(i, 0, base.count - 1).astype(np.int64)
             low = np.clip(i - 2, 0, base.count - 1) // SEGMENT
-            high = np.clip(i + 3, 0, base.count - 1) // SEGMENT  # at most one segment past ``low``
-            needed[b] = frozenset(np.unique(np.concatenate([low, high])).tolist())
+            high = np.clip(i + 3, 0, base.count - 1) // SEGMENT
+            spans = [low + k for k in range(int((high - low).max(initial=0)) + 1)]  # every segment low .. high
+            needed[b] = frozenset(np.unique(np.concatenate([np.minimum(x, high) for x in spans])).tolist())
         return needed
 
     def _whole_base(self, b: int) -> bool:

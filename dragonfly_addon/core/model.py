@@ -201,10 +201,11 @@ class AnimatedModel:
                 raise DragonflyValidationError(f"model {self.name!r}: duplicate take name {take.name!r}")
             names.add(take.name)
             known = set(self.skeleton.names)
-            for track in take.tracks:
-                if track.bone not in known:
+            bones = getattr(take, "bones", None)  # a compressed take names its bones without decoding its keys
+            for bone in bones() if bones is not None else (track.bone for track in take.tracks):
+                if bone not in known:
                     raise DragonflyValidationError(
-                        f"model {self.name!r}: take {take.name!r} has a track for unknown bone {track.bone!r}")
+                        f"model {self.name!r}: take {take.name!r} has a track for unknown bone {bone!r}")
 
     def take(self, name: str) -> Take:
         for take in self.takes:

@@ -18,16 +18,18 @@ Run: ``python benchmarks/bench_compress_acl.py [--effort fast|best] [--tolerance
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import time
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dragonfly_addon.core import AnimatedModel, Channel, Take, Track, compress, dfly
-from dragonfly_addon.core.compressed import take_record_size
+from dragonfly_addon.core import AnimatedModel, Channel, Take, Track, compress, dfly, sample, sample_palette
+from dragonfly_addon.core.compressed import decode, encoding, take_record_size
 from dragonfly_addon.core.formats.bvh import read_bvh
 from dragonfly_addon.core.offline.reduction import key_times, virtual_vertex_error
 
@@ -60,9 +62,75 @@ def row(cells, widths):
     return "  ".join(str(c).rjust(w) for c, w in zip(cells, widths))
 
 
+def seconds_of(job, *args) -> float:
+    started = time.perf_counter()
+    job(*args)
+    return time.perf_counter() - started
+
+
+def load_lazy(data: bytes) -> Take:
+    """The take as ``core.load`` gives it: compressed, decoded segment by segment when sampled."""
+    return dfly.loads(data).takes[0]
+
+
+def load_decoded(data: bytes) -> Take:
+    """The take loaded and decoded whole (what ``core.load`` did before)."""
+    take = dfly.loads(data).takes[0]
+    return decode(encoding(take), take.name, take.start, take.duration, take.loop, take.metadata)
+
+
+def one_by_one(take: Take, skeleton, times) -> None:
+    for t in times:
+        sample(take, skeleton, t)
+
+
+def held_bytes(job, *args) -> tuple[object, int]:
+    """What ``job(*args)`` returns and the bytes it still holds (tracemalloc) once it has returned."""
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        result = job(*args)
+        return result, tracemalloc.get_traced_memory()[0] - before
+    finally:
+        tracemalloc.stop()
+
+
+def playback(clips, repeat: int) -> None:
+    """Compressed takes as ``core.load`` gives them (never decoded whole) against the same takes decoded:
+    load time, memory held, microseconds per pose (one character forward frame by frame, one character at random
+    times, a crowd of 1000 at random times, palettes), round-robin medians."""
+    print("Playing compressed (as loaded, segments decoded on demand) against decoded (every key in memory):")
+    head = ["clip", "file bytes", "load ms", "decoded load ms", "held KB", "decoded KB", "fwd us/pose",
+            "decoded", "seek us/pose", "decoded", "crowd us/pose", "decoded"]
+    widths = [8, 10, 8, 15, 8, 10, 11, 8, 12, 8, 13, 8]
+    print(row(head, widths))
+    for name, skeleton, data in clips:
+        lazy_take, lazy_bytes = held_bytes(load_lazy, data)
+        decoded_take, decoded_bytes = held_bytes(load_decoded, data)
+        frames = lazy_take.start + np.arange(int(lazy_take.duration * 120)) / 120.0
+        seeks = np.random.default_rng(0).uniform(lazy_take.start, lazy_take.end, 200)
+        crowd = np.random.default_rng(1).uniform(lazy_take.start, lazy_take.end, 1000)
+        timings = {key: [] for key in ("load", "load decoded", "fwd", "fwd decoded", "seek", "seek decoded",
+                                       "crowd", "crowd decoded")}
+        for _ in range(repeat):  # round-robin, like for like
+            for suffix, take, loader in (("", lazy_take, load_lazy), (" decoded", decoded_take, load_decoded)):
+                timings["load" + suffix].append(seconds_of(loader, data))
+                timings["fwd" + suffix].append(seconds_of(one_by_one, take, skeleton, frames) / len(frames))
+                timings["seek" + suffix].append(seconds_of(one_by_one, take, skeleton, seeks) / len(seeks))
+                timings["crowd" + suffix].append(seconds_of(sample_palette, take, skeleton, crowd) / len(crowd))
+        m = {key: statistics.median(v) for key, v in timings.items()}
+        print(row([name, len(data), f"{m['load'] * 1e3:.2f}", f"{m['load decoded'] * 1e3:.2f}",
+                   f"{lazy_bytes / 1024:.1f}", f"{decoded_bytes / 1024:.1f}", f"{m['fwd'] * 1e6:.1f}",
+                   f"{m['fwd decoded'] * 1e6:.1f}", f"{m['seek'] * 1e6:.1f}", f"{m['seek decoded'] * 1e6:.1f}",
+                   f"{m['crowd'] * 1e6:.2f}", f"{m['crowd decoded'] * 1e6:.2f}"], widths))
+    print("(held KB: what a loaded take holds before playing, skeleton included; the sampler then adds checkpoints "
+          "and at most CACHE_SEGMENTS decoded segments plus its window)")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--effort", choices=("fast", "best"), default="best")
+    parser.add_argument("--repeat", type=int, default=5, help="rounds for the playback timings (median)")
     parser.add_argument("--tolerance-cm", type=float, default=0.01, help="hard max error in cm (ACL's target)")
     args = parser.parse_args()
     clips = sorted(ASSETS.glob("*.bvh"))
@@ -78,6 +146,7 @@ def main() -> int:
     widths = [8, 5, 7, 10, 10, 7, 10, 7, 8, 8, 7]
     print(row(head, widths))
     totals = np.zeros(3)
+    loaded = []
     worst, p99s = 0.0, []
     for path in clips:
         model = read_bvh(path)
@@ -95,12 +164,15 @@ def main() -> int:
         worst = max(worst, float(errors.max()))
         p99s.append(errors.reshape(-1))
         totals += (raw, stored, len(data))
+        loaded.append((path.stem, skeleton, data))
         print(row([path.stem, skeleton.bone_count, samples, raw, stored, f"{raw / stored:.2f}", len(data),
                    f"{raw / len(data):.2f}", f"{errors.max():.5f}", f"{np.percentile(errors, 99):.5f}",
                    f"{seconds:.2f}"], widths))
     p99 = float(np.percentile(np.concatenate(p99s), 99))
     print(row(["all", "", "", int(totals[0]), int(totals[1]), f"{totals[0] / totals[1]:.2f}", int(totals[2]),
                f"{totals[0] / totals[2]:.2f}", f"{worst:.5f}", f"{p99:.5f}", ""], widths))
+    print()
+    playback(loaded, args.repeat)
     print()
     print("ACL's published figures (nfrechette/acl docs; its target 0.01 cm, its max over it):")
     for name, ratio, max_cm, p99_cm in ACL:

@@ -51,6 +51,8 @@ from .skeleton import Skeleton
 CHECKPOINT = 256
 #: keys per decoded segment (the unit of the window and of the cache)
 SEGMENT = 32
+#: keys whose values are checked per pass when the streams are first walked
+CHECK_CHUNK = 1 << 16
 #: decoded segments kept (each holds every channel's values on its time base for SEGMENT keys)
 CACHE_SEGMENTS = 4
 
@@ -71,6 +73,7 @@ class CompressedTake(Take):
                  encoded: EncodedTake):
         check_structure(encoded)
         self._pending = encoded
+        self._checkpoints = None
         self._decoded = None
         self._lock = threading.RLock()
         if duration is None:
@@ -98,6 +101,15 @@ class CompressedTake(Take):
     def key_count(self) -> int:
         encoded = self._pending
         return sum(encoded.time_bases[code.time_base].count for track in encoded.tracks for code in track.channels)
+
+    def checkpoints(self) -> dict:
+        """Check every stream (raising :class:`DragonflyFormatError` naming the channel, as the decoder does) and
+        keep the checkpoints the sampler decodes from (once; about 32 bytes per component per CHECKPOINT keys)."""
+        if self._checkpoints is None:
+            with self._lock:
+                if self._checkpoints is None:
+                    self._checkpoints = _build_index(self._pending)
+        return self._checkpoints
 
     def bones(self) -> list[str]:
         """The animated bones' names, in track order (without decoding the keys)."""
@@ -154,43 +166,20 @@ class _Component:
         self.state = state  #: (checkpoints, 2) int64: q and q - q_prev at the key before each checkpoint
 
 
-class CompressedSampler:
-    """What :func:`~.sampling.compile_take` returns for a :class:`CompressedTake`: the ``CompiledTake`` interface
-    (``local_times``, ``sample``, ``sample_local``, ``table``) over windows of decoded segments."""
-
-    def __init__(self, take: CompressedTake, skeleton: Skeleton):
-        names = set(skeleton.names)
-        encoded = take._pending
-        for track in encoded.tracks:
-            if track.bone not in names:
-                raise DragonflyValidationError(f"take {take.name!r}: track for unknown bone {track.bone!r}")
-        self.take, self.skeleton, self.encoded = take, skeleton, encoded
-        self.clock = CompiledTake(Take(take.name, [], start=take.start, duration=take.duration, loop=take.loop),
-                                  skeleton)
-        self._lock = threading.RLock()
-        self._components: dict[int, list[_Component]] | None = None
-        self._segments: OrderedDict = OrderedDict()
-        self._window = None  # (segments per base: dict base -> frozenset, CompiledTake)
-        self.table = _TableView(self)
-
-    # ------------------------------------------------------------------------------------------- the index
-
-    def _index(self) -> dict[int, list[_Component]]:
-        """Walk the streams once: check every lattice channel (as the eager decoder) and keep its checkpoints."""
-        if self._components is not None:
-            return self._components
-        with self._lock:
-            if self._components is not None:
-                return self._components
-            encoded = self.encoded
+def _build_index(encoded: EncodedTake) -> dict[int, list[_Component]]:
+    """Walk the streams once: check every lattice channel (as the eager decoder) and keep its checkpoints."""
+    if True:
+        if True:
             counts = lattice_counts(encoded.tracks, encoded.time_bases)
             blocks, sizes = block_layout(counts)
             widths = encoded.widths.astype(np.int64)
             block_bits = widths * sizes
             low_start = np.concatenate([[0], np.cumsum(block_bits)])
             block_start = np.concatenate([[0], np.cumsum(blocks)])
-            high = quotients(encoded.unary, int(counts.sum()))  # checks the unary stream as the decoder does
-            ones = np.cumsum(high.astype(np.int64) + 1) - 1  # bit of each residual's closing 1
+            ones = quotients(encoded.unary, int(counts.sum())).astype(np.int64)  # checked as the decoder does
+            ones += 1
+            np.cumsum(ones, out=ones)
+            ones -= 1  # the bit of each residual's closing 1
             residual_start = np.concatenate([[0], np.cumsum(counts)])
             out: dict[int, list[_Component]] = {}
             component = 0
@@ -206,8 +195,10 @@ class CompressedSampler:
                         order = int(code.orders[c])
                         b0, b1 = block_start[component], block_start[component + 1]
                         r0, r1 = residual_start[component], residual_start[component + 1]
-                        residuals = _residuals(encoded, widths[b0:b1], sizes[b0:b1], int(low_start[b0]),
-                                               high[r0:r1])
+                        closing = ones[r0:r1]
+                        high = (np.diff(closing, prepend=ones[r0 - 1] if r0 else -1) - 1).astype(np.uint64)
+                        residuals = _residuals(encoded, widths[b0:b1], sizes[b0:b1], int(low_start[b0]), high)
+                        del high, closing
                         q[:, c] = reconstruct(residuals, order, code.initial[c], keys)
                         first = np.maximum(marks - order, 0)  # residual of each checkpoint's first key
                         block = np.minimum(b0 + first // BLOCK, max(len(widths) - 1, 0))
@@ -227,15 +218,40 @@ class CompressedSampler:
                     bad = np.flatnonzero(((q < 0) | (q > MAX_LEVEL)).any(axis=1))
                     if len(bad):
                         raise _fail(where, f"key #{int(bad[0])}: lattice index out of range [0, {MAX_LEVEL}]")
-                    if not np.isfinite(dequantize(code, q)).all():
-                        raise _fail(where, "lattice values overflow")
+                    for begin in range(0, keys, CHECK_CHUNK):  # bounded temporaries
+                        if not np.isfinite(dequantize(code, q[begin:begin + CHECK_CHUNK])).all():
+                            raise _fail(where, "lattice values overflow")
+                    del q
                     out[id(code)] = parts
             for b, base in enumerate(encoded.time_bases):
                 t = _base_times(base, np.arange(base.count))
                 if not np.isfinite(t).all() or (len(t) > 1 and not (np.diff(t) > 0).all()):
                     raise _fail(f"time base {b}", "key times are not finite and strictly increasing")
-            self._components = out
             return out
+
+
+class CompressedSampler:
+    """What :func:`~.sampling.compile_take` returns for a :class:`CompressedTake`: the ``CompiledTake`` interface
+    (``local_times``, ``sample``, ``sample_local``, ``table``) over windows of decoded segments."""
+
+    def __init__(self, take: CompressedTake, skeleton: Skeleton):
+        names = set(skeleton.names)
+        encoded = take._pending
+        for track in encoded.tracks:
+            if track.bone not in names:
+                raise DragonflyValidationError(f"take {take.name!r}: track for unknown bone {track.bone!r}")
+        self.take, self.skeleton, self.encoded = take, skeleton, encoded
+        self.clock = CompiledTake(Take(take.name, [], start=take.start, duration=take.duration, loop=take.loop),
+                                  skeleton)
+        self._lock = threading.RLock()
+        self._segments: OrderedDict = OrderedDict()
+        self._window = None  # (segments per base: dict base -> frozenset, CompiledTake)
+        self.table = _TableView(self)
+
+    # ------------------------------------------------------------------------------------------- the index
+
+    def _index(self) -> dict[int, list[_Component]]:
+        return self.take.checkpoints()
 
     # --------------------------------------------------------------------------------------- segments
 
@@ -370,7 +386,7 @@ class CompressedSampler:
     def memory_bytes(self) -> int:
         """Bytes the sampler holds beyond the encoding: checkpoints and cached segments (the window aside)."""
         total = 0
-        for parts in (self._components or {}).values():
+        for parts in (self.take._checkpoints or {}).values():
             total += sum(p.low.nbytes + p.unary.nbytes + p.state.nbytes for p in parts)
         for values in self._segments.values():
             total += sum(v.nbytes for v in values.values())

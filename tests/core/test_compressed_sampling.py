@@ -107,9 +107,10 @@ def test_cmu_clip_plays_compressed_and_stays_near_its_stored_bytes():
         tracemalloc.stop()
     stored = len(data)
     decoded_bytes = sum(c.times.nbytes + c.values.nbytes for t in compressed.tracks for _, c in t.channels())
-    # loaded and not yet played: about the stored bytes (the skeleton too); playing adds the checkpoints, a few
-    # decoded segments and the window's tables, far below the decoded keys
-    assert held <= 1.5 * stored + 64_000, (held, stored)
+    # loaded (streams checked, checkpoints kept) and not yet played: a few times the stored bytes (the skeleton,
+    # the checkpoints' arrays and their Python objects); playing adds a few decoded segments and the window's
+    # tables, still below the decoded keys
+    assert held <= 3 * stored + 64_000 and held < decoded_bytes / 3, (held, stored, decoded_bytes)
     assert playing <= 1.5 * stored + 1_000_000 and playing < decoded_bytes, (playing, stored, decoded_bytes)
     assert take._decoded is None
     decoded = decode(encoding(take), take.name, take.start, take.duration, take.loop, take.metadata)

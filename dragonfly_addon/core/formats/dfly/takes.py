@@ -290,7 +290,9 @@ def _read_compressed_take(r: _SectionReader, start: int, name: str, bones: set, 
     """A compressed take's record, decoded; a decoding error points at the record of the part it names."""
     encoded, offsets = _read_encoded(r, name, bones)
     try:
-        return lazy_take(encoded, name, take_start, duration, LoopMode(loop), metadata)
+        take = lazy_take(encoded, name, take_start, duration, LoopMode(loop), metadata)
+        take.checkpoints()  # every stream checked now (errors point at the record), kept for the sampler
+        return take
     except DragonflyError as error:
         # the decoder names the part ("bone 'hip' rotation: ..."): point at its record
         message = str(error)

@@ -1,36 +1,45 @@
-"""Core speed: linear blend skinning and pose evaluation, against baselines measured in the same run.
+"""Core speed against Blender, measured in one process: LBS and pose evaluation, numpy path and numba path.
 
-1. LBS of positions + normals, 4 influences per vertex, 64 bones, at 10k, 100k and 1M vertices: million vertices
-   per second for ``skin`` (float32 and float64), and the ratio to a straightforward numpy version (gather the 4
-   matrices of every vertex, weighted sum, apply) timed here. With ``bpy`` importable, also the ratio to Blender's
-   Armature modifier on the same mesh, weights and skeleton: a pose change, depsgraph re-evaluation, then reading
-   the evaluated positions with ``attributes['position'].data.foreach_get('vector', ...)``.
-2. Pose evaluation (``sample`` + ``to_root`` + ``final_poses``) of a 64-bone humanoid-shaped skeleton with 100 keys
-   per channel (translation, rotation, scale on every bone): microseconds per character for one character and
-   for a crowd of 1000 (one batched call), forward playback (time advancing by 1/60 s per call) and random seek;
-   "fused" is ``sample_palette``, the same three jobs run one cache-sized chunk of characters at a time (float64:
-   the same bits as the separate jobs); "fused f32" is ``sample_palette(..., dtype=np.float32)``, the float32
-   crowd path, with its largest palette error against the float64 jobs printed alongside.
-   With ``bpy``, also Blender's ``scene.frame_set`` per character on the same skeleton and keys.
+Trustworthy figures (``docs`` and ``/work/shared/STYLE.md`` "Benchmarks that can be trusted"):
 
-Targets (issue 2): LBS at 1M vertices at least as fast as Blender's Armature modifier; one character under 100 us;
-the crowd under 10 us per character in forward playback. The machine is shared, so each figure is the best of
-several repeats and every ratio compares timings taken in this run.
+- every figure is the **median** of many calls; the variants of a table are called **round-robin** so they see
+  the same machine load (Blender's calls go in their own rounds, alternated with ours many times: its worker
+  threads spin for a moment after an evaluation and would slow the call right after it);
+- **like for like**: Dragonfly positions vs Blender positions, Dragonfly positions + normals vs Blender reading
+  the evaluated normals too, and the strict ratio (Dragonfly positions + normals vs Blender positions only);
+- **data shaped like users' data**: besides a take keyed on every channel of every bone, a mocap-layout take
+  (rotation on every bone, translation on the root only, no scale) built from the real CMU file
+  ``01_01.bvh`` (its rotation curves spread over the 64 bones), and that real file's own 31-bone take;
+- **the baseline at its best**: Blender's mesh is saved to a .blend and read back, so its vertex weights are in
+  vertex order as in any mesh a user opens.
 
-Run: ``python benchmarks/bench_core.py [--quick] [--no-blender] [--pose-only]``.
+LBS: 4 influences, 64 bones, at 10k, 100k and 1M vertices. Pose: ``sample_palette`` (sample + to-root +
+palette in one call) for one character and a crowd of 1000 characters (one batched call), forward playback
+(time advancing 1/60 s per call) and random seek; Blender's ``scene.frame_set`` on the same skeleton and keys.
+
+Each Dragonfly figure is given for the numpy path and, when numba is importable, the numba path
+(:mod:`dragonfly_addon.core.kernels`); the first-call compile time and the cached start of the kernels are
+printed too (``--no-blender``, ``--quick`` for a short run).
+
+Run: ``python benchmarks/bench_core.py [--quick] [--no-blender] [--pose-only] [--lbs-only]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 from dragonfly_addon.core import (
     Channel,
@@ -45,45 +54,59 @@ from dragonfly_addon.core import (
     skin,
     to_root,
 )
+from dragonfly_addon.core.formats.bvh import read_bvh
 from dragonfly_addon.core.transforms import quat_normalize
+
+try:
+    from dragonfly_addon.core import kernels
+except ImportError:  # before the kernels existed: numpy figures only
+    kernels = None
 
 BONES = 64
 KEYS = 100
 FPS = 60.0
+BVH = Path(os.environ.get("DRAGONFLY_ASSETS", "/work/shared/assets")) / "bvh" / "01_01.bvh"
 #: per-vertex weight patterns (the Blender side assigns vertex groups by weight value, so there are few values)
 WEIGHT_PATTERNS = np.array([[0.4, 0.3, 0.2, 0.1], [0.7, 0.1, 0.1, 0.1], [0.25, 0.25, 0.25, 0.25],
                             [0.5, 0.25, 0.15, 0.1]])
 
 
-def race_apart(groups: list[dict], rounds: int, min_seconds: float = 0.0, passes: int = 2) -> dict:
-    """:func:`race` within each group, groups in turn (``passes`` times), best per function.
+def paths() -> dict:
+    """The code paths to measure: name -> context manager factory."""
+    result = {"numpy": (lambda: kernels.numpy_only()) if kernels else contextlib.nullcontext}
+    if kernels is not None and kernels.available():
+        result["numba"] = contextlib.nullcontext
+    return result
 
-    Blender runs in separate groups: its worker threads keep spinning for a moment after an evaluation, which
-    would slow whatever numpy call came right after it.
-    """
-    best: dict = {}
+
+def with_path(path_context, function):
+    def call():
+        with path_context():
+            function()
+    return call
+
+
+def race(groups: list[dict], rounds: int, min_seconds: float = 0.0, passes: int = 4) -> dict:
+    """Median wall time of each function. Within a group functions are called round-robin; groups take turns
+    (``passes`` times), so a group on its own (Blender) still sees the same load as the others."""
+    samples: dict = {}
+    for group in groups:
+        for function in group.values():
+            function()  # warm-up: plans, caches, thread pool, compiled kernels
     for _ in range(passes):
         for group in groups:
-            for name, seconds in race(group, rounds, min_seconds / passes).items():
-                best[name] = min(best.get(name, float("inf")), seconds)
-    return best
+            start = time.perf_counter()
+            done = 0
+            while done < max(1, rounds // passes) or time.perf_counter() - start < min_seconds / passes:
+                for name, function in group.items():
+                    t0 = time.perf_counter()
+                    function()
+                    samples.setdefault(name, []).append(time.perf_counter() - t0)
+                done += 1
+    return {name: statistics.median(values) for name, values in samples.items()}
 
 
-def race(functions: dict, rounds: int, min_seconds: float = 0.0) -> dict:
-    """Best wall time of each function, calling them round-robin so that all see the same machine load."""
-    for function in functions.values():
-        function()  # warm-up: plans, caches, thread pool
-    best = dict.fromkeys(functions, float("inf"))
-    start = time.perf_counter()
-    done = 0
-    while done < rounds or time.perf_counter() - start < min_seconds:
-        for name, function in functions.items():
-            t0 = time.perf_counter()
-            function()
-            best[name] = min(best[name], time.perf_counter() - t0)
-        done += 1
-    return best
-
+# --- data ---------------------------------------------------------------------------------------------------------
 
 def humanoid_skeleton(seed: int = 1) -> Skeleton:
     """64 bones shaped like a character: spine, head, arms with five three-bone fingers, legs, twist bones."""
@@ -128,8 +151,8 @@ def humanoid_skeleton(seed: int = 1) -> Skeleton:
     return Skeleton(names, np.array(parents), rest_translations=offsets)
 
 
-def bench_take(skeleton: Skeleton, seed: int = 2) -> Take:
-    """100 keys per channel on every bone: small random motion around the rest pose."""
+def keyed_take(skeleton: Skeleton, seed: int = 2) -> Take:
+    """100 keys on every channel of every bone (translation, rotation, scale): small random motion."""
     rng = np.random.default_rng(seed)
     times = np.arange(KEYS) / 30.0
     tracks = []
@@ -140,10 +163,27 @@ def bench_take(skeleton: Skeleton, seed: int = 2) -> Take:
         scale = 1.0 + 0.02 * rng.normal(size=(KEYS, 3))
         tracks.append(Track(name, translation=Channel(times, translation), rotation=Channel(times, rotation),
                             scale=Channel(times, scale)))
-    return Take("bench", tracks, loop=LoopMode.REPEAT)
+    return Take("keyed", tracks, loop=LoopMode.REPEAT)
 
 
-def bench_mesh(vertex_count: int, skeleton: Skeleton, seed: int = 3) -> Geometry:
+def mocap_take(skeleton: Skeleton) -> Take:
+    """The mocap layout with real motion: 100 keys at 30 fps of ``01_01.bvh`` (every 4th of its 120 fps frames),
+    bone i playing that file's bone i mod 31 rotation curve, the root its root translation; no scale keys."""
+    source = read_bvh(BVH).takes[0]
+    times = np.arange(KEYS) / 30.0
+    frames = slice(0, 4 * KEYS, 4)
+    tracks = []
+    for i, name in enumerate(skeleton.names):
+        real = source.tracks[i % len(source.tracks)]
+        translation = None
+        if i == 0:
+            moved = source.tracks[0].translation.values[frames]
+            translation = Channel(times, 0.01 * (moved - moved[0]))
+        tracks.append(Track(name, rotation=Channel(times, real.rotation.values[frames]), translation=translation))
+    return Take("mocap", tracks, loop=LoopMode.REPEAT)
+
+
+def bench_mesh(vertex_count: int, skeleton: Skeleton, normals: bool = True, seed: int = 3) -> Geometry:
     """Vertices around the bones, four distinct joints each, weights from :data:`WEIGHT_PATTERNS`."""
     rng = np.random.default_rng(seed)
     first = rng.integers(0, BONES, vertex_count)
@@ -152,24 +192,14 @@ def bench_mesh(vertex_count: int, skeleton: Skeleton, seed: int = 3) -> Geometry
     weights = WEIGHT_PATTERNS[rng.integers(0, len(WEIGHT_PATTERNS), vertex_count)]
     heads = np.linalg.inv(skeleton.inverse_bind)[:, :3, 3]
     positions = heads[first] + 0.05 * rng.normal(size=(vertex_count, 3))
-    normals = rng.normal(size=(vertex_count, 3))
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    return Geometry(positions, np.zeros((0, 3), dtype=np.int64), normals=normals, joints=joints, weights=weights)
+    vertex_normals = rng.normal(size=(vertex_count, 3))
+    vertex_normals /= np.linalg.norm(vertex_normals, axis=1, keepdims=True)
+    return Geometry(positions, np.zeros((0, 3), dtype=np.int64), normals=vertex_normals if normals else None,
+                    joints=joints, weights=weights)
 
 
-def baseline_lbs(palette: np.ndarray, geometry: Geometry, dtype=np.float32):
-    """The straightforward numpy LBS: gather four 3x4 matrices per vertex, weighted sum, apply, renormalise."""
-    rows = palette[:, :3, :].astype(dtype)
-    weights = geometry.weights.astype(dtype)
-    blended = (rows[geometry.joints] * weights[:, :, None, None]).sum(axis=1)  # (V, 3, 4)
-    positions = np.einsum("vij,vj->vi", blended[:, :, :3], geometry.positions.astype(dtype)) + blended[:, :, 3]
-    normals = np.einsum("vij,vj->vi", blended[:, :, :3], geometry.normals.astype(dtype))
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    return positions, normals
-
-
-def pose_palette_at(take: Take, skeleton: Skeleton, times) -> np.ndarray:
-    """The measured pose evaluation: sample + to_root + final."""
+def palette_jobs(take: Take, skeleton: Skeleton, times) -> np.ndarray:
+    """The separate jobs sample + to_root + final (the reference of the fused ``sample_palette``)."""
     return final_poses(to_root(sample(take, skeleton, times), skeleton), skeleton.inverse_bind)
 
 
@@ -206,16 +236,27 @@ def blender_armature(skeleton: Skeleton):
     return arm_object
 
 
-def blender_skinning(skeleton: Skeleton, geometry: Geometry):
-    """A function doing one Armature-modifier evaluation of ``geometry`` (after a pose change) plus reading the
-    evaluated positions back."""
+def blender_skinning(skeleton: Skeleton, geometry: Geometry) -> dict:
+    """Two functions, each one Armature-modifier evaluation of ``geometry`` after a pose change: "positions" reads
+    the evaluated positions back, "positions + normals" the evaluated vertex normals too.
+
+    The mesh is written to a .blend and read back first, so its vertex weights sit in vertex order as in any
+    mesh a user opens (weights added group by group are scattered in memory: about 1.3x slower to deform).
+    """
     import bpy
 
     arm_object = blender_armature(skeleton)
     mesh = bpy.data.meshes.new("bench")
     mesh.vertices.add(geometry.vertex_count)
     mesh.vertices.foreach_set("co", geometry.positions.astype(np.float32).ravel())
-    mesh.update()
+    # faces, so that the evaluated normals are face-based like a real mesh's: a strip of quads over the vertices
+    # (v, v + 1, v + 3, v + 2): about one quad per vertex, as a quad-dominant character mesh has
+    quads = np.arange(geometry.vertex_count - 3)[:, None] + np.array([0, 1, 3, 2])
+    mesh.loops.add(quads.size)
+    mesh.polygons.add(len(quads))
+    mesh.loops.foreach_set("vertex_index", quads.ravel().astype(np.int32))
+    mesh.polygons.foreach_set("loop_start", np.arange(0, quads.size, 4, dtype=np.int32))
+    mesh.update(calc_edges=True)
     mesh_object = bpy.data.objects.new("bench-mesh", mesh)
     bpy.context.scene.collection.objects.link(mesh_object)
     groups = [mesh_object.vertex_groups.new(name=name) for name in skeleton.names]
@@ -234,24 +275,33 @@ def blender_skinning(skeleton: Skeleton, geometry: Geometry):
     rng = np.random.default_rng(5)
     for pose_bone in arm_object.pose.bones:
         pose_bone.rotation_quaternion = quat_normalize(np.r_[1.0, 0.2 * rng.normal(size=3)]).tolist()
+    with tempfile.TemporaryDirectory() as folder:
+        path = str(Path(folder) / "bench.blend")
+        bpy.ops.wm.save_as_mainfile(filepath=path)
+        bpy.ops.wm.open_mainfile(filepath=path)
+    arm_object = bpy.data.objects["bench"]
+    mesh_object = bpy.data.objects["bench-mesh"]
     depsgraph = bpy.context.evaluated_depsgraph_get()
-    buffer = np.empty(geometry.vertex_count * 3, dtype=np.float32)
+    positions = np.empty(geometry.vertex_count * 3, dtype=np.float32)
+    normals = np.empty(geometry.vertex_count * 3, dtype=np.float32)
     bone = arm_object.pose.bones[1]
     state = {"angle": 0.0}
 
-    def evaluate():
+    def evaluate(with_normals: bool) -> None:
         state["angle"] += 0.01
         bone.rotation_quaternion = (np.cos(state["angle"]), np.sin(state["angle"]), 0.0, 0.0)
         depsgraph.update()
         evaluated = mesh_object.evaluated_get(depsgraph).data
-        evaluated.attributes["position"].data.foreach_get("vector", buffer)
+        evaluated.attributes["position"].data.foreach_get("vector", positions)
+        if with_normals:
+            evaluated.vertex_normals.foreach_get("vector", normals)
 
-    evaluate()
-    moved = buffer.copy()
-    evaluate()
-    if np.array_equal(moved, buffer):
+    evaluate(True)
+    moved = positions.copy()
+    evaluate(True)
+    if np.array_equal(moved, positions) or not np.isfinite(normals).all():
         raise RuntimeError("Blender did not re-evaluate the Armature modifier")
-    return evaluate
+    return {"Blender P": lambda: evaluate(False), "Blender P+N": lambda: evaluate(True)}
 
 
 def blender_frame_set(skeleton: Skeleton, take: Take):
@@ -266,6 +316,8 @@ def blender_frame_set(skeleton: Skeleton, take: Take):
         for prop, channel, order in (("location", track.translation, (0, 1, 2)),
                                      ("rotation_quaternion", track.rotation, (3, 0, 1, 2)),
                                      ("scale", track.scale, (0, 1, 2))):
+            if channel is None:
+                continue
             for index, component in enumerate(order):
                 fcurve = channelbag.fcurves.new(f'pose.bones["{track.bone}"].{prop}', index=index)
                 fcurve.keyframe_points.add(len(channel.times))
@@ -277,11 +329,12 @@ def blender_frame_set(skeleton: Skeleton, take: Take):
     arm_object.animation_data.action = action
     arm_object.animation_data.action_slot = slot
     scene = bpy.context.scene
-    scene.frame_start, scene.frame_end = 0, KEYS
+    frames = round(take.duration * FPS)
+    scene.frame_start, scene.frame_end = 0, frames
     state = {"frame": 0}
 
     def next_frame():
-        state["frame"] = (state["frame"] + 1) % KEYS
+        state["frame"] = (state["frame"] + 1) % frames
         scene.frame_set(state["frame"])
 
     return next_frame
@@ -289,132 +342,182 @@ def blender_frame_set(skeleton: Skeleton, take: Take):
 
 # --- the runs -----------------------------------------------------------------------------------------------------
 
-def run_skinning(sizes: list[int], use_blender: bool) -> list[tuple]:
+def run_skinning(sizes: list[int], use_blender: bool, seconds: float) -> list[dict]:
     skeleton = humanoid_skeleton()
-    take = bench_take(skeleton)
-    palette = pose_palette_at(take, skeleton, 0.5)
+    palette = palette_jobs(keyed_take(skeleton), skeleton, 0.5)
     rows = []
     for count in sizes:
         geometry = bench_mesh(count, skeleton)
-        functions = {
-            "f32": lambda g=geometry: skin(palette, g, dtype=np.float32),
-            "f64": lambda g=geometry: skin(palette, g, dtype=np.float64),
-            "f32 one thread": lambda g=geometry: skin(palette, g, dtype=np.float32, threads=1),
-        }
-        # the baseline in its own rounds too: freeing its large temporaries would bill page faults to the next call
-        groups = [functions, {"base": lambda g=geometry: baseline_lbs(palette, g)}]
+        bare = bench_mesh(count, skeleton, normals=False)
+        ours = {}
+        for path, context in paths().items():
+            ours[f"{path} f32 P+N"] = with_path(context, lambda g=geometry: skin(palette, g, dtype=np.float32))
+            ours[f"{path} f32 P"] = with_path(context, lambda g=bare: skin(palette, g, dtype=np.float32))
+            ours[f"{path} f64 P+N"] = with_path(context, lambda g=geometry: skin(palette, g, dtype=np.float64))
+        groups = [ours]
         if use_blender:
-            groups.append({"blender": blender_skinning(skeleton, geometry)})
-        best = race_apart(groups, rounds=3, min_seconds=3.0)
-        expected = baseline_lbs(palette, geometry, np.float64)
-        got = skin(palette, geometry)
-        error = max(float(np.abs(expected[0] - got[0]).max()), float(np.abs(expected[1] - got[1]).max()))
-        rows.append((count, best["base"], best["f32"], best["f64"], best["f32 one thread"], best.get("blender"),
-                     error))
+            groups.append(blender_skinning(skeleton, geometry))
+        row = {"vertices": count, **race(groups, rounds=12, min_seconds=seconds)}
+        if "numba f32 P+N" in ours:
+            with kernels.numpy_only():
+                reference = skin(palette, geometry, dtype=np.float64)
+            got = skin(palette, geometry, dtype=np.float64)
+            row["numba err"] = max(float(np.abs(reference[i] - got[i]).max()) for i in (0, 1))
+        rows.append(row)
     return rows
 
 
-def run_pose(crowd: int, use_blender: bool) -> dict:
-    skeleton = humanoid_skeleton()
-    take = bench_take(skeleton)
+def pose_functions(take: Take, skeleton: Skeleton, crowd: int) -> tuple[dict, dict]:
+    """One-character and crowd functions of every path for ``take``."""
     rng = np.random.default_rng(7)
     frame = 1.0 / FPS
-    state = {"one": 0, "seek": 0, "crowd": 0, "fused": 0, "fused32": 0}
     seeks = rng.random(10_000) * take.duration * 3
     offsets = rng.random(crowd) * take.duration
+    ones, crowds = {}, {}
+    for path, context in paths().items():
+        state = {"one": 0, "seek": 0, "crowd": 0, "crowd32": 0}
 
-    def one_forward():
-        state["one"] += 1
-        pose_palette_at(take, skeleton, state["one"] * frame)
+        def one_forward(state=state):
+            state["one"] += 1
+            sample_palette(take, skeleton, state["one"] * frame)
 
-    def one_seek():
-        state["seek"] += 1
-        pose_palette_at(take, skeleton, seeks[state["seek"] % len(seeks)])
+        def one_seek(state=state):
+            state["seek"] += 1
+            sample_palette(take, skeleton, seeks[state["seek"] % len(seeks)])
 
-    def crowd_forward():
-        state["crowd"] += 1
-        pose_palette_at(take, skeleton, offsets + state["crowd"] * frame)
+        def one_jobs(state=state):
+            state["one"] += 1
+            palette_jobs(take, skeleton, state["one"] * frame)
 
-    def crowd_seek():
-        pose_palette_at(take, skeleton, rng.random(crowd) * take.duration * 3)
+        def crowd_forward(state=state, dtype=np.float64, key="crowd"):
+            state[key] += 1
+            sample_palette(take, skeleton, offsets + state[key] * frame, dtype=dtype)
 
-    def fused_forward():
-        state["fused"] += 1
-        sample_palette(take, skeleton, offsets + state["fused"] * frame)
+        def crowd_seek(dtype=np.float64):
+            sample_palette(take, skeleton, rng.random(crowd) * take.duration * 3, dtype=dtype)
 
-    def fused_seek():
-        sample_palette(take, skeleton, rng.random(crowd) * take.duration * 3)
+        ones.update({f"{path} one forward": with_path(context, one_forward),
+                     f"{path} one seek": with_path(context, one_seek),
+                     f"{path} one, separate jobs": with_path(context, one_jobs)})
+        crowds.update({f"{path} crowd forward f64": with_path(context, crowd_forward),
+                       f"{path} crowd seek f64": with_path(context, crowd_seek),
+                       f"{path} crowd forward f32": with_path(
+                           context, lambda f=crowd_forward: f(dtype=np.float32, key="crowd32")),
+                       f"{path} crowd seek f32": with_path(context, lambda f=crowd_seek: f(dtype=np.float32))})
+    return ones, crowds
 
-    def fused32_forward():
-        state["fused32"] += 1
-        sample_palette(take, skeleton, offsets + state["fused32"] * frame, dtype=np.float32)
 
-    def fused32_seek():
-        sample_palette(take, skeleton, rng.random(crowd) * take.duration * 3, dtype=np.float32)
-
-    groups = [{"one forward": one_forward, "one seek": one_seek}]
-    if use_blender:
-        groups.append({"blender frame_set": blender_frame_set(skeleton, take)})
-    results = {name: seconds * 1e6 for name, seconds in race_apart(groups, rounds=300, min_seconds=2.0).items()}
-    crowds = {"crowd forward": crowd_forward, "crowd seek": crowd_seek, "crowd forward, fused": fused_forward,
-              "crowd seek, fused": fused_seek, "crowd forward, fused f32": fused32_forward,
-              "crowd seek, fused f32": fused32_seek}
-    results.update({name: seconds * 1e6 / crowd
-                    for name, seconds in race(crowds, rounds=20, min_seconds=3.0).items()})
-    # accuracy of the fused paths against the separate jobs, over many times (model-space units; bones ~0.15 long)
-    times = rng.random(crowd) * take.duration * 3
-    reference = pose_palette_at(take, skeleton, times)
-    results["fused f64 max |error|"] = float(np.abs(sample_palette(take, skeleton, times) - reference).max())
-    results["fused f32 max |error|"] = float(np.abs(sample_palette(take, skeleton, times, dtype=np.float32)
-                                                    - reference).max())
-    results["model extent"] = float(np.abs(reference[..., :3, 3]).max())
+def run_pose(takes: dict, crowd: int, use_blender: bool, seconds: float) -> dict:
+    results = {}
+    for label, (take, skeleton) in takes.items():
+        ones, crowds = pose_functions(take, skeleton, crowd)
+        groups = [ones]
+        if use_blender:
+            groups.append({"Blender frame_set": blender_frame_set(skeleton, take)})
+        figures = {name: value * 1e6 for name, value in race(groups, rounds=400, min_seconds=seconds).items()}
+        figures.update({name: value * 1e6 / crowd
+                        for name, value in race([crowds], rounds=16, min_seconds=seconds).items()})
+        # accuracy of each path against the numpy path's separate float64 jobs (model-space units)
+        times = np.random.default_rng(8).random(crowd) * take.duration * 3
+        with (kernels.numpy_only() if kernels else contextlib.nullcontext()):
+            reference = palette_jobs(take, skeleton, times)
+        for path, context in paths().items():
+            with context():
+                for dtype in (np.float64, np.float32):
+                    error = np.abs(sample_palette(take, skeleton, times, dtype=dtype) - reference).max()
+                    figures[f"{path} crowd {np.dtype(dtype).name} max |error|"] = float(error)
+        figures["model extent"] = float(np.abs(reference[..., :3, 3]).max())
+        results[label] = figures
     return results
+
+
+def kernel_start_times() -> dict:
+    """First-call compile time (empty cache) and cached start of the kernels, each in a fresh Python."""
+    if kernels is None or not kernels.available():
+        return {}
+    script = ("import time; t0 = time.perf_counter(); from dragonfly_addon.core import kernels; "
+              "kernels.warm_up(); print(time.perf_counter() - t0)")
+    figures = {}
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache, PYTHONPATH=str(ROOT))
+        for label in ("first call (compile, empty cache)", "cached start (same cache)"):
+            out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
+            figures[label] = float(out.stdout.split()[-1])
+    return figures
+
+
+def print_skinning(rows: list[dict]) -> None:
+    names = [name for name in rows[0] if name not in ("vertices", "numba err")]
+    print("LBS, 4 influences, 64 bones: median ms per call (P = positions, P+N = positions + normals)")
+    header = f"| {'vertices':>9} | " + " | ".join(f"{name:>13}" for name in names) + " |"
+    print(header)
+    print("|" + "|".join("-" * len(cell) for cell in header.split("|")[1:-1]) + "|")
+    for row in rows:
+        print(f"| {row['vertices']:>9} | " + " | ".join(f"{row[name] * 1e3:13.2f}" for name in names) + " |")
+    print()
+    print("LBS speed-ups over Blender (Blender time / ours; >1 is faster) and throughput")
+    for row in rows:
+        blender_p, blender_pn = row.get("Blender P"), row.get("Blender P+N")
+        for path in paths():
+            pn, p = row[f"{path} f32 P+N"], row[f"{path} f32 P"]
+            text = f"  {row['vertices']:>9} {path:<6} f32: {row['vertices'] / pn / 1e6:7.1f} M vertices/s P+N"
+            if blender_p:
+                text += (f"; P vs Blender P {blender_p / p:5.2f}x; P+N vs Blender P+N {blender_pn / pn:5.2f}x; "
+                         f"strict P+N vs Blender P {blender_p / pn:5.2f}x")
+            print(text)
+        if "numba err" in row:
+            print(f"  {row['vertices']:>9} numba vs numpy float64 max |difference| {row['numba err']:.1e}")
+    print()
+
+
+def print_pose(results: dict, crowd: int) -> None:
+    for label, figures in results.items():
+        print(f"Pose: sample_palette, {label} (us per character; crowd of {crowd} in one call)")
+        rows = ["one forward", "one seek", "one, separate jobs", "crowd forward f64", "crowd seek f64",
+                "crowd forward f32", "crowd seek f32"]
+        header = f"| {'job':<20} | " + " | ".join(f"{path:>8}" for path in paths()) + " | Blender frame_set |"
+        print(header)
+        print("|" + "|".join("-" * len(cell) for cell in header.split("|")[1:-1]) + "|")
+        blender = figures.get("Blender frame_set")
+        for row in rows:
+            cells = " | ".join(f"{figures[f'{path} {row}']:8.2f}" for path in paths())
+            side = f"{blender:17.1f}" if blender and row in ("one forward", "crowd forward f64") else f"{'-':>17}"
+            print(f"| {row:<20} | {cells} | {side} |")
+        errors = ", ".join(f"{name} {value:.1e}" for name, value in figures.items() if "error" in name)
+        print(f"  accuracy against the numpy float64 jobs: {errors} (model extent {figures['model extent']:.2f})")
+        print()
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="10k and 100k vertices only, crowd of 100")
+    parser.add_argument("--quick", action="store_true", help="10k and 100k vertices only, crowd of 100, short runs")
     parser.add_argument("--no-blender", action="store_true", help="skip the Blender comparisons")
     parser.add_argument("--pose-only", action="store_true", help="pose evaluation figures only (no LBS)")
+    parser.add_argument("--lbs-only", action="store_true", help="LBS figures only (no pose)")
     args = parser.parse_args(argv)
     use_blender = not args.no_blender and blender_available()
     sizes = [10_000, 100_000] if args.quick else [10_000, 100_000, 1_000_000]
     crowd = 100 if args.quick else 1000
+    seconds = 1.0 if args.quick else 4.0
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
-    print(f"numpy {np.__version__}; {os.cpu_count()} CPUs, load average {load} (figures are best of repeats); "
-          f"Blender comparison: {'yes' if use_blender else 'no (bpy not importable)'}")
+    active = kernels.active() if kernels else "numpy (no kernels module)"
+    print(f"numpy {np.__version__}; kernels: {active}; {os.cpu_count()} CPUs, load average {load}; medians of "
+          f"round-robin calls; Blender: {'yes' if use_blender else 'no (bpy not importable or --no-blender)'}")
+    for label, value in kernel_start_times().items():
+        print(f"  numba kernels, {label}: {value:.2f} s")
     print()
-    if args.pose_only:
-        sizes = []
-    print("LBS, positions + normals, 4 influences, 64 bones (M vertices/s; ratio = skin f32 / other)")
-    header = (f"{'vertices':>9} | {'numpy base':>10} | {'skin f32':>8} | {'skin f64':>8} | {'f32 1 thr':>9} | "
-              f"{'Blender':>8} | {'f32/base':>8} | {'f64/base':>8} | {'f32/Blend':>9} | {'f64/Blend':>9} | max err")
-    print(header)
-    print("-" * len(header))
-    for count, base, f32, f64, f32_one, blender, error in run_skinning(sizes, use_blender):
-        def rate(seconds, count=count):
-            return f"{count / seconds / 1e6:8.1f}" if seconds else f"{'-':>8}"
-        ratio_blender = f"{blender / f32:9.2f}" if blender else f"{'-':>9}"
-        ratio_blender64 = f"{blender / f64:9.2f}" if blender else f"{'-':>9}"
-        print(f"{count:>9} | {count / base / 1e6:10.1f} | {rate(f32)} | {rate(f64)} | {count / f32_one / 1e6:9.1f} | "
-              f"{rate(blender)} | {base / f32:8.2f} | {base / f64:8.2f} | {ratio_blender} | {ratio_blender64} | "
-              f"{error:.1e}")
-    print()
-    print(f"Pose evaluation (sample + to_root + final), {BONES} bones, {KEYS} keys per channel (us per character)")
-    results = run_pose(crowd, use_blender)
-    for name, value in results.items():
-        label = name.replace("crowd", f"crowd of {crowd}")
-        if "error" in name or "extent" in name:
-            print(f"  {label:<36} {value:10.2e}")
-        else:
-            print(f"  {label:<36} {value:10.1f} us")
-    print(f"  crowd forward / fused: {results['crowd forward'] / results['crowd forward, fused']:.2f}x; "
-          f"/ fused f32: {results['crowd forward'] / results['crowd forward, fused f32']:.2f}x")
-    blender = results.get("blender frame_set")
-    if blender:
-        print(f"  Blender frame_set / one forward: {blender / results['one forward']:.1f}x; "
-              f"/ crowd forward: {blender / results['crowd forward']:.1f}x")
-    print("Targets: one character < 100 us; crowd forward < 10 us per character; LBS 1M >= Blender")
+    if not args.pose_only:
+        print_skinning(run_skinning(sizes, use_blender, seconds))
+    if not args.lbs_only:
+        skeleton = humanoid_skeleton()
+        real = read_bvh(BVH)
+        takes = {f"{BONES} bones, {KEYS} keys, every channel keyed": (keyed_take(skeleton), skeleton),
+                 f"{BONES} bones, {KEYS} keys, mocap layout (01_01.bvh curves)": (mocap_take(skeleton), skeleton),
+                 f"01_01.bvh itself ({real.skeleton.bone_count} bones, {len(real.takes[0].tracks[0].rotation.times)} "
+                 f"keys)": (real.takes[0], real.skeleton)}
+        print_pose(run_pose(takes, crowd, use_blender, seconds), crowd)
+    print("Goals (issue 13): LBS 1M P+N >= 3x Blender P and >= 150 M vertices/s; one character <= 20 us; crowd "
+          "forward <= 3 us/character; crowd seek <= 5 us/character (mocap layout)")
     return 0
 
 

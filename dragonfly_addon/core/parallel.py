@@ -12,10 +12,13 @@ _pool_lock = threading.Lock()
 
 
 def thread_count() -> int:
-    """Worker threads large jobs may use: the CPU count (at most 8), or 1 when ``DRAGONFLY_THREADS=1`` is set."""
-    if os.environ.get("DRAGONFLY_THREADS", "").strip() == "1":
-        return 1
-    return max(1, min(os.cpu_count() or 1, 8))
+    """Worker threads large jobs may use: the CPU count (at most 8), or ``DRAGONFLY_THREADS=N`` when set (the
+    numba kernels take the same count, at most numba's own thread count)."""
+    value = os.environ.get("DRAGONFLY_THREADS", "").strip()
+    cpus = max(1, min(os.cpu_count() or 1, 8))
+    if value.isdigit() and int(value) >= 1:
+        return min(int(value), cpus)
+    return cpus
 
 
 def thread_pool() -> ThreadPoolExecutor:

@@ -10,8 +10,9 @@ import math
 
 import numpy as np
 
+from . import kernels
 from .errors import DragonflyValidationError
-from .parallel import pull_chunks
+from .parallel import pull_chunks, thread_count
 from .sampling import compile_take
 from .skeleton import Skeleton
 from .transforms import OFF_DIAGONAL_TERMS, compose
@@ -32,6 +33,8 @@ _IDENTITY = np.eye(4)
 CHUNK_BONES = 16384
 #: from this many chunks on, chunks run on the worker threads of :mod:`.parallel`
 THREAD_MIN_CHUNKS = 2
+#: from this many characters on, the numba kernels spread characters over threads
+KERNEL_THREAD_MIN_POSES = 64
 
 
 def to_root(local, skeleton: Skeleton) -> np.ndarray:
@@ -71,6 +74,20 @@ def _model_space(local, skeleton: Skeleton, inverse_bind: np.ndarray | None) -> 
         parts = [a.reshape((count, j, a.shape[-1])) for a in arrays]
     if j == 0 or count == 0:
         return np.zeros(batch + (j, 4, 4))
+    compiled = kernels.kernels()
+    if compiled is not None:
+        out = np.empty((count, j, 4, 4))
+        bind = skeleton.inverse_bind if inverse_bind is None else np.ascontiguousarray(inverse_bind,
+                                                                                      dtype=np.float64)
+        threads = thread_count() if count >= KERNEL_THREAD_MIN_POSES else 1
+        parents = np.ascontiguousarray(skeleton.parents, dtype=np.int32)
+        if parts is None:
+            compiled.run(compiled.matrices_serial, compiled.matrices_parallel, threads, np.ascontiguousarray(flat),
+                         parents, bind, inverse_bind is not None, out)
+        else:
+            compiled.run(compiled.pose_serial, compiled.pose_parallel, threads,
+                         *(np.ascontiguousarray(a) for a in parts), parents, bind, inverse_bind is not None, out)
+        return out.reshape(batch + (j, 4, 4))
     if count <= JUMP_MAX_BATCH:
         buffer = np.empty((count, j + 1, 4, 4))
         buffer[:, :j] = flat if parts is None else compose(*parts)
@@ -157,12 +174,22 @@ def sample_palette(take, skeleton: Skeleton, times, dtype=np.float64) -> np.ndar
     flat = compiled.local_times(times.reshape(-1))
     count = len(flat)
     j = skeleton.bone_count
+    if np.dtype(dtype) not in (np.float32, np.float64):
+        raise DragonflyValidationError(f"sample_palette: dtype must be float64 or float32, got {np.dtype(dtype)}")
+    kernel = kernels.kernels()
+    if kernel is not None and j and count:
+        # one pass per character: sample, compose, to-root and palette in float64, stored in ``dtype``
+        out = np.empty((count, j, 4, 4), dtype=dtype)
+        table = compiled.table
+        threads = thread_count() if count >= KERNEL_THREAD_MIN_POSES else 1
+        kernel.run(kernel.palette_serial, kernel.palette_parallel, threads, np.ascontiguousarray(flat),
+                   table.cursor(("palette", count), count), *kernel.table_arrays(table),
+                   np.ascontiguousarray(skeleton.parents, dtype=np.int32), skeleton.inverse_bind, out)
+        return out.reshape(batch + (j, 4, 4))
     if np.dtype(dtype) == np.float32:
         if j == 0 or count == 0:
             return np.zeros(batch + (j, 4, 4), dtype=np.float32)
         return _palette32(compiled, flat, skeleton).reshape(batch + (j, 4, 4))
-    if np.dtype(dtype) != np.float64:
-        raise DragonflyValidationError(f"sample_palette: dtype must be float64 or float32, got {np.dtype(dtype)}")
     if count <= JUMP_MAX_BATCH or j == 0:
         return pose_palette(compiled.sample_local(flat), skeleton).reshape(batch + (j, 4, 4))
 

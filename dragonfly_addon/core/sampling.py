@@ -21,8 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kernels
 from .animation import CHANNELS, Interpolation, LoopMode, Take
 from .errors import DragonflyValidationError
+from .parallel import thread_count
 from .skeleton import Skeleton
 from .transforms import quat_normalize
 
@@ -32,6 +34,8 @@ _TINY_ANGLE_32 = 1e-12
 KEY_SNAP_ULPS = 4
 #: slerp angle used for intervals whose two keys are the same rotation: sin(a * tiny) / sin(tiny) == a exactly
 _TINY_ANGLE = 1e-150
+#: from this many times on, the numba sampler spreads them over threads
+KERNEL_THREAD_MIN_TIMES = 64
 
 
 @dataclass
@@ -246,6 +250,19 @@ class _KeyTable:
             self._cache[slot] = keys
         return self._snap(t, keys)
 
+    def cursor(self, key, batch: int) -> np.ndarray:
+        """The compiled path's forward-playback cursor (B, bases) for ``key``: each time's last key per base (-1:
+        none yet). Kernels only take a cursor's key after checking it, so threads sharing one stay correct."""
+        cursors = self.__dict__.setdefault("_cursors", {})
+        cursor = cursors.get(key)
+        if cursor is None or cursor.shape[0] != batch:
+            cursor = np.full((batch, self.base_count), -1, dtype=np.int64)
+            with self._cache_lock:
+                if len(cursors) > 64:
+                    cursors.clear()
+                cursors[key] = cursor
+        return cursor
+
     def _bases(self, batch: int) -> np.ndarray:
         """The time base of each flat (batch, base) entry."""
         bases = self._bases_cache.get(batch)
@@ -283,6 +300,15 @@ class _KeyTable:
 
     def evaluate(self, local_times: np.ndarray, cache_key=None) -> np.ndarray:
         """Values (B, slots, 4) at the flat local times (B,); ``cache_key`` names the forward-playback slot."""
+        compiled = kernels.kernels()
+        if compiled is not None:
+            out = np.empty((len(local_times), len(self.first), 4))
+            threads = thread_count() if len(local_times) >= KERNEL_THREAD_MIN_TIMES else 1
+            compiled.run(compiled.sample_serial, compiled.sample_parallel, threads,
+                         np.ascontiguousarray(local_times, dtype=np.float64),
+                         self.cursor(len(local_times) if cache_key is None else cache_key, len(local_times)),
+                         *compiled.table_arrays(self), out)
+            return out
         t, base_key = self.base_keys(local_times, cache_key)
         base_alpha = (t - self.base_key_times[base_key]) * self.base_inv_dt[base_key]  # (B, U)
         batch = base_key.shape[0]

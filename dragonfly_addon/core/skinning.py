@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import kernels
 from .errors import DragonflyValidationError
 from .model import Geometry, normalize_weights
 from .parallel import run_shared, thread_count
@@ -105,6 +106,9 @@ def skin(palette: np.ndarray, geometry: Geometry | None = None, *, positions=Non
         bad = plan.joint_max if plan.joint_max >= palette.shape[-3] else plan.joint_min
         raise DragonflyValidationError(
             f"skin: joint index {bad} out of range for a palette of {palette.shape[-3]} bones")
+    compiled = kernels.kernels()
+    if compiled is not None:
+        return _skin_compiled(compiled, palette, plan, method, threads)
     if method == "linear":
         return _skin_linear(palette, plan, threads)
     return _skin_dq(palette, plan.positions, plan.normals, plan.joints, plan.weights64, plan.unweighted_mask,
@@ -145,6 +149,45 @@ def _skin_linear(palette: np.ndarray, plan: _Plan, threads: int | None):
                 out_n[:, plan.unweighted] = rest / np.where(length > 0, length, 1)[:, None]
     out_p = out_p.reshape(batch + (v, 3))
     return out_p, (None if out_n is None else out_n.reshape(batch + (v, 3)))
+
+
+def _skin_compiled(compiled, palette: np.ndarray, plan: _Plan, method: str, threads: int | None):
+    """:func:`skin` by the numba kernels (:mod:`.kernels`): one fused pass per vertex, vertices over threads."""
+    dtype = plan.dtype
+    batch = palette.shape[:-3]
+    j = palette.shape[-3]
+    v = len(plan.positions)
+    flat = palette.reshape((-1, j, 4, 4))
+    b_count = flat.shape[0]
+    with_normals = plan.normals is not None
+    if plan.__dict__.get("joints32") is None:  # half the index traffic of intp
+        plan.joints32 = np.ascontiguousarray(plan.joints, dtype=np.int32)
+    workers = thread_count() if threads is None else max(1, int(threads))
+    workers = workers if b_count * v >= THREAD_MIN_VERTICES else 1
+    if method == "linear":
+        positions, normals, weights = plan.positions, plan.normals, plan.weights
+        out_p = np.empty((b_count, v, 3), dtype=dtype)
+        out_n = np.empty((b_count, v, 3), dtype=dtype) if with_normals else out_p
+        rows = np.ascontiguousarray(flat[..., :3, :], dtype=dtype).reshape((b_count, j, 12))
+        extra = (dtype.type(np.finfo(dtype).tiny),)
+        serial, parallel = compiled.lbs_serial, compiled.lbs_parallel
+    else:
+        positions = np.ascontiguousarray(plan.positions, dtype=np.float64)
+        normals = None if plan.normals is None else np.ascontiguousarray(plan.normals, dtype=np.float64)
+        weights = np.ascontiguousarray(plan.weights64)
+        out_p = np.empty((b_count, v, 3), dtype=np.float64)
+        out_n = np.empty((b_count, v, 3), dtype=np.float64) if with_normals else out_p
+        real, dual, remainder = matrices_to_dual_quaternions(np.asarray(flat, dtype=np.float64))
+        rows = (np.ascontiguousarray(real), np.ascontiguousarray(dual), np.ascontiguousarray(remainder))
+        extra = ()
+        serial, parallel = compiled.dq_serial, compiled.dq_parallel
+    if v and b_count:
+        arguments = (rows,) if method == "linear" else rows
+        compiled.run(serial, parallel, workers, *arguments, positions, positions if normals is None else normals,
+                     plan.joints32, weights, plan.unweighted_mask, out_p, out_n, with_normals, *extra)
+    out_p = out_p.astype(dtype, copy=False).reshape(batch + (v, 3))
+    out_n = out_n.astype(dtype, copy=False).reshape(batch + (v, 3)) if with_normals else None
+    return out_p, out_n
 
 
 def _unit_into(normal: np.ndarray, out: np.ndarray) -> None:

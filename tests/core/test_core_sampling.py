@@ -463,6 +463,14 @@ def test_float32_crowd_palette_shapes_and_refusals(rng):
 
 @pytest.mark.parametrize("modes", [(LINEAR,), (STEP, NEAREST, LINEAR)])
 def test_fused_float64_crowd_palette_is_the_separate_jobs_bit_for_bit(rng, modes):
+    """On the numpy path (the numba path's agreement is tested in test_kernels.py, at a tolerance)."""
+    from dragonfly_addon.core import kernels
+
+    with kernels.numpy_only():
+        fused_float64_crowd_palette_is_the_separate_jobs_bit_for_bit(rng, modes)
+
+
+def fused_float64_crowd_palette_is_the_separate_jobs_bit_for_bit(rng, modes):
     from dragonfly_addon.core import final_poses, sample_palette, to_root
     from dragonfly_addon.core import pose as pose_module
 

@@ -1,0 +1,497 @@
+"""The numba kernels behind :mod:`.kernels`: one loop per job, compiled once (``cache=True``).
+
+Each kernel does per vertex or per character what the numpy path does per block, with the same formulas in the
+same order (same tolerance, not the same bits): fused LBS of positions and normals (any number of influences,
+the arrays' own dtype), dual quaternion skinning, sampling (key search with a forward-playback cursor per time
+base, the ulp snapping rule, STEP / NEAREST / LINEAR / CUBICSPLINE), and local -> to-root -> palette in
+parents-first order. Every job has a serial driver and a ``prange`` driver (parallel over vertices or
+characters); the thread count is numba's, set by the caller from :func:`.parallel.thread_count`.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+_STEP, _NEAREST, _LINEAR, _CUBIC = 0, 1, 2, 3
+#: numba's default "workqueue" threading layer must not run two parallel kernels at once: a call that finds
+#: another parallel kernel running takes the serial driver instead
+_parallel_lock = threading.Lock()
+
+
+def run(serial, parallel, threads: int, *args) -> None:
+    """``parallel(*args)`` on ``threads`` numba threads, or ``serial(*args)`` (one thread, or another parallel
+    kernel already running in this process)."""
+    threads = min(threads, numba.config.NUMBA_NUM_THREADS)
+    if threads > 1 and _parallel_lock.acquire(blocking=False):
+        try:
+            numba.set_num_threads(threads)
+            parallel(*args)
+        finally:
+            _parallel_lock.release()
+    else:
+        serial(*args)
+
+
+# --- linear blend skinning ----------------------------------------------------------------------------------------
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _lbs_vertex(rows, b, v, positions, normals, joints, weights, unweighted, out_p, out_n, with_normals, tiny):
+    if unweighted[v] or joints.shape[1] == 0:
+        out_p[b, v, 0] = positions[v, 0]
+        out_p[b, v, 1] = positions[v, 1]
+        out_p[b, v, 2] = positions[v, 2]
+        if with_normals:
+            nx, ny, nz = normals[v, 0], normals[v, 1], normals[v, 2]
+            length = np.sqrt(nx * nx + ny * ny + nz * nz)
+            if not length > 0:
+                length = 1.0
+            out_n[b, v, 0] = nx / length
+            out_n[b, v, 1] = ny / length
+            out_n[b, v, 2] = nz / length
+        return
+    j = joints[v, 0]
+    w = weights[v, 0]
+    m0, m1, m2, m3 = w * rows[b, j, 0], w * rows[b, j, 1], w * rows[b, j, 2], w * rows[b, j, 3]
+    m4, m5, m6, m7 = w * rows[b, j, 4], w * rows[b, j, 5], w * rows[b, j, 6], w * rows[b, j, 7]
+    m8, m9, m10, m11 = w * rows[b, j, 8], w * rows[b, j, 9], w * rows[b, j, 10], w * rows[b, j, 11]
+    for k in range(1, joints.shape[1]):
+        j = joints[v, k]
+        w = weights[v, k]
+        m0 += w * rows[b, j, 0]
+        m1 += w * rows[b, j, 1]
+        m2 += w * rows[b, j, 2]
+        m3 += w * rows[b, j, 3]
+        m4 += w * rows[b, j, 4]
+        m5 += w * rows[b, j, 5]
+        m6 += w * rows[b, j, 6]
+        m7 += w * rows[b, j, 7]
+        m8 += w * rows[b, j, 8]
+        m9 += w * rows[b, j, 9]
+        m10 += w * rows[b, j, 10]
+        m11 += w * rows[b, j, 11]
+    px, py, pz = positions[v, 0], positions[v, 1], positions[v, 2]
+    out_p[b, v, 0] = m0 * px + m1 * py + m2 * pz + m3
+    out_p[b, v, 1] = m4 * px + m5 * py + m6 * pz + m7
+    out_p[b, v, 2] = m8 * px + m9 * py + m10 * pz + m11
+    if with_normals:
+        nx, ny, nz = normals[v, 0], normals[v, 1], normals[v, 2]
+        x = m0 * nx + m1 * ny + m2 * nz
+        y = m4 * nx + m5 * ny + m6 * nz
+        z = m8 * nx + m9 * ny + m10 * nz
+        length = np.sqrt(x * x + y * y + z * z)
+        length = max(length, tiny)
+        out_n[b, v, 0] = x / length
+        out_n[b, v, 1] = y / length
+        out_n[b, v, 2] = z / length
+
+
+@njit(cache=True, error_model="numpy")
+def lbs_serial(rows, positions, normals, joints, weights, unweighted, out_p, out_n, with_normals, tiny):
+    vertices = positions.shape[0]
+    for i in range(rows.shape[0] * vertices):
+        b = i // vertices
+        _lbs_vertex(rows, b, i - b * vertices, positions, normals, joints, weights, unweighted, out_p, out_n,
+                    with_normals, tiny)
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
+def lbs_parallel(rows, positions, normals, joints, weights, unweighted, out_p, out_n, with_normals, tiny):
+    vertices = positions.shape[0]
+    for i in prange(rows.shape[0] * vertices):
+        b = i // vertices
+        _lbs_vertex(rows, b, i - b * vertices, positions, normals, joints, weights, unweighted, out_p, out_n,
+                    with_normals, tiny)
+
+
+# --- dual quaternion skinning -------------------------------------------------------------------------------------
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _dq_vertex(real, dual, remainder, b, v, positions, normals, joints, weights, unweighted, out_p, out_n,
+               with_normals):
+    r = np.zeros(4)
+    d = np.zeros(4)
+    s = np.zeros((3, 3))
+    if unweighted[v] or joints.shape[1] == 0:
+        r[3] = 1.0
+        s[0, 0] = s[1, 1] = s[2, 2] = 1.0
+    else:
+        pivot = joints[v, 0]
+        for k in range(joints.shape[1]):
+            j = joints[v, k]
+            weight = weights[v, k]
+            dot = 0.0
+            for c in range(4):
+                dot += real[b, j, c] * real[b, pivot, c]
+            w = -weight if dot < 0 else weight
+            for c in range(4):
+                r[c] += real[b, j, c] * w
+                d[c] += dual[b, j, c] * w
+            for i in range(3):
+                for c in range(3):
+                    s[i, c] += remainder[b, j, i, c] * weight
+        norm = np.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2] + r[3] * r[3])
+        if not norm > 0:
+            norm = 1.0
+        for c in range(4):
+            r[c] /= norm
+            d[c] /= norm
+    rx, ry, rz, rw = r[0], r[1], r[2], r[3]
+    dx, dy, dz, dw = d[0], d[1], d[2], d[3]
+    # translation = 2 (dual * conjugate(real)).xyz (Hamilton product, x y z w)
+    tx = 2.0 * (dw * -rx + dx * rw + dy * -rz - dz * -ry)
+    ty = 2.0 * (dw * -ry - dx * -rz + dy * rw + dz * -rx)
+    tz = 2.0 * (dw * -rz + dx * -ry - dy * -rx + dz * rw)
+    for which in range(2 if with_normals else 1):
+        source = positions if which == 0 else normals
+        p0 = s[0, 0] * source[v, 0] + s[0, 1] * source[v, 1] + s[0, 2] * source[v, 2]
+        p1 = s[1, 0] * source[v, 0] + s[1, 1] * source[v, 1] + s[1, 2] * source[v, 2]
+        p2 = s[2, 0] * source[v, 0] + s[2, 1] * source[v, 1] + s[2, 2] * source[v, 2]
+        # quat_rotate: t = 2 u x p; p + w t + u x t
+        c0 = 2.0 * (ry * p2 - rz * p1)
+        c1 = 2.0 * (rz * p0 - rx * p2)
+        c2 = 2.0 * (rx * p1 - ry * p0)
+        q0 = p0 + rw * c0 + (ry * c2 - rz * c1)
+        q1 = p1 + rw * c1 + (rz * c0 - rx * c2)
+        q2 = p2 + rw * c2 + (rx * c1 - ry * c0)
+        if which == 0:
+            out_p[b, v, 0] = q0 + tx
+            out_p[b, v, 1] = q1 + ty
+            out_p[b, v, 2] = q2 + tz
+        else:
+            length = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+            if not length > 0:
+                length = 1.0
+            out_n[b, v, 0] = q0 / length
+            out_n[b, v, 1] = q1 / length
+            out_n[b, v, 2] = q2 / length
+
+
+@njit(cache=True, error_model="numpy")
+def dq_serial(real, dual, remainder, positions, normals, joints, weights, unweighted, out_p, out_n, with_normals):
+    vertices = positions.shape[0]
+    for i in range(real.shape[0] * vertices):
+        b = i // vertices
+        _dq_vertex(real, dual, remainder, b, i - b * vertices, positions, normals, joints, weights, unweighted,
+                   out_p, out_n, with_normals)
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
+def dq_parallel(real, dual, remainder, positions, normals, joints, weights, unweighted, out_p, out_n, with_normals):
+    vertices = positions.shape[0]
+    for i in prange(real.shape[0] * vertices):
+        b = i // vertices
+        _dq_vertex(real, dual, remainder, b, i - b * vertices, positions, normals, joints, weights, unweighted,
+                   out_p, out_n, with_normals)
+
+
+# --- sampling -----------------------------------------------------------------------------------------------------
+# A table is the tuple built by :func:`table_arrays`: per time-base key (6, Kb) float64 rows key time, interval end,
+# snap-low, snap-high, 1 / interval, interval; the next key of each base key; per base (first, last); per slot
+# (base, local first key, mode); per key (values, delta, in-tangents, out-tangents) (4, K, 4); the next key of each
+# key; rotation keys' aligned next rotation (Kr, 4) and (angle, 1 / sin(angle)) (2, Kr).
+
+def table_arrays(table) -> tuple:
+    """The flat arrays of a :class:`.sampling._KeyTable` the sampling kernels read (built once per table)."""
+    cached = getattr(table, "_kernel_arrays", None)
+    if cached is None:
+        base_f = np.ascontiguousarray(np.stack([table.base_key_times, table.base_t_hi, table.base_snap_lo,
+                                                table.base_snap_hi, table.base_inv_dt, table.base_dt]))
+        ranges = np.ascontiguousarray(np.stack([table.base_first, table.base_last]).astype(np.int64))
+        slots = np.ascontiguousarray(np.stack([table.base_of, table.local_first, table.modes]).astype(np.int64))
+        if len(table.cubic):
+            tangents = (table.in_tangents, table.out_tangents)
+        else:
+            tangents = (np.zeros_like(table.values), np.zeros_like(table.values))
+        keys_f = np.ascontiguousarray(np.stack([table.values, table.delta, *tangents]))
+        rot_f = np.ascontiguousarray(np.stack([table.rot_theta, table.rot_inv_sin]))
+        cached = (base_f, np.ascontiguousarray(table.base_next, dtype=np.int64), ranges, slots, keys_f,
+                  np.ascontiguousarray(table.next_key, dtype=np.int64), np.ascontiguousarray(table.rot_next),
+                  rot_f, int(table.rotation_slots))
+        table._kernel_arrays = cached
+    return cached
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _sample_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                rotation_slots, values):
+    """Values (S, 4) of every slot at one take-clock time; ``cursor[b]`` holds each base's last (unsnapped) key."""
+    bases = ranges.shape[1]
+    base_key = np.empty(bases, dtype=np.int64)
+    base_alpha = np.empty(bases)
+    for u in range(bases):
+        first, last = ranges[0, u], ranges[1, u]
+        t = min(max(t_local, base_f[0, first]), base_f[0, last])
+        k = cursor[b, u]
+        if not (first <= k <= last and base_f[0, k] <= t < base_f[1, k]):
+            if first <= k < last and base_f[0, k + 1] <= t < base_f[1, k + 1]:
+                k += 1  # forward playback: the next interval
+            else:
+                lo, hi = first, last
+                while lo < hi:
+                    mid = (lo + hi + 1) // 2
+                    if base_f[0, mid] <= t:
+                        lo = mid
+                    else:
+                        hi = mid - 1
+                k = lo
+        cursor[b, u] = k
+        # a time within KEY_SNAP_ULPS ulps of a key is that key (the next key's window first)
+        if t >= base_f[3, k]:
+            k = base_next[k]
+            t = base_f[0, k]
+        elif t <= base_f[2, k]:
+            t = base_f[0, k]
+        base_key[u] = k
+        base_alpha[u] = (t - base_f[0, k]) * base_f[4, k]
+    for slot in range(slots.shape[1]):
+        u = slots[0, slot]
+        g = slots[1, slot] + base_key[u]
+        a = base_alpha[u]
+        mode = slots[2, slot]
+        if mode == _CUBIC:
+            n = next_key[g]
+            s2 = a * a
+            s3 = a * a * a
+            dt = base_f[5, base_key[u]]
+            h00 = 2 * s3 - 3 * s2 + 1
+            h10 = (s3 - 2 * s2 + a) * dt
+            h01 = -2 * s3 + 3 * s2
+            h11 = (s3 - s2) * dt
+            for c in range(4):
+                values[slot, c] = (h00 * keys_f[0, g, c] + h10 * keys_f[3, g, c] + h01 * keys_f[0, n, c]
+                                   + h11 * keys_f[2, n, c])
+            if slot < rotation_slots:
+                norm = np.sqrt(values[slot, 0] ** 2 + values[slot, 1] ** 2 + values[slot, 2] ** 2
+                               + values[slot, 3] ** 2)
+                if norm > 1e-300:
+                    for c in range(4):
+                        values[slot, c] /= norm
+                else:
+                    values[slot, 0] = values[slot, 1] = values[slot, 2] = 0.0
+                    values[slot, 3] = 1.0
+            continue
+        if mode == _STEP:
+            a = 0.0
+        elif mode == _NEAREST:
+            a = 1.0 if a >= 0.5 else 0.0
+        if slot < rotation_slots:
+            theta = rot_f[0, g]
+            wa = np.sin((1.0 - a) * theta) * rot_f[1, g]
+            wb = np.sin(a * theta) * rot_f[1, g]
+            q0 = keys_f[0, g, 0] * wa + rot_next[g, 0] * wb
+            q1 = keys_f[0, g, 1] * wa + rot_next[g, 1] * wb
+            q2 = keys_f[0, g, 2] * wa + rot_next[g, 2] * wb
+            q3 = keys_f[0, g, 3] * wa + rot_next[g, 3] * wb
+            norm = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+            values[slot, 0] = q0 / norm
+            values[slot, 1] = q1 / norm
+            values[slot, 2] = q2 / norm
+            values[slot, 3] = q3 / norm
+        else:
+            for c in range(4):
+                values[slot, c] = keys_f[0, g, c] + keys_f[1, g, c] * a
+
+
+@njit(cache=True, error_model="numpy")
+def sample_serial(times, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                  rotation_slots, out):
+    for b in range(times.shape[0]):
+        _sample_one(times[b], b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                    rotation_slots, out[b])
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
+def sample_parallel(times, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                    rotation_slots, out):
+    for b in prange(times.shape[0]):
+        _sample_one(times[b], b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                    rotation_slots, out[b])
+
+
+# --- local -> to-root -> palette ----------------------------------------------------------------------------------
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _compose_into(t, q, s, m):
+    """Rows 0..2 of ``T @ R @ S`` into ``m`` (12,), the arithmetic of :func:`.pose._compose_planes`."""
+    x, y, z, w = q[0], q[1], q[2], q[3]
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
+    s0, s1, s2 = s[0] * 2.0, s[1] * 2.0, s[2] * 2.0
+    m[0] = s[0] - (yy + zz) * s0
+    m[1] = (xy - wz) * s1
+    m[2] = (xz + wy) * s2
+    m[3] = t[0]
+    m[4] = (xy + wz) * s0
+    m[5] = s[1] - (xx + zz) * s1
+    m[6] = (yz - wx) * s2
+    m[7] = t[1]
+    m[8] = (xz - wy) * s0
+    m[9] = (yz + wx) * s1
+    m[10] = s[2] - (xx + yy) * s2
+    m[11] = t[2]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _affine_to_root(parents, world):
+    """``world`` (J, 12) local 3x4 rows -> to-root rows, parents first (``parents[i] < i``)."""
+    for i in range(parents.shape[0]):
+        p = parents[i]
+        if p < 0:
+            continue
+        l0, l1, l2, l3 = world[i, 0], world[i, 1], world[i, 2], world[i, 3]
+        l4, l5, l6, l7 = world[i, 4], world[i, 5], world[i, 6], world[i, 7]
+        l8, l9, l10, l11 = world[i, 8], world[i, 9], world[i, 10], world[i, 11]
+        for r in range(3):
+            a, b, c, d = world[p, 4 * r], world[p, 4 * r + 1], world[p, 4 * r + 2], world[p, 4 * r + 3]
+            world[i, 4 * r] = a * l0 + b * l4 + c * l8
+            world[i, 4 * r + 1] = a * l1 + b * l5 + c * l9
+            world[i, 4 * r + 2] = a * l2 + b * l6 + c * l10
+            world[i, 4 * r + 3] = a * l3 + b * l7 + c * l11 + d
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _affine_out(world, inverse_bind, use_bind, out):
+    """Write to-root rows (J, 12) to ``out`` (J, 4, 4): as they are, or times ``inverse_bind`` (the palette)."""
+    for i in range(world.shape[0]):
+        for r in range(3):
+            a, b, c, d = world[i, 4 * r], world[i, 4 * r + 1], world[i, 4 * r + 2], world[i, 4 * r + 3]
+            for col in range(4):
+                if use_bind:
+                    out[i, r, col] = (a * inverse_bind[i, 0, col] + b * inverse_bind[i, 1, col]
+                                      + c * inverse_bind[i, 2, col] + d * inverse_bind[i, 3, col])
+                else:
+                    out[i, r, col] = world[i, 4 * r + col]
+        for col in range(4):
+            out[i, 3, col] = inverse_bind[i, 3, col] if use_bind else (1.0 if col == 3 else 0.0)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _pose_one(b, translations, rotations, scales, parents, inverse_bind, use_bind, out):
+    bones = parents.shape[0]
+    world = np.empty((bones, 12))
+    for i in range(bones):
+        _compose_into(translations[b, i], rotations[b, i], scales[b, i], world[i])
+    _affine_to_root(parents, world)
+    _affine_out(world, inverse_bind, use_bind, out[b])
+
+
+@njit(cache=True, error_model="numpy")
+def pose_serial(translations, rotations, scales, parents, inverse_bind, use_bind, out):
+    for b in range(out.shape[0]):
+        _pose_one(b, translations, rotations, scales, parents, inverse_bind, use_bind, out)
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
+def pose_parallel(translations, rotations, scales, parents, inverse_bind, use_bind, out):
+    for b in prange(out.shape[0]):
+        _pose_one(b, translations, rotations, scales, parents, inverse_bind, use_bind, out)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _matrices_one(b, local, parents, inverse_bind, use_bind, out):
+    """General 4x4 to-root (and palette) of one pose of local matrices (J, 4, 4)."""
+    bones = parents.shape[0]
+    world = np.empty((bones, 4, 4))
+    for i in range(bones):
+        p = parents[i]
+        if p < 0:
+            world[i] = local[b, i]
+        else:
+            for r in range(4):
+                for c in range(4):
+                    world[i, r, c] = (world[p, r, 0] * local[b, i, 0, c] + world[p, r, 1] * local[b, i, 1, c]
+                                      + world[p, r, 2] * local[b, i, 2, c] + world[p, r, 3] * local[b, i, 3, c])
+    for i in range(bones):
+        for r in range(4):
+            for c in range(4):
+                if use_bind:
+                    out[b, i, r, c] = (world[i, r, 0] * inverse_bind[i, 0, c] + world[i, r, 1] * inverse_bind[i, 1, c]
+                                       + world[i, r, 2] * inverse_bind[i, 2, c]
+                                       + world[i, r, 3] * inverse_bind[i, 3, c])
+                else:
+                    out[b, i, r, c] = world[i, r, c]
+
+
+@njit(cache=True, error_model="numpy")
+def matrices_serial(local, parents, inverse_bind, use_bind, out):
+    for b in range(out.shape[0]):
+        _matrices_one(b, local, parents, inverse_bind, use_bind, out)
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
+def matrices_parallel(local, parents, inverse_bind, use_bind, out):
+    for b in prange(out.shape[0]):
+        _matrices_one(b, local, parents, inverse_bind, use_bind, out)
+
+
+# --- sample + to-root + palette fused -----------------------------------------------------------------------------
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _palette_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                 rotation_slots, parents, inverse_bind, out):
+    bones = parents.shape[0]
+    values = np.empty((3 * bones, 4))
+    _sample_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                rotation_slots, values)
+    world = np.empty((bones, 12))
+    for i in range(bones):
+        _compose_into(values[bones + i], values[i], values[2 * bones + i], world[i])
+    _affine_to_root(parents, world)
+    _affine_out(world, inverse_bind, True, out[b])
+
+
+@njit(cache=True, error_model="numpy")
+def palette_serial(times, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                   rotation_slots, parents, inverse_bind, out):
+    for b in range(times.shape[0]):
+        _palette_one(times[b], b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                     rotation_slots, parents, inverse_bind, out)
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
+def palette_parallel(times, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                     rotation_slots, parents, inverse_bind, out):
+    for b in prange(times.shape[0]):
+        _palette_one(times[b], b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                     rotation_slots, parents, inverse_bind, out)
+
+
+def warm_up() -> None:
+    """Compile or load every signature the core calls: float32 and float64 LBS, dual quaternions, sampling,
+    pose and fused palettes (serial and parallel drivers)."""
+    parents = np.array([-1, 0], dtype=np.int32)
+    bind = np.tile(np.eye(4), (2, 1, 1))
+    joints = np.zeros((3, 2), dtype=np.int32)
+    unweighted = np.zeros(3, dtype=bool)
+    for dtype in (np.float32, np.float64):
+        rows = np.zeros((1, 2, 12), dtype=dtype)
+        p = np.zeros((3, 3), dtype=dtype)
+        out = np.empty((1, 3, 3), dtype=dtype)
+        for kernel in (lbs_serial, lbs_parallel):
+            kernel(rows, p, p, joints, np.ones((3, 2), dtype=dtype), unweighted, out, out, True,
+                   np.finfo(dtype).tiny.astype(dtype))
+        poses = np.empty((1, 2, 4, 4), dtype=dtype)
+        base_f = np.zeros((6, 1))
+        base_f[1] = np.inf
+        base_f[3] = np.inf
+        args = (base_f, np.zeros(1, dtype=np.int64), np.zeros((2, 1), dtype=np.int64),
+                np.zeros((3, 6), dtype=np.int64), np.ones((4, 6, 4)), np.zeros(6, dtype=np.int64),
+                np.zeros((6, 4)), np.ones((2, 6)), 2)
+        for kernel in (palette_serial, palette_parallel):
+            kernel(np.zeros(1), np.zeros((1, 1), dtype=np.int64), *args, parents, bind, poses)
+    p64 = np.zeros((3, 3))
+    out64 = np.empty((1, 3, 3))
+    for kernel in (dq_serial, dq_parallel):
+        kernel(np.zeros((1, 2, 4)), np.zeros((1, 2, 4)), np.zeros((1, 2, 3, 3)), p64, p64, joints,
+               np.ones((3, 2)), unweighted, out64, out64, True)
+    for kernel in (sample_serial, sample_parallel):
+        kernel(np.zeros(1), np.zeros((1, 1), dtype=np.int64), *args, np.empty((1, 6, 4)))
+    trs = np.zeros((1, 2, 3)), np.zeros((1, 2, 4)), np.ones((1, 2, 3))
+    for kernel in (pose_serial, pose_parallel):
+        kernel(*trs, parents, bind, True, np.empty((1, 2, 4, 4)))
+    for kernel in (matrices_serial, matrices_parallel):
+        kernel(np.zeros((1, 2, 4, 4)), parents, bind, True, np.empty((1, 2, 4, 4)))

@@ -37,11 +37,12 @@ $(VENV)/.stamp: requirements.txt pyproject.toml
 	$(PY) -m pip install $(PIP_FLAGS) --no-build-isolation --no-deps -e . $(PIP_QUIET)
 	@touch $@
 
-# The core environment: the same pins without bpy, and a regular (non-editable) `pip install .`, so the core
+# The core environment: the same pins without bpy and numba (the core tests run the numpy path here, the numba path
+# in the full environment), and a regular (non-editable) `pip install .`, so the core
 # tests exercise the installed package in a Python where bpy cannot be imported.
 $(CORE_VENV)/.stamp: requirements.txt $(PACKAGE_SOURCES)
 	@test -x $(CORE_PY) || $(PYTHON) -m venv $(CORE_VENV)
-	grep -v 'bpy-only' requirements.txt > $(CORE_VENV)/requirements-core.txt
+	grep -v -e 'bpy-only' -e 'numba-only' requirements.txt > $(CORE_VENV)/requirements-core.txt
 	$(CORE_PY) -m pip install $(PIP_FLAGS) -r $(CORE_VENV)/requirements-core.txt $(PIP_QUIET)
 	$(CORE_PY) -m pip install $(PIP_FLAGS) --no-build-isolation --no-deps --force-reinstall . $(PIP_QUIET)
 	@rm -rf build

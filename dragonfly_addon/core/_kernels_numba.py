@@ -22,11 +22,13 @@ _STEP, _NEAREST, _LINEAR, _CUBIC = 0, 1, 2, 3
 _parallel_lock = threading.Lock()
 
 
-def run(serial, parallel, threads: int, *args) -> None:
+def run(serial, parallel, threads: int, *args, large: bool = False) -> None:
     """``parallel(*args)`` on ``threads`` numba threads, or ``serial(*args)`` (one thread, or another parallel
-    kernel already running in this process)."""
+    kernel already running in this process). ``large`` jobs take the parallel driver even on one thread: numba
+    optimises a ``prange`` loop better (measured on the 2-core machine: 1M-vertex float32 LBS 70 ms serial, 31 ms
+    by the parallel driver on one thread), and the launch costs nothing at that size."""
     threads = min(threads, numba.config.NUMBA_NUM_THREADS)
-    if threads > 1 and _parallel_lock.acquire(blocking=False):
+    if (threads > 1 or large) and _parallel_lock.acquire(blocking=False):
         try:
             numba.set_num_threads(threads)
             parallel(*args)
@@ -91,11 +93,10 @@ def _lbs_vertex(rows, b, v, positions, normals, joints, weights, unweighted, out
 
 @njit(cache=True, error_model="numpy")
 def lbs_serial(rows, positions, normals, joints, weights, unweighted, out_p, out_n, with_normals, tiny):
-    vertices = positions.shape[0]
-    for i in range(rows.shape[0] * vertices):
-        b = i // vertices
-        _lbs_vertex(rows, b, i - b * vertices, positions, normals, joints, weights, unweighted, out_p, out_n,
-                    with_normals, tiny)
+    for b in range(rows.shape[0]):
+        for v in range(positions.shape[0]):
+            _lbs_vertex(rows, b, v, positions, normals, joints, weights, unweighted, out_p, out_n, with_normals,
+                        tiny)
 
 
 @njit(cache=True, error_model="numpy", parallel=True)

@@ -163,7 +163,8 @@ def _skin_compiled(compiled, palette: np.ndarray, plan: _Plan, method: str, thre
     if plan.__dict__.get("joints32") is None:  # half the index traffic of intp
         plan.joints32 = np.ascontiguousarray(plan.joints, dtype=np.int32)
     workers = thread_count() if threads is None else max(1, int(threads))
-    workers = workers if b_count * v >= THREAD_MIN_VERTICES else 1
+    large = b_count * v >= THREAD_MIN_VERTICES
+    workers = workers if large else 1
     if method == "linear":
         positions, normals, weights = plan.positions, plan.normals, plan.weights
         out_p = np.empty((b_count, v, 3), dtype=dtype)
@@ -184,7 +185,7 @@ def _skin_compiled(compiled, palette: np.ndarray, plan: _Plan, method: str, thre
     if v and b_count:
         arguments = (rows,) if method == "linear" else rows
         compiled.run(serial, parallel, workers, *arguments, positions, positions if normals is None else normals,
-                     plan.joints32, weights, plan.unweighted_mask, out_p, out_n, with_normals, *extra)
+                     plan.joints32, weights, plan.unweighted_mask, out_p, out_n, with_normals, *extra, large=large)
     out_p = out_p.astype(dtype, copy=False).reshape(batch + (v, 3))
     out_n = out_n.astype(dtype, copy=False).reshape(batch + (v, 3)) if with_normals else None
     return out_p, out_n

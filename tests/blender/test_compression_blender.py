@@ -18,7 +18,7 @@ from dragonfly_addon.core import AnimatedModel, compress, dfly, encoding
 from dragonfly_addon.core.errors import DragonflyError
 from dragonfly_addon.core.offline.reduction import key_times, virtual_vertex_error
 from dragonfly_addon.io import export_file, import_file
-from dragonfly_addon.io.scene_to_core import armature_to_model
+from dragonfly_addon.io.model import armature_to_model
 
 __all__ = ["clean_blender"]
 ROOT = Path(__file__).resolve().parents[2]
@@ -39,7 +39,7 @@ def _max_error(reference, candidate, skeleton) -> float:
 
 
 def test_export_operator_compresses_every_take_within_the_tolerance(clean_blender, tmp_path):
-    from dragonfly_addon.io import operators
+    from dragonfly_addon.operators import files as operators
 
     armature = import_file(clean_blender, str(_need(FIGURE)))
     plain, _ = armature_to_model(armature, context=clean_blender)

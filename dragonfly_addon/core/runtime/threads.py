@@ -10,9 +10,9 @@ import itertools
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any, Self
+from typing import Any
 
 from ..errors import DragonflyError
 
@@ -268,10 +268,6 @@ class Thread:
     def is_alive(self) -> bool:
         """True from start (or capture) until the loop has finished."""
         return self._state is State.RUNNING and not self._finished.is_set()
-
-    @property
-    def is_captured(self) -> bool:
-        return self._captured
 
     @property
     def paused(self) -> bool:

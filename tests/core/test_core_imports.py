@@ -46,7 +46,7 @@ def run_python(code: str, **kwargs) -> subprocess.CompletedProcess:
 
 def test_every_core_and_formats_module_imports_without_blender():
     code = BLOCKER + textwrap.dedent("""
-        import importlib, pkgutil
+        import importlib, importlib.util, pkgutil
         import dragonfly_addon.core
         names = []
         for package in (dragonfly_addon.core,):
@@ -56,6 +56,8 @@ def test_every_core_and_formats_module_imports_without_blender():
         for name in names:
             if name.endswith("__main__"):
                 continue
+            if name.endswith("._kernels_numba") and importlib.util.find_spec("numba") is None:
+                continue  # the optional compiled kernels (dragonfly-animation[fast])
             importlib.import_module(name)
         assert not attempts, f"tried to import {attempts}"
         assert not any(m.split(".")[0] in BLOCKED for m in sys.modules), "a Blender module got imported"

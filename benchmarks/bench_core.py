@@ -431,19 +431,57 @@ def run_pose(takes: dict, crowd: int, use_blender: bool, seconds: float) -> dict
     return results
 
 
-def kernel_start_times() -> dict:
-    """First-call compile time (empty cache) and cached start of the kernels, each in a fresh Python."""
+#: one public call per compiled job, each run in a fresh Python: (label, setup, the timed call). Small inputs take
+#: the serial drivers, the large ones the parallel drivers, as in use.
+START_JOBS = [
+    ("LBS f32 P+N, 20k vertices (parallel driver)", "g = bench_mesh(20_000, sk); pal = palette_jobs(tk, sk, 0.5)",
+     "skin(pal, g, dtype=np.float32)"),
+    ("LBS f64 P+N, 1k vertices (serial)", "g = bench_mesh(1000, sk); pal = palette_jobs(tk, sk, 0.5)",
+     "skin(pal, g, dtype=np.float64)"),
+    ("dual quaternions, 1k vertices (serial)", "g = bench_mesh(1000, sk); pal = palette_jobs(tk, sk, 0.5)",
+     "skin(pal, g, method='dual_quaternion')"),
+    ("sample, one character (serial)", "", "sample(tk, sk, 0.5)"),
+    ("to_root of a local pose (serial)", "pose = sample(tk, sk, 0.5)", "to_root(pose, sk)"),
+    ("sample_palette, one character (serial)", "", "sample_palette(tk, sk, 0.5)"),
+    ("sample_palette, 1000 characters (parallel)", "t = np.linspace(0, 3, 1000)",
+     "sample_palette(tk, sk, t, dtype=np.float32)"),
+]
+
+
+def kernel_start_times(quick: bool = False) -> list[tuple[str, float, float]]:
+    """Per job: the first call's time with an empty numba cache (compile) and in a later Python with that cache
+    (load), each in a fresh Python; ``import numba`` itself is timed on its own (it is paid once per process)."""
     if kernels is None or not kernels.available():
-        return {}
-    script = ("import time; t0 = time.perf_counter(); from dragonfly_addon.core import kernels; "
-              "kernels.warm_up(); print(time.perf_counter() - t0)")
-    figures = {}
-    with tempfile.TemporaryDirectory() as cache:
-        env = dict(os.environ, NUMBA_CACHE_DIR=cache, PYTHONPATH=str(ROOT))
-        for label in ("first call (compile, empty cache)", "cached start (same cache)"):
-            out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
-            figures[label] = float(out.stdout.split()[-1])
-    return figures
+        return []
+    prelude = (f"import sys, time\nsys.path[:0] = [{str(ROOT)!r}, {str(Path(__file__).parent)!r}]\n"
+               "from bench_core import *\nsk = humanoid_skeleton()\ntk = mocap_take(sk)\n")
+    jobs = [("import numba (once per process)", "", "kernels.available()")] + START_JOBS
+    rows = []
+    for index, (label, setup, call) in enumerate(jobs[:3] if quick else jobs):
+        # the numpy path builds the inputs (no kernel compiled before the timed call); numba is imported first
+        script = (prelude + f"with kernels.numpy_only():\n    {setup or 'pass'}\n" + ("kernels.available()\n" if index else "")
+                  + f"t0 = time.perf_counter()\n{call}\nprint(time.perf_counter() - t0)\n")
+        with tempfile.TemporaryDirectory() as cache:
+            env = dict(os.environ, NUMBA_CACHE_DIR=cache, PYTHONPATH=str(ROOT))
+            env.pop("DRAGONFLY_NUMBA", None)
+            times = []
+            for _ in range(2):
+                out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True,
+                                     check=True)
+                times.append(float(out.stdout.split()[-1]))
+        rows.append((label, *times))
+    return rows
+
+
+def print_start_times(rows: list) -> None:
+    if not rows:
+        return
+    print("numba kernels: first call with an empty cache (compile) and in a later process (load from the cache), s")
+    print(f"| {'job':<46} | {'compile':>8} | {'cached':>8} |")
+    print(f"|{'-' * 48}|{'-' * 10}|{'-' * 10}|")
+    for label, first, cached in rows:
+        print(f"| {label:<46} | {first:8.2f} | {cached:8.2f} |")
+    print()
 
 
 def print_skinning(rows: list[dict]) -> None:
@@ -494,6 +532,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-blender", action="store_true", help="skip the Blender comparisons")
     parser.add_argument("--pose-only", action="store_true", help="pose evaluation figures only (no LBS)")
     parser.add_argument("--lbs-only", action="store_true", help="LBS figures only (no pose)")
+    parser.add_argument("--no-compile", action="store_true", help="skip the kernels' compile / cached-load times")
+    parser.add_argument("--compile-only", action="store_true", help="only the kernels' compile / cached-load times")
     args = parser.parse_args(argv)
     use_blender = not args.no_blender and blender_available()
     sizes = [10_000, 100_000] if args.quick else [10_000, 100_000, 1_000_000]
@@ -503,9 +543,10 @@ def main(argv: list[str] | None = None) -> int:
     active = kernels.active() if kernels else "numpy (no kernels module)"
     print(f"numpy {np.__version__}; kernels: {active}; {os.cpu_count()} CPUs, load average {load}; medians of "
           f"round-robin calls; Blender: {'yes' if use_blender else 'no (bpy not importable or --no-blender)'}")
-    for label, value in kernel_start_times().items():
-        print(f"  numba kernels, {label}: {value:.2f} s")
-    print()
+    if not args.no_compile:
+        print_start_times(kernel_start_times(args.quick))
+    if args.compile_only:
+        return 0
     if not args.pose_only:
         print_skinning(run_skinning(sizes, use_blender, seconds))
     if not args.lbs_only:

@@ -49,3 +49,19 @@ def assets_dir() -> Path:
     if not ASSETS.is_dir():
         pytest.skip(f"shared assets not found at {ASSETS}")
     return ASSETS
+
+
+def _numpy_path_in_started_pythons() -> None:
+    """The numba kernels (``dragonfly-animation[fast]``) run in this process when numba is installed, but the Pythons
+    the tests start (convert workers, the ``dragonfly`` command, Blender) take the numpy path unless the caller set
+    ``DRAGONFLY_NUMBA``: with a cold numba cache each such process would compile the kernels it touches (1-7 s per
+    job, ``benchmarks/bench_core.py``) inside budgets and ``--timeout`` limits meant for the conversion itself."""
+    import os
+
+    from dragonfly_addon.core import kernels
+
+    kernels.available()  # this process's path is decided (numba imported, nothing compiled) before the default
+    os.environ.setdefault("DRAGONFLY_NUMBA", "0")
+
+
+_numpy_path_in_started_pythons()

@@ -3,8 +3,11 @@
 numba is optional (``pip install dragonfly-animation[fast]``): without it, or with ``DRAGONFLY_NUMBA=0`` in the
 environment, every job runs its numpy path unchanged. :func:`active` names the path in use; :func:`numpy_only`
 forces the numpy path for a block (tests and benchmarks compare the two in one process). The kernels themselves
-are in :mod:`._kernels_numba`, imported on first use; they are compiled with ``cache=True`` (the first run of a new
-install compiles them, later processes load them from numba's cache: see ``benchmarks/bench_core.py``).
+are in :mod:`._kernels_numba`, imported on first use (``import numba``, about 0.2 s, nothing compiled). Each
+kernel compiles on its own first call (``cache=True``): a new install pays 1-7 s per job once, later processes
+load it from numba's cache in 0.1-0.4 s (``benchmarks/bench_core.py --compile-only`` prints both per job).
+Short-lived processes under a time budget (batch conversion workers with ``--timeout``) may set
+``DRAGONFLY_NUMBA=0``; the test suite does so for the Pythons it starts (``tests/conftest.py``).
 """
 
 from __future__ import annotations
@@ -64,10 +67,3 @@ def numpy_only():
         yield
     finally:
         _state.numpy_only -= 1
-
-
-def warm_up() -> None:
-    """Compile (or load from the cache) every kernel signature the core uses, with tiny inputs."""
-    module = _load()
-    if module is not None:
-        module.warm_up()

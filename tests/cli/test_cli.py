@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -14,7 +16,7 @@ import pytest
 from test_dfly import ASSETS, build_model, build_skeleton, build_takes
 
 from dragonfly_addon import core
-from dragonfly_addon.core import AnimatedModel, Channel, DragonflyFormatError, Take, Track, cli, dfly
+from dragonfly_addon.core import AnimatedModel, Channel, DragonflyFormatError, Take, Track, cli, dfly, kernels
 from dragonfly_addon.core.bounds import bounding_sphere
 from dragonfly_addon.core.offline.reduction import DEFAULT_DISTANCE_FRACTION, key_times, virtual_vertex_error
 from dragonfly_addon.core.pose import pose_palette
@@ -90,8 +92,10 @@ def test_skin_in_a_subprocess(tmp_path, model_path):
     assert result.returncode == 0, result.stderr
     model = core.load(model_path)
     take = model.take("take_repeat")
-    positions, normals = core.skin(pose_palette(core.sample(take, model.skeleton, 0.3), model.skeleton),
-                                   model.geometry)
+    # on the child's path (bit for bit): the Pythons the tests start take numpy unless DRAGONFLY_NUMBA says
+    with kernels.numpy_only() if os.environ.get("DRAGONFLY_NUMBA", "").strip() == "0" else contextlib.nullcontext():
+        positions, normals = core.skin(pose_palette(core.sample(take, model.skeleton, 0.3), model.skeleton),
+                                       model.geometry)
     saved = np.load(out)
     assert saved.dtype == np.float64 and saved.shape == (30, 3)
     np.testing.assert_array_equal(saved, positions)

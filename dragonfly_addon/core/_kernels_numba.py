@@ -40,72 +40,73 @@ def run(serial, parallel, threads: int, *args, large: bool = False) -> None:
 
 # --- linear blend skinning ----------------------------------------------------------------------------------------
 
-@njit(cache=True, error_model="numpy", inline="always")
-def _lbs_vertex(rows, b, v, positions, normals, joints, weights, unweighted, out_p, out_n, with_normals, tiny):
-    if unweighted[v] or joints.shape[1] == 0:
-        out_p[b, v, 0] = positions[v, 0]
-        out_p[b, v, 1] = positions[v, 1]
-        out_p[b, v, 2] = positions[v, 2]
+#: vertices per block of the LBS kernels: a block's blended matrices (12 x LBS_BLOCK) stay in the L1 cache
+LBS_BLOCK = 512
+#: floating-point freedoms of the LBS kernels: contraction to FMA, reassociation (SIMD sums), reciprocals; not
+#: "no NaN / no inf", so zero-length normals and unweighted vertices keep their tests
+_LBS_FASTMATH = {"contract", "reassoc", "arcp", "nsz"}
+
+
+@njit(cache=True, error_model="numpy", fastmath=_LBS_FASTMATH)
+def _lbs_block(rows, b, v0, positions, normals, joints_t, weights_t, unweighted, out_p, out_n, with_normals,
+               tiny):
+    """Vertices ``v0 : v0 + LBS_BLOCK`` for palette ``b``: influences by influence index (``joints_t`` and
+    ``weights_t`` are (K, V)), blended 3x4 rows as 12 planes over the block, then positions and normals."""
+    n = min(LBS_BLOCK, positions.shape[0] - v0)
+    influences = joints_t.shape[0]
+    m = np.zeros((12, LBS_BLOCK), dtype=rows.dtype)
+    for k in range(influences):
+        for i in range(n):
+            j = joints_t[k, v0 + i]
+            w = weights_t[k, v0 + i]
+            for c in range(12):
+                m[c, i] += w * rows[b, j, c]
+    for i in range(n):
+        v = v0 + i
+        if unweighted[v] or influences == 0:
+            out_p[b, v, 0] = positions[v, 0]
+            out_p[b, v, 1] = positions[v, 1]
+            out_p[b, v, 2] = positions[v, 2]
+            if with_normals:
+                nx, ny, nz = normals[v, 0], normals[v, 1], normals[v, 2]
+                length = np.sqrt(nx * nx + ny * ny + nz * nz)
+                if not length > 0:
+                    length = 1.0
+                out_n[b, v, 0] = nx / length
+                out_n[b, v, 1] = ny / length
+                out_n[b, v, 2] = nz / length
+            continue
+        px, py, pz = positions[v, 0], positions[v, 1], positions[v, 2]
+        out_p[b, v, 0] = m[0, i] * px + m[1, i] * py + m[2, i] * pz + m[3, i]
+        out_p[b, v, 1] = m[4, i] * px + m[5, i] * py + m[6, i] * pz + m[7, i]
+        out_p[b, v, 2] = m[8, i] * px + m[9, i] * py + m[10, i] * pz + m[11, i]
         if with_normals:
             nx, ny, nz = normals[v, 0], normals[v, 1], normals[v, 2]
-            length = np.sqrt(nx * nx + ny * ny + nz * nz)
-            if not length > 0:
-                length = 1.0
-            out_n[b, v, 0] = nx / length
-            out_n[b, v, 1] = ny / length
-            out_n[b, v, 2] = nz / length
-        return
-    j = joints[v, 0]
-    w = weights[v, 0]
-    m0, m1, m2, m3 = w * rows[b, j, 0], w * rows[b, j, 1], w * rows[b, j, 2], w * rows[b, j, 3]
-    m4, m5, m6, m7 = w * rows[b, j, 4], w * rows[b, j, 5], w * rows[b, j, 6], w * rows[b, j, 7]
-    m8, m9, m10, m11 = w * rows[b, j, 8], w * rows[b, j, 9], w * rows[b, j, 10], w * rows[b, j, 11]
-    for k in range(1, joints.shape[1]):
-        j = joints[v, k]
-        w = weights[v, k]
-        m0 += w * rows[b, j, 0]
-        m1 += w * rows[b, j, 1]
-        m2 += w * rows[b, j, 2]
-        m3 += w * rows[b, j, 3]
-        m4 += w * rows[b, j, 4]
-        m5 += w * rows[b, j, 5]
-        m6 += w * rows[b, j, 6]
-        m7 += w * rows[b, j, 7]
-        m8 += w * rows[b, j, 8]
-        m9 += w * rows[b, j, 9]
-        m10 += w * rows[b, j, 10]
-        m11 += w * rows[b, j, 11]
-    px, py, pz = positions[v, 0], positions[v, 1], positions[v, 2]
-    out_p[b, v, 0] = m0 * px + m1 * py + m2 * pz + m3
-    out_p[b, v, 1] = m4 * px + m5 * py + m6 * pz + m7
-    out_p[b, v, 2] = m8 * px + m9 * py + m10 * pz + m11
-    if with_normals:
-        nx, ny, nz = normals[v, 0], normals[v, 1], normals[v, 2]
-        x = m0 * nx + m1 * ny + m2 * nz
-        y = m4 * nx + m5 * ny + m6 * nz
-        z = m8 * nx + m9 * ny + m10 * nz
-        length = np.sqrt(x * x + y * y + z * z)
-        length = max(length, tiny)
-        out_n[b, v, 0] = x / length
-        out_n[b, v, 1] = y / length
-        out_n[b, v, 2] = z / length
+            x = m[0, i] * nx + m[1, i] * ny + m[2, i] * nz
+            y = m[4, i] * nx + m[5, i] * ny + m[6, i] * nz
+            z = m[8, i] * nx + m[9, i] * ny + m[10, i] * nz
+            length = max(np.sqrt(x * x + y * y + z * z), tiny)
+            out_n[b, v, 0] = x / length
+            out_n[b, v, 1] = y / length
+            out_n[b, v, 2] = z / length
 
 
 @njit(cache=True, error_model="numpy")
-def lbs_serial(rows, positions, normals, joints, weights, unweighted, out_p, out_n, with_normals, tiny):
-    for b in range(rows.shape[0]):
-        for v in range(positions.shape[0]):
-            _lbs_vertex(rows, b, v, positions, normals, joints, weights, unweighted, out_p, out_n, with_normals,
-                        tiny)
+def lbs_serial(rows, positions, normals, joints_t, weights_t, unweighted, out_p, out_n, with_normals, tiny):
+    blocks = (positions.shape[0] + LBS_BLOCK - 1) // LBS_BLOCK
+    for i in range(rows.shape[0] * blocks):
+        b = i // blocks
+        _lbs_block(rows, b, (i - b * blocks) * LBS_BLOCK, positions, normals, joints_t, weights_t, unweighted,
+                   out_p, out_n, with_normals, tiny)
 
 
 @njit(cache=True, error_model="numpy", parallel=True)
-def lbs_parallel(rows, positions, normals, joints, weights, unweighted, out_p, out_n, with_normals, tiny):
-    vertices = positions.shape[0]
-    for i in prange(rows.shape[0] * vertices):
-        b = i // vertices
-        _lbs_vertex(rows, b, i - b * vertices, positions, normals, joints, weights, unweighted, out_p, out_n,
-                    with_normals, tiny)
+def lbs_parallel(rows, positions, normals, joints_t, weights_t, unweighted, out_p, out_n, with_normals, tiny):
+    blocks = (positions.shape[0] + LBS_BLOCK - 1) // LBS_BLOCK
+    for i in prange(rows.shape[0] * blocks):
+        b = i // blocks
+        _lbs_block(rows, b, (i - b * blocks) * LBS_BLOCK, positions, normals, joints_t, weights_t, unweighted,
+                   out_p, out_n, with_normals, tiny)
 
 
 # --- dual quaternion skinning -------------------------------------------------------------------------------------

@@ -166,7 +166,10 @@ def _skin_compiled(compiled, palette: np.ndarray, plan: _Plan, method: str, thre
     large = b_count * v >= THREAD_MIN_VERTICES
     workers = workers if large else 1
     if method == "linear":
-        positions, normals, weights = plan.positions, plan.normals, plan.weights
+        if plan.__dict__.get("joints_t") is None:  # influences by influence index (K, V): the LBS kernels' layout
+            plan.joints_t = np.ascontiguousarray(plan.joints32.T)
+            plan.weights_t = np.ascontiguousarray(plan.weights.T)
+        positions, normals, weights, joints = plan.positions, plan.normals, plan.weights_t, plan.joints_t
         out_p = np.empty((b_count, v, 3), dtype=dtype)
         out_n = np.empty((b_count, v, 3), dtype=dtype) if with_normals else out_p
         rows = np.ascontiguousarray(flat[..., :3, :], dtype=dtype).reshape((b_count, j, 12))
@@ -175,7 +178,7 @@ def _skin_compiled(compiled, palette: np.ndarray, plan: _Plan, method: str, thre
     else:
         positions = np.ascontiguousarray(plan.positions, dtype=np.float64)
         normals = None if plan.normals is None else np.ascontiguousarray(plan.normals, dtype=np.float64)
-        weights = np.ascontiguousarray(plan.weights64)
+        weights, joints = np.ascontiguousarray(plan.weights64), plan.joints32
         out_p = np.empty((b_count, v, 3), dtype=np.float64)
         out_n = np.empty((b_count, v, 3), dtype=np.float64) if with_normals else out_p
         real, dual, remainder = matrices_to_dual_quaternions(np.asarray(flat, dtype=np.float64))
@@ -185,7 +188,7 @@ def _skin_compiled(compiled, palette: np.ndarray, plan: _Plan, method: str, thre
     if v and b_count:
         arguments = (rows,) if method == "linear" else rows
         compiled.run(serial, parallel, workers, *arguments, positions, positions if normals is None else normals,
-                     plan.joints32, weights, plan.unweighted_mask, out_p, out_n, with_normals, *extra, large=large)
+                     joints, weights, plan.unweighted_mask, out_p, out_n, with_normals, *extra, large=large)
     out_p = out_p.astype(dtype, copy=False).reshape(batch + (v, 3))
     out_n = out_n.astype(dtype, copy=False).reshape(batch + (v, 3)) if with_normals else None
     return out_p, out_n

@@ -206,3 +206,13 @@ def test_dragonfly_numba_0_forces_the_numpy_path():
     env = dict(os.environ, DRAGONFLY_NUMBA="0", PYTHONPATH=str(ROOT))
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
     assert out.split("\n")[:2] == ["numpy (disabled by DRAGONFLY_NUMBA=0)", "False"]
+
+
+def test_dragonfly_version_names_the_active_path(capsys):
+    from dragonfly_addon.core.cli import commands
+
+    assert commands.main(["--version"]) == 0
+    line = " ".join(capsys.readouterr().out.split())  # argparse wraps long lines
+    assert line.startswith("dragonfly ") and line.endswith(f"; kernels: {kernels.active()}")
+    if kernels.available():
+        assert "kernels: numba 0." in line

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import kernels
 from ..errors import DragonflyError
 from ..formats import FORMATS, read_model
 from ..model import AnimatedModel
@@ -487,7 +488,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Inspect, skin, reduce, compress and validate Dragonfly animated models (no Blender needed).",
         epilog=f"Model formats read (by extension): {readable}. Exit status: 0 success, "
                "1 bad input, 2 bad command line, 3 internal error.")
-    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}; kernels: {kernels.active()}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_info(commands, common)
     _add_skin(commands, common)

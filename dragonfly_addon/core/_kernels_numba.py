@@ -10,11 +10,20 @@ characters); the thread count is numba's, set by the caller from :func:`.paralle
 
 from __future__ import annotations
 
+import os
 import threading
+from pathlib import Path
 
 import numba
 import numpy as np
 from numba import njit, prange
+
+#: the compiled kernels are cached per user, not beside this file (unless ``NUMBA_CACHE_DIR`` says where): the
+#: source tree and the Blender extension's folder stay clean (Blender's extension builder would pack the cache)
+_CACHE_DIR_BEFORE = numba.config.CACHE_DIR
+if not _CACHE_DIR_BEFORE:
+    numba.config.CACHE_DIR = str(Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+                                 / "dragonfly" / "numba")
 
 _STEP, _NEAREST, _LINEAR, _CUBIC = 0, 1, 2, 3
 #: numba's default "workqueue" threading layer must not run two parallel kernels at once: a call that finds
@@ -460,3 +469,6 @@ def palette_parallel(times, cursor, base_f, base_next, ranges, slots, keys_f, ne
     for b in prange(times.shape[0]):
         _palette_one(times[b], b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
                      rotation_slots, parents, inverse_bind, out)
+
+
+numba.config.CACHE_DIR = _CACHE_DIR_BEFORE  # every kernel above has its cache: other numba users keep numba's default

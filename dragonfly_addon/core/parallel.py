@@ -4,11 +4,39 @@ in the calls these jobs make, so a few threads use a few cores."""
 from __future__ import annotations
 
 import os
+import queue
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future
 
-_pool: ThreadPoolExecutor | None = None
+_pool: _DaemonPool | None = None
 _pool_lock = threading.Lock()
+
+
+class _DaemonPool:
+    """A fixed set of daemon worker threads taking ``(function, args, future)`` from one queue. Daemon threads, all
+    started when the pool is made: a signal that interrupts a call here (``scripts/convert.py`` ends a job by
+    SIGALRM in its own process) cannot leave a half-registered worker that the interpreter then waits for at exit
+    (``ThreadPoolExecutor`` starts its non-daemon threads inside ``submit``: measured, a convert run that had
+    timed out hung at exit)."""
+
+    def __init__(self, workers: int):
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        for index in range(workers):
+            threading.Thread(target=self._work, name=f"dragonfly-core-{index}", daemon=True).start()
+
+    def _work(self) -> None:
+        while True:
+            function, args, future = self._queue.get()
+            if future.set_running_or_notify_cancel():
+                try:
+                    future.set_result(function(*args))
+                except BaseException as error:  # noqa: BLE001 - handed to the caller by future.result()
+                    future.set_exception(error)
+
+    def submit(self, function, *args) -> Future:
+        future: Future = Future()
+        self._queue.put((function, args, future))
+        return future
 
 
 def thread_count() -> int:
@@ -21,13 +49,12 @@ def thread_count() -> int:
     return cpus
 
 
-def thread_pool() -> ThreadPoolExecutor:
+def thread_pool() -> _DaemonPool:
     """The shared pool of worker threads (created on first use)."""
     global _pool
     with _pool_lock:
         if _pool is None:
-            _pool = ThreadPoolExecutor(max_workers=max(1, min(os.cpu_count() or 1, 8)),
-                                       thread_name_prefix="dragonfly-core")
+            _pool = _DaemonPool(max(1, min(os.cpu_count() or 1, 8)))
         return _pool
 
 

@@ -172,6 +172,9 @@ def sample_palette(take, skeleton: Skeleton, times, dtype=np.float64) -> np.ndar
     times = np.asarray(times, dtype=np.float64)
     batch = times.shape
     flat = compiled.local_times(times.reshape(-1))
+    window = getattr(compiled, "window", None)
+    if window is not None:  # a compressed take: an ordinary compiled take of just the keys these times need
+        compiled = window(flat)
     count = len(flat)
     j = skeleton.bone_count
     if np.dtype(dtype) not in (np.float32, np.float64):

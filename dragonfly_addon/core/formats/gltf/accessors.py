@@ -1,0 +1,140 @@
+"""glTF accessors -> numpy arrays: component types, normalized integers, byte strides, matrix column padding,
+sparse substitution and KHR_mesh_quantization's integer attributes.
+
+Every byte range is checked against its buffer view and buffer before anything is allocated, so a huge ``count``
+in a small file is refused (naming ``/accessors/12/count``) rather than tried.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .container import Document, integer
+
+COMPONENT_DTYPES = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32,
+                    5126: np.float32}
+TYPE_SIZES = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+#: normalised integers -> floats, as the spec says: max(c / 127, -1) for signed bytes and so on
+NORMALIZED_SCALE = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0, 5125: 4294967295.0}
+#: an accessor without a buffer view is zeros (plus sparse values); it may not hold more than this many bytes
+ZERO_ACCESSOR_LIMIT = 1 << 28
+
+
+def _view_bytes(doc: Document, index, where: str) -> tuple[memoryview, int | None, str]:
+    view = doc.item("bufferViews", index, where)
+    path = f"/bufferViews/{index}"
+    buffer = doc.buffer(integer(doc, view, "buffer", path), f"{path}/buffer")
+    offset = integer(doc, view, "byteOffset", path, default=0)
+    length = integer(doc, view, "byteLength", path, minimum=1)
+    if offset + length > len(buffer):
+        raise doc.fail(path, f"bytes {offset}..{offset + length} run past the end of its buffer ({len(buffer)} "
+                       "bytes)")
+    stride = view.get("byteStride")
+    if stride is not None:
+        stride = integer(doc, view, "byteStride", path, minimum=4, maximum=252)
+    return buffer[offset:offset + length], stride, path
+
+
+def _element_layout(component: int, kind: str) -> tuple[int, int, int]:
+    """(columns, rows per column, padded column bytes) of one element; matrices of 1- and 2-byte components
+    start each column on a 4-byte boundary."""
+    itemsize = np.dtype(COMPONENT_DTYPES[component]).itemsize
+    if kind in ("MAT2", "MAT3", "MAT4"):
+        rows = int(kind[-1])
+        column = rows * itemsize
+        return rows, rows, (column + 3) // 4 * 4
+    size = TYPE_SIZES[kind]
+    return 1, size, size * itemsize
+
+
+def _strided(doc, data: memoryview, offset: int, count: int, component: int, kind: str, stride: int | None,
+             where: str) -> np.ndarray:
+    """``count`` elements from ``data`` at ``offset`` (checked), as a (count, components) array of the file's
+    component type."""
+    dtype = np.dtype(COMPONENT_DTYPES[component]).newbyteorder("<")
+    columns, rows, column_bytes = _element_layout(component, kind)
+    element = columns * column_bytes
+    if stride is not None and stride < element:
+        raise doc.fail(where, f"byteStride {stride} is smaller than the element ({element} bytes)")
+    step = element if stride is None else stride
+    if offset % dtype.itemsize:
+        raise doc.fail(f"{where}/byteOffset", f"{offset} is not a multiple of the component size {dtype.itemsize}")
+    end = offset + step * (count - 1) + element
+    if end > len(data):
+        raise doc.fail(f"{where}/count", f"{count} elements of {element} bytes (stride {step}) from byte {offset} "
+                       f"need {end} bytes but the buffer view has {len(data)}")
+    if step % dtype.itemsize:
+        raise doc.fail(where, f"byteStride {step} is not a multiple of the component size {dtype.itemsize}")
+    strided = np.ndarray(shape=(count, columns, rows), dtype=dtype, buffer=data, offset=offset,
+                         strides=(step, column_bytes, dtype.itemsize))
+    return strided.reshape(count, columns * rows).copy()
+
+
+def read_accessor(doc: Document, index, where: str, *, kinds=None, components=None) -> np.ndarray:
+    """Accessor ``index`` as (count, components) float64 (floats and normalized integers) or int64 (others).
+
+    ``kinds``/``components``, when given, are the types and component types the caller accepts (named in the
+    error otherwise). MAT types come back as (count, n * n) in the file's column-major order.
+    """
+    accessor = doc.item("accessors", index, where)
+    path = f"/accessors/{index}"
+    component = integer(doc, accessor, "componentType", path)
+    if component not in COMPONENT_DTYPES:
+        raise doc.fail(f"{path}/componentType", f"unknown component type {component}")
+    kind = accessor.get("type")
+    if kind not in TYPE_SIZES:
+        raise doc.fail(f"{path}/type", f"unknown type {kind!r}"[:200])
+    if kinds is not None and kind not in kinds:
+        raise doc.fail(f"{path}/type", f"{kind} where {where} needs {' or '.join(kinds)}")
+    if components is not None and component not in components:
+        raise doc.fail(f"{path}/componentType", f"{component} is not allowed for {where}")
+    normalized = accessor.get("normalized", False)
+    if not isinstance(normalized, bool) or (normalized and component == 5126):
+        raise doc.fail(f"{path}/normalized", f"{normalized!r} is not valid for component type {component}")
+    count = integer(doc, accessor, "count", path, minimum=1)
+    width = TYPE_SIZES[kind]
+    view_index = accessor.get("bufferView")
+    if view_index is None:
+        if count * width * 8 > ZERO_ACCESSOR_LIMIT:
+            raise doc.fail(f"{path}/count", f"{count} elements without a buffer view exceed the "
+                           f"{ZERO_ACCESSOR_LIMIT} byte limit")
+        values = np.zeros((count, width), dtype=COMPONENT_DTYPES[component])
+    else:
+        data, stride, _ = _view_bytes(doc, view_index, f"{path}/bufferView")
+        offset = integer(doc, accessor, "byteOffset", path, default=0)
+        values = _strided(doc, data, offset, count, component, kind, stride, path)
+    sparse = accessor.get("sparse")
+    if sparse is not None:
+        values = _apply_sparse(doc, values, sparse, component, kind, f"{path}/sparse")
+    if component == 5126:
+        out = values.astype(np.float64)
+        bad = np.flatnonzero(~np.isfinite(out).all(axis=1))
+        if len(bad):
+            raise doc.fail(path, f"element {bad[0]} is not finite")
+        return out
+    if normalized:
+        return np.maximum(values.astype(np.float64) / NORMALIZED_SCALE[component], -1.0)
+    return values.astype(np.int64)
+
+
+def _apply_sparse(doc, values: np.ndarray, sparse, component: int, kind: str, path: str) -> np.ndarray:
+    if not isinstance(sparse, dict):
+        raise doc.fail(path, "expected an object")
+    count = integer(doc, sparse, "count", path, minimum=1, maximum=len(values))
+    indices, values_entry = sparse.get("indices"), sparse.get("values")
+    if not isinstance(indices, dict) or not isinstance(values_entry, dict):
+        raise doc.fail(path, "needs indices and values objects")
+    index_type = integer(doc, indices, "componentType", f"{path}/indices")
+    if index_type not in (5121, 5123, 5125):
+        raise doc.fail(f"{path}/indices/componentType", f"{index_type} is not an unsigned integer type")
+    data, _, _ = _view_bytes(doc, indices.get("bufferView"), f"{path}/indices/bufferView")
+    where = np.asarray(_strided(doc, data, integer(doc, indices, "byteOffset", f"{path}/indices", default=0), count,
+                                index_type, "SCALAR", None, f"{path}/indices")[:, 0], dtype=np.int64)
+    if where.max() >= len(values):
+        raise doc.fail(f"{path}/indices", f"index {int(where.max())} out of range [0, {len(values)})")
+    data, _, _ = _view_bytes(doc, values_entry.get("bufferView"), f"{path}/values/bufferView")
+    substitutes = _strided(doc, data, integer(doc, values_entry, "byteOffset", f"{path}/values", default=0), count,
+                           component, kind, None, f"{path}/values")
+    values = values.copy()
+    values[where] = substitutes
+    return values

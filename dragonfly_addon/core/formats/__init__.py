@@ -103,8 +103,21 @@ def _write_x(model: AnimatedModel, path: Path) -> None:
     write_x(model, path)
 
 
+def _read_gltf(path: Path) -> AnimatedModel:
+    from .gltf import read_gltf
+    return read_gltf(path)
+
+
+def _write_gltf(model: AnimatedModel, path: Path) -> None:
+    from .gltf import write_gltf
+    write_gltf(model, path)
+
+
 register_format(".dfly", "Dragonfly (.dfly)", _read_dfly, _write_dfly)
 register_format(".bvh", "BVH (.bvh)", _read_bvh, up_axis="Y")
 register_format(".x", "DirectX (.x)", _read_x, _write_x, up_axis="Y")
+# glTF 2.0 is Y-up, metres; the reader and writer keep the file's axes (see formats/gltf)
+register_format(".glb", "glTF binary (.glb)", _read_gltf, _write_gltf, up_axis="Y")
+register_format(".gltf", "glTF (.gltf)", _read_gltf, _write_gltf, up_axis="Y")
 
 __all__ = ["FORMATS", "Y_UP_TO_Z_UP", "FileFormat", "format_of", "read_model", "register_format", "write_model"]

@@ -73,7 +73,11 @@ class _Bones:
                 raise doc.fail(f"/skins/{s}/joints", "lists a node twice")
             joints_of.append(checked)
         self.joints_of = joints_of
-        joint_set = {j for joints in joints_of for j in joints}
+        # the writer's static joint for unweighted vertices (node extras {"dragonfly": "rest"}) is no bone
+        self.rest_nodes = {j for joints in joints_of for j in joints
+                           if isinstance(tree.entries[j].get("extras"), dict)
+                           and tree.entries[j]["extras"].get("dragonfly") == "rest" and not tree.children[j]}
+        joint_set = {j for joints in joints_of for j in joints} - self.rest_nodes
         bones = set(joint_set)
         for j in joint_set:
             for a in tree.ancestors(j):
@@ -116,13 +120,20 @@ class _Bones:
             if np.abs(ibm[:, 3] - [0, 0, 0, 1]).max() > 1e-6 or (np.abs(np.linalg.det(ibm[:, :3, :3])) < 1e-30).any():
                 raise doc.fail(f"/skins/{s}/inverseBindMatrices", "holds a matrix that is not invertible affine")
             ibm[:, 3] = (0.0, 0.0, 0.0, 1.0)
+            keep = [k for k, j in enumerate(joints) if j not in self.rest_nodes]
+            ibm = ibm[keep]
+            joints = [joints[k] for k in keep]
             rows = [self.index[j] for j in joints]
+            if not rows:
+                self.skin_ibm.append(ibm)
+                self.skin_fix.append(None)
+                continue
             # bound in the nodes' rest pose (world @ inverse bind the same matrix D for every joint, usually the
             # mesh node's world): move the vertices by D into scene space, so the rest mesh is the bind mesh
             bind = tree.world[joints] @ ibm
             fix = None
             if np.abs(bind - bind[0]).max() <= 1e-5 * max(1.0, np.abs(bind[0]).max()) and \
-                    np.abs(bind[0] - np.eye(4)).max() > 1e-12:
+                    np.abs(bind[0] - np.eye(4)).max() > 1e-5:
                 fix = bind[0]
                 ibm = ibm @ np.linalg.inv(fix)
             taken = assigned[rows]
@@ -132,7 +143,7 @@ class _Bones:
                 if np.abs(deltas - deltas[0]).max() > 1e-5 * max(1.0, np.abs(deltas[0]).max()):
                     raise doc.fail(f"/skins/{s}/inverseBindMatrices", "binds a joint shared with an earlier skin "
                                    "differently, and not by one matrix for the whole skin")
-                if np.abs(deltas[0] - np.eye(4)).max() > 1e-12:  # this skin's joints bind as the first skin's
+                if np.abs(deltas[0] - np.eye(4)).max() > 1e-5:  # this skin's joints bind as the first skin's
                     ibm = ibm @ np.linalg.inv(deltas[0])
                     fix = deltas[0] if fix is None else deltas[0] @ fix
             new = ~taken
@@ -422,7 +433,9 @@ class _Reader:
             where = f"/meshes/{m}/primitives/{p}/attributes/JOINTS_{int(np.argmax(block.joints.max(0))) // 4}"
             raise self.doc.fail(where, f"joint {int(block.joints.max())} out of range for skin {s}'s "
                                 f"{len(joints)} joints")
-        block.joints = np.asarray([self.bones.index[j] for j in joints], dtype=np.int64)[block.joints]
+        mapped = np.asarray([self.bones.index.get(j, -1) for j in joints], dtype=np.int64)[block.joints]
+        block.weights = np.where(mapped < 0, 0.0, block.weights)
+        block.joints = np.maximum(mapped, 0)
         fix = self.bones.skin_fix[s]
         if fix is not None:
             self._transform(block, fix)

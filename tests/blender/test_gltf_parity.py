@@ -180,7 +180,10 @@ def test_blender_bridge_core_glb_blender(path, tmp_path):
     model, report = armature_to_model(armature, context=bpy.context)
     take = model.takes[0]
     fps = report.fps
-    frames = probe_frames(take, fps)
+    # on keys and past the end: between keys Blender's component-wise quaternion lerp and the .glb's slerp differ
+    # (measured and bounded in test_reader_matches_blender)
+    keys = np.unique(np.concatenate([c.times for t in take.tracks for _, c in t.channels()]))
+    frames = sorted({round(float(k) * fps, 6) for k in keys[:: max(1, len(keys) // 8)]} | {take.end * fps + 2.5})
     scene = bpy.context.scene
     expected = []
     for frame in frames:
@@ -191,12 +194,14 @@ def test_blender_bridge_core_glb_blender(path, tmp_path):
     out = tmp_path / "bridge.glb"
     write_gltf(rotate_model(model, ROTATE.T), out)
     meshes, armatures = _blender_import(out)
+    meshes = _meshes_shown(meshes)
     positions = model.geometry.positions
     diagonal = float(np.linalg.norm(positions.max(0) - positions.min(0)))
     back = _world_vertices(meshes, evaluated=False)
     matches = _match(positions, back, 1e-5 * diagonal)
     for armature_back in armatures:
         armature_back.animation_data.action = bpy.data.actions[take.name]
+    scene = bpy.context.scene
     worst = 0.0
     for frame, core in zip(frames, expected):
         whole = math.floor(frame)

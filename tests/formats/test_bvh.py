@@ -324,3 +324,50 @@ def test_mutated_files_parse_or_raise_format_errors(edits):
     except DragonflyFormatError:
         return
     assert model.skeleton.bone_count >= 1
+
+
+# ------------------------------------------------------------------- frame counts as real files come (issue 14)
+
+
+def _recounted(name: str, tmp_path: Path, keep: int, announce: int) -> Path:
+    """A real clip cut to its first ``keep`` frame lines with ``Frames: announce``."""
+    lines = clip(name).read_text().splitlines()
+    motion = next(i for i, line in enumerate(lines) if line.strip() == "MOTION")
+    body = [line for line in lines[motion + 3:] if line.strip()]
+    out = lines[:motion + 1] + [f"Frames: {announce}", lines[motion + 2]] + body[:keep]
+    path = tmp_path / f"{Path(name).stem}_{keep}_of_{announce}.bvh"
+    path.write_text("\n".join(out) + "\n")
+    return path
+
+
+@pytest.mark.parametrize("name", ["01_01", "131_01"])
+def test_more_frame_lines_than_announced_reads_them_all_with_a_warning(name, tmp_path):
+    full = read_bvh(clip(name))
+    frames = full.takes[0].metadata["frames"]
+    path = _recounted(name, tmp_path, frames, frames - 7)
+    with pytest.warns(UserWarning, match=f"'Frames: {frames - 7}' but the file has {frames} frame lines"):
+        model = read_bvh(path)
+    take = model.takes[0]
+    assert take.metadata["frames"] == frames and take.duration == full.takes[0].duration
+    for track, expected in zip(take.tracks, full.takes[0].tracks):
+        assert np.array_equal(track.rotation.values, expected.rotation.values)
+
+
+@pytest.mark.parametrize("name", ["01_01", "131_01"])
+def test_fewer_frame_lines_than_announced_names_the_line(name, tmp_path):
+    frames = read_bvh(clip(name)).takes[0].metadata["frames"]
+    path = _recounted(name, tmp_path, frames - 5, frames)
+    lines = path.read_text().splitlines()
+    with pytest.raises(DragonflyFormatError, match=f"line {len(lines) + 1}: 'Frames: {frames}' but the file has "
+                                                   f"{frames - 5} frame lines"):
+        read_bvh(path)
+
+
+def test_extra_lines_that_do_not_parse_are_an_error_naming_the_line(tmp_path):
+    name = "01_01"
+    frames = read_bvh(clip(name)).takes[0].metadata["frames"]
+    path = _recounted(name, tmp_path, frames, frames - 2)
+    text = path.read_text().splitlines()
+    path.write_text("\n".join(text[:-1] + ["1 2 three"]) + "\n")
+    with pytest.raises(DragonflyFormatError, match=f"line {len(text)}: not a frame"):
+        read_bvh(path)

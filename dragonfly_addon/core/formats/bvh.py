@@ -7,6 +7,8 @@ Conventions match Blender's own BVH importer (details, reasons and the checks ag
   ``R = Rz @ Rx @ Ry`` on column vectors.
 - Position channels replace the offset (a missing axis is 0).
 - Key ``i`` is at ``i * Frame Time``; channels are ``LINEAR``; quaternions are sign-continuous.
+- More frame lines than ``Frames:`` says: every line that parses is read, with a :class:`BvhFrameCountWarning`
+  naming both counts (Blender does the same); fewer lines than announced is an error naming the line.
 - ``End Site`` blocks are skipped unless ``end_sites=True`` (then bones ``"<parent>_end"``).
 
 Malformed input raises :class:`DragonflyFormatError` naming the line.
@@ -264,6 +266,10 @@ def _parse_joint(tokens: _Tokens, joints: list[_Joint], line: int, column: int) 
             raise tokens.error(f"unexpected {keyword!r} in joint {current.name!r}", kline)
 
 
+class BvhFrameCountWarning(UserWarning):
+    """A BVH file with more frame lines than its ``Frames:`` line announces (read as Blender reads it)."""
+
+
 def _parse_motion(lines: list[str], motion_line: int, channel_count: int, source: str):
     """``(frames, frame_time, values (frames, channel_count))`` from the lines after ``MOTION``."""
     def header(index: int, label: str) -> str:
@@ -294,10 +300,29 @@ def _parse_motion(lines: list[str], motion_line: int, channel_count: int, source
         if body:
             raise DragonflyFormatError(f"{source}: line {first + 1}: frame data after 'Frames: 0'")
         return 0, frame_time, np.zeros((0, channel_count))
-    if len(body) != frames:
-        line = first + min(len(body), frames) + 1
+    if len(body) < frames:
         raise DragonflyFormatError(
-            f"{source}: line {line}: 'Frames: {frames}' but the file has {len(body)} frame lines")
+            f"{source}: line {first + len(body) + 1}: 'Frames: {frames}' but the file has {len(body)} frame "
+            "lines (truncated?)")
+    if len(body) > frames:
+        # as Blender's importer: every further line that parses as a frame is a frame
+        extra = 0
+        for line in body[frames:]:
+            words = line.split()
+            try:
+                ok = len(words) == channel_count and all(np.isfinite(float(w)) for w in words)
+            except ValueError:
+                ok = False
+            if not ok:
+                break
+            extra += 1
+        if frames + extra < len(body):
+            raise DragonflyFormatError(
+                f"{source}: line {first + frames + extra + 1}: not a frame of {channel_count} values after "
+                f"the {frames + extra} frame lines ('Frames: {frames}')")
+        warnings.warn(f"{source}: 'Frames: {frames}' but the file has {len(body)} frame lines; reading all "
+                      f"{len(body)}, as Blender does", BvhFrameCountWarning, stacklevel=4)
+        frames = len(body)
     if channel_count == 0:
         raise DragonflyFormatError(f"{source}: line {first + 1}: frame data but no joint has CHANNELS")
     try:

@@ -383,6 +383,57 @@ def cmd_validate(args) -> int:
     return EXIT_OK
 
 
+def cmd_convert(args) -> int:
+    """Read IN, optionally reduce or compress its takes, write OUT; formats by extension (the registry)."""
+    from ..formats import Y_UP_TO_Z_UP, format_of, write_model
+    from ..formats.directx_x import rotate_model
+    from ..offline.models import compress_model, reduce_model
+
+    for label, value in (("--reduce", args.reduce), ("--compress", args.compress)):
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise CommandError(f"{label} must be a finite number >= 0, got {value}")
+    if args.reduce is not None and args.compress is not None:
+        raise CommandError("give --reduce or --compress, not both")
+    source, target = Path(args.input), Path(args.output)
+    writer = format_of(target, "write")  # refuses an unknown or read-only output extension, naming the writable
+    folder = target.parent if str(target.parent) else Path(".")
+    if not folder.is_dir():
+        raise CommandError(f"{target}: the output folder {folder} does not exist")
+    model = load_model(source)
+    reader = format_of(source, "read")
+    if reader.up_axis != writer.up_axis:  # as Blender's importers and exporters turn Y-up and Z-up
+        rotation = np.array(Y_UP_TO_Z_UP)
+        model = rotate_model(model, rotation if reader.up_axis == "Y" else rotation.T)
+    reports, job = [], None
+    if args.reduce is not None or args.compress is not None:
+        names = _selected(model, args.take, "compress" if args.compress is not None else None)
+        if args.reduce is not None:
+            job = "reduced"
+            model, reports = reduce_model(model, args.reduce, relative=args.relative, distance=args.distance,
+                                          takes=names)
+        else:
+            job = "compressed"
+            model, reports = compress_model(model, args.compress, relative=args.relative, distance=args.distance,
+                                            effort=args.effort, takes=names)
+    write_model(model, target)
+    g = model.geometry
+    reports = [r.as_dict() for r in reports]
+    if args.json:
+        _print_json({"input": str(source), "output": str(target), "input_format": reader.label,
+                     "output_format": writer.label, "rotated": reader.up_axis != writer.up_axis,
+                     "bones": model.skeleton.bone_count, "vertices": None if g is None else g.vertex_count,
+                     "materials": len(model.materials), "takes": len(model.takes), "job": job, "reports": reports})
+        return EXIT_OK
+    turn = f" (turned {reader.up_axis}-up to {writer.up_axis}-up)" if reader.up_axis != writer.up_axis else ""
+    print(f"converted {source} ({reader.label}) -> {target} ({writer.label}){turn}: {model.skeleton.bone_count} "
+          f"bones, {'no geometry' if g is None else f'{g.vertex_count} vertices'}, {len(model.materials)} "
+          f"materials, {len(model.takes)} takes")
+    for r in reports:
+        print(f"  {job} {r['take']}: keys {r['keys_before']} -> {r['keys_after']}, bytes {r['bytes_before']} -> "
+              f"{r['bytes_after']}, max error {r['max_error']:.4g}")
+    return EXIT_OK
+
+
 # ----------------------------------------------------------------------------------------------------- parser
 
 
@@ -476,6 +527,26 @@ def _add_validate(commands, common) -> None:
     validate.set_defaults(run=cmd_validate)
 
 
+def _add_convert(commands, common) -> None:
+    convert = commands.add_parser(
+        "convert", parents=[common], help="convert between model formats, optionally reducing or compressing",
+        description="Read IN and write OUT, each in the format its extension names (.dfly, .bvh (read only), .x, "
+                    ".glb, .gltf). A Y-up file (.x, .bvh, glTF) written as Z-up .dfly is turned as Blender's "
+                    "importers turn it, and back. --reduce or --compress first runs key-frame reduction or "
+                    "compression on the takes, with TOL in model units (or a fraction of the skeleton's height "
+                    "with --relative); only .dfly keeps compressed takes compressed, other formats get their keys.")
+    convert.add_argument("input", type=Path, help="model file to read")
+    convert.add_argument("output", type=Path, help="model file to write (atomically)")
+    convert.add_argument("--reduce", type=float, metavar="TOL", help="reduce the takes to tolerance TOL first")
+    convert.add_argument("--compress", type=float, metavar="TOL", help="compress the takes to tolerance TOL first")
+    convert.add_argument("--relative", action="store_true", help="TOL is a fraction of the skeleton's height")
+    convert.add_argument("--distance", type=float, default=None, metavar="D",
+                         help="virtual vertex distance from each bone (default: 2%% of the skeleton's height)")
+    convert.add_argument("--effort", choices=("best", "fast"), default="best", help="compression effort")
+    convert.add_argument("--take", action="append", metavar="NAME", help="reduce/compress only this take")
+    convert.set_defaults(run=cmd_convert)
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="print JSON instead of text")
@@ -495,6 +566,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_reduce(commands, common, measured)
     _add_compress(commands, common, measured)
     _add_validate(commands, common)
+    _add_convert(commands, common)
     return parser
 
 

@@ -264,7 +264,7 @@ def _read_block(doc, mesh_index: int, group: list[int], primitives: list, materi
     explicit = attributes.get(MATERIAL_ATTRIBUTE)
     if explicit is not None:
         values = read_accessor(doc, explicit, f"{where}/attributes/{MATERIAL_ATTRIBUTE}", kinds=("SCALAR",),
-                               components=(5121, 5123, 5125))[:, 0]
+                               components=(5121, 5123, 5125, 5126))[:, 0]
         if len(values) != v:
             raise doc.fail(f"{where}/attributes/{MATERIAL_ATTRIBUTE}", f"{len(values)} elements for {v} positions")
         vertex_material = values.astype(np.int32)
@@ -328,6 +328,10 @@ class _Reader:
             if isinstance(info, dict):
                 texture, image = self._image(info, f"{where}/pbrMetallicRoughness/baseColorTexture")
             extra = _extras(entry)
+            if image is None and extra.get("empty_image") is True:
+                image = b""
+            if isinstance(extra.get("texture"), str):
+                texture = extra["texture"]
             name = entry.get("name") if isinstance(entry.get("name"), str) and entry.get("name") else f"material_{m}"
             try:
                 out.append(Material(name=name, diffuse=tuple(factor), texture=texture, image=image,

@@ -20,7 +20,7 @@ import numpy as np
 
 from ...animation import Interpolation
 from ...errors import DragonflyFormatError
-from ...model import AnimatedModel
+from ...model import AnimatedModel, normalize_weights
 from ..atomic import replace_file
 from .container import CHUNK_BIN, CHUNK_JSON, GLB_MAGIC
 from .reader import MATERIAL_ATTRIBUTE
@@ -101,18 +101,28 @@ def build(model: AnimatedModel) -> tuple[dict, bytes]:
     roots = [int(i) for i in np.flatnonzero(skeleton.parents < 0)]
     g = model.geometry
     scene_nodes = list(roots)
+    need_rest = g is not None and g.vertex_count and (
+        count == 0 or (normalize_weights(g.all_influences()[1])[1]).any())
+    common = None
+    if len(roots) > 1 or need_rest:  # a skin's joints need one common root: an identity node (folded on reading)
+        nodes.append({"name": f"{model.name} skeleton", "children": list(roots)})
+        common = len(nodes) - 1
+        scene_nodes = [common]
+    if (g is None or not g.vertex_count) and count:  # a skeleton alone: a skin keeps its joints and binds
+        b.json["skins"] = [{"joints": list(range(count)), "inverseBindMatrices": b.accessor(
+            skeleton.inverse_bind.transpose(0, 2, 1).reshape(-1, 16), "MAT4", 5126)}]
     if g is not None and g.vertex_count:
         joint_nodes = list(range(count))
         joints, weights = g.all_influences()
-        weights = g.all_influences()[1]
         total = weights.sum(axis=1, keepdims=True)
-        from ...model import normalize_weights
-        weights, unweighted = normalize_weights(weights, total)
+        normalized, unweighted = normalize_weights(weights, total)
+        # rows that already sum to 1 (to float32) are kept as they are, so writing what was read changes nothing
+        weights = np.where(np.abs(total - 1.0) <= 1e-7, weights, normalized)
         ibm = skeleton.inverse_bind.copy()
-        if unweighted.any() or count == 0:
+        if need_rest:
             rest = len(nodes)
             nodes.append({"name": REST_JOINT, "extras": {"dragonfly": "rest"}})
-            scene_nodes.append(rest)
+            nodes[common]["children"].append(rest)
             joint_nodes.append(rest)
             ibm = np.concatenate([ibm, np.eye(4)[None]])
             joints = joints.copy()
@@ -120,17 +130,23 @@ def build(model: AnimatedModel) -> tuple[dict, bytes]:
             joints[unweighted, 0] = len(joint_nodes) - 1
             weights[unweighted] = 0.0
             weights[unweighted, 0] = 1.0
+        joints, weights = _unique_influences(joints, weights)
         big = len(joint_nodes) > 255
         attributes = {"POSITION": b.accessor(g.positions, "VEC3", 5126, 34962, bounds=True)}
         if g.normals is not None:
-            normals = g.normals / np.maximum(np.linalg.norm(g.normals, axis=1, keepdims=True), 1e-30)
-            normals[np.linalg.norm(g.normals, axis=1) == 0] = (0.0, 0.0, 1.0)
+            length = np.linalg.norm(g.normals, axis=1, keepdims=True)
+            # unit normals (to float32) are kept as they are, so writing what was read changes nothing
+            normals = np.where(np.abs(length - 1.0) <= 1e-6, g.normals, g.normals / np.maximum(length, 1e-30))
+            normals[length[:, 0] == 0] = (0.0, 0.0, 1.0)
             attributes["NORMAL"] = b.accessor(normals, "VEC3", 5126, 34962)
         for k, uv in enumerate((g.uv0, g.uv1)):
             if uv is not None:
                 attributes[f"TEXCOORD_{k}"] = b.accessor(uv, "VEC2", 5126, 34962)
-        # weights as float32 that sum to 1 in float32: the last weight of each set takes up the rounding
         w32 = weights.astype(np.float32)
+        # sums of exactly 1 in float32 (the validator's rule): the largest weight takes up the rounding
+        largest = np.argmax(w32, axis=1)
+        rows = np.arange(len(w32))
+        w32[rows, largest] += np.float32(1.0) - w32.sum(axis=1, dtype=np.float32)
         for k in range(joints.shape[1] // 4):
             attributes[f"JOINTS_{k}"] = b.accessor(joints[:, 4 * k:4 * k + 4], "VEC4", 5123 if big else 5121, 34962)
             attributes[f"WEIGHTS_{k}"] = b.accessor(w32[:, 4 * k:4 * k + 4], "VEC4", 5126, 34962)
@@ -148,8 +164,7 @@ def build(model: AnimatedModel) -> tuple[dict, bytes]:
                                "indices": b.accessor(chosen.ravel(), "SCALAR", index_type, 34963),
                                "material": m})
         if not np.array_equal(from_triangles, g.material_indices):  # exact per-vertex materials back in the core
-            attributes[MATERIAL_ATTRIBUTE] = b.accessor(g.material_indices, "SCALAR", 5123 if material_count >
-                                                        255 else 5121)
+            attributes[MATERIAL_ATTRIBUTE] = b.accessor(g.material_indices, "SCALAR", 5126)
         if not primitives:
             primitives.append({"attributes": attributes, "mode": 0})
         b.json["meshes"] = [{"name": model.name, "primitives": primitives}]
@@ -179,6 +194,20 @@ def build(model: AnimatedModel) -> tuple[dict, bytes]:
     return b.json, bytes(b.blob)
 
 
+def _unique_influences(joints: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """glTF forbids a joint twice in one vertex: the weights of repeats are added to the first, the repeats get
+    weight 0 and joint 0 (the skinned result is the same)."""
+    joints, weights = joints.copy(), weights.copy()
+    k = joints.shape[1]
+    for i in range(1, k):  # over influence columns, not vertices
+        for j in range(i):
+            same = (joints[:, i] == joints[:, j]) & (weights[:, i] > 0) & (weights[:, j] > 0)
+            weights[same, j] += weights[same, i]
+            weights[same, i] = 0.0
+    joints[weights == 0] = 0
+    return joints, weights
+
+
 def _materials(b: _Builder, model: AnimatedModel) -> None:
     out, images, textures = [], [], []
     for material in model.materials or []:
@@ -188,14 +217,14 @@ def _materials(b: _Builder, model: AnimatedModel) -> None:
                                           "metallicFactor": 0.0},
                  "extras": {"dragonfly": {"ambient": list(material.ambient), "specular": list(material.specular),
                                           "specular_power": material.specular_power}}}
-        if material.image is not None or material.texture:
-            image = {"name": material.texture or material.name}
-            if material.image is not None:
-                mime = "image/jpeg" if material.image[:3] == b"\xff\xd8\xff" else "image/png"
-                image.update(bufferView=b.view(material.image), mimeType=mime)
-                image["name"] = os.path.splitext(image["name"])[0]
-            else:
-                image["uri"] = material.texture
+        if material.image is not None and not material.image:  # no image can be empty in glTF: say so in extras
+            entry["extras"]["dragonfly"]["empty_image"] = True
+        if material.texture:
+            entry["extras"]["dragonfly"]["texture"] = material.texture  # a name without bytes stays a name
+        if material.image:
+            image = {"name": os.path.splitext(material.texture or material.name)[0]}
+            mime = "image/jpeg" if material.image[:3] == b"\xff\xd8\xff" else "image/png"
+            image.update(bufferView=b.view(material.image), mimeType=mime)
             images.append(image)
             textures.append({"source": len(images) - 1})
             entry["pbrMetallicRoughness"]["baseColorTexture"] = {"index": len(textures) - 1}
@@ -221,6 +250,8 @@ def _animations(b: _Builder, model: AnimatedModel) -> None:
                     times = np.concatenate([times[:1], 0.5 * (times[:-1] + times[1:])])
                     mode = Interpolation.STEP
                 elif mode == Interpolation.NEAREST:
+                    mode = Interpolation.STEP
+                if mode == Interpolation.CUBICSPLINE and len(times) == 1:  # one cubic key is a constant
                     mode = Interpolation.STEP
                 if mode == Interpolation.CUBICSPLINE:
                     values = np.stack([channel.in_tangents, values, channel.out_tangents], axis=1).reshape(

@@ -507,7 +507,7 @@ def test_unknown_extension(capsys, tmp_path):
     path.write_bytes(b"")
     code, _, err = call(capsys, "info", path)
     assert code == 1
-    assert_one_error_line(err, "unknown model format '.fbx'; known: .bvh, .dfly, .x")
+    assert_one_error_line(err, "unknown model format '.fbx'; known: .bvh, .dfly, .glb, .gltf, .x")
 
 
 def private_registry(monkeypatch):
@@ -532,7 +532,7 @@ def test_registry_accepts_new_formats_and_refuses_write_only_ones(capsys, tmp_pa
     missing.write_bytes(b"")
     code, _, err = call(capsys, "info", missing)
     assert code == 1
-    assert_one_error_line(err, "unknown model format '.nope'; known: .bvh, .dfly, .dfx, .x")
+    assert_one_error_line(err, "unknown model format '.nope'; known: .bvh, .dfly, .dfx, .glb, .gltf, .x")
 
 
 def test_internal_errors_are_one_line_with_exit_3(capsys, tmp_path, monkeypatch):
@@ -557,3 +557,71 @@ def test_loader_returning_something_else(capsys, tmp_path, monkeypatch):
     code, _, err = call(capsys, "validate", path)
     assert code == 1
     assert_one_error_line(err, "returned dict, not an AnimatedModel")
+
+
+# ----------------------------------------------------------------------------------------------------- convert
+
+
+def _cesium():
+    path = ASSETS / "gltf" / "CesiumMan" / "CesiumMan.glb"
+    if not path.exists():
+        pytest.skip("CesiumMan absent")
+    return path
+
+
+def test_glb_goes_through_info_skin_validate(capsys, tmp_path):
+    path = _cesium()
+    code, out, _ = call(capsys, "info", path)
+    assert code == 0 and "bones: 19" in out and "vertices: 3273" in out
+    code, out, _ = call(capsys, "validate", path)
+    assert code == 0 and "valid (19 bones, 3273 vertices" in out
+    code, _, _ = call(capsys, "skin", path, "--time", "0.5", "--out", tmp_path / "p.npy")
+    assert code == 0 and np.load(tmp_path / "p.npy").shape == (3273, 3)
+
+
+def test_convert_glb_to_dfly_and_back_turns_the_axes(capsys, tmp_path):
+    path = _cesium()
+    code, out, _ = call(capsys, "convert", path, tmp_path / "c.dfly")
+    assert code == 0 and "turned Y-up to Z-up" in out and "19 bones, 3273 vertices" in out
+    original = core.read_model(path)
+    dfly_model = core.load(tmp_path / "c.dfly")
+    turn = np.array(core.formats.Y_UP_TO_Z_UP)
+    assert np.allclose(dfly_model.geometry.positions, original.geometry.positions @ turn.T, atol=1e-12)
+    code, out, _ = call(capsys, "convert", tmp_path / "c.dfly", tmp_path / "back.glb")
+    assert code == 0 and "turned Z-up to Y-up" in out
+    back = core.read_model(tmp_path / "back.glb")
+    assert np.allclose(back.geometry.positions, original.geometry.positions, atol=1e-6)
+
+
+@pytest.mark.parametrize("option", ["--reduce", "--compress"])
+def test_convert_with_reduce_or_compress(capsys, tmp_path, option):
+    path = _cesium()
+    out_path = tmp_path / "small.glb"
+    code, out, _ = call(capsys, "convert", path, out_path, option, "0.0003", "--relative", "--json")
+    report = json.loads(out)
+    assert code == 0 and report["job"] == ("reduced" if option == "--reduce" else "compressed")
+    assert report["reports"][0]["keys_after"] <= report["reports"][0]["keys_before"]
+    model = core.read_model(out_path)
+    assert model.takes[0].key_count == report["reports"][0]["keys_after"]
+
+
+def test_convert_bvh_to_gltf_and_x(capsys, tmp_path):
+    bvh = ASSETS / "bvh" / "131_01.bvh"
+    if not bvh.exists():
+        pytest.skip("BVH asset absent")
+    for target in ("clip.gltf", "clip.x"):
+        code, out, _ = call(capsys, "convert", bvh, tmp_path / target)
+        assert code == 0 and "bones" in out
+        assert core.read_model(tmp_path / target).takes[0].duration > 0
+
+
+def test_convert_refuses_bad_targets(capsys, tmp_path, model_path):
+    code, _, err = call(capsys, "convert", model_path, tmp_path / "out.bvh")
+    assert code == 1
+    assert_one_error_line(err, "cannot write '.bvh'")
+    code, _, err = call(capsys, "convert", model_path, tmp_path / "missing" / "out.glb")
+    assert code == 1
+    assert_one_error_line(err, "does not exist")
+    code, _, err = call(capsys, "convert", model_path, tmp_path / "o.glb", "--reduce", "0.1", "--compress", "0.1")
+    assert_one_error_line(err, "not both")
+    assert not (tmp_path / "o.glb").exists()

@@ -139,8 +139,8 @@ def test_the_route_is_bpy_free_exactly_when_the_core_reads_and_writes():
     route = convert.core_route
     assert route(Path("a.x"), Path("a.dfly")) and route(Path("a.BVH"), Path("a.x"))
     assert route(Path("a.dfly"), Path("b.x"))
-    assert not route(Path("a.glb"), Path("a.dfly"))  # Blender reads glTF
-    assert not route(Path("a.x"), Path("a.glb"))  # and writes it
+    assert route(Path("a.glb"), Path("a.dfly")) and route(Path("a.x"), Path("a.gltf"))  # the core reads and writes glTF
+    assert not route(Path("a.fbx"), Path("a.dfly"))  # only Blender reads FBX
     assert not route(Path("a.dfly"), Path("a.bvh"))  # the core reads .bvh but has no writer
 
 
@@ -256,9 +256,9 @@ def test_bpy_free_batch_to_x_round_trips_and_the_no_bpy_wrapper_bites(core_input
     np.testing.assert_allclose(_rotated(_joints(dfly_x)), _joints(dfly_model), atol=1e-5)
     # A file only Blender converts, under the same wrapper: its Blender worker cannot start, so the runs above did
     # not use Blender without failing.
-    glb = tmp_path / "model.glb"
-    glb.write_bytes(b"glTF")
-    blocked = _run_without_bpy(str(glb), "--to", "dfly", "--out", str(tmp_path / "glb"), "--quiet", cwd=tmp_path)
+    fbx = tmp_path / "model.fbx"
+    fbx.write_bytes(b"Kaydara FBX Binary  \0")
+    blocked = _run_without_bpy(str(fbx), "--to", "dfly", "--out", str(tmp_path / "fbx"), "--quiet", cwd=tmp_path)
     assert blocked.returncode != 0 and "a worker could not start" in blocked.stderr + blocked.stdout
 
 

@@ -303,7 +303,7 @@ def _parse_motion(lines: list[str], motion_line: int, channel_count: int, source
     if len(body) < frames:
         raise DragonflyFormatError(
             f"{source}: line {first + len(body) + 1}: 'Frames: {frames}' but the file has {len(body)} frame "
-            "lines (truncated?)")
+            "lines")
     if len(body) > frames:
         # as Blender's importer: every further line that parses as a frame is a frame
         extra = 0

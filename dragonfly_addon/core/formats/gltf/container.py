@@ -163,7 +163,7 @@ def _split_glb(data: bytes, source: str) -> tuple[bytes, bytes | None]:
         size, kind = struct.unpack_from("<II", data, offset)
         if offset + 8 + size > length:
             raise fail(source, f"byte {offset}", f"chunk of {size} bytes runs past the end of the GLB ({length})")
-        chunks.append((kind, offset, data[offset + 8:offset + 8 + size]))
+        chunks.append((kind, offset, memoryview(data)[offset + 8:offset + 8 + size]))
         offset += 8 + size
     if not chunks or chunks[0][0] != CHUNK_JSON:
         raise fail(source, "byte 12", "the first GLB chunk must be JSON")

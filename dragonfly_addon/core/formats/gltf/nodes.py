@@ -111,12 +111,18 @@ class NodeTree:
         return out
 
 
-def similarity(matrix: np.ndarray, tolerance: float = 1e-6) -> tuple[float, np.ndarray] | None:
-    """``(f, q)`` when ``matrix``'s 3x3 is f times the rotation q (f > 0), else None."""
+def is_similarity(matrix: np.ndarray, tolerance: float = 1e-6) -> bool:
+    """Whether ``matrix``'s 3x3 is a positive multiple of a rotation (no reflection, shear or uneven scale)."""
     basis = matrix[:3, :3]
     gram = basis.T @ basis
-    f2 = float(np.trace(gram)) / 3.0
-    if f2 <= 0 or np.abs(gram - f2 * np.eye(3)).max() > tolerance * f2 or np.linalg.det(basis) <= 0:
+    f2 = float(gram[0, 0] + gram[1, 1] + gram[2, 2]) / 3.0
+    return f2 > 0 and float(np.abs(gram - f2 * np.eye(3)).max()) <= tolerance * f2 and np.linalg.det(basis) > 0
+
+
+def similarity(matrix: np.ndarray, tolerance: float = 1e-6) -> tuple[float, np.ndarray] | None:
+    """``(f, q)`` when ``matrix``'s 3x3 is f times the rotation q (f > 0), else None."""
+    if not is_similarity(matrix, tolerance):
         return None
-    f = float(np.sqrt(f2))
+    basis = matrix[:3, :3]
+    f = float(np.sqrt(np.trace(basis.T @ basis) / 3.0))
     return f, decompose(matrix)[1]

@@ -29,7 +29,7 @@ from ...skeleton import Skeleton
 from ...transforms import quat_multiply
 from .accessors import read_accessor
 from .container import Document, integer
-from .nodes import NodeTree, similarity
+from .nodes import NodeTree, is_similarity, similarity
 
 INTERPOLATIONS = {"STEP": Interpolation.STEP, "LINEAR": Interpolation.LINEAR, "CUBICSPLINE": Interpolation.CUBICSPLINE}
 PATHS = ("translation", "rotation", "scale", "weights")
@@ -79,10 +79,8 @@ class _Bones:
                            and tree.entries[j]["extras"].get("dragonfly") == "rest" and not tree.children[j]}
         joint_set = {j for joints in joints_of for j in joints} - self.rest_nodes
         bones = set(joint_set)
-        for j in joint_set:
-            for a in tree.ancestors(j):
-                if a not in joint_set and (a in animated or similarity(tree.local[a]) is None):
-                    bones.add(a)
+        above = {a for j in joint_set for a in tree.ancestors(j)} - joint_set
+        bones |= {a for a in above if a in animated or not is_similarity(tree.local[a])}
         self.nodes = [i for i in tree.order if i in bones]  # parents first
         self.index = {node: b for b, node in enumerate(self.nodes)}
         count = len(self.nodes)
@@ -472,6 +470,16 @@ class _Reader:
 
     @staticmethod
     def _merge(blocks: list[_Block]) -> Geometry:
+        if len(blocks) == 1 and blocks[0].joints.shape[1] <= 4:  # the usual file: no copies beyond Geometry's own
+            b = blocks[0]
+            v = len(b.positions)
+            joints, weights = b.joints, b.weights
+            if joints.shape[1] < 4:
+                joints = np.concatenate([joints, np.zeros((v, 4 - joints.shape[1]), np.int64)], axis=1)
+                weights = np.concatenate([weights, np.zeros((v, 4 - weights.shape[1]))], axis=1)
+            normals = b.normals
+            return Geometry(positions=b.positions, indices=b.triangles, normals=normals, uv0=b.uvs[0], uv1=b.uvs[1],
+                            joints=joints, weights=weights, material_indices=b.materials)
         offsets = np.cumsum([0] + [len(b.positions) for b in blocks])
         width = max(max(b.joints.shape[1] for b in blocks), 4)
         width = (width + 3) // 4 * 4

@@ -50,7 +50,7 @@ class _Builder:
         dtype = {5121: np.uint8, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}[component]
         data = np.ascontiguousarray(array, dtype=dtype)
         entry = {"bufferView": self.view(data.tobytes(), target), "componentType": component,
-                 "count": int(len(data)), "type": kind}
+                 "count": len(data), "type": kind}
         if bounds:
             flat = data.reshape(len(data), -1)
             cast = float if component == 5126 else int

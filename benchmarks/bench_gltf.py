@@ -1,0 +1,104 @@
+"""glTF load speed: the core's reader against Blender's glTF importer, in the same run, and file sizes against
+Blender's exporter.
+
+For each shared glTF/GLB and for a generated 1M-vertex skinned .glb (4 influences, 64 bones, a 2 s take of
+mocap shape: rotations on every bone, translation on the root), reads are timed round-robin (core, Blender, core,
+...) and the medians printed with their ratio. Blender's time is its importer alone (bpy.ops.import_scene.gltf
+after an empty factory scene). Sizes: the core writer's .glb of the core's model against Blender's .glb export of
+its own import of the same file. Run with /work/main/.venv/bin/python (needs bpy for the Blender columns).
+"""
+
+from __future__ import annotations
+
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from dragonfly_addon.core import AnimatedModel, Channel, Geometry, Skeleton, Take, Track  # noqa: E402
+from dragonfly_addon.core.formats.gltf import read_gltf, write_gltf  # noqa: E402
+from dragonfly_addon.core.transforms import quat_normalize  # noqa: E402
+
+ASSETS = ROOT / ".." / "shared" / "assets" / "gltf"
+try:
+    import bpy
+except ImportError:
+    bpy = None
+
+
+def generated(vertices: int = 1_000_000, bones: int = 64, seed: int = 0) -> AnimatedModel:
+    rng = np.random.default_rng(seed)
+    parents = np.arange(-1, bones - 1)
+    skeleton = Skeleton([f"bone_{i}" for i in range(bones)], parents,
+                        rest_translations=np.tile([0.0, 0.05, 0.0], (bones, 1)))
+    positions = rng.normal(size=(vertices, 3))
+    normals = positions / np.linalg.norm(positions, axis=1, keepdims=True)
+    grid = int(np.sqrt(vertices))
+    quads = np.arange(grid * (grid - 1)).reshape(grid - 1, grid)[:, :-1].ravel()
+    indices = np.concatenate([np.stack([quads, quads + 1, quads + grid], 1),
+                              np.stack([quads + 1, quads + grid + 1, quads + grid], 1)])
+    joints = rng.integers(0, bones, size=(vertices, 4))
+    weights = rng.random((vertices, 4))
+    geometry = Geometry(positions, indices, normals, rng.random((vertices, 2)), None, joints, weights)
+    times = np.arange(61) / 30.0
+    tracks = [Track(f"bone_{i}", rotation=Channel(times, quat_normalize(rng.normal(size=(61, 4)) * [0.1, 0.1, 0.1, 0]
+                                                                        + [0, 0, 0, 1])))
+              for i in range(bones)]
+    tracks[0].translation = Channel(times, rng.normal(size=(61, 3)))
+    tracks[0] = Track("bone_0", translation=tracks[0].translation, rotation=tracks[0].rotation)
+    return AnimatedModel(skeleton, geometry, takes=[Take("walk", tracks)], name="million")
+
+
+def blender_import(path: Path) -> None:
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.import_scene.gltf(filepath=str(path))
+
+
+def blender_export_size(path: Path, folder: Path) -> int:
+    blender_import(path)
+    out = folder / f"blender_{path.stem}.glb"
+    bpy.ops.export_scene.gltf(filepath=str(out), export_format="GLB")
+    return out.stat().st_size
+
+
+def round_robin(path: Path, rounds: int) -> tuple[float, float | None]:
+    core, blender = [], []
+    for _ in range(rounds):
+        started = time.perf_counter()
+        read_gltf(path)
+        core.append(time.perf_counter() - started)
+        if bpy is not None:
+            started = time.perf_counter()
+            blender_import(path)
+            blender.append(time.perf_counter() - started)
+    return statistics.median(core), (statistics.median(blender) if blender else None)
+
+
+def main() -> None:
+    with tempfile.TemporaryDirectory() as folder:
+        folder = Path(folder)
+        million = folder / "million.glb"
+        write_gltf(generated(), million)
+        files = sorted(ASSETS.rglob("*.gl*")) if ASSETS.is_dir() else []
+        print(f"{'file':48s} {'core ms':>9s} {'Blender ms':>11s} {'ratio':>7s} {'core bytes':>11s} "
+              f"{'Blender bytes':>14s}")
+        for path in files + [million]:
+            rounds = 3 if path == million else 7
+            core, blender = round_robin(path, rounds)
+            ours = folder / f"core_{path.stem}.glb"
+            write_gltf(read_gltf(path), ours)
+            theirs = blender_export_size(path, folder) if bpy is not None else None
+            label = str(path.relative_to(ASSETS)) if path != million else "generated 1M vertices, 64 bones"
+            ratio = f"{blender / core:6.1f}x" if blender else "-"
+            print(f"{label:48s} {core * 1e3:9.1f} {'-' if blender is None else f'{blender * 1e3:11.1f}':>11s} "
+                  f"{ratio:>7s} {ours.stat().st_size:11d} {'-' if theirs is None else theirs:>14}")
+
+
+if __name__ == "__main__":
+    main()

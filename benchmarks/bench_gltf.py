@@ -21,9 +21,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from dragonfly_addon.core import AnimatedModel, Channel, Geometry, Skeleton, Take, Track  # noqa: E402
-from dragonfly_addon.core.formats.gltf import read_gltf, write_gltf  # noqa: E402
-from dragonfly_addon.core.transforms import quat_normalize  # noqa: E402
+from dragonfly_addon.core import AnimatedModel, Channel, Geometry, Skeleton, Take, Track
+from dragonfly_addon.core.formats.gltf import read_gltf, write_gltf
+from dragonfly_addon.core.transforms import quat_normalize
 
 ASSETS = ROOT / ".." / "shared" / "assets" / "gltf"
 try:

@@ -128,9 +128,10 @@ def test_a_hung_file_times_out_and_the_batch_goes_on(batch_inputs, tmp_path):
     # 131_01.bvh (994 frames) takes seconds to import and bake; a 0.5 s budget makes its worker be killed and
     # replaced, while the small glTF files still convert.
     (batch_inputs / "gltf" / "broken.glb").unlink()
+    # (--via-blender: the core now converts .bvh and glTF to .glb without Blender, far inside the budget)
     result = _run(str(batch_inputs / "gltf"), str(batch_inputs / "131_01.bvh"), "--to", "glb", "--out",
                   str(tmp_path / "out"), "--jobs", "1", "--timeout", "0.5", "--report", str(tmp_path / "r.json"),
-                  "--quiet", cwd=tmp_path)
+                  "--quiet", "--via-blender", cwd=tmp_path)
     report = json.loads((tmp_path / "r.json").read_text())
     statuses = {Path(f["source"]).name: (f["status"], f["reason"]) for f in report["files"]}
     assert result.returncode == 1
@@ -203,9 +204,9 @@ def test_a_mixed_batch_starts_blender_only_for_the_files_that_need_it(tmp_path):
     spec.loader.exec_module(convert)
     assets = _assets()
     planned = [(assets / "x" / "anim_test.x", tmp_path / "a.dfly"), (assets / "gltf" / "RiggedSimple" /
-               "RiggedSimple.glb", tmp_path / "b.dfly"), (assets / "bvh" / "131_01.bvh", tmp_path / "c.glb")]
+               "RiggedSimple.glb", tmp_path / "b.dfly"), (assets / "fbx" / "huesitos.fbx", tmp_path / "c.glb")]
     args = convert.parse_args(["x", "--to", "dfly", "--out", str(tmp_path)])
     jobs, skipped = convert.make_jobs(args, planned)
-    assert not skipped and [job.route for job in jobs] == ["core", "blender", "blender"]
+    assert not skipped and [job.route for job in jobs] == ["core", "core", "blender"]  # only FBX needs Blender
     args.via_blender = True
     assert {job.route for job in convert.make_jobs(args, planned)[0]} == {"blender"}

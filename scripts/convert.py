@@ -175,16 +175,72 @@ def transform_model(model, job: Job):
 
 
 def staging_dir(target: Path) -> Path:
-    """Where a job writes before renaming into place: beside the target (same file system), hidden, per target."""
+    """Where jobs write before renaming into place: beside the target (same file system), hidden, per target. Each
+    attempt writes in its own subfolder (:func:`attempt_dir`), so two attempts at one file (a cluster re-running a
+    file whose worker was lost, while the lost worker's converter still runs) never write into each other's."""
     return target.parent / f".{target.name}.converting"
 
 
+def attempt_dir(target: Path, pid: int | None = None) -> Path:
+    """The staging subfolder of the converting process ``pid`` (default: this one) for ``target``."""
+    return staging_dir(target) / str(os.getpid() if pid is None else pid)
+
+
+def remove_attempt(target: Path, pid: int | None = None) -> None:
+    """Remove one attempt's staging subfolder, and the per-target folder once no other attempt uses it."""
+    shutil.rmtree(attempt_dir(target, pid), ignore_errors=True)
+    try:
+        staging_dir(target).rmdir()
+    except OSError:  # another attempt is writing there (or it is gone already)
+        pass
+
+
+#: the staging folder this process is writing into (the parent watchdog removes it when the parent dies)
+_current_attempt: list[Path] = []
+
+
 def one_line_reason(error: BaseException) -> str:
-    """The exception as one line; for Blender's multi-line operator errors, the line that names the cause."""
+    """The exception as one line. Blender's operator errors are multi-line: ``Error: <report>`` lines, or a Python
+    traceback from the add-on, then ``Location: .../bpy/ops.py:NNN`` (where the operator was called, not the
+    cause); the reason is the importer's own message (the traceback's last line and the add-on frame that raised
+    it, or the report lines), never the ``Location`` line."""
+    if isinstance(error, ImportFailed):
+        return str(error)[:400]
     lines = [line.strip() for line in str(error).strip().splitlines() if line.strip()]
-    if len(lines) > 1 and any("Traceback" in line for line in lines):
-        return f"{type(error).__name__}: {lines[-1]}"[:300]
-    return f"{type(error).__name__}: {' '.join(lines)}"[:300]
+    lines = [line for line in lines if not line.startswith("Location: ")]
+    name = type(error).__name__
+    if any("Traceback (most recent call last)" in line for line in lines):
+        frames = [line for line in lines if line.startswith('File "')]
+        message = lines[-1]
+        if frames:  # File "/.../io_anim_bvh/import_bvh.py", line 288, in read_bvh
+            where = frames[-1][len('File "'):].split('", line ')
+            place = "/".join(Path(where[0]).parts[-2:])
+            line_and_function = where[1].replace(", in ", " in ") if len(where) > 1 else ""
+            message += f" (at {place}:{line_and_function})"
+        return f"{name}: {message}"[:400]
+    reports = [line.removeprefix("Error: ") for line in lines]
+    return f"{name}: {' '.join(reports)}"[:400]
+
+
+class ImportFailed(Exception):
+    """Blender's importer failed on a file the core also reads: the message is Blender's one-line reason and the
+    core reader's diagnosis of the same file (which names the line or offset; Blender's add-ons often do not)."""
+
+
+def _import_explained(context, source: Path):
+    try:
+        return import_model_file(context, source)
+    except Exception as error:
+        if source.suffix.lower() not in _core_formats("read"):
+            raise
+        from dragonfly_addon.core.formats import read_model
+
+        try:
+            read_model(source)
+        except Exception as diagnosis:  # noqa: BLE001 (any reader error is the diagnosis)
+            raise ImportFailed(f"{one_line_reason(error)}; Dragonfly's reader: {one_line_reason(diagnosis)}") \
+                from error
+        raise
 
 
 def _staged(job: Job, write, log: bool = True) -> Result:
@@ -194,9 +250,10 @@ def _staged(job: Job, write, log: bool = True) -> Result:
     started = time.perf_counter()
     target = Path(job.output)
     target.parent.mkdir(parents=True, exist_ok=True)
-    staging = staging_dir(target)
-    shutil.rmtree(staging, ignore_errors=True)  # left by a worker that was killed mid-file
-    staging.mkdir()
+    staging = attempt_dir(target)
+    shutil.rmtree(staging, ignore_errors=True)  # left by a killed worker that had this process id
+    staging.mkdir(parents=True)
+    _current_attempt[:] = [staging]
     try:
         staged = staging / target.name
         notes = write(staged)
@@ -214,12 +271,13 @@ def _staged(job: Job, write, log: bool = True) -> Result:
             traceback.print_exc()  # into the worker log
         return Result(job.source, job.output, "failed", time.perf_counter() - started, reason=reason)
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        _current_attempt.clear()
+        remove_attempt(target)
 
 
 def _write_through_blender(job: Job, staged: Path) -> list[str]:
     context = _factory_reset()
-    armature = import_model_file(context, Path(job.source))
+    armature = _import_explained(context, Path(job.source))
     if job.reduce is None and job.compress is None:
         export_model_file(context, armature, staged)
         return []
@@ -266,9 +324,26 @@ def convert_core(job: Job, log: bool = True) -> Result:
     return _staged(job, lambda staged: _write_with_core(job, staged), log)
 
 
+#: test hook: a worker given a file of this name exits at once (exit code 70), like a converter that segfaults
+CRASH_HOOK = "DRAGONFLY_CONVERT_TEST_CRASH_ON"
+
+
+def _watch_parent(parent: int) -> None:
+    """End this worker (and its staging folder) when the process that started it is gone: a Dask worker killed
+    mid-file must not leave its converter writing while the cluster converts the file again elsewhere."""
+    while os.getppid() == parent:
+        time.sleep(0.25)
+    for staging in _current_attempt:
+        shutil.rmtree(staging, ignore_errors=True)
+    os._exit(75)
+
+
 def worker_main(core: bool = False) -> int:
     """Serve jobs: one JSON job per stdin line, one JSON result per stdout line (tagged; Blender's prints go to
-    stderr, which the main process sends to a log). A ``core`` worker never imports bpy."""
+    stderr, which the main process sends to a log). A ``core`` worker never imports bpy; a worker whose parent
+    dies exits."""
+    threading.Thread(target=_watch_parent, args=(os.getppid(),), daemon=True).start()
+    crash_on = os.environ.get(CRASH_HOOK)
     protocol = os.fdopen(os.dup(1), "w", buffering=1)
     os.dup2(2, 1)  # everything else printed (Python or C) lands in the log
     sys.stdout = sys.stderr
@@ -282,6 +357,8 @@ def worker_main(core: bool = False) -> int:
         if not line.strip():
             continue
         job = Job(**json.loads(line))
+        if crash_on and Path(job.source).name == crash_on:
+            os._exit(70)
         result = convert_core(job) if core else convert(job)
         protocol.write(PROTOCOL_TAG + json.dumps(asdict(result)) + "\n")
     return 0

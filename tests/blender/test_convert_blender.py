@@ -209,3 +209,23 @@ def test_a_mixed_batch_starts_blender_only_for_the_files_that_need_it(tmp_path):
     assert not skipped and [job.route for job in jobs] == ["core", "blender", "blender"]
     args.via_blender = True
     assert {job.route for job in convert.make_jobs(args, planned)[0]} == {"blender"}
+
+
+def test_blenders_importer_errors_are_reported_by_their_message_and_the_readers_line(tmp_path):
+    """A truncated .bvh through Blender used to be reported as "RuntimeError: Location: .../bpy/ops.py:109"."""
+    pytest.importorskip("bpy")
+    clip = (_assets() / "bvh" / "131_01.bvh").read_bytes()
+    inputs = tmp_path / "in"
+    inputs.mkdir()
+    (inputs / "truncated.bvh").write_bytes(clip[:clip.index(b"MOTION") + 20000])  # 29 of 994 frames
+    (inputs / "broken.glb").write_bytes(b"glTF\x02\x00\x00\x00" + bytes(range(256)) * 4)
+    result = _run(str(inputs), "--to", "glb", "--out", str(tmp_path / "out"), "--jobs", "1", "--quiet", "--report",
+                  str(tmp_path / "r.json"), cwd=tmp_path)
+    assert result.returncode == 1, result.stdout + result.stderr
+    reasons = {Path(f["source"]).name: f["reason"] for f in json.loads((tmp_path / "r.json").read_text())["files"]}
+    truncated = reasons["truncated.bvh"]
+    assert "Location" not in truncated and "\n" not in truncated
+    assert truncated.startswith("RuntimeError: IndexError: list index out of range (at io_anim_bvh/import_bvh.py:")
+    assert truncated.endswith(f"Dragonfly's reader: DragonflyFormatError: {inputs / 'truncated.bvh'}: line 217: "
+                              "'Frames: 994' but the file has 29 frame lines")
+    assert reasons["broken.glb"] == "RuntimeError: Bad GLB: file size doesn't match"

@@ -83,8 +83,32 @@ def test_up_to_date_compares_modification_times(tmp_path):
 def test_one_line_reason_picks_the_cause_of_a_blender_traceback():
     error = RuntimeError("Error: Python: Traceback (most recent call last):\n  File \"x.py\", line 3\n"
                          "AttributeError: 'Light' object has no attribute 'cycles'\n")
-    assert convert.one_line_reason(error) == "RuntimeError: AttributeError: 'Light' object has no attribute 'cycles'"
+    assert convert.one_line_reason(error) == ("RuntimeError: AttributeError: 'Light' object has no attribute 'cycles' "
+                                              "(at x.py:3)")
     assert convert.one_line_reason(ValueError("bad\nthing")) == "ValueError: bad thing"
+
+
+#: what bpy 5.0's BVH importer raises on a truncated clip (copied from a real run): the traceback, then the line
+#: where the operator was called, which the report used to show as the reason
+BLENDER_BVH_ERROR = """Error: Python: Traceback (most recent call last):
+  File "/venv/bpy/5.0/scripts/addons_core/io_anim_bvh/__init__.py", line 134, in execute
+    return import_bvh.load(context, report=self.report, **keywords)
+           ^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^^
+  File "/venv/bpy/5.0/scripts/addons_core/io_anim_bvh/import_bvh.py", line 288, in read_bvh
+    rx = radians(float(line[channels[3]]))
+                       ~~~~^^^^^^^^^^^^^
+IndexError: list index out of range
+Location: /venv/bpy/5.0/scripts/modules/bpy/ops.py:109
+"""
+
+
+def test_one_line_reason_of_blender_operator_errors_is_the_importers_message_not_the_location():
+    assert convert.one_line_reason(RuntimeError(BLENDER_BVH_ERROR)) == \
+        "RuntimeError: IndexError: list index out of range (at io_anim_bvh/import_bvh.py:288 in read_bvh)"
+    report = RuntimeError("Error: Bad GLB: file size doesn't match\n")  # an operator's report, no traceback
+    assert convert.one_line_reason(report) == "RuntimeError: Bad GLB: file size doesn't match"
+    located = RuntimeError("Error: Cannot open file\nLocation: /venv/bpy/ops.py:109\n")
+    assert convert.one_line_reason(located) == "RuntimeError: Cannot open file"
 
 
 def test_arguments_are_checked():

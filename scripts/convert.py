@@ -569,6 +569,26 @@ def run_pool(jobs: list[Job], workers: int, timeout: float, log_dir: Path, progr
     return results
 
 
+def run_on_cluster(jobs: list[Job], scheduler: str, timeout: float, progress: Progress) -> list[Result]:
+    """Every job on a Dask cluster (``scripts/convert_dask.py``): each Dask worker keeps its own conversion
+    processes, Blender-backed or bpy-free by the job's route."""
+    here = str(Path(__file__).resolve().parent)
+    if here not in sys.path:  # convert.py loaded by path (tests, benchmarks): its sibling module by its own name
+        sys.path.insert(0, here)
+    import convert_dask as cluster
+
+    results: list[Result] = []
+    try:
+        cluster.run([asdict(job) for job in jobs], scheduler, timeout, str(Path(__file__).resolve()),
+                    lambda answer: progress.finish(results, Result(**answer)), progress.update)
+    finally:
+        for job in jobs:  # an attempt whose Dask worker was lost may have left its subfolder (see _watch_parent)
+            staging = staging_dir(Path(job.output))
+            if staging.is_dir():
+                shutil.rmtree(staging, ignore_errors=True)
+    return results
+
+
 def run_jobs(jobs: list[Job], workers: int, timeout: float, log_dir: Path, progress: Progress) -> list[Result]:
     """The bpy-free jobs first (in this process with one job, else on plain-Python workers), then the Blender
     ones on Blender workers; no Blender starts when every file converts without it."""
@@ -595,6 +615,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--out", required=True, type=Path, help="output folder")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
                         help="worker processes (default: number of cores)")
+    parser.add_argument("--scheduler", metavar="ADDRESS",
+                        help="run on a Dask cluster: tcp://HOST:PORT of its scheduler, or local:N for a LocalCluster "
+                             "of N worker processes (needs dask[distributed]; paths must be the same on every worker)")
     parser.add_argument("--reduce", type=float, default=None, metavar="TOL",
                         help="key-frame reduction tolerance (model units) applied to every take")
     parser.add_argument("--compress", type=float, default=None, metavar="TOL",
@@ -610,6 +633,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.jobs < 1:
         parser.error("--jobs must be at least 1")
+    if args.scheduler is not None and not args.scheduler.startswith(("tcp://", "tls://", "inproc://", "local:")):
+        parser.error(f"--scheduler takes tcp://HOST:PORT or local:N, not {args.scheduler!r}")
+    if args.scheduler is not None and args.scheduler.startswith("local:") \
+            and not (args.scheduler[6:].isdigit() and int(args.scheduler[6:]) >= 1):
+        parser.error(f"--scheduler local:N needs a number of workers N >= 1, not {args.scheduler!r}")
     if args.reduce is not None and not args.reduce >= 0:
         parser.error("--reduce must be >= 0")
     if args.compress is not None and not args.compress >= 0:
@@ -640,10 +668,12 @@ def report(args, out: Path, results: list[Result], elapsed: float) -> dict:
     for r in results:
         tail = f"  ({r.reason})" if r.status == "failed" else ""
         print(f"{r.status:9} {r.seconds:8.2f} {r.output_bytes:11,}  {r.source} -> {r.output}{tail}")
+    where = f"on {args.scheduler}" if args.scheduler else f"with {args.jobs} job(s)"
     print(f"{counts['converted']} converted, {counts['skipped']} skipped, {counts['failed']} failed "
-          f"in {elapsed:.1f} s with {args.jobs} job(s)")
+          f"in {elapsed:.1f} s {where}")
     if args.report:
-        summary = {"to": args.to, "out": str(out), "jobs": args.jobs, "reduce": args.reduce,
+        summary = {"to": args.to, "out": str(out), "jobs": args.jobs, "scheduler": args.scheduler,
+                   "reduce": args.reduce,
                    "compress": args.compress,
                    "seconds": elapsed, **counts, "files": [asdict(r) for r in results]}
         args.report.parent.mkdir(parents=True, exist_ok=True)
@@ -667,7 +697,10 @@ def main(argv: list[str] | None = None) -> int:
     progress = Progress(len(jobs), enabled=not args.quiet)
     if jobs:
         with tempfile.TemporaryDirectory(prefix="dragonfly-convert-logs-") as log_dir:
-            results += run_jobs(jobs, args.jobs, args.timeout, Path(log_dir), progress)
+            if args.scheduler:
+                results += run_on_cluster(jobs, args.scheduler, args.timeout, progress)
+            else:
+                results += run_jobs(jobs, args.jobs, args.timeout, Path(log_dir), progress)
             progress.update(final=True)
     order = {str(source): i for i, (source, _) in enumerate(planned)}
     results.sort(key=lambda r: order[r.source])

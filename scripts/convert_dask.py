@@ -1,0 +1,236 @@
+"""scripts/convert.py's conversions on a Dask cluster (``--scheduler tcp://HOST:PORT`` or ``--scheduler local:N``).
+
+Each Dask worker owns, through the :class:`ConversionWorkers` worker plugin, long-lived conversion processes (the
+same ``convert.py --worker`` JSON-line processes as the local pool: Blender-backed, or ``--worker --core`` for the
+bpy-free route) and feeds them one file at a time, so Blender starts once per Dask worker thread, not per file. The
+plugin restarts a process that died. A file whose conversion crashes or hangs its process (past ``--timeout``) is
+submitted once more, preferring another worker, then reported failed; a Dask worker lost mid-file is Dask's to
+recover (the scheduler runs its tasks again elsewhere; ``KilledWorker`` after its ``allowed-failures``), and its
+converters exit with it (convert.py's parent watchdog), so each file ends converted once or failed. Inputs and
+outputs are paths: every worker must see the same file system at the same paths, and run an environment with
+Dragonfly's dependencies (bpy for the Blender route) and Dask. Nothing here imports Dragonfly: the client sends this
+module to the workers (``Client.upload_file``); they need ``dask[distributed]`` and the shared ``convert.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import selectors
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from distributed import WorkerPlugin
+
+PLUGIN_NAME = "dragonfly-convert"
+PROTOCOL_TAG = "@dragonfly-convert@ "  # convert.PROTOCOL_TAG
+
+
+class ConverterLost(Exception):
+    """The conversion process died or hung on a file (the file may be retried on another worker)."""
+
+
+class Converter:
+    """One long-lived ``convert.py --worker`` process: one JSON job line in, one tagged JSON result line out."""
+
+    def __init__(self, command: list[str], log_path: Path, startup_timeout: float = 300.0) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "DRAGONFLY_THREADS"):
+            env.setdefault(name, "1")  # one file per Dask worker thread: one compute thread each
+        self.log_path = log_path
+        with open(log_path, "ab") as log:
+            self.process = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log,
+                                            env=env)
+        os.set_blocking(self.process.stdout.fileno(), False)
+        self.buffer = b""
+        if not self._receive(time.monotonic() + startup_timeout).get("ready"):
+            raise RuntimeError("conversion worker did not say it was ready")
+
+    def _receive(self, deadline: float) -> dict:
+        tag = PROTOCOL_TAG.encode()
+        with selectors.DefaultSelector() as selector:
+            selector.register(self.process.stdout, selectors.EVENT_READ)
+            while True:
+                while b"\n" in self.buffer:
+                    line, self.buffer = self.buffer.split(b"\n", 1)
+                    if line.startswith(tag):
+                        return json.loads(line[len(tag):])
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError
+                if selector.select(timeout=min(left, 1.0)):
+                    chunk = os.read(self.process.stdout.fileno(), 1 << 16)
+                    if not chunk:
+                        code = self.process.wait()
+                        raise ConverterLost(f"worker crashed (exit code {code})")
+                    self.buffer += chunk
+
+    def convert(self, job: dict, timeout: float) -> dict:
+        """The job's result message; :class:`ConverterLost` when the process dies or exceeds ``timeout``."""
+        try:
+            self.process.stdin.write((json.dumps(job) + "\n").encode())
+            self.process.stdin.flush()
+        except OSError:
+            raise ConverterLost(f"worker crashed (exit code {self.process.wait()})") from None
+        try:
+            return self._receive(time.monotonic() + timeout)
+        except TimeoutError:
+            raise ConverterLost(f"timed out after {timeout:g} s") from None  # convert._timed_out
+
+    def kill(self) -> None:
+        if self.process.poll() is None:
+            self.process.kill()
+        self.process.wait()
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            try:
+                self.process.stdin.close()
+                self.process.wait(timeout=10)
+            except (OSError, subprocess.TimeoutExpired):
+                self.kill()
+
+
+class ConversionWorkers(WorkerPlugin):
+    """A Dask worker plugin that owns the worker's conversion processes: one per route and busy thread, started on
+    first use, kept between files, replaced when one dies or hangs, stopped when the plugin is removed."""
+
+    name = PLUGIN_NAME
+
+    def __init__(self, script: str) -> None:
+        self.script = script
+
+    def setup(self, worker) -> None:
+        self.address = worker.address
+        self.idle: dict[str, list[Converter]] = {"blender": [], "core": []}
+        self.lock = threading.Lock()
+        self.starts = 0
+        self.log_dir = Path(tempfile.mkdtemp(prefix="dragonfly-convert-dask-"))
+
+    def teardown(self, worker) -> None:
+        with self.lock:
+            converters = [c for idle in self.idle.values() for c in idle]
+            for idle in self.idle.values():
+                idle.clear()
+        for converter in converters:
+            converter.stop()
+        shutil.rmtree(self.log_dir, ignore_errors=True)
+
+    def command(self, route: str) -> list[str]:
+        """This worker's Python (the cluster's environment) running the shared convert.py."""
+        return [sys.executable, self.script, "--worker", *(["--core"] if route == "core" else [])]
+
+    def _take(self, route: str) -> Converter:
+        with self.lock:
+            if self.idle[route]:
+                return self.idle[route].pop()
+            self.starts += 1
+            index = self.starts
+        return Converter(self.command(route), self.log_dir / f"{route}-{index}.log")
+
+    def convert(self, job: dict, timeout: float) -> dict:
+        """``{"result": Result dict}``, or ``{"lost": reason, "seconds": s}`` when the converter died or hung on
+        the file (it is killed, its staging subfolder removed; the next file gets a new one)."""
+        converter = self._take(job["route"])
+        started = time.monotonic()
+        try:
+            result = converter.convert(job, timeout)
+        except ConverterLost as lost:
+            converter.kill()
+            target = Path(job["output"])
+            staging = target.parent / f".{target.name}.converting"  # convert.staging_dir / attempt_dir
+            shutil.rmtree(staging / str(converter.process.pid), ignore_errors=True)
+            try:
+                staging.rmdir()
+            except OSError:
+                pass
+            return {"lost": str(lost), "seconds": time.monotonic() - started}
+        with self.lock:
+            self.idle[job["route"]].append(converter)
+        return {"result": result}
+
+
+def convert_on_worker(job: dict, timeout: float) -> dict:
+    """The Dask task: one file on this worker's plugin; says which worker ran it (for the retry elsewhere)."""
+    from distributed import get_worker
+
+    worker = get_worker()
+    answer = worker.plugins[PLUGIN_NAME].convert(job, timeout)
+    answer["worker"] = worker.address
+    return answer
+
+
+def plugin_starts() -> int:
+    """How many conversion processes this worker's plugin has started (benchmarks and tests read it)."""
+    from distributed import get_worker
+
+    return get_worker().plugins[PLUGIN_NAME].starts
+
+
+def connect(scheduler: str):
+    """A ``Client`` for ``tcp://HOST:PORT`` (a running cluster), or for a new ``LocalCluster`` of N single-threaded
+    worker processes with ``local:N``; returns ``(client, cluster or None)``."""
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    if scheduler.startswith("local:"):
+        workers = int(scheduler.split(":", 1)[1])
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=logging.ERROR)
+        return Client(cluster), cluster
+    return Client(scheduler), None
+
+
+def run(jobs: list[dict], scheduler: str, timeout: float, script: str,
+        finish: Callable[[dict], None], tick: Callable[[], None] = lambda: None) -> None:
+    """Convert ``jobs`` (``convert.Job`` as dicts) on the cluster; call ``finish`` with each file's result dict
+    (``convert.Result`` fields) once, as files finish."""
+    from distributed import as_completed
+
+    client, cluster = connect(scheduler)
+    try:
+        client.upload_file(__file__)  # the workers import this module (also workers that join later)
+        client.register_plugin(ConversionWorkers(script), name=PLUGIN_NAME)
+        pending = {}
+        for job in jobs:
+            future = client.submit(convert_on_worker, job, timeout, pure=False)
+            pending[future] = (job, None, time.monotonic())
+        finished = as_completed(pending)
+        for future in finished:
+            job, first, started = pending.pop(future)
+            try:
+                answer = future.result()
+            except Exception as error:  # noqa: BLE001 (KilledWorker, a worker that could not start a converter)
+                answer = {"lost": f"{type(error).__name__}: {error}".splitlines()[0][:300], "worker": None,
+                          "final": True}
+            if "result" in answer:
+                finish(answer["result"])
+            elif first is None and not answer.get("final"):
+                # once more, on another worker if there is one (a crash may be that machine's, not the file's)
+                others = [w for w in client.scheduler_info()["workers"] if w != answer["worker"]]
+                retry = client.submit(convert_on_worker, job, timeout, pure=False, workers=others or None,
+                                      allow_other_workers=True)
+                pending[retry] = (job, answer["lost"], started)
+                finished.add(retry)
+            else:
+                reason = answer["lost"] if first in (None, answer["lost"]) else f"{first}, then {answer['lost']}"
+                if first is not None:
+                    reason += " (tried twice)"
+                finish({"source": job["source"], "output": job["output"], "status": "failed",
+                        "seconds": time.monotonic() - started, "reason": reason})
+            tick()
+    finally:
+        try:
+            client.unregister_worker_plugin(PLUGIN_NAME)  # stops the converters (a shared cluster keeps running)
+        except Exception:  # noqa: BLE001,S110 (the cluster may be gone; its workers' converters exit with them)
+            pass
+        client.close()
+        if cluster is not None:
+            cluster.close()

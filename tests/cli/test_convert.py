@@ -321,3 +321,80 @@ def test_bpy_free_timeout_fails_the_file_and_leaves_nothing(core_inputs, tmp_pat
     files = json.loads(report_path.read_text())["files"]
     assert [(f["status"], f["reason"]) for f in files] == [("failed", "timed out after 0.3 s")] * 2
     assert not list((tmp_path / "out").iterdir())
+
+
+# --- the same batches on a Dask cluster (--scheduler local:N), bpy-free route ------------------------------------
+
+def _comparable(report: dict, out: Path) -> list[tuple]:
+    """What must not depend on where a batch ran: each file's name, status, reason, output size and bytes."""
+    rows = []
+    for f in report["files"]:
+        output = Path(f["output"])
+        content = output.read_bytes() if f["status"] == "converted" else None
+        rows.append((Path(f["source"]).name, output.relative_to(out).as_posix(), f["status"], f["reason"],
+                     f["output_bytes"], f["notes"], content))
+    return rows
+
+
+def test_bpy_free_batch_on_a_local_dask_cluster_matches_the_local_pool(core_inputs, tmp_path):
+    pytest.importorskip("distributed")
+    runs = {}
+    for name, where in (("pool", ("--jobs", "2")), ("dask", ("--scheduler", "local:2"))):
+        out, report_path = tmp_path / name, tmp_path / f"{name}.json"
+        result = _run_without_bpy(str(core_inputs), "--to", "dfly", "--out", str(out), *where, "--report",
+                                  str(report_path), cwd=tmp_path)
+        assert result.returncode == 1, result.stdout + result.stderr
+        assert "4 converted, 0 skipped, 2 failed" in result.stdout and "done, 2 failed" in result.stderr
+        assert not [p for p in out.rglob(".*")], "a staging folder was left behind"
+        runs[name] = _comparable(json.loads(report_path.read_text()), out)
+    assert runs["dask"] == runs["pool"]
+    again = _run_without_bpy(str(core_inputs), "--to", "dfly", "--out", str(tmp_path / "dask"), "--scheduler",
+                             "local:2", "--quiet", cwd=tmp_path)
+    assert again.returncode == 1 and "0 converted, 4 skipped, 2 failed" in again.stdout
+
+
+def test_a_file_that_crashes_its_worker_every_time_fails_after_one_retry_and_the_batch_goes_on(core_inputs,
+                                                                                                 tmp_path,
+                                                                                                 monkeypatch):
+    pytest.importorskip("distributed")
+    shutil.copy(core_inputs / "anim_test.x", core_inputs / "crash.x")
+    # the conversion worker given crash.x exits at once (convert.CRASH_HOOK), on every Dask worker, every time
+    monkeypatch.setenv(convert.CRASH_HOOK, "crash.x")
+    report_path = tmp_path / "r.json"
+    result = _run_without_bpy(str(core_inputs), "--to", "dfly", "--out", str(tmp_path / "out"), "--scheduler",
+                              "local:2", "--quiet", "--report", str(report_path), cwd=tmp_path)
+    assert result.returncode == 1, result.stdout + result.stderr
+    files = {Path(f["source"]).name: f for f in json.loads(report_path.read_text())["files"]}
+    assert files["crash.x"]["status"] == "failed"
+    assert files["crash.x"]["reason"] == "worker crashed (exit code 70) (tried twice)"
+    assert sorted(n for n, f in files.items() if f["status"] == "converted") == ["01_01.bvh", "131_01.bvh",
+                                                                               "anim_test.x", "built.dfly"]
+    assert "4 converted, 0 skipped, 3 failed" in result.stdout
+    assert not (tmp_path / "out" / "crash.dfly").exists()
+    assert not [p for p in (tmp_path / "out").rglob(".*")]
+
+
+def test_a_file_that_hangs_past_the_timeout_is_retried_once_then_failed(core_inputs, tmp_path):
+    pytest.importorskip("distributed")
+    clips = tmp_path / "clips"
+    clips.mkdir()
+    shutil.copy(core_inputs / "bvh" / "131_01.bvh", clips / "slow.bvh")  # compressing it tightly takes seconds
+    shutil.copy(core_inputs / "garbage.x", clips)  # fails at once, by the reader: not retried, reported as is
+    report_path = tmp_path / "r.json"
+    result = _run_without_bpy(str(clips), "--to", "dfly", "--out", str(tmp_path / "out"), "--compress", "0.0001",
+                              "--timeout", "1.5", "--scheduler", "local:2", "--quiet", "--report", str(report_path),
+                              cwd=tmp_path)
+    assert result.returncode == 1, result.stdout + result.stderr
+    files = {Path(f["source"]).name: f for f in json.loads(report_path.read_text())["files"]}
+    assert (files["slow.bvh"]["status"], files["slow.bvh"]["reason"]) == ("failed",
+                                                                          "timed out after 1.5 s (tried twice)")
+    assert files["garbage.x"]["reason"].startswith("DragonflyFormatError: garbage.x: line 1: not a DirectX .x file")
+    assert not list((tmp_path / "out").iterdir())
+
+
+def test_scheduler_addresses_are_checked():
+    with pytest.raises(SystemExit):
+        convert.parse_args(["x.x", "--to", "dfly", "--out", "o", "--scheduler", "127.0.0.1:8786"])
+    with pytest.raises(SystemExit):
+        convert.parse_args(["x.x", "--to", "dfly", "--out", "o", "--scheduler", "local:0"])
+    assert convert.parse_args(["x.x", "--to", "dfly", "--out", "o", "--scheduler", "local:3"]).scheduler == "local:3"

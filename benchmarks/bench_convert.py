@@ -7,8 +7,14 @@ Blender, factory settings per file, no workers): the pool's cost and its gain sh
 
 Routes: a batch of files the core reads and writes (.x, two BVH clips, a .dfly) converted to .dfly by the
 bpy-free route and, with ``--via-blender``, by Blender workers, with 1 and 2 jobs; the runs go round-robin for
-``--rounds`` rounds and each figure is the median. Run: ``python benchmarks/bench_convert.py [--files 36]
-[--to dfly] [--route-files 12] [--rounds 3] [--only routes|pool]``.
+``--rounds`` rounds and each figure is the median.
+
+Cluster: the Blender pool's files (``--cluster-files`` of them) with ``--jobs 2``, with ``--scheduler local:2`` (a
+Dask LocalCluster of 2 workers, each keeping one Blender conversion worker; its start-up is inside the figure), and
+naively with one Blender process per file (convert.py run once per file, ``--jobs 1``), round-robin, medians.
+
+Run: ``python benchmarks/bench_convert.py [--files 36] [--to dfly] [--route-files 12] [--cluster-files 12]
+[--rounds 3] [--only routes|pool|cluster]``.
 """
 
 from __future__ import annotations
@@ -158,13 +164,49 @@ def bench_routes(tmp: Path, count: int, rounds: int) -> None:
               f"{len(files) / median * 60:10.1f} {blender / median:10.1f}x")
 
 
+def bench_cluster(tmp: Path, count: int, rounds: int, to: str) -> None:
+    """``--jobs 2`` against ``--scheduler local:2`` and one Blender process per file, same files, round-robin."""
+    inputs = tmp / "cluster-in"
+    inputs.mkdir()
+    files = make_batch(inputs, count)
+    runs: dict[str, list[float]] = {"convert.py --jobs 2": [], "convert.py --scheduler local:2": [],
+                                    "one Blender process per file": []}
+    for round_index in range(rounds):
+        for name, seconds_list in runs.items():
+            out = tmp / f"cluster-out-{round_index}-{len(seconds_list)}-{name.split()[-1]}"
+            if name.startswith("one"):
+                started = time.perf_counter()
+                for file in files:
+                    _, summary, _ = run_pool(file, out, to, 1)
+                    if summary["failed"]:
+                        raise SystemExit(f"bench_convert: {file.name} failed: {summary['files'][0]['reason']}")
+                seconds_list.append(time.perf_counter() - started)
+                continue
+            extra = ("--scheduler", "local:2") if "scheduler" in name else ()
+            seconds, summary, _ = run_pool(inputs, out, to, 2, *extra)
+            if summary["failed"]:
+                raise SystemExit(f"bench_convert: {summary['failed']} file(s) failed with {name}")
+            seconds_list.append(seconds)
+    print(f"cluster: {len(files)} files ({', '.join(Path(s).name for s in SOURCES)} repeated) -> .{to}, median of "
+          f"{rounds} round-robin rounds (wall time includes starting the pool or the cluster)")
+    pool = statistics.median(runs["convert.py --jobs 2"])
+    print(f"{'run':32} {'median s':>9} {'min s':>7} {'max s':>7} {'files/min':>10} {'vs --jobs 2':>12}")
+    for name, seconds in runs.items():
+        median = statistics.median(seconds)
+        print(f"{name:32} {median:9.2f} {min(seconds):7.2f} {max(seconds):7.2f} {len(files) / median * 60:10.1f} "
+              f"{pool / median:11.2f}x")
+    overhead = statistics.median(runs["convert.py --scheduler local:2"]) / pool - 1
+    print(f"cluster overhead over the local pool: {overhead * 100:+.1f}% (goal: within 10%)")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--files", type=int, default=36, help="Blender pool batch size (shared assets repeated)")
     parser.add_argument("--to", default="dfly", help="Blender pool output format (dfly, glb, ...)")
     parser.add_argument("--route-files", type=int, default=12, help="routes batch size (.x, .bvh, .dfly repeated)")
-    parser.add_argument("--rounds", type=int, default=3, help="round-robin rounds of the routes comparison")
-    parser.add_argument("--only", choices=("pool", "routes"), help="run one part only")
+    parser.add_argument("--cluster-files", type=int, default=12, help="cluster comparison batch size")
+    parser.add_argument("--rounds", type=int, default=3, help="round-robin rounds of the routes and cluster runs")
+    parser.add_argument("--only", choices=("pool", "routes", "cluster"), help="run one part only")
     args = parser.parse_args()
     try:
         import bpy  # noqa: F401
@@ -177,10 +219,17 @@ def main() -> int:
     load = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="dragonfly-bench-convert-") as tmp:
         tmp = Path(tmp)
-        if args.only != "routes":
+        if args.only in (None, "pool"):
             bench_pool(tmp, args.files, args.to)
-        if args.only != "pool":
+        if args.only in (None, "routes"):
             bench_routes(tmp, args.route_files, args.rounds)
+        if args.only in (None, "cluster"):
+            try:
+                import distributed  # noqa: F401
+            except ImportError:
+                print("bench_convert: cluster comparison needs dask[distributed]; skipped")
+            else:
+                bench_cluster(tmp, args.cluster_files, args.rounds, args.to)
     print(f"load average before the run: {load[0]:.2f} on {os.cpu_count()} cores")
     return 0
 

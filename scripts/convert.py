@@ -3,7 +3,7 @@
 Run it with the ``bpy`` module or inside Blender (arguments after ``--`` in the second form)::
 
     python scripts/convert.py IN... --to dfly|glb|gltf|fbx|bvh --out DIR [--jobs N] [--reduce TOL]
-                              [--overwrite] [--report report.json]
+                              [--overwrite] [--report report.json] [--scheduler tcp://HOST:PORT | local:N]
     blender --background --factory-startup --python scripts/convert.py -- IN... --to glb --out DIR
 
 ``IN`` are files or folders (searched recursively by extension). Inputs: whatever the core's format registry
@@ -20,7 +20,8 @@ Workers are separate processes that speak one JSON object per line over their st
 a log), started with the same interpreter as the main process: the Blender binary (``--background
 --factory-startup --python convert.py -- --worker``) or this Python with the ``bpy`` module; bpy-free workers are
 this Python (``convert.py --worker --core``). Python's multiprocessing cannot start Blender-binary workers, and a
-worker that segfaults on a bad file must cost that file only, not the pool.
+worker that segfaults on a bad file must cost that file only, not the pool. With ``--scheduler`` the same workers run
+on a Dask cluster instead of the local pool (``scripts/convert_dask.py``; paths must be the same on every worker).
 """
 
 from __future__ import annotations

@@ -220,8 +220,9 @@ def test_blenders_importer_errors_are_reported_by_their_message_and_the_readers_
     inputs.mkdir()
     (inputs / "truncated.bvh").write_bytes(clip[:clip.index(b"MOTION") + 20000])  # 29 of 994 frames
     (inputs / "broken.glb").write_bytes(b"glTF\x02\x00\x00\x00" + bytes(range(256)) * 4)
+    # --via-blender: both formats have bpy-free readers too, which would otherwise take these files
     result = _run(str(inputs), "--to", "glb", "--out", str(tmp_path / "out"), "--jobs", "1", "--quiet", "--report",
-                  str(tmp_path / "r.json"), cwd=tmp_path)
+                  str(tmp_path / "r.json"), "--via-blender", cwd=tmp_path)
     assert result.returncode == 1, result.stdout + result.stderr
     reasons = {Path(f["source"]).name: f["reason"] for f in json.loads((tmp_path / "r.json").read_text())["files"]}
     truncated = reasons["truncated.bvh"]
@@ -229,4 +230,6 @@ def test_blenders_importer_errors_are_reported_by_their_message_and_the_readers_
     assert truncated.startswith("RuntimeError: IndexError: list index out of range (at io_anim_bvh/import_bvh.py:")
     assert truncated.endswith(f"Dragonfly's reader: DragonflyFormatError: {inputs / 'truncated.bvh'}: line 217: "
                               "'Frames: 994' but the file has 29 frame lines")
-    assert reasons["broken.glb"] == "RuntimeError: Bad GLB: file size doesn't match"
+    assert reasons["broken.glb"] == ("RuntimeError: Bad GLB: file size doesn't match; Dragonfly's reader: "
+                                     f"DragonflyFormatError: {inputs / 'broken.glb'}: byte 8: GLB length 50462976 but "
+                                     "the file has 1032 bytes (truncated?)")

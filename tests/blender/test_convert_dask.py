@@ -61,7 +61,9 @@ def test_a_local_dask_cluster_gives_the_local_pools_outputs_and_report(mixed_inp
                       cwd=tmp_path)
         assert result.returncode == 1, result.stdout + result.stderr
         assert "4 converted, 0 skipped, 2 failed" in result.stdout and "done, 2 failed" in result.stderr
-        assert f"FAILED {mixed_inputs / 'gltf' / 'broken.glb'}: RuntimeError: Bad GLB" in result.stderr
+        # glTF has a bpy-free reader: its own message, naming the byte
+        assert (f"FAILED {mixed_inputs / 'gltf' / 'broken.glb'}: DragonflyFormatError: "
+                f"{mixed_inputs / 'gltf' / 'broken.glb'}: byte 8: GLB length") in result.stderr
         assert not [p for p in out.rglob(".*")], "a staging folder was left behind"
         runs[name] = _comparable(json.loads(report_path.read_text()), out)
     # .dfly bytes are a function of the model: the same files, byte for byte, and the same report rows

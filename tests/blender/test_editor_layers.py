@@ -1,0 +1,142 @@
+"""After every edit Blender plays what the core plays: the evaluated mesh of real models against core skinning of
+the adapter's playing take, at key-frames and sub-frames, for per-key edits and layered range edits.
+
+The rule under test (issue 15): after an edit the edited bone's F-curves follow the core's sampling (slerp between
+LINEAR rotation keys) within ``slerp_tolerance``, so Blender's playback, exporters and Armature modifier show the
+motion the core and the ``.dfly`` file play; adding a key-frame between two keys then moves no vertex.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from blender_fixtures import ASSETS, core_positions, evaluated_positions, set_interpolation
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+CESIUM = ASSETS / "gltf" / "CesiumMan" / "CesiumMan.glb"
+MODELS = [ASSETS / "gltf" / "CesiumMan" / "CesiumMan.glb", ASSETS / "gltf" / "RiggedFigure" / "RiggedFigure.glb",
+          ASSETS / "gltf" / "RiggedSimple" / "RiggedSimple.glb"]
+TOLERANCE = 1e-5  # of the bounding-box diagonal
+
+
+def _present(paths):
+    return [p for p in paths if p.exists()]
+
+
+def op(operator: str, /, **properties):
+    """Run ``dragonfly.<name>`` as a script would (pushing its undo step)."""
+    return getattr(bpy.ops.dragonfly, operator)("EXEC_DEFAULT", True, **properties)
+
+
+class Scene:
+    """One imported model being edited: its armature, the geometry for core skinning and the mesh mapping."""
+
+    def __init__(self, path, *, linear: bool = False):
+        import dragonfly_addon
+        from dragonfly_addon.io import import_file
+        from dragonfly_addon.io.editor_store import forget
+        from dragonfly_addon.io.model import armature_to_model
+
+        forget()
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        if not hasattr(bpy.types.Object, "dragonfly"):
+            dragonfly_addon.register()
+        self.context = bpy.context
+        self.name = import_file(self.context, path).name
+        if linear:  # the issue's recipe: LINEAR keys at every frame
+            set_interpolation(self.armature.animation_data.action, "LINEAR")
+        self.context.view_layer.objects.active = self.armature
+        self.model, self.report = armature_to_model(self.armature, context=self.context)
+        positions = self.model.geometry.positions
+        self.diagonal = float(np.linalg.norm(positions.max(0) - positions.min(0)))
+        bpy.ops.ed.undo_push(message="imported")
+        assert op("edit_begin") == {"FINISHED"}
+
+    @property
+    def armature(self):
+        return bpy.data.objects[self.name]
+
+    @property
+    def adapter(self):
+        from dragonfly_addon.io.editor_store import load_adapter
+        return load_adapter(self.armature)
+
+    @property
+    def fps(self) -> float:
+        return self.armature.dragonfly.fps
+
+    def blender_mesh(self, frame: float) -> np.ndarray:
+        whole = math.floor(frame)
+        self.context.scene.frame_set(whole, subframe=frame - whole)
+        parts = [evaluated_positions(self.context, bpy.data.objects[name], self.armature)
+                 for name in self.report.meshes]
+        out = np.empty((self.model.geometry.vertex_count, 3))
+        for m, blender in enumerate(parts):
+            rows = self.report.vertex_object == m
+            out[rows] = blender[self.report.vertex_source[rows]]
+        return out
+
+    def core_mesh(self, frame: float, take: str | None = None) -> np.ndarray:
+        a = self.adapter
+        return core_positions(self.model, a.playing_take(take or a.active_take), frame / self.fps)
+
+    def error(self, frames) -> tuple[float, float]:
+        """Worst distance (relative to the bbox diagonal) between Blender and the core over ``frames``, and where."""
+        worst, where = 0.0, None
+        for frame in frames:
+            e = float(np.linalg.norm(self.blender_mesh(frame) - self.core_mesh(frame), axis=1).max()) / self.diagonal
+            if e > worst:
+                worst, where = e, frame
+        return worst, where
+
+
+@pytest.fixture
+def cesium():
+    if not CESIUM.exists():
+        pytest.skip(f"shared asset {CESIUM} not found")
+    scene = Scene(CESIUM, linear=True)
+    yield scene
+    _reset()
+
+
+def _reset():
+    import dragonfly_addon
+    from dragonfly_addon.io.editor_store import forget
+
+    forget()
+    if hasattr(bpy.types.Object, "dragonfly"):
+        dragonfly_addon.unregister()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+
+
+def _skinned_bone(scene) -> str:
+    """The bone with the most skinned vertices (an edit of it moves the mesh the most)."""
+    g = scene.model.geometry
+    counts = np.bincount(g.joints[g.weights > 0].reshape(-1), minlength=scene.model.skeleton.bone_count)
+    return scene.model.skeleton.names[int(np.argmax(counts))]
+
+
+def test_the_issue_recipe_blender_follows_the_core_between_keys(cesium):
+    """Walk cycle, LINEAR keys at every frame; rotate a bone 30 degrees about X at frame 5: Blender's mesh at the
+    sub-frames around the edit equals core skinning of the playing take, and a key added at 5.5 moves nothing."""
+    scene = cesium
+    take = scene.adapter.active_take
+    bone = _skinned_bone(scene)
+    t5 = float(scene.adapter.key_times(take)[5])
+    assert op("rotate_bone", take=take, time=t5, bone=bone, rotation=(math.radians(30), 0.0, 0.0)) == {"FINISHED"}
+    f5 = t5 * scene.fps
+    frames = [f5 + d for d in (-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0)]
+    worst, where = scene.error(frames)
+    assert worst <= TOLERANCE, f"Blender leaves the core's motion by {worst:.3g} of the diagonal at frame {where}"
+    # adding a key-frame between two keys changes no evaluated vertex
+    before = {f: scene.blender_mesh(f) for f in (f5 + 0.25, f5 + 0.5, f5 + 0.75)}
+    assert op("add_keyframe", take=take, time=(f5 + 0.5) / scene.fps) == {"FINISHED"}
+    for f, mesh in before.items():
+        moved = float(np.linalg.norm(scene.blender_mesh(f) - mesh, axis=1).max()) / scene.diagonal
+        assert moved <= TOLERANCE, f"adding a key moved a vertex by {moved:.3g} of the diagonal at frame {f}"

@@ -5,7 +5,9 @@ and its sparse delta as base64 strings (:mod:`..core.editor.serialisation`). The
 each armature while the stored ``state_token`` matches (every write makes a new token; undo, redo and reload bring
 back an older one, and the adapter is decoded again). An edit changes the adapter, then writes it once: the edited
 bones' F-curves in the take's action (:func:`.animation.write_bone_channels`; structural edits rewrite the whole
-take), the take's delta string and a new token. Every function completes or raises :class:`DragonflyError` with the
+take), the take's delta string and a new token. The curves follow the core's sampling within
+:data:`.animation.SLERP_TOLERANCE` after every edit (LINEAR rotations as slerp-following BEZIER arcs, the rule of
+:func:`.animation.take_to_action`), so Blender plays what the core plays between keys too. Every function completes or raises :class:`DragonflyError` with the
 Blender data unchanged.
 """
 
@@ -30,7 +32,7 @@ from ..core.errors import DragonflyEditError, DragonflyError
 from ..core.picking import pick
 from ..core.pose import rest_to_root, to_root
 from ..core.transforms import quat_to_euler
-from .animation import KINDS, armature_channelbag, mark_bone_channels, take_to_action, write_bone_channels
+from .animation import KINDS, SLERP_TOLERANCE, armature_channelbag, mark_bone_channels, take_to_action, write_bone_channels
 from .armature import skeleton_from_armature
 
 #: the channel a transform edit changes
@@ -172,9 +174,9 @@ def write_actions(obj, adapter: ModelAdapter, takes, *, progress=None) -> None:
     for i, name in enumerate(takes):
         item = items.get(name)
         action = item.action if item is not None and item.action is not None else bpy.data.actions.get(name)
-        # keys at the editor's key-frames only (no extra slerp keys): what the Dope Sheet shows is what the list shows
+        # LINEAR rotations as BEZIER arcs that follow the core's slerp (extra keys only where an arc cannot)
         action = take_to_action(obj, adapter.playing_take(name), adapter.skeleton, state.fps, action=action,
-                                slerp_tolerance=None)
+                                slerp_tolerance=SLERP_TOLERANCE)
         if action.name != name:
             action.name = name
         action.update_tag()
@@ -193,7 +195,8 @@ def _write_bone(obj, adapter: ModelAdapter, take: str, bone: str, kinds) -> bool
     if bag is None:
         return False
     records = write_bone_channels(bag, adapter.skeleton, adapter.playing_take(take, bones=[bone]), [bone],
-                                  obj.dragonfly.fps, armature_obj=obj, slerp_tolerance=None, kinds=kinds)
+                                  obj.dragonfly.fps, armature_obj=obj, slerp_tolerance=SLERP_TOLERANCE,
+                                  kinds=kinds)
     mark_bone_channels(action, records, [bone], kinds)
     action.update_tag()
     return True

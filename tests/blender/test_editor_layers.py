@@ -3,7 +3,9 @@ the adapter's playing take, at key-frames and sub-frames, for per-key edits and 
 
 The rule under test (issue 15): after an edit the edited bone's F-curves follow the core's sampling (slerp between
 LINEAR rotation keys) within ``slerp_tolerance``, so Blender's playback, exporters and Armature modifier show the
-motion the core and the ``.dfly`` file play; adding a key-frame between two keys then moves no vertex.
+motion the core and the ``.dfly`` file play; adding a key-frame between two keys then moves no vertex. The random
+edits run on the models' takes made LINEAR (mocap's interpolation): an edited CUBICSPLINE take plays its tangents
+composed with the delta, and a key added in one moves the motion slightly (the split of a normalised Hermite).
 """
 
 from __future__ import annotations
@@ -140,3 +142,82 @@ def test_the_issue_recipe_blender_follows_the_core_between_keys(cesium):
     for f, mesh in before.items():
         moved = float(np.linalg.norm(scene.blender_mesh(f) - mesh, axis=1).max()) / scene.diagonal
         assert moved <= TOLERANCE, f"adding a key moved a vertex by {moved:.3g} of the diagonal at frame {f}"
+
+
+# --- random edits on real models ----------------------------------------------------------------------------------
+
+_EDIT = st.fixed_dictionaries({
+    "bone": st.floats(0.0, 0.999), "key": st.floats(0.0, 0.999), "kind": st.sampled_from(["rotate", "translate",
+                                                                                          "scale"]),
+    "angle": st.floats(-math.pi * 0.6, math.pi * 0.6), "axis": st.sampled_from([(1, 0, 0), (0, 1, 0), (0, 0, 1),
+                                                                                (0.6, 0.0, 0.8)]),
+    "amount": st.floats(-0.3, 0.3), "relative": st.booleans(), "range": st.sampled_from([None, (0.1, 0.4, 0.0),
+                                                                                        (0.2, 0.5, 0.3)])})
+
+
+def _apply_edit(scene, edit) -> None:
+    """One random edit through the operators (a range edit when ``edit["range"]`` is set and layers exist)."""
+    a = scene.adapter
+    take = a.active_take
+    bone = a.skeleton.names[int(edit["bone"] * a.skeleton.bone_count)]
+    times = a.key_times(take)
+    time = float(times[int(edit["key"] * len(times))])
+    axis = np.array(edit["axis"], dtype=np.float64)
+    extra = {}
+    if edit["range"] is not None and RANGE_EDITS:
+        start, end, falloff = edit["range"]
+        span = times[-1] - times[0]
+        extra = {"range_start": float(times[0] + start * span), "range_end": float(times[0] + end * span),
+                 "falloff": float(falloff * span)}
+    if edit["kind"] == "rotate":
+        from dragonfly_addon.core.transforms import quat_to_euler
+        half = edit["angle"] / 2
+        quat = np.r_[axis / np.linalg.norm(axis) * math.sin(half), math.cos(half)]
+        value = {"rotation": tuple(quat_to_euler(quat, "XYZ"))}
+    elif edit["kind"] == "translate":
+        size = scene.diagonal * edit["amount"] * 0.2
+        value = {"translation": tuple(axis * size)}
+    else:
+        value = {"scale": tuple(1.0 + axis * edit["amount"])}
+    result = op(f"{edit['kind']}_bone", take=take, time=time, bone=bone, relative=edit["relative"], **value, **extra)
+    assert result == {"FINISHED"}
+
+
+RANGE_EDITS = False  # set once the operators take range_start / range_end / falloff
+
+
+def _probe(scene, rng, count: int = 6) -> list[float]:
+    take = scene.adapter.edit_take(scene.adapter.active_take)
+    first, last = take.start * scene.fps, take.end * scene.fps
+    keys = take.times[rng.integers(0, take.key_count, 3)] * scene.fps
+    return sorted(set(keys.tolist() + rng.uniform(first, last, count).tolist()))
+
+
+@pytest.mark.parametrize("path", _present(MODELS), ids=lambda p: p.stem)
+@settings(max_examples=3, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
+                                                               HealthCheck.too_slow])
+@given(edits=st.lists(_EDIT, min_size=1, max_size=3), seed=st.integers(0, 2 ** 16))
+def test_random_edits_blender_plays_the_core(path, edits, seed):
+    scene = Scene(path, linear=True)  # mocap-like: LINEAR keys (CUBICSPLINE edits: see the module docstring)
+    try:
+        rng = np.random.default_rng(seed)
+        for edit in edits:
+            _apply_edit(scene, edit)
+        for take in scene.adapter.take_names:
+            assert scene.armature.animation_data.action.name == take
+            worst, where = scene.error(_probe(scene, rng))
+            assert worst <= TOLERANCE, f"{path.name} after {edits}: {worst:.3g} of the diagonal at frame {where}"
+        # a key-frame added between two keys moves no vertex
+        take = scene.adapter.edit_take(scene.adapter.active_take)
+        if take.key_count >= 2:
+            k = int(rng.integers(0, take.key_count - 1))
+            t = float(take.times[k] + (take.times[k + 1] - take.times[k]) * rng.uniform(0.2, 0.8))
+            frames = [t * scene.fps, (take.times[k] * 0.7 + t * 0.3) * scene.fps, (take.times[k + 1] * 0.5 + t * 0.5)
+                      * scene.fps]
+            before = [scene.blender_mesh(f) for f in frames]
+            assert op("add_keyframe", take=take.name, time=t) == {"FINISHED"}
+            for f, mesh in zip(frames, before):
+                moved = float(np.linalg.norm(scene.blender_mesh(f) - mesh, axis=1).max()) / scene.diagonal
+                assert moved <= TOLERANCE, f"{path.name}: adding a key at t={t} moved a vertex by {moved:.3g}"
+    finally:
+        _reset()

@@ -30,7 +30,7 @@ from ..animation import CHANNELS, Channel, Interpolation, LoopMode, Take, Track
 from ..errors import DragonflyEditError, DragonflyError
 from ..sampling import LocalPose, sample
 from ..skeleton import Skeleton
-from ..transforms import IDENTITY_QUAT, euler_to_quat, quat_multiply, quat_normalize
+from ..transforms import IDENTITY_QUAT, euler_to_quat, quat_conjugate, quat_multiply, quat_normalize
 
 #: two times closer than this (seconds) are the same key-frame (well below one frame at 1000 fps)
 KEY_TOLERANCE = 1e-4
@@ -412,6 +412,14 @@ class ModelAdapter:
         delta_take = self._cached(take, "delta", lambda e: _to_core_take(e, self.skeleton, e.delta,
                                                                           tangents=False))
         delta = sample(delta_take, self.skeleton, np.array([time]))
+        # The new key plays what played there before: delta = original^-1 (+) playing, so the motion is unchanged
+        # (slerp, lerp and the lerp of a product split exactly at a point they pass through).
+        playing = sample(self.playing_take(take), self.skeleton, np.array([time]))
+        delta.translations[:] = playing.translations - original.translations
+        delta.rotations[:] = quat_normalize(quat_multiply(quat_conjugate(original.rotations), playing.rotations))
+        delta.rotations[np.all(original.rotations == playing.rotations, axis=-1)] = IDENTITY_QUAT  # unedited: exact
+        safe = np.abs(original.scales) > 1e-12
+        delta.scales[:] = np.where(safe, playing.scales / np.where(safe, original.scales, 1.0), delta.scales)
         # Channels the take does not animate hold whatever the arrays hold (rest, identity); the sampler gives
         # rest for them, which is what the arrays hold too, except for the delta of un-animated channels.
         delta.translations[:, ~edit.animated[:, TRANSLATION]] = 0.0

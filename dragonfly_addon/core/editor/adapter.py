@@ -31,6 +31,7 @@ from ..errors import DragonflyEditError, DragonflyError
 from ..sampling import LocalPose, sample
 from ..skeleton import Skeleton
 from ..transforms import IDENTITY_QUAT, euler_to_quat, quat_conjugate, quat_multiply, quat_normalize
+from .layers import Layer, LayerStack, compose
 
 #: two times closer than this (seconds) are the same key-frame (well below one frame at 1000 fps)
 KEY_TOLERANCE = 1e-4
@@ -73,6 +74,7 @@ class EditTake:
     metadata: dict = field(default_factory=dict)
     in_tangents: dict | None = None
     out_tangents: dict | None = None
+    layers: LayerStack = field(default_factory=LayerStack)
 
     @property
     def key_count(self) -> int:
@@ -86,7 +88,8 @@ class EditTake:
         tangents = (lambda d: None if d is None else {k: v.copy() for k, v in d.items()})
         return EditTake(name or self.name, self.times.copy(), self.original.copy(), self.delta.copy(),
                         self.animated.copy(), self.interpolation.copy(), self.start, self.duration, self.loop,
-                        json.loads(json.dumps(self.metadata)), tangents(self.in_tangents), tangents(self.out_tangents))
+                        json.loads(json.dumps(self.metadata)), tangents(self.in_tangents), tangents(self.out_tangents),
+                        self.layers.copy())
 
     def playing(self) -> LocalPose:
         """Key values (K, J) of ``original (+) delta``."""
@@ -177,6 +180,63 @@ def _delta_tangent(edit: EditTake, tangent: np.ndarray, c: int, bone: int) -> np
     if c == SCALE:
         return tangent[:, bone] * edit.delta.scales[:, bone]
     return quat_multiply(tangent[:, bone], edit.delta.rotations[:, bone])
+
+
+def _layered_take(edit: EditTake, skeleton: Skeleton, base: Take) -> Take:
+    """``base`` (``original (+) delta``) with the take's playing layers composed on top, keyed at the take's
+    key-frames plus the layers' own keys and range corners inside the take (vectorised over keys and bones)."""
+    layers = edit.layers.playing()
+    if not layers:
+        return base
+    first, last = edit.times[0], edit.times[-1]
+    extra = np.concatenate([layer.edge_times() for layer in layers])
+    extra = extra[(extra > first) & (extra < last)]
+    if len(extra):
+        near = np.abs(extra[:, None] - edit.times[None, :]).min(axis=1) <= KEY_TOLERANCE
+        extra = np.unique(extra[~near])
+    cubic = edit.in_tangents is not None and np.any(edit.interpolation == int(Interpolation.CUBICSPLINE))
+    if len(extra) == 0:
+        times = edit.times
+        pose = edit.playing()
+        tangents = None
+        if cubic:
+            tangents = [{name: np.stack([_delta_tangent(edit, source[name], c, b) for b in range(skeleton.bone_count)],
+                                        axis=1) for c, name in enumerate(_FIELDS)}
+                        for source in (edit.in_tangents, edit.out_tangents)]
+    else:
+        times = np.union1d(edit.times, extra)
+        pose = sample(base, skeleton, times)
+        tangents = None
+        if cubic:
+            h = 1e-5
+            ahead, behind = sample(base, skeleton, times + h), sample(base, skeleton, times - h)
+            slope = {name: (getattr(ahead, name) - getattr(behind, name)) / (2 * h) for name in _FIELDS}
+            tangents = [slope, {name: value.copy() for name, value in slope.items()}]
+    layered = compose(pose, layers, times)
+    if tangents is not None:  # the layers' value taken as locally constant (like the delta's)
+        add = compose(LocalPose(np.zeros_like(pose.translations), np.broadcast_to(IDENTITY_QUAT, pose.rotations.shape)
+                                .copy(), np.ones_like(pose.scales)), layers, times)
+        for t in tangents:
+            t["rotations"] = quat_multiply(t["rotations"], add.rotations)
+            t["scales"] = t["scales"] * add.scales
+    tracks = []
+    for bone in range(skeleton.bone_count):
+        channels = {}
+        for c, kind in enumerate(CHANNELS):
+            if not edit.animated[bone, c]:
+                continue
+            mode = Interpolation(int(edit.interpolation[bone, c]))
+            name_c = _FIELDS[c]
+            kwargs = {}
+            if mode == Interpolation.CUBICSPLINE:
+                if tangents is None:
+                    mode = Interpolation.LINEAR
+                else:
+                    kwargs = {"in_tangents": tangents[0][name_c][:, bone], "out_tangents": tangents[1][name_c][:, bone]}
+            channels[kind] = Channel(times, getattr(layered, name_c)[:, bone], mode, **kwargs)
+        if channels:
+            tracks.append(Track(skeleton.names[bone], **channels))
+    return Take(edit.name, tracks, edit.start, edit.duration, edit.loop, dict(edit.metadata))
 
 
 class ModelAdapter:
@@ -277,15 +337,27 @@ class ModelAdapter:
         """The original as a core take (cached until the take changes)."""
         return self._cached(take, "original", lambda e: _to_core_take(e, self.skeleton, e.original))
 
+    def base_take(self, take: str) -> Take:
+        """``original (+) delta`` (no layers) as a core take (cached until the take changes)."""
+        return self._cached(take, "base", lambda e: _to_core_take(e, self.skeleton, e.playing()))
+
     def playing_take(self, take: str, bones=None) -> Take:
-        """``original (+) delta`` as a core take (only ``bones``' tracks when given; the full take is cached)."""
+        """What plays: ``original (+) delta`` with the playing layers on top, as a core take (only ``bones``' tracks
+        when given; the full take is cached)."""
+        edit = self.edit_take(take)
+        if edit.layers.playing():
+            full = self._cached(take, "playing", lambda e: _layered_take(e, self.skeleton, self.base_take(take)))
+            if bones is None:
+                return full
+            names = {self.skeleton.names[self.bone_index(b)] for b in bones}
+            return Take(full.name, [t for t in full.tracks if t.bone in names], full.start, full.duration, full.loop,
+                        dict(full.metadata))
         if bones is not None:
-            edit = self.edit_take(take)
             chosen = [self.bone_index(b) for b in bones]
             values = combine(edit.original[:, chosen], edit.delta[:, chosen])  # only those bones' columns
             return _to_core_take(edit, self.skeleton, values, bones=chosen,
                                  columns={bone: i for i, bone in enumerate(chosen)})
-        return self._cached(take, "playing", lambda e: _to_core_take(e, self.skeleton, e.playing()))
+        return self.base_take(take)
 
     def sample(self, take: str, times) -> LocalPose:
         """Local pose of the playing animation of ``take`` at ``times`` (any shape)."""
@@ -324,6 +396,14 @@ class ModelAdapter:
                         raise DragonflyError(f"adapter invariant: take {name!r} {fname} is not finite")
             if edit.animated.shape != (j, 3) or edit.interpolation.shape != (j, 3):
                 raise DragonflyError(f"adapter invariant: take {name!r} channel masks have the wrong shape")
+            for layer in edit.layers.layers:
+                n = layer.key_count
+                if layer.animated.shape != (j, 3) or any(getattr(layer.values, f).shape != (n, j, w)
+                                                         for f, w in zip(_FIELDS, _WIDTH)):
+                    raise DragonflyError(f"adapter invariant: take {name!r} layer {layer.name!r} has the wrong shape")
+                if n > 1 and np.any(np.diff(layer.times) <= 0):
+                    raise DragonflyError(f"adapter invariant: take {name!r} layer {layer.name!r} key times are not "
+                                         "increasing")
         if self.active_take not in self._takes:
             raise DragonflyError(f"adapter invariant: active take {self.active_take!r} does not exist")
 
@@ -339,12 +419,39 @@ class ModelAdapter:
         k = self.key_index(take, time)
         return edit, k, b
 
-    def rotate(self, take: str, bone: str | int, time: float, rotation, *, relative: bool = False) -> np.ndarray:
+    def _range_target(self, take: str, bone, time, range_start, range_end, falloff, layer):
+        """For a range edit: ``(edit, layer values, key, bone, layer)`` with the layer's range set and a layer key at
+        ``time`` (inserted if needed); None for an edit at a key-frame (no range given)."""
+        if range_start is None and range_end is None:
+            return None
+        edit = self.edit_take(take)
+        b = self.bone_index(bone)
+        time = _finite_time(time)
+        start = edit.start if range_start is None else _finite_time(range_start)
+        end = edit.end if range_end is None else _finite_time(range_end)
+        if end < start:
+            raise DragonflyEditError(f"range [{start:.6g}s, {end:.6g}s] ends before it starts")
+        ease = _finite_time(falloff)
+        if ease < 0:
+            raise DragonflyEditError(f"falloff {ease:.6g}s is negative")
+        if not edit.layers.layers:
+            self.add_layer(take)
+        target = edit.layers.layers[edit.layers.index(layer) if layer else edit.layers.active]
+        target.range_start, target.range_end, target.falloff = start, end, ease
+        k = target.key_at(min(max(time, start), end), KEY_TOLERANCE)
+        return edit, target.values, k, b, target
+
+    def rotate(self, take: str, bone: str | int, time: float, rotation, *, relative: bool = False,
+               range_start: float | None = None, range_end: float | None = None, falloff: float = 0.0,
+               layer: str | None = None) -> np.ndarray:
         """Set (or with ``relative``, compose after) the delta rotation of ``bone`` at a key-frame.
 
         ``rotation`` is Euler XYZ (3,) in radians or a quaternion (4,) (x, y, z, w). Returns the new delta quaternion.
+        With ``range_start`` / ``range_end`` (seconds; one given: the other is the take's end) it is a range edit
+        instead: the value goes to a key at ``time`` (clamped into the range) of ``layer`` (default the active layer,
+        created when the take has none), whose range and ``falloff`` (seconds of ease in and out) are set.
         """
-        edit, k, b = self._target(take, bone, time)
+        ranged = self._range_target(take, bone, time, range_start, range_end, falloff, layer)
         value = _finite_vector("rotation", rotation, (3, 4))
         if value.shape == (3,):
             quat = euler_to_quat(value, "XYZ")
@@ -352,32 +459,41 @@ class ModelAdapter:
             if np.linalg.norm(value) < 1e-12:
                 raise DragonflyEditError("rotation: zero quaternion")
             quat = quat_normalize(value)
-        current = edit.delta.rotations[k, b]
+        edit, pose, k, b, target = ranged or (*self._target_pose(take, bone, time), None)
+        current = pose.rotations[k, b]
         new = quat_normalize(quat_multiply(current, quat)) if relative else quat
-        edit.delta.rotations[k, b] = new
-        self._animate(edit, b, ROTATION)
+        pose.rotations[k, b] = new
+        self._animate(edit, b, ROTATION, target)
         self._touched(take)
         return new.copy()
 
-    def translate(self, take: str, bone: str | int, time: float, translation, *, relative: bool = False) -> np.ndarray:
-        """Set (or with ``relative``, add to) the delta translation of ``bone`` at a key-frame (local space)."""
-        edit, k, b = self._target(take, bone, time)
+    def translate(self, take: str, bone: str | int, time: float, translation, *, relative: bool = False,
+                  range_start: float | None = None, range_end: float | None = None, falloff: float = 0.0,
+                  layer: str | None = None) -> np.ndarray:
+        """Set (or with ``relative``, add to) the delta translation of ``bone`` at a key-frame (local space); a range
+        edit with ``range_start`` / ``range_end`` (see :meth:`rotate`)."""
+        ranged = self._range_target(take, bone, time, range_start, range_end, falloff, layer)
         value = _finite_vector("translation", translation, (3,))
-        new = edit.delta.translations[k, b] + value if relative else value
-        edit.delta.translations[k, b] = new
-        self._animate(edit, b, TRANSLATION)
+        edit, pose, k, b, target = ranged or (*self._target_pose(take, bone, time), None)
+        new = pose.translations[k, b] + value if relative else value
+        pose.translations[k, b] = new
+        self._animate(edit, b, TRANSLATION, target)
         self._touched(take)
         return new.copy()
 
-    def scale(self, take: str, bone: str | int, time: float, scale, *, relative: bool = False) -> np.ndarray:
-        """Set (or with ``relative``, multiply) the delta scale of ``bone`` at a key-frame. Zero scale is refused."""
-        edit, k, b = self._target(take, bone, time)
+    def scale(self, take: str, bone: str | int, time: float, scale, *, relative: bool = False,
+              range_start: float | None = None, range_end: float | None = None, falloff: float = 0.0,
+              layer: str | None = None) -> np.ndarray:
+        """Set (or with ``relative``, multiply) the delta scale of ``bone`` at a key-frame (a range edit with
+        ``range_start`` / ``range_end``, see :meth:`rotate`). Zero scale is refused."""
         value = _finite_vector("scale", scale, (3,))
         if np.any(np.abs(value) < 1e-9):
             raise DragonflyEditError(f"scale {value.tolist()} is zero on an axis")
-        new = edit.delta.scales[k, b] * value if relative else value
-        edit.delta.scales[k, b] = new
-        self._animate(edit, b, SCALE)
+        ranged = self._range_target(take, bone, time, range_start, range_end, falloff, layer)
+        edit, pose, k, b, target = ranged or (*self._target_pose(take, bone, time), None)
+        new = pose.scales[k, b] * value if relative else value
+        pose.scales[k, b] = new
+        self._animate(edit, b, SCALE, target)
         self._touched(take)
         return new.copy()
 
@@ -391,7 +507,13 @@ class ModelAdapter:
         edit.delta.scales[keys, b] = 1.0
         self._touched(take)
 
-    def _animate(self, edit: EditTake, bone: int, channel: int) -> None:
+    def _target_pose(self, take: str, bone, time) -> tuple[EditTake, LocalPose, int, int]:
+        edit, k, b = self._target(take, bone, time)
+        return edit, edit.delta, k, b
+
+    def _animate(self, edit: EditTake, bone: int, channel: int, layer: Layer | None = None) -> None:
+        if layer is not None:
+            layer.animated[bone, channel] = True
         if not edit.animated[bone, channel]:
             edit.animated[bone, channel] = True
             edit.interpolation[bone, channel] = int(Interpolation.LINEAR)
@@ -414,7 +536,7 @@ class ModelAdapter:
         delta = sample(delta_take, self.skeleton, np.array([time]))
         # The new key plays what played there before: delta = original^-1 (+) playing, so the motion is unchanged
         # (slerp, lerp and the lerp of a product split exactly at a point they pass through).
-        playing = sample(self.playing_take(take), self.skeleton, np.array([time]))
+        playing = sample(self.base_take(take), self.skeleton, np.array([time]))  # layers keep their own keys
         delta.translations[:] = playing.translations - original.translations
         delta.rotations[:] = quat_normalize(quat_multiply(quat_conjugate(original.rotations), playing.rotations))
         delta.rotations[np.all(original.rotations == playing.rotations, axis=-1)] = IDENTITY_QUAT  # unedited: exact
@@ -460,6 +582,84 @@ class ModelAdapter:
                 for name in _FIELDS:
                     tangents[name] = np.delete(tangents[name], k, axis=0)
         self._touched(take)
+
+    # ----------------------------------------------------------------------------------------------- layers
+
+    def layers(self, take: str) -> list[Layer]:
+        """The take's layers in composition order (internal objects: change them with the layer methods)."""
+        return list(self.edit_take(take).layers.layers)
+
+    def active_layer(self, take: str) -> str | None:
+        stack = self.edit_take(take).layers
+        return stack.layers[stack.active].name if stack.layers else None
+
+    def add_layer(self, take: str, name: str = "") -> str:
+        """A new empty layer on top (``Layer``, ``Layer.001``, ... when ``name`` is empty); it becomes active."""
+        edit = self.edit_take(take)
+        taken = {layer.name for layer in edit.layers.layers}
+        if name:
+            _check_name(name, "layer")
+            if name in taken:
+                raise DragonflyEditError(f"take {take!r} already has a layer called {name!r}")
+        else:
+            name, n = "Layer", 0
+            while name in taken:
+                n += 1
+                name = f"Layer.{n:03d}"
+        edit.layers.layers.append(Layer.empty(name, self.skeleton.bone_count))
+        edit.layers.active = len(edit.layers.layers) - 1
+        self._touched(take)
+        return name
+
+    def set_active_layer(self, take: str, name: str) -> None:
+        stack = self.edit_take(take).layers
+        stack.active = stack.index(name)
+        self._touched(take)
+
+    def set_layer(self, take: str, name: str, *, weight: float | None = None, mute: bool | None = None,
+                  solo: bool | None = None, range_start: float | None = None, range_end: float | None = None,
+                  falloff: float | None = None) -> None:
+        """Change a layer's weight (any finite number; 1 = as keyed), mute, solo, range or falloff."""
+        stack = self.edit_take(take).layers
+        layer = stack.layers[stack.index(name)]
+        start = layer.range_start if range_start is None else _finite_time(range_start)
+        end = layer.range_end if range_end is None else _finite_time(range_end)
+        if end < start:
+            raise DragonflyEditError(f"layer {name!r}: range [{start:.6g}s, {end:.6g}s] ends before it starts")
+        if falloff is not None and (not np.isfinite(falloff) or falloff < 0):
+            raise DragonflyEditError(f"layer {name!r}: falloff {falloff!r} must be a finite number >= 0")
+        if weight is not None and not np.isfinite(weight):
+            raise DragonflyEditError(f"layer {name!r}: weight {weight!r} is not finite")
+        layer.range_start, layer.range_end = start, end
+        if falloff is not None:
+            layer.falloff = float(falloff)
+        if weight is not None:
+            layer.weight = float(weight)
+        if mute is not None:
+            layer.mute = bool(mute)
+        if solo is not None:
+            layer.solo = bool(solo)
+        self._touched(take)
+
+    def delete_layer(self, take: str, name: str) -> None:
+        stack = self.edit_take(take).layers
+        i = stack.index(name)
+        del stack.layers[i]
+        stack.active = max(0, min(stack.active if stack.active < i else stack.active - 1, len(stack.layers) - 1))
+        self._touched(take)
+
+    def apply_layer(self, take: str, name: str) -> None:
+        """Bake a layer (as it plays with its weight and range, muted or not) into the delta at the take's
+        key-frames, then delete it."""
+        edit = self.edit_take(take)
+        layer = edit.layers.layers[edit.layers.index(name)]
+        add = layer.contribution(edit.times)
+        d = edit.delta
+        d.translations += add.translations
+        d.rotations[:] = quat_normalize(quat_multiply(d.rotations, add.rotations))
+        d.scales *= add.scales
+        edit.animated |= layer.animated
+        self.delete_layer(take, name)
 
     def unique_take_name(self, base: str) -> str:
         """``base`` if free, else ``base.001``, ``base.002``, ... (Blender's convention)."""
@@ -532,11 +732,11 @@ class ModelAdapter:
         return cls(skeleton, active_take=active_take, _edit_takes=list(takes))
 
 
-def _check_name(name) -> None:
+def _check_name(name, what: str = "take") -> None:
     if not isinstance(name, str) or not name.strip():
-        raise DragonflyEditError("a take needs a non-empty name")
+        raise DragonflyEditError(f"a {what} needs a non-empty name")
     if len(name) > 63:
-        raise DragonflyEditError(f"take name {name[:20]!r}... is longer than 63 characters (Blender's limit)")
+        raise DragonflyEditError(f"{what} name {name[:20]!r}... is longer than 63 characters (Blender's limit)")
 
 
 def _finite_time(time) -> float:

@@ -22,6 +22,7 @@ from ..sampling import LocalPose
 from ..skeleton import Skeleton
 from ..transforms import IDENTITY_QUAT
 from .adapter import EditTake, identity_delta
+from .layers import Layer, LayerStack
 
 _FIELDS = ("translations", "rotations", "scales")
 _WIDTH = {"translations": 3, "rotations": 4, "scales": 3}
@@ -103,7 +104,7 @@ def encode_take(edit: EditTake, *, with_delta: bool = True) -> bytes:
 
 
 def encode_delta(edit: EditTake) -> bytes:
-    """Bytes of a take's delta, sparse: only the (key, bone) entries that are not identity."""
+    """Bytes of a take's delta, sparse: only the (key, bone) entries that are not identity; and its layers."""
     d = edit.delta
     moved = (np.any(d.translations != 0.0, axis=-1) | np.any(d.rotations != IDENTITY_QUAT, axis=-1)
              | np.any(d.scales != 1.0, axis=-1))
@@ -111,8 +112,61 @@ def encode_delta(edit: EditTake) -> bytes:
     buffer = io.BytesIO()
     np.savez(buffer, shape=np.array(moved.shape, dtype=np.int64), keys=keys.astype(np.int32),
              bones=bones.astype(np.int32), translations=d.translations[keys, bones],
-             rotations=d.rotations[keys, bones], scales=d.scales[keys, bones])
+             rotations=d.rotations[keys, bones], scales=d.scales[keys, bones], **_layer_arrays(edit.layers))
     return buffer.getvalue()
+
+
+def _layer_arrays(stack: LayerStack) -> dict:
+    """The layers as npz arrays: ``layers`` (JSON: names, flags, active), ``layer<i>_<field>`` per layer."""
+    if not stack.layers:
+        return {}
+    meta = {"active": stack.active, "layers": [{"name": layer.name, "weight": layer.weight, "mute": layer.mute,
+                                                "solo": layer.solo} for layer in stack.layers]}
+    arrays = {"layers": np.frombuffer(json.dumps(meta).encode("utf-8"), dtype=np.uint8)}
+    for i, layer in enumerate(stack.layers):
+        arrays[f"layer{i}_times"] = layer.times
+        arrays[f"layer{i}_range"] = np.array([layer.range_start, layer.range_end, layer.falloff])
+        arrays[f"layer{i}_animated"] = layer.animated
+        for name in _FIELDS:
+            arrays[f"layer{i}_{name}"] = getattr(layer.values, name)
+    return arrays
+
+
+def decode_layers(data: bytes, bones: int) -> LayerStack:
+    """The layers stored with a delta by :func:`encode_delta` (none in deltas written before layers existed)."""
+    if not data:
+        return LayerStack()
+    try:
+        with np.load(io.BytesIO(bytes(data)), allow_pickle=False) as npz:
+            if "layers" not in npz.files:
+                return LayerStack()
+            meta = json.loads(npz["layers"].tobytes().decode("utf-8"))
+            layers = []
+            for i, info in enumerate(meta["layers"]):
+                name = info["name"]
+                if not isinstance(name, str) or not name:
+                    raise DragonflyEditError(f"stored layer {i} has no name")
+                times = npz[f"layer{i}_times"].astype(np.float64)
+                start, end, falloff = (float(v) for v in npz[f"layer{i}_range"])
+                animated = npz[f"layer{i}_animated"].astype(bool)
+                values = LocalPose(*(npz[f"layer{i}_{field}"].astype(np.float64) for field in _FIELDS))
+                n = len(times)
+                if times.ndim != 1 or (n > 1 and np.any(np.diff(times) <= 0)) or not np.all(np.isfinite(times)):
+                    raise DragonflyEditError(f"stored layer {name!r}: key times are not increasing finite numbers")
+                if animated.shape != (bones, 3) or any(getattr(values, f).shape != (n, bones, _WIDTH[f])
+                                                       for f in _FIELDS):
+                    raise DragonflyEditError(f"stored layer {name!r}: arrays do not match {n} keys on {bones} bones")
+                if not (end >= start and falloff >= 0 and np.isfinite(falloff)):
+                    raise DragonflyEditError(f"stored layer {name!r}: range [{start}, {end}] falloff {falloff} is "
+                                             "not valid")
+                layers.append(Layer(name, times, values, animated, float(info["weight"]), bool(info["mute"]),
+                                    bool(info["solo"]), start, end, falloff))
+            active = int(meta["active"])
+            if layers and not 0 <= active < len(layers):
+                raise DragonflyEditError(f"stored layers: active layer {active} out of range")
+    except _UNREADABLE as error:
+        raise _unreadable("stored layers", error) from None
+    return LayerStack(layers, active if layers else 0)
 
 
 def decode_delta(data: bytes, keys: int, bones: int) -> LocalPose:
@@ -180,11 +234,13 @@ def decode_take(data: bytes, bone_count: int, delta: bytes | None = None) -> Edi
                                      f"{(bone_count, 3)}")
         if not set(np.unique(interpolation).tolist()) <= _MODES:
             raise DragonflyEditError(f"stored take {name!r}: unknown interpolation modes")
-        delta_pose = decode_delta(data[8 + size:] if delta is None else delta, keys, bone_count)
+        delta_bytes = data[8 + size:] if delta is None else delta
+        delta_pose = decode_delta(delta_bytes, keys, bone_count)
+        layers = decode_layers(delta_bytes, bone_count)
     except _UNREADABLE as error:
         raise _unreadable("stored take" if name is None else f"stored take {name!r}", error) from None
     return EditTake(name, times, original, delta_pose, animated, interpolation, start, duration, loop, metadata,
-                    in_t, out_t)
+                    in_t, out_t, layers)
 
 
 def take_to_text(edit: EditTake) -> str:

@@ -1,0 +1,155 @@
+"""Delta layers: sparse range edits with falloff over dense mocap (a CMU BVH clip) and small takes; weight, mute,
+solo; apply; storage round trip; refusals."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_adapter import make_skeleton, make_takes, quat_close, restore
+
+from dragonfly_addon.core import DragonflyEditError, sample
+from dragonfly_addon.core.editor import ModelAdapter, decode_layers, delta_to_text
+from dragonfly_addon.core.transforms import euler_to_quat, quat_conjugate, quat_multiply
+
+ASSETS = Path(__file__).resolve().parents[2] / ".." / "shared" / "assets"
+CMU = ASSETS / "bvh" / "01_01.bvh"
+
+
+@pytest.fixture(scope="module")
+def mocap_model():
+    if not CMU.exists():
+        pytest.skip(f"shared asset {CMU} not found")
+    from dragonfly_addon.core.formats import read_model
+    return read_model(CMU)
+
+
+@pytest.fixture
+def mocap(mocap_model):
+    return ModelAdapter(mocap_model.skeleton, mocap_model.takes)
+
+
+def _angle(a, b):
+    return 2 * np.arccos(np.clip(np.abs(np.einsum("...i,...i->...", a, b)), 0, 1))
+
+
+def test_a_range_edit_offsets_every_key_in_the_range_and_eases_out(mocap):
+    take = mocap.active_take
+    times = mocap.key_times(take)
+    assert len(times) > 240 and np.allclose(np.diff(times), 1 / 120, atol=1e-6)  # 120 fps mocap
+    bone = "LeftHand" if "LeftHand" in mocap.skeleton.names else mocap.skeleton.names[-1]
+    b = mocap.bone_index(bone)
+    start, end, falloff = times[100], times[340], 0.25  # a 2-second range at 120 fps
+    q = euler_to_quat(np.array([0.4, 0.0, 0.0]))
+    before = sample(mocap.playing_take(take), mocap.skeleton, times)
+    mocap.rotate(take, bone, times[200], q, range_start=start, range_end=end, falloff=falloff)
+    assert [layer.name for layer in mocap.layers(take)] == ["Layer"]
+    assert mocap.layers(take)[0].key_count == 1  # one sparse key edits 241 mocap keys
+    after = sample(mocap.playing_take(take), mocap.skeleton, times)
+    inside = (times >= start) & (times <= end)
+    offset = quat_multiply(quat_conjugate(before.rotations[:, b]), after.rotations[:, b])
+    assert all(quat_close(o, q, 1e-9) for o in offset[inside])
+    far = (times < start - falloff) | (times > end + falloff)
+    assert np.allclose(after.rotations[far], before.rotations[far], atol=1e-12)
+    ease = (times > end) & (times < end + falloff)
+    angles = _angle(offset[ease], np.array([0, 0, 0, 1.0]))
+    assert np.all(np.diff(angles) <= 1e-12) and 0 <= angles.min() < angles.max() < 0.4  # smooth ease out
+    others = [i for i in range(mocap.skeleton.bone_count) if i != b]
+    assert np.allclose(after.rotations[:, others], before.rotations[:, others], atol=1e-12)
+    assert np.array_equal(mocap.edit_take(take).delta.rotations[:, b], np.broadcast_to([0, 0, 0, 1.0], (len(times), 4)))
+
+
+def test_layers_compose_weight_mute_solo(adapter_small):
+    a = adapter_small
+    times = a.key_times("walk")
+    a.translate("walk", "root", 0.5, [0, 0, 1.0], range_start=0.0, range_end=2.0)
+    a.add_layer("walk", "Lift")
+    a.scale("walk", "spine", 0.5, [2.0, 2.0, 2.0], range_start=0.0, range_end=2.0)
+    base = sample(a.base_take("walk"), a.skeleton, times)
+    both = sample(a.playing_take("walk"), a.skeleton, times)
+    assert np.allclose(both.translations[:, 0] - base.translations[:, 0], [0, 0, 1])
+    assert np.allclose(both.scales[:, 1] / base.scales[:, 1], 2.0)
+    a.set_layer("walk", "Layer", weight=0.5)
+    half = sample(a.playing_take("walk"), a.skeleton, times)
+    assert np.allclose(half.translations[:, 0] - base.translations[:, 0], [0, 0, 0.5])
+    a.set_layer("walk", "Lift", solo=True)
+    solo = sample(a.playing_take("walk"), a.skeleton, times)
+    assert np.allclose(solo.translations, base.translations) and np.allclose(solo.scales[:, 1] / base.scales[:, 1], 2)
+    a.set_layer("walk", "Lift", solo=False, mute=True)
+    muted = sample(a.playing_take("walk"), a.skeleton, times)
+    assert np.allclose(muted.scales, base.scales) and np.allclose(muted.translations, half.translations)
+
+
+@pytest.fixture
+def adapter_small():
+    return ModelAdapter(make_skeleton(), make_takes())
+
+
+def test_a_sparse_take_gets_the_range_corners_as_keys(adapter_small):
+    a = adapter_small
+    a.rotate("wave", "hand", 0.5, [0.3, 0, 0], range_start=0.4, range_end=0.6, falloff=0.1)
+    take = a.playing_take("wave")
+    track = next(t for t in take.tracks if t.bone == "hand")
+    assert np.allclose(track.rotation.times, [0.0, 0.3, 0.4, 0.5, 0.6, 0.7, 1.0])
+    # on the original's keys and outside the falloff the original plays
+    original = sample(a.base_take("wave"), a.skeleton, np.array([0.0, 0.2, 0.8, 1.0]))
+    assert np.allclose(sample(take, a.skeleton, np.array([0.0, 0.2, 0.8, 1.0])).rotations, original.rotations)
+
+
+def test_apply_bakes_the_layer_into_the_delta(mocap):
+    take = mocap.active_take
+    times = mocap.key_times(take)
+    mocap.translate(take, 0, times[50], [0.0, 3.0, 0.0], range_start=times[40], range_end=times[90], falloff=0.1)
+    mocap.rotate(take, 3, times[60], [0.0, 0.2, 0.0], relative=True, range_start=times[40], range_end=times[90])
+    playing = sample(mocap.playing_take(take), mocap.skeleton, times)
+    mocap.apply_layer(take, "Layer")
+    assert mocap.layers(take) == []
+    baked = sample(mocap.playing_take(take), mocap.skeleton, times)
+    assert np.allclose(baked.translations, playing.translations, atol=1e-9)
+    assert np.all(_angle(baked.rotations, playing.rotations) < 1e-7)
+
+
+def test_layers_survive_storage_and_old_deltas_have_none(adapter_small):
+    a = adapter_small
+    a.rotate("walk", "arm", 1.0, [0.1, 0.2, 0.3], range_start=0.5, range_end=1.5, falloff=0.25)
+    a.add_layer("walk", "Second")
+    a.translate("walk", "root", 0.0, [1.0, 0, 0], range_start=0.0)
+    a.set_layer("walk", "Second", weight=0.25, mute=True)
+    a.set_active_layer("walk", "Layer")
+    back = restore(a)
+    for x, y in zip(a.layers("walk"), back.layers("walk")):
+        assert (x.name, x.weight, x.mute, x.solo, x.range_start, x.range_end, x.falloff) == \
+               (y.name, y.weight, y.mute, y.solo, y.range_start, y.range_end, y.falloff)
+        assert np.array_equal(x.times, y.times) and np.array_equal(x.values.rotations, y.values.rotations)
+    assert back.active_layer("walk") == "Layer"
+    times = np.linspace(0, 2, 17)
+    assert np.allclose(back.sample("walk", times).rotations, a.sample("walk", times).rotations)
+    assert back.layers("wave") == [] and decode_layers(b"", 4).layers == []
+
+
+def test_refusals_name_the_problem(adapter_small):
+    a = adapter_small
+    with pytest.raises(DragonflyEditError, match="ends before it starts"):
+        a.rotate("walk", "arm", 1.0, [0.1, 0, 0], range_start=1.5, range_end=0.5)
+    with pytest.raises(DragonflyEditError, match="falloff"):
+        a.rotate("walk", "arm", 1.0, [0.1, 0, 0], range_start=0.5, range_end=1.5, falloff=-1)
+    with pytest.raises(DragonflyEditError, match="no layer called 'Nope'"):
+        a.delete_layer("walk", "Nope")
+    a.add_layer("walk", "A")
+    with pytest.raises(DragonflyEditError, match="already has a layer called 'A'"):
+        a.add_layer("walk", "A")
+    with pytest.raises(DragonflyEditError, match="not finite"):
+        a.set_layer("walk", "A", weight=float("nan"))
+    assert delta_to_text(a.edit_take("walk"))  # still storable
+
+
+def test_add_keyframe_keeps_what_plays_with_a_layer(adapter_small):
+    a = adapter_small
+    a.rotate("walk", "spine", 0.5, [0.5, 0, 0])
+    a.rotate("walk", "spine", 1.0, [0.0, 0.3, 0], range_start=0.0, range_end=2.0)
+    probe = np.linspace(0.5, 2.0, 13)
+    before = a.sample("walk", probe)
+    a.add_keyframe("walk", 1.2)
+    after = a.sample("walk", probe)
+    assert np.all(_angle(before.rotations, after.rotations) < 1e-7)  # arccos near 1: ~1e-8 noise

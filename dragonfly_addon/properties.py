@@ -5,7 +5,8 @@
 one bone rewrites only a small delta string) and the active take; :mod:`.io.editor_store` reads and writes it.
 ``state_token`` changes with every write, so the store's decoded adapter is valid exactly while the token matches
 (after ``ed.undo`` it does not, and the adapter is decoded again from the restored strings). ``Scene.dragonfly``
-holds editor settings.
+holds editor settings. Each take mirrors its delta layers (:class:`DRAGONFLY_PG_layer`, stored in the delta string)
+for the panel's layer list; changing a layer's weight, mute or solo there edits the adapter.
 
 The delta fields of the active bone (``delta_rotation`` / ``delta_translation`` / ``delta_scale``) are computed
 properties: they read the adapter at the key-frame under the current frame, and setting them runs the same edit as
@@ -33,6 +34,29 @@ class DRAGONFLY_PG_keyframe(bpy.types.PropertyGroup):
     frame: FloatProperty(name="Frame", description="Key-frame time in scene frames")
 
 
+def _layer_update(self, context) -> None:
+    editor_store.layer_item_changed(self)
+
+
+class DRAGONFLY_PG_layer(bpy.types.PropertyGroup):
+    """One delta layer of a take (mirrors the adapter, for the layer list; edits go through the store)."""
+
+    weight: FloatProperty(name="Weight", description="How much of the layer plays (1: as keyed)", default=1.0,
+                          soft_min=0.0, soft_max=1.0, update=_layer_update)
+    mute: BoolProperty(name="Mute", description="The layer does not play", default=False, update=_layer_update)
+    solo: BoolProperty(name="Solo", description="Only soloed layers play", default=False, update=_layer_update)
+    range_start: FloatProperty(name="Range Start", description="Start of the layer's range (seconds)",
+                               options={"HIDDEN"})
+    range_end: FloatProperty(name="Range End", description="End of the layer's range (seconds)", options={"HIDDEN"})
+    falloff: FloatProperty(name="Falloff", description="Seconds of ease in before and ease out after the range",
+                           options={"HIDDEN"})
+    keys: IntProperty(name="Keys", description="The layer's own keys", options={"HIDDEN"})
+
+
+def _active_layer_update(self, context) -> None:
+    editor_store.layer_list_changed(self)
+
+
 def _take_name_update(self, context) -> None:
     editor_store.take_name_changed(self)
 
@@ -52,6 +76,9 @@ class DRAGONFLY_PG_take(bpy.types.PropertyGroup):
     keyframes: CollectionProperty(type=DRAGONFLY_PG_keyframe, name="Key-frames")
     active_keyframe_index: IntProperty(name="Active Key-frame", default=0, min=0,
                                        description="Key-frame selected in the list")
+    layers: CollectionProperty(type=DRAGONFLY_PG_layer, name="Layers")  # mirror of the adapter's (issue 15)
+    active_layer_index: IntProperty(name="Active Layer", default=0, min=0, update=_active_layer_update,
+                                    description="The layer range edits go to")
 
 
 def _active_take_update(self, context) -> None:
@@ -106,7 +133,7 @@ class DRAGONFLY_PG_scene(bpy.types.PropertyGroup):
                                      description="List every key-frame (otherwise the list scrolls)")
 
 
-classes = (DRAGONFLY_PG_keyframe, DRAGONFLY_PG_take, DRAGONFLY_PG_editor, DRAGONFLY_PG_scene)
+classes = (DRAGONFLY_PG_keyframe, DRAGONFLY_PG_layer, DRAGONFLY_PG_take, DRAGONFLY_PG_editor, DRAGONFLY_PG_scene)
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
 
 

@@ -32,7 +32,14 @@ from ..core.errors import DragonflyEditError, DragonflyError
 from ..core.picking import pick
 from ..core.pose import rest_to_root, to_root
 from ..core.transforms import quat_to_euler
-from .animation import KINDS, SLERP_TOLERANCE, armature_channelbag, mark_bone_channels, take_to_action, write_bone_channels
+from .animation import (
+    KINDS,
+    SLERP_TOLERANCE,
+    armature_channelbag,
+    mark_bone_channels,
+    take_to_action,
+    write_bone_channels,
+)
 from .armature import skeleton_from_armature
 
 #: the channel a transform edit changes
@@ -128,6 +135,7 @@ def _store(obj, adapter: ModelAdapter, takes=None, *, deltas_only: bool = False)
                 item.original = take_to_text(edit)
                 _mirror_keyframes(item, edit.times, state.fps)
             item.delta = delta_to_text(edit)
+            _mirror_layers(item, adapter, name)
         for target, name in enumerate(names):  # same order as the adapter
             current = next(i for i, t in enumerate(state.takes) if t.take_name == name)
             if current != target:
@@ -149,6 +157,23 @@ def _mirror_keyframes(item, times: np.ndarray, fps: float) -> None:
     keys.foreach_set("time", times.astype(np.float32))
     keys.foreach_set("frame", frames.astype(np.float32))
     item.active_keyframe_index = min(item.active_keyframe_index, len(times) - 1)
+
+
+def _mirror_layers(item, adapter: ModelAdapter, take: str) -> None:
+    """The take item's layer list mirrors the adapter's layers (names, flags, ranges, the active one)."""
+    layers = adapter.layers(take)
+    mirror = item.layers
+    while len(mirror) > len(layers):
+        mirror.remove(len(mirror) - 1)
+    while len(mirror) < len(layers):
+        mirror.add()
+    for entry, layer in zip(mirror, layers):
+        entry.name, entry.weight, entry.mute, entry.solo = layer.name, layer.weight, layer.mute, layer.solo
+        entry.range_start = layer.range_start if np.isfinite(layer.range_start) else -1e9
+        entry.range_end = layer.range_end if np.isfinite(layer.range_end) else 1e9
+        entry.falloff, entry.keys = layer.falloff, layer.key_count
+    active = adapter.active_layer(take)
+    item.active_layer_index = next((i for i, layer in enumerate(layers) if layer.name == active), 0)
 
 
 def _take_item(obj, name: str):
@@ -261,8 +286,11 @@ def _run_edit(obj, take: str, operation, *, structure: bool, bone: str | None = 
     name = _resolve_take(adapter, take)
     result = operation(adapter, name)
     try:
+        whole = isinstance(result, tuple)  # (None, True): this edit needs the whole take rewritten
+        if whole:
+            result = result[0]
         changed = [name] if result is None else list(result)
-        if structure or bone is None or not _write_bone(obj, adapter, name, bone, kinds):
+        if structure or whole or bone is None or not _write_bone(obj, adapter, name, bone, kinds):
             write_actions(obj, adapter, [n for n in changed if adapter.has_take(n)])
         _store(obj, adapter, changed, deltas_only=not structure)
         show_active_take(obj, adapter)
@@ -273,15 +301,99 @@ def _run_edit(obj, take: str, operation, *, structure: bool, bone: str | None = 
     return adapter
 
 
-def transform_bone(obj, kind: str, value, *, take: str, bone: str, time: float, relative: bool = False) -> None:
-    """``rotate`` / ``translate`` / ``scale`` (``kind``) the delta of ``bone`` at the key-frame at ``time``."""
+def transform_bone(obj, kind: str, value, *, take: str, bone: str, time: float, relative: bool = False,
+                   range_start: float | None = None, range_end: float | None = None, falloff: float = 0.0) -> None:
+    """``rotate`` / ``translate`` / ``scale`` (``kind``) the delta of ``bone`` at the key-frame at ``time``; with
+    ``range_start`` / ``range_end`` a range edit in the take's active layer (see ``ModelAdapter.rotate``)."""
     if kind not in TRANSFORM_CHANNELS:
         raise DragonflyEditError(f"unknown transform {kind!r} (expected one of {', '.join(TRANSFORM_CHANNELS)})")
     edit = {"rotate": ModelAdapter.rotate, "translate": ModelAdapter.translate, "scale": ModelAdapter.scale}[kind]
 
+    ranged = {} if range_start is None and range_end is None else {
+        "range_start": range_start, "range_end": range_end, "falloff": falloff}
+
     def operation(adapter, name):
-        edit(adapter, name, bone, time, value, relative=relative)
+        layer = adapter.edit_take(name).layers
+        others = ranged and layer.layers and layer.layers[layer.active].animated.any(axis=1).sum() > 0
+        edit(adapter, name, bone, time, value, relative=relative, **ranged)
+        if others:  # the layer's range may have changed for the other bones it drives: rewrite the take
+            return None, True
+        return None
     _run_edit(obj, take, operation, structure=False, bone=bone, kinds=(TRANSFORM_CHANNELS[kind],))
+
+
+def _layer_edit(obj, take: str, operation) -> None:
+    """A layer edit: the whole take's curves follow (a layer may drive several bones), its delta string too."""
+    _run_edit(obj, take, operation, structure=False)
+
+
+def add_layer(obj, *, take: str = "", name: str = "") -> str:
+    """A new empty layer on the take (it becomes the active layer); returns its name."""
+    made = []
+
+    def operation(adapter, t):
+        made.append(adapter.add_layer(t, name))
+    _layer_edit(obj, take, operation)
+    return made[0]
+
+
+def select_layer(obj, *, take: str = "", name: str) -> None:
+    _layer_edit(obj, take, lambda adapter, t: adapter.set_active_layer(t, name))
+
+
+def delete_layer(obj, *, take: str = "", name: str = "") -> str:
+    """Delete a layer (the active one when ``name`` is empty); returns its name."""
+    gone = []
+
+    def operation(adapter, t):
+        gone.append(name or adapter.active_layer(t) or "")
+        adapter.delete_layer(t, gone[0])
+    _layer_edit(obj, take, operation)
+    return gone[0]
+
+
+def set_layer(obj, *, take: str = "", name: str = "", **values) -> None:
+    """Set a layer's ``weight`` / ``mute`` / ``solo`` / ``range_start`` / ``range_end`` / ``falloff``."""
+    def operation(adapter, t):
+        adapter.set_layer(t, name or adapter.active_layer(t) or "", **values)
+    _layer_edit(obj, take, operation)
+
+
+def apply_layer(obj, *, take: str = "", name: str = "") -> str:
+    """Bake a layer into the take (its delta) and delete it; returns its name."""
+    done = []
+
+    def operation(adapter, t):
+        done.append(name or adapter.active_layer(t) or "")
+        adapter.apply_layer(t, done[0])
+    _layer_edit(obj, take, operation)
+    return done[0]
+
+
+def layer_item_changed(item) -> None:
+    """A layer's weight, mute or solo was changed in the layer list: edit the adapter (or put the value back)."""
+    if _syncing:
+        return
+    obj = item.id_data
+    take = next((t for t in obj.dragonfly.takes if any(entry == item for entry in t.layers)), None)
+    if take is None:
+        return
+    try:
+        set_layer(obj, take=take.take_name, name=item.name, weight=item.weight, mute=item.mute, solo=item.solo)
+    except DragonflyError as error:
+        print(f"Dragonfly: {error}")
+        forget(obj)
+
+
+def layer_list_changed(take_item) -> None:
+    """A click in the layer list: that layer becomes the active one."""
+    if _syncing or not len(take_item.layers):
+        return
+    index = min(take_item.active_layer_index, len(take_item.layers) - 1)
+    try:
+        select_layer(take_item.id_data, take=take_item.take_name, name=take_item.layers[index].name)
+    except DragonflyError as error:
+        print(f"Dragonfly: {error}")
 
 
 def reset_bone(obj, *, take: str, bone: str, time: float | None) -> None:

@@ -2,7 +2,10 @@
 
 Scripting contract: ``take`` (name; empty = the active take), ``time`` (seconds; negative = the current frame's
 time), ``bone`` (name; empty = the active bone). Rotations are Euler XYZ in radians; ``relative`` composes the
-rotation after the current delta, adds the translation, multiplies the scale; otherwise the delta is set. The
+rotation after the current delta, adds the translation, multiplies the scale; otherwise the delta is set.
+``range_start`` / ``range_end`` / ``falloff`` (seconds; a range edit when the range ends after it starts) put the
+transform into the take's active delta layer instead (created when the take has none), over that range with an
+ease in and out; the ``*_layer`` operators add, select, delete, weight / mute / solo and apply (bake) layers. The
 operators only gather input, call :mod:`..io.editor_store` and report; a refused edit (a :class:`DragonflyError`)
 reports an ERROR and returns ``{'CANCELLED'}`` (called from Python, Blender turns an ERROR report into a
 ``RuntimeError`` carrying the message). Any other exception is a bug and propagates. A playback of the armature
@@ -66,6 +69,21 @@ def _time_prop():
 
 def _bone_prop():
     return StringProperty(name="Bone", description="Bone name (empty: the active bone)", default="")
+
+
+def _range_start_prop():
+    return FloatProperty(name="Range Start", default=0.0, unit="TIME_ABSOLUTE", options={"SKIP_SAVE"},
+                         description="Start of a range edit in seconds (range edits go to the take's active layer)")
+
+
+def _range_end_prop():
+    return FloatProperty(name="Range End", default=0.0, unit="TIME_ABSOLUTE", options={"SKIP_SAVE"},
+                         description="End of a range edit in seconds (not after Range Start: an edit at a key-frame)")
+
+
+def _falloff_prop():
+    return FloatProperty(name="Falloff", default=0.0, min=0.0, unit="TIME_ABSOLUTE", options={"SKIP_SAVE"},
+                         description="Seconds of ease in before and ease out after the range")
 
 
 def _relative_prop():
@@ -231,10 +249,14 @@ class _TransformBoneOperator(_BoneAtKeyOperator):
     def work(self, context, obj):
         bone = store.resolve_bone(obj, self.bone)
         at = store.resolve_time(context.scene, obj, self.time)
+        ranged = {}
+        if self.range_end > self.range_start:  # a range edit, in the take's active layer
+            ranged = {"range_start": self.range_start, "range_end": self.range_end, "falloff": self.falloff}
         store.transform_bone(obj, self._kind, tuple(getattr(self, self._value_property)), take=self.take, bone=bone,
-                             time=at, relative=self.relative)
+                             time=at, relative=self.relative, **ranged)
         follow_edits(context)
-        return f"{self._kind} {bone!r} at t={at:.4g}s"
+        where = f"over [{self.range_start:.4g}s, {self.range_end:.4g}s]" if ranged else f"at t={at:.4g}s"
+        return f"{self._kind} {bone!r} {where}"
 
 
 class DRAGONFLY_OT_rotate_bone(_TransformBoneOperator, bpy.types.Operator):
@@ -248,6 +270,9 @@ class DRAGONFLY_OT_rotate_bone(_TransformBoneOperator, bpy.types.Operator):
     rotation: FloatVectorProperty(name="Rotation", size=3, subtype="EULER", unit="ROTATION",
                                   description="Euler XYZ rotation in radians (bone space, after the original)")
     relative: _relative_prop()
+    range_start: _range_start_prop()
+    range_end: _range_end_prop()
+    falloff: _falloff_prop()
 
 
 class DRAGONFLY_OT_scale_bone(_TransformBoneOperator, bpy.types.Operator):
@@ -261,6 +286,9 @@ class DRAGONFLY_OT_scale_bone(_TransformBoneOperator, bpy.types.Operator):
     scale: FloatVectorProperty(name="Scale", size=3, subtype="XYZ", default=(1.0, 1.0, 1.0),
                                description="Scale factors (bone space, multiplying the original)")
     relative: _relative_prop()
+    range_start: _range_start_prop()
+    range_end: _range_end_prop()
+    falloff: _falloff_prop()
 
 
 class DRAGONFLY_OT_translate_bone(_TransformBoneOperator, bpy.types.Operator):
@@ -274,6 +302,9 @@ class DRAGONFLY_OT_translate_bone(_TransformBoneOperator, bpy.types.Operator):
     translation: FloatVectorProperty(name="Translation", size=3, subtype="TRANSLATION", unit="LENGTH",
                                      description="Offset added to the original translation")
     relative: _relative_prop()
+    range_start: _range_start_prop()
+    range_end: _range_end_prop()
+    falloff: _falloff_prop()
 
 
 class DRAGONFLY_OT_reset_bone(_BoneAtKeyOperator, bpy.types.Operator):
@@ -385,6 +416,100 @@ class DRAGONFLY_OT_rename_take(_EditOperator, bpy.types.Operator):
 
     def work(self, context, obj):
         return f"renamed to {store.rename_take(obj, take=self.take, name=self.name)!r}"
+
+
+# ----------------------------------------------------------------------------------------------- layers
+
+def _layer_prop():
+    return StringProperty(name="Layer", description="Layer name (empty: the take's active layer)", default="")
+
+
+class DRAGONFLY_OT_add_layer(_EditOperator, bpy.types.Operator):
+    """Add a delta layer on top of the take (range edits go to it)"""
+
+    bl_idname = "dragonfly.add_layer"
+    bl_label = "Add Layer"
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    take: _take_prop()
+    name: StringProperty(name="Name", description="Name of the new layer (empty: Layer, Layer.001, ...)",
+                         default="")
+
+    def work(self, context, obj):
+        name = store.add_layer(obj, take=self.take, name=self.name)
+        follow_edits(context)
+        return f"added layer {name!r}"
+
+
+class DRAGONFLY_OT_select_layer(_EditOperator, bpy.types.Operator):
+    """Make a layer the take's active layer (range edits go to it)"""
+
+    bl_idname = "dragonfly.select_layer"
+    bl_label = "Select Layer"
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    take: _take_prop()
+    layer: _layer_prop()
+
+    def work(self, context, obj):
+        store.select_layer(obj, take=self.take, name=self.layer)
+        return f"layer {self.layer!r} is active"
+
+
+class DRAGONFLY_OT_delete_layer(_EditOperator, bpy.types.Operator):
+    """Delete a delta layer (its edits stop playing)"""
+
+    bl_idname = "dragonfly.delete_layer"
+    bl_label = "Delete Layer"
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    take: _take_prop()
+    layer: _layer_prop()
+
+    def work(self, context, obj):
+        name = store.delete_layer(obj, take=self.take, name=self.layer)
+        follow_edits(context)
+        return f"deleted layer {name!r}"
+
+
+class DRAGONFLY_OT_set_layer(_EditOperator, bpy.types.Operator):
+    """Set a layer's weight, mute and solo"""
+
+    bl_idname = "dragonfly.set_layer"
+    bl_label = "Set Layer"
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    take: _take_prop()
+    layer: _layer_prop()
+    weight: FloatProperty(name="Weight", default=1.0, soft_min=0.0, soft_max=1.0, options={"SKIP_SAVE"},
+                          description="How much of the layer plays (1: as keyed; unset: unchanged)")
+    mute: BoolProperty(name="Mute", default=False, options={"SKIP_SAVE"},
+                       description="The layer does not play (unset: unchanged)")
+    solo: BoolProperty(name="Solo", default=False, options={"SKIP_SAVE"},
+                       description="Only soloed layers play (unset: unchanged)")
+
+    def work(self, context, obj):
+        given = {name: getattr(self, name) for name in ("weight", "mute", "solo")
+                 if self.properties.is_property_set(name)}  # only what the caller set changes
+        store.set_layer(obj, take=self.take, name=self.layer, **given)
+        follow_edits(context)
+        return f"layer {self.layer or 'active'!r}: " + ", ".join(f"{k} {v}" for k, v in given.items())
+
+
+class DRAGONFLY_OT_apply_layer(_EditOperator, bpy.types.Operator):
+    """Bake a layer into the take (the delta at its key-frames) and delete the layer"""
+
+    bl_idname = "dragonfly.apply_layer"
+    bl_label = "Apply Layer"
+    bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads this class attribute)
+
+    take: _take_prop()
+    layer: _layer_prop()
+
+    def work(self, context, obj):
+        name = store.apply_layer(obj, take=self.take, name=self.layer)
+        follow_edits(context)
+        return f"applied layer {name!r}"
 
 
 # ----------------------------------------------------------------------------------------------- play / apply
@@ -518,7 +643,9 @@ class DRAGONFLY_OT_apply(_EditOperator, bpy.types.Operator):
 classes = (DRAGONFLY_OT_edit_begin, DRAGONFLY_OT_edit_end, DRAGONFLY_OT_pick_bone, DRAGONFLY_OT_rotate_bone,
            DRAGONFLY_OT_scale_bone, DRAGONFLY_OT_translate_bone, DRAGONFLY_OT_reset_bone, DRAGONFLY_OT_add_keyframe,
            DRAGONFLY_OT_delete_keyframe, DRAGONFLY_OT_jump_to_keyframe, DRAGONFLY_OT_create_take,
-           DRAGONFLY_OT_delete_take, DRAGONFLY_OT_rename_take, DRAGONFLY_OT_play, DRAGONFLY_OT_apply)
+           DRAGONFLY_OT_delete_take, DRAGONFLY_OT_rename_take, DRAGONFLY_OT_play, DRAGONFLY_OT_apply,
+           DRAGONFLY_OT_add_layer, DRAGONFLY_OT_select_layer, DRAGONFLY_OT_delete_layer, DRAGONFLY_OT_set_layer,
+           DRAGONFLY_OT_apply_layer)
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
 
 

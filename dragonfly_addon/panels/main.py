@@ -164,6 +164,44 @@ class DRAGONFLY_PT_bone(_EditingSubPanel, bpy.types.Panel):
         reset_all.all_keys = True
 
 
+# --- delta layers (issue 15) -------------------------------------------------------------------------------------
+
+class DRAGONFLY_UL_layers(bpy.types.UIList):
+    """The delta layers of the active take: name, weight, mute, solo (editing them edits the adapter)."""
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index=0):
+        row = layout.row(align=True)
+        row.label(text=item.name, icon="RENDERLAYERS")
+        row.prop(item, "weight", text="")
+        row.prop(item, "mute", text="", icon="HIDE_ON" if item.mute else "HIDE_OFF", emboss=False)
+        row.prop(item, "solo", text="", icon="SOLO_ON" if item.solo else "SOLO_OFF", emboss=False)
+
+
+class DRAGONFLY_PT_layers(_EditingSubPanel, bpy.types.Panel):
+    """Delta layers of the active take: range edits (rotate / translate / scale with a range) go to the active one."""
+
+    bl_label = "Layers"
+    bl_idname = "DRAGONFLY_PT_layers"
+
+    def draw(self, context):
+        layout = self.layout
+        item = _active_take_item(_edited(context))
+        if item is None:
+            layout.label(text="No takes")
+            return
+        row = layout.row()
+        row.template_list("DRAGONFLY_UL_layers", "", item, "layers", item, "active_layer_index", rows=3)
+        column = row.column(align=True)
+        column.operator("dragonfly.add_layer", text="", icon="ADD")
+        if len(item.layers):
+            active = item.layers[min(item.active_layer_index, len(item.layers) - 1)]
+            column.operator("dragonfly.delete_layer", text="", icon="REMOVE").layer = active.name
+            column.operator("dragonfly.apply_layer", text="", icon="CHECKMARK").layer = active.name
+            if active.range_end - active.range_start < 1e8:
+                layout.label(text=f"{active.keys} keys, [{active.range_start:.3g}s, {active.range_end:.3g}s], "
+                                  f"falloff {active.falloff:.3g}s")
+
+
 classes = (DRAGONFLY_UL_takes, DRAGONFLY_UL_keyframes, DRAGONFLY_PT_main, DRAGONFLY_PT_takes,
-           DRAGONFLY_PT_keyframes, DRAGONFLY_PT_bone)
+           DRAGONFLY_PT_keyframes, DRAGONFLY_PT_bone, DRAGONFLY_UL_layers, DRAGONFLY_PT_layers)
 register, unregister = bpy.utils.register_classes_factory(classes)

@@ -183,7 +183,7 @@ def _apply_edit(scene, edit) -> None:
     assert result == {"FINISHED"}
 
 
-RANGE_EDITS = False  # set once the operators take range_start / range_end / falloff
+RANGE_EDITS = True  # the transform operators take range_start / range_end / falloff (layers)
 
 
 def _probe(scene, rng, count: int = 6) -> list[float]:
@@ -221,3 +221,73 @@ def test_random_edits_blender_plays_the_core(path, edits, seed):
                 assert moved <= TOLERANCE, f"{path.name}: adding a key at t={t} moved a vertex by {moved:.3g}"
     finally:
         _reset()
+
+
+# --- layers through the operators -----------------------------------------------------------------------------
+
+def _mesh_close(scene, frames) -> None:
+    worst, where = scene.error(frames)
+    assert worst <= TOLERANCE, f"Blender differs from the core by {worst:.3g} of the diagonal at frame {where}"
+
+
+def test_layers_session_weight_mute_solo_apply_undo_reload(cesium, tmp_path):
+    scene = cesium
+    a = scene.adapter
+    take = a.active_take
+    times = a.key_times(take)
+    bone = _skinned_bone(scene)
+    frames = np.linspace(times[0], times[-1], 23) * scene.fps
+    base = {f: scene.core_mesh(f) for f in frames}
+    assert op("rotate_bone", take=take, time=float(times[20]), bone=bone, rotation=(0.5, 0.0, 0.2),
+              range_start=float(times[10]), range_end=float(times[30]), falloff=0.2) == {"FINISHED"}
+    assert [layer.name for layer in scene.adapter.layers(take)] == ["Layer"]
+    item = scene.armature.dragonfly.takes[take]
+    assert [entry.name for entry in item.layers] == ["Layer"] and item.layers[0].keys == 1
+    _mesh_close(scene, frames)
+    moved = max(float(np.linalg.norm(scene.core_mesh(f) - base[f], axis=1).max()) for f in frames)
+    assert moved > 100 * TOLERANCE * scene.diagonal  # the edit shows
+    assert op("add_layer", take=take, name="Lift") == {"FINISHED"}
+    root = scene.adapter.skeleton.names[0]
+    assert op("translate_bone", take=take, time=float(times[5]), bone=root, translation=(0.0, 0.0, 0.1),
+              range_start=float(times[0]), range_end=float(times[-1])) == {"FINISHED"}
+    _mesh_close(scene, frames)
+    assert op("set_layer", take=take, layer="Lift", weight=0.5) == {"FINISHED"}
+    _mesh_close(scene, frames)
+    assert op("set_layer", take=take, layer="Layer", solo=True) == {"FINISHED"}
+    solo = {f: scene.core_mesh(f) for f in frames}
+    _mesh_close(scene, frames)
+    # the list's mute toggle edits the adapter too
+    scene.armature.dragonfly.takes[take].layers["Layer"].mute = True
+    assert scene.adapter.layers(take)[0].mute
+    bpy.ops.ed.undo_push(message="mute")
+    _mesh_close(scene, frames[::4])
+    bpy.ops.ed.undo()
+    assert not scene.adapter.layers(take)[0].mute and scene.adapter.layers(take)[0].solo
+    bpy.ops.ed.redo()
+    assert scene.adapter.layers(take)[0].mute
+    bpy.ops.ed.undo()
+    # save and reload keep the layers
+    path = tmp_path / "layers.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    from dragonfly_addon.io.editor_store import forget
+    forget()
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    scene.context = bpy.context
+    layers = scene.adapter.layers(take)
+    assert [(x.name, x.weight, x.solo, x.mute) for x in layers] == [("Layer", 1.0, True, False),
+                                                                     ("Lift", 0.5, False, False)]
+    assert all(np.allclose(scene.core_mesh(f), solo[f]) for f in frames[::4])
+    _mesh_close(scene, frames[::4])
+    # apply bakes the layer into the take: what plays does not change at the key-frames
+    assert op("set_layer", take=take, layer="Layer", solo=False) == {"FINISHED"}
+    keys = times[::7] * scene.fps
+    playing = {f: scene.core_mesh(f) for f in keys}
+    assert op("apply_layer", take=take, layer="Layer") == {"FINISHED"}
+    assert [x.name for x in scene.adapter.layers(take)] == ["Lift"]
+    assert all(float(np.linalg.norm(scene.core_mesh(f) - playing[f], axis=1).max()) <= TOLERANCE * scene.diagonal
+               for f in keys)
+    _mesh_close(scene, keys)
+    assert op("delete_layer", take=take, layer="Lift") == {"FINISHED"}
+    assert scene.adapter.layers(take) == [] and len(scene.armature.dragonfly.takes[take].layers) == 0
+    with pytest.raises(RuntimeError, match="no layer called 'Nope'"):
+        op("delete_layer", take=take, layer="Nope")

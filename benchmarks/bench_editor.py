@@ -19,6 +19,11 @@ copy-on-evaluation copies all its keys), which is the cost of the edit showing i
 Target (issue 5): an edit under 16 ms (one frame at 60 fps). The machine is shared: each figure is the median of
 the repeats, with the best also printed.
 
+Range edits on mocap (issue 15), when the shared CMU clip is there (``../shared/assets/bvh/01_01.bvh``, 120 fps, 31
+bones, rotations on every bone and translation on the root), imported with Blender's BVH add-on: one
+``dragonfly.rotate_bone`` over a 2-second range (240 keys) with a 0.25 s falloff into a layer, with and without the
+undo push, the core's share (``ModelAdapter.rotate`` + the layered playing take), against re-importing the action.
+
 Run: ``python benchmarks/bench_editor.py [--repeats N] [--bones 64] [--takes 10] [--frames 250]``.
 """
 
@@ -169,7 +174,75 @@ def main() -> None:
     describe(f"dragonfly.edit_begin ({args.takes} actions)", begin)
     describe(f"dragonfly.apply ({args.takes} takes)", apply_all)
     dragonfly_addon.unregister()
+    mocap_range_edit(args.repeats)
+
+
+def _mocap_only() -> None:
+    mocap_range_edit(int(sys.argv[sys.argv.index("--mocap-only") + 1]))
+
+
+def mocap_range_edit(repeats: int) -> None:
+    """A range edit over 2 seconds of a 120 fps, 31-bone CMU take (see the module docstring)."""
+    import bpy
+
+    import dragonfly_addon
+    from dragonfly_addon.io import editor_store, import_file
+    from dragonfly_addon.io.animation import SLERP_TOLERANCE, take_to_action
+    from dragonfly_addon.io.animation_reader import action_to_take
+
+    clip = Path(__file__).resolve().parents[1] / ".." / "shared" / "assets" / "bvh" / "01_01.bvh"
+    if not clip.exists():
+        print(f"range edit on mocap: {clip} not found; skipped")
+        return
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    dragonfly_addon.register()
+    context = bpy.context
+    context.scene.render.fps, context.scene.render.fps_base = 120, 1.0  # the clip's rate: a key on every frame
+    armature = import_file(context, clip)
+    context.view_layer.objects.active = armature
+    bpy.ops.ed.undo_push(message="imported")
+    bpy.ops.dragonfly.edit_begin("EXEC_DEFAULT", True)
+    adapter = editor_store.load_adapter(armature)
+    take = adapter.active_take
+    times = adapter.key_times(take)
+    fps = armature.dragonfly.fps
+    names = adapter.skeleton.names
+    rng = np.random.default_rng(2)
+    first = int(len(times) * 0.2)
+    last = first + int(round(2.0 * fps))
+    print(f"range edit on mocap: {clip.name}, {len(names)} bones, {len(times)} keys at {fps:g} fps; "
+          f"range [{times[first]:.3f}s, {times[last]:.3f}s] ({last - first + 1} keys), falloff 0.25 s")
+
+    def edit_args():
+        return {"bone": names[int(rng.integers(1, len(names)))], "time": float(times[(first + last) // 2]),
+                "rotation": tuple(rng.uniform(-0.3, 0.3, 3)), "range_start": float(times[first]),
+                "range_end": float(times[last]), "falloff": 0.25}
+
+    with_undo = timed(lambda: bpy.ops.dragonfly.rotate_bone("EXEC_DEFAULT", True, **edit_args()), repeats)
+    without_undo = timed(lambda: bpy.ops.dragonfly.rotate_bone("EXEC_DEFAULT", False, **edit_args()), repeats)
+    adapter = editor_store.load_adapter(bpy.data.objects[armature.name])
+
+    def core():
+        a = edit_args()
+        adapter.rotate(take, a["bone"], a["time"], a["rotation"], range_start=a["range_start"],
+                       range_end=a["range_end"], falloff=a["falloff"])
+        adapter.playing_take(take)
+    core_only = timed(core, repeats)
+    obj = bpy.data.objects[armature.name]
+    action = bpy.data.actions[take]
+
+    def reimport():
+        core_take = action_to_take(obj, action, adapter.skeleton, fps)
+        take_to_action(obj, core_take, adapter.skeleton, fps, action=action, slerp_tolerance=SLERP_TOLERANCE)
+    baseline = timed(reimport, max(3, repeats // 5))
+    edit = describe("range edit via bpy.ops, undo step pushed", with_undo)
+    quiet = describe("range edit via bpy.ops, no undo push", without_undo)
+    work = describe("core: ModelAdapter.rotate (range) + layered playing take", core_only)
+    base = describe("baseline: action_to_take + take_to_action of the take", baseline)
+    print(f"  undo push share {edit - quiet:.4f} s; speed-up over re-importing: {base / quiet:.1f}x (no undo), "
+          f"{base / edit:.1f}x (with undo); core share {work / quiet:.0%} of an edit")
+    dragonfly_addon.unregister()
 
 
 if __name__ == "__main__":
-    main()
+    _mocap_only() if "--mocap-only" in sys.argv else main()

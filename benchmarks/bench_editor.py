@@ -209,7 +209,7 @@ def mocap_range_edit(repeats: int) -> None:
     names = adapter.skeleton.names
     rng = np.random.default_rng(2)
     first = int(len(times) * 0.2)
-    last = first + int(round(2.0 * fps))
+    last = first + round(2.0 * fps)
     print(f"range edit on mocap: {clip.name}, {len(names)} bones, {len(times)} keys at {fps:g} fps; "
           f"range [{times[first]:.3f}s, {times[last]:.3f}s] ({last - first + 1} keys), falloff 0.25 s")
 

@@ -6,7 +6,7 @@ each armature while the stored ``state_token`` matches (every write makes a new 
 back an older one, and the adapter is decoded again). An edit changes the adapter, then writes it once: the edited
 bones' F-curves in the take's action (:func:`.animation.write_bone_channels`; structural edits rewrite the whole
 take), the take's delta string and a new token. The curves follow the core's sampling within
-:data:`.animation.SLERP_TOLERANCE` after every edit (LINEAR rotations as slerp-following BEZIER arcs, the rule of
+:data:`EDIT_SLERP_TOLERANCE` after every edit (LINEAR rotations as slerp-following BEZIER arcs, the rule of
 :func:`.animation.take_to_action`), so Blender plays what the core plays between keys too. Every function completes or raises :class:`DragonflyError` with the
 Blender data unchanged.
 """
@@ -34,7 +34,6 @@ from ..core.pose import rest_to_root, to_root
 from ..core.transforms import quat_to_euler
 from .animation import (
     KINDS,
-    SLERP_TOLERANCE,
     armature_channelbag,
     mark_bone_channels,
     take_to_action,
@@ -45,6 +44,12 @@ from .armature import skeleton_from_armature
 #: the channel a transform edit changes
 TRANSFORM_CHANNELS = {"rotate": "rotation", "translate": "translation", "scale": "scale"}
 _CACHE_SIZE = 8  # armatures whose decoded adapter is kept
+#: The bound (radians) on Blender's playback of an edited rotation channel against the core's slerp. The issue's
+#: bound is on vertices (1e-5 of the bounding-box diagonal): a bone's rotation error moves a vertex by at most the
+#: angle times its distance from the bone, which is below the diagonal, so 2e-6 rad keeps even a few erring bones in
+#: one chain inside it (:data:`.animation.SLERP_TOLERANCE`, 1e-4 rad, moved a leg's foot by 1.7e-5 of the diagonal).
+#: Mocap's small per-frame segments stay BEZIER arcs with no extra keys (the arc's error grows like angle^5).
+EDIT_SLERP_TOLERANCE = 2e-6
 
 
 @dataclass
@@ -201,7 +206,7 @@ def write_actions(obj, adapter: ModelAdapter, takes, *, progress=None) -> None:
         action = item.action if item is not None and item.action is not None else bpy.data.actions.get(name)
         # LINEAR rotations as BEZIER arcs that follow the core's slerp (extra keys only where an arc cannot)
         action = take_to_action(obj, adapter.playing_take(name), adapter.skeleton, state.fps, action=action,
-                                slerp_tolerance=SLERP_TOLERANCE)
+                                slerp_tolerance=EDIT_SLERP_TOLERANCE)
         if action.name != name:
             action.name = name
         action.update_tag()
@@ -220,7 +225,7 @@ def _write_bone(obj, adapter: ModelAdapter, take: str, bone: str, kinds) -> bool
     if bag is None:
         return False
     records = write_bone_channels(bag, adapter.skeleton, adapter.playing_take(take, bones=[bone]), [bone],
-                                  obj.dragonfly.fps, armature_obj=obj, slerp_tolerance=SLERP_TOLERANCE,
+                                  obj.dragonfly.fps, armature_obj=obj, slerp_tolerance=EDIT_SLERP_TOLERANCE,
                                   kinds=kinds)
     mark_bone_channels(action, records, [bone], kinds)
     action.update_tag()

@@ -20,7 +20,7 @@ Target (issue 5): an edit under 16 ms (one frame at 60 fps). The machine is shar
 the repeats, with the best also printed.
 
 Range edits on mocap (issue 15), when the shared CMU clip is there (``../shared/assets/bvh/01_01.bvh``, 120 fps, 31
-bones, rotations on every bone and translation on the root), imported with Blender's BVH add-on: one
+bones, rotations on every bone and translation on the root), read with the core's BVH reader: one
 ``dragonfly.rotate_bone`` over a 2-second range (240 keys) with a 0.25 s falloff into a layer, with and without the
 undo push, the core's share (``ModelAdapter.rotate`` + the layered playing take), against re-importing the action.
 
@@ -186,7 +186,7 @@ def mocap_range_edit(repeats: int) -> None:
     import bpy
 
     import dragonfly_addon
-    from dragonfly_addon.io import editor_store, import_file
+    from dragonfly_addon.io import editor_store
     from dragonfly_addon.io.animation import SLERP_TOLERANCE, take_to_action
     from dragonfly_addon.io.animation_reader import action_to_take
 
@@ -198,7 +198,13 @@ def mocap_range_edit(repeats: int) -> None:
     dragonfly_addon.register()
     context = bpy.context
     context.scene.render.fps, context.scene.render.fps_base = 120, 1.0  # the clip's rate: a key on every frame
-    armature = import_file(context, clip)
+    # The core's BVH reader, not Blender's add-on: the add-on keys Euler curves, which edit_begin bakes and reduces
+    # per channel, so channels come back keyed at slightly different times (their union was 55 729 key-frames, 241
+    # of them within 0.12 s). The core reader gives the clip as users' mocap is: 120 fps, a quaternion key per
+    # frame on every bone, translation on the root.
+    from dragonfly_addon.core.formats import read_model
+    from dragonfly_addon.io.model import model_to_scene
+    armature = model_to_scene(context, read_model(clip))
     context.view_layer.objects.active = armature
     bpy.ops.ed.undo_push(message="imported")
     bpy.ops.dragonfly.edit_begin("EXEC_DEFAULT", True)

@@ -4,8 +4,8 @@ the adapter's playing take, at key-frames and sub-frames, for per-key edits and 
 The rule under test (issue 15): after an edit the edited bone's F-curves follow the core's sampling (slerp between
 LINEAR rotation keys) within ``slerp_tolerance``, so Blender's playback, exporters and Armature modifier show the
 motion the core and the ``.dfly`` file play; adding a key-frame between two keys then moves no vertex. The random
-edits run on the models' takes made LINEAR (mocap's interpolation): an edited CUBICSPLINE take plays its tangents
-composed with the delta, and a key added in one moves the motion slightly (the split of a normalised Hermite).
+edits run on the models' takes made LINEAR (mocap's interpolation); CesiumMan's own CUBICSPLINE take gets a
+deterministic key edit, range edit and added key.
 """
 
 from __future__ import annotations
@@ -209,9 +209,11 @@ def test_random_edits_blender_plays_the_core(path, edits, seed):
             assert worst <= TOLERANCE, f"{path.name} after {edits}: {worst:.3g} of the diagonal at frame {where}"
         # a key-frame added between two keys moves no vertex
         take = scene.adapter.edit_take(scene.adapter.active_take)
-        # (with a playing layer a key added where the layer's weight varies keeps the base pose, not the layered
-        # interpolation: a known limit, so the check runs on takes without playing layers)
-        if take.key_count >= 2 and not take.layers.playing():
+        # (with playing layers too: the new key keeps the layered pose, and what plays on either side of it). Known
+        # limit, left open: a key added in a CUBICSPLINE channel (Blender's nlerp read back as a Hermite) moves the
+        # motion, so the check runs on takes whose channels are all LINEAR.
+        from dragonfly_addon.core import Interpolation
+        if take.key_count >= 2 and not np.any(take.interpolation[take.animated] == int(Interpolation.CUBICSPLINE)):
             k = int(rng.integers(0, take.key_count - 1))
             t = float(take.times[k] + (take.times[k + 1] - take.times[k]) * rng.uniform(0.2, 0.8))
             frames = [t * scene.fps, (take.times[k] * 0.7 + t * 0.3) * scene.fps, (take.times[k + 1] * 0.5 + t * 0.5)
@@ -293,3 +295,38 @@ def test_layers_session_weight_mute_solo_apply_undo_reload(cesium, tmp_path):
     assert scene.adapter.layers(take) == [] and len(scene.armature.dragonfly.takes[take].layers) == 0
     with pytest.raises(RuntimeError, match="no layer called 'Nope'"):
         op("delete_layer", take=take, layer="Nope")
+
+
+def test_cubicspline_take_edits_and_add_key_blender_plays_the_core():
+    """CesiumMan's own CUBICSPLINE take (not made LINEAR): a key edit, a range edit with falloff in a layer, then a
+    key added inside the falloff; Blender's mesh equals core skinning at key-frames and sub-frames throughout, and
+    the added key moves no vertex."""
+    if not CESIUM.exists():
+        pytest.skip(f"shared asset {CESIUM} not found")
+    scene = Scene(CESIUM)
+    try:
+        a = scene.adapter
+        take = a.active_take
+        from dragonfly_addon.core import Interpolation
+        assert any(ch.interpolation == Interpolation.CUBICSPLINE for tr in a.original_take(take).tracks
+                   for _, ch in tr.channels())
+        times = a.key_times(take)
+        bone = _skinned_bone(scene)
+        frames = sorted(set((np.linspace(times[0], times[-1], 17) * scene.fps).tolist()
+                            + (times[[3, 8, 12]] * scene.fps + 0.37).tolist()))
+        assert op("rotate_bone", take=take, time=float(times[8]), bone=bone, rotation=(0.4, 0.1, 0.0)) == {"FINISHED"}
+        _mesh_close(scene, frames)
+        assert op("rotate_bone", take=take, time=float(times[12]), bone=bone, rotation=(0.0, 0.0, 0.3),
+                  range_start=float(times[10]), range_end=float(times[15]), falloff=float(times[3] - times[0]))\
+            == {"FINISHED"}
+        _mesh_close(scene, frames)
+        t = float(times[8] * 0.4 + times[9] * 0.6)  # inside the falloff before the range
+        probe = [t * scene.fps, (times[8] * 0.8 + t * 0.2) * scene.fps, (times[9] * 0.5 + t * 0.5) * scene.fps]
+        before = [scene.blender_mesh(f) for f in probe]
+        assert op("add_keyframe", take=take, time=t) == {"FINISHED"}
+        for f, mesh in zip(probe, before):
+            moved = float(np.linalg.norm(scene.blender_mesh(f) - mesh, axis=1).max()) / scene.diagonal
+            assert moved <= TOLERANCE, f"adding a key at t={t} moved a vertex by {moved:.3g} at frame {f}"
+        _mesh_close(scene, frames + probe)
+    finally:
+        _reset()

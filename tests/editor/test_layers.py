@@ -153,3 +153,32 @@ def test_add_keyframe_keeps_what_plays_with_a_layer(adapter_small):
     a.add_keyframe("walk", 1.2)
     after = a.sample("walk", probe)
     assert np.all(_angle(before.rotations, after.rotations) < 1e-7)  # arccos near 1: ~1e-8 noise
+
+
+@pytest.mark.parametrize("falloff", [0.0, 0.3])
+def test_add_keyframe_inside_a_layer_edge_keeps_what_plays_everywhere(adapter_small, falloff):
+    """A key added between two key-frames where a layer's range starts (a hard edge, or a falloff) keeps what plays
+    at the new key and between it and its neighbours; the layer still plays on top of the new key."""
+    a = adapter_small
+    times = a.key_times("walk")
+    a.rotate("walk", "spine", float(times[1]), [0.6, 0.2, 0], range_start=float(times[1]) - 0.05,
+             range_end=float(times[-1]), falloff=falloff)
+    a.translate("walk", "root", float(times[1]), [0.0, 0.2, 0.1], relative=True, range_start=float(times[1]) - 0.05,
+                range_end=float(times[-1]), falloff=falloff)
+    probe = np.linspace(times[0], times[-1], 301)
+    before = a.sample("walk", probe)
+    new = float(times[0] + 0.7 * (times[1] - 0.05 - times[0]))  # inside the segment holding the edge
+    a.add_keyframe("walk", new)
+    after = a.sample("walk", probe)
+    assert np.all(_angle(before.rotations, after.rotations) < 1e-7)
+    assert np.allclose(before.translations, after.translations, atol=1e-12)
+    assert a.find_key("walk", new) is not None and a.layers("walk")[0].key_count == 1
+    # the layer still plays on top: muting it changes the pose at the new key by the layer's value there
+    a.set_layer("walk", "Layer", mute=True)
+    muted = a.sample("walk", np.array([new]))
+    expected = a.layers("walk")[0].contribution(np.array([new]))
+    b = a.bone_index("spine")
+    a.set_layer("walk", "Layer", mute=False)
+    layered = a.sample("walk", np.array([new]))
+    offset = quat_multiply(quat_conjugate(muted.rotations[0, b]), layered.rotations[0, b])
+    assert quat_close(offset, expected.rotations[0, b], 1e-9)

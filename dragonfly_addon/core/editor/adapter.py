@@ -519,7 +519,14 @@ class ModelAdapter:
             edit.interpolation[bone, channel] = int(Interpolation.LINEAR)
 
     def add_keyframe(self, take: str, time: float) -> int:
-        """Insert a key-frame at ``time``: a copy of the original and of the delta as they play at that time.
+        """Insert a key-frame at ``time``: a copy of the original, and a delta such that what plays does not change.
+
+        With playing layers, what plays at ``time`` (the layered take, layers included) is kept: the new key's base
+        (``original (+) delta``) is that pose with the layers' value there taken off, so base + layers at ``time``
+        is what played. The layered take is keyed at the key-frames plus the layers' own keys and range corners;
+        those corners inside the two key-frames around ``time`` become key-frames first (each keeps the pose it
+        played, exactly), so the new key splits a plain segment and the motion on either side of it is unchanged
+        too (slerp and lerp split exactly at a point they pass through).
 
         Returns the new key's index. Refuses a time that is already a key-frame or lies outside the take.
         """
@@ -530,13 +537,40 @@ class ModelAdapter:
         if time < edit.start - KEY_TOLERANCE or time > edit.end + KEY_TOLERANCE:
             raise DragonflyEditError(f"t={time:.6g}s is outside take {take!r} "
                                      f"[{edit.start:.6g}s, {edit.end:.6g}s]")
+        layers = edit.layers.playing()
+        if layers and edit.key_count >= 1:
+            k = int(np.searchsorted(edit.times, time))
+            lo = edit.times[k - 1] if k > 0 else -np.inf
+            hi = edit.times[k] if k < edit.key_count else np.inf
+            corners = np.unique(np.concatenate([layer.edge_times() for layer in layers]))
+            corners = corners[(corners > max(lo, edit.times[0]) + KEY_TOLERANCE)
+                              & (corners < min(hi, edit.times[-1]) - KEY_TOLERANCE)
+                              & (np.abs(corners - time) > KEY_TOLERANCE)]
+            for corner in corners:
+                self._insert_keyframe(take, float(corner))
+        return self._insert_keyframe(take, time)
+
+    def _insert_keyframe(self, take: str, time: float) -> int:
+        edit = self.edit_take(take)
         original = sample(self.original_take(take), self.skeleton, np.array([time]))
         delta_take = self._cached(take, "delta", lambda e: _to_core_take(e, self.skeleton, e.delta,
                                                                           tangents=False))
         delta = sample(delta_take, self.skeleton, np.array([time]))
         # The new key plays what played there before: delta = original^-1 (+) playing, so the motion is unchanged
         # (slerp, lerp and the lerp of a product split exactly at a point they pass through).
-        playing = sample(self.base_take(take), self.skeleton, np.array([time]))  # layers keep their own keys
+        playing = sample(self.base_take(take), self.skeleton, np.array([time]))
+        layers = edit.layers.playing()
+        if layers:  # the layered pose that played, with the layers' value at ``time`` taken off
+            layered = sample(self.playing_take(take), self.skeleton, np.array([time]))
+            add = compose(identity_delta(1, self.skeleton.bone_count), layers, np.array([time]))
+            driven = np.zeros_like(edit.animated)
+            for layer in layers:
+                driven |= layer.animated
+            base = LocalPose(layered.translations - add.translations,
+                             quat_normalize(quat_multiply(layered.rotations, quat_conjugate(add.rotations))),
+                             layered.scales / np.where(np.abs(add.scales) > 1e-12, add.scales, 1.0))
+            for c, name in enumerate(_FIELDS):  # only the channels a layer drives (elsewhere base is exact)
+                getattr(playing, name)[:, driven[:, c]] = getattr(base, name)[:, driven[:, c]]
         delta.translations[:] = playing.translations - original.translations
         delta.rotations[:] = quat_normalize(quat_multiply(quat_conjugate(original.rotations), playing.rotations))
         delta.rotations[np.all(original.rotations == playing.rotations, axis=-1)] = IDENTITY_QUAT  # unedited: exact

@@ -65,3 +65,18 @@ def _numpy_path_in_started_pythons() -> None:
 
 
 _numpy_path_in_started_pythons()
+
+
+def _reproducible_property_tests_in_ci() -> None:
+    """With ``CI`` set (``.ci/run`` sets it), hypothesis draws the same examples on every run, so a CI verdict is
+    reproducible; local runs keep exploring new examples."""
+    import os
+
+    from hypothesis import settings
+
+    settings.register_profile("ci", derandomize=True, print_blob=True)
+    if os.environ.get("CI"):
+        settings.load_profile("ci")
+
+
+_reproducible_property_tests_in_ci()

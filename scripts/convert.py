@@ -339,6 +339,16 @@ def _watch_parent(parent: int) -> None:
     os._exit(75)
 
 
+def _import_converters() -> None:
+    """Import the readers, writers and offline jobs a conversion uses (seconds on a loaded machine)."""
+    import importlib
+
+    from dragonfly_addon.core import formats, offline  # noqa: F401
+
+    for module in ("dfly", "bvh", "directx_x", "gltf"):
+        importlib.import_module(f"dragonfly_addon.core.formats.{module}")
+
+
 def worker_main(core: bool = False) -> int:
     """Serve jobs: one JSON job per stdin line, one JSON result per stdout line (tagged; Blender's prints go to
     stderr, which the main process sends to a log). A ``core`` worker never imports bpy; a worker whose parent
@@ -352,7 +362,7 @@ def worker_main(core: bool = False) -> int:
         sys.modules["bpy"] = None  # a Blender job sent here by mistake fails loudly instead of starting Blender
     else:
         import bpy  # noqa: F401  (fail here, loudly, if this Python has no Blender)
-
+    _import_converters()  # before "ready": --timeout bounds a conversion, not this process's imports
     protocol.write(PROTOCOL_TAG + json.dumps({"ready": True}) + "\n")
     for line in sys.stdin:
         if not line.strip():

@@ -3,8 +3,9 @@
 Each kernel does per vertex or per character what the numpy path does per block, with the same formulas in the
 same order (same tolerance, not the same bits): fused LBS of positions and normals (any number of influences,
 the arrays' own dtype), dual quaternion skinning, sampling (key search with a forward-playback cursor per time
-base, the ulp snapping rule, STEP / NEAREST / LINEAR / CUBICSPLINE), and local -> to-root -> palette in
-parents-first order. Every job has a serial driver and a ``prange`` driver (parallel over vertices or
+base, the ulp snapping rule, STEP / NEAREST / LINEAR / CUBICSPLINE), local -> to-root -> palette in
+parents-first order, and the float32 crowd (sample -> compose -> to-root -> palette in float32, one pass per
+character; key choice and weights from the float64 times). Every job has a serial driver and a ``prange`` driver (parallel over vertices or
 characters); the thread count is numba's, set by the caller from :func:`.parallel.thread_count`.
 """
 
@@ -469,6 +470,184 @@ def palette_parallel(times, cursor, base_f, base_next, ranges, slots, keys_f, ne
     for b in prange(times.shape[0]):
         _palette_one(times[b], b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
                      rotation_slots, parents, inverse_bind, out)
+
+
+
+# --- the float32 crowd: sample -> compose -> to-root -> palette in float32, one pass per character -----------------
+# Key search and interpolation weights come from the float64 times (``base_f`` as above, the same cursors and the
+# ulp snapping rule); key values, slerp, matrices and the palette product are float32. A table32 is the tuple built
+# by :func:`table_arrays32`: per key (values, delta, in-tangents, out-tangents) (4, K, 4) float32; rotation keys'
+# aligned next rotation (Kr, 4) and (angle, 1 / sin(angle)) (2, Kr) float32, the angle floored at
+# :data:`.sampling._TINY_ANGLE_32` (equal keys' 1e-150 underflows float32; any angle this small gives those weights).
+
+#: floating-point freedoms of the float32 crowd kernel: FMA contraction only (no reassociation: the sums keep the
+#: numpy path's order, so its float32 tolerance holds; NaN and inf propagate as there)
+_POSE32_FASTMATH = {"contract"}
+
+
+def table_arrays32(table, tiny_angle: float) -> tuple:
+    """The float32 key arrays of a :class:`.sampling._KeyTable` the float32 crowd kernel reads (built once)."""
+    cached = getattr(table, "_kernel_arrays32", None)
+    if cached is None:
+        base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f, rotation_slots = table_arrays(table)
+        theta = np.maximum(rot_f[0], tiny_angle)
+        rot32 = np.ascontiguousarray(np.stack([theta, 1.0 / np.sin(theta)]), dtype=np.float32)
+        cached = (base_f, base_next, ranges, slots, np.ascontiguousarray(keys_f, dtype=np.float32), next_key,
+                  np.ascontiguousarray(rot_next, dtype=np.float32), rot32, rotation_slots)
+        table._kernel_arrays32 = cached
+    return cached
+
+
+@njit(cache=True, error_model="numpy", fastmath=_POSE32_FASTMATH, inline="always")
+def _palette32_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                   rotation_slots, parents, inverse_bind, out, world, base_key, base_alpha, values):
+    """One character's float32 palette into ``out[b]``: every slot's value into ``values`` (S, 4), then per bone
+    (parents first) compose ``T @ R @ S``, times the parent's finished to-root rows, times ``inverse_bind``."""
+    bones = parents.shape[0]
+    for u in range(ranges.shape[1]):
+        first, last = ranges[0, u], ranges[1, u]
+        tt = min(max(t_local, base_f[0, first]), base_f[0, last])
+        k = cursor[b, u]
+        if not (first <= k <= last and base_f[0, k] <= tt < base_f[1, k]):
+            if first <= k < last and base_f[0, k + 1] <= tt < base_f[1, k + 1]:
+                k += 1  # forward playback: the next interval
+            else:
+                lo, hi = first, last
+                while lo < hi:
+                    mid = (lo + hi + 1) // 2
+                    if base_f[0, mid] <= tt:
+                        lo = mid
+                    else:
+                        hi = mid - 1
+                k = lo
+        cursor[b, u] = k
+        if tt >= base_f[3, k]:
+            k = base_next[k]
+            tt = base_f[0, k]
+        elif tt <= base_f[2, k]:
+            tt = base_f[0, k]
+        base_key[u] = k
+        base_alpha[u] = (tt - base_f[0, k]) * base_f[4, k]
+    one = np.float32(1.0)
+    for slot in range(slots.shape[1]):
+        u = slots[0, slot]
+        k = base_key[u]
+        g = slots[1, slot] + k
+        mode = slots[2, slot]
+        alpha = base_alpha[u]
+        if mode == _CUBIC:
+            a = np.float32(alpha)
+            n = next_key[g]
+            s2 = a * a
+            s3 = a * a * a
+            dt = np.float32(base_f[5, k])
+            h00 = np.float32(2.0) * s3 - np.float32(3.0) * s2 + one
+            h10 = (s3 - np.float32(2.0) * s2 + a) * dt
+            h01 = np.float32(-2.0) * s3 + np.float32(3.0) * s2
+            h11 = (s3 - s2) * dt
+            for c in range(4):
+                values[slot, c] = (h00 * keys_f[0, g, c] + h10 * keys_f[3, g, c] + h01 * keys_f[0, n, c]
+                                   + h11 * keys_f[2, n, c])
+            if slot < rotation_slots:
+                norm = np.sqrt(values[slot, 0] ** 2 + values[slot, 1] ** 2 + values[slot, 2] ** 2
+                               + values[slot, 3] ** 2)
+                if norm > np.float32(1e-30):
+                    for c in range(4):
+                        values[slot, c] /= norm
+                else:
+                    values[slot, 0] = values[slot, 1] = values[slot, 2] = np.float32(0.0)
+                    values[slot, 3] = one
+            continue
+        if mode == _STEP:
+            alpha = 0.0
+        elif mode == _NEAREST:
+            alpha = 1.0 if alpha >= 0.5 else 0.0
+        a = np.float32(alpha)
+        if slot < rotation_slots:
+            theta = rot_f[0, g]
+            wa = np.sin((one - a) * theta) * rot_f[1, g]
+            wb = np.sin(a * theta) * rot_f[1, g]
+            q0 = keys_f[0, g, 0] * wa + rot_next[g, 0] * wb
+            q1 = keys_f[0, g, 1] * wa + rot_next[g, 1] * wb
+            q2 = keys_f[0, g, 2] * wa + rot_next[g, 2] * wb
+            q3 = keys_f[0, g, 3] * wa + rot_next[g, 3] * wb
+            norm = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+            values[slot, 0] = q0 / norm
+            values[slot, 1] = q1 / norm
+            values[slot, 2] = q2 / norm
+            values[slot, 3] = q3 / norm
+        else:
+            for c in range(3):
+                values[slot, c] = keys_f[0, g, c] + keys_f[1, g, c] * a
+    two = np.float32(2.0)
+    for i in range(bones):
+        x, y, z, w = values[i, 0], values[i, 1], values[i, 2], values[i, 3]
+        sx, sy, sz = values[2 * bones + i, 0], values[2 * bones + i, 1], values[2 * bones + i, 2]
+        xx, yy, zz = x * x, y * y, z * z
+        xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
+        s0, s1, s2 = sx * two, sy * two, sz * two
+        l0 = sx - (yy + zz) * s0
+        l1 = (xy - wz) * s1
+        l2 = (xz + wy) * s2
+        l3 = values[bones + i, 0]
+        l4 = (xy + wz) * s0
+        l5 = sy - (xx + zz) * s1
+        l6 = (yz - wx) * s2
+        l7 = values[bones + i, 1]
+        l8 = (xz - wy) * s0
+        l9 = (yz + wx) * s1
+        l10 = sz - (xx + yy) * s2
+        l11 = values[bones + i, 2]
+        p = parents[i]
+        if p < 0:
+            world[i, 0], world[i, 1], world[i, 2], world[i, 3] = l0, l1, l2, l3
+            world[i, 4], world[i, 5], world[i, 6], world[i, 7] = l4, l5, l6, l7
+            world[i, 8], world[i, 9], world[i, 10], world[i, 11] = l8, l9, l10, l11
+        else:
+            for r in range(3):
+                pa, pb, pc, pd = world[p, 4 * r], world[p, 4 * r + 1], world[p, 4 * r + 2], world[p, 4 * r + 3]
+                world[i, 4 * r] = pa * l0 + pb * l4 + pc * l8
+                world[i, 4 * r + 1] = pa * l1 + pb * l5 + pc * l9
+                world[i, 4 * r + 2] = pa * l2 + pb * l6 + pc * l10
+                world[i, 4 * r + 3] = pa * l3 + pb * l7 + pc * l11 + pd
+        for r in range(3):
+            a, bb, c, d = world[i, 4 * r], world[i, 4 * r + 1], world[i, 4 * r + 2], world[i, 4 * r + 3]
+            for col in range(4):
+                out[b, i, r, col] = (a * inverse_bind[i, 0, col] + bb * inverse_bind[i, 1, col]
+                                     + c * inverse_bind[i, 2, col] + d * inverse_bind[i, 3, col])
+        for col in range(4):
+            out[b, i, 3, col] = inverse_bind[i, 3, col]
+
+
+@njit(cache=True, error_model="numpy", fastmath=_POSE32_FASTMATH)
+def palette32_serial(times, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                     rotation_slots, parents, inverse_bind, out):
+    world = np.empty((parents.shape[0], 12), dtype=np.float32)
+    base_key = np.empty(ranges.shape[1], dtype=np.int64)
+    base_alpha = np.empty(ranges.shape[1])
+    values = np.zeros((slots.shape[1], 4), dtype=np.float32)
+    for b in range(times.shape[0]):
+        _palette32_one(times[b], b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                       rotation_slots, parents, inverse_bind, out, world, base_key, base_alpha, values)
+
+
+#: characters per task of the parallel float32 crowd driver (each task allocates its scratch once)
+PALETTE32_BLOCK = 16
+
+
+@njit(cache=True, error_model="numpy", fastmath=_POSE32_FASTMATH, parallel=True)
+def palette32_parallel(times, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                       rotation_slots, parents, inverse_bind, out):
+    count = times.shape[0]
+    blocks = (count + PALETTE32_BLOCK - 1) // PALETTE32_BLOCK
+    for block in prange(blocks):
+        world = np.empty((parents.shape[0], 12), dtype=np.float32)
+        base_key = np.empty(ranges.shape[1], dtype=np.int64)
+        base_alpha = np.empty(ranges.shape[1])
+        values = np.zeros((slots.shape[1], 4), dtype=np.float32)
+        for b in range(block * PALETTE32_BLOCK, min(count, (block + 1) * PALETTE32_BLOCK)):
+            _palette32_one(times[b], b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next,
+                           rot_f, rotation_slots, parents, inverse_bind, out, world, base_key, base_alpha, values)
 
 
 numba.config.CACHE_DIR = _CACHE_DIR_BEFORE  # every kernel above has its cache: other numba users keep numba's default

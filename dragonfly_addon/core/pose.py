@@ -13,7 +13,7 @@ import numpy as np
 from . import kernels
 from .errors import DragonflyValidationError
 from .parallel import pull_chunks, thread_count
-from .sampling import compile_take
+from .sampling import _TINY_ANGLE_32, compile_take
 from .skeleton import Skeleton
 from .transforms import OFF_DIAGONAL_TERMS, compose
 
@@ -166,9 +166,15 @@ def sample_palette(take, skeleton: Skeleton, times, dtype=np.float64) -> np.ndar
     ``dtype=np.float32`` is the crowd path (:func:`_palette32`): the same key choice and interpolation weights
     (computed from float64 times), then values, slerp, matrices, to-root and final in float32 arithmetic on
     component planes; palettes come back float32. Its error against the float64 result is a few float32 rounding
-    steps of the model-space extent (``benchmarks/bench_core.py`` prints the measured maximum).
+    steps of the model-space extent (``benchmarks/bench_core.py`` prints the measured maximum). With the numba
+    kernels both dtypes are one pass per character (float32: values, slerp and matrices in float32 throughout),
+    and a scalar time (one character, float64) goes straight to the kernel with arguments kept on the compiled take.
     """
     compiled = compile_take(take, skeleton)
+    if type(times) in _SCALARS and dtype is np.float64:
+        kernel = kernels.kernels()
+        if kernel is not None and compiled.table is not None and getattr(compiled, "window", None) is None:
+            return _one_palette(kernel, compiled, skeleton, float(times))
     times = np.asarray(times, dtype=np.float64)
     batch = times.shape
     flat = compiled.local_times(times.reshape(-1))
@@ -181,13 +187,19 @@ def sample_palette(take, skeleton: Skeleton, times, dtype=np.float64) -> np.ndar
         raise DragonflyValidationError(f"sample_palette: dtype must be float64 or float32, got {np.dtype(dtype)}")
     kernel = kernels.kernels()
     if kernel is not None and j and count:
-        # one pass per character: sample, compose, to-root and palette in float64, stored in ``dtype``
+        # one pass per character: sample, compose, to-root and palette (float64, or float32 throughout)
         out = np.empty((count, j, 4, 4), dtype=dtype)
         table = compiled.table
         threads = thread_count() if count >= KERNEL_THREAD_MIN_POSES else 1
-        kernel.run(kernel.palette_serial, kernel.palette_parallel, threads, np.ascontiguousarray(flat),
-                   table.cursor(("palette", count), count), *kernel.table_arrays(table),
-                   np.ascontiguousarray(skeleton.parents, dtype=np.int32), skeleton.inverse_bind, out)
+        parents = np.ascontiguousarray(skeleton.parents, dtype=np.int32)
+        if out.dtype == np.float32:
+            kernel.run(kernel.palette32_serial, kernel.palette32_parallel, threads, np.ascontiguousarray(flat),
+                       table.cursor(("palette32", count), count), *kernel.table_arrays32(table, _TINY_ANGLE_32),
+                       parents, skeleton.inverse_bind32(), out)
+        else:
+            kernel.run(kernel.palette_serial, kernel.palette_parallel, threads, np.ascontiguousarray(flat),
+                       table.cursor(("palette", count), count), *kernel.table_arrays(table), parents,
+                       skeleton.inverse_bind, out)
         return out.reshape(batch + (j, 4, 4))
     if np.dtype(dtype) == np.float32:
         if j == 0 or count == 0:
@@ -208,6 +220,27 @@ def sample_palette(take, skeleton: Skeleton, times, dtype=np.float64) -> np.ndar
         return _compose_bone_major(pose.translations, pose.rotations, pose.scales)
 
     return _chunked(chunk, count, skeleton, skeleton.inverse_bind).reshape(batch + (j, 4, 4))
+
+
+#: time types of :func:`sample_palette`'s one-character fast path
+_SCALARS = (float, int, np.float64, np.float32)
+
+
+def _one_palette(kernel, compiled, skeleton: Skeleton, t: float) -> np.ndarray:
+    """One character's float64 palette (J, 4, 4) at clock time ``t`` on the compiled path, without per-call
+    Python work beyond the kernel call: the kernel's arguments are kept on the compiled take (built once per
+    skeleton; the cursor is the forward-playback one of a batch of one)."""
+    state = compiled.__dict__.get("_one_palette")
+    if state is None or state[0] is not skeleton or state[1] is not skeleton.parents:
+        table = compiled.table
+        state = (skeleton, skeleton.parents, np.ascontiguousarray(skeleton.parents, dtype=np.int32),
+                 table.cursor(("palette", 1), 1), kernel.table_arrays(table), kernel.palette_serial)
+        compiled._one_palette = state
+    _, _, parents, cursor, arrays, serial = state
+    out = np.empty((1, skeleton.bone_count, 4, 4))
+    serial(np.array([compiled._local_time_scalar(t)]), cursor, *arrays, parents,
+           np.ascontiguousarray(skeleton.inverse_bind, dtype=np.float64), out)
+    return out[0]
 
 
 #: characters per chunk of the float32 crowd path: its planes (12 x J x chunk floats) stay in the L2 cache

@@ -145,6 +145,45 @@ def test_palettes_and_to_root_agree(seed, mocap, count):
 
 @needs_numba
 @SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), mocap=st.booleans(), count=st.sampled_from([1, 7, 200]))
+def test_float32_crowd_kernel_agrees_with_the_numpy_float32_path(seed, mocap, count):
+    """The fused float32 kernel (sample, compose, to-root, palette in float32, a cursor per character) against the
+    numpy float32 path, forward playback and seeks, at that path's tolerance (a few float32 steps of the extent)."""
+    rng = np.random.default_rng(seed)
+    skeleton = forest(rng, int(rng.integers(1, 70)))
+    take = real_layout_take(rng, skeleton, mocap)
+    times = probe_times(rng, take, count)
+    for frame in (0, 1, 2, 40):  # forward playback through the cursors, then a jump
+        t = times + frame / 60.0
+        got, expected = both(lambda t=t: sample_palette(take, skeleton, t, dtype=np.float32))
+        assert got.dtype == expected.dtype == np.float32
+        scale = max(1.0, float(np.abs(expected).max()))
+        np.testing.assert_allclose(got, expected, rtol=0, atol=2e-5 * scale)
+        assert np.array_equal(np.isfinite(got), np.isfinite(expected))
+
+
+@needs_numba
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), mocap=st.booleans())
+def test_one_character_fast_path_agrees(seed, mocap):
+    """A scalar time takes the one-character fast path (arguments kept on the compiled take): the same palettes
+    as the numpy path for every scalar type, through forward playback, seeks and a second skeleton."""
+    rng = np.random.default_rng(seed)
+    skeleton = forest(rng, int(rng.integers(1, 30)))
+    take = real_layout_take(rng, skeleton, mocap)
+    for t in [*(float(x) for x in probe_times(rng, take, 6)), *(i / 60.0 for i in range(5)), 2, np.float32(0.25),
+              np.float64(1.5)]:
+        got, expected = both(lambda t=t: sample_palette(take, skeleton, t))
+        assert got.shape == expected.shape == (skeleton.bone_count, 4, 4)
+        scale = max(1.0, float(np.abs(expected).max()))
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12 * scale)
+    other = forest(rng, skeleton.bone_count)  # same names, other hierarchy: the kept arguments follow it
+    got, expected = both(lambda: sample_palette(take, other, 0.5))
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12 * max(1.0, float(np.abs(expected).max())))
+
+
+@needs_numba
+@SETTINGS
 @given(seed=st.integers(0, 2**32 - 1), influences=st.sampled_from([1, 3, 4, 8, 12]), batch=st.sampled_from([(), (3,)]),
        dtype=st.sampled_from([np.float32, np.float64]), method=st.sampled_from(["linear", "dual_quaternion"]))
 def test_skinning_agrees(seed, influences, batch, dtype, method):

@@ -14,13 +14,14 @@ Dask LocalCluster of 2 workers, each keeping one Blender conversion worker; its 
 naively with one Blender process per file (convert.py run once per file, ``--jobs 1``), round-robin, medians.
 
 Run: ``python benchmarks/bench_convert.py [--files 36] [--to dfly] [--route-files 12] [--cluster-files 12]
-[--rounds 3] [--only routes|pool|cluster]``.
+[--rounds 3] [--only routes|pool|cluster] [--no-naive] [--cluster-via-blender]``.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib.util
+import itertools
 import json
 import os
 import resource
@@ -78,14 +79,15 @@ def make_route_batch(folder: Path, count: int) -> list[Path]:
     return make_batch(inputs, count, ROUTE_SOURCES, assets)
 
 
-def run_pool(inputs: Path, out: Path, to: str, jobs: int, *extra: str) -> tuple[float, dict, float]:
+def run_pool(inputs: Path, out: Path, to: str, jobs: int, *extra: str, env: dict | None = None
+             ) -> tuple[float, dict, float]:
     """Wall seconds, the JSON report, and the CPU seconds the main process and its workers used."""
     report = out.with_suffix(".json")
     cpu = _children_cpu()
     started = time.perf_counter()
     result = subprocess.run([sys.executable, str(SCRIPT), str(inputs), "--to", to, "--out", str(out), "--jobs",
                              str(jobs), "--overwrite", "--quiet", "--report", str(report), *extra],
-                            capture_output=True, text=True, check=False)
+                            capture_output=True, text=True, check=False, env=env)
     seconds = time.perf_counter() - started
     cpu = _children_cpu() - cpu
     summary = json.loads(report.read_text()) if report.exists() else {}
@@ -164,30 +166,90 @@ def bench_routes(tmp: Path, count: int, rounds: int) -> None:
               f"{len(files) / median * 60:10.1f} {blender / median:10.1f}x")
 
 
-def bench_cluster(tmp: Path, count: int, rounds: int, to: str) -> None:
-    """``--jobs 2`` against ``--scheduler local:2`` and one Blender process per file, same files, round-robin."""
+def blender_start_seconds(workers: int = 2) -> float:
+    """Wall seconds until ``workers`` Blender conversion workers started together all say they are ready (what the
+    local pool pays before its first file, and each Dask worker's plugin before its first)."""
+    started = time.perf_counter()
+    processes = [subprocess.Popen([sys.executable, str(SCRIPT), "--worker"], stdin=subprocess.PIPE,
+                                  stdout=subprocess.PIPE, stderr=subprocess.DEVNULL) for _ in range(workers)]
+    for process in processes:
+        while not process.stdout.readline().startswith(b"@dragonfly-convert@ "):
+            pass
+    seconds = time.perf_counter() - started
+    for process in processes:
+        process.stdin.close()
+        process.wait()
+    return seconds
+
+
+def cluster_breakdown(wall: float, timings: dict, files: int) -> dict[str, float]:
+    """Where a ``--scheduler`` run's wall time went (seconds), from convert_dask's timings file."""
+    marks, rows = timings["marks"], [row for row in timings["files"] if row["task"]]
+    by_worker: dict[str, list] = {}
+    for row in sorted(rows, key=lambda r: r["task"][0]):
+        by_worker.setdefault(row["worker"], []).append(row)
+    first_task = [tasks[0]["task"][0] - marks["plugin"] for tasks in by_worker.values()]
+    gaps = [b["task"][0] - a["task"][1] for tasks in by_worker.values() for a, b in itertools.pairwise(tasks)]
+    return {
+        "outside run(): interpreter, planning, report": wall - (marks["closed"] - marks["run"]),
+        "cluster start (LocalCluster + Client)": marks["connected"] - marks["run"],
+        "upload_file": marks["uploaded"] - marks["connected"],
+        "register_plugin": marks["plugin"] - marks["uploaded"],
+        "submit": marks["submitted"] - marks["plugin"],
+        "plugin -> first task start (median of workers)": statistics.median(first_task),
+        "first converter start on a worker (median)": statistics.median(
+            tasks[0]["task"][2] for tasks in by_worker.values()),
+        "converting (sum of file seconds / workers)": sum(r["seconds"] or 0 for r in rows) / max(1, len(by_worker)),
+        "task overhead outside the converter (per file, median)": statistics.median(
+            r["task"][1] - r["task"][0] - r["task"][2] - (r["seconds"] or 0) for r in rows),
+        "gap between a worker's tasks (per file, median)": statistics.median(gaps) if gaps else 0.0,
+        "gaps between tasks (sum / workers)": sum(gaps) / max(1, len(by_worker)),
+        "task end -> client has result (per file, median)": statistics.median(
+            r["received"] - r["task"][1] for r in rows),
+        "last result -> plugin removed": marks["unregistered"] - marks["gathered"],
+        "client + cluster close": marks["closed"] - marks["unregistered"],
+    }
+
+
+def bench_cluster(tmp: Path, count: int, rounds: int, to: str, naive: bool = True,
+                  via_blender: bool = False) -> None:
+    """``--jobs 2`` against ``--scheduler local:2`` and one Blender process per file, same files, round-robin; then
+    where the cluster's time went (medians of the rounds) beside the pool's Blender start."""
     inputs = tmp / "cluster-in"
     inputs.mkdir()
     files = make_batch(inputs, count)
-    runs: dict[str, list[float]] = {"convert.py --jobs 2": [], "convert.py --scheduler local:2": [],
-                                    "one Blender process per file": []}
+    runs: dict[str, list[float]] = {"convert.py --jobs 2": [], "convert.py --scheduler local:2": []}
+    if naive:
+        runs["one Blender process per file"] = []
+    breakdowns: list[dict[str, float]] = []
+    pool_converting: list[float] = []
+    starts: list[float] = []
+    timings_path = tmp / "cluster-timings.json"
     for round_index in range(rounds):
+        starts.append(blender_start_seconds(2))
         for name, seconds_list in runs.items():
             out = tmp / f"cluster-out-{round_index}-{len(seconds_list)}-{name.split()[-1]}"
             if name.startswith("one"):
                 started = time.perf_counter()
                 for file in files:
-                    _, summary, _ = run_pool(file, out, to, 1)
+                    _, summary, _ = run_pool(file, out, to, 1, *(("--via-blender",) if via_blender else ()))
                     if summary["failed"]:
                         raise SystemExit(f"bench_convert: {file.name} failed: {summary['files'][0]['reason']}")
                 seconds_list.append(time.perf_counter() - started)
                 continue
-            extra = ("--scheduler", "local:2") if "scheduler" in name else ()
-            seconds, summary, _ = run_pool(inputs, out, to, 2, *extra)
+            cluster = "scheduler" in name
+            extra = (("--scheduler", "local:2") if cluster else ()) + (("--via-blender",) if via_blender else ())
+            env = dict(os.environ, DRAGONFLY_CONVERT_TIMINGS=str(timings_path)) if cluster else None
+            seconds, summary, _ = run_pool(inputs, out, to, 2, *extra, env=env)
             if summary["failed"]:
                 raise SystemExit(f"bench_convert: {summary['failed']} file(s) failed with {name}")
             seconds_list.append(seconds)
-    print(f"cluster: {len(files)} files ({', '.join(Path(s).name for s in SOURCES)} repeated) -> .{to}, median of "
+            if cluster:
+                breakdowns.append(cluster_breakdown(seconds, json.loads(timings_path.read_text()), len(files)))
+            else:
+                pool_converting.append(sum(f["seconds"] for f in summary["files"]) / 2)
+    route = "through Blender (--via-blender)" if via_blender else "each by its route"
+    print(f"cluster: {len(files)} files ({', '.join(Path(s).name for s in SOURCES)} repeated) -> .{to} {route}, median of "
           f"{rounds} round-robin rounds (wall time includes starting the pool or the cluster)")
     pool = statistics.median(runs["convert.py --jobs 2"])
     print(f"{'run':32} {'median s':>9} {'min s':>7} {'max s':>7} {'files/min':>10} {'vs --jobs 2':>12}")
@@ -197,6 +259,12 @@ def bench_cluster(tmp: Path, count: int, rounds: int, to: str) -> None:
               f"{pool / median:11.2f}x")
     overhead = statistics.median(runs["convert.py --scheduler local:2"]) / pool - 1
     print(f"cluster overhead over the local pool: {overhead * 100:+.1f}% (goal: within 10%)")
+    print("where the time went (seconds, medians of the rounds):")
+    print(f"  --jobs 2: wall {pool:.2f}; 2 Blender workers started together {statistics.median(starts):.2f}; "
+          f"converting (sum of file seconds / 2) {statistics.median(pool_converting):.2f}")
+    print("  --scheduler local:2:")
+    for key in breakdowns[0]:
+        print(f"    {key:56} {statistics.median(b[key] for b in breakdowns):7.3f}")
 
 
 def main() -> int:
@@ -207,6 +275,10 @@ def main() -> int:
     parser.add_argument("--cluster-files", type=int, default=12, help="cluster comparison batch size")
     parser.add_argument("--rounds", type=int, default=3, help="round-robin rounds of the routes and cluster runs")
     parser.add_argument("--only", choices=("pool", "routes", "cluster"), help="run one part only")
+    parser.add_argument("--no-naive", action="store_true",
+                        help="cluster comparison without the (slow) one-Blender-process-per-file runs")
+    parser.add_argument("--cluster-via-blender", action="store_true",
+                        help="cluster comparison with --via-blender (every file through Blender workers)")
     args = parser.parse_args()
     try:
         import bpy  # noqa: F401
@@ -229,7 +301,8 @@ def main() -> int:
             except ImportError:
                 print("bench_convert: cluster comparison needs dask[distributed]; skipped")
             else:
-                bench_cluster(tmp, args.cluster_files, args.rounds, args.to)
+                bench_cluster(tmp, args.cluster_files, args.rounds, args.to, not args.no_naive,
+                              args.cluster_via_blender)
     print(f"load average before the run: {load[0]:.2f} on {os.cpu_count()} cores")
     return 0
 

@@ -111,6 +111,7 @@ class ConversionWorkers(WorkerPlugin):
         self.idle: dict[str, list[Converter]] = {"blender": [], "core": []}
         self.lock = threading.Lock()
         self.starts = 0
+        self.start_seconds: list[float] = []  # how long each converter took to say it was ready
         self.log_dir = Path(tempfile.mkdtemp(prefix="dragonfly-convert-dask-"))
 
     def teardown(self, worker) -> None:
@@ -132,7 +133,10 @@ class ConversionWorkers(WorkerPlugin):
                 return self.idle[route].pop()
             self.starts += 1
             index = self.starts
-        return Converter(self.command(route), self.log_dir / f"{route}-{index}.log")
+        started = time.monotonic()
+        converter = Converter(self.command(route), self.log_dir / f"{route}-{index}.log")
+        self.start_seconds.append(time.monotonic() - started)
+        return converter
 
     def convert(self, job: dict, timeout: float) -> dict:
         """``{"result": Result dict}``, or ``{"lost": reason, "seconds": s}`` when the converter died or hung on
@@ -161,8 +165,13 @@ def convert_on_worker(job: dict, timeout: float) -> dict:
     from distributed import get_worker
 
     worker = get_worker()
-    answer = worker.plugins[PLUGIN_NAME].convert(job, timeout)
+    began = time.time()
+    plugin = worker.plugins[PLUGIN_NAME]
+    waits = len(plugin.start_seconds)
+    answer = plugin.convert(job, timeout)
     answer["worker"] = worker.address
+    # for TIMINGS_ENV: when the task ran, and how long it waited for a converter to be ready
+    answer["task"] = [began, time.time(), sum(plugin.start_seconds[waits:])]
     return answer
 
 
@@ -188,20 +197,29 @@ def connect(scheduler: str):
     return Client(scheduler), None
 
 
+TIMINGS_ENV = "DRAGONFLY_CONVERT_TIMINGS"  # a path: run() writes where its time went there, as JSON
+
+
 def run(jobs: list[dict], scheduler: str, timeout: float, script: str,
         finish: Callable[[dict], None], tick: Callable[[], None] = lambda: None) -> None:
     """Convert ``jobs`` (``convert.Job`` as dicts) on the cluster; call ``finish`` with each file's result dict
     (``convert.Result`` fields) once, as files finish."""
     from distributed import as_completed
 
+    marks: dict[str, float] = {"run": time.time()}
+    files: list[dict] = []
     client, cluster = connect(scheduler)
+    marks["connected"] = time.time()
     try:
         client.upload_file(__file__)  # the workers import this module (also workers that join later)
+        marks["uploaded"] = time.time()
         client.register_plugin(ConversionWorkers(script), name=PLUGIN_NAME)
+        marks["plugin"] = time.time()
         pending = {}
         for job in jobs:
             future = client.submit(convert_on_worker, job, timeout, pure=False)
             pending[future] = (job, None, time.monotonic())
+        marks["submitted"] = time.time()
         finished = as_completed(pending)
         for future in finished:
             job, first, started = pending.pop(future)
@@ -210,6 +228,8 @@ def run(jobs: list[dict], scheduler: str, timeout: float, script: str,
             except Exception as error:  # noqa: BLE001 (KilledWorker, a worker that could not start a converter)
                 answer = {"lost": f"{type(error).__name__}: {error}".splitlines()[0][:300], "worker": None,
                           "final": True}
+            files.append({"source": job["source"], "received": time.time(), "worker": answer.get("worker"),
+                          "task": answer.get("task"), "seconds": answer.get("result", {}).get("seconds")})
             if "result" in answer:
                 finish(answer["result"])
             elif first is None and not answer.get("final"):
@@ -226,11 +246,16 @@ def run(jobs: list[dict], scheduler: str, timeout: float, script: str,
                 finish({"source": job["source"], "output": job["output"], "status": "failed",
                         "seconds": time.monotonic() - started, "reason": reason})
             tick()
+        marks["gathered"] = time.time()
     finally:
         try:
             client.unregister_worker_plugin(PLUGIN_NAME)  # stops the converters (a shared cluster keeps running)
         except Exception:  # noqa: BLE001,S110 (the cluster may be gone; its workers' converters exit with them)
             pass
+        marks["unregistered"] = time.time()
         client.close()
         if cluster is not None:
             cluster.close()
+        marks["closed"] = time.time()
+        if os.environ.get(TIMINGS_ENV):
+            Path(os.environ[TIMINGS_ENV]).write_text(json.dumps({"marks": marks, "files": files}))

@@ -352,6 +352,9 @@ def worker_main(core: bool = False) -> int:
         sys.modules["bpy"] = None  # a Blender job sent here by mistake fails loudly instead of starting Blender
     else:
         import bpy  # noqa: F401  (fail here, loudly, if this Python has no Blender)
+    # the modules every job needs, before "ready": the first file's --timeout is not spent importing them
+    import dragonfly_addon.core.formats
+    import dragonfly_addon.core.offline.models  # noqa: F401
 
     protocol.write(PROTOCOL_TAG + json.dumps({"ready": True}) + "\n")
     for line in sys.stdin:

@@ -9,7 +9,9 @@ recover (the scheduler runs its tasks again elsewhere; ``KilledWorker`` after it
 converters exit with it (convert.py's parent watchdog), so each file ends converted once or failed. Inputs and
 outputs are paths: every worker must see the same file system at the same paths, and run an environment with
 Dragonfly's dependencies (bpy for the Blender route) and Dask. Nothing here imports Dragonfly: the client sends this
-module to the workers (``Client.upload_file``); they need ``dask[distributed]`` and the shared ``convert.py``.
+module to a running cluster's workers (``Client.upload_file``); they need ``dask[distributed]`` and the shared
+``convert.py``. ``local:N`` runs its N Dask workers in this process (the conversions run in their converter
+processes, started before the cluster so Blender's start-up overlaps Dask's).
 """
 
 from __future__ import annotations
@@ -39,18 +41,38 @@ class ConverterLost(Exception):
 class Converter:
     """One long-lived ``convert.py --worker`` process: one JSON job line in, one tagged JSON result line out."""
 
-    def __init__(self, command: list[str], log_path: Path, startup_timeout: float = 300.0) -> None:
+    def __init__(self, command: list[str], log_path: Path, startup_timeout: float = 300.0, wait: bool = True) -> None:
+        """Start the process; with ``wait``, also wait until it says it is ready (else :meth:`wait_ready` does, so
+        its start-up overlaps whatever the caller does meanwhile)."""
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "DRAGONFLY_THREADS"):
             env.setdefault(name, "1")  # one file per Dask worker thread: one compute thread each
+        if env.get("MALLOC_TRIM_THRESHOLD_") == "65536":  # a Dask nanny's setting for its worker, not for Blender
+            del env["MALLOC_TRIM_THRESHOLD_"]
         self.log_path = log_path
         with open(log_path, "ab") as log:
             self.process = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log,
                                             env=env)
         os.set_blocking(self.process.stdout.fileno(), False)
         self.buffer = b""
-        if not self._receive(time.monotonic() + startup_timeout).get("ready"):
+        self.deadline = time.monotonic() + startup_timeout
+        self.ready = False
+        if wait:
+            self.wait_ready()
+
+    def wait_ready(self) -> None:
+        """Block until the process has said it is ready (``RuntimeError`` if it says something else or dies)."""
+        if self.ready:
+            return
+        try:
+            message = self._receive(self.deadline)
+        except (ConverterLost, TimeoutError) as error:
+            self.kill()
+            raise RuntimeError(f"conversion worker did not start ({error or 'timed out'}); see {self.log_path}") \
+                from None
+        if not message.get("ready"):
             raise RuntimeError("conversion worker did not say it was ready")
+        self.ready = True
 
     def _receive(self, deadline: float) -> dict:
         tag = PROTOCOL_TAG.encode()
@@ -88,53 +110,78 @@ class Converter:
             self.process.kill()
         self.process.wait()
 
-    def stop(self) -> None:
+    def stop(self, wait: bool = True) -> None:
+        """Close its stdin (it exits after the current file); with ``wait``, wait for it (kill it after 10 s)."""
         if self.process.poll() is None:
             try:
                 self.process.stdin.close()
-                self.process.wait(timeout=10)
+                if wait:
+                    self.process.wait(timeout=10)
             except (OSError, subprocess.TimeoutExpired):
                 self.kill()
 
 
+#: converters started by :func:`run` for an in-process LocalCluster before the cluster itself, by route: its
+#: workers' plugins (same process, same module) take them at setup, so Blender starts while Dask does
+_PRESTARTED: dict[str, list[Converter]] = {"blender": [], "core": []}
+_PRESTARTED_LOCK = threading.Lock()
+
+
+def converter_command(script: str, route: str) -> list[str]:
+    """This Python (on a worker: the cluster's environment) running the shared convert.py as a converter."""
+    return [sys.executable, script, "--worker", *(["--core"] if route == "core" else [])]
+
+
 class ConversionWorkers(WorkerPlugin):
-    """A Dask worker plugin that owns the worker's conversion processes: one per route and busy thread, started on
-    first use, kept between files, replaced when one dies or hangs, stopped when the plugin is removed."""
+    """A Dask worker plugin that owns the worker's conversion processes: one per route and busy thread, kept between
+    files, replaced when one dies or hangs, stopped when the plugin is removed. At setup it starts one converter per
+    route in ``routes`` (the batch's), or takes one :func:`run` started in this process, so the first file does not
+    wait for Blender to start."""
 
     name = PLUGIN_NAME
 
-    def __init__(self, script: str) -> None:
+    def __init__(self, script: str, routes: tuple[str, ...] = ()) -> None:
         self.script = script
+        self.routes = tuple(routes)
 
     def setup(self, worker) -> None:
         self.address = worker.address
         self.idle: dict[str, list[Converter]] = {"blender": [], "core": []}
         self.lock = threading.Lock()
         self.starts = 0
-        self.start_seconds: list[float] = []  # how long each converter took to say it was ready
+        self.start_seconds: list[float] = []  # how long each task waited for a converter to be ready
         self.log_dir = Path(tempfile.mkdtemp(prefix="dragonfly-convert-dask-"))
+        with _PRESTARTED_LOCK:  # an in-process worker: one converter per route that run() started
+            for route, started in _PRESTARTED.items():
+                if started:
+                    self.idle[route].append(started.pop())
+        for route in self.routes:
+            if not self.idle[route]:  # a worker of a running cluster: start it now, not waiting for it
+                self.idle[route].append(self._start(route))
 
     def teardown(self, worker) -> None:
         with self.lock:
             converters = [c for idle in self.idle.values() for c in idle]
             for idle in self.idle.values():
                 idle.clear()
+        for converter in converters:  # all at once: each exits while the others do
+            converter.stop(wait=False)
         for converter in converters:
             converter.stop()
         shutil.rmtree(self.log_dir, ignore_errors=True)
 
-    def command(self, route: str) -> list[str]:
-        """This worker's Python (the cluster's environment) running the shared convert.py."""
-        return [sys.executable, self.script, "--worker", *(["--core"] if route == "core" else [])]
+    def _start(self, route: str) -> Converter:
+        with self.lock:
+            self.starts += 1
+            index = self.starts
+        return Converter(converter_command(self.script, route), self.log_dir / f"{route}-{index}.log", wait=False)
 
     def _take(self, route: str) -> Converter:
         with self.lock:
-            if self.idle[route]:
-                return self.idle[route].pop()
-            self.starts += 1
-            index = self.starts
+            converter = self.idle[route].pop() if self.idle[route] else None
         started = time.monotonic()
-        converter = Converter(self.command(route), self.log_dir / f"{route}-{index}.log")
+        converter = converter or self._start(route)
+        converter.wait_ready()
         self.start_seconds.append(time.monotonic() - started)
         return converter
 
@@ -184,14 +231,16 @@ def plugin_starts() -> int:
 
 def connect(scheduler: str):
     """A ``Client`` for ``tcp://HOST:PORT`` (a running cluster), or for a new ``LocalCluster`` of N single-threaded
-    worker processes with ``local:N``; returns ``(client, cluster or None)``."""
+    workers with ``local:N``; returns ``(client, cluster or None)``. The local cluster's workers run in this process
+    (``processes=False``: no nanny or worker interpreters competing with Blender for the cores): a conversion runs
+    in its worker's converter process, so a crash or hang still costs that converter only, as on a real cluster."""
     import logging
 
     from distributed import Client, LocalCluster
 
     if scheduler.startswith("local:"):
         workers = int(scheduler.split(":", 1)[1])
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=False, dashboard_address=None,
                                silence_logs=logging.ERROR)
         return Client(cluster), cluster
     return Client(scheduler), None
@@ -200,32 +249,47 @@ def connect(scheduler: str):
 TIMINGS_ENV = "DRAGONFLY_CONVERT_TIMINGS"  # a path: run() writes where its time went there, as JSON
 
 
+def _prestart(jobs: list[dict], workers: int, script: str, log_dir: Path) -> None:
+    """Start (not waiting for them) the converters an in-process LocalCluster of ``workers`` will need: one per
+    worker and route, fewer when the route has fewer files; the workers' plugins take them at setup."""
+    with _PRESTARTED_LOCK:
+        for route in ("core", "blender"):
+            for index in range(min(workers, sum(job["route"] == route for job in jobs))):
+                _PRESTARTED[route].append(Converter(converter_command(script, route),
+                                                    log_dir / f"{route}-prestarted-{index}.log", wait=False))
+
+
 def run(jobs: list[dict], scheduler: str, timeout: float, script: str,
         finish: Callable[[dict], None], tick: Callable[[], None] = lambda: None) -> None:
     """Convert ``jobs`` (``convert.Job`` as dicts) on the cluster; call ``finish`` with each file's result dict
-    (``convert.Result`` fields) once, as files finish."""
+    (``convert.Result`` fields) once, as files finish. All files are submitted at once, in order; the results come
+    back with their futures (no request per file)."""
     from distributed import as_completed
 
     marks: dict[str, float] = {"run": time.time()}
     files: list[dict] = []
-    client, cluster = connect(scheduler)
-    marks["connected"] = time.time()
+    local = scheduler.startswith("local:")
+    log_dir = Path(tempfile.mkdtemp(prefix="dragonfly-convert-dask-"))
+    if local:  # Blender starts while Dask does
+        _prestart(jobs, int(scheduler.split(":", 1)[1]), script, log_dir)
+    client = cluster = None
     try:
-        client.upload_file(__file__)  # the workers import this module (also workers that join later)
+        client, cluster = connect(scheduler)
+        marks["connected"] = time.time()
+        if not local:
+            client.upload_file(__file__)  # the workers import this module (also workers that join later)
         marks["uploaded"] = time.time()
-        client.register_plugin(ConversionWorkers(script), name=PLUGIN_NAME)
+        routes = () if local else tuple(dict.fromkeys(job["route"] for job in jobs))
+        client.register_plugin(ConversionWorkers(script, routes), name=PLUGIN_NAME)
         marks["plugin"] = time.time()
-        pending = {}
-        for job in jobs:
-            future = client.submit(convert_on_worker, job, timeout, pure=False)
-            pending[future] = (job, None, time.monotonic())
+        futures = client.map(convert_on_worker, jobs, timeout=timeout, pure=False)
+        pending = {future: (job, None, time.monotonic()) for future, job in zip(futures, jobs, strict=True)}
         marks["submitted"] = time.time()
-        finished = as_completed(pending)
-        for future in finished:
+        finished = as_completed(futures, with_results=True, raise_errors=False)
+        for future, answer in finished:
             job, first, started = pending.pop(future)
-            try:
-                answer = future.result()
-            except Exception as error:  # noqa: BLE001 (KilledWorker, a worker that could not start a converter)
+            if future.status == "error":  # KilledWorker, a worker that could not start a converter
+                error = answer[1]
                 answer = {"lost": f"{type(error).__name__}: {error}".splitlines()[0][:300], "worker": None,
                           "final": True}
             files.append({"source": job["source"], "received": time.time(), "worker": answer.get("worker"),
@@ -236,7 +300,7 @@ def run(jobs: list[dict], scheduler: str, timeout: float, script: str,
                 # once more, on another worker if there is one (a crash may be that machine's, not the file's)
                 others = [w for w in client.scheduler_info()["workers"] if w != answer["worker"]]
                 retry = client.submit(convert_on_worker, job, timeout, pure=False, workers=others or None,
-                                      allow_other_workers=True)
+                                      allow_other_workers=True, priority=1)
                 pending[retry] = (job, answer["lost"], started)
                 finished.add(retry)
             else:
@@ -248,14 +312,23 @@ def run(jobs: list[dict], scheduler: str, timeout: float, script: str,
             tick()
         marks["gathered"] = time.time()
     finally:
-        try:
-            client.unregister_worker_plugin(PLUGIN_NAME)  # stops the converters (a shared cluster keeps running)
-        except Exception:  # noqa: BLE001,S110 (the cluster may be gone; its workers' converters exit with them)
-            pass
+        marks.setdefault("connected", time.time())
+        if client is not None and not local:
+            try:
+                client.unregister_worker_plugin(PLUGIN_NAME)  # stops the converters (a shared cluster keeps running)
+            except Exception:  # noqa: BLE001,S110 (the cluster may be gone; its workers' converters exit with them)
+                pass
         marks["unregistered"] = time.time()
-        client.close()
+        if client is not None:
+            client.close()
         if cluster is not None:
-            cluster.close()
+            cluster.close()  # its workers' plugins stop their converters
+        with _PRESTARTED_LOCK:
+            for started in _PRESTARTED.values():  # not taken by a worker (one that failed to start)
+                for converter in started:
+                    converter.stop()
+                started.clear()
+        shutil.rmtree(log_dir, ignore_errors=True)
         marks["closed"] = time.time()
         if os.environ.get(TIMINGS_ENV):
             Path(os.environ[TIMINGS_ENV]).write_text(json.dumps({"marks": marks, "files": files}))

@@ -140,9 +140,10 @@ class ConversionWorkers(WorkerPlugin):
 
     name = PLUGIN_NAME
 
-    def __init__(self, script: str, routes: tuple[str, ...] = ()) -> None:
+    def __init__(self, script: str, routes: tuple[str, ...] = (), wait: bool = True) -> None:
         self.script = script
         self.routes = tuple(routes)
+        self.wait = wait  # at teardown, wait for the converters to exit (local:N: they exit on their own)
 
     def setup(self, worker) -> None:
         self.address = worker.address
@@ -166,7 +167,7 @@ class ConversionWorkers(WorkerPlugin):
                 idle.clear()
         for converter in converters:  # all at once: each exits while the others do
             converter.stop(wait=False)
-        for converter in converters:
+        for converter in converters if self.wait else ():
             converter.stop()
         shutil.rmtree(self.log_dir, ignore_errors=True)
 
@@ -280,7 +281,9 @@ def run(jobs: list[dict], scheduler: str, timeout: float, script: str,
             client.upload_file(__file__)  # the workers import this module (also workers that join later)
         marks["uploaded"] = time.time()
         routes = () if local else tuple(dict.fromkeys(job["route"] for job in jobs))
-        client.register_plugin(ConversionWorkers(script, routes), name=PLUGIN_NAME)
+        # local:N: every file is done when its workers close, so their idle converters are told to exit (stdin
+        # closed) and left to it while the report is printed; a running cluster's are waited for
+        client.register_plugin(ConversionWorkers(script, routes, wait=not local), name=PLUGIN_NAME)
         marks["plugin"] = time.time()
         futures = client.map(convert_on_worker, jobs, timeout=timeout, pure=False)
         pending = {future: (job, None, time.monotonic()) for future, job in zip(futures, jobs, strict=True)}

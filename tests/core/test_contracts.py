@@ -52,3 +52,13 @@ def test_test_folders_are_the_layers():
     assert folders == {"core", "formats", "offline", "editor", "runtime", "cli", "blender"}
     strays = [p.name for p in (ROOT / "tests").glob("test_*.py")]
     assert not strays, f"tests outside a layer folder: {strays}"
+
+
+def test_test_modules_have_unique_names():
+    """Test modules import each other by name (tests/conftest.py puts every folder on sys.path), so two test files of
+    one name in two folders would shadow each other."""
+    names: dict[str, list[str]] = {}
+    for path in (ROOT / "tests").rglob("*.py"):
+        if path.name != "conftest.py" and "fixtures" not in path.parts:
+            names.setdefault(path.name, []).append(str(path.relative_to(ROOT)))
+    assert not {n: p for n, p in names.items() if len(p) > 1}

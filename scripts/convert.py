@@ -327,6 +327,8 @@ def convert_core(job: Job, log: bool = True) -> Result:
 
 #: test hook: a worker given a file of this name exits at once (exit code 70), like a converter that segfaults
 CRASH_HOOK = "DRAGONFLY_CONVERT_TEST_CRASH_ON"
+#: test hook: a worker given a file of this name never answers, like a converter stuck in an importer
+HANG_HOOK = "DRAGONFLY_CONVERT_TEST_HANG_ON"
 
 
 def _watch_parent(parent: int) -> None:
@@ -354,7 +356,7 @@ def worker_main(core: bool = False) -> int:
     stderr, which the main process sends to a log). A ``core`` worker never imports bpy; a worker whose parent
     dies exits."""
     threading.Thread(target=_watch_parent, args=(os.getppid(),), daemon=True).start()
-    crash_on = os.environ.get(CRASH_HOOK)
+    crash_on, hang_on = os.environ.get(CRASH_HOOK), os.environ.get(HANG_HOOK)
     protocol = os.fdopen(os.dup(1), "w", buffering=1)
     os.dup2(2, 1)  # everything else printed (Python or C) lands in the log
     sys.stdout = sys.stderr
@@ -370,6 +372,8 @@ def worker_main(core: bool = False) -> int:
         job = Job(**json.loads(line))
         if crash_on and Path(job.source).name == crash_on:
             os._exit(70)
+        if hang_on and Path(job.source).name == hang_on:
+            threading.Event().wait()
         result = convert_core(job) if core else convert(job)
         protocol.write(PROTOCOL_TAG + json.dumps(asdict(result)) + "\n")
     return 0

@@ -374,20 +374,20 @@ def test_a_file_that_crashes_its_worker_every_time_fails_after_one_retry_and_the
     assert not [p for p in (tmp_path / "out").rglob(".*")]
 
 
-def test_a_file_that_hangs_past_the_timeout_is_retried_once_then_failed(core_inputs, tmp_path):
+def test_a_file_that_hangs_past_the_timeout_is_retried_once_then_failed(core_inputs, tmp_path, monkeypatch):
     pytest.importorskip("distributed")
     clips = tmp_path / "clips"
     clips.mkdir()
-    shutil.copy(core_inputs / "bvh" / "131_01.bvh", clips / "slow.bvh")  # compressing it tightly takes seconds
+    shutil.copy(core_inputs / "bvh" / "131_01.bvh", clips / "stuck.bvh")  # never answered (convert.HANG_HOOK)
     shutil.copy(core_inputs / "garbage.x", clips)  # fails at once, by the reader: not retried, reported as is
+    monkeypatch.setenv(convert.HANG_HOOK, "stuck.bvh")
     report_path = tmp_path / "r.json"
-    result = _run_without_bpy(str(clips), "--to", "dfly", "--out", str(tmp_path / "out"), "--compress", "0.0001",
-                              "--timeout", "1.5", "--scheduler", "local:2", "--quiet", "--report", str(report_path),
-                              cwd=tmp_path)
+    result = _run_without_bpy(str(clips), "--to", "dfly", "--out", str(tmp_path / "out"), "--timeout", "8",
+                              "--scheduler", "local:2", "--quiet", "--report", str(report_path), cwd=tmp_path)
     assert result.returncode == 1, result.stdout + result.stderr
     files = {Path(f["source"]).name: f for f in json.loads(report_path.read_text())["files"]}
-    assert (files["slow.bvh"]["status"], files["slow.bvh"]["reason"]) == ("failed",
-                                                                          "timed out after 1.5 s (tried twice)")
+    assert (files["stuck.bvh"]["status"], files["stuck.bvh"]["reason"]) == ("failed",
+                                                                            "timed out after 8 s (tried twice)")
     assert files["garbage.x"]["reason"].startswith("DragonflyFormatError: garbage.x: line 1: not a DirectX .x file")
     assert not list((tmp_path / "out").iterdir())
 

@@ -8,7 +8,7 @@ Use :meth:`Geometry.normalized_weights` to get the weights skinning actually use
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
 
 import numpy as np
 
@@ -30,7 +30,17 @@ def normalize_weights(weights, total=None) -> tuple[np.ndarray, np.ndarray]:
     return np.where(weighted, weights / np.where(total > 0, total, 1.0), 0.0), ~weighted[..., 0]
 
 
-def _array(label, value, shape_tail, dtype, count=None, allow_none=True):
+def _all_finite(array: np.ndarray) -> bool:
+    """One pass for the usual case: a finite sum means every number is finite (an inf or nan makes it inf or nan);
+    a sum that overflows (huge finite numbers) falls back to the element-wise test."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        if np.isfinite(np.add.reduce(array, axis=None)):
+            return True
+    return bool(np.isfinite(array).all())
+
+
+def _array(label, value, shape_tail, dtype, count=None, allow_none=True, adopt=False):
+    """``value`` checked and converted; copied unless ``adopt`` and it is already an array of ``dtype``."""
     if value is None:
         if allow_none:
             return None
@@ -42,14 +52,16 @@ def _array(label, value, shape_tail, dtype, count=None, allow_none=True):
     if count is not None and array.shape[0] != count:
         raise DragonflyValidationError(f"geometry: {label} has {array.shape[0]} rows for {count} vertices")
     if np.issubdtype(np.dtype(dtype), np.floating):
-        array = array.astype(dtype, copy=True)
+        array = array.astype(dtype, copy=not adopt)
+        if _all_finite(array):
+            return array
         bad = np.flatnonzero(~np.isfinite(array).all(axis=tuple(range(1, array.ndim))))
         if len(bad):
             raise DragonflyValidationError(f"geometry: {label} of vertex {bad[0]} is not finite")
     else:
         if array.size and not np.issubdtype(array.dtype, np.integer):
             raise DragonflyValidationError(f"geometry: {label} must be integers, got {array.dtype}")
-        array = array.astype(dtype, copy=True)
+        array = array.astype(dtype, copy=not adopt)
     return array
 
 
@@ -60,6 +72,9 @@ class Geometry:
     ``positions``/``normals`` (V,3), ``uv0``/``uv1`` (V,2) optional, ``joints`` (V,4) bone indices and
     ``weights`` (V,4), ``extra_joints``/``extra_weights`` (V,4k) for influences beyond four (optional),
     ``material_indices`` (V,) int, ``indices`` (T,3) triangle vertex indices.
+
+    The arrays are copied on construction, so the caller's stay its own; ``adopt=True`` (for readers that built
+    fresh arrays for the geometry alone) takes arrays already of the stored dtype as they are, checked the same.
     """
 
     positions: np.ndarray
@@ -72,34 +87,35 @@ class Geometry:
     extra_joints: np.ndarray | None = None
     extra_weights: np.ndarray | None = None
     material_indices: np.ndarray | None = None
+    adopt: InitVar[bool] = False
 
-    def __post_init__(self) -> None:
-        self.positions = _array("positions", self.positions, (3,), np.float64, allow_none=False)
+    def __post_init__(self, adopt: bool) -> None:
+        self.positions = _array("positions", self.positions, (3,), np.float64, allow_none=False, adopt=adopt)
         v = len(self.positions)
-        self.indices = _array("indices", self.indices, (3,), np.int64, allow_none=False)
+        self.indices = _array("indices", self.indices, (3,), np.int64, allow_none=False, adopt=adopt)
         if self.indices.size:
             lo, hi = int(self.indices.min()), int(self.indices.max())
             if lo < 0 or hi >= v:
                 tri = int(np.flatnonzero((self.indices < 0).any(-1) | (self.indices >= v).any(-1))[0])
                 raise DragonflyValidationError(f"geometry: triangle {tri} has vertex index out of range [0, {v})")
-        self.normals = _array("normals", self.normals, (3,), np.float64, v)
-        self.uv0 = _array("uv0", self.uv0, (2,), np.float64, v)
-        self.uv1 = _array("uv1", self.uv1, (2,), np.float64, v)
+        self.normals = _array("normals", self.normals, (3,), np.float64, v, adopt=adopt)
+        self.uv0 = _array("uv0", self.uv0, (2,), np.float64, v, adopt=adopt)
+        self.uv1 = _array("uv1", self.uv1, (2,), np.float64, v, adopt=adopt)
         if (self.joints is None) != (self.weights is None):
             raise DragonflyValidationError("geometry: joints and weights must be given together")
         if self.joints is None:
             self.joints = np.zeros((v, 4), dtype=np.int32)
             self.weights = np.zeros((v, 4))
-        self.joints = _array("joints", self.joints, (4,), np.int32, v)
-        self.weights = _array("weights", self.weights, (4,), np.float64, v)
+        self.joints = _array("joints", self.joints, (4,), np.int32, v, adopt=adopt)
+        self.weights = _array("weights", self.weights, (4,), np.float64, v, adopt=adopt)
         if (self.extra_joints is None) != (self.extra_weights is None):
             raise DragonflyValidationError("geometry: extra_joints and extra_weights must be given together")
         if self.extra_joints is not None:
             ej = np.asarray(self.extra_joints)
             if ej.ndim != 2 or ej.shape[1] % 4:
                 raise DragonflyValidationError(f"geometry: extra_joints expected (V, 4k), got {ej.shape}")
-            self.extra_joints = _array("extra_joints", ej, (ej.shape[1],), np.int32, v)
-            self.extra_weights = _array("extra_weights", self.extra_weights, (ej.shape[1],), np.float64, v)
+            self.extra_joints = _array("extra_joints", ej, (ej.shape[1],), np.int32, v, adopt=adopt)
+            self.extra_weights = _array("extra_weights", self.extra_weights, (ej.shape[1],), np.float64, v, adopt=adopt)
         for label, w in (("weights", self.weights), ("extra_weights", self.extra_weights)):
             if w is not None and w.size and w.min() < 0:
                 vert = int(np.flatnonzero((w < 0).any(-1))[0])
@@ -112,7 +128,7 @@ class Geometry:
                 raise DragonflyValidationError(f"geometry: material_indices expected ({v},), got {mi.shape}")
             if mi.size and not np.issubdtype(mi.dtype, np.integer):
                 raise DragonflyValidationError("geometry: material_indices must be integers")
-            self.material_indices = mi.astype(np.int32)
+            self.material_indices = mi.astype(np.int32, copy=not adopt)
 
     @property
     def vertex_count(self) -> int:
@@ -182,8 +198,8 @@ class AnimatedModel:
         g = self.geometry
         if g is not None:
             joints, _ = g.all_influences()
-            bad = (joints < 0) | (joints >= j)
-            if bad.any():
+            if joints.size and (int(joints.min()) < 0 or int(joints.max()) >= j):
+                bad = (joints < 0) | (joints >= j)
                 vert = int(np.flatnonzero(bad.any(-1))[0])
                 raise DragonflyValidationError(
                     f"model {self.name!r}: vertex {vert} refers to bone index {joints[vert].tolist()} "

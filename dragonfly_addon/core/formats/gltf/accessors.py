@@ -50,7 +50,8 @@ def _element_layout(component: int, kind: str) -> tuple[int, int, int]:
 def _strided(doc, data: memoryview, offset: int, count: int, component: int, kind: str, stride: int | None,
              where: str) -> np.ndarray:
     """``count`` elements from ``data`` at ``offset`` (checked), as a (count, components) array of the file's
-    component type."""
+    component type: a read-only view on the file's bytes when the elements are packed (no copy), a copy only when a
+    byte stride or matrix column padding leaves gaps."""
     dtype = np.dtype(COMPONENT_DTYPES[component]).newbyteorder("<")
     columns, rows, column_bytes = _element_layout(component, kind)
     element = columns * column_bytes
@@ -65,17 +66,41 @@ def _strided(doc, data: memoryview, offset: int, count: int, component: int, kin
                        f"need {end} bytes but the buffer view has {len(data)}")
     if step % dtype.itemsize:
         raise doc.fail(where, f"byteStride {step} is not a multiple of the component size {dtype.itemsize}")
+    width = columns * rows
+    if step == element and column_bytes == rows * dtype.itemsize:  # packed: a view on the file's bytes
+        return np.frombuffer(data, dtype=dtype, count=count * width, offset=offset).reshape(count, width)
     strided = np.ndarray(shape=(count, columns, rows), dtype=dtype, buffer=data, offset=offset,
                          strides=(step, column_bytes, dtype.itemsize))
-    return strided.reshape(count, columns * rows).copy()
+    return strided.reshape(count, width)  # the gaps make this a copy
 
 
-def read_accessor(doc: Document, index, where: str, *, kinds=None, components=None) -> np.ndarray:
+def _all_finite(values: np.ndarray) -> bool:
+    """Whether every number is finite, in one pass: the sum of float32-range numbers in float64 is finite exactly
+    when they all are (inf and nan propagate; no overflow below 10^270 elements)."""
+    return bool(np.isfinite(np.add.reduce(values, axis=None)))
+
+
+def read_accessor(doc: Document, index, where: str, *, kinds=None, components=None, raw: bool = False,
+                  cache: bool = True) -> np.ndarray:
     """Accessor ``index`` as (count, components) float64 (floats and normalized integers) or int64 (others).
 
     ``kinds``/``components``, when given, are the types and component types the caller accepts (named in the
-    error otherwise). MAT types come back as (count, n * n) in the file's column-major order.
+    error otherwise). MAT types come back as (count, n * n) in the file's column-major order. With ``raw`` the
+    integers of a non-normalized integer accessor come back in the file's own type (often a read-only view on
+    the file's bytes), for callers that convert them themselves in one pass.
+
+    With ``cache`` each accessor is decoded once per document: a second reader of the same accessor (samplers
+    sharing their key times) gets the same read-only array. Without it (vertex attributes, read once and handed to
+    the geometry) the array is the caller's own, writeable unless ``raw`` left it a view on the file.
     """
+    key = (index, raw) if cache and isinstance(index, int) and not isinstance(index, bool) else None
+    if key is not None and key in doc.accessor_cache:
+        component, kind, values = doc.accessor_cache[key]
+        if kinds is not None and kind not in kinds:
+            raise doc.fail(f"/accessors/{index}/type", f"{kind} where {where} needs {' or '.join(kinds)}")
+        if components is not None and component not in components:
+            raise doc.fail(f"/accessors/{index}/componentType", f"{component} is not allowed for {where}")
+        return values
     accessor = doc.item("accessors", index, where)
     path = f"/accessors/{index}"
     component = integer(doc, accessor, "componentType", path)
@@ -108,13 +133,22 @@ def read_accessor(doc: Document, index, where: str, *, kinds=None, components=No
         values = _apply_sparse(doc, values, sparse, component, kind, f"{path}/sparse")
     if component == 5126:
         out = values.astype(np.float64)
-        bad = np.flatnonzero(~np.isfinite(out).all(axis=1))
-        if len(bad):
+        if not _all_finite(out):
+            bad = np.flatnonzero(~np.isfinite(out).all(axis=1))
             raise doc.fail(path, f"element {bad[0]} is not finite")
-        return out
-    if normalized:
-        return np.maximum(values.astype(np.float64) / NORMALIZED_SCALE[component], -1.0)
-    return values.astype(np.int64)
+    elif normalized:
+        out = values.astype(np.float64)
+        out /= NORMALIZED_SCALE[component]
+        if component in (5120, 5122):  # only signed integers reach below -1
+            np.maximum(out, -1.0, out=out)
+    elif raw:
+        out = values
+    else:
+        out = values.astype(np.int64)
+    if key is not None:
+        out.flags.writeable = False
+        doc.accessor_cache[key] = (component, kind, out)
+    return out
 
 
 def _apply_sparse(doc, values: np.ndarray, sparse, component: int, kind: str, path: str) -> np.ndarray:
@@ -135,6 +169,6 @@ def _apply_sparse(doc, values: np.ndarray, sparse, component: int, kind: str, pa
     data, _, _ = _view_bytes(doc, values_entry.get("bufferView"), f"{path}/values/bufferView")
     substitutes = _strided(doc, data, integer(doc, values_entry, "byteOffset", f"{path}/values", default=0), count,
                            component, kind, None, f"{path}/values")
-    values = values.copy()
+    values = np.array(values)  # the view on the file is read-only
     values[where] = substitutes
     return values

@@ -35,6 +35,8 @@ class Document:
         self.binary = binary
         self.folder = folder
         self._buffers: dict[int, memoryview] = {}
+        #: accessor index -> (component type, type, decoded read-only array): each accessor is decoded once
+        self.accessor_cache: dict = {}
 
     def fail(self, where: str, message: str) -> DragonflyFormatError:
         return fail(self.source, where, message)

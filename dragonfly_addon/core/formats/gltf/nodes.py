@@ -11,17 +11,47 @@ from .container import Document, integer
 
 
 def _numbers(doc: Document, node: dict, key: str, where: str, count: int, default):
+    """``node[key]`` as a list of ``count`` numbers (``default`` when absent); finiteness is checked by the caller,
+    for every node at once."""
     value = node.get(key)
     if value is None:
-        return np.asarray(default, dtype=np.float64)
-    array = np.asarray(value, dtype=object) if isinstance(value, list) else None
-    if array is None or array.shape != (count,) or not all(
+        return default
+    if not isinstance(value, list) or len(value) != count or not all(
             isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
         raise doc.fail(f"{where}/{key}", f"expected {count} numbers")
-    array = np.asarray(value, dtype=np.float64)
-    if not np.isfinite(array).all():
-        raise doc.fail(f"{where}/{key}", "is not finite")
+    return value
+
+
+def _finite(doc: Document, rows: list, nodes: list[int], key: str, width: int) -> np.ndarray:
+    """(len(rows), width) float64 of the nodes' ``key`` lists, naming the first node whose numbers are not finite."""
+    array = np.asarray(rows, dtype=np.float64).reshape(len(rows), width)
+    bad = np.flatnonzero(~np.isfinite(array).all(axis=1))
+    if len(bad):
+        raise doc.fail(f"/nodes/{nodes[bad[0]]}/{key}", "is not finite")
     return array
+
+
+def det3(basis: np.ndarray) -> np.ndarray:
+    """Determinants of (..., 3, 3) matrices in closed form (LAPACK's per-call cost, milliseconds when its threads
+    are contended, dwarfs the arithmetic of a 3x3)."""
+    return np.einsum("...i,...i->...", basis[..., 0, :], np.cross(basis[..., 1, :], basis[..., 2, :]))
+
+
+def inverse3(basis: np.ndarray) -> np.ndarray:
+    """Inverses of (..., 3, 3) matrices by the adjugate (rows of the inverse's transpose are cross products)."""
+    r0, r1, r2 = basis[..., 0, :], basis[..., 1, :], basis[..., 2, :]
+    adjugate_t = np.stack([np.cross(r1, r2), np.cross(r2, r0), np.cross(r0, r1)], axis=-2)
+    return np.swapaxes(adjugate_t, -1, -2) / det3(basis)[..., None, None]
+
+
+def inverse_affine(matrix: np.ndarray) -> np.ndarray:
+    """Inverses of affine (..., 4, 4) matrices (last row 0 0 0 1) in closed form."""
+    basis = inverse3(matrix[..., :3, :3])
+    out = np.zeros(np.shape(matrix))
+    out[..., :3, :3] = basis
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", basis, matrix[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
 
 
 class NodeTree:
@@ -41,26 +71,25 @@ class NodeTree:
         self.children: list[list[int]] = [[] for _ in range(count)]
         self.entries: list[dict] = []
         names, used = [], set()
+        trs_nodes, trs = [], ([], [], [])
+        identity = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]
         for i in range(count):
             where = f"/nodes/{i}"
             node = doc.item("nodes", i, where)
             self.entries.append(node)
             if "matrix" in node:
-                matrix = _numbers(doc, node, "matrix", where, 16, np.eye(4).ravel()).reshape(4, 4).T
-                if np.abs(matrix[3] - [0, 0, 0, 1]).max() > 1e-6 or abs(np.linalg.det(matrix[:3, :3])) < 1e-30:
+                matrix = _finite(doc, [_numbers(doc, node, "matrix", where, 16, identity)], [i], "matrix", 16)
+                matrix = matrix.reshape(4, 4).T
+                if np.abs(matrix[3] - [0, 0, 0, 1]).max() > 1e-6 or abs(det3(matrix[:3, :3])) < 1e-30:
                     raise doc.fail(f"{where}/matrix", "is not an invertible affine transform")
                 t, r, s = decompose(matrix)
                 self.local[i] = matrix
-            else:
-                t = _numbers(doc, node, "translation", where, 3, (0.0, 0.0, 0.0))
-                r = _numbers(doc, node, "rotation", where, 4, (0.0, 0.0, 0.0, 1.0))
-                s = _numbers(doc, node, "scale", where, 3, (1.0, 1.0, 1.0))
-                if np.linalg.norm(r) < 1e-12:
-                    raise doc.fail(f"{where}/rotation", "is a zero quaternion")
-                if np.abs(np.linalg.norm(r) - 1.0) > 1e-15:
-                    r = quat_normalize(r)
-                self.local[i] = compose(t, r, s)
-            self.translations[i], self.rotations[i], self.scales[i] = t, r, s
+                self.translations[i], self.rotations[i], self.scales[i] = t, r, s
+            else:  # composed below, for every TRS node at once
+                trs_nodes.append(i)
+                trs[0].append(_numbers(doc, node, "translation", where, 3, (0.0, 0.0, 0.0)))
+                trs[1].append(_numbers(doc, node, "rotation", where, 4, (0.0, 0.0, 0.0, 1.0)))
+                trs[2].append(_numbers(doc, node, "scale", where, 3, (1.0, 1.0, 1.0)))
             kids = node.get("children", [])
             if not isinstance(kids, list):
                 raise doc.fail(f"{where}/children", "expected an array")
@@ -79,6 +108,18 @@ class NodeTree:
             used.add(unique)
             names.append(unique)
         self.names = names
+        if trs_nodes:
+            t, r, s = (_finite(doc, rows, trs_nodes, key, width) for rows, key, width in
+                       zip(trs, ("translation", "rotation", "scale"), (3, 4, 3)))
+            norms = np.sqrt(np.add.reduce(r * r, axis=-1))
+            zero = np.flatnonzero(norms < 1e-12)
+            if len(zero):
+                raise doc.fail(f"/nodes/{trs_nodes[zero[0]]}/rotation", "is a zero quaternion")
+            off = np.abs(norms - 1.0) > 1e-15
+            if off.any():
+                r[off] = quat_normalize(r[off])
+            self.local[trs_nodes] = compose(t, r, s)
+            self.translations[trs_nodes], self.rotations[trs_nodes], self.scales[trs_nodes] = t, r, s
         order: list[int] = []
         stack = [i for i in range(count) if self.parents[i] < 0][::-1]
         while stack:
@@ -116,7 +157,7 @@ def is_similarity(matrix: np.ndarray, tolerance: float = 1e-6) -> bool:
     basis = matrix[:3, :3]
     gram = basis.T @ basis
     f2 = float(gram[0, 0] + gram[1, 1] + gram[2, 2]) / 3.0
-    return f2 > 0 and float(np.abs(gram - f2 * np.eye(3)).max()) <= tolerance * f2 and np.linalg.det(basis) > 0
+    return f2 > 0 and float(np.abs(gram - f2 * np.eye(3)).max()) <= tolerance * f2 and det3(basis) > 0
 
 
 def similarity(matrix: np.ndarray, tolerance: float = 1e-6) -> tuple[float, np.ndarray] | None:

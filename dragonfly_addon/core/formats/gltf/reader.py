@@ -29,7 +29,7 @@ from ...skeleton import Skeleton
 from ...transforms import quat_multiply
 from .accessors import read_accessor
 from .container import Document, integer
-from .nodes import NodeTree, is_similarity, similarity
+from .nodes import NodeTree, det3, inverse3, inverse_affine, is_similarity, similarity
 
 INTERPOLATIONS = {"STEP": Interpolation.STEP, "LINEAR": Interpolation.LINEAR, "CUBICSPLINE": Interpolation.CUBICSPLINE}
 PATHS = ("translation", "rotation", "scale", "weights")
@@ -100,7 +100,7 @@ class _Bones:
                 self.fold[b] = (f, q, folded[:3, 3].copy(), folded[:3, :3].copy())
                 t_rest[b], r_rest[b], s_rest[b] = self.map_keys(b, "translation", t_rest[b:b + 1])[0], \
                     self.map_keys(b, "rotation", r_rest[b:b + 1])[0], s_rest[b] * f
-        inverse_bind = np.linalg.inv(tree.world[self.nodes]) if count else np.zeros((0, 4, 4))
+        inverse_bind = inverse_affine(tree.world[self.nodes]) if count else np.zeros((0, 4, 4))
         self.skin_ibm: list[np.ndarray] = []
         assigned = np.zeros(count, dtype=bool)
         self.skin_fix: list[np.ndarray | None] = []
@@ -112,10 +112,10 @@ class _Bones:
                 if len(ibm) < len(joints):
                     raise doc.fail(f"/skins/{s}/inverseBindMatrices", f"{len(ibm)} matrices for {len(joints)} "
                                    "joints")
-                ibm = ibm[:len(joints)].reshape(-1, 4, 4).transpose(0, 2, 1)
+                ibm = ibm[:len(joints)].reshape(-1, 4, 4).transpose(0, 2, 1).copy()
             else:
                 ibm = np.tile(np.eye(4), (len(joints), 1, 1))
-            if np.abs(ibm[:, 3] - [0, 0, 0, 1]).max() > 1e-6 or (np.abs(np.linalg.det(ibm[:, :3, :3])) < 1e-30).any():
+            if np.abs(ibm[:, 3] - [0, 0, 0, 1]).max() > 1e-6 or (np.abs(det3(ibm[:, :3, :3])) < 1e-30).any():
                 raise doc.fail(f"/skins/{s}/inverseBindMatrices", "holds a matrix that is not invertible affine")
             ibm[:, 3] = (0.0, 0.0, 0.0, 1.0)
             keep = [k for k, j in enumerate(joints) if j not in self.rest_nodes]
@@ -133,16 +133,16 @@ class _Bones:
             if np.abs(bind - bind[0]).max() <= 1e-5 * max(1.0, np.abs(bind[0]).max()) and \
                     np.abs(bind[0] - np.eye(4)).max() > 1e-5:
                 fix = bind[0]
-                ibm = ibm @ np.linalg.inv(fix)
+                ibm = ibm @ inverse_affine(fix)
             taken = assigned[rows]
             if taken.any():
                 # a joint already bound by an earlier skin: this skin's vertices move by one matrix, or we refuse
-                deltas = np.linalg.inv(inverse_bind[rows][taken]) @ ibm[taken]
+                deltas = inverse_affine(inverse_bind[rows][taken]) @ ibm[taken]
                 if np.abs(deltas - deltas[0]).max() > 1e-5 * max(1.0, np.abs(deltas[0]).max()):
                     raise doc.fail(f"/skins/{s}/inverseBindMatrices", "binds a joint shared with an earlier skin "
                                    "differently, and not by one matrix for the whole skin")
                 if np.abs(deltas[0] - np.eye(4)).max() > 1e-5:  # this skin's joints bind as the first skin's
-                    ibm = ibm @ np.linalg.inv(deltas[0])
+                    ibm = ibm @ inverse_affine(deltas[0])
                     fix = deltas[0] if fix is None else deltas[0] @ fix
             new = ~taken
             inverse_bind[np.asarray(rows)[new]] = ibm[new]
@@ -205,7 +205,7 @@ class _Block:
 def _attribute(doc, attributes: dict, name: str, where: str, **kinds):
     if name not in attributes:
         return None
-    return read_accessor(doc, attributes[name], f"{where}/attributes/{name}", **kinds)
+    return read_accessor(doc, attributes[name], f"{where}/attributes/{name}", cache=False, **kinds)
 
 
 def _read_block(doc, mesh_index: int, group: list[int], primitives: list, materials_of, report) -> _Block | None:
@@ -223,7 +223,7 @@ def _read_block(doc, mesh_index: int, group: list[int], primitives: list, materi
     k = 0
     while f"JOINTS_{k}" in attributes and f"WEIGHTS_{k}" in attributes:
         joint_sets.append(_attribute(doc, attributes, f"JOINTS_{k}", where, kinds=("VEC4",),
-                                     components=(5121, 5123)))
+                                     components=(5121, 5123), raw=True))  # the file's bytes; mapped in one pass
         weight_sets.append(_attribute(doc, attributes, f"WEIGHTS_{k}", where, kinds=("VEC4",),
                                       components=(5121, 5123, 5126)))
         k += 1
@@ -232,9 +232,12 @@ def _read_block(doc, mesh_index: int, group: list[int], primitives: list, materi
                                                                      enumerate(weight_sets)]:
         if array is not None and len(array) != v:
             raise doc.fail(f"{where}/attributes/{label}", f"{len(array)} elements for {v} positions")
-    joints = np.concatenate(joint_sets, axis=1) if joint_sets else np.zeros((v, 0), dtype=np.int64)
-    weights = np.concatenate(weight_sets, axis=1) if weight_sets else np.zeros((v, 0))
-    if (weights < 0).any():
+    if len(joint_sets) == 1:  # the usual file: no concatenation copies
+        joints, weights = joint_sets[0], weight_sets[0]
+    else:
+        joints = np.concatenate(joint_sets, axis=1) if joint_sets else np.zeros((v, 0), dtype=np.int64)
+        weights = np.concatenate(weight_sets, axis=1) if weight_sets else np.zeros((v, 0))
+    if weights.size and weights.min() < 0:
         raise doc.fail(f"{where}/attributes/WEIGHTS_{int(np.argmax((weights < 0).any(0))) // 4}", "negative weight")
     triangle_lists, material_lists = [], []
     vertex_material = np.zeros(v, dtype=np.int32)
@@ -247,14 +250,16 @@ def _read_block(doc, mesh_index: int, group: list[int], primitives: list, materi
             continue
         if primitive.get("indices") is not None:
             indices = read_accessor(doc, primitive["indices"], f"{pwhere}/indices", kinds=("SCALAR",),
-                                    components=(5121, 5123, 5125))[:, 0]
+                                    components=(5121, 5123, 5125), raw=True, cache=False)[:, 0]
             if len(indices) and (indices.max() >= v):
                 raise doc.fail(f"{pwhere}/indices", f"index {int(indices.max())} out of range [0, {v})")
+            indices = indices.astype(np.int64)  # from the file's bytes, one pass
         else:
             indices = np.arange(v, dtype=np.int64)
         triangles = _triangles(doc, mode, indices, f"{pwhere}/indices")
         material = materials_of(primitive, pwhere)
-        vertex_material[triangles.ravel()] = material
+        if material or len(group) > 1:  # zeros already say material 0 for a lone primitive
+            vertex_material[triangles.ravel()] = material
         triangle_lists.append(triangles)
         material_lists.append(material)
     if not triangle_lists:
@@ -266,7 +271,8 @@ def _read_block(doc, mesh_index: int, group: list[int], primitives: list, materi
         if len(values) != v:
             raise doc.fail(f"{where}/attributes/{MATERIAL_ATTRIBUTE}", f"{len(values)} elements for {v} positions")
         vertex_material = values.astype(np.int32)
-    return _Block(positions, np.concatenate(triangle_lists), vertex_material, normals, uvs, joints, weights)
+    triangles = triangle_lists[0] if len(triangle_lists) == 1 else np.concatenate(triangle_lists)
+    return _Block(positions, triangles, vertex_material, normals, uvs, joints, weights)
 
 
 class _Reader:
@@ -435,9 +441,12 @@ class _Reader:
             where = f"/meshes/{m}/primitives/{p}/attributes/JOINTS_{int(np.argmax(block.joints.max(0))) // 4}"
             raise self.doc.fail(where, f"joint {int(block.joints.max())} out of range for skin {s}'s "
                                 f"{len(joints)} joints")
-        mapped = np.asarray([self.bones.index.get(j, -1) for j in joints], dtype=np.int64)[block.joints]
-        block.weights = np.where(mapped < 0, 0.0, block.weights)
-        block.joints = np.maximum(mapped, 0)
+        table = np.asarray([self.bones.index.get(j, -1) for j in joints], dtype=np.int32)
+        mapped = table[block.joints]  # the file's joint numbers -> bones, int32 as Geometry keeps them, one pass
+        if table.min() < 0:  # joints that are no bones (the writer's rest joint) weigh nothing
+            block.weights = np.where(mapped < 0, 0.0, block.weights)
+            np.maximum(mapped, 0, out=mapped)
+        block.joints = mapped
         fix = self.bones.skin_fix[s]
         if fix is not None:
             self._transform(block, fix)
@@ -447,13 +456,13 @@ class _Reader:
         bone = next((bones.index[a] for a in [node] + tree.ancestors(node) if a in bones.index), None)
         if bone is None:
             self._transform(block, tree.world[node])
-            block.joints = np.zeros((len(block.positions), 4), dtype=np.int64)
+            block.joints = np.zeros((len(block.positions), 4), dtype=np.int32)
             block.weights = np.zeros((len(block.positions), 4))
             return
         bone_node = bones.nodes[bone]
-        matrix = np.linalg.inv(bones.inverse_bind[bone]) @ np.linalg.inv(tree.world[bone_node]) @ tree.world[node]
+        matrix = inverse_affine(bones.inverse_bind[bone]) @ inverse_affine(tree.world[bone_node]) @ tree.world[node]
         self._transform(block, matrix)
-        block.joints = np.zeros((len(block.positions), 4), dtype=np.int64)
+        block.joints = np.zeros((len(block.positions), 4), dtype=np.int32)
         block.joints[:, 0] = bone
         block.weights = np.zeros((len(block.positions), 4))
         block.weights[:, 0] = 1.0
@@ -464,7 +473,7 @@ class _Reader:
             return
         block.positions = block.positions @ matrix[:3, :3].T + matrix[:3, 3]
         if block.normals is not None:
-            normals = block.normals @ np.linalg.inv(matrix[:3, :3])
+            normals = block.normals @ inverse3(matrix[:3, :3])
             length = np.linalg.norm(normals, axis=1, keepdims=True)
             block.normals = normals / np.where(length > 0, length, 1.0)
 
@@ -475,11 +484,11 @@ class _Reader:
             v = len(b.positions)
             joints, weights = b.joints, b.weights
             if joints.shape[1] < 4:
-                joints = np.concatenate([joints, np.zeros((v, 4 - joints.shape[1]), np.int64)], axis=1)
+                joints = np.concatenate([joints, np.zeros((v, 4 - joints.shape[1]), np.int32)], axis=1)
                 weights = np.concatenate([weights, np.zeros((v, 4 - weights.shape[1]))], axis=1)
             normals = b.normals
             return Geometry(positions=b.positions, indices=b.triangles, normals=normals, uv0=b.uvs[0], uv1=b.uvs[1],
-                            joints=joints, weights=weights, material_indices=b.materials)
+                            joints=joints, weights=weights, material_indices=b.materials, adopt=True)
         offsets = np.cumsum([0] + [len(b.positions) for b in blocks])
         width = max(max(b.joints.shape[1] for b in blocks), 4)
         width = (width + 3) // 4 * 4
@@ -489,7 +498,7 @@ class _Reader:
             out[:, :array.shape[1]] = array
             return out
 
-        joints = np.concatenate([padded(b.joints, np.int64) for b in blocks])
+        joints = np.concatenate([padded(b.joints, np.int32) for b in blocks])
         weights = np.concatenate([padded(b.weights, np.float64) for b in blocks])
         any_normals = any(b.normals is not None for b in blocks)
         normals = None
@@ -508,7 +517,7 @@ class _Reader:
             indices=np.concatenate([b.triangles + offsets[i] for i, b in enumerate(blocks)]),
             normals=normals, uv0=uvs[0], uv1=uvs[1], joints=joints[:, :4], weights=weights[:, :4],
             extra_joints=joints[:, 4:] if width > 4 else None, extra_weights=weights[:, 4:] if width > 4 else None,
-            material_indices=np.concatenate([b.materials for b in blocks]))
+            material_indices=np.concatenate([b.materials for b in blocks]), adopt=True)
 
     # animations --------------------------------------------------------------------------------------------------
     def _take(self, a: int, animation: dict, skeleton: Skeleton) -> Take:

@@ -33,6 +33,11 @@ class LoopMode(enum.IntEnum):
     PING_PONG = 2  #: play forward, then backward
 
 
+def _all_finite(array: np.ndarray) -> bool:
+    """Whether every number is finite: one test and one reduction, the position of a bad one found only on failure."""
+    return bool(np.isfinite(array).all())
+
+
 CHANNELS = ("translation", "rotation", "scale")
 CHANNEL_WIDTH = {"translation": 3, "rotation": 4, "scale": 3}
 
@@ -56,11 +61,11 @@ class Channel:
         times = np.asarray(self.times, dtype=np.float64)
         if times.ndim != 1 or len(times) == 0:
             raise DragonflyValidationError(f"{where}: times must be a non-empty 1-D array, got shape {times.shape}")
-        bad = np.flatnonzero(~np.isfinite(times))
-        if len(bad):
+        if not _all_finite(times):
+            bad = np.flatnonzero(~np.isfinite(times))
             raise DragonflyValidationError(f"{where}: key #{bad[0]} has a non-finite time {times[bad[0]]}")
-        steps = np.flatnonzero(np.diff(times) <= 0)
-        if len(steps):
+        if len(times) > 1 and not (times[1:] > times[:-1]).all():
+            steps = np.flatnonzero(np.diff(times) <= 0)
             k = steps[0] + 1
             raise DragonflyValidationError(
                 f"{where}: key times must be strictly increasing; key #{k} at t={times[k]:.6g}s follows "
@@ -75,7 +80,7 @@ class Channel:
             self.in_tangents = None
             self.out_tangents = None
             if is_rotation:
-                norms = np.linalg.norm(values, axis=-1)
+                norms = np.sqrt(np.add.reduce(values * values, axis=-1))  # np.linalg.norm's arithmetic
                 zero = np.flatnonzero(norms < 1e-12)
                 if len(zero):
                     raise DragonflyValidationError(
@@ -92,8 +97,8 @@ class Channel:
         array = np.asarray(array, dtype=np.float64)
         if array.shape != (count, width):
             raise DragonflyValidationError(f"{where}: {label} expected ({count}, {width}), got {array.shape}")
-        bad = np.flatnonzero(~np.isfinite(array).all(axis=-1))
-        if len(bad):
+        if not _all_finite(array):
+            bad = np.flatnonzero(~np.isfinite(array).all(axis=-1))
             raise DragonflyValidationError(f"{where}: {label} of key #{bad[0]} is not finite")
         return array
 

@@ -21,6 +21,10 @@ ZERO_ACCESSOR_LIMIT = 1 << 28
 
 
 def _view_bytes(doc: Document, index, where: str) -> tuple[memoryview, int | None, str]:
+    """Buffer view ``index``'s bytes (checked against its buffer once per document), its stride and its path."""
+    known = doc.view_cache.get(index) if isinstance(index, int) and not isinstance(index, bool) else None
+    if known is not None:
+        return known
     view = doc.item("bufferViews", index, where)
     path = f"/bufferViews/{index}"
     buffer = doc.buffer(integer(doc, view, "buffer", path), f"{path}/buffer")
@@ -32,7 +36,8 @@ def _view_bytes(doc: Document, index, where: str) -> tuple[memoryview, int | Non
     stride = view.get("byteStride")
     if stride is not None:
         stride = integer(doc, view, "byteStride", path, minimum=4, maximum=252)
-    return buffer[offset:offset + length], stride, path
+    doc.view_cache[index] = known = (buffer[offset:offset + length], stride, path)
+    return known
 
 
 def _element_layout(component: int, kind: str) -> tuple[int, int, int]:

@@ -37,6 +37,8 @@ class Document:
         self._buffers: dict[int, memoryview] = {}
         #: accessor index -> (component type, type, decoded read-only array): each accessor is decoded once
         self.accessor_cache: dict = {}
+        #: buffer view index -> (its bytes, byteStride, JSON path), checked once
+        self.view_cache: dict = {}
 
     def fail(self, where: str, message: str) -> DragonflyFormatError:
         return fail(self.source, where, message)

@@ -31,17 +31,26 @@ def _finite(doc: Document, rows: list, nodes: list[int], key: str, width: int) -
     return array
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross products of (..., 3) vectors, written out (``np.cross`` costs more in checks than a 3x3 costs)."""
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
+
+
 def det3(basis: np.ndarray) -> np.ndarray:
     """Determinants of (..., 3, 3) matrices in closed form (LAPACK's per-call cost, milliseconds when its threads
     are contended, dwarfs the arithmetic of a 3x3)."""
-    return np.einsum("...i,...i->...", basis[..., 0, :], np.cross(basis[..., 1, :], basis[..., 2, :]))
+    return (basis[..., 0, :] * _cross(basis[..., 1, :], basis[..., 2, :])).sum(axis=-1)
 
 
 def inverse3(basis: np.ndarray) -> np.ndarray:
     """Inverses of (..., 3, 3) matrices by the adjugate (rows of the inverse's transpose are cross products)."""
     r0, r1, r2 = basis[..., 0, :], basis[..., 1, :], basis[..., 2, :]
-    adjugate_t = np.stack([np.cross(r1, r2), np.cross(r2, r0), np.cross(r0, r1)], axis=-2)
-    return np.swapaxes(adjugate_t, -1, -2) / det3(basis)[..., None, None]
+    c12 = _cross(r1, r2)
+    adjugate_t = np.stack([c12, _cross(r2, r0), _cross(r0, r1)], axis=-2)
+    det = (r0 * c12).sum(axis=-1)
+    return np.swapaxes(adjugate_t, -1, -2) / det[..., None, None]
 
 
 def inverse_affine(matrix: np.ndarray) -> np.ndarray:

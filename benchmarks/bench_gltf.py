@@ -3,9 +3,11 @@ Blender's exporter.
 
 For each shared glTF/GLB and for a generated 1M-vertex skinned .glb (4 influences, 64 bones, a 2 s take of
 mocap shape: rotations on every bone, translation on the root), reads are timed round-robin (core, Blender, core,
-...) and the medians printed with their ratio. Blender's time is its importer alone (bpy.ops.import_scene.gltf
-after an empty factory scene). Sizes: the core writer's .glb of the core's model against Blender's .glb export of
-its own import of the same file. Run with /work/main/.venv/bin/python (needs bpy for the Blender columns).
+...) and the medians printed with their ratio. Blender's time is an empty factory scene and its importer
+(read_factory_settings(use_empty=True), then bpy.ops.import_scene.gltf). Wall and CPU medians are both printed: on
+a machine shared with other work wall times carry the scheduler's noise, CPU times much less. Sizes: the core
+writer's .glb of the core's model against Blender's .glb export of its own import of the same file. Run with
+/work/main/.venv/bin/python (needs bpy for the Blender columns).
 """
 
 from __future__ import annotations
@@ -67,17 +69,25 @@ def blender_export_size(path: Path, folder: Path) -> int:
     return out.stat().st_size
 
 
-def round_robin(path: Path, rounds: int) -> tuple[float, float | None]:
+def _timed(call) -> tuple[float, float]:
+    """(wall, CPU) seconds of one call; CPU time counts every thread of the process and is what a loaded machine
+    (other processes taking turns on the cores) disturbs least."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    call()
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+def round_robin(path: Path, rounds: int) -> tuple[tuple[float, float], tuple[float, float] | None]:
+    """Medians of (wall, CPU) seconds of the core's read and of Blender's import, alternating."""
     core, blender = [], []
     for _ in range(rounds):
-        started = time.perf_counter()
-        read_gltf(path)
-        core.append(time.perf_counter() - started)
+        core.append(_timed(lambda: read_gltf(path)))
         if bpy is not None:
-            started = time.perf_counter()
-            blender_import(path)
-            blender.append(time.perf_counter() - started)
-    return statistics.median(core), (statistics.median(blender) if blender else None)
+            blender.append(_timed(lambda: blender_import(path)))
+
+    def medians(samples):
+        return statistics.median(s[0] for s in samples), statistics.median(s[1] for s in samples)
+    return medians(core), (medians(blender) if blender else None)
 
 
 def main() -> None:
@@ -86,18 +96,23 @@ def main() -> None:
         million = folder / "million.glb"
         write_gltf(generated(), million)
         files = sorted(ASSETS.rglob("*.gl*")) if ASSETS.is_dir() else []
-        print(f"{'file':48s} {'core ms':>9s} {'Blender ms':>11s} {'ratio':>7s} {'core bytes':>11s} "
-              f"{'Blender bytes':>14s}")
+        print(f"{'file':40s} {'core ms':>8s} {'Blender ms':>10s} {'ratio':>7s} {'core CPU':>8s} {'Bl. CPU':>8s} "
+              f"{'ratio':>7s} {'core bytes':>10s} {'Bl. bytes':>10s}")
         for path in files + [million]:
-            rounds = 3 if path == million else 7
-            core, blender = round_robin(path, rounds)
+            rounds = 3 if path == million else 15
+            (core, core_cpu), theirs_time = round_robin(path, rounds)
             ours = folder / f"core_{path.stem}.glb"
             write_gltf(read_gltf(path), ours)
             theirs = blender_export_size(path, folder) if bpy is not None else None
             label = str(path.relative_to(ASSETS)) if path != million else "generated 1M vertices, 64 bones"
-            ratio = f"{blender / core:6.1f}x" if blender else "-"
-            print(f"{label:48s} {core * 1e3:9.1f} {'-' if blender is None else f'{blender * 1e3:11.1f}':>11s} "
-                  f"{ratio:>7s} {ours.stat().st_size:11d} {'-' if theirs is None else theirs:>14}")
+            if theirs_time is None:
+                timing = f"{core * 1e3:8.1f} {'-':>10s} {'-':>7s} {core_cpu * 1e3:8.1f} {'-':>8s} {'-':>7s}"
+            else:
+                blender, blender_cpu = theirs_time
+                timing = (f"{core * 1e3:8.1f} {blender * 1e3:10.1f} {blender / core:6.1f}x {core_cpu * 1e3:8.1f} "
+                          f"{blender_cpu * 1e3:8.1f} {blender_cpu / core_cpu:6.1f}x")
+            print(f"{label:40s} {timing} {ours.stat().st_size:10d} {'-' if theirs is None else theirs:>10}",
+                  flush=True)
 
 
 if __name__ == "__main__":

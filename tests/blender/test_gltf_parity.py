@@ -4,7 +4,8 @@ For every glTF/GLB in ../shared/assets: core ``skin()`` of :func:`read_gltf`'s m
 ``Y_UP_TO_Z_UP`` as Blender's importer turns it, equals Blender's evaluated meshes (world space) within 1e-5 of the
 bounding-box diagonal at key times, between keys and past the end. Vertices are matched by rest position (Blender
 merges a glTF vertex with others at the same place). Then the writer: the core's .glb of each asset, imported by
-Blender, deforms the same way; and Blender -> bridge -> core -> .glb -> Blender gives the bridge's positions back.
+Blender, deforms the same way; and Blender -> bridge -> core -> .glb -> Blender gives the bridge's positions back
+(between keys too, under either quaternion rule).
 """
 
 from __future__ import annotations
@@ -174,22 +175,19 @@ def test_written_glb_reads_back_in_blender(path, tmp_path):
 
 @pytest.mark.parametrize("path", _assets())
 def test_blender_bridge_core_glb_blender(path, tmp_path):
-    """Blender's import -> bridge -> core -> .glb -> Blender's import: the bridge's skinned positions back."""
+    """Blender's import -> bridge -> core -> .glb -> Blender's import: the bridge's skinned positions back, on keys,
+    between keys and past the end."""
     meshes, armatures = _blender_import(path)
     armature = armatures[0]
     model, report = armature_to_model(armature, context=bpy.context)
     take = model.takes[0]
     fps = report.fps
-    # on keys and past the end: between keys Blender's component-wise quaternion lerp and the .glb's slerp differ
-    # (measured and bounded in test_reader_matches_blender)
     keys = np.unique(np.concatenate([c.times for t in take.tracks for _, c in t.channels()]))
-    frames = sorted({round(float(k) * fps, 6) for k in keys[:: max(1, len(keys) // 8)]} | {take.end * fps + 2.5})
-    scene = bpy.context.scene
-    expected = []
-    for frame in frames:
-        whole = math.floor(frame)
-        scene.frame_set(whole, subframe=frame - whole)
-        expected.append(core_positions(model, take, frame / fps))
+    on_keys = sorted({round(float(k) * fps, 6) for k in keys[:: max(1, len(keys) // 8)]} | {take.end * fps + 2.5})
+    # between keys Blender plays the re-imported .glb with component-wise quaternion lerp (most files) or as slerp
+    # (the core's and glTF's rule): each probe there must agree with one of the two, as in test_reader_matches_blender
+    between = sorted(set(probe_frames(take, fps)) - set(on_keys) - {round(float(k) * fps, 6) for k in keys})
+    between = [f for f in between if take.start * fps < f < take.end * fps]
     # the bridge's model is in Blender's Z-up armature space; the .glb is Y-up: turn it as Blender's exporter does
     out = tmp_path / "bridge.glb"
     write_gltf(rotate_model(model, ROTATE.T), out)
@@ -202,12 +200,35 @@ def test_blender_bridge_core_glb_blender(path, tmp_path):
     for armature_back in armatures:
         armature_back.animation_data.action = bpy.data.actions[take.name]
     scene = bpy.context.scene
-    worst = 0.0
-    for frame, core in zip(frames, expected):
+    SKELETON[:] = [model.skeleton]
+
+    def error(frame, expected):
         whole = math.floor(frame)
         scene.frame_set(whole, subframe=frame - whole)
         blender = _world_vertices(meshes, evaluated=True)
-        errors = [np.linalg.norm(blender[m] - core[i], axis=1).min() for i, m in enumerate(matches)]
-        worst = max(worst, float(np.max(errors)) / diagonal)
-    record_error(f"gltf-bridge-roundtrip {path.relative_to(ASSETS)}", worst)
+        errors = [np.linalg.norm(blender[m] - expected[i], axis=1).min() for i, m in enumerate(matches)]
+        return float(np.max(errors)) / diagonal
+
+    worst = max(error(frame, core_positions(model, take, frame / fps)) for frame in on_keys)
+    assert between, "no probe between keys"
+    worst_between, slerp_lerp = 0.0, 0.0
+    for frame in between:
+        slerped = core_positions(model, take, frame / fps)
+        lerped = core_positions(model, _as_blender_plays(take, frame / fps), 0.0)
+        slerp_lerp = max(slerp_lerp, float(np.linalg.norm(slerped - lerped, axis=1).max()) / diagonal)
+        worst_between = max(worst_between, min(error(frame, slerped), error(frame, lerped)))
+    print(f"  between keys: {len(between)} probes, worst {worst_between:.3e} of the diagonal (slerp and lerp differ "
+          f"by up to {slerp_lerp:.3e} there)")
+    record_error(f"gltf-bridge-roundtrip {path.relative_to(ASSETS)}", max(worst, worst_between),
+                 between_keys=worst_between)
     assert worst <= TOLERANCE
+    cubic = sorted({f"{t.bone} {name}" for t in take.tracks for name, c in t.channels()
+                    if c.interpolation == Interpolation.CUBICSPLINE and c.key_count > 1})
+    if worst_between > TOLERANCE and cubic:
+        # the bridge holds Blender's LINEAR fcurves (component-wise) exactly as CUBICSPLINE channels, and the .glb
+        # keeps their tangents, but Blender's importer drops CUBICSPLINE tangents and gives the keys AUTO Bezier
+        # handles (io_scene_gltf2/blender/imp/animation_node.py: "TODO manage tangent?"), so between keys it plays
+        # another curve than the file's; on keys it agrees (asserted above)
+        pytest.xfail(f"Blender's importer ignores CUBICSPLINE tangents ({', '.join(cubic[:3])}...): "
+                     f"{worst_between:.2e} of the diagonal between keys")
+    assert worst_between <= TOLERANCE

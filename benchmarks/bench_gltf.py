@@ -3,8 +3,9 @@ Blender's exporter.
 
 For each shared glTF/GLB and for a generated 1M-vertex skinned .glb (4 influences, 64 bones, a 2 s take of
 mocap shape: rotations on every bone, translation on the root), reads are timed round-robin (core, Blender, core,
-...) and the medians printed with their ratio. Blender's time is an empty factory scene and its importer
-(read_factory_settings(use_empty=True), then bpy.ops.import_scene.gltf). Wall and CPU medians are both printed: on
+...) and the medians printed with their ratio; the core reads in a worker process without bpy, Blender imports in
+this one. Blender's time is an empty factory scene and its importer (read_factory_settings(use_empty=True), then
+bpy.ops.import_scene.gltf). Wall and CPU medians are both printed: on
 a machine shared with other work wall times carry the scheduler's noise, CPU times much less. Sizes: the core
 writer's .glb of the core's model against Blender's .glb export of its own import of the same file. Run with
 /work/main/.venv/bin/python (needs bpy for the Blender columns).
@@ -13,6 +14,7 @@ writer's .glb of the core's model against Blender's .glb export of its own impor
 from __future__ import annotations
 
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -28,10 +30,7 @@ from dragonfly_addon.core.formats.gltf import read_gltf, write_gltf
 from dragonfly_addon.core.transforms import quat_normalize
 
 ASSETS = ROOT / ".." / "shared" / "assets" / "gltf"
-try:
-    import bpy
-except ImportError:
-    bpy = None
+bpy = None  # imported by main(), never by the core's worker process
 
 
 def generated(vertices: int = 1_000_000, bones: int = 64, seed: int = 0) -> AnimatedModel:
@@ -77,11 +76,41 @@ def _timed(call) -> tuple[float, float]:
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
-def round_robin(path: Path, rounds: int) -> tuple[tuple[float, float], tuple[float, float] | None]:
+class CoreWorker:
+    """A process of its own (no bpy in it) that times the core's reads on request: Blender's worker threads, still
+    busy after an import, would otherwise share the cores with the core's read and its CPU clock."""
+
+    def __init__(self):
+        self.process = subprocess.Popen([sys.executable, __file__, "--worker"], stdin=subprocess.PIPE,
+                                        stdout=subprocess.PIPE, text=True)
+
+    def read(self, path: Path) -> tuple[float, float]:
+        self.process.stdin.write(f"{path}\n")
+        self.process.stdin.flush()
+        wall, cpu = self.process.stdout.readline().split()
+        return float(wall), float(cpu)
+
+    def close(self) -> None:
+        self.process.stdin.close()
+        self.process.wait()
+
+
+def worker() -> None:
+    import warnings
+    warnings.simplefilter("ignore")  # the skipped-channel warnings of some files
+    for line in sys.stdin:
+        path = Path(line.strip())
+        wall, cpu = _timed(lambda path=path: read_gltf(path))
+        print(wall, cpu, flush=True)
+
+
+def round_robin(core_worker: CoreWorker, path: Path,
+                rounds: int) -> tuple[tuple[float, float], tuple[float, float] | None]:
     """Medians of (wall, CPU) seconds of the core's read and of Blender's import, alternating."""
+    core_worker.read(path)  # warm: the core's modules and the file in the page cache, as Blender's first import
     core, blender = [], []
     for _ in range(rounds):
-        core.append(_timed(lambda: read_gltf(path)))
+        core.append(core_worker.read(path))
         if bpy is not None:
             blender.append(_timed(lambda: blender_import(path)))
 
@@ -91,6 +120,12 @@ def round_robin(path: Path, rounds: int) -> tuple[tuple[float, float], tuple[flo
 
 
 def main() -> None:
+    global bpy
+    try:
+        import bpy
+    except ImportError:
+        bpy = None
+    core_worker = CoreWorker()
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
         million = folder / "million.glb"
@@ -100,7 +135,7 @@ def main() -> None:
               f"{'ratio':>7s} {'core bytes':>10s} {'Bl. bytes':>10s}")
         for path in files + [million]:
             rounds = 3 if path == million else 15
-            (core, core_cpu), theirs_time = round_robin(path, rounds)
+            (core, core_cpu), theirs_time = round_robin(core_worker, path, rounds)
             ours = folder / f"core_{path.stem}.glb"
             write_gltf(read_gltf(path), ours)
             theirs = blender_export_size(path, folder) if bpy is not None else None
@@ -115,5 +150,8 @@ def main() -> None:
                   flush=True)
 
 
+    core_worker.close()
+
+
 if __name__ == "__main__":
-    main()
+    worker() if sys.argv[1:] == ["--worker"] else main()

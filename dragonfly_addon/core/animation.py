@@ -57,7 +57,8 @@ class Channel:
     out_tangents: np.ndarray | None = None
 
     def validate(self, width: int, where: str, is_rotation: bool = False) -> None:
-        self.interpolation = Interpolation(self.interpolation)
+        if type(self.interpolation) is not Interpolation:
+            self.interpolation = Interpolation(self.interpolation)
         times = np.asarray(self.times, dtype=np.float64)
         if times.ndim != 1 or len(times) == 0:
             raise DragonflyValidationError(f"{where}: times must be a non-empty 1-D array, got shape {times.shape}")

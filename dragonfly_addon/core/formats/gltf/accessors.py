@@ -40,6 +40,9 @@ def _view_bytes(doc: Document, index, where: str) -> tuple[memoryview, int | Non
     return known
 
 
+_LITTLE = {component: np.dtype(dtype).newbyteorder("<") for component, dtype in COMPONENT_DTYPES.items()}
+
+
 def _element_layout(component: int, kind: str) -> tuple[int, int, int]:
     """(columns, rows per column, padded column bytes) of one element; matrices of 1- and 2-byte components
     start each column on a 4-byte boundary."""
@@ -52,13 +55,17 @@ def _element_layout(component: int, kind: str) -> tuple[int, int, int]:
     return 1, size, size * itemsize
 
 
+_LAYOUTS = {(component, kind): _element_layout(component, kind) for component in COMPONENT_DTYPES
+            for kind in TYPE_SIZES}
+
+
 def _strided(doc, data: memoryview, offset: int, count: int, component: int, kind: str, stride: int | None,
              where: str) -> np.ndarray:
     """``count`` elements from ``data`` at ``offset`` (checked), as a (count, components) array of the file's
     component type: a read-only view on the file's bytes when the elements are packed (no copy), a copy only when a
     byte stride or matrix column padding leaves gaps."""
-    dtype = np.dtype(COMPONENT_DTYPES[component]).newbyteorder("<")
-    columns, rows, column_bytes = _element_layout(component, kind)
+    dtype = _LITTLE[component]
+    columns, rows, column_bytes = _LAYOUTS[component, kind]
     element = columns * column_bytes
     if stride is not None and stride < element:
         raise doc.fail(where, f"byteStride {stride} is smaller than the element ({element} bytes)")

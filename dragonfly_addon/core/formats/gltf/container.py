@@ -107,6 +107,8 @@ def integer(doc: Document, entry: dict, key: str, where: str, default=None, mini
             maximum: int | None = None) -> int:
     """``entry[key]`` as an int within [minimum, maximum], naming ``where/key`` otherwise."""
     value = entry.get(key, default)
+    if type(value) is int and value >= minimum and (maximum is None or value <= maximum):  # the usual case
+        return value
     if value is None:
         raise doc.fail(f"{where}/{key}", "is required")
     if isinstance(value, float) and value.is_integer():

@@ -36,6 +36,7 @@ PATHS = ("translation", "rotation", "scale", "weights")
 #: the writer's per-vertex material attribute, used only when triangles alone do not give the vertex materials
 MATERIAL_ATTRIBUTE = "_DRAGONFLY_MATERIAL"
 FLOAT = (5126,)
+_EYE4 = np.eye(4)
 QUANTIZED = (5120, 5121, 5122, 5123, 5126)
 
 
@@ -89,13 +90,13 @@ class _Bones:
         t_rest, r_rest, s_rest = (tree.translations[self.nodes].copy(), tree.rotations[self.nodes].copy(),
                                   tree.scales[self.nodes].copy())
         for b, node in enumerate(self.nodes):
-            folded = np.eye(4)
+            folded = None  # the identity until a non-bone ancestor is folded in
             p = tree.parents[node]
             while p >= 0 and p not in self.index:
-                folded = tree.local[p] @ folded
+                folded = tree.local[p] if folded is None else tree.local[p] @ folded
                 p = tree.parents[p]
             parents[b] = self.index[p] if p >= 0 else -1
-            if np.abs(folded - np.eye(4)).max() > 0:
+            if folded is not None and np.abs(folded - _EYE4).max() > 0:
                 f, q = similarity(folded)
                 self.fold[b] = (f, q, folded[:3, 3].copy(), folded[:3, :3].copy())
                 t_rest[b], r_rest[b], s_rest[b] = self.map_keys(b, "translation", t_rest[b:b + 1])[0], \

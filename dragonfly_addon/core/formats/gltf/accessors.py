@@ -21,6 +21,10 @@ ZERO_ACCESSOR_LIMIT = 1 << 28
 
 
 def _view_bytes(doc: Document, index, where: str) -> tuple[memoryview, int | None, str]:
+    """Buffer view ``index``'s bytes (checked against its buffer once per document), its stride and its path."""
+    known = doc.view_cache.get(index) if isinstance(index, int) and not isinstance(index, bool) else None
+    if known is not None:
+        return known
     view = doc.item("bufferViews", index, where)
     path = f"/bufferViews/{index}"
     buffer = doc.buffer(integer(doc, view, "buffer", path), f"{path}/buffer")
@@ -32,7 +36,11 @@ def _view_bytes(doc: Document, index, where: str) -> tuple[memoryview, int | Non
     stride = view.get("byteStride")
     if stride is not None:
         stride = integer(doc, view, "byteStride", path, minimum=4, maximum=252)
-    return buffer[offset:offset + length], stride, path
+    doc.view_cache[index] = known = (buffer[offset:offset + length], stride, path)
+    return known
+
+
+_LITTLE = {component: np.dtype(dtype).newbyteorder("<") for component, dtype in COMPONENT_DTYPES.items()}
 
 
 def _element_layout(component: int, kind: str) -> tuple[int, int, int]:
@@ -47,12 +55,17 @@ def _element_layout(component: int, kind: str) -> tuple[int, int, int]:
     return 1, size, size * itemsize
 
 
+_LAYOUTS = {(component, kind): _element_layout(component, kind) for component in COMPONENT_DTYPES
+            for kind in TYPE_SIZES}
+
+
 def _strided(doc, data: memoryview, offset: int, count: int, component: int, kind: str, stride: int | None,
              where: str) -> np.ndarray:
     """``count`` elements from ``data`` at ``offset`` (checked), as a (count, components) array of the file's
-    component type."""
-    dtype = np.dtype(COMPONENT_DTYPES[component]).newbyteorder("<")
-    columns, rows, column_bytes = _element_layout(component, kind)
+    component type: a read-only view on the file's bytes when the elements are packed (no copy), a copy only when a
+    byte stride or matrix column padding leaves gaps."""
+    dtype = _LITTLE[component]
+    columns, rows, column_bytes = _LAYOUTS[component, kind]
     element = columns * column_bytes
     if stride is not None and stride < element:
         raise doc.fail(where, f"byteStride {stride} is smaller than the element ({element} bytes)")
@@ -65,17 +78,41 @@ def _strided(doc, data: memoryview, offset: int, count: int, component: int, kin
                        f"need {end} bytes but the buffer view has {len(data)}")
     if step % dtype.itemsize:
         raise doc.fail(where, f"byteStride {step} is not a multiple of the component size {dtype.itemsize}")
+    width = columns * rows
+    if step == element and column_bytes == rows * dtype.itemsize:  # packed: a view on the file's bytes
+        return np.frombuffer(data, dtype=dtype, count=count * width, offset=offset).reshape(count, width)
     strided = np.ndarray(shape=(count, columns, rows), dtype=dtype, buffer=data, offset=offset,
                          strides=(step, column_bytes, dtype.itemsize))
-    return strided.reshape(count, columns * rows).copy()
+    return strided.reshape(count, width)  # the gaps make this a copy
 
 
-def read_accessor(doc: Document, index, where: str, *, kinds=None, components=None) -> np.ndarray:
+def _all_finite(values: np.ndarray) -> bool:
+    """Whether every number is finite, in one pass: the sum of float32-range numbers in float64 is finite exactly
+    when they all are (inf and nan propagate; no overflow below 10^270 elements)."""
+    return bool(np.isfinite(np.add.reduce(values, axis=None)))
+
+
+def read_accessor(doc: Document, index, where: str, *, kinds=None, components=None, raw: bool = False,
+                  cache: bool = True) -> np.ndarray:
     """Accessor ``index`` as (count, components) float64 (floats and normalized integers) or int64 (others).
 
     ``kinds``/``components``, when given, are the types and component types the caller accepts (named in the
-    error otherwise). MAT types come back as (count, n * n) in the file's column-major order.
+    error otherwise). MAT types come back as (count, n * n) in the file's column-major order. With ``raw`` the
+    integers of a non-normalized integer accessor come back in the file's own type (often a read-only view on
+    the file's bytes), for callers that convert them themselves in one pass.
+
+    With ``cache`` each accessor is decoded once per document: a second reader of the same accessor (samplers
+    sharing their key times) gets the same read-only array. Without it (vertex attributes, read once and handed to
+    the geometry) the array is the caller's own, writeable unless ``raw`` left it a view on the file.
     """
+    key = (index, raw) if cache and isinstance(index, int) and not isinstance(index, bool) else None
+    if key is not None and key in doc.accessor_cache:
+        component, kind, values = doc.accessor_cache[key]
+        if kinds is not None and kind not in kinds:
+            raise doc.fail(f"/accessors/{index}/type", f"{kind} where {where} needs {' or '.join(kinds)}")
+        if components is not None and component not in components:
+            raise doc.fail(f"/accessors/{index}/componentType", f"{component} is not allowed for {where}")
+        return values
     accessor = doc.item("accessors", index, where)
     path = f"/accessors/{index}"
     component = integer(doc, accessor, "componentType", path)
@@ -108,13 +145,22 @@ def read_accessor(doc: Document, index, where: str, *, kinds=None, components=No
         values = _apply_sparse(doc, values, sparse, component, kind, f"{path}/sparse")
     if component == 5126:
         out = values.astype(np.float64)
-        bad = np.flatnonzero(~np.isfinite(out).all(axis=1))
-        if len(bad):
+        if not _all_finite(out):
+            bad = np.flatnonzero(~np.isfinite(out).all(axis=1))
             raise doc.fail(path, f"element {bad[0]} is not finite")
-        return out
-    if normalized:
-        return np.maximum(values.astype(np.float64) / NORMALIZED_SCALE[component], -1.0)
-    return values.astype(np.int64)
+    elif normalized:
+        out = values.astype(np.float64)
+        out /= NORMALIZED_SCALE[component]
+        if component in (5120, 5122):  # only signed integers reach below -1
+            np.maximum(out, -1.0, out=out)
+    elif raw:
+        out = values
+    else:
+        out = values.astype(np.int64)
+    if key is not None:
+        out.flags.writeable = False
+        doc.accessor_cache[key] = (component, kind, out)
+    return out
 
 
 def _apply_sparse(doc, values: np.ndarray, sparse, component: int, kind: str, path: str) -> np.ndarray:
@@ -135,6 +181,6 @@ def _apply_sparse(doc, values: np.ndarray, sparse, component: int, kind: str, pa
     data, _, _ = _view_bytes(doc, values_entry.get("bufferView"), f"{path}/values/bufferView")
     substitutes = _strided(doc, data, integer(doc, values_entry, "byteOffset", f"{path}/values", default=0), count,
                            component, kind, None, f"{path}/values")
-    values = values.copy()
+    values = np.array(values)  # the view on the file is read-only
     values[where] = substitutes
     return values

@@ -910,3 +910,52 @@ def test_mutation_fuzz_of_the_compressed_record(data, record, seed):
         else:
             counts["loaded"] += 1
     assert counts["refused"] > 0 and counts["loaded"] > 0, counts
+
+
+# ------------------------------------------------------------------------------- files written by older writers
+
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+FIXTURE_MANIFEST = FIXTURES / "v2_manifest.json"
+
+
+def _keys_digest(take: Take) -> str:
+    """SHA-256 of every track's bone name and its channels' times, values and tangents (float64 bytes)."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for track in take.tracks:
+        digest.update(track.bone.encode())
+        for _kind, channel in track.channels():
+            for array in (channel.times, channel.values, channel.in_tangents, channel.out_tangents):
+                if array is not None:
+                    digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
+    return digest.hexdigest()
+
+
+def _v2_fixtures() -> list[tuple[str, dict]]:
+    import json
+
+    return sorted(json.loads(FIXTURE_MANIFEST.read_text()).items())
+
+
+@pytest.mark.parametrize("name, expected", _v2_fixtures())
+def test_files_of_the_version_2_record_still_load_bit_for_bit(name, expected):
+    """Files written by the version-2 record writer (``fixtures/``: the synthetic take above, using every time base
+    kind, and the first 32 samples of both CMU clips at 24 fps at 0.1 and 0.005 cm) decode to the keys recorded
+    when they were written, sample as those keys do, and save back to the same bytes."""
+    import hashlib
+
+    data = (FIXTURES / name).read_bytes()
+    assert hashlib.sha256(data).hexdigest() == expected["sha256"], "the fixture file itself changed"
+    model = dfly.loads(data)
+    assert sorted(t.name for t in model.takes) == sorted(expected["takes"])
+    for take in model.takes:
+        encoded = core.encoding(take)
+        decoded = codec.decode(encoded, take.name) if encoded is not None else take
+        assert _keys_digest(decoded) == expected["takes"][take.name], take.name
+        if encoded is not None:
+            times = np.linspace(take.start - 0.1, take.end + 0.1, 23)
+            lazy, whole = core.sample(take, model.skeleton, times), core.sample(decoded, model.skeleton, times)
+            for part in ("translations", "rotations", "scales"):
+                assert getattr(lazy, part).tobytes() == getattr(whole, part).tobytes(), part
+    assert dfly.dumps(model) == data  # an old record is written back as it was read

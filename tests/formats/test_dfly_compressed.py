@@ -951,7 +951,8 @@ def test_files_of_the_version_2_record_still_load_bit_for_bit(name, expected):
     assert sorted(t.name for t in model.takes) == sorted(expected["takes"])
     for take in model.takes:
         encoded = core.encoding(take)
-        decoded = codec.decode(encoded, take.name) if encoded is not None else take
+        decoded = (take if encoded is None
+                   else codec.decode(encoded, take.name, take.start, take.duration, take.loop, take.metadata))
         assert _keys_digest(decoded) == expected["takes"][take.name], take.name
         if encoded is not None:
             times = np.linspace(take.start - 0.1, take.end + 0.1, 23)

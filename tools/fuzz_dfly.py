@@ -136,13 +136,15 @@ def build_compressed_model(seed: int = 0, bones: int = 5, keys: int = 24, geomet
 
 def seed_files(count: int = 6, compressed: int = 2) -> list[bytes]:
     """Small valid files of different shapes (with and without geometry, UVs, several takes): ``count`` of format
-    version 1, then ``compressed`` of version 2 (a compressed take, see :func:`build_compressed_model`)."""
+    version 1, then ``compressed`` of version 2 (a compressed take, see :func:`build_compressed_model`), then the same
+    compressed models with the compact record."""
     shapes = [{"vertices": 6, "bones": 3}, {"vertices": 10, "bones": 5, "uvs": False},
               {"vertices": 1, "bones": 1, "takes": 1}, {"vertices": 4, "bones": 4, "geometry": False, "takes": 3},
               {"vertices": 20, "bones": 2, "takes": 0}, {"vertices": 8, "bones": 6, "keys": 7}]
     files = [dfly.dumps(build_model(seed=i, **shapes[i % len(shapes)])) for i in range(count)]
-    return files + [dfly.dumps(build_compressed_model(seed=i, bones=4 + i, geometry=i % 2 == 1))
-                    for i in range(compressed)]
+    models = [build_compressed_model(seed=i, bones=4 + i, geometry=i % 2 == 1) for i in range(compressed)]
+    # each compressed model twice: the first record (version 2) and the compact one (dfly.COMPACT_CODEC_VERSION)
+    return files + [dfly.dumps(m, version=2) for m in models] + [dfly.dumps(m) for m in models]
 
 
 # ----------------------------------------------------------------------------------------------------- mutations

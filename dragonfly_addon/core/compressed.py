@@ -469,20 +469,170 @@ def _encoded_record_end(pos: int, encoded: EncodedTake) -> int:
     return _array_end(_array_end(pos, encoded.stream, 1), encoded.unary, 1)
 
 
+# ----------------------------------------------------------------------------- the compact record (encoding 2)
+
+#: take encoding byte of the compact record (``docs/dfly-format.md``): float32 lattice bases, steps and reference
+#: rotations, varint counts and initial values, arrays without headers or alignment. Encoding 1 (the first record,
+#: float64 and int64 fields) stays readable and is still written for encodings whose numbers float32 cannot hold.
+COMPACT_ENCODING = 2
+#: the longest varint a compact record holds (a u64)
+VARINT_BYTES = 10
+
+
+def reference_from_float32(stored: np.ndarray) -> np.ndarray:
+    """The unit reference rotation (float64) a compact record's four float32 numbers stand for: normalised in
+    float64, the same arithmetic in the encoder and the decoder, so both use the same quaternion bit for bit."""
+    r = np.asarray(stored, dtype=np.float32).astype(np.float64)
+    return r / math.sqrt(float(r @ r))
+
+
+def float32_floor(values: np.ndarray) -> np.ndarray:
+    """The largest float32 numbers (as float64) at or below ``values``: a lattice base a compact record holds."""
+    rounded = np.asarray(values, dtype=np.float64).astype(np.float32)
+    rounded = np.where(rounded.astype(np.float64) > values, np.nextafter(rounded, np.float32(-np.inf)), rounded)
+    return rounded.astype(np.float64)
+
+
+def _float32_exact(values) -> bool:
+    values = np.asarray(values, dtype=np.float64)
+    with np.errstate(over="ignore"):
+        return bool(np.array_equal(values.astype(np.float32).astype(np.float64), values))
+
+
+def compact_exact(encoded: EncodedTake) -> bool:
+    """Whether the compact record holds ``encoded`` exactly: every lattice step and base a float32, every reference
+    rotation :func:`reference_from_float32` of its float32 numbers, initial values only where the orders use them."""
+    for track in encoded.tracks:
+        for code in track.channels:
+            if code.codec != LATTICE:
+                continue
+            if not (_float32_exact([code.step]) and _float32_exact(code.base)) or code.components > 4:
+                return False
+            if code.form == RELATIVE and not np.array_equal(
+                    reference_from_float32(code.reference.astype(np.float32)), code.reference):
+                return False
+            orders, initial = np.asarray(code.orders), np.asarray(code.initial)
+            if (initial[orders < 1, 0] != 0).any() or (initial[orders < 2, 1] != 0).any():
+                return False
+    return True
+
+
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte, value = value & 0x7F, value >> 7
+        if value:
+            out.append(byte | 0x80)
+        else:
+            out.append(byte)
+            return bytes(out)
+
+
+def _zigzag(value: int) -> int:
+    return (value << 1) if value >= 0 else ((-value << 1) - 1)
+
+
+def compact_record(encoded: EncodedTake) -> bytes:
+    """The compact record of ``encoded`` (which must be :func:`compact_exact`), as ``.dfly`` stores it after the
+    take's encoding byte 2; the layout is in ``docs/dfly-format.md``."""
+    out = bytearray(np.array([encoded.tolerance, encoded.distance], "<f8").tobytes())
+    out += _varint(len(encoded.time_bases))
+    for base in encoded.time_bases:
+        out += bytes([base.kind]) + _varint(base.count)
+        if base.kind in GRID_KINDS:
+            out += np.array([base.start, base.step], "<f8").tobytes()
+        if base.kind in INDEXED_KINDS:
+            indices = np.asarray(base.indices, dtype=np.int64)
+            out += b"".join(_varint(int(v)) for v in np.concatenate([indices[:1], np.diff(indices) - 1]))
+        elif base.kind == EXPLICIT:
+            out += np.asarray(base.times, "<f8").tobytes()
+    out += _varint(len(encoded.tracks))
+    for track in encoded.tracks:
+        name = track.bone.encode("utf-8")
+        out += _varint(len(name)) + name
+        out.append(sum({"translation": 1, "rotation": 2, "scale": 4}[code.kind] for code in track.channels))
+        for code in track.channels:
+            out += bytes([int(code.interpolation), code.codec]) + _varint(code.time_base)
+            if code.codec == RAW:
+                arrays = [code.values]
+                if code.interpolation == Interpolation.CUBICSPLINE:
+                    arrays += [code.in_tangents, code.out_tangents]
+                out += b"".join(np.asarray(a, "<f8").tobytes() for a in arrays)
+                continue
+            orders = [int(o) for o in code.orders]
+            out += bytes([code.form, sum(o << (2 * c) for c, o in enumerate(orders))])
+            out += np.array([code.step, *code.base], "<f4").tobytes()
+            if code.form == RELATIVE:
+                out += np.asarray(code.reference, "<f4").tobytes()
+            for order, (first, second) in zip(orders, code.initial):
+                if order >= 1:
+                    out += _varint(_zigzag(int(first)))
+                if order == 2:
+                    out += _varint(_zigzag(int(second)))
+    out += pack_widths(encoded.widths).tobytes() + np.asarray(encoded.stream, np.uint8).tobytes()
+    out += _varint(len(encoded.unary)) + np.asarray(encoded.unary, np.uint8).tobytes()
+    return bytes(out)
+
+
 def take_record_size(take: Take) -> int:
-    """Bytes ``take`` occupies in a ``.dfly`` TAKE section (format version 2, laid out from an aligned offset):
-    its compressed record when it has an encoding (:func:`encoding`), its keys otherwise.
+    """Bytes ``take`` occupies in a ``.dfly`` TAKE section (format version 2 or later, laid out from an aligned
+    offset): its compressed record when it has an encoding (:func:`encoding`; the compact record when
+    :func:`compact_exact`), its keys otherwise.
 
     ``formats.dfly`` writes exactly this many bytes; the encoder measures its results with it.
     """
     pos = _string_size(take.name) + 8 + 8 + 1 + _string_size(metadata_json(take)) + 1  # times, loop; encoding
     encoded = encoding(take)
-    return _keys_record_end(pos, take) if encoded is None else _encoded_record_end(pos, encoded)
+    if encoded is None:
+        return _keys_record_end(pos, take)
+    return pos + len(compact_record(encoded)) if compact_exact(encoded) else _encoded_record_end(pos, encoded)
 
 
-__all__ = ["BLOCK", "EXPLICIT", "GRID", "GRID_KINDS", "GRID_RATE", "INDEXED_KINDS", "LATTICE", "MAX_LEVEL",
-           "MAX_QUOTIENT", "MAX_WIDTH", "PLAIN", "RAW", "RECORD_ALIGN", "RELATIVE", "UNIFORM", "UNIFORM_RATE",
-           "WIDTH_BITS", "ChannelCode", "EncodedTake", "EncodedTrack", "TimeBase", "attach", "block_count",
-           "block_layout", "build_track", "check_structure", "decode", "decode_tracks", "dequantize", "encoding",
-           "lattice_counts", "metadata_json", "pack_bits", "pack_widths", "quotients", "reconstruct", "rice_decode",
-           "take_record_size", "unpack_bits", "unpack_widths"]
+__all__ = [
+    "BLOCK",
+    "COMPACT_ENCODING",
+    "EXPLICIT",
+    "GRID",
+    "GRID_KINDS",
+    "GRID_RATE",
+    "INDEXED_KINDS",
+    "LATTICE",
+    "MAX_LEVEL",
+    "MAX_QUOTIENT",
+    "MAX_WIDTH",
+    "PLAIN",
+    "RAW",
+    "RECORD_ALIGN",
+    "RELATIVE",
+    "UNIFORM",
+    "UNIFORM_RATE",
+    "VARINT_BYTES",
+    "WIDTH_BITS",
+    "ChannelCode",
+    "EncodedTake",
+    "EncodedTrack",
+    "TimeBase",
+    "attach",
+    "block_count",
+    "block_layout",
+    "build_track",
+    "check_structure",
+    "compact_exact",
+    "compact_record",
+    "decode",
+    "decode_tracks",
+    "dequantize",
+    "encoding",
+    "float32_floor",
+    "lattice_counts",
+    "metadata_json",
+    "pack_bits",
+    "pack_widths",
+    "quotients",
+    "reconstruct",
+    "reference_from_float32",
+    "rice_decode",
+    "take_record_size",
+    "unpack_bits",
+    "unpack_widths",
+]

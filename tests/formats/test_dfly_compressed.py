@@ -35,6 +35,7 @@ from dragonfly_addon.core import (
 from dragonfly_addon.core import compressed as codec  # the compressed-take format
 from dragonfly_addon.core.formats.dfly import writer as dfly_writer
 
+FIRST_RECORD = 2  #: the format version of the first compressed record (the layout walked below)
 BVH = Path(__file__).resolve().parents[2] / ".." / "shared" / "assets" / "bvh"
 HEADER, ENTRY = 32, 32
 DT = 1 / 30
@@ -111,7 +112,7 @@ def tampered(model: AnimatedModel, change) -> bytes:
     encoded = copy.deepcopy(codec.encoding(model.takes[0]))
     change(encoded)
     takes = [with_encoding(model.takes[0], encoded), *model.takes[1:]]
-    return dfly.dumps(dataclasses.replace(model, takes=takes))
+    return dfly.dumps(dataclasses.replace(model, takes=takes), version=FIRST_RECORD)
 
 
 # ----------------------------------------------------------------------------------------------------- the layout
@@ -282,7 +283,8 @@ def model(model_and_take):
 
 @pytest.fixture(scope="module")
 def data(model):
-    return dfly.dumps(model)
+    """The file in format version 2, the first compressed record (which older files hold and stays readable)."""
+    return dfly.dumps(model, version=FIRST_RECORD)
 
 
 @pytest.fixture(scope="module")
@@ -338,25 +340,50 @@ def test_synthetic_take_exercises_every_code(model_and_take):
 
 def test_dumps_loads_is_bit_exact(model, model_and_take, data):
     take = model_and_take[1]
-    assert struct.unpack_from("<I", data, 8)[0] == dfly.VERSION == 2
+    assert struct.unpack_from("<I", data, 8)[0] == FIRST_RECORD
     loaded = dfly.loads(data)
     assert_takes_equal(loaded.takes[0], take)
     assert_takes_equal(loaded.takes[1], model.takes[1])
     assert core.encoding(loaded.takes[0]) is not None
     assert core.encoding(loaded.takes[1]) is None
-    assert dfly.dumps(loaded) == data
+    assert dfly.dumps(loaded, version=FIRST_RECORD) == data
+
+
+def test_the_compact_record_round_trips_bit_exact(model, model_and_take, data):
+    """The default file holds the compact record (format version COMPACT_CODEC_VERSION, take encoding 2), is
+    smaller than the first record and decodes to the same keys bit for bit; loaded, it saves back unchanged."""
+    compact = dfly.dumps(model)
+    assert struct.unpack_from("<I", compact, 8)[0] == dfly.COMPACT_CODEC_VERSION
+    assert codec.compact_exact(core.encoding(model_and_take[1]))
+    assert len(compact) < len(data)
+    loaded = dfly.loads(compact)
+    assert_takes_equal(loaded.takes[0], model_and_take[1])
+    assert_takes_equal(loaded.takes[1], model.takes[1])
+    assert dfly.dumps(loaded) == compact
+    assert dfly.dumps(loaded, version=FIRST_RECORD) == data  # an older reader's file, from the same encoding
+    keys_only = dfly.loads(dfly.dumps(loaded, version=dfly.BASE_VERSION))
+    assert core.encoding(keys_only.takes[0]) is None
+    assert_takes_equal(dataclasses.replace(keys_only.takes[0]), dataclasses.replace(model_and_take[1]))
+
+
+def test_a_version_the_writer_does_not_know_is_refused(model):
+    for version in (0, dfly.VERSION + 1, "2"):
+        with pytest.raises(DragonflyFormatError, match="format version must be"):
+            dfly.dumps(model, version=version)
 
 
 def test_save_load_is_bit_exact(tmp_path, model, model_and_take, data):
     path = tmp_path / "compressed.dfly"
-    dfly.save(model, path)
+    dfly.save(model, path, version=FIRST_RECORD)
     assert path.read_bytes() == data
     for memory_map in (False, True):
         loaded = dfly.load(path, memory_map=memory_map)
         assert_takes_equal(loaded.takes[0], model_and_take[1])
         assert core.encoding(loaded.takes[0]) is not None
-        core.save(loaded, tmp_path / "again.dfly")
+        dfly.save(loaded, tmp_path / "again.dfly", version=FIRST_RECORD)
         assert (tmp_path / "again.dfly").read_bytes() == data
+        core.save(loaded, tmp_path / "compact.dfly")
+        assert (tmp_path / "compact.dfly").read_bytes() == dfly.dumps(model)
 
 
 def test_decoded_arrays_match_the_encoding(data, model_and_take):
@@ -494,8 +521,10 @@ def test_an_edited_compressed_take_is_saved_as_an_ordinary_take(model_and_take):
     assert_takes_equal(loaded, edited)
     assert core.encoding(loaded) is None
     # mixed with a compressed take: version 2, one record of each encoding
-    data = dfly.dumps(AnimatedModel(skeleton, None, [], [take, dataclasses.replace(edited, name="edited")], "m"))
+    mixed = AnimatedModel(skeleton, None, [], [take, dataclasses.replace(edited, name="edited")], "m")
+    data = dfly.dumps(mixed, version=FIRST_RECORD)
     assert [r["encoding_value"] for r in _encodings(data)] == [1, 0]
+    assert dfly.loads(dfly.dumps(mixed)).takes[1].tracks[0].translation.values.tobytes() == moved.values.tobytes()
     loaded = dfly.loads(data)
     assert_takes_equal(loaded.takes[1], dataclasses.replace(edited, name="edited"))
     assert core.encoding(loaded.takes[0]) is not None and core.encoding(loaded.takes[1]) is None
@@ -559,15 +588,20 @@ def bvh_models():
 
 def test_bvh_clips_round_trip(tmp_path, bvh_models):
     for name, m, take in bvh_models:
-        data = dfly.dumps(m)
-        assert struct.unpack_from("<I", data, 8)[0] == 2, name
+        data = dfly.dumps(m, version=FIRST_RECORD)
+        assert struct.unpack_from("<I", data, 8)[0] == FIRST_RECORD, name
         walk_take_section(data)
         path = tmp_path / f"{name}.dfly"
-        dfly.save(m, path)
+        dfly.save(m, path, version=FIRST_RECORD)
         loaded = dfly.load(path)
         assert_takes_equal(loaded.takes[0], take)
         assert core.encoding(loaded.takes[0]) is not None
-        assert dfly.dumps(loaded) == data
+        assert dfly.dumps(loaded, version=FIRST_RECORD) == data
+        compact = dfly.dumps(m)
+        assert struct.unpack_from("<I", compact, 8)[0] == dfly.COMPACT_CODEC_VERSION and len(compact) < len(data)
+        again = dfly.loads(compact)
+        assert_takes_equal(again.takes[0], take)
+        assert dfly.dumps(again) == compact
 
 
 # ----------------------------------------------------------------------------------------------------- corruption

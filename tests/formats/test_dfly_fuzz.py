@@ -49,9 +49,10 @@ def test_seeds_include_compressed_takes(fuzz, seeds):
 
     versions = [struct.unpack_from("<I", data, 8)[0] for data in seeds]
     assert versions.count(1) >= 6 and versions.count(2) >= 1, versions
+    assert versions.count(dfly.COMPACT_CODEC_VERSION) >= 1, versions
     kinds = set()
     for data, version in zip(seeds, versions):
-        if version == 2:
+        if version >= 2:
             encoded = compression.encoding(dfly.loads(data).takes[0])
             assert encoded is not None
             kinds |= {base.kind for base in encoded.time_bases}
@@ -60,7 +61,7 @@ def test_seeds_include_compressed_takes(fuzz, seeds):
 
 def test_mutations_of_compressed_seeds(fuzz, seeds):
     """Every mutation kind over the version-2 seeds, resealed: the compressed record's checks are reached."""
-    compressed = [data for data in seeds if struct.unpack_from("<I", data, 8)[0] == 2]
+    compressed = [data for data in seeds if struct.unpack_from("<I", data, 8)[0] >= 2]
     rng = np.random.default_rng(2)
     outcome = fuzz.Outcome()
     for i in range(600):

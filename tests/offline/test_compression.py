@@ -374,14 +374,16 @@ def test_take_without_tracks_comes_back_as_it_was(skeleton):
     assert report.bytes_after == dfly.take_record_size(take)
 
 
-def test_a_take_the_codec_cannot_shrink_comes_back_unchanged():
-    """Two hand-set keys: the lattice's headers cost more than the keys themselves."""
+def test_two_hand_set_keys_still_shrink_with_the_compact_record():
+    """Two hand-set keys: with the first record (float64 headers) the lattice cost more than the keys themselves
+    and the take came back unchanged; the compact record's headers are smaller than the keys' array records."""
     chain = Skeleton(["root", "tip"], [-1, 0], rest_translations=[[0, 0, 0], [1, 0, 0]])
     take = Take("pose", [Track("root", rotation=Channel([0.0, 1.0], euler_to_quat(np.radians([[0, 0, 0], [0, 0, 40]]),
                                                                                        "XYZ")))])
     compressed, report = compress(take, chain, 1e-3, 0.1)
-    assert compressed is take and encoding(compressed) is None and not report.encoded
-    assert report.keys_after == report.keys_before == 2 and report.quantized == 0
+    assert report.encoded and encoding(compressed) is not None
+    assert report.bytes_after == dfly.take_record_size(compressed) < dfly.take_record_size(take)
+    assert report.keys_after == report.keys_before == 2 and report.max_error <= 1e-3
 
 
 def test_a_take_whose_poses_overflow_comes_back_unchanged_with_a_note():

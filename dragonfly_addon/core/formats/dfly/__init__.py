@@ -17,9 +17,9 @@ Modules: ``layout`` (constants and structs), ``writer``, ``sections`` (bounds-ch
 format and decoder are the base's (:mod:`dragonfly_addon.core.compressed`), as is :func:`take_record_size`.
 """
 
-from .layout import ALIGN, BASE_VERSION, DTYPES, MAGIC, SECTIONS, VERSION
+from .layout import ALIGN, BASE_VERSION, COMPACT_CODEC_VERSION, DTYPES, MAGIC, SECTIONS, VERSION
 from .reader import load, loads
 from .writer import dumps, reseal, save, take_record_size
 
-__all__ = ["ALIGN", "BASE_VERSION", "DTYPES", "MAGIC", "SECTIONS", "VERSION", "dumps", "load", "loads", "reseal",
+__all__ = ["ALIGN", "BASE_VERSION", "COMPACT_CODEC_VERSION", "DTYPES", "MAGIC", "SECTIONS", "VERSION", "dumps", "load", "loads", "reseal",
            "save", "take_record_size"]

@@ -9,7 +9,10 @@ import numpy as np
 from ...compressed import RECORD_ALIGN
 
 MAGIC = b"DFLY\r\n\x1a\n"  #: like PNG's: catches text-mode transfers (CRLF / LF conversion) and truncation to 7 bits
-VERSION = 2  #: the newest format version this module reads and writes; files with a newer version are refused
+#: the format version that adds the compact compressed-take record (take encoding 2, ``compressed.compact_record``);
+#: written only for models with such a take (the integrator may renumber it beside other new versions)
+COMPACT_CODEC_VERSION = 3
+VERSION = COMPACT_CODEC_VERSION  #: the newest format version this module reads and writes; newer ones are refused
 #: the version written for models without compressed takes (readable by every Dragonfly); version 2 adds a take
 #: encoding byte and the compressed take record (``core.compress``)
 BASE_VERSION = 1

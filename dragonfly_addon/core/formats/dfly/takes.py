@@ -15,7 +15,8 @@ from ...animation import CHANNEL_WIDTH, CHANNELS, Channel, Interpolation, LoopMo
 from ...compressed_sampling import lazy_take
 from ...errors import DragonflyError, DragonflyFormatError
 from ...skeleton import Skeleton
-from .layout import _BYTE_CODES, _CHANNEL_BITS, _FLOAT_CODES, BASE_VERSION
+from .compact import read_compact
+from .layout import _BYTE_CODES, _CHANNEL_BITS, _FLOAT_CODES, BASE_VERSION, COMPACT_CODEC_VERSION
 from .sections import _Converting, _min_size, _SectionReader
 
 
@@ -251,10 +252,14 @@ def _read_takes(r: _SectionReader, count: int, skeleton: Skeleton, version: int 
         encoding = 0
         if version >= 2:
             encoding = r.u8(f"take {name!r} encoding")
-            if encoding not in (0, 1):
-                raise r.fail(f"take {name!r}: unknown encoding {encoding} (0 keys, 1 compressed)", r.pos - 1)
-        if encoding == 1:
-            takes.append(_read_compressed_take(r, start, name, bones, take_start, duration, loop, metadata))
+            known = (0, 1, codec.COMPACT_ENCODING) if version >= COMPACT_CODEC_VERSION else (0, 1)
+            if encoding not in known:
+                raise r.fail(f"take {name!r}: unknown encoding {encoding} (0 keys, 1 compressed"
+                             + (f", {codec.COMPACT_ENCODING} compact compressed)" if len(known) > 2 else ")"),
+                             r.pos - 1)
+        if encoding in (1, codec.COMPACT_ENCODING):
+            takes.append(_read_compressed_take(r, start, name, bones, take_start, duration, loop, metadata,
+                                               compact=encoding == codec.COMPACT_ENCODING))
             continue
         tracks = _read_keyed_tracks(r, name, bones)
         with _Converting(r, start, f"take {name!r}"):
@@ -286,9 +291,15 @@ def _read_take_header(r: _SectionReader, i: int, names: set) -> tuple[str, float
 
 
 def _read_compressed_take(r: _SectionReader, start: int, name: str, bones: set, take_start: float, duration: float,
-                          loop: int, metadata: dict) -> Take:
-    """A compressed take's record, decoded; a decoding error points at the record of the part it names."""
-    encoded, offsets = _read_encoded(r, name, bones)
+                          loop: int, metadata: dict, compact: bool = False) -> Take:
+    """A compressed take's record (the first or the compact one), its streams checked; a decoding error points at
+    the record of the part it names."""
+    try:
+        encoded, offsets = read_compact(r, name, bones) if compact else _read_encoded(r, name, bones)
+    except DragonflyFormatError as error:
+        if getattr(error, "offset", None) is not None:
+            raise
+        raise r.fail(f"take {name!r}: {error}") from None
     try:
         take = lazy_take(encoded, name, take_start, duration, LoopMode(loop), metadata)
         take.checkpoints()  # every stream checked now (errors point at the record), kept for the sampler

@@ -24,6 +24,7 @@ from .layout import (
     _HEADER,
     _MATERIAL_FLOATS,
     BASE_VERSION,
+    COMPACT_CODEC_VERSION,
     MAGIC,
     SECTIONS,
     VERSION,
@@ -115,8 +116,12 @@ def _write_take(section: _SectionWriter, take: Take, version: int) -> None:
     section.pack("ddB", take.start, take.duration, int(take.loop))
     section.string(metadata)
     encoded = codec.encoding(take) if version >= 2 else None
+    compact = encoded is not None and version >= COMPACT_CODEC_VERSION and codec.compact_exact(encoded)
     if version >= 2:
-        section.pack("B", 0 if encoded is None else 1)
+        section.pack("B", 0 if encoded is None else codec.COMPACT_ENCODING if compact else 1)
+    if compact:
+        section.raw(codec.compact_record(encoded))
+        return
     if encoded is not None:
         _write_encoded(section, encoded)
         return
@@ -166,7 +171,7 @@ def _write_encoded(section: _SectionWriter, encoded: codec.EncodedTake) -> None:
     section.array(codec.pack_widths(encoded.widths), np.dtype("<u1"))
     section.array(encoded.stream, np.dtype("<u1"))
     section.array(encoded.unary, np.dtype("<u1"))
-def _layout(model: AnimatedModel) -> tuple[bytes, list[_SectionWriter]]:
+def _layout(model: AnimatedModel, limit: int | None = None) -> tuple[bytes, list[_SectionWriter]]:
     """Header + table bytes and every section's chunks, at their final offsets."""
     if not isinstance(model, AnimatedModel):
         raise DragonflyFormatError(f"save: expected an AnimatedModel, got {type(model).__name__}")
@@ -179,7 +184,15 @@ def _layout(model: AnimatedModel) -> tuple[bytes, list[_SectionWriter]]:
     plan += [(b"MATL", len(model.materials), lambda s: _write_materials(s, model.materials)),
              (b"BONE", model.skeleton.bone_count, lambda s: _write_skeleton(s, model.skeleton)),
              (b"TAKE", len(model.takes), lambda s: _write_takes(s, model.takes, version))]
-    version = VERSION if any(codec.encoding(take) is not None for take in model.takes) else BASE_VERSION
+    version = BASE_VERSION
+    for take in model.takes:
+        encoded = codec.encoding(take)
+        if encoded is not None:
+            version = max(version, COMPACT_CODEC_VERSION if codec.compact_exact(encoded) else 2)
+    if limit is not None:
+        if not (isinstance(limit, int) and BASE_VERSION <= limit <= VERSION):
+            raise DragonflyFormatError(f"save: format version must be {BASE_VERSION} to {VERSION}, got {limit!r}")
+        version = min(version, limit)
     offset = _HEADER.size + _ENTRY.size * len(plan)
     sections, table = [], b""
     for tag, count, fill in plan:
@@ -193,8 +206,8 @@ def _layout(model: AnimatedModel) -> tuple[bytes, list[_SectionWriter]]:
     return head + struct.pack("<I", zlib.crc32(table, zlib.crc32(head))) + table, sections
 
 
-def _write(stream, model: AnimatedModel) -> int:
-    head, sections = _layout(model)
+def _write(stream, model: AnimatedModel, version: int | None = None) -> int:
+    head, sections = _layout(model, version)
     stream.write(head)
     pos = len(head)
     for section in sections:
@@ -205,9 +218,10 @@ def _write(stream, model: AnimatedModel) -> int:
     return pos
 
 
-def dumps(model: AnimatedModel) -> bytes:
-    """The ``.dfly`` bytes of ``model``."""
-    head, sections = _layout(model)
+def dumps(model: AnimatedModel, *, version: int | None = None) -> bytes:
+    """The ``.dfly`` bytes of ``model``: the oldest format version that holds it, or at most ``version`` (for older
+    readers: version 2 stores compressed takes in the first compressed record, version 1 stores them as keys)."""
+    head, sections = _layout(model, version)
     parts = [head]
     pos = len(head)
     for section in sections:
@@ -217,9 +231,10 @@ def dumps(model: AnimatedModel) -> bytes:
     return b"".join(parts)
 
 
-def save(model: AnimatedModel, path: str | os.PathLike) -> None:
-    """Write ``model`` to ``path`` as ``.dfly``: into a temporary file in the same folder, then renamed over it."""
-    replace_file(path, lambda stream: _write(stream, model))
+def save(model: AnimatedModel, path: str | os.PathLike, *, version: int | None = None) -> None:
+    """Write ``model`` to ``path`` as ``.dfly`` (``version`` as for :func:`dumps`): into a temporary file in the
+    same folder, then renamed over it."""
+    replace_file(path, lambda stream: _write(stream, model) if version is None else _write(stream, model, version))
 
 
 def reseal(data: bytes) -> bytes:

@@ -7,7 +7,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ...animation import Channel, Interpolation
-from ...compressed import LATTICE, MAX_LEVEL, MAX_WIDTH, PLAIN, RAW, RELATIVE, ChannelCode, dequantize
+from ...compressed import (
+    LATTICE,
+    MAX_LEVEL,
+    MAX_WIDTH,
+    PLAIN,
+    RAW,
+    RELATIVE,
+    ChannelCode,
+    dequantize,
+    float32_floor,
+    reference_from_float32,
+)
 from ...transforms import quat_conjugate, quat_multiply
 from ..reduction import _Entry
 from .rice import best_order
@@ -43,18 +54,26 @@ def continuous_signs(values: np.ndarray) -> np.ndarray:
 
 
 def quantise(entry: _Entry, time_base: int, step: float) -> Lattice | None:
-    """``entry``'s channel on a lattice of spacing ``step`` (value units), or None when no lattice fits."""
+    """``entry``'s channel on a lattice of spacing ``step`` (value units), or None when no lattice fits.
+
+    The step, the base and the reference rotation are the numbers the compact record stores (float32; the
+    reference normalised from its float32 numbers), so the lattice quantised against is the one played back.
+    """
     values = entry.values
     form, reference = PLAIN, None
+    with np.errstate(over="ignore", under="ignore"):
+        step = float(np.float32(step))
+    if not (np.isfinite(step) and step > 0):
+        return None
     if entry.kind == "rotation":
-        reference = reference_rotation(values)
+        reference = reference_from_float32(reference_rotation(values).astype(np.float32))
         relative = quat_multiply(np.broadcast_to(quat_conjugate(reference), values.shape), values)
         relative = np.where(relative[:, 3:4] < 0, -relative, relative)
         if relative[:, 3].min() >= ROTATION_MIN_W:
             form, values = RELATIVE, relative[:, :3]
         else:
             reference, values = None, continuous_signs(values)
-    base = values.min(axis=0)
+    base = float32_floor(values.min(axis=0))
     scaled = (values - base) / step
     if not np.isfinite(scaled).all() or scaled.max() > MAX_LEVEL:
         return None
@@ -69,7 +88,7 @@ def quantise(entry: _Entry, time_base: int, step: float) -> Lattice | None:
         orders[c], initial[c] = order, init
         out.residuals.append(residuals)
         out.widths.append(widths)
-        out.bits += bits + 136
+        out.bits += bits + 56  # compact record: float32 base, varint initial values
     out.values = dequantize(out.code, q)
     if (q == q[0]).all():  # one key plays the same everywhere
         out.code = ChannelCode(entry.kind, entry.mode, -1, RAW, values=out.values[:1].copy())

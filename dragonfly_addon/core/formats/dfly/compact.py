@@ -1,0 +1,205 @@
+"""Reading the compact compressed-take record (take encoding 2, format version ``COMPACT_CODEC_VERSION``).
+
+Field by field, each checked against the bytes the section has left before anything is allocated for it; the
+layout is in ``docs/dfly-format.md`` and :func:`~dragonfly_addon.core.compressed.compact_record` writes it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ... import compressed as codec
+from ...animation import CHANNEL_WIDTH, CHANNELS, Interpolation
+from .layout import _CHANNEL_BITS
+from .sections import _min_size, _SectionReader
+
+
+def _varint(r: _SectionReader, what: str, limit: int = 2 ** 64 - 1) -> int:
+    """An unsigned LEB128 number (at most ``VARINT_BYTES`` bytes), refused above ``limit``."""
+    at, value, shift = r.pos, 0, 0
+    for _ in range(codec.VARINT_BYTES):
+        r.need(1, what)
+        byte = r.data[r.pos]
+        r.pos += 1
+        value |= (byte & 0x7F) << shift
+        shift += 7
+        if not byte & 0x80:
+            if value > limit:
+                raise r.fail(f"{what}: {value} is out of range (at most {limit})", at)
+            return value
+    raise r.fail(f"{what}: a number longer than {codec.VARINT_BYTES} bytes", at)
+
+
+def _signed(r: _SectionReader, what: str) -> int:
+    value = _varint(r, what, 2 ** 63 - 1)
+    return (value >> 1) ^ -(value & 1)
+
+
+def _floats(r: _SectionReader, count: int, dtype: str, what: str) -> np.ndarray:
+    """``count`` little-endian floats, checked finite."""
+    size = np.dtype(dtype).itemsize * count
+    r.need(size, what)
+    at = r.pos
+    values = np.frombuffer(r.data, dtype=dtype, count=count, offset=r.pos).astype(np.float64)
+    r.pos += size
+    bad = np.flatnonzero(~np.isfinite(values))
+    if len(bad):
+        raise r.fail(f"{what}: number {int(bad[0])} is not finite ({values[bad[0]]})", at + size // count * int(bad[0]))
+    return values
+
+
+def _bytes(r: _SectionReader, count: int, what: str) -> np.ndarray:
+    r.need(count, what)
+    out = np.frombuffer(r.data, dtype=np.uint8, count=count, offset=r.pos).copy()
+    r.pos += count
+    return out
+
+
+def read_compact(r: _SectionReader, name: str, bones: set) -> tuple[codec.EncodedTake, dict[str, int]]:
+    """A compact record and the byte offset of each part it names (as ``takes._read_encoded``)."""
+    where = f"take {name!r}"
+    header_at = r.pos
+    tolerance, distance = _floats(r, 2, "<f8", f"{where} codec header")
+    for label, value, offset in (("tolerance", tolerance, header_at), ("distance", distance, header_at + 8)):
+        if value < 0:
+            raise r.fail(f"{where}: codec {label} {value} must be finite and >= 0", offset)
+    offsets: dict[str, int] = {}
+    base_count = _varint(r, f"{where} time base count")
+    _min_size(r, base_count, 2, f"time bases of {where}")
+    bases = [_time_base(r, f"{where} time base #{b}", b, offsets) for b in range(base_count)]
+    track_count = _varint(r, f"{where} track count")
+    _min_size(r, track_count, 3, f"tracks of {where}")
+    tracks, seen, used = [], set(), set()
+    for t in range(track_count):
+        track_at = r.pos
+        length = _varint(r, f"{where} track #{t} bone name length")
+        raw = bytes(_bytes(r, length, f"{where} track #{t} bone name ({length} bytes)"))
+        try:
+            bone = raw.decode("utf-8")
+        except UnicodeDecodeError as error:
+            raise r.fail(f"{where} track #{t} bone name is not valid UTF-8 ({error.reason})", track_at) from None
+        if bone not in bones:
+            raise r.fail(f"{where}: track for unknown bone {bone!r}", track_at)
+        if bone in seen:
+            raise r.fail(f"{where}: bone {bone!r} has two tracks", track_at)
+        seen.add(bone)
+        offsets[f"bone {bone!r}"] = track_at
+        mask = r.u8(f"{where} track {bone!r} channel mask")
+        if mask & ~7 or not mask:
+            raise r.fail(f"{where} track {bone!r}: channel mask {mask:#x} (bits 1, 2, 4, at least one)", r.pos - 1)
+        codes = []
+        for kind in CHANNELS:
+            if mask & _CHANNEL_BITS[kind]:
+                offsets[f"bone {bone!r} {kind}"] = r.pos
+                codes.append(_channel_code(r, f"{where} bone {bone!r} {kind}", kind, bases))
+                used.add(codes[-1].time_base)
+        tracks.append(codec.EncodedTrack(bone, codes))
+    unused = sorted(set(range(base_count)) - used)
+    if unused:
+        raise r.fail(f"{where} time base #{unused[0]}: not used by any channel", offsets[f"time base {unused[0]}"])
+    counts = codec.lattice_counts(tracks, bases)
+    blocks, sizes = codec.block_layout(counts)
+    widths_at = r.pos
+    packed = _bytes(r, -(-codec.WIDTH_BITS * int(blocks.sum()) // 8), f"{where} block widths")
+    widths = codec.unpack_widths(packed, int(blocks.sum()))
+    wide = np.flatnonzero(widths > codec.MAX_WIDTH)
+    if len(wide):
+        raise r.fail(f"{where}: residuals: block {int(wide[0])} is {int(widths[wide[0]])} bits wide "
+                     f"(at most {codec.MAX_WIDTH})", widths_at)
+    offsets["residuals"] = r.pos
+    bits = int((widths.astype(np.int64) * sizes).sum())
+    stream = _bytes(r, -(-bits // 8), f"{where} residual stream")
+    unary_length = _varint(r, f"{where} unary parts length")
+    offsets["unary parts"] = r.pos
+    unary = _bytes(r, unary_length, f"{where} unary parts")
+    return codec.EncodedTake(tracks, bases, widths, stream, unary, float(tolerance), float(distance)), offsets
+
+
+def _time_base(r: _SectionReader, label: str, b: int, offsets: dict[str, int]) -> codec.TimeBase:
+    at = r.pos
+    offsets[f"time base {b}"] = at
+    kind = r.u8(f"{label} kind")
+    if kind != codec.EXPLICIT and kind not in codec.GRID_KINDS:
+        raise r.fail(f"{label}: unknown kind {kind} (0 uniform, 1 grid, 2 explicit, 3 uniform over a rate, "
+                     f"4 grid over a rate)", at)
+    keys = _varint(r, f"{label} key count", 2 ** 32 - 1)
+    if keys == 0:
+        raise r.fail(f"{label}: a time base needs at least one key", at)
+    if kind == codec.EXPLICIT:
+        _min_size(r, keys, 8, f"{label} times")
+        times_at = r.pos
+        times = _floats(r, keys, "<f8", f"{label} times")
+        steps = np.flatnonzero(np.diff(times) <= 0)
+        if len(steps):
+            raise r.fail(f"{label}: key times must be strictly increasing; #{int(steps[0]) + 1} "
+                         f"({times[steps[0] + 1]}) follows {times[steps[0]]}", times_at + 8 * int(steps[0] + 1))
+        return codec.TimeBase(kind, keys, times=times)
+    start, step = _floats(r, 2, "<f8", f"{label} start and step")
+    if not step > 0:
+        raise r.fail(f"{label}: start {start} and step {step} must be finite, the step positive", at)
+    indices = None
+    if kind in codec.INDEXED_KINDS:
+        _min_size(r, keys, 1, f"{label} indices")
+        gaps = np.array([_varint(r, f"{label} index #{i}", 2 ** 32 - 1) for i in range(keys)], dtype=np.int64)
+        gaps[1:] += 1
+        indices = np.cumsum(gaps)
+        if indices[-1] > 2 ** 32 - 1:
+            raise r.fail(f"{label}: grid index {int(indices[-1])} is out of range (at most {2 ** 32 - 1})", at)
+        indices = indices.astype(np.uint32)
+    return codec.TimeBase(kind, keys, float(start), float(step), indices=indices)
+
+
+def _channel_code(r: _SectionReader, label: str, kind: str, bases: list[codec.TimeBase]) -> codec.ChannelCode:
+    at = r.pos
+    mode, kind_code = r.unpack("BB", f"{label} code")
+    if mode not in Interpolation._value2member_map_:
+        raise r.fail(f"{label}: unknown interpolation mode {mode}", at)
+    if kind_code not in (codec.RAW, codec.LATTICE):
+        raise r.fail(f"{label}: unknown codec {kind_code} (0 verbatim, 1 lattice)", at + 1)
+    base_index = _varint(r, f"{label} time base")
+    if base_index >= len(bases):
+        raise r.fail(f"{label}: time base {base_index} out of range (the take has {len(bases)})", at + 2)
+    code = codec.ChannelCode(kind, Interpolation(mode), base_index, kind_code)
+    keys, width = bases[base_index].count, CHANNEL_WIDTH[kind]
+    if kind_code == codec.RAW:
+        arrays = 3 if code.interpolation == Interpolation.CUBICSPLINE else 1
+        _min_size(r, keys, 8 * width * arrays, f"{label} values")
+        parts = [_floats(r, keys * width, "<f8", f"{label} values").reshape(keys, width) for _ in range(arrays)]
+        code.values = parts[0]
+        if arrays == 3:
+            code.in_tangents, code.out_tangents = parts[1:]
+        return code
+    if code.interpolation == Interpolation.CUBICSPLINE:
+        raise r.fail(f"{label}: a CUBICSPLINE channel cannot be on a lattice", at)
+    if keys < 2:
+        raise r.fail(f"{label}: a lattice channel needs at least 2 keys, time base #{base_index} has {keys}", at)
+    form_at = r.pos
+    form, packed_orders = r.unpack("BB", f"{label} lattice form and orders")
+    if form not in (codec.PLAIN, codec.RELATIVE) or (form == codec.RELATIVE and kind != "rotation"):
+        raise r.fail(f"{label}: lattice form {form} is not valid for {kind}", form_at)
+    components = 3 if form == codec.RELATIVE else width
+    orders = np.array([(packed_orders >> (2 * c)) & 3 for c in range(components)], dtype=np.uint8)
+    if (orders > 2).any() or packed_orders >> (2 * components):
+        c = int(np.argmax(orders > 2)) if (orders > 2).any() else components
+        raise r.fail(f"{label}: component {c}: prediction order {packed_orders >> (2 * c) & 3} (0, 1 or 2 allowed)",
+                     form_at + 1)
+    step_at = r.pos
+    numbers = _floats(r, 1 + components, "<f4", f"{label} lattice step and base")
+    if not numbers[0] > 0:
+        raise r.fail(f"{label}: lattice step {numbers[0]} must be finite and positive", step_at)
+    code.form, code.step, code.base, code.orders = form, float(numbers[0]), numbers[1:], orders
+    if form == codec.RELATIVE:
+        reference_at = r.pos
+        stored = _floats(r, 4, "<f4", f"{label} reference rotation")
+        norm = float(np.linalg.norm(stored))
+        if abs(norm - 1.0) > 1e-6:
+            raise r.fail(f"{label}: reference rotation is not a unit quaternion (norm {norm:.9g})", reference_at)
+        code.reference = codec.reference_from_float32(stored.astype(np.float32))
+    initial = np.zeros((components, 2), dtype=np.int64)
+    for c, order in enumerate(orders):
+        if order >= 1:
+            initial[c, 0] = _signed(r, f"{label} component {c} initial index")
+        if order == 2:
+            initial[c, 1] = _signed(r, f"{label} component {c} initial difference")
+    code.initial = initial
+    return code

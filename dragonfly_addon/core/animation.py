@@ -141,7 +141,9 @@ class Take:
     """A named clip: tracks (one per animated bone), ``start`` (s), ``duration`` (s), ``loop`` mode.
 
     ``duration`` defaults to the last key time minus ``start``. ``metadata`` holds free-form notes
-    (for example ``{"baked": True}`` when the bridge had to bake curves the core cannot represent).
+    (for example ``{"baked": True}`` when the bridge had to bake curves the core cannot represent). ``layers``
+    (a :class:`~dragonfly_addon.core.layers.TakeLayers`, or None) are the editor's layers of the take: the tracks
+    are what plays, layers included; samplers never look at them.
     """
 
     name: str
@@ -150,6 +152,7 @@ class Take:
     duration: float | None = None
     loop: LoopMode = LoopMode.CLAMP
     metadata: dict = field(default_factory=dict)
+    layers: object | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:

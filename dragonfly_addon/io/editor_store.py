@@ -609,8 +609,23 @@ def bone_report(scene, obj) -> dict | None:
 
 # ------------------------------------------------------------------------------------------- begin / end / pick
 
-def begin(context, obj) -> tuple[ModelAdapter, list[str]]:
-    """Snapshot the armature's actions as the original and start editing; returns the adapter and warnings."""
+def attach_layers(obj, takes) -> None:
+    """Give each of ``takes`` (read back from ``obj``'s actions) the layers its edited take has (``Take.layers``:
+    the base under them and the layers as plain data), when ``obj`` is being edited."""
+    if not is_editing(obj):
+        return
+    adapter = load_adapter(obj)
+    for take in takes:
+        if adapter.has_take(take.name) and adapter.layers(take.name):
+            take.layers = adapter.export_take(take.name).layers
+
+
+def begin(context, obj, layers: dict | None = None) -> tuple[ModelAdapter, list[str]]:
+    """Snapshot the armature's actions as the original and start editing; returns the adapter and warnings.
+
+    ``layers`` (take name -> :class:`~dragonfly_addon.core.layers.TakeLayers`, from a ``.dfly`` file): those takes
+    are opened as their base with the layers on top (the actions hold what plays, layers included).
+    """
     from .animation_reader import armature_actions
     from .model import armature_to_model
 
@@ -636,6 +651,9 @@ def begin(context, obj) -> tuple[ModelAdapter, list[str]]:
             model, report = armature_to_model(obj, context=context, include_geometry=False,
                                                             actions=[action])
             skeleton = skeleton or model.skeleton
+            for take in model.takes:
+                if layers and take.name in layers:
+                    take.layers = layers[take.name]
             takes.extend(model.takes)
             warnings.extend(str(w) for w in getattr(report, "warnings", []))
             wm.progress_update(done)

@@ -227,8 +227,23 @@ def _export_dfly(context, armature_obj, path, compress: float | None = None, eff
     reports = []
     if compress is not None:
         model, reports = compress_model(model, compress, relative=True, effort=effort)
+    from .editor_store import attach_layers
+    attach_layers(armature_obj, model.takes)  # an edited armature's layers go into the file with its takes
     FORMATS[".dfly"].write(model, Path(path))
     return reports
+
+
+def _import_dfly(context, path):
+    """The model of a .dfly file; a file whose takes carry editor layers opens in the editor with them."""
+    from .model import model_to_scene
+
+    model = FORMATS[".dfly"].read(Path(path))
+    armature = model_to_scene(context, model, name=Path(path).stem)
+    layered = {take.name: take.layers for take in model.takes if getattr(take, "layers", None) is not None}
+    if layered:
+        from .editor_store import begin
+        begin(context, armature, layers=layered)
+    return armature
 
 
 def _import_x(context, path):
@@ -242,7 +257,7 @@ def _export_x(context, armature_obj, path):
 
 
 _add_core_formats()
-register_format(".dfly", exporter=_export_dfly)
+register_format(".dfly", _import_dfly, _export_dfly)
 register_format(".x", _import_x, _export_x)
 register_format(".glb", _via_operator("import_scene.gltf"), _export_gltf)
 register_format(".gltf", _via_operator("import_scene.gltf"), _export_gltf)

@@ -330,3 +330,50 @@ def test_cubicspline_take_edits_and_add_key_blender_plays_the_core():
         _mesh_close(scene, frames + probe)
     finally:
         _reset()
+
+
+def test_an_exported_edited_model_reopens_in_the_editor_with_its_layers(cesium, tmp_path):
+    """File > Export .dfly of an armature being edited keeps its layers; File > Import opens them in the editor."""
+    from dragonfly_addon.core import load
+
+    scene = cesium
+    a = scene.adapter
+    take = a.active_take
+    times = a.key_times(take)
+    bone = _skinned_bone(scene)
+    assert op("rotate_bone", take=take, time=float(times[20]), bone=bone, rotation=(0.5, 0.0, 0.2),
+              range_start=float(times[10]), range_end=float(times[30]), falloff=0.2) == {"FINISHED"}
+    assert op("add_layer", take=take, name="Lift") == {"FINISHED"}
+    root = scene.adapter.skeleton.names[0]
+    assert op("translate_bone", take=take, time=float(times[5]), bone=root, translation=(0.0, 0.0, 0.1),
+              range_start=float(times[0]), range_end=float(times[-1])) == {"FINISHED"}
+    assert op("set_layer", take=take, layer="Lift", weight=0.5) == {"FINISHED"}
+    frames = np.linspace(times[0], times[-1], 13) * scene.fps
+    edited = {f: scene.core_mesh(f) for f in frames}
+    path = tmp_path / "edited.dfly"
+    assert bpy.ops.dragonfly.export_dfly(filepath=str(path)) == {"FINISHED"}
+    stored = load(path).takes[0].layers
+    assert [layer.name for layer in stored.layers] == ["Layer", "Lift"] and stored.active == 1
+    again = Scene.__new__(Scene)  # the file imported into an empty scene, as a user would
+    import dragonfly_addon
+    from dragonfly_addon.io.editor_store import forget
+    from dragonfly_addon.io.model import armature_to_model
+    forget()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    if not hasattr(bpy.types.Object, "dragonfly"):
+        dragonfly_addon.register()
+    again.context = bpy.context
+    assert bpy.ops.dragonfly.import_dfly(filepath=str(path)) == {"FINISHED"}
+    again.name = next(o.name for o in bpy.data.objects if o.type == "ARMATURE")
+    again.model, again.report = armature_to_model(again.armature, context=again.context)
+    again.diagonal = scene.diagonal
+    assert again.armature.dragonfly.editing
+    layers = again.adapter.layers(take)
+    assert [(x.name, x.weight) for x in layers] == [("Layer", 1.0), ("Lift", 0.5)]
+    assert [entry.name for entry in again.armature.dragonfly.takes[take].layers] == ["Layer", "Lift"]
+    for f in frames:  # the reopened editor plays the edit, and Blender plays the core
+        assert float(np.linalg.norm(again.core_mesh(f) - edited[f], axis=1).max()) <= TOLERANCE * scene.diagonal
+    _mesh_close(again, frames)
+    # the layers are live: muting one changes what plays
+    assert op("set_layer", take=take, layer="Lift", mute=True) == {"FINISHED"}
+    _mesh_close(again, frames[::3])

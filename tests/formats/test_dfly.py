@@ -296,7 +296,7 @@ def test_header_and_alignment():
                 if array is not None:  # aligned in the file, hence in memory: usable in place, no copy
                     assert reader.last_offset % dfly.ALIGN == 0
                     assert array.flags.aligned and (array.size == 0 or array.ctypes.data % dfly.ALIGN == 0)
-    assert tags == list(dfly.SECTIONS)
+    assert tags == [tag for tag in dfly.SECTIONS if tag != b"LAYR"]  # LAYR only when a take has layers
 
 
 def _next_array(reader):

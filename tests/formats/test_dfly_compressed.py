@@ -338,7 +338,7 @@ def test_synthetic_take_exercises_every_code(model_and_take):
 
 def test_dumps_loads_is_bit_exact(model, model_and_take, data):
     take = model_and_take[1]
-    assert struct.unpack_from("<I", data, 8)[0] == dfly.VERSION == 2
+    assert struct.unpack_from("<I", data, 8)[0] == dfly.COMPRESSED_VERSION == 2
     loaded = dfly.loads(data)
     assert_takes_equal(loaded.takes[0], take)
     assert_takes_equal(loaded.takes[1], model.takes[1])

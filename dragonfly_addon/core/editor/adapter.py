@@ -28,6 +28,7 @@ import numpy as np
 
 from ..animation import CHANNELS, Channel, Interpolation, LoopMode, Take, Track
 from ..errors import DragonflyEditError, DragonflyError
+from ..layers import TakeLayers
 from ..sampling import LocalPose, sample
 from ..skeleton import Skeleton
 from ..transforms import IDENTITY_QUAT, euler_to_quat, quat_conjugate, quat_multiply, quat_normalize
@@ -143,6 +144,17 @@ def _normalise_take(take: Take, skeleton: Skeleton) -> EditTake:
     metadata = json.loads(json.dumps(take.metadata, default=str))  # stored as JSON with the take
     return EditTake(take.name, times, original, identity_delta(len(times), j), animated, interpolation,
                     take.start, float(take.duration), take.loop, metadata, in_tangents, out_tangents)
+
+
+def _normalise_layered(take: Take, skeleton: Skeleton) -> EditTake:
+    """:func:`_normalise_take`, of the take's layer base with its layers when it has them (``Take.layers``)."""
+    stored = getattr(take, "layers", None)
+    if stored is None:
+        return _normalise_take(take, skeleton)
+    edit = _normalise_take(stored.base, skeleton)
+    edit.name = take.name
+    edit.layers = LayerStack([Layer.from_data(data, skeleton.names) for data in stored.layers], stored.active)
+    return edit
 
 
 def _to_core_take(edit: EditTake, skeleton: Skeleton, values: LocalPose, name: str | None = None,
@@ -261,7 +273,7 @@ class ModelAdapter:
             if names.count(name) > 1:
                 raise DragonflyEditError(f"adapter: two takes are called {name!r}")
         if _edit_takes is None:
-            _edit_takes = [_normalise_take(t, skeleton) for t in given]
+            _edit_takes = [_normalise_layered(t, skeleton) for t in given]
         self._takes: dict[str, EditTake] = {t.name: t for t in _edit_takes}
         self.active_take = active_take if active_take in self._takes else next(iter(self._takes))
         self.revision = 0
@@ -358,6 +370,18 @@ class ModelAdapter:
             return _to_core_take(edit, self.skeleton, values, bones=chosen,
                                  columns={bone: i for i, bone in enumerate(chosen)})
         return self.base_take(take)
+
+    def export_take(self, take: str) -> Take:
+        """What plays (:meth:`playing_take`), carrying the take's layers (``Take.layers``: the base and the layers
+        as plain data) when it has any, for files that store them (``.dfly``); a new take each call."""
+        full = self.playing_take(take)
+        out = Take(full.name, full.tracks, full.start, full.duration, full.loop, dict(full.metadata))
+        edit = self.edit_take(take)
+        if edit.layers.layers:
+            names = self.skeleton.names
+            out.layers = TakeLayers(self.base_take(take), [layer.to_data(names) for layer in edit.layers.layers],
+                                    edit.layers.active)
+        return out
 
     def sample(self, take: str, times) -> LocalPose:
         """Local pose of the playing animation of ``take`` at ``times`` (any shape)."""

@@ -16,7 +16,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..animation import CHANNELS
 from ..errors import DragonflyEditError
+from ..layers import LayerData
 from ..sampling import LocalPose
 from ..transforms import IDENTITY_QUAT, quat_multiply, quat_normalize
 
@@ -123,6 +125,33 @@ class Layer:
         for f in _FIELDS:
             setattr(self.values, f, np.insert(getattr(self.values, f), k, getattr(new, f), axis=0))
         return k
+
+    def to_data(self, names) -> LayerData:
+        """The layer as plain data (only the channels it drives, by bone name ``names[j]``) for files."""
+        tracks = {}
+        for j in np.flatnonzero(self.animated.any(axis=1)):
+            tracks[names[j]] = {kind: getattr(self.values, _FIELDS[c])[:, j].copy()
+                                for c, kind in enumerate(CHANNELS) if self.animated[j, c]}
+        return LayerData(self.name, self.times.copy(), tracks, self.weight, self.mute, self.solo, self.range_start,
+                         self.range_end, self.falloff)
+
+    @classmethod
+    def from_data(cls, data: LayerData, names) -> Layer:
+        """Inverse of :meth:`to_data` on a skeleton of bones ``names`` (a bone it does not have is refused)."""
+        index = {name: j for j, name in enumerate(names)}
+        layer = cls.empty(data.name, len(names))
+        layer.times = data.times.copy()
+        layer.values = identity_pose(len(data.times), len(names))
+        for bone, channels in data.tracks.items():
+            if bone not in index:
+                raise DragonflyEditError(f"layer {data.name!r}: no bone called {bone!r}")
+            for c, kind in enumerate(CHANNELS):
+                if kind in channels:
+                    getattr(layer.values, _FIELDS[c])[:, index[bone]] = channels[kind]
+                    layer.animated[index[bone], c] = True
+        layer.weight, layer.mute, layer.solo = data.weight, data.mute, data.solo
+        layer.range_start, layer.range_end, layer.falloff = data.range_start, data.range_end, data.falloff
+        return layer
 
     def edge_times(self) -> np.ndarray:
         """Where the layer's own motion has corners: its keys and the ends of its range and falloff."""

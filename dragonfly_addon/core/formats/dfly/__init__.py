@@ -4,7 +4,8 @@ Layout (full table in ``docs/dfly-format.md``): a 32-byte header (magic, format 
 count, CRC-32 of header and table), a section table (tag, CRC-32, offset, size, element count per section), then
 the sections in the thesis's depth-first order: ``MODL`` (name), ``VERT`` (vertex arrays), ``INDX`` (triangles),
 ``ATTR`` (per-vertex material indices: the thesis's attribute buffer), ``MATL`` (materials), ``BONE`` (skeleton),
-``TAKE`` (takes, their tracks and keys). Everything is little-endian. Arrays are raw numpy buffers whose data
+``TAKE`` (takes, their tracks and keys), and from version 3 the optional ``LAYR`` (editor layers of some takes, see
+:mod:`dragonfly_addon.core.layers`; module ``layers``). Everything is little-endian. Arrays are raw numpy buffers whose data
 starts on a 16-byte boundary of the file, read with :func:`numpy.frombuffer`; strings are length-prefixed UTF-8.
 
 The reader checks every count and size against the bytes really present before it creates anything, so a damaged
@@ -17,9 +18,9 @@ Modules: ``layout`` (constants and structs), ``writer``, ``sections`` (bounds-ch
 format and decoder are the base's (:mod:`dragonfly_addon.core.compressed`), as is :func:`take_record_size`.
 """
 
-from .layout import ALIGN, BASE_VERSION, DTYPES, MAGIC, SECTIONS, VERSION
+from .layout import ALIGN, BASE_VERSION, COMPRESSED_VERSION, DTYPES, LAYERS_VERSION, MAGIC, SECTIONS, VERSION
 from .reader import load, loads
 from .writer import dumps, reseal, save, take_record_size
 
-__all__ = ["ALIGN", "BASE_VERSION", "DTYPES", "MAGIC", "SECTIONS", "VERSION", "dumps", "load", "loads", "reseal",
+__all__ = ["ALIGN", "BASE_VERSION", "COMPRESSED_VERSION", "DTYPES", "LAYERS_VERSION", "MAGIC", "SECTIONS", "VERSION", "dumps", "load", "loads", "reseal",
            "save", "take_record_size"]

@@ -9,7 +9,11 @@ import numpy as np
 from ...compressed import RECORD_ALIGN
 
 MAGIC = b"DFLY\r\n\x1a\n"  #: like PNG's: catches text-mode transfers (CRLF / LF conversion) and truncation to 7 bits
-VERSION = 2  #: the newest format version this module reads and writes; files with a newer version are refused
+#: the version of files with compressed takes: a take encoding byte and the compressed take record
+COMPRESSED_VERSION = 2
+#: the version of files whose takes carry editor layers: the optional LAYR section (written only then)
+LAYERS_VERSION = 3
+VERSION = LAYERS_VERSION  #: the newest format version this module reads and writes; newer files are refused
 #: the version written for models without compressed takes (readable by every Dragonfly); version 2 adds a take
 #: encoding byte and the compressed take record (``core.compress``)
 BASE_VERSION = 1
@@ -21,7 +25,7 @@ _ARRAY = struct.Struct("<BBH")  # dtype code, ndim, flags (0); then ndim u64 dim
 _MATERIAL_FLOATS = 11  # ambient 3, diffuse 4, specular 3, specular power
 
 #: section tags in the order they must appear; VERT, INDX and ATTR are present together or not at all
-SECTIONS = (b"MODL", b"VERT", b"INDX", b"ATTR", b"MATL", b"BONE", b"TAKE")
+SECTIONS = (b"MODL", b"VERT", b"INDX", b"ATTR", b"MATL", b"BONE", b"TAKE", b"LAYR")
 _REQUIRED = {b"MODL", b"MATL", b"BONE", b"TAKE"}
 _GEOMETRY = (b"VERT", b"INDX", b"ATTR")
 

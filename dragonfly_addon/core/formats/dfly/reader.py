@@ -18,6 +18,7 @@ import numpy as np
 from ...errors import DragonflyError, DragonflyFormatError
 from ...model import AnimatedModel, Geometry, Material
 from ...skeleton import Skeleton
+from .layers import _read_layers
 from .layout import (
     _ARRAY,
     _BYTE_CODES,
@@ -31,6 +32,7 @@ from .layout import (
     _SIGNED_CODES,
     ALIGN,
     BASE_VERSION,
+    LAYERS_VERSION,
     MAGIC,
     SECTIONS,
     VERSION,
@@ -243,6 +245,12 @@ def _read_sections(data: memoryview, entries: _Entries, version: int, source: st
     skeleton = _read_skeleton(r, count)
     r, count = reader(b"TAKE")
     takes = _read_takes(r, count, skeleton, version)
+    if b"LAYR" in entries:
+        if version < LAYERS_VERSION:
+            raise _error("section table", _HEADER.size, f"a LAYR section in a version {version} file (layers "
+                                                        f"need version {LAYERS_VERSION})", source)
+        r, count = reader(b"LAYR")
+        _read_layers(r, count, takes, set(skeleton.names))
     with _Converting(r, 0, "model"):
         return AnimatedModel(skeleton, geometry, materials, takes, name)
 

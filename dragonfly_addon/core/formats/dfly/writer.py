@@ -24,9 +24,10 @@ from .layout import (
     _HEADER,
     _MATERIAL_FLOATS,
     BASE_VERSION,
+    COMPRESSED_VERSION,
+    LAYERS_VERSION,
     MAGIC,
     SECTIONS,
-    VERSION,
     _align,
 )
 
@@ -120,8 +121,13 @@ def _write_take(section: _SectionWriter, take: Take, version: int) -> None:
     if encoded is not None:
         _write_encoded(section, encoded)
         return
-    section.pack("I", len(take.tracks))
-    for track in take.tracks:
+    _write_keyed_tracks(section, take.tracks)
+
+
+def _write_keyed_tracks(section: _SectionWriter, tracks) -> None:
+    """Tracks stored as keys: count, then per track its bone, channel mask and channels."""
+    section.pack("I", len(tracks))
+    for track in tracks:
         section.string(track.bone)
         channels = track.channels()
         section.pack("B", sum(_CHANNEL_BITS[name] for name, _ in channels))
@@ -166,6 +172,27 @@ def _write_encoded(section: _SectionWriter, encoded: codec.EncodedTake) -> None:
     section.array(codec.pack_widths(encoded.widths), np.dtype("<u1"))
     section.array(encoded.stream, np.dtype("<u1"))
     section.array(encoded.unary, np.dtype("<u1"))
+def _write_layers(section: _SectionWriter, takes: list[Take]) -> None:
+    """The LAYR section (version 3): per layered take its name, active layer, base tracks and layers."""
+    for take in takes:
+        stack = take.layers
+        section.string(take.name)
+        section.pack("II", stack.active, len(stack.layers))
+        _write_keyed_tracks(section, stack.base.tracks)
+        for layer in stack.layers:
+            section.string(layer.name)
+            section.pack("ddddBB", layer.weight, layer.range_start, layer.range_end, layer.falloff, layer.mute,
+                         layer.solo)
+            section.array(layer.times, np.dtype("<f8"))
+            section.pack("I", len(layer.tracks))
+            for bone, channels in layer.tracks.items():
+                section.string(bone)
+                section.pack("B", layer.channel_mask(bone))
+                for kind in ("translation", "rotation", "scale"):
+                    if kind in channels:
+                        section.array(channels[kind], np.dtype("<f8"))
+
+
 def _layout(model: AnimatedModel) -> tuple[bytes, list[_SectionWriter]]:
     """Header + table bytes and every section's chunks, at their final offsets."""
     if not isinstance(model, AnimatedModel):
@@ -179,7 +206,11 @@ def _layout(model: AnimatedModel) -> tuple[bytes, list[_SectionWriter]]:
     plan += [(b"MATL", len(model.materials), lambda s: _write_materials(s, model.materials)),
              (b"BONE", model.skeleton.bone_count, lambda s: _write_skeleton(s, model.skeleton)),
              (b"TAKE", len(model.takes), lambda s: _write_takes(s, model.takes, version))]
-    version = VERSION if any(codec.encoding(take) is not None for take in model.takes) else BASE_VERSION
+    layered = [take for take in model.takes if getattr(take, "layers", None) is not None]
+    if layered:
+        plan.append((b"LAYR", len(layered), lambda s: _write_layers(s, layered)))
+    version = (LAYERS_VERSION if layered else COMPRESSED_VERSION
+               if any(codec.encoding(take) is not None for take in model.takes) else BASE_VERSION)
     offset = _HEADER.size + _ENTRY.size * len(plan)
     sections, table = [], b""
     for tag, count, fill in plan:

@@ -209,9 +209,11 @@ def test_random_edits_blender_plays_the_core(path, edits, seed):
             assert worst <= TOLERANCE, f"{path.name} after {edits}: {worst:.3g} of the diagonal at frame {where}"
         # a key-frame added between two keys moves no vertex
         take = scene.adapter.edit_take(scene.adapter.active_take)
-        # (with playing layers too: the new key keeps the layered pose, and what plays on either side of it). Known
-        # limit, left open: a key added in a CUBICSPLINE channel (Blender's nlerp read back as a Hermite) moves the
-        # motion, so the check runs on takes whose channels are all LINEAR.
+        # (with playing layers too: the new key keeps the layered pose, and what plays on either side of it). A key
+        # in a CUBICSPLINE channel now splits the Hermite exactly in the core (RiggedFigure's case passes, see
+        # test_a_key_added_in_a_cubicspline_channel_moves_nothing_in_blender), but CesiumMan read back from
+        # Blender after a 0-angle rotate of bone 0 still moves by 1.7e-3 of the diagonal: left open, so the check
+        # still runs on takes whose channels are all LINEAR.
         from dragonfly_addon.core import Interpolation
         if take.key_count >= 2 and not np.any(take.interpolation[take.animated] == int(Interpolation.CUBICSPLINE)):
             k = int(rng.integers(0, take.key_count - 1))
@@ -377,3 +379,32 @@ def test_an_exported_edited_model_reopens_in_the_editor_with_its_layers(cesium, 
     # the layers are live: muting one changes what plays
     assert op("set_layer", take=take, layer="Lift", mute=True) == {"FINISHED"}
     _mesh_close(again, frames[::3])
+
+
+def test_a_key_added_in_a_cubicspline_channel_moves_nothing_in_blender():
+    """The random test's smallest failing case, fixed: RiggedFigure (LINEAR quaternion segments read back as
+    CUBICSPLINE), a 0-angle rotate, then a key added inside a cubic segment: no evaluated vertex moves."""
+    from dragonfly_addon.core import Interpolation
+
+    path = ASSETS / "gltf" / "RiggedFigure" / "RiggedFigure.glb"
+    if not path.exists():
+        pytest.skip(f"shared asset {path} not found")
+    scene = Scene(path, linear=True)
+    try:
+        take = scene.adapter.edit_take(scene.adapter.active_take)
+        cubic = np.flatnonzero(take.animated[:, 1] & (take.interpolation[:, 1] == int(Interpolation.CUBICSPLINE)))
+        assert len(cubic), "the case needs a CUBICSPLINE rotation channel"
+        bone = scene.adapter.skeleton.names[int(cubic[0])]
+        k = int(np.argmax(np.diff(take.times)))  # the longest segment
+        assert op("rotate_bone", take=take.name, time=float(take.times[k]), bone=bone, rotation=(0.0, 0.0, 0.0)) \
+            == {"FINISHED"}
+        t = float(take.times[k] * 0.6 + take.times[k + 1] * 0.4)
+        frames = np.linspace(take.times[max(0, k - 1)], take.times[min(k + 2, take.key_count - 1)], 9) * scene.fps
+        before = [scene.blender_mesh(f) for f in frames]
+        assert op("add_keyframe", take=take.name, time=t) == {"FINISHED"}
+        for f, mesh in zip(frames, before):
+            moved = float(np.linalg.norm(scene.blender_mesh(f) - mesh, axis=1).max()) / scene.diagonal
+            assert moved <= TOLERANCE, f"adding a key at t={t} moved a vertex by {moved:.3g} at frame {f}"
+        _mesh_close(scene, frames)
+    finally:
+        _reset()

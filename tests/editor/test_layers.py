@@ -182,3 +182,43 @@ def test_add_keyframe_inside_a_layer_edge_keeps_what_plays_everywhere(adapter_sm
     layered = a.sample("walk", np.array([new]))
     offset = quat_multiply(quat_conjugate(muted.rotations[0, b]), layered.rotations[0, b])
     assert quat_close(offset, expected.rotations[0, b], 1e-9)
+
+
+def _cubic_take(skeleton, rng, keys: int = 6):
+    """Every bone keyed CUBICSPLINE on all three channels with random values and tangents (long segments)."""
+    from dragonfly_addon.core import Channel, Interpolation, Take, Track
+    times = np.cumsum(rng.uniform(0.3, 1.2, keys))
+    tracks = []
+    for name in skeleton.names:
+        def channel(width, unit=False):
+            values = rng.normal(size=(keys, width))
+            if unit:
+                values /= np.linalg.norm(values, axis=1, keepdims=True)
+            return Channel(times, values, Interpolation.CUBICSPLINE, rng.normal(size=(keys, width)),
+                           rng.normal(size=(keys, width)))
+        tracks.append(Track(name, translation=channel(3), rotation=channel(4, True), scale=channel(3)))
+    return Take("cubic", tracks)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_key_added_in_a_cubicspline_channel_splits_the_segment_exactly(seed):
+    """Adding a key never changes what plays: the new key takes the Hermite's value and derivative there (and the
+    neighbours' per-second tangents stay), on a take edited elsewhere and with a 0-angle rotate (the random Blender
+    test's smallest failing case)."""
+    rng = np.random.default_rng(seed)
+    skeleton = make_skeleton()
+    a = ModelAdapter(skeleton, [_cubic_take(skeleton, rng)])
+    times = a.key_times("cubic")
+    a.rotate("cubic", 1, float(times[1]), [0.0, 0.0, 0.0])
+    a.translate("cubic", 2, float(times[3]), [0.2, 0.0, -0.1], relative=True)
+    probe = np.sort(np.concatenate([rng.uniform(times[0] - 0.2, times[-1] + 0.2, 400), times]))
+    before = a.sample("cubic", probe)
+    for _ in range(5):
+        keys = a.key_times("cubic")
+        k = int(rng.integers(0, len(keys) - 1))
+        if times[3] in (keys[k], keys[k + 1]):  # the translate's delta differs on the two sides (interpolated there)
+            continue
+        a.add_keyframe("cubic", float(keys[k] + (keys[k + 1] - keys[k]) * rng.uniform(0.1, 0.9)))
+        after = a.sample("cubic", probe)
+        for field in ("translations", "rotations", "scales"):
+            assert np.max(np.abs(getattr(after, field) - getattr(before, field))) <= 1e-12, field

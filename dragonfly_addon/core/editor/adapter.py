@@ -194,6 +194,35 @@ def _delta_tangent(edit: EditTake, tangent: np.ndarray, c: int, bone: int) -> np
     return quat_multiply(tangent[:, bone], edit.delta.rotations[:, bone])
 
 
+def _split_cubic(edit: EditTake, k: int, time: float, original: LocalPose, delta: LocalPose, slopes: dict) -> None:
+    """A new key at ``time`` between keys ``k - 1`` and ``k`` of the CUBICSPLINE channels that splits their Hermite
+    segment exactly: the new key's value is the segment's (un-normalised) value there and its in and out tangents
+    the segment's derivative there. The core keeps glTF's tangents per second (the Hermite multiplies them by the
+    segment's duration), so the neighbours' tangents, per second, are the same on the shorter segments: the two
+    halves are the same cubic. The delta at the new key is its neighbours' when they are equal (exact), else
+    interpolated (the delta counts as locally constant in a cubic channel, as in :func:`_delta_tangent`).
+    ``original``, ``delta`` (1, J) and ``slopes`` (1, J, C) are changed in place."""
+    t0, t1 = edit.times[k - 1], edit.times[k]
+    d = t1 - t0
+    s = (time - t0) / d
+    s2, s3 = s * s, s * s * s
+    for c, name in enumerate(_FIELDS):
+        bones = np.flatnonzero(edit.animated[:, c] & (edit.interpolation[:, c] == int(Interpolation.CUBICSPLINE)))
+        if not len(bones):
+            continue
+        v0, v1 = getattr(edit.original, name)[k - 1, bones], getattr(edit.original, name)[k, bones]
+        b0, a1 = edit.out_tangents[name][k - 1, bones], edit.in_tangents[name][k, bones]
+        value = ((2 * s3 - 3 * s2 + 1) * v0 + (s3 - 2 * s2 + s) * d * b0 + (-2 * s3 + 3 * s2) * v1
+                 + (s3 - s2) * d * a1)
+        slope = ((6 * s2 - 6 * s) * v0 + (3 * s2 - 4 * s + 1) * d * b0 + (-6 * s2 + 6 * s) * v1
+                 + (3 * s2 - 2 * s) * d * a1) / d
+        getattr(original, name)[0, bones] = value
+        slopes[name][0, bones] = slope
+        d0, d1 = getattr(edit.delta, name)[k - 1, bones], getattr(edit.delta, name)[k, bones]
+        same = np.all(d0 == d1, axis=-1)
+        getattr(delta, name)[0, bones[same]] = d0[same]
+
+
 def _layered_take(edit: EditTake, skeleton: Skeleton, base: Take) -> Take:
     """``base`` (``original (+) delta``) with the take's playing layers composed on top, keyed at the take's
     key-frames plus the layers' own keys and range corners inside the take (vectorised over keys and bones)."""
@@ -614,10 +643,12 @@ class ModelAdapter:
             h = 1e-5
             orig = self.original_take(take)
             ahead, behind = sample(orig, rest, np.array([time + h])), sample(orig, rest, np.array([time - h]))
+            slopes = {name: (getattr(ahead, name) - getattr(behind, name)) / (2 * h) for name in _FIELDS}
+            if 0 < k < edit.key_count:
+                _split_cubic(edit, k, time, original, delta, slopes)
             for name in _FIELDS:
-                slope = (getattr(ahead, name) - getattr(behind, name)) / (2 * h)
-                edit.in_tangents[name] = np.insert(edit.in_tangents[name], k, slope, axis=0)
-                edit.out_tangents[name] = np.insert(edit.out_tangents[name], k, slope, axis=0)
+                edit.in_tangents[name] = np.insert(edit.in_tangents[name], k, slopes[name], axis=0)
+                edit.out_tangents[name] = np.insert(edit.out_tangents[name], k, slopes[name], axis=0)
         edit.times = np.insert(edit.times, k, time)
         for pose, new in ((edit.original, original), (edit.delta, delta)):
             for name in _FIELDS:

@@ -9,10 +9,13 @@ import numpy as np
 from ...compressed import RECORD_ALIGN
 
 MAGIC = b"DFLY\r\n\x1a\n"  #: like PNG's: catches text-mode transfers (CRLF / LF conversion) and truncation to 7 bits
-#: the format version that adds the compact compressed-take record (take encoding 2, ``compressed.compact_record``);
-#: written only for models with such a take (the integrator may renumber it beside other new versions)
+#: the version of files with compressed takes: a take encoding byte and the first compressed take record
+COMPRESSED_VERSION = 2
+#: the version that adds the compact compressed-take record (take encoding 2, ``compressed.compact_record``)
 COMPACT_CODEC_VERSION = 3
-VERSION = COMPACT_CODEC_VERSION  #: the newest format version this module reads and writes; newer ones are refused
+#: the version of files whose takes carry editor layers: the optional LAYR section (written only then)
+LAYERS_VERSION = 4
+VERSION = LAYERS_VERSION  #: the newest format version this module reads and writes; newer files are refused
 #: the version written for models without compressed takes (readable by every Dragonfly); version 2 adds a take
 #: encoding byte and the compressed take record (``core.compress``)
 BASE_VERSION = 1
@@ -24,7 +27,7 @@ _ARRAY = struct.Struct("<BBH")  # dtype code, ndim, flags (0); then ndim u64 dim
 _MATERIAL_FLOATS = 11  # ambient 3, diffuse 4, specular 3, specular power
 
 #: section tags in the order they must appear; VERT, INDX and ATTR are present together or not at all
-SECTIONS = (b"MODL", b"VERT", b"INDX", b"ATTR", b"MATL", b"BONE", b"TAKE")
+SECTIONS = (b"MODL", b"VERT", b"INDX", b"ATTR", b"MATL", b"BONE", b"TAKE", b"LAYR")
 _REQUIRED = {b"MODL", b"MATL", b"BONE", b"TAKE"}
 _GEOMETRY = (b"VERT", b"INDX", b"ATTR")
 

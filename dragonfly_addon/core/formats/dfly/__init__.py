@@ -4,7 +4,7 @@ Layout (full table in ``docs/dfly-format.md``): a 32-byte header (magic, format 
 count, CRC-32 of header and table), a section table (tag, CRC-32, offset, size, element count per section), then
 the sections in the thesis's depth-first order: ``MODL`` (name), ``VERT`` (vertex arrays), ``INDX`` (triangles),
 ``ATTR`` (per-vertex material indices: the thesis's attribute buffer), ``MATL`` (materials), ``BONE`` (skeleton),
-``TAKE`` (takes, their tracks and keys), and from version 3 the optional ``LAYR`` (editor layers of some takes, see
+``TAKE`` (takes, their tracks and keys), and from version 4 the optional ``LAYR`` (editor layers of some takes, see
 :mod:`dragonfly_addon.core.layers`; module ``layers``). Everything is little-endian. Arrays are raw numpy buffers whose data
 starts on a 16-byte boundary of the file, read with :func:`numpy.frombuffer`; strings are length-prefixed UTF-8.
 

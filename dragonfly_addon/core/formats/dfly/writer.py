@@ -29,6 +29,7 @@ from .layout import (
     LAYERS_VERSION,
     MAGIC,
     SECTIONS,
+    VERSION,
     _align,
 )
 

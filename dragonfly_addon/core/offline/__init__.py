@@ -1,4 +1,4 @@
-"""Offline room: optimisers that build data (key-frame reduction, the compression encoder); no bpy.
+"""Offline room: optimisers that build data (key-frame reduction, the compression encoder, retargeting); no bpy.
 
 Like ozz's ``offline/``: nothing in the runtime jobs (the core's base) imports this room.
 """
@@ -7,4 +7,8 @@ from .compression import CompressionReport, compress
 from .models import compress_model, reduce_model
 from .reduction import ReductionReport, reduce
 
-__all__ = ["CompressionReport", "ReductionReport", "compress", "compress_model", "reduce", "reduce_model"]
+from .bone_map import BoneMap, bone_map  # noqa: E402  (appended: retargeting)
+from .retarget import RetargetReport, retarget  # noqa: E402
+
+__all__ = ["CompressionReport", "ReductionReport", "compress", "compress_model", "reduce", "reduce_model",
+           "BoneMap", "RetargetReport", "bone_map", "retarget"]

@@ -422,3 +422,11 @@ def skeleton_roles(skeleton: Skeleton) -> dict[str, list[str]]:
     shape = _Shape(skeleton)
     shape.analyse()
     return {role: [skeleton.names[b] for b in bones] for role, bones in shape.roles.items()}
+
+
+def skeleton_axes(skeleton: Skeleton) -> tuple[np.ndarray, np.ndarray]:
+    """The rest skeleton's ``(up, left)`` model-space unit vectors as the structural analysis sees them (up from
+    the feet to the hips, forward from the feet to the toes)."""
+    shape = _Shape(skeleton)
+    shape.analyse()
+    return shape.up, shape.left

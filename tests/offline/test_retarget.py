@@ -224,3 +224,35 @@ def test_cmu_t_pose_clip_onto_a_pose_cmu_skeleton_follows_directions():
 def key_times_subset(take: Take) -> np.ndarray:
     times = take.tracks[0].rotation.times
     return times[:: max(1, len(times) // 200)]
+
+
+def test_cmu_foot_ik_keeps_planted_feet_planted():
+    """01_01 onto 131_01's skeleton (other leg proportions): foot speed while the source foot is planted, without
+    and with foot IK; and IK puts the feet on their goals (the scaled source's)."""
+    from dragonfly_addon.core.offline.retarget import RetargetReport, foot_sliding
+    source_model, target_model = cmu("01_01.bvh"), cmu("131_01.bvh")
+    source, target = source_model.skeleton, target_model.skeleton
+    take = source_model.takes[0]
+    found = bone_map(source, target)
+    plain = retarget(take, source, target, found)
+    report = RetargetReport(np.eye(3), 1.0, {})
+    planted = retarget(take, source, target, found, foot_ik=True, report=report)
+    assert len(report.ik_chains) == 2, report.notes
+    times = key_times_subset(take)
+    m = limb_sanity(planted, target, times)
+    feet = {"LeftAnkle": "LeftFoot", "RightAnkle": "RightFoot"}
+    without, with_ik = (foot_sliding(take, source, out, target, feet, contact_speed=0.02) for out in (plain, planted))
+    own = foot_sliding(take, source, take, source, {s: s for s in feet.values()}, contact_speed=0.02)
+    print(f"\nfoot sliding (units/s while the source foot is planted): source {own}, target without IK {without}, "
+          f"with IK {with_ik} (scale {report.scale:.4f})")
+    for foot, source_foot in feet.items():
+        assert with_ik[foot] < 0.5 * without[foot]
+        assert with_ik[foot] <= 1.05 * report.scale * own[source_foot]  # no more than the source's own slide
+    # knees bend forwards (the side the toes point to), never backwards
+    up, forward = np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    for hip, knee, ankle in (("LeftHip", "LeftKnee", "LeftAnkle"), ("RightHip", "RightKnee", "RightAnkle")):
+        a, b, c = (m[:, target.index(n), :3, 3] for n in (hip, knee, ankle))
+        bend = b - 0.5 * (a + c)
+        straight = np.linalg.norm(bend, axis=-1) < 1e-3 * np.linalg.norm(c - a, axis=-1)
+        assert np.mean((bend @ forward > 0) | straight) > 0.95
+    del up

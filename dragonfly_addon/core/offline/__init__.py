@@ -9,6 +9,8 @@ from .reduction import ReductionReport, reduce
 
 from .bone_map import BoneMap, bone_map  # noqa: E402  (appended: retargeting)
 from .retarget import RetargetReport, retarget  # noqa: E402
+from .root_motion import RootMotion, apply_root_motion, extract_root_motion  # noqa: E402
 
 __all__ = ["CompressionReport", "ReductionReport", "compress", "compress_model", "reduce", "reduce_model",
-           "BoneMap", "RetargetReport", "bone_map", "retarget"]
+           "BoneMap", "RetargetReport", "RootMotion", "apply_root_motion", "bone_map", "extract_root_motion",
+           "retarget"]

@@ -356,3 +356,32 @@ def _solve_limbs(plan: _Plan, target: Skeleton, target_model: np.ndarray, transl
         new_b = quat_multiply(new_a, quat_multiply(local_b, fix_b))
         target_model[:, a], target_model[:, b] = new_a, new_b  # the end keeps its model rotation
     return quat_normalize(target_model)
+
+
+def foot_sliding(source_take: Take, source: Skeleton, target_take: Take, target: Skeleton,
+                 feet: dict[str, str], times=None, contact_height: float = 0.05,
+                 contact_speed: float = 0.15) -> dict[str, float]:
+    """How much the target's feet slide while the source's are planted: per target foot, its mean horizontal speed
+    (target units per second) over the frames where its source foot is in contact.
+
+    ``feet``: target foot -> source foot. A source foot is in contact where it is within ``contact_height`` (of the
+    leg's length) of its lowest point and moves slower than ``contact_speed`` leg lengths per second.
+    """
+    times = key_times(source_take) if times is None else np.asarray(times, dtype=np.float64)
+    up_s, _ = skeleton_axes(source)
+    up_t, _ = skeleton_axes(target)
+    source_m = to_root(sample(source_take, source, times), source)[..., :3, 3]
+    target_m = to_root(sample(target_take, target, times), target)[..., :3, 3]
+    dt = np.gradient(times)
+    out = {}
+    for t_name, s_name in feet.items():
+        s, t = source.index(s_name), target.index(t_name)
+        leg_s = float(np.linalg.norm(source.rest_to_root()[s, :3, 3] - source.rest_to_root()[0, :3, 3]))
+        foot = source_m[:, s]
+        height = foot @ up_s
+        speed = np.linalg.norm(np.gradient(foot, axis=0), axis=-1) / dt
+        contact = (height - height.min() < contact_height * leg_s) & (speed < contact_speed * leg_s)
+        moved = target_m[:, t] - np.outer(target_m[:, t] @ up_t, up_t)
+        target_speed = np.linalg.norm(np.gradient(moved, axis=0), axis=-1) / dt
+        out[t_name] = float(target_speed[contact].mean()) if contact.any() else float("nan")
+    return out

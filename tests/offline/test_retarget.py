@@ -249,11 +249,13 @@ def test_cmu_foot_ik_keeps_planted_feet_planted():
     for foot, source_foot in feet.items():
         assert with_ik[foot] <= without[foot]
         assert with_ik[foot] <= 1.05 * report.scale * own[source_foot]  # no more than the source's own slide
-    # knees bend forwards (the side the toes point to), never backwards
-    up, forward = np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])
-    for hip, knee, ankle in (("LeftHip", "LeftKnee", "LeftAnkle"), ("RightHip", "RightKnee", "RightAnkle")):
-        a, b, c = (m[:, target.index(n), :3, 3] for n in (hip, knee, ankle))
-        bend = b - 0.5 * (a + c)
-        straight = np.linalg.norm(bend, axis=-1) < 1e-3 * np.linalg.norm(c - a, axis=-1)
-        assert np.mean((bend @ forward > 0) | straight) > 0.95
-    del up
+    # knees bend the way the source's do (both skeletons are Y-up, facing +Z: the frame is the identity)
+    np.testing.assert_allclose(report.frame, np.eye(3), atol=1e-12)
+    sm = world(take, source, times)
+    for names_t, names_s in ((("LeftHip", "LeftKnee", "LeftAnkle"), ("LeftUpLeg", "LeftLeg", "LeftFoot")),
+                             (("RightHip", "RightKnee", "RightAnkle"), ("RightUpLeg", "RightLeg", "RightFoot"))):
+        a, b, c = (m[:, target.index(n), :3, 3] for n in names_t)
+        sa, sb, sc = (sm[:, source.index(n), :3, 3] for n in names_s)
+        bend, source_bend = b - 0.5 * (a + c), sb - 0.5 * (sa + sc)
+        bent = np.linalg.norm(source_bend, axis=-1) > 0.02 * np.linalg.norm(sc - sa, axis=-1)
+        assert np.mean(np.sum(bend * source_bend, -1)[bent] > 0) > 0.95

@@ -5,7 +5,7 @@ Importing this package never imports bpy; Blender calls :func:`register` / :func
 
 # Module names registered in order (and unregistered in reverse); each has register()/unregister().
 _MODULE_NAMES: tuple[str, ...] = ("properties", "operators.runtime_bridge", "operators.editor", "operators.files",
-                                  "panels.main")
+                                  "operators.retarget", "panels.main", "panels.retarget")
 _registered: list = []
 
 

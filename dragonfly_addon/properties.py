@@ -120,3 +120,46 @@ def unregister() -> None:
     del bpy.types.Scene.dragonfly
     del bpy.types.Object.dragonfly
     _unregister_classes()
+
+
+# --- retargeting (issue 16): the bone mapping, saved with the .blend -------------------------------------------
+
+class DRAGONFLY_PG_bone_pair(bpy.types.PropertyGroup):
+    """One mapped bone: this armature's bone driven by the source's."""
+
+    target: StringProperty(name="Bone", description="Bone of this armature")
+    source: StringProperty(name="Source Bone", description="Bone of the source it follows (empty: keeps its rest)")
+    role: StringProperty(name="Role", description="What the mapper found the bone to be (hips, left_foot...)")
+
+
+class DRAGONFLY_PG_retarget(bpy.types.PropertyGroup):
+    """Retargeting settings of an armature: where the motion comes from and the bone mapping."""
+
+    source_object: PointerProperty(type=bpy.types.Object, name="Source Armature",
+                                   description="Armature whose active action is retargeted onto this one",
+                                   poll=lambda self, obj: obj.type == "ARMATURE")
+    source_file: StringProperty(name="Source File", subtype="FILE_PATH",
+                                description="Motion file read through Dragonfly's importers (used when no source "
+                                            "armature is set)")
+    pairs: CollectionProperty(type=DRAGONFLY_PG_bone_pair, name="Bone Map")
+    active_pair: IntProperty(name="Active Pair", default=0)
+    foot_ik: BoolProperty(name="Foot IK", default=True,
+                          description="Put the feet where the scaled source puts them (planted feet stay planted)")
+    hand_ik: BoolProperty(name="Hand IK", default=False, description="Put the hands where the scaled source does")
+
+
+_retarget_classes = (DRAGONFLY_PG_bone_pair, DRAGONFLY_PG_retarget)
+_register_retarget, _unregister_retarget = bpy.utils.register_classes_factory(_retarget_classes)
+_register_editor, _unregister_editor = register, unregister
+
+
+def register() -> None:
+    _register_editor()
+    _register_retarget()
+    bpy.types.Object.dragonfly_retarget = PointerProperty(type=DRAGONFLY_PG_retarget, name="Dragonfly Retarget")
+
+
+def unregister() -> None:
+    del bpy.types.Object.dragonfly_retarget
+    _unregister_retarget()
+    _unregister_editor()

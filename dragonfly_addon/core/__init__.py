@@ -17,7 +17,9 @@ from .compressed import encoding
 from .errors import DragonflyEditError, DragonflyError, DragonflyFormatError, DragonflyValidationError
 from .formats import FORMATS, dfly, read_model, register_format, write_model
 from .formats.dfly import load, save
+from .ik import AimIKJob, TwoBoneIKJob
 from .model import AnimatedModel, Geometry, Material
+from .offline import BoneMap, apply_root_motion, bone_map, extract_root_motion, retarget
 from .offline.compression import CompressionReport, compress
 from .offline.reduction import ReductionReport, reduce
 from .pose import bind_pose, final_poses, local_matrices, pose_palette, rest_to_root, sample_palette, to_root
@@ -29,7 +31,9 @@ __all__ = [
     "CHANNELS",
     "FORMATS",
     "AdditiveLayer",
+    "AimIKJob",
     "AnimatedModel",
+    "BoneMap",
     "BoneOverride",
     "Channel",
     "CompressionReport",
@@ -46,15 +50,19 @@ __all__ = [
     "Skeleton",
     "Take",
     "Track",
+    "TwoBoneIKJob",
     "animated_bounding_sphere",
+    "apply_root_motion",
     "bind_pose",
     "blend",
+    "bone_map",
     "bone_spheres",
     "bounding_sphere",
     "compile_take",
     "compress",
     "dfly",
     "encoding",
+    "extract_root_motion",
     "final_poses",
     "load",
     "local_matrices",
@@ -65,6 +73,7 @@ __all__ = [
     "register_format",
     "reorder_parent_first",
     "rest_to_root",
+    "retarget",
     "sample",
     "sample_palette",
     "save",

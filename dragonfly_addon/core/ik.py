@@ -16,8 +16,16 @@ import numpy as np
 
 from .blending import BoneOverride
 from .errors import DragonflyValidationError
-from .transforms import IDENTITY_QUAT, check_shape, matrix3_to_quat, quat_conjugate, quat_multiply, quat_normalize, \
-    quat_rotate, slerp
+from .transforms import (
+    IDENTITY_QUAT,
+    check_shape,
+    matrix3_to_quat,
+    quat_conjugate,
+    quat_multiply,
+    quat_normalize,
+    quat_rotate,
+    slerp,
+)
 
 _EPS = 1e-12
 

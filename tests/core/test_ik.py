@@ -66,7 +66,7 @@ def test_two_bone_extends_fully_toward_an_unreachable_target():
 
 
 def test_weight_zero_changes_nothing_and_soften_stops_short():
-    rng, skeleton, pose, m = random_chain(3)
+    _, skeleton, pose, m = random_chain(3)
     target = m[:, 1, :3, 3] + np.array([0.0, -2.4, 0.0])
     fix_start, fix_mid, _ = TwoBoneIKJob(m[:, 1], m[:, 2], m[:, 3], target, [0, 0, 1], weight=0.0).run()
     np.testing.assert_allclose(np.abs(fix_start[:, 3]), 1.0, atol=1e-12)
@@ -92,7 +92,7 @@ def test_aim_points_exactly_and_up_follows_the_pole():
 
 
 def test_corrections_as_blend_overrides():
-    rng, skeleton, pose, m = random_chain(5)
+    _, skeleton, pose, m = random_chain(5)
     target = m[:, 1, :3, 3] + np.array([0.3, -1.9, 0.4])
     fix_start, fix_mid, _ = TwoBoneIKJob(m[:, 1], m[:, 2], m[:, 3], target, [0, 0, 1]).run()
     overrides = corrected_overrides(pose.rotations, [1, 2], [fix_start, fix_mid])

@@ -16,8 +16,7 @@ from dragonfly_addon.core.formats.bvh import read_bvh
 from dragonfly_addon.core.ik import arc_quat, axis_angle_quat
 from dragonfly_addon.core.offline import bone_map, retarget
 from dragonfly_addon.core.offline.bone_map import skeleton_roles, split_name
-from dragonfly_addon.core.offline.retarget import model_rotations
-from dragonfly_addon.core.transforms import matrix3_to_quat, quat_conjugate, quat_multiply, quat_rotate
+from dragonfly_addon.core.transforms import quat_conjugate, quat_multiply, quat_rotate
 
 #: a small humanoid (names in the DAZ / Poser BVH style), Y up, facing +Z, T-pose: (name, parent, head position)
 HUMANOID = [

@@ -328,7 +328,7 @@ def _proportional(target: list[int], source: list[int]) -> list[tuple[int, int]]
         return [(target[0], source[0])]
     pairs = []
     for i, bone in enumerate(target):
-        pairs.append((bone, source[int(round(i * (len(source) - 1) / (len(target) - 1)))]))
+        pairs.append((bone, source[round(i * (len(source) - 1) / (len(target) - 1))]))
     return pairs
 
 

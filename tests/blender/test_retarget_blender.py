@@ -1,0 +1,127 @@
+"""Retargeting in Blender: CMU BVH clips (read through Dragonfly's importers) onto the rigged glTF characters, the
+mapping saved on the armature, root motion and IK bake as new actions; the source is never changed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import ASSETS
+
+bpy = pytest.importorskip("bpy")
+
+from dragonfly_addon.core import sample, to_root
+from dragonfly_addon.core.offline.retarget import foot_sliding, key_times
+from dragonfly_addon.io.model import armature_to_model
+
+CHARACTERS = ("gltf/CesiumMan/CesiumMan.glb", "gltf/RiggedFigure/RiggedFigure.glb")
+
+
+def asset(relative: str):
+    path = ASSETS / relative
+    if not path.exists():
+        pytest.skip(f"{path} is absent")
+    return path
+
+
+@pytest.fixture
+def addon():
+    import dragonfly_addon
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    dragonfly_addon.register()
+    try:
+        yield bpy.context
+    finally:
+        dragonfly_addon.unregister()
+
+
+def character(context, relative: str):
+    from dragonfly_addon.io.files import import_file
+
+    rig = import_file(context, str(asset(relative)))
+    context.view_layer.objects.active = rig
+    return rig
+
+
+def model_of(rig, action):
+    model, _ = armature_to_model(rig, actions=[action], include_geometry=False)
+    return model
+
+
+@pytest.mark.parametrize("relative", CHARACTERS)
+def test_cmu_clip_onto_gltf_character(addon, relative):
+    bvh = asset("bvh/01_01.bvh")
+    rig = character(addon, relative)
+    before = rig.animation_data.action if rig.animation_data else None
+    before_curves = len(before.fcurves) if before is not None and hasattr(before, "fcurves") else None
+    settings = rig.dragonfly_retarget
+    settings.source_file = str(bvh)
+    settings.foot_ik = False
+    assert bpy.ops.dragonfly.retarget_map() == {"FINISHED"}
+    mapped = {p.target: p.source for p in settings.pairs if p.source}
+    roles = {p.role for p in settings.pairs if p.source}
+    assert {"hips", "left_foot", "right_foot", "left_hand", "right_hand", "head"} <= roles, roles
+    assert len(mapped) >= 15
+    assert bpy.ops.dragonfly.retarget_take() == {"FINISHED"}
+    plain = rig.animation_data.action
+    assert plain is not before and plain.name.startswith("01_01")
+    settings.foot_ik = True
+    assert bpy.ops.dragonfly.retarget_take() == {"FINISHED"}
+    planted = rig.animation_data.action
+    if before is not None and before_curves is not None:
+        assert len(before.fcurves) == before_curves  # the character's own take is untouched
+    # read back what Blender now plays: finite, unit rotations, feet above the floor
+    from dragonfly_addon.core.formats.bvh import read_bvh
+    source_model = read_bvh(bvh)
+    results = {}
+    for action in (plain, planted):
+        model = model_of(rig, action)
+        take = model.takes[0]
+        times = key_times(take)[::12]
+        pose = sample(take, model.skeleton, times)
+        assert np.isfinite(pose.rotations).all() and np.isfinite(pose.translations).all()
+        np.testing.assert_allclose(np.linalg.norm(pose.rotations, axis=-1), 1.0, atol=1e-6)
+        heads = to_root(pose, model.skeleton)[..., :3, 3]
+        rest = model.skeleton.rest_to_root()[:, :3, 3]
+        floor, height = rest[:, 2].min(), np.ptp(rest[:, 2])
+        assert heads[..., 2].min() > floor - 0.1 * height  # nobody sinks through the floor
+        results[action.name] = (model, take)
+    # foot sliding figure: the glTF feet vs the BVH feet (the source take in Blender's Z-up armature space)
+    feet = {t: s for t, s in mapped.items() if s in ("LeftFoot", "RightFoot")}
+    source_rig_take = source_model.takes[0]
+    from dragonfly_addon.core.formats import Y_UP_TO_Z_UP  # noqa: F401  (the BVH skeleton stays Y-up here)
+    figures = {}
+    for name, (model, take) in results.items():
+        figures[name] = foot_sliding(source_rig_take, source_model.skeleton, take, model.skeleton, feet,
+                                     contact_speed=0.02)
+    print(f"\n{relative}: foot sliding (units/s while the BVH foot is planted): {figures}")
+    without, with_ik = figures[plain.name], figures[planted.name]
+    assert sum(with_ik.values()) <= sum(without.values()) + 1e-9
+
+
+def test_extract_root_motion_and_ik_bake_make_new_actions(addon):
+    rig = character(addon, "gltf/RiggedFigure/RiggedFigure.glb")
+    rig.dragonfly_retarget.source_file = str(asset("bvh/01_01.bvh"))
+    assert bpy.ops.dragonfly.retarget_take() == {"FINISHED"}
+    walk = rig.animation_data.action
+    assert bpy.ops.dragonfly.extract_root_motion() == {"FINISHED"}
+    in_place = rig.animation_data.action
+    assert in_place is not walk and in_place.name.endswith("in_place")
+    assert any(a.name.endswith("root_motion") for a in bpy.data.actions)
+    walk_model, in_place_model = model_of(rig, walk), model_of(rig, in_place)
+    hips = "torso_joint_1"
+    travel = [to_root(sample(m.takes[0], m.skeleton, key_times(m.takes[0])), m.skeleton)[:, m.skeleton.index(hips),
+                                                                                         :2, 3]
+              for m in (walk_model, in_place_model)]
+    assert np.ptp(travel[0], axis=0).max() > 10 * np.ptp(travel[1], axis=0).max()
+    # IK bake: the left hand reaches a point in front of the chest
+    skeleton = in_place_model.skeleton
+    rest = skeleton.rest_to_root()[:, :3, 3]
+    goal = rest[skeleton.index("arm_joint_L_1")] + 0.6 * (rest[skeleton.index("arm_joint_L_3")]
+                                                         - rest[skeleton.index("arm_joint_L_1")])
+    goal = goal + np.array([0.0, -0.05, 0.0])
+    assert bpy.ops.dragonfly.ik_bake(bone="arm_joint_L_3", mode="IK", use_cursor=False,
+                                     target=tuple(goal)) == {"FINISHED"}
+    baked = model_of(rig, rig.animation_data.action)
+    m = to_root(sample(baked.takes[0], baked.skeleton, key_times(baked.takes[0])), baked.skeleton)
+    assert np.abs(m[:, baked.skeleton.index("arm_joint_L_3"), :3, 3] - goal).max() < 1e-3

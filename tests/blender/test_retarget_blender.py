@@ -71,8 +71,11 @@ def test_cmu_clip_onto_gltf_character(addon, relative):
     if before is not None and before_curves is not None:
         assert len(before.fcurves) == before_curves  # the character's own take is untouched
     # read back what Blender now plays: finite, unit rotations, feet above the floor
-    from dragonfly_addon.core.formats.bvh import read_bvh
-    source_model = read_bvh(bvh)
+    # the source as the operator read it: Blender's BVH importer (one BVH frame per scene frame), Z-up
+    from dragonfly_addon.io.files import import_file
+    active = addon.view_layer.objects.active
+    source_model = model_of((source_rig := import_file(addon, str(bvh))), source_rig.animation_data.action)
+    addon.view_layer.objects.active = active
     results = {}
     for action in (plain, planted):
         model = model_of(rig, action)
@@ -86,17 +89,20 @@ def test_cmu_clip_onto_gltf_character(addon, relative):
         floor, height = rest[:, 2].min(), np.ptp(rest[:, 2])
         assert heads[..., 2].min() > floor - 0.1 * height  # nobody sinks through the floor
         results[action.name] = (model, take)
-    # foot sliding figure: the glTF feet vs the BVH feet (the source take in Blender's Z-up armature space)
+    # foot sliding figure: the glTF feet vs the BVH feet
     feet = {t: s for t, s in mapped.items() if s in ("LeftFoot", "RightFoot")}
     source_rig_take = source_model.takes[0]
-    from dragonfly_addon.core.formats import Y_UP_TO_Z_UP  # noqa: F401  (the BVH skeleton stays Y-up here)
     figures = {}
     for name, (model, take) in results.items():
         figures[name] = foot_sliding(source_rig_take, source_model.skeleton, take, model.skeleton, feet,
                                      contact_speed=0.02)
     print(f"\n{relative}: foot sliding (units/s while the BVH foot is planted): {figures}")
     without, with_ik = figures[plain.name], figures[planted.name]
-    assert sum(with_ik.values()) <= sum(without.values()) + 1e-9
+    own = foot_sliding(source_rig_take, source_model.skeleton, source_rig_take, source_model.skeleton,
+                       {s: s for s in feet.values()}, contact_speed=0.02)
+    scale = np.ptp(model.skeleton.rest_to_root()[:, 2, 3]) / np.ptp(source_model.skeleton.rest_to_root()[:, 2, 3])
+    print(f"source's own slide {own}, rest height ratio {scale:.4f}")
+    assert sum(with_ik.values()) <= sum(without.values())
 
 
 def test_extract_root_motion_and_ik_bake_make_new_actions(addon):

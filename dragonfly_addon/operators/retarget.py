@@ -15,7 +15,7 @@ from bpy.props import EnumProperty, FloatVectorProperty, StringProperty
 from ..core.animation import Channel, Interpolation, Take, Track
 from ..core.errors import DragonflyError
 from ..core.ik import AimIKJob, TwoBoneIKJob
-from ..core.offline.bone_map import bone_map, skeleton_roles
+from ..core.offline.bone_map import bone_map, skeleton_axes, skeleton_roles
 from ..core.offline.retarget import key_times, retarget
 from ..core.offline.root_motion import extract_root_motion
 from ..core.pose import to_root
@@ -96,7 +96,9 @@ def extract_root(context, obj, root: str) -> str:
     if not root:
         hips = skeleton_roles(skeleton).get("hips")
         root = hips[0] if hips else skeleton.names[0]
-    in_place, motion = extract_root_motion(take, skeleton, root, up="z")
+    # the armature's own up (a glTF character's armature space may be Y-up): the model axis nearest feet-to-hips
+    up = "xyz"[int(np.argmax(np.abs(skeleton_axes(skeleton)[0])))]
+    in_place, motion = extract_root_motion(take, skeleton, root, up=up)
     _write(obj, Take(f"{take.name}_root_motion", [motion.track]), skeleton, context)
     return _write(obj, in_place, skeleton, context)
 

@@ -85,9 +85,10 @@ def test_cmu_clip_onto_gltf_character(addon, relative):
         assert np.isfinite(pose.rotations).all() and np.isfinite(pose.translations).all()
         np.testing.assert_allclose(np.linalg.norm(pose.rotations, axis=-1), 1.0, atol=1e-6)
         heads = to_root(pose, model.skeleton)[..., :3, 3]
-        rest = model.skeleton.rest_to_root()[:, :3, 3]
-        floor, height = rest[:, 2].min(), np.ptp(rest[:, 2])
-        assert heads[..., 2].min() > floor - 0.1 * height  # nobody sinks through the floor
+        up = skeleton_axes(model.skeleton)[0]  # the armature's up (a glTF armature space may be Y-up)
+        rest = model.skeleton.rest_to_root()[:, :3, 3] @ up
+        floor, height = rest.min(), np.ptp(rest)
+        assert (heads @ up).min() > floor - 0.1 * height  # nobody sinks through the floor
         results[action.name] = (model, take)
     # foot sliding figure: the glTF feet vs the BVH feet
     feet = {t: s for t, s in mapped.items() if s in ("LeftFoot", "RightFoot")}
@@ -100,8 +101,7 @@ def test_cmu_clip_onto_gltf_character(addon, relative):
     without, with_ik = figures[plain.name], figures[planted.name]
     own = foot_sliding(source_rig_take, source_model.skeleton, source_rig_take, source_model.skeleton,
                        {s: s for s in feet.values()}, contact_speed=0.02)
-    scale = np.ptp(model.skeleton.rest_to_root()[:, 2, 3]) / np.ptp(source_model.skeleton.rest_to_root()[:, 2, 3])
-    print(f"source's own slide {own}, rest height ratio {scale:.4f}")
+    print(f"source's own slide {own}")
     assert sum(with_ik.values()) <= sum(without.values())
 
 
@@ -116,8 +116,10 @@ def test_extract_root_motion_and_ik_bake_make_new_actions(addon):
     assert any(a.name.endswith("root_motion") for a in bpy.data.actions)
     walk_model, in_place_model = model_of(rig, walk), model_of(rig, in_place)
     hips = "torso_joint_1"
+    up = np.abs(skeleton_axes(walk_model.skeleton)[0])
+    flat = [i for i in range(3) if i != int(np.argmax(up))]
     travel = [to_root(sample(m.takes[0], m.skeleton, key_times(m.takes[0])), m.skeleton)[:, m.skeleton.index(hips),
-                                                                                         :2, 3]
+                                                                                         flat, 3]
               for m in (walk_model, in_place_model)]
     assert np.ptp(travel[0], axis=0).max() > 10 * np.ptp(travel[1], axis=0).max()
     # IK bake: the left hand reaches a point in front of the chest

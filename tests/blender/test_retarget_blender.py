@@ -10,6 +10,7 @@ from conftest import ASSETS
 bpy = pytest.importorskip("bpy")
 
 from dragonfly_addon.core import sample, to_root
+from dragonfly_addon.core.offline.bone_map import skeleton_axes
 from dragonfly_addon.core.offline.retarget import foot_sliding, key_times
 from dragonfly_addon.io.model import armature_to_model
 

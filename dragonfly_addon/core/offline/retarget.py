@@ -10,8 +10,8 @@ The method (Unreal's IK Retargeter in outline):
    target's frame, gives the target bone's model rotation ``G D(f) G^-1 A Q_t0``; so target bone directions follow
    the source's at every frame, whatever the bone axes or rest poses (T-pose onto A-pose). Local rotations come
    from the model ones; unmapped bones keep their rest local transform.
-4. *Root*: the topmost mapped bones move by the source's displacement scaled by the ratio of hip heights (the hips'
-   height above the lowest rest joint) or by ``scale``.
+4. *Root*: the topmost mapped bones go where the source's are, scaled about the model origin (the ground) by the
+   ratio of hip heights (the hips' height above the lowest rest joint) or by ``scale``.
 5. Optional *IK*: feet (and hands) go where the scaled source puts them (two-bone IK from :mod:`..ik`).
 
 Key times are the source take's (all of its key times, merged); every channel written is LINEAR.
@@ -284,7 +284,9 @@ def retarget(take: Take, source: Skeleton, target: Skeleton, mapping=None, *, sc
     translations = np.broadcast_to(target.rest_translations, (frames,) + target.rest_translations.shape).copy()
     for top in plan.tops:
         s = plan.source_of[top]
-        moved = plan.pt0[top] + plan.scale * ((source_positions[:, s] - plan.ps0[s]) @ plan.frame.T)
+        # absolute, scaled about the model origin (the ground): a BVH's rest has its hips at the origin, its
+        # motion puts them at their height above the floor, so a displacement from the rest would float the target
+        moved = plan.scale * (source_positions[:, s] @ plan.frame.T)
         parent = target.parents[top]
         if parent >= 0:
             inverse = np.linalg.inv(plan.target_rest[parent])
@@ -334,8 +336,8 @@ def retarget(take: Take, source: Skeleton, target: Skeleton, mapping=None, *, sc
 
 def _solve_limbs(plan: _Plan, target: Skeleton, target_model: np.ndarray, translations: np.ndarray,
                  source_positions: np.ndarray, chains) -> np.ndarray:
-    """Two-bone IK per chain, all frames at once: each end effector goes to its rest position moved by the scaled
-    source end's displacement; the end keeps its model rotation."""
+    """Two-bone IK per chain, all frames at once: each end effector goes where the scaled source's is (shifted by
+    the difference of the rests' end-to-root offsets); the end keeps its model rotation."""
     local = local_rotations(target_model, target)
     frames = len(local)
     pose = LocalPose(translations, local, np.broadcast_to(target.rest_scales, translations.shape).copy())
@@ -343,7 +345,11 @@ def _solve_limbs(plan: _Plan, target: Skeleton, target_model: np.ndarray, transl
     target_model = target_model.copy()
     for a, b, c, bend in chains:
         s = plan.source_of[c]
-        goal = plan.pt0[c] + plan.scale * ((source_positions[:, s] - plan.ps0[s]) @ plan.frame.T)
+        # the scaled source end, shifted by the constant difference of the two rests' end-to-root offsets: a planted
+        # source foot is a constant goal, and a rest-like pose puts the end where the target's own leg does
+        h = plan.source_of[plan.tops[0]]
+        offset = (plan.pt0[c] - plan.pt0[plan.tops[0]]) - plan.scale * ((plan.ps0[s] - plan.ps0[h]) @ plan.frame.T)
+        goal = plan.scale * (source_positions[:, s] @ plan.frame.T) + offset
         start, mid, end = matrices[:, a], matrices[:, b], matrices[:, c]
         thigh_turn = quat_multiply(target_model[:, a], quat_conjugate(plan.qt0[a]))
         knee = mid[:, :3, 3] - 0.5 * (start[:, :3, 3] + end[:, :3, 3])

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core import Interpolation, LoopMode, Skeleton, Take
+from ..core import Channel, Interpolation, LoopMode, Skeleton, Take
 from ..core.errors import DragonflyError
 from ..core.transforms import quat_conjugate, quat_multiply, quat_rotate, slerp
 from .armature import blender_rest, to_basis_rotation, to_basis_translation
@@ -37,6 +37,10 @@ _FREE = 0  # Blender's handle type enum value
 #: (0.006 degree, 1e-4 of a bone's length at its tip). nlerp differs from slerp by about 2e-5 rad on a 10 degree
 #: segment and 1.7e-4 rad on a 20 degree one, so only segments over ~17 degrees get extra keys.
 SLERP_TOLERANCE = 1e-4
+# Blender's FCurve.update() merges keys 0.01 frames apart or closer into one (the first key's frame, the last one's
+# value), so a key written that close to its neighbour is lost; keys are written at least this far apart (a margin
+# for float32 frames).
+MIN_KEY_SPACING = 0.02
 #: The channels of a track, in the order they are written.
 KINDS = ("translation", "rotation", "scale")
 #: The pose-bone properties each channel kind may be keyed on (what rewriting a channel replaces).
@@ -129,19 +133,49 @@ def _one_hemisphere(q: np.ndarray) -> np.ndarray:
     return np.where((np.cumsum(flips) % 2 == 1)[:, None], -q, q)
 
 
-def _arc_pieces(omega: np.ndarray, tolerance: float) -> np.ndarray:
-    """Pieces per segment so that each piece's Hermite arc follows the slerp within ``tolerance``."""
+def _arc_pieces(omega: np.ndarray, tolerance: float, most=256) -> np.ndarray:
+    """Pieces per segment so that each piece's Hermite arc follows the slerp within ``tolerance``, at most ``most``
+    (an int or one per segment)."""
     pieces = np.ones(len(omega), dtype=np.int64)
+    most = np.broadcast_to(np.asarray(most, dtype=np.int64), pieces.shape)
     for _ in range(12):  # a few rounds over segments only (the error falls like pieces^-5)
-        over = _hermite_arc_error(omega / pieces) > tolerance
+        over = (_hermite_arc_error(omega / pieces) > tolerance) & (pieces < most)
         if not over.any():
             break
-        pieces[over] = np.minimum(256, np.ceil(pieces[over] * np.maximum(
+        pieces[over] = np.minimum(most[over], np.ceil(pieces[over] * np.maximum(
             (_hermite_arc_error(omega[over] / pieces[over]) / tolerance) ** 0.2, 1.01))).astype(np.int64)
     return pieces
 
 
-def _slerp_as_bezier(times, values, tolerance):
+def _spaced(frames: np.ndarray) -> np.ndarray:
+    """Mask of the keys at ``frames`` (sorted) to write so that no two are within :data:`MIN_KEY_SPACING` (which
+    Blender would merge): a key closer than that to the key before it is dropped; the first and last keys stay."""
+    frames = np.asarray(frames, dtype=np.float64)
+    mask = np.ones(len(frames), dtype=bool)
+    if len(frames) < 2:
+        return mask
+    mask[1:] = np.diff(frames) > MIN_KEY_SPACING  # each kept key is that far from its predecessor, kept or not
+    if not mask[-1]:  # keep the last key (the take's end) instead of the kept key just before it
+        mask[-1] = True
+        before = np.flatnonzero(mask[:-1])[-1]
+        if before > 0 and frames[-1] - frames[before] <= MIN_KEY_SPACING:
+            mask[before] = False
+        elif before == 0:
+            mask[-1] = False
+    return mask
+
+
+def _spaced_channel(channel, fps):
+    """``channel`` without the keys Blender could not keep apart (see :func:`_spaced`); itself when none are."""
+    mask = _spaced(channel.times * fps)
+    if mask.all():
+        return channel
+    tangents = {name: getattr(channel, name)[mask] for name in ("in_tangents", "out_tangents")
+                if getattr(channel, name) is not None}
+    return Channel(channel.times[mask], channel.values[mask], channel.interpolation, **tangents)
+
+
+def _slerp_as_bezier(times, values, tolerance, min_spacing=0.0):
     """LINEAR (slerp) quaternion keys as Blender BEZIER keys: per segment a component-wise cubic Hermite with
     slerp's own end tangents, which Blender plays within ``tolerance`` radians of the slerp for segments up to
     ~80 degrees at 1e-4 rad (the error grows like angle^5, nlerp's like angle^3), so the keys stay the take's own;
@@ -151,7 +185,9 @@ def _slerp_as_bezier(times, values, tolerance):
     keep = None
     omega = np.arccos(np.clip(np.einsum("ki,ki->k", q[:-1], q[1:]), -1.0, 1.0))
     if np.any(_hermite_arc_error(omega) > tolerance):
-        pieces = _arc_pieces(omega, tolerance)
+        # no piece shorter than min_spacing (seconds): Blender would merge its keys
+        most = np.clip(np.floor(np.diff(times) / (2.0 * min_spacing)), 1, 256) if min_spacing > 0 else 256
+        pieces = _arc_pieces(omega, tolerance, most)
         seg = np.repeat(np.arange(len(omega)), pieces)
         local = piece_fractions(pieces)
         times = np.concatenate([times[:-1][seg] + (times[1:] - times[:-1])[seg] * local, times[-1:]])
@@ -189,7 +225,7 @@ def _channel_keys(channel, fps, slerp_tolerance, is_rotation):
     if is_rotation and slerp_tolerance is not None and len(times) > 1:
         if _lerp_within(values, slerp_tolerance):  # Blender's lerp is close enough
             return times * fps, values, None, None, LINEAR, None
-        times, values, in_t, out_t, keep = _slerp_as_bezier(times, values, slerp_tolerance)
+        times, values, in_t, out_t, keep = _slerp_as_bezier(times, values, slerp_tolerance, MIN_KEY_SPACING / fps)
         return times * fps, values, in_t, out_t, BEZIER, keep
     return times * fps, values, None, None, LINEAR, None
 
@@ -267,11 +303,15 @@ def _fill_curve(bag, data_path, index, group, frames, values, interpolation, han
 
 def _bone_keys(kind, channel, rest_value, start_frame, fps, slerp_tolerance, rest_t, rest_q):
     """The Blender keys of one bone's channel (``channel`` None: the core rest ``rest_value`` at the take's start,
-    None when that is the Blender rest): (frames, values, interpolation, handles or None, keep)."""
+    None when that is the Blender rest): (frames, values, interpolation, handles or None, keep, channel written).
+
+    Keys closer than :data:`MIN_KEY_SPACING` frames to the one before are left out (Blender would merge them);
+    the channel returned is the one written, which the record describes."""
     if channel is None:
         frames, values, in_t, out_t, interp, keep = (np.array([start_frame]), rest_value[None, :], None, None,
                                                      LINEAR, None)
     else:
+        channel = _spaced_channel(channel, fps)
         frames, values, in_t, out_t, interp, keep = _channel_keys(channel, fps, slerp_tolerance, kind == "rotation")
     basis, in_b, out_b = _to_basis(kind, values, in_t, out_t, rest_t, rest_q)
     if channel is None and _is_rest(kind, basis[0]):
@@ -279,7 +319,7 @@ def _bone_keys(kind, channel, rest_value, start_frame, fps, slerp_tolerance, res
     if kind == "rotation" and interp != BEZIER:  # keep neighbours in one hemisphere: Blender lerps components
         basis = _one_hemisphere(basis)
     handles = _bezier_handles(frames, basis, in_b, out_b, fps) if interp == BEZIER else None
-    return frames, basis, interp, handles, keep
+    return frames, basis, interp, handles, keep, channel
 
 
 def _channel_record(channel, frames, basis, interp, handles, keep) -> dict:
@@ -329,7 +369,7 @@ def write_bone_channels(channelbag, skeleton: Skeleton, take: Take, bone_names, 
                               rest_t[bone], rest_q[bone])
             if keys is None:
                 continue
-            frames, basis, interp, handles, keep = keys
+            frames, basis, interp, handles, keep, channel = keys
             if kind == "rotation":
                 if pose_bone.rotation_mode != "QUATERNION":
                     pose_bone.rotation_mode = "QUATERNION"

@@ -141,10 +141,11 @@ def test_extract_root_motion_and_ik_bake_make_new_actions(addon):
     print(f"\nIK bake: {reachable.mean():.0%} of the frames can reach the goal")
     assert reachable.mean() > 0.5
     # where the walk carries the shoulder out of reach the arm points at the goal fully extended instead
-    missed = np.abs(hand[reachable] - goal).max(axis=-1) >= 1e-3  # Blender keeps float32 keys
-    if missed.any():  # open defect, see docs/retarget.md "Known issues"
-        pytest.xfail(f"IK bake through Blender misses a reachable goal on {missed.sum()} of {reachable.sum()} "
-                     f"frames (by {np.abs(hand[reachable] - goal).max():.3f}); the core job reaches it")
+    # Blender keeps float32 keys: the hand is on the goal within 1e-4 of the character's height on every such frame
+    height = np.ptp(rest @ np.abs(skeleton_axes(skeleton)[0]))
+    miss = np.linalg.norm(hand[reachable] - goal, axis=-1)
+    print(f"IK bake: the hand misses a reachable goal by at most {miss.max():.2e} (height {height:.3f})")
+    assert miss.max() < 1e-4 * height
     aim = (goal - shoulder)[~reachable]
     arm = (hand - shoulder)[~reachable]
     cos = np.sum(aim * arm, -1) / np.linalg.norm(aim, axis=-1) / np.linalg.norm(arm, axis=-1)

@@ -337,6 +337,33 @@ def test_take_to_action_overwrites_and_is_bulk(clean_blender):
     assert _pose_error(model, new, back, back.takes[0], np.linspace(0, 2, 9)) < 1e-6
 
 
+def test_take_to_action_keeps_keys_blender_would_merge(clean_blender):
+    """Keys 0.005 frames apart (merged key times of several channels, an IK bake's first frames jumping by 90 degrees):
+    Blender's FCurve.update() merges keys within 0.01 frames into one (the first frame, the last value), which lost
+    the take's first pose; the writer leaves such keys out instead, so the keys Blender plays are the take's."""
+    context = clean_blender
+    model = _core_model()
+    armature = model_to_scene(context, model)
+    action = armature.animation_data.action
+    s = np.sqrt(0.5)
+    times = np.array([0.0, 0.005, 0.009, 0.5, 1.0, 1.004]) / 24.0
+    values = [[0, 0, 0, 1], [0, 0, s, s], [0, 0, s, s], [0, 0, 0.2, 0.98], [0, 0, 0, 1], [0, 0, 0.1, 0.995]]
+    new = Take("jump", [Track("spine", rotation=Channel(times, np.array(values) / np.linalg.norm(values, axis=-1,
+                                                                                               keepdims=True)))])
+    take_to_action(armature, new, model.skeleton, 24.0, action=action)
+    back, _ = armature_to_model(armature, actions=[action], include_geometry=False)
+    # the first and last keys are kept, the ones within 0.02 frames of the key before them are left out
+    kept = back.takes[0].track("spine").rotation.times
+    np.testing.assert_allclose(kept * 24.0, [0.0, 0.5, 1.004], atol=1e-5)
+    assert _pose_error(model, new, back, back.takes[0], kept) < 1e-5  # float32 keys
+    armature.animation_data.action = action
+    context.scene.frame_set(0)
+    context.view_layer.update()
+    heads = np.array([armature.pose.bones[n].head for n in model.skeleton.names])
+    expected = to_root(sample(new, model.skeleton, 0.0), model.skeleton)[:, :3, 3]
+    assert np.abs(heads - expected).max() < 1e-5  # Blender plays the take's first pose at its first frame
+
+
 def test_write_bone_channels_rewrites_only_the_named_bones(clean_blender):
     from dragonfly_addon.io.animation import armature_channelbag, mark_bone_channels, write_bone_channels
 

@@ -133,23 +133,7 @@ class DRAGONFLY_PG_scene(bpy.types.PropertyGroup):
                                      description="List every key-frame (otherwise the list scrolls)")
 
 
-classes = (DRAGONFLY_PG_keyframe, DRAGONFLY_PG_layer, DRAGONFLY_PG_take, DRAGONFLY_PG_editor, DRAGONFLY_PG_scene)
-_register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
-
-
-def register() -> None:
-    _register_classes()
-    bpy.types.Object.dragonfly = PointerProperty(type=DRAGONFLY_PG_editor, name="Dragonfly")
-    bpy.types.Scene.dragonfly = PointerProperty(type=DRAGONFLY_PG_scene, name="Dragonfly")
-
-
-def unregister() -> None:
-    del bpy.types.Scene.dragonfly
-    del bpy.types.Object.dragonfly
-    _unregister_classes()
-
-
-# --- retargeting (issue 16): the bone mapping, saved with the .blend -------------------------------------------
+# --- retargeting: the bone mapping, saved with the .blend ----------------------------------------------------
 
 class DRAGONFLY_PG_bone_pair(bpy.types.PropertyGroup):
     """One mapped bone: this armature's bone driven by the source's."""
@@ -175,18 +159,20 @@ class DRAGONFLY_PG_retarget(bpy.types.PropertyGroup):
     hand_ik: BoolProperty(name="Hand IK", default=False, description="Put the hands where the scaled source does")
 
 
-_retarget_classes = (DRAGONFLY_PG_bone_pair, DRAGONFLY_PG_retarget)
-_register_retarget, _unregister_retarget = bpy.utils.register_classes_factory(_retarget_classes)
-_register_editor, _unregister_editor = register, unregister
+classes = (DRAGONFLY_PG_keyframe, DRAGONFLY_PG_layer, DRAGONFLY_PG_take, DRAGONFLY_PG_editor, DRAGONFLY_PG_scene,
+           DRAGONFLY_PG_bone_pair, DRAGONFLY_PG_retarget)
+_register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
 
 
 def register() -> None:
-    _register_editor()
-    _register_retarget()
+    _register_classes()
+    bpy.types.Object.dragonfly = PointerProperty(type=DRAGONFLY_PG_editor, name="Dragonfly")
+    bpy.types.Scene.dragonfly = PointerProperty(type=DRAGONFLY_PG_scene, name="Dragonfly")
     bpy.types.Object.dragonfly_retarget = PointerProperty(type=DRAGONFLY_PG_retarget, name="Dragonfly Retarget")
 
 
 def unregister() -> None:
     del bpy.types.Object.dragonfly_retarget
-    _unregister_retarget()
-    _unregister_editor()
+    del bpy.types.Scene.dragonfly
+    del bpy.types.Object.dragonfly
+    _unregister_classes()

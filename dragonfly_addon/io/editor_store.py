@@ -66,7 +66,10 @@ _syncing = False  # set while the store writes properties whose update callbacks
 # ------------------------------------------------------------------------------------------- adapter <-> .blend
 
 def is_editing(obj) -> bool:
-    return obj is not None and obj.type == "ARMATURE" and obj.dragonfly.editing
+    """Whether ``obj`` is an armature Dragonfly is editing (False where the add-on's properties are not registered,
+    as for the bridge used from a script)."""
+    state = getattr(obj, "dragonfly", None) if obj is not None and obj.type == "ARMATURE" else None
+    return bool(state is not None and state.editing)
 
 
 def load_adapter(obj) -> ModelAdapter:

@@ -38,9 +38,9 @@ _FREE = 0  # Blender's handle type enum value
 #: segment and 1.7e-4 rad on a 20 degree one, so only segments over ~17 degrees get extra keys.
 SLERP_TOLERANCE = 1e-4
 # Blender's FCurve.update() merges keys 0.01 frames apart or closer into one (the first key's frame, the last one's
-# value), so a key written that close to its neighbour is lost; keys are written at least this far apart (a margin
-# for float32 frames).
-MIN_KEY_SPACING = 0.02
+# value), so a key written that close to its neighbour is lost; keys are written more than this far apart (in
+# float32 frames, as Blender stores them; a small margin over Blender's threshold).
+MIN_KEY_SPACING = 0.0105
 #: The channels of a track, in the order they are written.
 KINDS = ("translation", "rotation", "scale")
 #: The pose-bone properties each channel kind may be keyed on (what rewriting a channel replaces).
@@ -150,7 +150,7 @@ def _arc_pieces(omega: np.ndarray, tolerance: float, most=256) -> np.ndarray:
 def _spaced(frames: np.ndarray) -> np.ndarray:
     """Mask of the keys at ``frames`` (sorted) to write so that no two are within :data:`MIN_KEY_SPACING` (which
     Blender would merge): a key closer than that to the key before it is dropped; the first and last keys stay."""
-    frames = np.asarray(frames, dtype=np.float64)
+    frames = np.asarray(frames, dtype=np.float32).astype(np.float64)  # what Blender will compare
     mask = np.ones(len(frames), dtype=bool)
     if len(frames) < 2:
         return mask

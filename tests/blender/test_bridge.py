@@ -352,7 +352,7 @@ def test_take_to_action_keeps_keys_blender_would_merge(clean_blender):
                                                                                                keepdims=True)))])
     take_to_action(armature, new, model.skeleton, 24.0, action=action)
     back, _ = armature_to_model(armature, actions=[action], include_geometry=False)
-    # the first and last keys are kept, the ones within 0.02 frames of the key before them are left out
+    # the first and last keys are kept, the ones within 0.0105 frames of the key before them are left out
     kept = back.takes[0].track("spine").rotation.times
     np.testing.assert_allclose(kept * 24.0, [0.0, 0.5, 1.004], atol=1e-5)
     assert _pose_error(model, new, back, back.takes[0], kept) < 1e-5  # float32 keys

@@ -146,7 +146,18 @@ def test_extract_root_motion_and_ik_bake_make_new_actions(addon):
     miss = np.linalg.norm(hand[reachable] - goal, axis=-1)
     print(f"IK bake: the hand misses a reachable goal by at most {miss.max():.2e} (height {height:.3f})")
     assert miss.max() < 1e-4 * height
-    aim = (goal - shoulder)[~reachable]
-    arm = (hand - shoulder)[~reachable]
+    # a goal out of reach on every frame: the arm points at it, fully extended
+    rig.animation_data.action = in_place
+    far = rest[skeleton.index("arm_joint_L_1")] + 4.0 * height * np.array([0.0, -1.0, 0.0])
+    assert bpy.ops.dragonfly.ik_bake(bone="arm_joint_L_3", mode="IK", use_cursor=False,
+                                     target=tuple(far)) == {"FINISHED"}
+    baked = model_of(rig, rig.animation_data.action)
+    m = to_root(sample(baked.takes[0], baked.skeleton, key_times(baked.takes[0])), baked.skeleton)
+    shoulder, elbow, hand = (m[:, names.index(n), :3, 3] for n in ("arm_joint_L_1", "arm_joint_L_2", "arm_joint_L_3"))
+    assert np.all(np.linalg.norm(far - shoulder, axis=-1) > upper.max() + lower.max())
+    aim, arm = far - shoulder, hand - shoulder
     cos = np.sum(aim * arm, -1) / np.linalg.norm(aim, axis=-1) / np.linalg.norm(arm, axis=-1)
     assert np.all(cos > 1 - 1e-5)
+    extended = np.linalg.norm(arm, axis=-1) / (np.linalg.norm(elbow - shoulder, axis=-1)
+                                               + np.linalg.norm(hand - elbow, axis=-1))
+    assert np.all(extended > 1 - 1e-4)

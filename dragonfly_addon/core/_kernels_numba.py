@@ -228,13 +228,11 @@ def table_arrays(table) -> tuple:
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _sample_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
-                rotation_slots, values):
-    """Values (S, 4) of every slot at one take-clock time; ``cursor[b]`` holds each base's last (unsnapped) key."""
-    bases = ranges.shape[1]
-    base_key = np.empty(bases, dtype=np.int64)
-    base_alpha = np.empty(bases)
-    for u in range(bases):
+def _find_keys(t_local, b, cursor, base_f, base_next, ranges, base_key, base_alpha):
+    """Per time base ``u``: the key ``base_key[u]`` at take-clock time ``t_local`` and the interpolation weight
+    ``base_alpha[u]`` toward the next key; ``cursor[b]`` holds each base's last (unsnapped) key, so forward
+    playback finds the next interval without a search. Float64 whatever the output type."""
+    for u in range(ranges.shape[1]):
         first, last = ranges[0, u], ranges[1, u]
         t = min(max(t_local, base_f[0, first]), base_f[0, last])
         k = cursor[b, u]
@@ -259,6 +257,16 @@ def _sample_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f, ne
             t = base_f[0, k]
         base_key[u] = k
         base_alpha[u] = (t - base_f[0, k]) * base_f[4, k]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _sample_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                rotation_slots, values):
+    """Values (S, 4) of every slot at one take-clock time; ``cursor[b]`` holds each base's last (unsnapped) key."""
+    bases = ranges.shape[1]
+    base_key = np.empty(bases, dtype=np.int64)
+    base_alpha = np.empty(bases)
+    _find_keys(t_local, b, cursor, base_f, base_next, ranges, base_key, base_alpha)
     for slot in range(slots.shape[1]):
         u = slots[0, slot]
         g = slots[1, slot] + base_key[u]
@@ -504,30 +512,7 @@ def _palette32_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f,
     """One character's float32 palette into ``out[b]``: every slot's value into ``values`` (S, 4), then per bone
     (parents first) compose ``T @ R @ S``, times the parent's finished to-root rows, times ``inverse_bind``."""
     bones = parents.shape[0]
-    for u in range(ranges.shape[1]):
-        first, last = ranges[0, u], ranges[1, u]
-        tt = min(max(t_local, base_f[0, first]), base_f[0, last])
-        k = cursor[b, u]
-        if not (first <= k <= last and base_f[0, k] <= tt < base_f[1, k]):
-            if first <= k < last and base_f[0, k + 1] <= tt < base_f[1, k + 1]:
-                k += 1  # forward playback: the next interval
-            else:
-                lo, hi = first, last
-                while lo < hi:
-                    mid = (lo + hi + 1) // 2
-                    if base_f[0, mid] <= tt:
-                        lo = mid
-                    else:
-                        hi = mid - 1
-                k = lo
-        cursor[b, u] = k
-        if tt >= base_f[3, k]:
-            k = base_next[k]
-            tt = base_f[0, k]
-        elif tt <= base_f[2, k]:
-            tt = base_f[0, k]
-        base_key[u] = k
-        base_alpha[u] = (tt - base_f[0, k]) * base_f[4, k]
+    _find_keys(t_local, b, cursor, base_f, base_next, ranges, base_key, base_alpha)
     one = np.float32(1.0)
     for slot in range(slots.shape[1]):
         u = slots[0, slot]

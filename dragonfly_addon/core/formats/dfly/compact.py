@@ -9,9 +9,8 @@ from __future__ import annotations
 import numpy as np
 
 from ... import compressed as codec
-from ...animation import CHANNEL_WIDTH, CHANNELS, Interpolation
-from .layout import _CHANNEL_BITS
-from .sections import _min_size, _SectionReader
+from ...animation import CHANNEL_WIDTH, Interpolation
+from .sections import _min_size, _SectionReader, _track_codes
 
 
 def _varint(r: _SectionReader, what: str, limit: int = 2 ** 64 - 1) -> int:
@@ -85,14 +84,8 @@ def read_compact(r: _SectionReader, name: str, bones: set) -> tuple[codec.Encode
         seen.add(bone)
         offsets[f"bone {bone!r}"] = track_at
         mask = r.u8(f"{where} track {bone!r} channel mask")
-        if mask & ~7 or not mask:
-            raise r.fail(f"{where} track {bone!r}: channel mask {mask:#x} (bits 1, 2, 4, at least one)", r.pos - 1)
-        codes = []
-        for kind in CHANNELS:
-            if mask & _CHANNEL_BITS[kind]:
-                offsets[f"bone {bone!r} {kind}"] = r.pos
-                codes.append(_channel_code(r, f"{where} bone {bone!r} {kind}", kind, bases))
-                used.add(codes[-1].time_base)
+        codes = _track_codes(r, where, bone, mask, offsets, used,
+                             lambda r, label, kind: _channel_code(r, label, kind, bases))
         tracks.append(codec.EncodedTrack(bone, codes))
     unused = sorted(set(range(base_count)) - used)
     if unused:

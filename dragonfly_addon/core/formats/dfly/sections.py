@@ -6,8 +6,9 @@ import struct
 
 import numpy as np
 
+from ...animation import CHANNELS
 from ...errors import DragonflyFormatError
-from .layout import _FLOAT_CODES, DTYPES, _align
+from .layout import _CHANNEL_BITS, _FLOAT_CODES, DTYPES, _align
 
 
 def _error(section: str, offset: int, message: str, source: str | None = None) -> DragonflyFormatError:
@@ -163,3 +164,19 @@ def _min_size(reader: _SectionReader, count: int, per_element: int, what: str) -
     available = reader.end - reader.pos
     if count * per_element > available:
         raise reader.fail(f"{count} {what} need at least {count * per_element} bytes but the section has {available}")
+
+
+def _track_codes(r: _SectionReader, where: str, bone: str, mask: int, offsets: dict[str, int], used: set[int],
+                 read_code) -> list:
+    """The channel codes of one compressed track whose channel ``mask`` was just read (both compressed records):
+    the mask checked, then ``read_code(r, label, kind)`` for each channel it names, in CHANNELS order; each code's
+    offset goes into ``offsets`` and its time base into ``used``."""
+    if mask & ~7 or not mask:
+        raise r.fail(f"{where} track {bone!r}: channel mask {mask:#x} (bits 1, 2, 4, at least one)", r.pos - 1)
+    codes = []
+    for kind in CHANNELS:
+        if mask & _CHANNEL_BITS[kind]:
+            offsets[f"bone {bone!r} {kind}"] = r.pos
+            codes.append(read_code(r, f"{where} bone {bone!r} {kind}", kind))
+            used.add(codes[-1].time_base)
+    return codes

@@ -17,7 +17,7 @@ from ...errors import DragonflyError, DragonflyFormatError
 from ...skeleton import Skeleton
 from .compact import read_compact
 from .layout import _BYTE_CODES, _CHANNEL_BITS, _FLOAT_CODES, BASE_VERSION, COMPACT_CODEC_VERSION
-from .sections import _Converting, _min_size, _SectionReader
+from .sections import _Converting, _min_size, _SectionReader, _track_codes
 
 
 def _read_channel(r: _SectionReader, kind: str, where: str) -> Channel:
@@ -106,14 +106,8 @@ def _read_encoded_tracks(r: _SectionReader, where: str, bones: set, bases: list[
     for t in range(track_count):
         track_at, bone, mask = _track_header(r, where, t, bones, seen)
         offsets[f"bone {bone!r}"] = track_at
-        if mask & ~7 or not mask:
-            raise r.fail(f"{where} track {bone!r}: channel mask {mask:#x} (bits 1, 2, 4, at least one)", r.pos - 1)
-        codes = []
-        for kind in CHANNELS:
-            if mask & _CHANNEL_BITS[kind]:
-                offsets[f"bone {bone!r} {kind}"] = r.pos
-                codes.append(_read_channel_code(r, f"{where} bone {bone!r} {kind}", kind, bases))
-                used.add(codes[-1].time_base)
+        codes = _track_codes(r, where, bone, mask, offsets, used,
+                             lambda r, label, kind: _read_channel_code(r, label, kind, bases))
         tracks.append(codec.EncodedTrack(bone, codes))
     return tracks, used
 

@@ -256,7 +256,8 @@ class CompressedSampler:
     # --------------------------------------------------------------------------------------- segments
 
     def _segment(self, b: int, s: int) -> dict[int, np.ndarray]:
-        """Values of every channel on time base ``b`` at the keys of segment ``s`` (cached)."""
+        """Values of every channel on time base ``b`` at the keys of segment ``s``, or of every key with ``s = -1``
+        (the whole base, one piece) (cached)."""
         key = (b, s)
         with self._lock:
             found = self._segments.get(key)
@@ -266,7 +267,7 @@ class CompressedSampler:
         components = self._index()
         encoded = self.encoded
         count = encoded.time_bases[b].count
-        a, e = s * SEGMENT, min((s + 1) * SEGMENT, count)
+        a, e = (0, count) if s < 0 else (s * SEGMENT, min((s + 1) * SEGMENT, count))
         values = {}
         for track in encoded.tracks:
             for code in track.channels:
@@ -322,7 +323,7 @@ class CompressedSampler:
             base = encoded.time_bases[b]
             if -1 in segments:
                 keys_of[b] = np.arange(base.count)
-                parts[b] = [self._segment_whole(b)]
+                parts[b] = [self._segment(b, -1)]
                 continue
             order = sorted(segments)
             keys_of[b] = np.concatenate([np.arange(s * SEGMENT, min((s + 1) * SEGMENT, base.count)) for s in order])
@@ -342,30 +343,6 @@ class CompressedSampler:
                                 self.skeleton)
         self._window = (needed, compiled)
         return compiled
-
-    def _segment_whole(self, b: int) -> dict[int, np.ndarray]:
-        key = (b, -1)
-        found = self._segments.get(key)
-        if found is not None:
-            return found
-        components = self._index()
-        encoded = self.encoded
-        count = encoded.time_bases[b].count
-        values = {}
-        for track in encoded.tracks:
-            for code in track.channels:
-                if code.time_base != b:
-                    continue
-                if code.codec == RAW:
-                    values[id(code)] = code.values
-                    continue
-                q = np.stack([_component_keys(encoded, part, 0, count) for part in components[id(code)]], axis=1)
-                values[id(code)] = dequantize(code, q)
-        with self._lock:
-            self._segments[key] = values
-            while len(self._segments) > CACHE_SEGMENTS:
-                self._segments.popitem(last=False)
-        return values
 
     # ------------------------------------------------------------------------------- CompiledTake's interface
 

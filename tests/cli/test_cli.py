@@ -630,3 +630,11 @@ def test_convert_refuses_bad_targets(capsys, tmp_path, model_path):
     code, _, err = call(capsys, "convert", model_path, tmp_path / "o.glb", "--reduce", "0.1", "--compress", "0.1")
     assert_one_error_line(err, "not both")
     assert not (tmp_path / "o.glb").exists()
+
+
+def test_a_format_needs_a_known_up_axis():
+    from dragonfly_addon.core import formats
+
+    with pytest.raises(ValueError, match="up_axis must be 'Y' or 'Z', got 'X'"):
+        formats.register_format(".nope", "nope (.nope)", up_axis="X")
+    assert ".nope" not in formats.FORMATS

@@ -202,8 +202,17 @@ def test_layer_key_count_must_match_its_times(data, at):
     refused(patched(data, at["keys"] + 4, "Q", rows - 1), "LAYR", "keys for .* key times|unexpected bytes")
 
 
-def test_a_layers_section_needs_version_3(data):
+def test_a_layers_section_needs_version_4(data):
     refused(patched(data, 8, "I", dfly.COMPRESSED_VERSION), "section table", "LAYR section in a version 2 file")
+    refused(patched(data, 8, "I", dfly.COMPACT_CODEC_VERSION), "section table", "LAYR section in a version 3 file")
+
+
+def test_layers_cannot_be_written_for_an_older_reader(edited):
+    for version in (dfly.BASE_VERSION, dfly.COMPRESSED_VERSION, dfly.COMPACT_CODEC_VERSION):
+        with pytest.raises(core.DragonflyFormatError, match=r"has editor layers, which need format version 4 "
+                                                            rf"\(asked for {version}\)"):
+            dfly.dumps(edited[1], version=version)
+    assert struct.unpack_from("<I", dfly.dumps(edited[1], version=dfly.LAYERS_VERSION), 8)[0] == dfly.LAYERS_VERSION
 
 
 def test_every_truncation_of_the_section_is_refused(data, at):

@@ -57,6 +57,8 @@ class Channel:
     out_tangents: np.ndarray | None = None
 
     def validate(self, width: int, where: str, is_rotation: bool = False) -> None:
+        if self._is_valid(width, is_rotation):
+            return
         if type(self.interpolation) is not Interpolation:
             self.interpolation = Interpolation(self.interpolation)
         times = np.asarray(self.times, dtype=np.float64)
@@ -92,6 +94,19 @@ class Channel:
                     values = quat_normalize(values)
         self.times = times
         self.values = values
+        self._mark_valid(width, is_rotation)
+
+    def _mark_valid(self, width: int, is_rotation: bool) -> None:
+        """Remember that these very arrays passed :meth:`validate` (a second validation of them, a track built of
+        an already checked channel, returns at once; any field set anew is checked again)."""
+        self.__dict__["_valid"] = (width, is_rotation, self.interpolation, self.times, self.values, self.in_tangents,
+                                   self.out_tangents)
+
+    def _is_valid(self, width: int, is_rotation: bool) -> bool:
+        valid = self.__dict__.get("_valid")
+        return valid is not None and valid[0] == width and valid[1] == is_rotation and \
+            valid[2] is self.interpolation and valid[3] is self.times and valid[4] is self.values and \
+            valid[5] is self.in_tangents and valid[6] is self.out_tangents
 
     @staticmethod
     def _checked(array, width: int, count: int, where: str, label: str) -> np.ndarray:
@@ -106,6 +121,77 @@ class Channel:
     @property
     def key_count(self) -> int:
         return len(self.times)
+
+
+def validate_channels(items) -> None:
+    """:meth:`Channel.validate` of many channels at once: ``items`` are ``(channel, width, where, is_rotation)``.
+
+    The same rules and the same result as validating each channel (rotation keys of non-cubic channels normalised
+    unless already unit), in a few numpy passes over all keys instead of a dozen calls per channel; key times
+    shared by several channels (one array) are checked once. When anything fails, the channels are validated one
+    by one, so the error is the one :meth:`Channel.validate` gives for the first bad channel.
+    """
+    pending = []
+    for channel, width, where, is_rotation in items:
+        if channel._is_valid(width, is_rotation):
+            continue
+        if type(channel.interpolation) is not Interpolation:
+            channel.interpolation = Interpolation(channel.interpolation)
+        times = np.asarray(channel.times, dtype=np.float64)
+        values = np.asarray(channel.values, dtype=np.float64)
+        cubic = channel.interpolation == Interpolation.CUBICSPLINE
+        arrays = [values]
+        if cubic:
+            if channel.in_tangents is None or channel.out_tangents is None:
+                return _validate_each(items)
+            arrays += [np.asarray(channel.in_tangents, dtype=np.float64),
+                       np.asarray(channel.out_tangents, dtype=np.float64)]
+        shape = (len(times), width)
+        if times.ndim != 1 or not len(times) or any(a.shape != shape for a in arrays):
+            return _validate_each(items)
+        pending.append((channel, width, is_rotation, is_rotation and not cubic, times, arrays))
+    if not pending:
+        return
+    unique = {id(p[4]): p[4] for p in pending}
+    times = list(unique.values())
+    flat = np.concatenate(times) if len(times) > 1 else times[0]
+    increasing = flat[1:] > flat[:-1]
+    increasing[np.cumsum([len(t) for t in times])[:-1] - 1] = True  # one channel's last key, the next one's first
+    by_width: dict[int, list] = {}
+    for p in pending:
+        by_width.setdefault(p[1], []).extend(p[5])
+    if not (_all_finite(flat) and increasing.all() and all(_all_finite(np.concatenate(arrays)) for arrays in
+                                                            by_width.values())):
+        return _validate_each(items)
+    rotations = [p for p in pending if p[3]]
+    normalised = {}
+    if rotations:
+        keys = np.concatenate([p[5][0] for p in rotations])
+        norms = np.sqrt(np.add.reduce(keys * keys, axis=-1))
+        if (norms < 1e-12).any():
+            return _validate_each(items)
+        off = np.abs(norms - 1.0) > 1e-15
+        if off.any():
+            ends = np.cumsum([len(p[4]) for p in rotations])
+            unit = keys / norms[:, None]  # quat_normalize's arithmetic (no zero keys here)
+            for p, end in zip(rotations, ends):
+                count = len(p[4])
+                if off[end - count:end].any():
+                    normalised[id(p[0])] = unit[end - count:end]
+    for channel, width, is_rotation, _, times, arrays in pending:
+        channel.times = times
+        channel.values = normalised.get(id(channel), arrays[0])
+        if len(arrays) == 3:
+            channel.in_tangents, channel.out_tangents = arrays[1], arrays[2]
+        else:
+            channel.in_tangents = channel.out_tangents = None
+        channel._mark_valid(width, is_rotation)
+    return None
+
+
+def _validate_each(items) -> None:
+    for channel, width, where, is_rotation in items:
+        channel.validate(width, where, is_rotation=is_rotation)
 
 
 @dataclass(eq=False)

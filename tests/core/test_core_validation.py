@@ -211,6 +211,60 @@ def test_unknown_interpolation():
         Track("spine", translation=channel(interpolation=7))
 
 
+def _bulk_cases():
+    rng = np.random.default_rng(3)
+    shared = np.array([0.0, 0.5, 1.0])
+    cases = []
+    for k in range(6):
+        width = 4 if k % 2 else 3
+        times = shared if k < 4 else np.sort(rng.random(4)) + k
+        values = rng.normal(size=(len(times), width))
+        if k == 5:
+            values[1] = values[1] / np.linalg.norm(values[1])  # one unit key among non-unit ones
+        if k == 3:  # cubic rotation: never normalised
+            cases.append((Channel(times, values, Interpolation.CUBICSPLINE, values * 2, values * 3), width, k))
+        else:
+            cases.append((Channel(times, values, Interpolation.STEP if k == 2 else Interpolation.LINEAR), width, k))
+    return cases
+
+
+def test_validate_channels_in_bulk_equals_one_by_one():
+    from dragonfly_addon.core.animation import validate_channels
+    bulk, each = _bulk_cases(), _bulk_cases()
+    validate_channels([(c, w, f"c{k}", w == 4) for c, w, k in bulk])
+    for (a, w, k), (b, _, _) in zip(bulk, each):
+        b.validate(w, f"c{k}", is_rotation=w == 4)
+        for name in ("times", "values", "in_tangents", "out_tangents"):
+            x, y = getattr(a, name), getattr(b, name)
+            assert (x is None and y is None) or np.array_equal(x, y), (k, name)
+    assert bulk[0][0].times is bulk[1][0].times  # shared key times stay one array
+    assert np.allclose(np.linalg.norm(bulk[1][0].values, axis=1), 1.0)
+    assert not np.allclose(np.linalg.norm(bulk[3][0].values, axis=1), 1.0)  # cubic keys kept as they are
+
+
+@pytest.mark.parametrize("spoil, message", [
+    (lambda c: setattr(c, "times", np.array([0.0, 1.0, 1.0])), r"c1: key times must be strictly increasing; key #2"),
+    (lambda c: c.values.__setitem__((2, 1), np.nan), "c1: values of key #2 is not finite"),
+    (lambda c: setattr(c, "values", np.zeros((3, 4))), "c1: rotation key at t=0s is a zero quaternion"),
+    (lambda c: setattr(c, "values", np.zeros((3, 3))), r"c1: values expected \(3, 4\), got \(3, 3\)"),
+])
+def test_validate_channels_in_bulk_gives_the_channels_own_error(spoil, message):
+    from dragonfly_addon.core.animation import validate_channels
+    cases = _bulk_cases()
+    spoil(cases[1][0])
+    with refuses(message):
+        validate_channels([(c, w, f"c{k}", w == 4) for c, w, k in cases])
+
+
+def test_a_validated_channel_is_checked_again_when_a_field_is_set():
+    ok = channel(times=(0.0, 1.0))
+    Track("spine", translation=ok)
+    Track("spine", translation=ok)  # already checked: the same arrays pass at once
+    ok.values = np.full((2, 3), np.nan)
+    with refuses("bone 'spine' translation: values of key #0 is not finite"):
+        Track("spine", translation=ok)
+
+
 def test_track_without_a_bone_name():
     with refuses("track bone must be a non-empty name, got ''"):
         Track("")

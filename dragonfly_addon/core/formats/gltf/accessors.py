@@ -64,6 +64,20 @@ def _strided(doc, data: memoryview, offset: int, count: int, component: int, kin
     """``count`` elements from ``data`` at ``offset`` (checked), as a (count, components) array of the file's
     component type: a read-only view on the file's bytes when the elements are packed (no copy), a copy only when a
     byte stride or matrix column padding leaves gaps."""
+    dtype, columns, rows, column_bytes, element, step = _strided_range(doc, data, offset, count, component, kind,
+                                                                      stride, where)
+    width = columns * rows
+    if step == element and column_bytes == rows * dtype.itemsize:  # packed: a view on the file's bytes
+        return np.frombuffer(data, dtype=dtype, count=count * width, offset=offset).reshape(count, width)
+    strided = np.ndarray(shape=(count, columns, rows), dtype=dtype, buffer=data, offset=offset,
+                         strides=(step, column_bytes, dtype.itemsize))
+    return strided.reshape(count, width)  # the gaps make this a copy
+
+
+def _strided_range(doc, data: memoryview, offset: int, count: int, component: int, kind: str, stride: int | None,
+                   where: str):
+    """The checks of :func:`_strided` (alignment, stride, the byte range inside the view) and the layout they
+    give: (dtype, columns, rows, column bytes, element bytes, step)."""
     dtype = _LITTLE[component]
     columns, rows, column_bytes = _LAYOUTS[component, kind]
     element = columns * column_bytes
@@ -78,12 +92,7 @@ def _strided(doc, data: memoryview, offset: int, count: int, component: int, kin
                        f"need {end} bytes but the buffer view has {len(data)}")
     if step % dtype.itemsize:
         raise doc.fail(where, f"byteStride {step} is not a multiple of the component size {dtype.itemsize}")
-    width = columns * rows
-    if step == element and column_bytes == rows * dtype.itemsize:  # packed: a view on the file's bytes
-        return np.frombuffer(data, dtype=dtype, count=count * width, offset=offset).reshape(count, width)
-    strided = np.ndarray(shape=(count, columns, rows), dtype=dtype, buffer=data, offset=offset,
-                         strides=(step, column_bytes, dtype.itemsize))
-    return strided.reshape(count, width)  # the gaps make this a copy
+    return dtype, columns, rows, column_bytes, element, step
 
 
 def _all_finite(values: np.ndarray) -> bool:
@@ -107,29 +116,8 @@ def read_accessor(doc: Document, index, where: str, *, kinds=None, components=No
     """
     key = (index, raw) if cache and isinstance(index, int) and not isinstance(index, bool) else None
     if key is not None and key in doc.accessor_cache:
-        component, kind, values = doc.accessor_cache[key]
-        if kinds is not None and kind not in kinds:
-            raise doc.fail(f"/accessors/{index}/type", f"{kind} where {where} needs {' or '.join(kinds)}")
-        if components is not None and component not in components:
-            raise doc.fail(f"/accessors/{index}/componentType", f"{component} is not allowed for {where}")
-        return values
-    accessor = doc.item("accessors", index, where)
-    path = f"/accessors/{index}"
-    component = integer(doc, accessor, "componentType", path)
-    if component not in COMPONENT_DTYPES:
-        raise doc.fail(f"{path}/componentType", f"unknown component type {component}")
-    kind = accessor.get("type")
-    if kind not in TYPE_SIZES:
-        raise doc.fail(f"{path}/type", f"unknown type {kind!r}"[:200])
-    if kinds is not None and kind not in kinds:
-        raise doc.fail(f"{path}/type", f"{kind} where {where} needs {' or '.join(kinds)}")
-    if components is not None and component not in components:
-        raise doc.fail(f"{path}/componentType", f"{component} is not allowed for {where}")
-    normalized = accessor.get("normalized", False)
-    if not isinstance(normalized, bool) or (normalized and component == 5126):
-        raise doc.fail(f"{path}/normalized", f"{normalized!r} is not valid for component type {component}")
-    count = integer(doc, accessor, "count", path, minimum=1)
-    width = TYPE_SIZES[kind]
+        return _cached(doc, key, where, kinds, components)
+    accessor, path, component, kind, normalized, count, width = _header(doc, index, where, kinds, components)
     view_index = accessor.get("bufferView")
     if view_index is None:
         if count * width * 8 > ZERO_ACCESSOR_LIMIT:
@@ -160,6 +148,94 @@ def read_accessor(doc: Document, index, where: str, *, kinds=None, components=No
     if key is not None:
         out.flags.writeable = False
         doc.accessor_cache[key] = (component, kind, out)
+    return out
+
+
+def _cached(doc: Document, key, where: str, kinds, components) -> np.ndarray:
+    """A decoded accessor of the document's cache, its type checked against what this reader accepts."""
+    component, kind, values = doc.accessor_cache[key]
+    if kinds is not None and kind not in kinds:
+        raise doc.fail(f"/accessors/{key[0]}/type", f"{kind} where {where} needs {' or '.join(kinds)}")
+    if components is not None and component not in components:
+        raise doc.fail(f"/accessors/{key[0]}/componentType", f"{component} is not allowed for {where}")
+    return values
+
+
+def _header(doc: Document, index, where: str, kinds, components):
+    """(entry, path, component type, type, normalized, count, width) of accessor ``index``, every field checked."""
+    accessor = doc.item("accessors", index, where)
+    path = f"/accessors/{index}"
+    component = integer(doc, accessor, "componentType", path)
+    if component not in COMPONENT_DTYPES:
+        raise doc.fail(f"{path}/componentType", f"unknown component type {component}")
+    kind = accessor.get("type")
+    if kind not in TYPE_SIZES:
+        raise doc.fail(f"{path}/type", f"unknown type {kind!r}"[:200])
+    if kinds is not None and kind not in kinds:
+        raise doc.fail(f"{path}/type", f"{kind} where {where} needs {' or '.join(kinds)}")
+    if components is not None and component not in components:
+        raise doc.fail(f"{path}/componentType", f"{component} is not allowed for {where}")
+    normalized = accessor.get("normalized", False)
+    if not isinstance(normalized, bool) or (normalized and component == 5126):
+        raise doc.fail(f"{path}/normalized", f"{normalized!r} is not valid for component type {component}")
+    count = integer(doc, accessor, "count", path, minimum=1)
+    return accessor, path, component, kind, normalized, count, TYPE_SIZES[kind]
+
+
+#: bytes a batch may convert beyond what its accessors hold (gaps between them in one buffer view)
+BATCH_SLACK = 1 << 16
+
+
+def read_accessors(doc: Document, requests) -> list[np.ndarray]:
+    """Many accessors at once: ``requests`` are ``(index, where, kinds, components)``; the result is what
+    :func:`read_accessor` (cached) gives for each, in order.
+
+    The float accessors laid out packed in one buffer view (an animation's key times and values, as exporters
+    write them) are converted to float64 and tested for finiteness in one pass over the bytes they span, each then
+    a read-only slice of it; every other accessor (integers, strides, sparse, no buffer view) goes through
+    :func:`read_accessor`. Every field and byte range is checked as there, with the same messages.
+    """
+    out: list = [None] * len(requests)
+    groups: dict = {}  # buffer view -> [(request position, index, path, offset, count, width)]
+    for n, (index, where, kinds, components) in enumerate(requests):
+        key = (index, False) if isinstance(index, int) and not isinstance(index, bool) else None
+        if key is None or key in doc.accessor_cache:
+            out[n] = read_accessor(doc, index, where, kinds=kinds, components=components)
+            continue
+        accessor, path, component, kind, _, count, width = _header(doc, index, where, kinds, components)
+        view_index = accessor.get("bufferView")
+        if component != 5126 or view_index is None or accessor.get("sparse") is not None or kind.startswith("MAT"):
+            out[n] = read_accessor(doc, index, where, kinds=kinds, components=components)
+            continue
+        data, stride, _ = _view_bytes(doc, view_index, f"{path}/bufferView")
+        offset = integer(doc, accessor, "byteOffset", path, default=0)
+        if stride is not None and stride != 4 * width:
+            out[n] = read_accessor(doc, index, where, kinds=kinds, components=components)
+            continue
+        _strided_range(doc, data, offset, count, component, kind, stride, path)  # the checks, no array yet
+        groups.setdefault(view_index, []).append((n, index, kind, path, offset, count, width))
+    for view_index, members in groups.items():
+        data = doc.view_cache[view_index][0]
+        low = min(m[4] for m in members)
+        high = max(m[4] + 4 * m[5] * m[6] for m in members)
+        if high - low > 2 * sum(4 * m[5] * m[6] for m in members) + BATCH_SLACK:  # sparse use of a big view
+            for n, index, _, _, _, _, _ in members:
+                out[n] = read_accessor(doc, index, requests[n][1], kinds=requests[n][2], components=requests[n][3])
+            continue
+        floats = np.frombuffer(data, dtype=_LITTLE[5126], count=(high - low) // 4, offset=low).astype(np.float64)
+        finite = _all_finite(floats)
+        floats.flags.writeable = False
+        for n, index, kind, path, offset, count, width in members:
+            if (index, False) in doc.accessor_cache:  # asked for twice in this batch
+                out[n] = doc.accessor_cache[index, False][2]
+                continue
+            start = (offset - low) // 4
+            values = floats[start:start + count * width].reshape(count, width)
+            if not finite and not _all_finite(values):
+                bad = np.flatnonzero(~np.isfinite(values).all(axis=1))
+                raise doc.fail(path, f"element {bad[0]} is not finite")
+            doc.accessor_cache[index, False] = (5126, kind, values)
+            out[n] = values
     return out
 
 

@@ -22,12 +22,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ...animation import Channel, Interpolation, LoopMode, Take, Track
+from ...animation import CHANNEL_WIDTH, Channel, Interpolation, LoopMode, Take, Track, validate_channels
 from ...errors import DragonflyError, DragonflyFormatError
 from ...model import AnimatedModel, Geometry, Material
 from ...skeleton import Skeleton
 from ...transforms import quat_multiply
-from .accessors import read_accessor
+from .accessors import read_accessor, read_accessors
 from .container import Document, integer
 from .nodes import NodeTree, det3, inverse3, inverse_affine, is_similarity, similarity
 
@@ -529,6 +529,7 @@ class _Reader:
             raise doc.fail(f"{where}/samplers", "expected an array")
         per_bone: dict[int, dict[str, Channel]] = {}
         skipped = []
+        kept = []  # (bone, path, sampler, its JSON path, interpolation name) of each channel the take keeps
         for c, channel in enumerate(animation["channels"]):
             cwhere = f"{where}/channels/{c}"
             target = channel["target"]
@@ -558,27 +559,45 @@ class _Reader:
             mode_name = sampler.get("interpolation", "LINEAR")
             if mode_name not in INTERPOLATIONS:
                 raise doc.fail(f"{swhere}/interpolation", f"unknown interpolation {mode_name!r}"[:200])
+            channels = per_bone.setdefault(bone, {})
+            if path in channels:
+                raise doc.fail(cwhere, f"a second {path} channel for node {node}")
+            channels[path] = None
+            kept.append((bone, path, sampler, swhere, mode_name))
+        # the keys of every kept channel in one batch: one float64 conversion per buffer view, shared key times
+        # decoded once; then one validation of all channels (times increasing, values finite, unit rotations)
+        requests = [(sampler.get("input"), f"{swhere}/input", ("SCALAR",), FLOAT)
+                    for _, _, sampler, swhere, _ in kept]
+        requests += [(sampler.get("output"), f"{swhere}/output", ("VEC4",) if path == "rotation" else ("VEC3",),
+                      QUANTIZED if path == "rotation" else FLOAT) for _, path, sampler, swhere, _ in kept]
+        arrays = read_accessors(doc, requests)
+        times_of: dict[int, np.ndarray] = {}  # one times array per input accessor, checked once
+        checks = []
+        for k, (bone, path, sampler, swhere, mode_name) in enumerate(kept):
+            times = times_of.get(id(arrays[k]))
+            if times is None:
+                times = times_of[id(arrays[k])] = arrays[k][:, 0]
+            values = arrays[len(kept) + k]
             mode = INTERPOLATIONS[mode_name]
-            times = read_accessor(doc, sampler.get("input"), f"{swhere}/input", kinds=("SCALAR",),
-                                  components=FLOAT)[:, 0]
-            kind = "VEC4" if path == "rotation" else "VEC3"
-            values = read_accessor(doc, sampler.get("output"), f"{swhere}/output", kinds=(kind,),
-                                   components=(5120, 5121, 5122, 5123, 5126) if path == "rotation" else FLOAT)
             cubic = mode == Interpolation.CUBICSPLINE
             if len(values) != len(times) * (3 if cubic else 1):
                 raise doc.fail(f"{swhere}/output", f"{len(values)} values for {len(times)} key times "
                                f"({mode_name})")
+            folded = bones.fold[bone] is not None
             if cubic:
                 values = values.reshape(len(times), 3, -1)
-                keys = Channel(times, bones.map_keys(bone, path, values[:, 1]), mode,
-                               bones.map_keys(bone, path, values[:, 0], tangent=True),
-                               bones.map_keys(bone, path, values[:, 2], tangent=True))
+                keys = Channel(times, bones.map_keys(bone, path, values[:, 1]) if folded else values[:, 1], mode,
+                               bones.map_keys(bone, path, values[:, 0], tangent=True) if folded else values[:, 0],
+                               bones.map_keys(bone, path, values[:, 2], tangent=True) if folded else values[:, 2])
             else:
-                keys = Channel(times, bones.map_keys(bone, path, values), mode)
-            channels = per_bone.setdefault(bone, {})
-            if path in channels:
-                raise doc.fail(cwhere, f"a second {path} channel for node {node}")
-            channels[path] = keys
+                keys = Channel(times, bones.map_keys(bone, path, values) if folded else values, mode)
+            per_bone[bone][path] = keys
+            checks.append((keys, CHANNEL_WIDTH[path], f"{swhere} (node {bones.nodes[bone]} {path})",
+                           path == "rotation"))
+        try:
+            validate_channels(checks)
+        except DragonflyError as error:
+            raise doc.fail(where, str(error)) from None
         name = animation.get("name") if isinstance(animation.get("name"), str) and animation.get("name") \
             else f"animation_{a}"
         extra = _extras(animation)

@@ -132,23 +132,30 @@ def validate_channels(items) -> None:
     by one, so the error is the one :meth:`Channel.validate` gives for the first bad channel.
     """
     pending = []
+    cubic_mode = Interpolation.CUBICSPLINE
     for channel, width, where, is_rotation in items:
         if channel._is_valid(width, is_rotation):
             continue
         if type(channel.interpolation) is not Interpolation:
             channel.interpolation = Interpolation(channel.interpolation)
-        times = np.asarray(channel.times, dtype=np.float64)
-        values = np.asarray(channel.values, dtype=np.float64)
-        cubic = channel.interpolation == Interpolation.CUBICSPLINE
-        arrays = [values]
+        times, values = channel.times, channel.values
+        if type(times) is not np.ndarray or times.dtype != np.float64:
+            times = np.asarray(times, dtype=np.float64)
+        if type(values) is not np.ndarray or values.dtype != np.float64:
+            values = np.asarray(values, dtype=np.float64)
+        shape = (len(times), width) if times.ndim == 1 else None
+        if shape is None or not shape[0] or values.shape != shape:
+            return _validate_each(items)
+        cubic = channel.interpolation is cubic_mode
         if cubic:
             if channel.in_tangents is None or channel.out_tangents is None:
                 return _validate_each(items)
-            arrays += [np.asarray(channel.in_tangents, dtype=np.float64),
-                       np.asarray(channel.out_tangents, dtype=np.float64)]
-        shape = (len(times), width)
-        if times.ndim != 1 or not len(times) or any(a.shape != shape for a in arrays):
-            return _validate_each(items)
+            arrays = [values, np.asarray(channel.in_tangents, dtype=np.float64),
+                      np.asarray(channel.out_tangents, dtype=np.float64)]
+            if arrays[1].shape != shape or arrays[2].shape != shape:
+                return _validate_each(items)
+        else:
+            arrays = [values]
         pending.append((channel, width, is_rotation, is_rotation and not cubic, times, arrays))
     if not pending:
         return
@@ -172,12 +179,13 @@ def validate_channels(items) -> None:
             return _validate_each(items)
         off = np.abs(norms - 1.0) > 1e-15
         if off.any():
-            ends = np.cumsum([len(p[4]) for p in rotations])
+            counts = [len(p[4]) for p in rotations]
+            starts = np.cumsum([0] + counts[:-1])
             unit = keys / norms[:, None]  # quat_normalize's arithmetic (no zero keys here)
-            for p, end in zip(rotations, ends):
-                count = len(p[4])
-                if off[end - count:end].any():
-                    normalised[id(p[0])] = unit[end - count:end]
+            for p, start, count, any_off in zip(rotations, starts.tolist(), counts,
+                                                np.logical_or.reduceat(off, starts).tolist()):
+                if any_off:
+                    normalised[id(p[0])] = unit[start:start + count]
     for channel, width, is_rotation, _, times, arrays in pending:
         channel.times = times
         channel.values = normalised.get(id(channel), arrays[0])

@@ -87,27 +87,32 @@ def quat_to_matrix3(q: np.ndarray) -> np.ndarray:
     return m
 
 
+# matrix3_to_quat's four candidates (rows k, components x y z w) flattened to 16 entries of a 3x3's 9 numbers
+# (index 3 * row + column): twelve are m[a] + sign * m[b]; three are 1 +- m00 +- m11 +- m22; one is 1 + trace
+_M2Q_SUMS = [(0, 7, 5, -1), (1, 2, 6, -1), (2, 3, 1, -1), (5, 1, 3, 1), (6, 2, 6, 1), (7, 7, 5, -1),
+             (8, 1, 3, 1), (10, 5, 7, 1), (11, 2, 6, -1), (12, 2, 6, 1), (13, 5, 7, 1), (15, 3, 1, -1)]
+_M2Q_SUM_AT, _M2Q_A, _M2Q_B = (np.array([e[i] for e in _M2Q_SUMS]) for i in range(3))
+_M2Q_SIGN = np.array([float(e[3]) for e in _M2Q_SUMS])
+_M2Q_DIAGONAL_AT = np.array([4, 9, 14])
+_M2Q_DIAGONAL_SIGN = np.array([[1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]])
+
+
 def matrix3_to_quat(m: np.ndarray) -> np.ndarray:
     """Unit quaternions (..., 4) of rotation matrices (..., 3, 3), with ``w >= 0``."""
     m = np.asarray(m, dtype=np.float64)
-    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
+    lead = m.shape[:-2]
+    m9 = m.reshape(lead + (9,))
+    m00, m11, m22 = m9[..., 0], m9[..., 4], m9[..., 8]
     trace = m00 + m11 + m22
-    # Four candidate formulas; pick per element the one with the largest (stable) divisor.
-    cands = np.stack(
-        [
-            np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1],
-                      1 + trace], axis=-1),
-            np.stack([1 + m00 - m11 - m22, m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0],
-                      m[..., 2, 1] - m[..., 1, 2]], axis=-1),
-            np.stack([m[..., 0, 1] + m[..., 1, 0], 1 - m00 + m11 - m22, m[..., 1, 2] + m[..., 2, 1],
-                      m[..., 0, 2] - m[..., 2, 0]], axis=-1),
-            np.stack([m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 - m00 - m11 + m22,
-                      m[..., 1, 0] - m[..., 0, 1]], axis=-1),
-        ],
-        axis=-2,
-    )
+    # Four candidate formulas; pick per element the one with the largest (stable) divisor. Each entry is built by
+    # gathers in whole-array operations (the same sums in the same order as writing them out one by one).
+    cands = np.empty(lead + (16,))
+    cands[..., _M2Q_SUM_AT] = m9[..., _M2Q_A] + _M2Q_SIGN * m9[..., _M2Q_B]
+    diagonal = m9[..., None, [0, 4, 8]] * _M2Q_DIAGONAL_SIGN
+    cands[..., _M2Q_DIAGONAL_AT] = ((1 + diagonal[..., 0]) + diagonal[..., 1]) + diagonal[..., 2]
+    cands[..., 3] = 1 + trace
     choice = np.argmax(np.stack([trace, m00, m11, m22], axis=-1), axis=-1)
-    q = np.take_along_axis(cands, choice[..., None, None], axis=-2)[..., 0, :]
+    q = np.take_along_axis(cands.reshape(lead + (4, 4)), choice[..., None, None], axis=-2)[..., 0, :]
     q = quat_normalize(q)
     return np.where(q[..., 3:4] < 0, -q, q)
 

@@ -197,7 +197,17 @@ def read_accessors(doc: Document, requests) -> list[np.ndarray]:
     """
     out: list = [None] * len(requests)
     groups: dict = {}  # buffer view -> [(request position, index, path, offset, count, width)]
+    seen: dict = {}  # accessor index -> (component type, type) of the accessors batched here
+    later = []  # requests of an accessor batched by an earlier request: filled in at the end
     for n, (index, where, kinds, components) in enumerate(requests):
+        types = seen.get(index) if type(index) is int else None
+        if types is not None:  # a second sampler of the same key times: its type checked, its keys shared
+            if kinds is not None and types[1] not in kinds:
+                raise doc.fail(f"/accessors/{index}/type", f"{types[1]} where {where} needs {' or '.join(kinds)}")
+            if components is not None and types[0] not in components:
+                raise doc.fail(f"/accessors/{index}/componentType", f"{types[0]} is not allowed for {where}")
+            later.append((n, index))
+            continue
         key = (index, False) if isinstance(index, int) and not isinstance(index, bool) else None
         if key is None or key in doc.accessor_cache:
             out[n] = read_accessor(doc, index, where, kinds=kinds, components=components)
@@ -214,6 +224,7 @@ def read_accessors(doc: Document, requests) -> list[np.ndarray]:
             continue
         _strided_range(doc, data, offset, count, component, kind, stride, path)  # the checks, no array yet
         groups.setdefault(view_index, []).append((n, index, kind, path, offset, count, width))
+        seen[index] = (component, kind)
     for view_index, members in groups.items():
         data = doc.view_cache[view_index][0]
         low = min(m[4] for m in members)
@@ -226,9 +237,6 @@ def read_accessors(doc: Document, requests) -> list[np.ndarray]:
         finite = _all_finite(floats)
         floats.flags.writeable = False
         for n, index, kind, path, offset, count, width in members:
-            if (index, False) in doc.accessor_cache:  # asked for twice in this batch
-                out[n] = doc.accessor_cache[index, False][2]
-                continue
             start = (offset - low) // 4
             values = floats[start:start + count * width].reshape(count, width)
             if not finite and not _all_finite(values):
@@ -236,6 +244,8 @@ def read_accessors(doc: Document, requests) -> list[np.ndarray]:
                 raise doc.fail(path, f"element {bad[0]} is not finite")
             doc.accessor_cache[index, False] = (5126, kind, values)
             out[n] = values
+    for n, index in later:
+        out[n] = doc.accessor_cache[index, False][2]
     return out
 
 

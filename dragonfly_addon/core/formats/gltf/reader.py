@@ -68,8 +68,9 @@ class _Bones:
             joints = skin.get("joints")
             if not isinstance(joints, list) or not joints:
                 raise doc.fail(f"/skins/{s}/joints", "expected a non-empty array of node indices")
-            checked = [integer(doc, {"j": j}, "j", f"/skins/{s}/joints/{k}", maximum=tree.count - 1)
-                       for k, j in enumerate(joints)]
+            checked = joints if all(type(j) is int and 0 <= j < tree.count for j in joints) else \
+                [integer(doc, {"j": j}, "j", f"/skins/{s}/joints/{k}", maximum=tree.count - 1)
+                 for k, j in enumerate(joints)]
             if len(set(checked)) != len(checked):
                 raise doc.fail(f"/skins/{s}/joints", "lists a node twice")
             joints_of.append(checked)
@@ -91,10 +92,10 @@ class _Bones:
                                   tree.scales[self.nodes].copy())
         for b, node in enumerate(self.nodes):
             folded = None  # the identity until a non-bone ancestor is folded in
-            p = tree.parents[node]
+            p = tree.parent_list[node]
             while p >= 0 and p not in self.index:
                 folded = tree.local[p] if folded is None else tree.local[p] @ folded
-                p = tree.parents[p]
+                p = tree.parent_list[p]
             parents[b] = self.index[p] if p >= 0 else -1
             if folded is not None and np.abs(folded - _EYE4).max() > 0:
                 f, q = similarity(folded)

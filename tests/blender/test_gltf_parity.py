@@ -26,6 +26,7 @@ from dragonfly_addon.core.formats.gltf import read_gltf, write_gltf
 from dragonfly_addon.io.model import armature_to_model
 
 TOLERANCE = 1e-5  # of the bounding-box diagonal
+CUBIC_TOLERANCE = 1e-6  # radians: the bridge's own angle tolerance (0.1 of its bake tolerance)
 ROTATE = np.asarray(Y_UP_TO_Z_UP)
 SKELETON: list = []
 
@@ -188,9 +189,19 @@ def test_blender_bridge_core_glb_blender(path, tmp_path):
     # (the core's and glTF's rule): each probe there must agree with one of the two, as in test_reader_matches_blender
     between = sorted(set(probe_frames(take, fps)) - set(on_keys) - {round(float(k) * fps, 6) for k in keys})
     between = [f for f in between if take.start * fps < f < take.end * fps]
-    # the bridge's model is in Blender's Z-up armature space; the .glb is Y-up: turn it as Blender's exporter does
+    # the bridge's model is in Blender's Z-up armature space; the .glb is Y-up: turn it as Blender's exporter does.
+    # The bridge holds Blender's LINEAR quaternion fcurves (component-wise lerp) exactly as CUBICSPLINE channels;
+    # Blender's importer drops CUBICSPLINE tangents (io_scene_gltf2/blender/imp/animation_node.py, "TODO manage
+    # tangent?"), so they are written for it as LINEAR keys within CUBIC_TOLERANCE of the curve (docs/gltf.md)
     out = tmp_path / "bridge.glb"
-    write_gltf(rotate_model(model, ROTATE.T), out)
+    rotated = rotate_model(model, ROTATE.T)
+    write_gltf(rotated, out, cubic_tolerance=CUBIC_TOLERANCE)
+    cubic = [f"{t.bone} {name}" for t in take.tracks for name, c in t.channels()
+             if c.interpolation == Interpolation.CUBICSPLINE and c.key_count > 1]
+    if cubic:  # the file holds no CUBICSPLINE sampler any more, and plays those channels within the tolerance
+        written = read_gltf(out)
+        assert all(c.interpolation != Interpolation.CUBICSPLINE for t in written.takes[0].tracks
+                   for _, c in t.channels())
     meshes, armatures = _blender_import(out)
     meshes = _meshes_shown(meshes)
     positions = model.geometry.positions
@@ -222,13 +233,4 @@ def test_blender_bridge_core_glb_blender(path, tmp_path):
     record_error(f"gltf-bridge-roundtrip {path.relative_to(ASSETS)}", max(worst, worst_between),
                  between_keys=worst_between)
     assert worst <= TOLERANCE
-    cubic = sorted({f"{t.bone} {name}" for t in take.tracks for name, c in t.channels()
-                    if c.interpolation == Interpolation.CUBICSPLINE and c.key_count > 1})
-    if worst_between > TOLERANCE and cubic:
-        # the bridge holds Blender's LINEAR fcurves (component-wise) exactly as CUBICSPLINE channels, and the .glb
-        # keeps their tangents, but Blender's importer drops CUBICSPLINE tangents and gives the keys AUTO Bezier
-        # handles (io_scene_gltf2/blender/imp/animation_node.py: "TODO manage tangent?"), so between keys it plays
-        # another curve than the file's; on keys it agrees (asserted above)
-        pytest.xfail(f"Blender's importer ignores CUBICSPLINE tangents ({', '.join(cubic[:3])}...): "
-                     f"{worst_between:.2e} of the diagonal between keys")
-    assert worst_between <= TOLERANCE
+    assert worst_between <= TOLERANCE, f"{len(cubic)} channels written as LINEAR: {', '.join(cubic[:3])}"

@@ -242,6 +242,48 @@ def test_cubic_step_and_nearest_channels(tmp_path):
     assert {s["interpolation"] for s in document["animations"][0]["samplers"]} == {"CUBICSPLINE", "STEP"}
 
 
+def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return 2.0 * np.arccos(np.clip(np.abs(np.einsum("...i,...i->...", a, b)), 0.0, 1.0))
+
+
+@pytest.mark.parametrize("tolerance", [1e-4, 1e-6])
+def test_cubic_channels_written_as_linear_keys_within_the_tolerance(tmp_path, tolerance):
+    """``cubic_tolerance``: CUBICSPLINE channels become LINEAR keys that glTF plays (slerp, lerp) within the
+    tolerance of the core's curve: a component-wise linear quaternion path (Blender's LINEAR rule, as the bridge
+    holds it) over wide segments, and a cubic translation; the channel's own keys are among the written ones."""
+    skeleton = Skeleton(["root", "arm"], [-1, 0], rest_translations=[[0, 0, 0], [0, 1, 0]])
+    times = np.array([0.0, 1.25, 1.5, 3.0])
+    keys = np.array([[0, 0, 0, 1.0], [0.6, 0, 0, 0.8], [0.6, 0.3, 0, 0.74], [0, 0.8, 0.1, 0.59]])
+    keys /= np.linalg.norm(keys, axis=1, keepdims=True)
+    slopes = np.diff(keys, axis=0) / np.diff(times)[:, None]
+    nlerp = Channel(times, keys, Interpolation.CUBICSPLINE, np.concatenate([slopes[:1], slopes]),
+                    np.concatenate([slopes, slopes[-1:]]))
+    tangents = np.array([[0.0, 2, 0], [1, -1, 0], [0, 0, 3], [0.5, 0.5, 0.5]])
+    moved = Channel(times, np.cumsum(np.ones((4, 3)), 0), Interpolation.CUBICSPLINE, tangents, -tangents)
+    take = Take("wide", [Track("root", translation=moved), Track("arm", rotation=nlerp)])
+    model = AnimatedModel(skeleton, takes=[take], name="cubic")
+    out = tmp_path / "linear.glb"
+    write_gltf(model, out, cubic_tolerance=tolerance)
+    assert validate(out)["numErrors"] == 0
+    back = read_model(out)
+    written = {t.bone: t for t in back.takes[0].tracks}
+    for channel in (written["root"].translation, written["arm"].rotation):
+        assert channel.interpolation == Interpolation.LINEAR and channel.key_count > 4
+        assert np.isin(times.astype(np.float32), channel.times.astype(np.float32)).all()
+    probe = np.linspace(0.0, 3.0, 3001)
+    a, b = sample(take, skeleton, probe), sample(back.takes[0], back.skeleton, probe)
+    assert _angles(a.rotations[:, 1], b.rotations[:, 1]).max() <= tolerance + 1e-6  # float32 keys
+    height = skeleton.height()
+    assert np.linalg.norm(a.translations[:, 0] - b.translations[:, 0], axis=1).max() <= tolerance * height + 1e-5
+    # without the option the same model keeps its CUBICSPLINE channels as they are
+    write_gltf(model, tmp_path / "exact.glb")
+    again = read_model(tmp_path / "exact.glb").takes[0]
+    assert {c.interpolation for t in again.tracks for _, c in t.channels()} == {Interpolation.CUBICSPLINE}
+    with pytest.raises(DragonflyFormatError, match="cubic_tolerance must be a positive number"):
+        write_gltf(model, tmp_path / "bad.glb", cubic_tolerance=0.0)
+    assert not (tmp_path / "bad.glb").exists()
+
+
 def test_write_is_atomic(tmp_path):
     out = tmp_path / "keep.glb"
     out.write_bytes(b"old")

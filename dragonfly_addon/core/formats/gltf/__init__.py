@@ -40,10 +40,11 @@ def read_gltf(path: str | os.PathLike) -> AnimatedModel:
     return load_gltf(path)[0]
 
 
-def write_gltf(model: AnimatedModel, path: str | os.PathLike) -> None:
-    """Write ``model`` as ``.glb`` (binary) or ``.gltf`` (JSON with the buffer as a data URI), atomically."""
+def write_gltf(model: AnimatedModel, path: str | os.PathLike, *, cubic_tolerance: float | None = None) -> None:
+    """Write ``model`` as ``.glb`` (binary) or ``.gltf`` (JSON with the buffer as a data URI), atomically;
+    ``cubic_tolerance`` writes CUBICSPLINE channels as LINEAR keys within it (see :func:`.writer.write_gltf`)."""
     from .writer import write_gltf as write
-    write(model, path)
+    write(model, path, cubic_tolerance=cubic_tolerance)
 
 
 __all__ = ["SUPPORTED_EXTENSIONS", "GltfReport", "GltfWarning", "load_gltf", "load_gltf_bytes", "read_gltf",

@@ -18,9 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ...animation import Interpolation
+from ...animation import Channel, Interpolation, Take, Track
 from ...errors import DragonflyFormatError
 from ...model import AnimatedModel, normalize_weights
+from ...sampling import sample
+from ...skeleton import Skeleton
+from ...transforms import slerp
 from ..atomic import replace_file
 from .container import CHUNK_BIN, CHUNK_JSON, GLB_MAGIC
 from .reader import MATERIAL_ATTRIBUTE
@@ -77,8 +80,8 @@ def _float32_times(times: np.ndarray, where: str) -> np.ndarray:
     return out
 
 
-def build(model: AnimatedModel) -> tuple[dict, bytes]:
-    """The glTF JSON and binary buffer of ``model``."""
+def build(model: AnimatedModel, cubic_tolerance: float | None = None) -> tuple[dict, bytes]:
+    """The glTF JSON and binary buffer of ``model`` (``cubic_tolerance``: see :func:`write_gltf`)."""
     b = _Builder()
     skeleton = model.skeleton
     names = skeleton.names
@@ -179,7 +182,7 @@ def build(model: AnimatedModel) -> tuple[dict, bytes]:
         nodes.append({"name": model.name, "mesh": 0, "skin": 0})
         scene_nodes.append(mesh_node)
         _materials(b, model)
-    _animations(b, model)
+    _animations(b, model, cubic_tolerance)
     b.json["nodes"] = nodes
     b.json["scenes"] = [{"nodes": scene_nodes}]
     b.json["scene"] = 0
@@ -237,8 +240,57 @@ def _materials(b: _Builder, model: AnimatedModel) -> None:
         b.json["textures"] = textures
 
 
-def _animations(b: _Builder, model: AnimatedModel) -> None:
+#: at most this many LINEAR pieces per CUBICSPLINE segment, none shorter than MIN_PIECE seconds (float32 times)
+MAX_PIECES = 4096
+MIN_PIECE = 1e-4
+_POSE_FIELD = {"translation": "translations", "rotation": "rotations", "scale": "scales"}
+
+
+def cubic_as_linear(channel: Channel, path: str, bone: str, skeleton: Skeleton, tolerance: float,
+                    length: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """(times, values) of LINEAR keys that glTF plays (lerp; slerp for rotations) within ``tolerance`` of a
+    CUBICSPLINE channel as the core plays it: radians for rotations, ``tolerance * length`` for translations,
+    ``tolerance`` for scales. The channel's own keys are kept; each segment gets as many evenly spaced samples as
+    its curve needs (checked at a quarter, half and three quarters of every piece, refined until it holds), at most
+    :data:`MAX_PIECES` a segment and none closer than :data:`MIN_PIECE` seconds."""
+    one = Take("cubic", [Track(bone, **{path: channel})])
+    column = skeleton.index(bone)
+
+    def curve(at):
+        return getattr(sample(one, skeleton, at), _POSE_FIELD[path])[:, column]
+
+    times = channel.times
+    span = np.diff(times)
+    most = np.clip(np.floor(span / MIN_PIECE), 1, MAX_PIECES).astype(np.int64)
+    pieces = np.ones(len(span), dtype=np.int64)
+    bound = tolerance * (length if path == "translation" else 1.0)
+    while True:
+        segment = np.repeat(np.arange(len(span)), pieces)
+        starts = np.repeat(np.cumsum(pieces) - pieces, pieces)
+        local = (np.arange(int(pieces.sum())) - starts) / pieces[segment]
+        knots = np.concatenate([times[:-1][segment] + span[segment] * local, times[-1:]])
+        values = curve(knots)
+        worst = np.zeros(len(knots) - 1)
+        for f in (0.25, 0.5, 0.75):
+            actual = curve(knots[:-1] + f * np.diff(knots))
+            if path == "rotation":
+                played = slerp(values[:-1], values[1:], np.full((len(actual), 1), f))
+                error = 2.0 * np.arccos(np.clip(np.abs(np.einsum("ki,ki->k", played, actual)), 0.0, 1.0))
+            else:
+                error = np.linalg.norm(values[:-1] + f * (values[1:] - values[:-1]) - actual, axis=1)
+            worst = np.maximum(worst, error)
+        per_segment = np.maximum.reduceat(worst, np.cumsum(pieces) - pieces)
+        grow = (per_segment > bound) & (pieces < most)
+        if not grow.any():
+            return knots, values
+        # linear interpolation's error falls with the square of the piece: one step usually suffices
+        wanted = np.ceil(pieces[grow] * np.sqrt(per_segment[grow] / bound) * 1.1).astype(np.int64)
+        pieces[grow] = np.minimum(np.maximum(wanted, pieces[grow] + 1), most[grow])
+
+
+def _animations(b: _Builder, model: AnimatedModel, cubic_tolerance: float | None = None) -> None:
     index = {name: i for i, name in enumerate(model.skeleton.names)}
+    length = model.skeleton.height() or 1.0 if cubic_tolerance is not None else 1.0
     animations = []
     for take in model.takes:
         channels, samplers = [], []
@@ -246,6 +298,10 @@ def _animations(b: _Builder, model: AnimatedModel) -> None:
             for path, channel in track.channels():
                 where = f"take {take.name!r} bone {track.bone!r} {path}"
                 times, values, mode = channel.times, channel.values, Interpolation(channel.interpolation)
+                if mode == Interpolation.CUBICSPLINE and cubic_tolerance is not None and len(times) > 1:
+                    times, values = cubic_as_linear(channel, path, track.bone, model.skeleton, cubic_tolerance,
+                                                    length)
+                    mode = Interpolation.LINEAR
                 if mode == Interpolation.NEAREST and len(times) > 1:  # closest key == STEP from the midpoints
                     times = np.concatenate([times[:1], 0.5 * (times[:-1] + times[1:])])
                     mode = Interpolation.STEP
@@ -284,10 +340,18 @@ def glb_bytes(document: dict, blob: bytes) -> bytes:
     return GLB_MAGIC + struct.pack("<II", 2, 12 + len(body)) + body
 
 
-def write_gltf(model: AnimatedModel, path: str | os.PathLike) -> None:
-    """``.glb`` or ``.gltf`` (by the extension; the .gltf's buffer is a base64 data URI), atomically."""
+def write_gltf(model: AnimatedModel, path: str | os.PathLike, *, cubic_tolerance: float | None = None) -> None:
+    """``.glb`` or ``.gltf`` (by the extension; the .gltf's buffer is a base64 data URI), atomically.
+
+    Every channel is written as it is (STEP, LINEAR slerp, CUBICSPLINE with its tangents), unless
+    ``cubic_tolerance`` is given: CUBICSPLINE channels are then written as LINEAR keys that play within that many
+    radians (rotations; translations: times the skeleton's height) of the curve (:func:`cubic_as_linear`), for
+    readers that ignore CUBICSPLINE tangents, such as Blender's glTF importer.
+    """
+    if cubic_tolerance is not None and not (np.isfinite(cubic_tolerance) and cubic_tolerance > 0):
+        raise DragonflyFormatError(f"cubic_tolerance must be a positive number, got {cubic_tolerance!r}")
     path = Path(path)
-    document, blob = build(model)
+    document, blob = build(model, cubic_tolerance)
     if path.suffix.lower() == ".gltf":
         if blob:
             document["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(blob).decode()

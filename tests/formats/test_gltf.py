@@ -284,6 +284,64 @@ def test_cubic_channels_written_as_linear_keys_within_the_tolerance(tmp_path, to
     assert not (tmp_path / "bad.glb").exists()
 
 
+def _animated_file(change) -> bytes:
+    """A written model with a take whose samplers share their key times, changed by ``change(document, blob)``."""
+    skeleton = Skeleton(["root", "arm"], [-1, 0], rest_translations=[[0, 0, 0], [0, 1, 0]])
+    times = np.array([0.0, 0.5, 1.0])
+    turns = np.array([[0, 0, 0, 1.0], [0, 0, 0.38268343, 0.92387953], [0, 0, 0.70710678, 0.70710678]])
+    take = Take("walk", [Track("root", translation=Channel(times, np.arange(9.0).reshape(3, 3)), rotation=Channel(
+        times, turns)), Track("arm", rotation=Channel(times, turns[::-1]))])
+    document, blob = build(AnimatedModel(skeleton, takes=[take], name="animated"))
+    samplers = document["animations"][0]["samplers"]
+    for sampler in samplers:  # as exporters often write them: one key-times accessor for every sampler
+        sampler["input"] = samplers[0]["input"]
+    blob = bytearray(blob)
+    change(document, blob)
+    return glb_bytes(document, bytes(blob))
+
+
+def _sampler_accessor(document, sampler: int, key: str) -> tuple[int, int]:
+    """(accessor index, its first byte in the blob) of a sampler's input or output."""
+    index = document["animations"][0]["samplers"][sampler][key]
+    accessor = document["accessors"][index]
+    return index, document["bufferViews"][accessor["bufferView"]].get("byteOffset", 0) + accessor.get("byteOffset", 0)
+
+
+def test_animation_keys_read_in_one_batch_name_their_accessor():
+    """The batched read of an animation's keys keeps the per-accessor errors: a non-finite value, a times accessor
+    of the wrong type (shared by several samplers), key times that go back, a count beyond the buffer view."""
+    back = load_gltf_bytes(_animated_file(lambda d, b: None))[0].takes[0]
+    shared = {id(c.times) for t in back.tracks for _, c in t.channels()}
+    assert len(shared) == 1  # one key-times accessor, read once, one array for every channel
+
+    def nan_value(document, blob):
+        index, at = _sampler_accessor(document, 1, "output")
+        struct.pack_into("<f", blob, at + 4 * 5, float("nan"))  # element 1 (VEC4), component 1
+        nan_value.index = index
+    data = _animated_file(nan_value)
+    with pytest.raises(DragonflyFormatError, match=f"/accessors/{nan_value.index}: element 1 is not finite"):
+        load_gltf_bytes(data)
+
+    def wrong_type(document, blob):
+        document["animations"][0]["samplers"][2]["input"] = document["animations"][0]["samplers"][0]["output"]
+    with pytest.raises(DragonflyFormatError, match=r"/accessors/\d+/type: VEC3 where /animations/0/samplers/2/input"):
+        load_gltf_bytes(_animated_file(wrong_type))
+
+    def backwards(document, blob):
+        _, at = _sampler_accessor(document, 0, "input")
+        struct.pack_into("<f", blob, at + 8, 0.25)  # the third key time before the second
+    with pytest.raises(DragonflyFormatError, match=r"/animations/0: .*key times must be strictly increasing; key #2"):
+        load_gltf_bytes(_animated_file(backwards))
+
+    def too_many(document, blob):
+        index, _ = _sampler_accessor(document, 2, "output")
+        document["accessors"][index]["count"] = 10 ** 6
+        too_many.index = index
+    data = _animated_file(too_many)
+    with pytest.raises(DragonflyFormatError, match=f"/accessors/{too_many.index}/count"):
+        load_gltf_bytes(data)
+
+
 def test_write_is_atomic(tmp_path):
     out = tmp_path / "keep.glb"
     out.write_bytes(b"old")

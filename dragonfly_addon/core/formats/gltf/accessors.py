@@ -186,6 +186,29 @@ def _header(doc: Document, index, where: str, kinds, components):
 BATCH_SLACK = 1 << 16
 
 
+_FLOAT_WIDTHS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
+
+
+def _packed_float(doc: Document, accessors: list, index, kinds, components):
+    """(buffer view, type, byte offset, count, width) of a float accessor packed in a buffer view already checked,
+    when every check of :func:`_header`, :func:`_view_bytes` and :func:`_strided_range` holds for it; else None
+    (the caller then runs those checks, which name what is wrong)."""
+    entry = accessors[index] if type(index) is int and 0 <= index < len(accessors) else None
+    if type(entry) is not dict or entry.get("componentType") != 5126 or "sparse" in entry or \
+            entry.get("normalized", False) is not False:
+        return None
+    kind, count, offset = entry.get("type"), entry.get("count"), entry.get("byteOffset", 0)
+    width = _FLOAT_WIDTHS.get(kind) if type(kind) is str else None
+    view_index = entry.get("bufferView")
+    known = doc.view_cache.get(view_index) if type(view_index) is int else None
+    if width is None or known is None or (kinds is not None and kind not in kinds) or \
+            (components is not None and 5126 not in components) or type(count) is not int or count < 1 or \
+            type(offset) is not int or offset < 0 or offset % 4 or (known[1] is not None and known[1] != 4 * width) \
+            or offset + 4 * width * count > len(known[0]):
+        return None
+    return view_index, kind, offset, count, width
+
+
 def read_accessors(doc: Document, requests) -> list[np.ndarray]:
     """Many accessors at once: ``requests`` are ``(index, where, kinds, components)``; the result is what
     :func:`read_accessor` (cached) gives for each, in order.
@@ -199,6 +222,7 @@ def read_accessors(doc: Document, requests) -> list[np.ndarray]:
     groups: dict = {}  # buffer view -> [(request position, index, path, offset, count, width)]
     seen: dict = {}  # accessor index -> (component type, type) of the accessors batched here
     later = []  # requests of an accessor batched by an earlier request: filled in at the end
+    accessors = doc.array("accessors")
     for n, (index, where, kinds, components) in enumerate(requests):
         types = seen.get(index) if type(index) is int else None
         if types is not None:  # a second sampler of the same key times: its type checked, its keys shared
@@ -207,6 +231,12 @@ def read_accessors(doc: Document, requests) -> list[np.ndarray]:
             if components is not None and types[0] not in components:
                 raise doc.fail(f"/accessors/{index}/componentType", f"{types[0]} is not allowed for {where}")
             later.append((n, index))
+            continue
+        fast = _packed_float(doc, accessors, index, kinds, components)
+        if fast is not None:  # the usual accessor of a buffer view already checked: every check passes as below
+            view_index, kind, offset, count, width = fast
+            groups.setdefault(view_index, []).append((n, index, kind, f"/accessors/{index}", offset, count, width))
+            seen[index] = (5126, kind)
             continue
         key = (index, False) if isinstance(index, int) and not isinstance(index, bool) else None
         if key is None or key in doc.accessor_cache:

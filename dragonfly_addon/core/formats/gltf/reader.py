@@ -297,8 +297,10 @@ class _Reader:
                 target = channel.get("target") if isinstance(channel, dict) else None
                 if not isinstance(target, dict):
                     raise doc.fail(f"/animations/{a}/channels/{c}/target", "expected an object")
-                if target.get("node") is not None and target.get("path") in PATHS[:3]:
-                    animated.add(integer(doc, target, "node", f"/animations/{a}/channels/{c}/target",
+                node = target.get("node")
+                if node is not None and target.get("path") in PATHS[:3]:
+                    animated.add(node if type(node) is int and 0 <= node < tree.count else
+                                 integer(doc, target, "node", f"/animations/{a}/channels/{c}/target",
                                          maximum=tree.count - 1))
         bones = _Bones(doc, tree, animated)
         self.bones = bones
@@ -546,13 +548,16 @@ class _Reader:
             if node is None:
                 skipped.append(f"{cwhere}: no target node")
                 continue
-            node = integer(doc, target, "node", f"{cwhere}/target", maximum=tree.count - 1)
+            if type(node) is not int or not 0 <= node < tree.count:  # the usual file: no call
+                node = integer(doc, target, "node", f"{cwhere}/target", maximum=tree.count - 1)
             if node not in bones.index:
                 skipped.append(f"{cwhere}: {path} of node {node} ({tree.names[node]!r}) skipped: the node is not "
                                "part of the skeleton")
                 continue
             bone = bones.index[node]
-            s = integer(doc, channel, "sampler", cwhere, maximum=len(samplers) - 1)
+            s = channel.get("sampler")
+            if type(s) is not int or not 0 <= s < len(samplers):
+                s = integer(doc, channel, "sampler", cwhere, maximum=len(samplers) - 1)
             sampler = samplers[s]
             swhere = f"{where}/samplers/{s}"
             if not isinstance(sampler, dict):

@@ -5,7 +5,8 @@ vertex accessors, one animation per take (STEP, LINEAR and CUBICSPLINE as they a
 midpoints). glTF stores float32: values round to float32. The weights written are the normalised ones skinning
 uses (glTF wants sums of 1); vertices with no weight are bound to an extra static joint (node extras
 ``{"dragonfly": "rest"}``) so they stay put, as in the core. Phong colours, take start/duration/loop and metadata
-go to ``extras.dragonfly`` so the core reads them back; other readers ignore them.
+go to ``extras.dragonfly`` so the core reads them back; other readers ignore them. ``cubic_tolerance`` writes
+CUBICSPLINE channels as LINEAR keys within it instead, for readers that drop CUBICSPLINE tangents (Blender's).
 """
 
 from __future__ import annotations

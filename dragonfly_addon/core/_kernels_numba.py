@@ -119,6 +119,83 @@ def lbs_parallel(rows, positions, normals, joints_t, weights_t, unweighted, out_
                    out_p, out_n, with_normals, tiny)
 
 
+#: vertices per work item of the four-influence LBS drivers (contiguous: each item streams its own stretch)
+LBS4_CHUNK = 16384
+
+
+@njit(cache=True, error_model="numpy", fastmath=_LBS_FASTMATH, boundscheck=False, nogil=True)
+def lbs4_range(rows, b, v0, v1, positions, normals, joints, weights, unweighted, out_p, out_n, with_normals,
+               tiny):
+    """Vertices ``v0 : v1`` for palette ``b`` with exactly four influences, vertex by vertex (``joints`` and
+    ``weights`` (V, 4)): the blended 3x4 rows are twelve scalars in registers (measured: 1.5x the block kernel
+    per thread; numba's LLVM makes no gathers, so one vertex at a time is the fastest layout it compiles)."""
+    for v in range(v0, v1):
+        if unweighted[v]:
+            _rest_vertex(b, v, positions, normals, out_p, out_n, with_normals)
+            continue
+        j0, j1, j2, j3 = joints[v, 0], joints[v, 1], joints[v, 2], joints[v, 3]
+        w0, w1, w2, w3 = weights[v, 0], weights[v, 1], weights[v, 2], weights[v, 3]
+        m0 = w0 * rows[b, j0, 0] + w1 * rows[b, j1, 0] + w2 * rows[b, j2, 0] + w3 * rows[b, j3, 0]
+        m1 = w0 * rows[b, j0, 1] + w1 * rows[b, j1, 1] + w2 * rows[b, j2, 1] + w3 * rows[b, j3, 1]
+        m2 = w0 * rows[b, j0, 2] + w1 * rows[b, j1, 2] + w2 * rows[b, j2, 2] + w3 * rows[b, j3, 2]
+        m3 = w0 * rows[b, j0, 3] + w1 * rows[b, j1, 3] + w2 * rows[b, j2, 3] + w3 * rows[b, j3, 3]
+        m4 = w0 * rows[b, j0, 4] + w1 * rows[b, j1, 4] + w2 * rows[b, j2, 4] + w3 * rows[b, j3, 4]
+        m5 = w0 * rows[b, j0, 5] + w1 * rows[b, j1, 5] + w2 * rows[b, j2, 5] + w3 * rows[b, j3, 5]
+        m6 = w0 * rows[b, j0, 6] + w1 * rows[b, j1, 6] + w2 * rows[b, j2, 6] + w3 * rows[b, j3, 6]
+        m7 = w0 * rows[b, j0, 7] + w1 * rows[b, j1, 7] + w2 * rows[b, j2, 7] + w3 * rows[b, j3, 7]
+        m8 = w0 * rows[b, j0, 8] + w1 * rows[b, j1, 8] + w2 * rows[b, j2, 8] + w3 * rows[b, j3, 8]
+        m9 = w0 * rows[b, j0, 9] + w1 * rows[b, j1, 9] + w2 * rows[b, j2, 9] + w3 * rows[b, j3, 9]
+        m10 = w0 * rows[b, j0, 10] + w1 * rows[b, j1, 10] + w2 * rows[b, j2, 10] + w3 * rows[b, j3, 10]
+        m11 = w0 * rows[b, j0, 11] + w1 * rows[b, j1, 11] + w2 * rows[b, j2, 11] + w3 * rows[b, j3, 11]
+        px, py, pz = positions[v, 0], positions[v, 1], positions[v, 2]
+        out_p[b, v, 0] = m0 * px + m1 * py + m2 * pz + m3
+        out_p[b, v, 1] = m4 * px + m5 * py + m6 * pz + m7
+        out_p[b, v, 2] = m8 * px + m9 * py + m10 * pz + m11
+        if with_normals:
+            nx, ny, nz = normals[v, 0], normals[v, 1], normals[v, 2]
+            x = m0 * nx + m1 * ny + m2 * nz
+            y = m4 * nx + m5 * ny + m6 * nz
+            z = m8 * nx + m9 * ny + m10 * nz
+            length = max(np.sqrt(x * x + y * y + z * z), tiny)
+            out_n[b, v, 0] = x / length
+            out_n[b, v, 1] = y / length
+            out_n[b, v, 2] = z / length
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _rest_vertex(b, v, positions, normals, out_p, out_n, with_normals):
+    """An unweighted vertex keeps its rest position and its normalised rest normal."""
+    out_p[b, v, 0] = positions[v, 0]
+    out_p[b, v, 1] = positions[v, 1]
+    out_p[b, v, 2] = positions[v, 2]
+    if with_normals:
+        nx, ny, nz = normals[v, 0], normals[v, 1], normals[v, 2]
+        length = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if not length > 0:
+            length = 1.0
+        out_n[b, v, 0] = nx / length
+        out_n[b, v, 1] = ny / length
+        out_n[b, v, 2] = nz / length
+
+
+@njit(cache=True, error_model="numpy")
+def lbs4_serial(rows, positions, normals, joints, weights, unweighted, out_p, out_n, with_normals, tiny):
+    for b in range(rows.shape[0]):
+        lbs4_range(rows, b, 0, positions.shape[0], positions, normals, joints, weights, unweighted, out_p, out_n,
+                   with_normals, tiny)
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
+def lbs4_parallel(rows, positions, normals, joints, weights, unweighted, out_p, out_n, with_normals, tiny):
+    vertices = positions.shape[0]
+    chunks = (vertices + LBS4_CHUNK - 1) // LBS4_CHUNK
+    for i in prange(rows.shape[0] * chunks):
+        b = i // chunks
+        v0 = (i - b * chunks) * LBS4_CHUNK
+        lbs4_range(rows, b, v0, min(vertices, v0 + LBS4_CHUNK), positions, normals, joints, weights, unweighted,
+                   out_p, out_n, with_normals, tiny)
+
+
 # --- dual quaternion skinning -------------------------------------------------------------------------------------
 
 @njit(cache=True, error_model="numpy", inline="always")

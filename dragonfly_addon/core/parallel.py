@@ -72,10 +72,11 @@ def run_shared(run, items: list, workers: int) -> None:
         future.result()
 
 
-def pull_chunks(run, starts) -> None:
+def pull_chunks(run, starts, workers: int | None = None) -> None:
     """``run(c0)`` for every chunk start, on the calling thread and the pool's workers, each pulling the next chunk
     when done: on a busy machine a worker that gets no CPU takes fewer chunks, instead of the call waiting for a
-    fixed share. Every chunk's arithmetic is the same whichever thread runs it."""
+    fixed share. Every chunk's arithmetic is the same whichever thread runs it. ``workers`` threads in all
+    (default :func:`thread_count`)."""
     pending = iter(starts)
     lock = threading.Lock()
 
@@ -87,7 +88,8 @@ def pull_chunks(run, starts) -> None:
                 return
             run(c0)
 
-    futures = [thread_pool().submit(pull) for _ in range(min(thread_count(), len(starts)) - 1)]
+    workers = thread_count() if workers is None else workers
+    futures = [thread_pool().submit(pull) for _ in range(min(workers, len(starts)) - 1)]
     pull()
     for future in futures:
         future.result()

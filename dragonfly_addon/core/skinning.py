@@ -20,7 +20,7 @@ import numpy as np
 from . import kernels
 from .errors import DragonflyValidationError
 from .model import Geometry, normalize_weights
-from .parallel import run_shared, thread_count
+from .parallel import pull_chunks, run_shared, thread_count
 from .transforms import matrix3_to_quat, quat_multiply, quat_rotate
 
 #: most vertices per block; many influences make blocks smaller so that a block's gathered influences
@@ -165,6 +165,8 @@ def _skin_compiled(compiled, palette: np.ndarray, plan: _Plan, method: str, thre
     workers = thread_count() if threads is None else max(1, int(threads))
     large = b_count * v >= THREAD_MIN_VERTICES
     workers = workers if large else 1
+    if method == "linear" and plan.joints.shape[1] == 4 and v and b_count:
+        return _skin_compiled4(compiled, flat, plan, batch, workers if large else 1)
     if method == "linear":
         if plan.__dict__.get("joints_t") is None:  # influences by influence index (K, V): the LBS kernels' layout
             plan.joints_t = np.ascontiguousarray(plan.joints32.T)
@@ -192,6 +194,36 @@ def _skin_compiled(compiled, palette: np.ndarray, plan: _Plan, method: str, thre
     out_p = out_p.astype(dtype, copy=False).reshape(batch + (v, 3))
     out_n = out_n.astype(dtype, copy=False).reshape(batch + (v, 3)) if with_normals else None
     return out_p, out_n
+
+
+def _skin_compiled4(compiled, flat: np.ndarray, plan: _Plan, batch: tuple, workers: int):
+    """Four-influence LBS by the numba kernel that keeps a vertex's blended rows in registers: one call on this
+    thread, or contiguous chunks of vertices pulled by the shared pool's threads (the kernel releases the GIL;
+    measured on the shared 2-core machine: the pool's chunks finish sooner than numba's static ``prange`` shares
+    when another process takes a core). Joints are read as uint16 when the palette allows (less index traffic)."""
+    dtype = plan.dtype
+    b_count, j = flat.shape[:2]
+    v = len(plan.positions)
+    if plan.__dict__.get("joints4") is None:
+        plan.joints4 = plan.joints32.astype(np.uint16) if plan.joint_max < 1 << 16 else plan.joints32
+    with_normals = plan.normals is not None
+    rows = np.ascontiguousarray(flat[..., :3, :], dtype=dtype).reshape((b_count, j, 12))
+    out_p = np.empty((b_count, v, 3), dtype=dtype)
+    out_n = np.empty((b_count, v, 3), dtype=dtype) if with_normals else out_p
+    normals = plan.normals if with_normals else plan.positions
+    tiny = dtype.type(np.finfo(dtype).tiny)
+    arguments = (plan.positions, normals, plan.joints4, plan.weights, plan.unweighted_mask, out_p, out_n,
+                 with_normals, tiny)
+    if workers > 1:
+        chunk = compiled.LBS4_CHUNK
+        items = [(b, v0) for b in range(b_count) for v0 in range(0, v, chunk)]
+        kernel = compiled.lbs4_range
+        pull_chunks(lambda item: kernel(rows, item[0], item[1], min(v, item[1] + chunk), *arguments), items,
+                    workers)
+    else:
+        compiled.lbs4_serial(rows, *arguments)
+    out_p = out_p.reshape(batch + (v, 3))
+    return out_p, (out_n.reshape(batch + (v, 3)) if with_normals else None)
 
 
 def _unit_into(normal: np.ndarray, out: np.ndarray) -> None:

@@ -354,6 +354,10 @@ def run_skinning(sizes: list[int], use_blender: bool, seconds: float) -> list[di
             ours[f"{path} f32 P+N"] = with_path(context, lambda g=geometry: skin(palette, g, dtype=np.float32))
             ours[f"{path} f32 P"] = with_path(context, lambda g=bare: skin(palette, g, dtype=np.float32))
             ours[f"{path} f64 P+N"] = with_path(context, lambda g=geometry: skin(palette, g, dtype=np.float64))
+        # the memory-bandwidth limit: a numpy copy moving as many bytes as float32 P+N does (read + write)
+        source = np.ones(count * LBS_BYTES_PER_VERTEX // 8, dtype=np.float32)
+        target = np.empty_like(source)
+        ours["copy, same bytes"] = lambda t=target, s=source: np.copyto(t, s)
         groups = [ours]
         if use_blender:
             groups.append(blender_skinning(skeleton, geometry))
@@ -365,6 +369,11 @@ def run_skinning(sizes: list[int], use_blender: bool, seconds: float) -> list[di
             row["numba err"] = max(float(np.abs(reference[i] - got[i]).max()) for i in (0, 1))
         rows.append(row)
     return rows
+
+
+#: bytes float32 LBS with normals moves per vertex at the least: positions, normals, four uint16 joints, four
+#: float32 weights, the unweighted flag in; positions and normals out
+LBS_BYTES_PER_VERTEX = 12 + 12 + 8 + 16 + 1 + 24
 
 
 def pose_functions(take: Take, skeleton: Skeleton, crowd: int) -> tuple[dict, dict]:
@@ -485,7 +494,7 @@ def print_start_times(rows: list) -> None:
 
 
 def print_skinning(rows: list[dict]) -> None:
-    names = [name for name in rows[0] if name not in ("vertices", "numba err")]
+    names = [name for name in rows[0] if name not in ("vertices", "numba err", "copy, same bytes")]
     print("LBS, 4 influences, 64 bones: median ms per call (P = positions, P+N = positions + normals)")
     header = f"| {'vertices':>9} | " + " | ".join(f"{name:>13}" for name in names) + " |"
     print(header)
@@ -503,6 +512,12 @@ def print_skinning(rows: list[dict]) -> None:
                 text += (f"; P vs Blender P {blender_p / p:5.2f}x; P+N vs Blender P+N {blender_pn / pn:5.2f}x; "
                          f"strict P+N vs Blender P {blender_p / pn:5.2f}x")
             print(text)
+        copy = row["copy, same bytes"]
+        best = min(row[f"{path} f32 P+N"] for path in paths())
+        print(f"  {row['vertices']:>9} memory: f32 P+N moves at least {LBS_BYTES_PER_VERTEX} B/vertex, "
+              f"{row['vertices'] * LBS_BYTES_PER_VERTEX / best / 1e9:5.1f} GB/s at the fastest path; a numpy copy "
+              f"of as many bytes {row['vertices'] * LBS_BYTES_PER_VERTEX / copy / 1e9:5.1f} GB/s "
+              f"({row['vertices'] / copy / 1e6:6.1f} M vertices/s if skinning were only that traffic)")
         if "numba err" in row:
             print(f"  {row['vertices']:>9} numba vs numpy float64 max |difference| {row['numba err']:.1e}")
     print()

@@ -5,8 +5,10 @@ same order (same tolerance, not the same bits): fused LBS of positions and norma
 the arrays' own dtype), dual quaternion skinning, sampling (key search with a forward-playback cursor per time
 base, the ulp snapping rule, STEP / NEAREST / LINEAR / CUBICSPLINE), local -> to-root -> palette in
 parents-first order, and the float32 crowd (sample -> compose -> to-root -> palette in float32, one pass per
-character; key choice and weights from the float64 times). Every job has a serial driver and a ``prange`` driver (parallel over vertices or
-characters); the thread count is numba's, set by the caller from :func:`.parallel.thread_count`.
+character; key choice and weights from the float64 times). Every job has a serial driver and a ``prange`` driver (parallel
+over vertices or characters; the thread count is numba's, set by the caller from :func:`.parallel.thread_count`),
+except four-influence LBS and the float32 crowd: their ``nogil`` range kernels run on the shared pool's threads
+(:func:`.parallel.pull_chunks`), which a busy machine slows less than numba's static ``prange`` shares.
 """
 
 from __future__ import annotations
@@ -337,6 +339,21 @@ def _find_keys(t_local, b, cursor, base_f, base_next, ranges, base_key, base_alp
 
 
 @njit(cache=True, error_model="numpy", inline="always")
+def _slerp_store(q, r, wa, wb, out):
+    """``out[:4] = normalise(q * wa + r * wb)``: the end of a slerp, for the float64 sampler and the float32 crowd
+    (its arrays' own dtype)."""
+    q0 = q[0] * wa + r[0] * wb
+    q1 = q[1] * wa + r[1] * wb
+    q2 = q[2] * wa + r[2] * wb
+    q3 = q[3] * wa + r[3] * wb
+    norm = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+    out[0] = q0 / norm
+    out[1] = q1 / norm
+    out[2] = q2 / norm
+    out[3] = q3 / norm
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def _sample_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
                 rotation_slots, values):
     """Values (S, 4) of every slot at one take-clock time; ``cursor[b]`` holds each base's last (unsnapped) key."""
@@ -377,17 +394,8 @@ def _sample_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f, ne
             a = 1.0 if a >= 0.5 else 0.0
         if slot < rotation_slots:
             theta = rot_f[0, g]
-            wa = np.sin((1.0 - a) * theta) * rot_f[1, g]
-            wb = np.sin(a * theta) * rot_f[1, g]
-            q0 = keys_f[0, g, 0] * wa + rot_next[g, 0] * wb
-            q1 = keys_f[0, g, 1] * wa + rot_next[g, 1] * wb
-            q2 = keys_f[0, g, 2] * wa + rot_next[g, 2] * wb
-            q3 = keys_f[0, g, 3] * wa + rot_next[g, 3] * wb
-            norm = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
-            values[slot, 0] = q0 / norm
-            values[slot, 1] = q1 / norm
-            values[slot, 2] = q2 / norm
-            values[slot, 3] = q3 / norm
+            _slerp_store(keys_f[0, g], rot_next[g], np.sin((1.0 - a) * theta) * rot_f[1, g],
+                         np.sin(a * theta) * rot_f[1, g], values[slot])
         else:
             for c in range(4):
                 values[slot, c] = keys_f[0, g, c] + keys_f[1, g, c] * a
@@ -571,7 +579,10 @@ _POSE32_FASTMATH = {"contract"}
 
 
 def table_arrays32(table, tiny_angle: float) -> tuple:
-    """The float32 key arrays of a :class:`.sampling._KeyTable` the float32 crowd kernel reads (built once)."""
+    """The float32 key arrays of a :class:`.sampling._KeyTable` the float32 crowd kernel reads (built once).
+
+    (Measured and left out: one 64-byte record per key in place of the three arrays, and a polynomial float32
+    sine in place of ``sinf``; neither was faster on the mocap crowd.)"""
     cached = getattr(table, "_kernel_arrays32", None)
     if cached is None:
         base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f, rotation_slots = table_arrays(table)
@@ -584,12 +595,8 @@ def table_arrays32(table, tiny_angle: float) -> tuple:
 
 
 @njit(cache=True, error_model="numpy", fastmath=_POSE32_FASTMATH, inline="always")
-def _palette32_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
-                   rotation_slots, parents, inverse_bind, out, world, base_key, base_alpha, values):
-    """One character's float32 palette into ``out[b]``: every slot's value into ``values`` (S, 4), then per bone
-    (parents first) compose ``T @ R @ S``, times the parent's finished to-root rows, times ``inverse_bind``."""
-    bones = parents.shape[0]
-    _find_keys(t_local, b, cursor, base_f, base_next, ranges, base_key, base_alpha)
+def _sample32(base_key, base_alpha, base_f, slots, keys_f, next_key, rot_next, rot_f, rotation_slots, values):
+    """Every slot's float32 value into ``values`` (S, 4) from the keys and weights :func:`_find_keys` chose."""
     one = np.float32(1.0)
     for slot in range(slots.shape[1]):
         u = slots[0, slot]
@@ -627,20 +634,22 @@ def _palette32_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f,
         a = np.float32(alpha)
         if slot < rotation_slots:
             theta = rot_f[0, g]
-            wa = np.sin((one - a) * theta) * rot_f[1, g]
-            wb = np.sin(a * theta) * rot_f[1, g]
-            q0 = keys_f[0, g, 0] * wa + rot_next[g, 0] * wb
-            q1 = keys_f[0, g, 1] * wa + rot_next[g, 1] * wb
-            q2 = keys_f[0, g, 2] * wa + rot_next[g, 2] * wb
-            q3 = keys_f[0, g, 3] * wa + rot_next[g, 3] * wb
-            norm = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
-            values[slot, 0] = q0 / norm
-            values[slot, 1] = q1 / norm
-            values[slot, 2] = q2 / norm
-            values[slot, 3] = q3 / norm
+            _slerp_store(keys_f[0, g], rot_next[g], np.sin((one - a) * theta) * rot_f[1, g],
+                         np.sin(a * theta) * rot_f[1, g], values[slot])
         else:
             for c in range(3):
                 values[slot, c] = keys_f[0, g, c] + keys_f[1, g, c] * a
+
+
+@njit(cache=True, error_model="numpy", fastmath=_POSE32_FASTMATH, inline="always")
+def _palette32_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                   rotation_slots, parents, inverse_bind, affine, out, world, base_key, base_alpha, values):
+    """One character's float32 palette into ``out[b]``: every slot's value into ``values`` (S, 4), then per bone
+    (parents first) compose ``T @ R @ S``, times the parent's finished to-root rows, times ``inverse_bind``
+    (``affine``: every inverse bind's last row is 0 0 0 1, so its products with it are left out)."""
+    bones = parents.shape[0]
+    _find_keys(t_local, b, cursor, base_f, base_next, ranges, base_key, base_alpha)
+    _sample32(base_key, base_alpha, base_f, slots, keys_f, next_key, rot_next, rot_f, rotation_slots, values)
     two = np.float32(2.0)
     for i in range(bones):
         x, y, z, w = values[i, 0], values[i, 1], values[i, 2], values[i, 3]
@@ -674,42 +683,49 @@ def _palette32_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f,
                 world[i, 4 * r + 3] = pa * l3 + pb * l7 + pc * l11 + pd
         for r in range(3):
             a, bb, c, d = world[i, 4 * r], world[i, 4 * r + 1], world[i, 4 * r + 2], world[i, 4 * r + 3]
-            for col in range(4):
-                out[b, i, r, col] = (a * inverse_bind[i, 0, col] + bb * inverse_bind[i, 1, col]
-                                     + c * inverse_bind[i, 2, col] + d * inverse_bind[i, 3, col])
+            if affine:
+                for col in range(3):
+                    out[b, i, r, col] = (a * inverse_bind[i, 0, col] + bb * inverse_bind[i, 1, col]
+                                         + c * inverse_bind[i, 2, col])
+                out[b, i, r, 3] = (a * inverse_bind[i, 0, 3] + bb * inverse_bind[i, 1, 3] + c * inverse_bind[i, 2, 3]
+                                   + d)
+            else:
+                for col in range(4):
+                    out[b, i, r, col] = (a * inverse_bind[i, 0, col] + bb * inverse_bind[i, 1, col]
+                                         + c * inverse_bind[i, 2, col] + d * inverse_bind[i, 3, col])
         for col in range(4):
             out[b, i, 3, col] = inverse_bind[i, 3, col]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _affine_binds(inverse_bind):
+    """Whether every inverse bind matrix's last row is exactly 0 0 0 1."""
+    for i in range(inverse_bind.shape[0]):
+        if not (inverse_bind[i, 3, 0] == 0 and inverse_bind[i, 3, 1] == 0 and inverse_bind[i, 3, 2] == 0
+                and inverse_bind[i, 3, 3] == 1):
+            return False
+    return True
+
+
+@njit(cache=True, error_model="numpy", fastmath=_POSE32_FASTMATH, nogil=True)
+def palette32_range(c0, c1, times, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                    rotation_slots, parents, inverse_bind, out):
+    """Characters ``c0 : c1`` (the serial driver is the whole range; the shared pool's threads pull ranges)."""
+    world = np.empty((parents.shape[0], 12), dtype=np.float32)
+    base_key = np.empty(ranges.shape[1], dtype=np.int64)
+    base_alpha = np.empty(ranges.shape[1])
+    values = np.zeros((slots.shape[1], 4), dtype=np.float32)
+    affine = _affine_binds(inverse_bind)
+    for b in range(c0, c1):
+        _palette32_one(times[b], b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                       rotation_slots, parents, inverse_bind, affine, out, world, base_key, base_alpha, values)
 
 
 @njit(cache=True, error_model="numpy", fastmath=_POSE32_FASTMATH)
 def palette32_serial(times, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
                      rotation_slots, parents, inverse_bind, out):
-    world = np.empty((parents.shape[0], 12), dtype=np.float32)
-    base_key = np.empty(ranges.shape[1], dtype=np.int64)
-    base_alpha = np.empty(ranges.shape[1])
-    values = np.zeros((slots.shape[1], 4), dtype=np.float32)
-    for b in range(times.shape[0]):
-        _palette32_one(times[b], b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
-                       rotation_slots, parents, inverse_bind, out, world, base_key, base_alpha, values)
-
-
-#: characters per task of the parallel float32 crowd driver (each task allocates its scratch once)
-PALETTE32_BLOCK = 16
-
-
-@njit(cache=True, error_model="numpy", fastmath=_POSE32_FASTMATH, parallel=True)
-def palette32_parallel(times, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
-                       rotation_slots, parents, inverse_bind, out):
-    count = times.shape[0]
-    blocks = (count + PALETTE32_BLOCK - 1) // PALETTE32_BLOCK
-    for block in prange(blocks):
-        world = np.empty((parents.shape[0], 12), dtype=np.float32)
-        base_key = np.empty(ranges.shape[1], dtype=np.int64)
-        base_alpha = np.empty(ranges.shape[1])
-        values = np.zeros((slots.shape[1], 4), dtype=np.float32)
-        for b in range(block * PALETTE32_BLOCK, min(count, (block + 1) * PALETTE32_BLOCK)):
-            _palette32_one(times[b], b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next,
-                           rot_f, rotation_slots, parents, inverse_bind, out, world, base_key, base_alpha, values)
+    palette32_range(0, times.shape[0], times, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next,
+                    rot_f, rotation_slots, parents, inverse_bind, out)
 
 
 numba.config.CACHE_DIR = _CACHE_DIR_BEFORE  # every kernel above has its cache: other numba users keep numba's default

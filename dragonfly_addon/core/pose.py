@@ -193,9 +193,17 @@ def sample_palette(take, skeleton: Skeleton, times, dtype=np.float64) -> np.ndar
         threads = thread_count() if count >= KERNEL_THREAD_MIN_POSES else 1
         parents = np.ascontiguousarray(skeleton.parents, dtype=np.int32)
         if out.dtype == np.float32:
-            kernel.run(kernel.palette32_serial, kernel.palette32_parallel, threads, np.ascontiguousarray(flat),
-                       table.cursor(("palette32", count), count), *kernel.table_arrays32(table, _TINY_ANGLE_32),
-                       parents, skeleton.inverse_bind32(), out)
+            arguments = (np.ascontiguousarray(flat), table.cursor(("palette32", count), count),
+                         *kernel.table_arrays32(table, _TINY_ANGLE_32), parents, skeleton.inverse_bind32(), out)
+            if threads > 1:
+                # one share per thread, pulled: a thread the machine does not schedule leaves its share to the
+                # others (measured on the shared 2-core machine: finer shares, or numba's static prange shares,
+                # made the median call wait for a descheduled thread)
+                share = -(-count // threads)
+                pull_chunks(lambda c0: kernel.palette32_range(c0, min(count, c0 + share), *arguments),
+                            list(range(0, count, share)), threads)
+            else:
+                kernel.palette32_serial(*arguments)
         else:
             kernel.run(kernel.palette_serial, kernel.palette_parallel, threads, np.ascontiguousarray(flat),
                        table.cursor(("palette", count), count), *kernel.table_arrays(table), parents,

@@ -121,10 +121,6 @@ def lbs_parallel(rows, positions, normals, joints_t, weights_t, unweighted, out_
                    out_p, out_n, with_normals, tiny)
 
 
-#: vertices per work item of the four-influence LBS drivers (contiguous: each item streams its own stretch)
-LBS4_CHUNK = 16384
-
-
 @njit(cache=True, error_model="numpy", fastmath=_LBS_FASTMATH, boundscheck=False, nogil=True)
 def lbs4_range(rows, b, v0, v1, positions, normals, joints, weights, unweighted, out_p, out_n, with_normals,
                tiny):
@@ -185,17 +181,6 @@ def lbs4_serial(rows, positions, normals, joints, weights, unweighted, out_p, ou
     for b in range(rows.shape[0]):
         lbs4_range(rows, b, 0, positions.shape[0], positions, normals, joints, weights, unweighted, out_p, out_n,
                    with_normals, tiny)
-
-
-@njit(cache=True, error_model="numpy", parallel=True)
-def lbs4_parallel(rows, positions, normals, joints, weights, unweighted, out_p, out_n, with_normals, tiny):
-    vertices = positions.shape[0]
-    chunks = (vertices + LBS4_CHUNK - 1) // LBS4_CHUNK
-    for i in prange(rows.shape[0] * chunks):
-        b = i // chunks
-        v0 = (i - b * chunks) * LBS4_CHUNK
-        lbs4_range(rows, b, v0, min(vertices, v0 + LBS4_CHUNK), positions, normals, joints, weights, unweighted,
-                   out_p, out_n, with_normals, tiny)
 
 
 # --- dual quaternion skinning -------------------------------------------------------------------------------------

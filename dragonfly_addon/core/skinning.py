@@ -198,9 +198,9 @@ def _skin_compiled(compiled, palette: np.ndarray, plan: _Plan, method: str, thre
 
 def _skin_compiled4(compiled, flat: np.ndarray, plan: _Plan, batch: tuple, workers: int):
     """Four-influence LBS by the numba kernel that keeps a vertex's blended rows in registers: one call on this
-    thread, or contiguous chunks of vertices pulled by the shared pool's threads (the kernel releases the GIL;
-    measured on the shared 2-core machine: the pool's chunks finish sooner than numba's static ``prange`` shares
-    when another process takes a core). Joints are read as uint16 when the palette allows (less index traffic)."""
+    thread, or one contiguous share per thread pulled by the shared pool's threads (the kernel releases the GIL;
+    measured on the shared 2-core machine: pulled shares finish sooner than numba's static ``prange`` shares when
+    another process takes a core). Joints are read as uint16 when the palette allows (less index traffic)."""
     dtype = plan.dtype
     b_count, j = flat.shape[:2]
     v = len(plan.positions)
@@ -215,7 +215,9 @@ def _skin_compiled4(compiled, flat: np.ndarray, plan: _Plan, batch: tuple, worke
     arguments = (plan.positions, normals, plan.joints4, plan.weights, plan.unweighted_mask, out_p, out_n,
                  with_normals, tiny)
     if workers > 1:
-        chunk = compiled.LBS4_CHUNK
+        # one share per thread (of each palette's vertices, or whole palettes), pulled: measured on the loaded
+        # 2-core machine, finer chunks and numba's prange both made the median call wait for a descheduled thread
+        chunk = v if b_count >= workers else -(-v // -(-workers // b_count))
         items = [(b, v0) for b in range(b_count) for v0 in range(0, v, chunk)]
         kernel = compiled.lbs4_range
         pull_chunks(lambda item: kernel(rows, item[0], item[1], min(v, item[1] + chunk), *arguments), items,

@@ -11,6 +11,10 @@ of vertices; an ``einsum`` blends them and two more apply the blend. Vertices ar
 cache, spread over a small thread pool (numpy releases the GIL in these calls). A :class:`Geometry` keeps the
 prepared per-vertex data (normalised weights, index arrays) in a plan cached on it, keyed by the identity of its
 arrays: replace an array (``geometry.positions = new``) rather than writing into it after skinning.
+
+With numba (:mod:`.kernels`) LBS is one fused pass per vertex: four influences (the usual layout) take a kernel
+that keeps the blended 3x4 rows in registers and reads uint16 joints prepared once in the plan, one share of the
+vertices per thread; other influence counts and dual quaternions take the block and per-vertex kernels.
 """
 
 from __future__ import annotations

@@ -443,7 +443,7 @@ def run_pose(takes: dict, crowd: int, use_blender: bool, seconds: float) -> dict
 #: one public call per compiled job, each run in a fresh Python: (label, setup, the timed call). Small inputs take
 #: the serial drivers, the large ones the parallel drivers, as in use.
 START_JOBS = [
-    ("LBS f32 P+N, 20k vertices (parallel driver)", "g = bench_mesh(20_000, sk); pal = palette_jobs(tk, sk, 0.5)",
+    ("LBS f32 P+N, 20k vertices (threads)", "g = bench_mesh(20_000, sk); pal = palette_jobs(tk, sk, 0.5)",
      "skin(pal, g, dtype=np.float32)"),
     ("LBS f64 P+N, 1k vertices (serial)", "g = bench_mesh(1000, sk); pal = palette_jobs(tk, sk, 0.5)",
      "skin(pal, g, dtype=np.float64)"),
@@ -452,7 +452,7 @@ START_JOBS = [
     ("sample, one character (serial)", "", "sample(tk, sk, 0.5)"),
     ("to_root of a local pose (serial)", "pose = sample(tk, sk, 0.5)", "to_root(pose, sk)"),
     ("sample_palette, one character (serial)", "", "sample_palette(tk, sk, 0.5)"),
-    ("sample_palette, 1000 characters (parallel)", "t = np.linspace(0, 3, 1000)",
+    ("sample_palette, 1000 characters (threads)", "t = np.linspace(0, 3, 1000)",
      "sample_palette(tk, sk, t, dtype=np.float32)"),
 ]
 

@@ -580,10 +580,13 @@ def table_arrays32(table, tiny_angle: float) -> tuple:
 
 
 @njit(cache=True, error_model="numpy", fastmath=_POSE32_FASTMATH, inline="always")
-def _sample32(base_key, base_alpha, base_f, slots, keys_f, next_key, rot_next, rot_f, rotation_slots, values):
-    """Every slot's float32 value into ``values`` (S, 4) from the keys and weights :func:`_find_keys` chose."""
+def _sample32(base_key, base_alpha, base_f, slots, keys_f, next_key, rot_next, rot_f, rotation_slots, values,
+              order):
+    """The float32 value of the slots ``order`` names into ``values`` (S, 4), from the keys and weights
+    :func:`_find_keys` chose."""
     one = np.float32(1.0)
-    for slot in range(slots.shape[1]):
+    for index in range(order.shape[0]):
+        slot = order[index]
         u = slots[0, slot]
         k = base_key[u]
         g = slots[1, slot] + k
@@ -628,13 +631,14 @@ def _sample32(base_key, base_alpha, base_f, slots, keys_f, next_key, rot_next, r
 
 @njit(cache=True, error_model="numpy", fastmath=_POSE32_FASTMATH, inline="always")
 def _palette32_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
-                   rotation_slots, parents, inverse_bind, affine, out, world, base_key, base_alpha, values):
+                   rotation_slots, parents, inverse_bind, affine, out, world, base_key, base_alpha, values, order):
     """One character's float32 palette into ``out[b]``: every slot's value into ``values`` (S, 4), then per bone
     (parents first) compose ``T @ R @ S``, times the parent's finished to-root rows, times ``inverse_bind``
     (``affine``: every inverse bind's last row is 0 0 0 1, so its products with it are left out)."""
     bones = parents.shape[0]
     _find_keys(t_local, b, cursor, base_f, base_next, ranges, base_key, base_alpha)
-    _sample32(base_key, base_alpha, base_f, slots, keys_f, next_key, rot_next, rot_f, rotation_slots, values)
+    _sample32(base_key, base_alpha, base_f, slots, keys_f, next_key, rot_next, rot_f, rotation_slots, values,
+              order)
     two = np.float32(2.0)
     for i in range(bones):
         x, y, z, w = values[i, 0], values[i, 1], values[i, 2], values[i, 3]
@@ -695,15 +699,28 @@ def _affine_binds(inverse_bind):
 @njit(cache=True, error_model="numpy", fastmath=_POSE32_FASTMATH, nogil=True)
 def palette32_range(c0, c1, times, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
                     rotation_slots, parents, inverse_bind, out):
-    """Characters ``c0 : c1`` (the serial driver is the whole range; the shared pool's threads pull ranges)."""
+    """Characters ``c0 : c1`` (the serial driver is the whole range; the shared pool's threads pull ranges). A slot
+    whose time base has one key and is not CUBICSPLINE (an unkeyed channel's rest value, most slots of mocap) has
+    the same value at every time: it is sampled for the first character only."""
     world = np.empty((parents.shape[0], 12), dtype=np.float32)
     base_key = np.empty(ranges.shape[1], dtype=np.int64)
     base_alpha = np.empty(ranges.shape[1])
-    values = np.zeros((slots.shape[1], 4), dtype=np.float32)
+    count = slots.shape[1]
+    values = np.zeros((count, 4), dtype=np.float32)
+    every = np.arange(count)
+    varying = np.empty(count, dtype=np.int64)
+    n = 0
+    for slot in range(count):
+        u = slots[0, slot]
+        if slots[2, slot] == _CUBIC or ranges[0, u] != ranges[1, u]:
+            varying[n] = slot
+            n += 1
+    varying = varying[:n]
     affine = _affine_binds(inverse_bind)
     for b in range(c0, c1):
         _palette32_one(times[b], b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
-                       rotation_slots, parents, inverse_bind, affine, out, world, base_key, base_alpha, values)
+                       rotation_slots, parents, inverse_bind, affine, out, world, base_key, base_alpha, values,
+                       every if b == c0 else varying)
 
 
 @njit(cache=True, error_model="numpy", fastmath=_POSE32_FASTMATH)

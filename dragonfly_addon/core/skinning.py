@@ -170,7 +170,7 @@ def _skin_compiled(compiled, palette: np.ndarray, plan: _Plan, method: str, thre
     large = b_count * v >= THREAD_MIN_VERTICES
     workers = workers if large else 1
     if method == "linear" and plan.joints.shape[1] == 4 and v and b_count:
-        return _skin_compiled4(compiled, flat, plan, batch, workers if large else 1)
+        return _skin_compiled4(compiled, flat, plan, batch, workers)
     if method == "linear":
         if plan.__dict__.get("joints_t") is None:  # influences by influence index (K, V): the LBS kernels' layout
             plan.joints_t = np.ascontiguousarray(plan.joints32.T)

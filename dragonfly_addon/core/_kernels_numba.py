@@ -5,8 +5,10 @@ same order (same tolerance, not the same bits): fused LBS of positions and norma
 the arrays' own dtype), dual quaternion skinning, sampling (key search with a forward-playback cursor per time
 base, the ulp snapping rule, STEP / NEAREST / LINEAR / CUBICSPLINE), local -> to-root -> palette in
 parents-first order, and the float32 crowd (sample -> compose -> to-root -> palette in float32, one pass per
-character; key choice and weights from the float64 times). Every job has a serial driver and a ``prange`` driver (parallel over vertices or
-characters); the thread count is numba's, set by the caller from :func:`.parallel.thread_count`.
+character; key choice and weights from the float64 times). Every job has a serial driver and a ``prange`` driver (parallel
+over vertices or characters; the thread count is numba's, set by the caller from :func:`.parallel.thread_count`),
+except four-influence LBS and the float32 crowd: their ``nogil`` range kernels run on the shared pool's threads
+(:func:`.parallel.pull_chunks`), which a busy machine slows less than numba's static ``prange`` shares.
 """
 
 from __future__ import annotations
@@ -117,6 +119,68 @@ def lbs_parallel(rows, positions, normals, joints_t, weights_t, unweighted, out_
         b = i // blocks
         _lbs_block(rows, b, (i - b * blocks) * LBS_BLOCK, positions, normals, joints_t, weights_t, unweighted,
                    out_p, out_n, with_normals, tiny)
+
+
+@njit(cache=True, error_model="numpy", fastmath=_LBS_FASTMATH, boundscheck=False, nogil=True)
+def lbs4_range(rows, b, v0, v1, positions, normals, joints, weights, unweighted, out_p, out_n, with_normals,
+               tiny):
+    """Vertices ``v0 : v1`` for palette ``b`` with exactly four influences, vertex by vertex (``joints`` and
+    ``weights`` (V, 4)): the blended 3x4 rows are twelve scalars in registers (measured: 1.5x the block kernel
+    per thread; numba's LLVM makes no gathers, so one vertex at a time is the fastest layout it compiles)."""
+    for v in range(v0, v1):
+        if unweighted[v]:
+            _rest_vertex(b, v, positions, normals, out_p, out_n, with_normals)
+            continue
+        j0, j1, j2, j3 = joints[v, 0], joints[v, 1], joints[v, 2], joints[v, 3]
+        w0, w1, w2, w3 = weights[v, 0], weights[v, 1], weights[v, 2], weights[v, 3]
+        m0 = w0 * rows[b, j0, 0] + w1 * rows[b, j1, 0] + w2 * rows[b, j2, 0] + w3 * rows[b, j3, 0]
+        m1 = w0 * rows[b, j0, 1] + w1 * rows[b, j1, 1] + w2 * rows[b, j2, 1] + w3 * rows[b, j3, 1]
+        m2 = w0 * rows[b, j0, 2] + w1 * rows[b, j1, 2] + w2 * rows[b, j2, 2] + w3 * rows[b, j3, 2]
+        m3 = w0 * rows[b, j0, 3] + w1 * rows[b, j1, 3] + w2 * rows[b, j2, 3] + w3 * rows[b, j3, 3]
+        m4 = w0 * rows[b, j0, 4] + w1 * rows[b, j1, 4] + w2 * rows[b, j2, 4] + w3 * rows[b, j3, 4]
+        m5 = w0 * rows[b, j0, 5] + w1 * rows[b, j1, 5] + w2 * rows[b, j2, 5] + w3 * rows[b, j3, 5]
+        m6 = w0 * rows[b, j0, 6] + w1 * rows[b, j1, 6] + w2 * rows[b, j2, 6] + w3 * rows[b, j3, 6]
+        m7 = w0 * rows[b, j0, 7] + w1 * rows[b, j1, 7] + w2 * rows[b, j2, 7] + w3 * rows[b, j3, 7]
+        m8 = w0 * rows[b, j0, 8] + w1 * rows[b, j1, 8] + w2 * rows[b, j2, 8] + w3 * rows[b, j3, 8]
+        m9 = w0 * rows[b, j0, 9] + w1 * rows[b, j1, 9] + w2 * rows[b, j2, 9] + w3 * rows[b, j3, 9]
+        m10 = w0 * rows[b, j0, 10] + w1 * rows[b, j1, 10] + w2 * rows[b, j2, 10] + w3 * rows[b, j3, 10]
+        m11 = w0 * rows[b, j0, 11] + w1 * rows[b, j1, 11] + w2 * rows[b, j2, 11] + w3 * rows[b, j3, 11]
+        px, py, pz = positions[v, 0], positions[v, 1], positions[v, 2]
+        out_p[b, v, 0] = m0 * px + m1 * py + m2 * pz + m3
+        out_p[b, v, 1] = m4 * px + m5 * py + m6 * pz + m7
+        out_p[b, v, 2] = m8 * px + m9 * py + m10 * pz + m11
+        if with_normals:
+            nx, ny, nz = normals[v, 0], normals[v, 1], normals[v, 2]
+            x = m0 * nx + m1 * ny + m2 * nz
+            y = m4 * nx + m5 * ny + m6 * nz
+            z = m8 * nx + m9 * ny + m10 * nz
+            length = max(np.sqrt(x * x + y * y + z * z), tiny)
+            out_n[b, v, 0] = x / length
+            out_n[b, v, 1] = y / length
+            out_n[b, v, 2] = z / length
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _rest_vertex(b, v, positions, normals, out_p, out_n, with_normals):
+    """An unweighted vertex keeps its rest position and its normalised rest normal."""
+    out_p[b, v, 0] = positions[v, 0]
+    out_p[b, v, 1] = positions[v, 1]
+    out_p[b, v, 2] = positions[v, 2]
+    if with_normals:
+        nx, ny, nz = normals[v, 0], normals[v, 1], normals[v, 2]
+        length = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if not length > 0:
+            length = 1.0
+        out_n[b, v, 0] = nx / length
+        out_n[b, v, 1] = ny / length
+        out_n[b, v, 2] = nz / length
+
+
+@njit(cache=True, error_model="numpy")
+def lbs4_serial(rows, positions, normals, joints, weights, unweighted, out_p, out_n, with_normals, tiny):
+    for b in range(rows.shape[0]):
+        lbs4_range(rows, b, 0, positions.shape[0], positions, normals, joints, weights, unweighted, out_p, out_n,
+                   with_normals, tiny)
 
 
 # --- dual quaternion skinning -------------------------------------------------------------------------------------
@@ -260,6 +324,21 @@ def _find_keys(t_local, b, cursor, base_f, base_next, ranges, base_key, base_alp
 
 
 @njit(cache=True, error_model="numpy", inline="always")
+def _slerp_store(q, r, wa, wb, out):
+    """``out[:4] = normalise(q * wa + r * wb)``: the end of a slerp, for the float64 sampler and the float32 crowd
+    (its arrays' own dtype)."""
+    q0 = q[0] * wa + r[0] * wb
+    q1 = q[1] * wa + r[1] * wb
+    q2 = q[2] * wa + r[2] * wb
+    q3 = q[3] * wa + r[3] * wb
+    norm = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+    out[0] = q0 / norm
+    out[1] = q1 / norm
+    out[2] = q2 / norm
+    out[3] = q3 / norm
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def _sample_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
                 rotation_slots, values):
     """Values (S, 4) of every slot at one take-clock time; ``cursor[b]`` holds each base's last (unsnapped) key."""
@@ -300,17 +379,8 @@ def _sample_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f, ne
             a = 1.0 if a >= 0.5 else 0.0
         if slot < rotation_slots:
             theta = rot_f[0, g]
-            wa = np.sin((1.0 - a) * theta) * rot_f[1, g]
-            wb = np.sin(a * theta) * rot_f[1, g]
-            q0 = keys_f[0, g, 0] * wa + rot_next[g, 0] * wb
-            q1 = keys_f[0, g, 1] * wa + rot_next[g, 1] * wb
-            q2 = keys_f[0, g, 2] * wa + rot_next[g, 2] * wb
-            q3 = keys_f[0, g, 3] * wa + rot_next[g, 3] * wb
-            norm = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
-            values[slot, 0] = q0 / norm
-            values[slot, 1] = q1 / norm
-            values[slot, 2] = q2 / norm
-            values[slot, 3] = q3 / norm
+            _slerp_store(keys_f[0, g], rot_next[g], np.sin((1.0 - a) * theta) * rot_f[1, g],
+                         np.sin(a * theta) * rot_f[1, g], values[slot])
         else:
             for c in range(4):
                 values[slot, c] = keys_f[0, g, c] + keys_f[1, g, c] * a
@@ -494,7 +564,10 @@ _POSE32_FASTMATH = {"contract"}
 
 
 def table_arrays32(table, tiny_angle: float) -> tuple:
-    """The float32 key arrays of a :class:`.sampling._KeyTable` the float32 crowd kernel reads (built once)."""
+    """The float32 key arrays of a :class:`.sampling._KeyTable` the float32 crowd kernel reads (built once).
+
+    (Measured and left out: one 64-byte record per key in place of the three arrays, and a polynomial float32
+    sine in place of ``sinf``; neither was faster on the mocap crowd.)"""
     cached = getattr(table, "_kernel_arrays32", None)
     if cached is None:
         base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f, rotation_slots = table_arrays(table)
@@ -507,14 +580,13 @@ def table_arrays32(table, tiny_angle: float) -> tuple:
 
 
 @njit(cache=True, error_model="numpy", fastmath=_POSE32_FASTMATH, inline="always")
-def _palette32_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
-                   rotation_slots, parents, inverse_bind, out, world, base_key, base_alpha, values):
-    """One character's float32 palette into ``out[b]``: every slot's value into ``values`` (S, 4), then per bone
-    (parents first) compose ``T @ R @ S``, times the parent's finished to-root rows, times ``inverse_bind``."""
-    bones = parents.shape[0]
-    _find_keys(t_local, b, cursor, base_f, base_next, ranges, base_key, base_alpha)
+def _sample32(base_key, base_alpha, base_f, slots, keys_f, next_key, rot_next, rot_f, rotation_slots, values,
+              order):
+    """The float32 value of the slots ``order`` names into ``values`` (S, 4), from the keys and weights
+    :func:`_find_keys` chose."""
     one = np.float32(1.0)
-    for slot in range(slots.shape[1]):
+    for index in range(order.shape[0]):
+        slot = order[index]
         u = slots[0, slot]
         k = base_key[u]
         g = slots[1, slot] + k
@@ -550,20 +622,23 @@ def _palette32_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f,
         a = np.float32(alpha)
         if slot < rotation_slots:
             theta = rot_f[0, g]
-            wa = np.sin((one - a) * theta) * rot_f[1, g]
-            wb = np.sin(a * theta) * rot_f[1, g]
-            q0 = keys_f[0, g, 0] * wa + rot_next[g, 0] * wb
-            q1 = keys_f[0, g, 1] * wa + rot_next[g, 1] * wb
-            q2 = keys_f[0, g, 2] * wa + rot_next[g, 2] * wb
-            q3 = keys_f[0, g, 3] * wa + rot_next[g, 3] * wb
-            norm = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
-            values[slot, 0] = q0 / norm
-            values[slot, 1] = q1 / norm
-            values[slot, 2] = q2 / norm
-            values[slot, 3] = q3 / norm
+            _slerp_store(keys_f[0, g], rot_next[g], np.sin((one - a) * theta) * rot_f[1, g],
+                         np.sin(a * theta) * rot_f[1, g], values[slot])
         else:
             for c in range(3):
                 values[slot, c] = keys_f[0, g, c] + keys_f[1, g, c] * a
+
+
+@njit(cache=True, error_model="numpy", fastmath=_POSE32_FASTMATH, inline="always")
+def _palette32_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                   rotation_slots, parents, inverse_bind, affine, out, world, base_key, base_alpha, values, order):
+    """One character's float32 palette into ``out[b]``: every slot's value into ``values`` (S, 4), then per bone
+    (parents first) compose ``T @ R @ S``, times the parent's finished to-root rows, times ``inverse_bind``
+    (``affine``: every inverse bind's last row is 0 0 0 1, so its products with it are left out)."""
+    bones = parents.shape[0]
+    _find_keys(t_local, b, cursor, base_f, base_next, ranges, base_key, base_alpha)
+    _sample32(base_key, base_alpha, base_f, slots, keys_f, next_key, rot_next, rot_f, rotation_slots, values,
+              order)
     two = np.float32(2.0)
     for i in range(bones):
         x, y, z, w = values[i, 0], values[i, 1], values[i, 2], values[i, 3]
@@ -597,42 +672,62 @@ def _palette32_one(t_local, b, cursor, base_f, base_next, ranges, slots, keys_f,
                 world[i, 4 * r + 3] = pa * l3 + pb * l7 + pc * l11 + pd
         for r in range(3):
             a, bb, c, d = world[i, 4 * r], world[i, 4 * r + 1], world[i, 4 * r + 2], world[i, 4 * r + 3]
-            for col in range(4):
-                out[b, i, r, col] = (a * inverse_bind[i, 0, col] + bb * inverse_bind[i, 1, col]
-                                     + c * inverse_bind[i, 2, col] + d * inverse_bind[i, 3, col])
+            if affine:
+                for col in range(3):
+                    out[b, i, r, col] = (a * inverse_bind[i, 0, col] + bb * inverse_bind[i, 1, col]
+                                         + c * inverse_bind[i, 2, col])
+                out[b, i, r, 3] = (a * inverse_bind[i, 0, 3] + bb * inverse_bind[i, 1, 3] + c * inverse_bind[i, 2, 3]
+                                   + d)
+            else:
+                for col in range(4):
+                    out[b, i, r, col] = (a * inverse_bind[i, 0, col] + bb * inverse_bind[i, 1, col]
+                                         + c * inverse_bind[i, 2, col] + d * inverse_bind[i, 3, col])
         for col in range(4):
             out[b, i, 3, col] = inverse_bind[i, 3, col]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _affine_binds(inverse_bind):
+    """Whether every inverse bind matrix's last row is exactly 0 0 0 1."""
+    for i in range(inverse_bind.shape[0]):
+        if not (inverse_bind[i, 3, 0] == 0 and inverse_bind[i, 3, 1] == 0 and inverse_bind[i, 3, 2] == 0
+                and inverse_bind[i, 3, 3] == 1):
+            return False
+    return True
+
+
+@njit(cache=True, error_model="numpy", fastmath=_POSE32_FASTMATH, nogil=True)
+def palette32_range(c0, c1, times, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                    rotation_slots, parents, inverse_bind, out):
+    """Characters ``c0 : c1`` (the serial driver is the whole range; the shared pool's threads pull ranges). A slot
+    whose time base has one key and is not CUBICSPLINE (an unkeyed channel's rest value, most slots of mocap) has
+    the same value at every time: it is sampled for the first character only."""
+    world = np.empty((parents.shape[0], 12), dtype=np.float32)
+    base_key = np.empty(ranges.shape[1], dtype=np.int64)
+    base_alpha = np.empty(ranges.shape[1])
+    count = slots.shape[1]
+    values = np.zeros((count, 4), dtype=np.float32)
+    every = np.arange(count)
+    varying = np.empty(count, dtype=np.int64)
+    n = 0
+    for slot in range(count):
+        u = slots[0, slot]
+        if slots[2, slot] == _CUBIC or ranges[0, u] != ranges[1, u]:
+            varying[n] = slot
+            n += 1
+    varying = varying[:n]
+    affine = _affine_binds(inverse_bind)
+    for b in range(c0, c1):
+        _palette32_one(times[b], b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
+                       rotation_slots, parents, inverse_bind, affine, out, world, base_key, base_alpha, values,
+                       every if b == c0 else varying)
 
 
 @njit(cache=True, error_model="numpy", fastmath=_POSE32_FASTMATH)
 def palette32_serial(times, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
                      rotation_slots, parents, inverse_bind, out):
-    world = np.empty((parents.shape[0], 12), dtype=np.float32)
-    base_key = np.empty(ranges.shape[1], dtype=np.int64)
-    base_alpha = np.empty(ranges.shape[1])
-    values = np.zeros((slots.shape[1], 4), dtype=np.float32)
-    for b in range(times.shape[0]):
-        _palette32_one(times[b], b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
-                       rotation_slots, parents, inverse_bind, out, world, base_key, base_alpha, values)
-
-
-#: characters per task of the parallel float32 crowd driver (each task allocates its scratch once)
-PALETTE32_BLOCK = 16
-
-
-@njit(cache=True, error_model="numpy", fastmath=_POSE32_FASTMATH, parallel=True)
-def palette32_parallel(times, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next, rot_f,
-                       rotation_slots, parents, inverse_bind, out):
-    count = times.shape[0]
-    blocks = (count + PALETTE32_BLOCK - 1) // PALETTE32_BLOCK
-    for block in prange(blocks):
-        world = np.empty((parents.shape[0], 12), dtype=np.float32)
-        base_key = np.empty(ranges.shape[1], dtype=np.int64)
-        base_alpha = np.empty(ranges.shape[1])
-        values = np.zeros((slots.shape[1], 4), dtype=np.float32)
-        for b in range(block * PALETTE32_BLOCK, min(count, (block + 1) * PALETTE32_BLOCK)):
-            _palette32_one(times[b], b, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next,
-                           rot_f, rotation_slots, parents, inverse_bind, out, world, base_key, base_alpha, values)
+    palette32_range(0, times.shape[0], times, cursor, base_f, base_next, ranges, slots, keys_f, next_key, rot_next,
+                    rot_f, rotation_slots, parents, inverse_bind, out)
 
 
 numba.config.CACHE_DIR = _CACHE_DIR_BEFORE  # every kernel above has its cache: other numba users keep numba's default

@@ -1,60 +1,86 @@
 """Playing a compressed take without decoding it whole: :class:`CompressedTake` and its sampler.
 
-A :class:`CompressedTake` holds only its :class:`~.compressed.EncodedTake` (the streams as stored); its ``tracks``
-are decoded on first access, for the jobs that want keys (editing, exporting). ``sample`` and ``sample_palette``
-never ask for them: :func:`~.sampling.compile_take` calls :meth:`CompressedTake.compile_for`, which returns a
-:class:`CompressedSampler`. On first use the sampler walks the streams once, checks every channel as the eager
-decoder does and keeps a *checkpoint* per component every ``CHECKPOINT`` keys (the prediction state and both
-streams' bit offsets, 32 bytes); a request then decodes only the ``SEGMENT``-key segments its times need (from the
-nearest checkpoint, kept in a small LRU cache), builds an ordinary take of just those keys (``window``) and
-samples it with the ordinary compiled sampler. Each interval's result depends only on its two keys, the key times
-and values are the decoded ones bit for bit, so the result equals sampling the decoded take bit for bit; forward
-playback reuses the window (and its forward cache) until a time leaves it. Design: ``docs/compression.md``.
+A :class:`CompressedTake` holds its encoding in table form: the bit streams as one byte buffer, a few numpy tables
+(per channel: codes and lattice numbers; per lattice component: prediction order and initial values) and the bone
+names as one string, about the stored record's bytes (``memory_bytes``). Loading checks the structure only (counts,
+sizes and offsets against the bytes, in ``formats.dfly`` and :func:`~.compressed.check_structure`); the contents
+(unary parts, lattice ranges, key times) are checked when the take is first sampled, which walks the streams once
+and keeps a *checkpoint* per component every ``CHECKPOINT`` keys (both streams' bit offsets and the prediction
+state). ``tracks`` decodes every key (once) for the jobs that want keys (editing, exporting).
+
+``sample`` and ``sample_palette`` never ask for the tracks: :func:`~.sampling.compile_take` calls
+:meth:`CompressedTake.compile_for`, a :class:`CompressedSampler`. The take's clock is cut into time segments of
+about ``SEGMENT`` keys of its densest time base; the times of a request fall in segments ``s0 .. s1``, whose keys
+(with a margin of a few keys each side) are decoded from the checkpoints before them into an ordinary compiled take
+of just those keys (a *window*), kept in an LRU cache bounded by ``CACHE_BYTES``. Each interval's result depends
+only on its two keys and the key times and values are the decoded ones bit for bit, so the result equals sampling
+the decoded take bit for bit; forward playback and one character's random seeks reuse a segment's window (and its
+forward cursors), a crowd gets one window of the segments it spans. Design: ``docs/compression.md``.
 """
 
 from __future__ import annotations
 
+import math
 import threading
 from collections import OrderedDict
+from types import SimpleNamespace
 
 import numpy as np
 
-from .animation import Interpolation, LoopMode, Take
+from .animation import CHANNEL_WIDTH, Interpolation, LoopMode, Take
 from .compressed import (
     BLOCK,
     EXPLICIT,
-    GRID,
     INDEXED_KINDS,
     LATTICE,
     MAX_LEVEL,
     RAW,
+    RELATIVE,
     UNIFORM,
-    UNIFORM_RATE,
+    ChannelCode,
     EncodedTake,
+    EncodedTrack,
     _fail,
     attach,
     block_layout,
     build_track,
     check_structure,
+    compact_exact,
     decode_tracks,
     dequantize,
-    lattice_counts,
     quotients,
     reconstruct,
+    reference_from_float32,
     unpack_bits,
 )
-from .errors import DragonflyValidationError
+from .errors import DragonflyError, DragonflyFormatError, DragonflyValidationError
 from .sampling import CompiledTake
 from .skeleton import Skeleton
+from .transforms import quat_multiply, quat_normalize
 
-#: keys between two checkpoints of a component (a segment is decoded from the checkpoint before it)
+#: keys between two checkpoints of a component (a window is decoded from the checkpoint before it)
 CHECKPOINT = 256
-#: keys per decoded segment (the unit of the window and of the cache)
+#: keys of the densest time base per time segment (the unit of the window cache)
 SEGMENT = 32
+#: keys each side of a segment a window also holds (the key search may look one or two keys past an interval)
+MARGIN = 3
+#: bytes of decoded windows a sampler keeps (LRU); a window larger than this is used once and not kept
+CACHE_BYTES = 1 << 20
 #: keys whose values are checked per pass when the streams are first walked
 CHECK_CHUNK = 1 << 16
-#: decoded segments kept (each holds every channel's values on its time base for SEGMENT keys)
-CACHE_SEGMENTS = 4
+
+_KINDS = ("translation", "rotation", "scale")
+_KIND_CODE = {kind: i for i, kind in enumerate(_KINDS)}
+# columns of the channel table
+_TRACK, _KIND, _INTERP, _BASE, _CODEC, _FORM, _COMP0 = range(7)
+
+
+def _small_int(values: np.ndarray) -> np.ndarray:
+    """``values`` as int32 when every one fits, int64 otherwise (the tables' bytes)."""
+    values = np.asarray(values, dtype=np.int64)
+    if values.size == 0 or (values.min() >= -2 ** 31 and values.max() < 2 ** 31):
+        return values.astype(np.int32)
+    return values
 
 
 class CompressedTake(Take):
@@ -70,27 +96,111 @@ class CompressedTake(Take):
         return object.__new__(cls)
 
     def __init__(self, name: str, start: float, duration: float | None, loop, metadata: dict | None, *,
-                 encoded: EncodedTake):
+                 encoded: EncodedTake, locations: dict | None = None, fail=None):
         check_structure(encoded)
-        self._pending = encoded
-        self._checkpoints = None
+        self._store(encoded)
+        self._locations = None if locations is None else _Locations(encoded, locations, fail)
+        self._index = None
         self._decoded = None
         self._lock = threading.RLock()
         if duration is None:
-            ends = [_time_base_end(encoded, b) for b in range(len(encoded.time_bases))]
+            ends = [_time_base_end(base) for base in self._bases]
             duration = max(0.0, max(ends, default=float(start)) - float(start))
         self._decoded = []  # Take's own checks see no tracks (the encoding's were checked above)
         Take.__init__(self, name, [], start=start, duration=duration, loop=loop, metadata=dict(metadata or {}))
         self._decoded = None
+
+    # ------------------------------------------------------------------------------------ the tables
+
+    def _store(self, encoded: EncodedTake) -> None:
+        """Keep ``encoded`` as tables: one byte buffer (widths, stream, unary), channel and component tables."""
+        names = [track.bone for track in encoded.tracks]
+        self._names = "".join(names)
+        self._name_ends = _small_int(np.cumsum([len(n) for n in names], dtype=np.int64))
+        self._bases = list(encoded.time_bases)
+        exact = compact_exact(encoded)
+        rows, numbers, orders, initial, raw = [], [], [], [], {}
+        component = 0
+        for t, track in enumerate(encoded.tracks):
+            for code in track.channels:
+                row = [t, _KIND_CODE[code.kind], int(code.interpolation), code.time_base, code.codec, 0, -1]
+                line = np.zeros(9)
+                if code.codec == RAW:
+                    raw[len(rows)] = (code.values, code.in_tangents, code.out_tangents)
+                else:
+                    row[_FORM], row[_COMP0] = code.form, component
+                    n = code.components
+                    line[0], line[1:1 + n] = code.step, code.base
+                    if code.form == RELATIVE:
+                        line[5:9] = code.reference
+                    orders.extend(int(o) for o in code.orders)
+                    initial.extend(np.asarray(code.initial, dtype=np.int64).reshape(n, 2).tolist())
+                    component += n
+                rows.append(row)
+                numbers.append(line)
+        self._channels = _small_int(np.array(rows, dtype=np.int64).reshape(-1, 7))
+        # a compact record's numbers are float32 (its reference rotations float32 normalised: compact_exact)
+        self._numbers = np.array(numbers, dtype=np.float32 if exact else np.float64).reshape(-1, 9)
+        self._orders = np.array(orders, dtype=np.uint8)
+        self._initial = _small_int(np.array(initial, dtype=np.int64).reshape(-1, 2))
+        self._raw = raw
+        widths = np.asarray(encoded.widths, dtype=np.uint8)
+        self._sizes = (len(widths), len(encoded.stream), len(encoded.unary))
+        self._buffer = np.concatenate([widths, np.asarray(encoded.stream, np.uint8), np.asarray(encoded.unary,
+                                                                                                 np.uint8)])
+        self._codec_numbers = (float(encoded.tolerance), float(encoded.distance))
+
+    def _widths(self) -> np.ndarray:
+        return self._buffer[:self._sizes[0]]
+
+    def _stream(self) -> np.ndarray:
+        return self._buffer[self._sizes[0]:self._sizes[0] + self._sizes[1]]
+
+    def _unary(self) -> np.ndarray:
+        return self._buffer[self._sizes[0] + self._sizes[1]:]
+
+    def _lattice(self, i: int) -> SimpleNamespace:
+        """Channel ``i``'s lattice numbers as the decoder's ``dequantize`` wants them (float64)."""
+        row, line = self._channels[i], self._numbers[i]
+        n = 3 if row[_FORM] == RELATIVE else CHANNEL_WIDTH[_KINDS[row[_KIND]]]
+        reference = None
+        if row[_FORM] == RELATIVE:
+            reference = reference_from_float32(line[5:9]) if line.dtype == np.float32 else line[5:9].astype(np.float64)
+        return SimpleNamespace(form=int(row[_FORM]), step=float(line[0]), base=line[1:1 + n].astype(np.float64),
+                               reference=reference, components=n)
+
+    def _encoding(self) -> EncodedTake:
+        """The :class:`EncodedTake` the tables stand for (the same numbers the take was built from)."""
+        tracks = [EncodedTrack(bone, []) for bone in self.bones()]
+        for i, row in enumerate(self._channels.tolist()):
+            t, kind, interpolation, base, codec, form, comp0 = row
+            code = ChannelCode(_KINDS[kind], Interpolation(interpolation), base, codec)
+            if codec == RAW:
+                code.values, code.in_tangents, code.out_tangents = self._raw[i]
+            else:
+                lattice = self._lattice(i)
+                n = lattice.components
+                code.form, code.step, code.base, code.reference = form, lattice.step, lattice.base, lattice.reference
+                code.orders = self._orders[comp0:comp0 + n].copy()
+                code.initial = self._initial[comp0:comp0 + n].astype(np.int64)
+            tracks[t].channels.append(code)
+        return EncodedTake(tracks, list(self._bases), self._widths().copy(), self._stream().copy(),
+                           self._unary().copy(), *self._codec_numbers)
+
+    # ------------------------------------------------------------------------------------ the Take interface
 
     @property
     def tracks(self):
         if self._decoded is None:
             with self._lock:
                 if self._decoded is None:
-                    decoded = decode_tracks(self._pending)
+                    encoded = self._encoding()
+                    try:
+                        decoded = decode_tracks(encoded)
+                    except DragonflyError as error:
+                        raise self._located(error) from None
                     self._decoded = decoded
-                    attach(self, self._pending)
+                    attach(self, encoded)
         return self._decoded
 
     @tracks.setter
@@ -99,28 +209,36 @@ class CompressedTake(Take):
 
     @property
     def key_count(self) -> int:
-        encoded = self._pending
-        return sum(encoded.time_bases[code.time_base].count for track in encoded.tracks for code in track.channels)
-
-    def checkpoints(self) -> dict:
-        """Check every stream (raising :class:`DragonflyFormatError` naming the channel, as the decoder does) and
-        keep the checkpoints the sampler decodes from (once; about 32 bytes per component per CHECKPOINT keys)."""
-        if self._checkpoints is None:
-            with self._lock:
-                if self._checkpoints is None:
-                    self._checkpoints = _build_index(self._pending)
-        return self._checkpoints
+        counts = np.array([base.count for base in self._bases], dtype=np.int64)
+        return int(counts[self._channels[:, _BASE]].sum())
 
     def bones(self) -> list[str]:
         """The animated bones' names, in track order (without decoding the keys)."""
-        return [track.bone for track in self._pending.tracks]
+        ends = self._name_ends.tolist()
+        return [self._names[a:b] for a, b in zip([0, *ends[:-1]], ends)]
 
     def compile_for(self, skeleton: Skeleton) -> CompressedSampler:
         return CompressedSampler(self, skeleton)
 
     def pending_encoding(self) -> EncodedTake | None:
         """The encoding while the keys have not been decoded (``compressed.encoding`` asks this first)."""
-        return self._pending if self._decoded is None else None
+        return self._encoding() if self._decoded is None else None
+
+    def check(self) -> None:
+        """Check every stream now (what first sampling does): raises :class:`DragonflyFormatError` naming the part
+        (and, for a take read from a file, its byte offset)."""
+        self.checkpoints()
+
+    def memory_bytes(self) -> int:
+        """Bytes of the take's tables and buffer (numpy data; the checkpoints once sampled)."""
+        arrays = [self._buffer, self._channels, self._numbers, self._orders, self._initial, self._name_ends]
+        total = sum(a.nbytes for a in arrays) + len(self._names.encode("utf-8"))
+        total += sum(a.nbytes for v in self._raw.values() for a in v if a is not None)
+        total += sum(b.indices.nbytes if b.indices is not None else b.times.nbytes if b.times is not None else 0
+                     for b in self._bases)
+        if self._index is not None:
+            total += sum(a.nbytes for a in self._index.arrays())
+        return total
 
     def __getstate__(self):
         state = dict(self.__dict__)
@@ -132,15 +250,73 @@ class CompressedTake(Take):
         self.__dict__.update(state)
         self._lock = threading.RLock()
 
+    # ------------------------------------------------------------------------------------ checking, the index
+
+    def checkpoints(self) -> _Index:
+        """Check every stream (raising :class:`DragonflyFormatError` naming the part, as the decoder does) and keep
+        the checkpoints the sampler decodes from (once)."""
+        if self._index is None:
+            with self._lock:
+                if self._index is None:
+                    try:
+                        self._index = _build_index(self)
+                    except DragonflyError as error:
+                        raise self._located(error) from None
+        return self._index
+
+    def _located(self, error: DragonflyError) -> DragonflyError:
+        """``error`` with the byte offset of the part it names, for a take read from a file."""
+        if self._locations is None or getattr(error, "offset", None) is not None:
+            return error
+        return self._locations.error(self, str(error))
+
+
+class _Locations:
+    """Byte offsets of a take's parts in its file, for the errors first sampling raises: per channel, per time
+    base, the residual stream and the unary parts (``formats.dfly`` gives them; ``fail(message, offset)`` builds
+    the file format's error)."""
+
+    __slots__ = ("channels", "bases", "streams", "fail")
+
+    def __init__(self, encoded: EncodedTake, offsets: dict, fail):
+        labels = [f"bone {track.bone!r} {code.kind}" for track in encoded.tracks for code in track.channels]
+        self.channels = np.array([offsets.get(label, -1) for label in labels], dtype=np.int64)
+        self.bases = np.array([offsets.get(f"time base {b}", -1) for b in range(len(encoded.time_bases))], np.int64)
+        self.streams = np.array([offsets.get("residuals", -1), offsets.get("unary parts", -1)], dtype=np.int64)
+        self.fail = fail
+
+    def error(self, take: CompressedTake, message: str) -> DragonflyFormatError:
+        offset = -1
+        if message.startswith("bone "):  # the eager decoder's name of a channel
+            labels = [_channel_name(take, i).split(" ", 2)[2] for i in range(len(self.channels))]
+            named = [i for i, label in enumerate(labels) if message.startswith(f"{label}:")]
+            offset = int(self.channels[named[0]]) if named else -1
+        elif message.startswith("residuals:"):
+            offset = int(self.streams[0])
+        elif message.startswith("unary parts:"):
+            offset = int(self.streams[1])
+        elif message.startswith("time base "):
+            b = message[len("time base "):].split(":")[0]
+            offset = int(self.bases[int(b)]) if b.isdigit() and int(b) < len(self.bases) else -1
+        elif message.startswith("channel #"):
+            i = message[len("channel #"):].split(" ")[0]
+            offset = int(self.channels[int(i)]) if i.isdigit() and int(i) < len(self.channels) else -1
+            message = message.split(" ", 2)[2]  # the channel's name follows its number
+        offset = int(self.streams[0]) if offset < 0 else offset
+        return self.fail(f"take {take.name!r}: {message}", offset)
+
 
 def lazy_take(encoded: EncodedTake, name: str, start: float = 0.0, duration: float | None = None, loop=0,
-              metadata: dict | None = None) -> CompressedTake:
-    """A :class:`CompressedTake` of ``encoded`` (structure checked; the streams are checked on first sampling)."""
-    return CompressedTake(name, start, duration, LoopMode(loop), metadata, encoded=encoded)
+              metadata: dict | None = None, locations: dict | None = None, fail=None) -> CompressedTake:
+    """A :class:`CompressedTake` of ``encoded`` (structure checked; the streams are checked on first sampling).
+
+    ``locations`` (``{"bone 'hip' rotation": offset, "time base 0": offset, "residuals": offset, ...}``) and
+    ``fail(message, offset)`` make the errors first sampling raises name the byte offset in the file."""
+    return CompressedTake(name, start, duration, LoopMode(loop), metadata, encoded=encoded, locations=locations,
+                          fail=fail)
 
 
-def _time_base_end(encoded: EncodedTake, b: int) -> float:
-    base = encoded.time_bases[b]
+def _time_base_end(base) -> float:
     return float(_base_times(base, np.array([base.count - 1]))[0]) if base.count else float("-inf")
 
 
@@ -149,200 +325,243 @@ def _base_times(base, keys: np.ndarray) -> np.ndarray:
     if base.kind == EXPLICIT:
         return np.asarray(base.times, dtype=np.float64)[keys]
     n = base.indices[keys].astype(np.float64) if base.kind in INDEXED_KINDS else keys.astype(np.float64)
-    if base.kind in (UNIFORM, GRID):
+    if base.kind in (UNIFORM, 1):  # UNIFORM, GRID
         return base.start + base.step * n
     return (base.start + n) / base.step
 
 
-class _Component:
-    """One lattice component's place in the streams and its checkpoints."""
+class _Index:
+    """What first sampling keeps: per component its checkpoints' bit offsets in both streams, the prediction
+    state at each checkpoint after the first, and the time segments' key ranges per time base."""
 
-    __slots__ = ("first_block", "initial", "low", "order", "state", "unary")
+    __slots__ = ("first", "bits", "state", "segment_keys", "t0", "length", "segments", "normalise", "_references")
 
-    def __init__(self, order, initial, first_block, low, unary, state):
-        self.order, self.initial, self.first_block = order, initial, first_block
-        self.low = low  #: (checkpoints,) int64 bit offset in ``stream`` of each checkpoint's first residual
-        self.unary = unary  #: (checkpoints + 1,) int64 bit offset in ``unary`` (the last: where the next starts)
-        self.state = state  #: (checkpoints, 2) int64: q and q - q_prev at the key before each checkpoint
+    def __init__(self, first, bits, state, segment_keys, t0, length, segments, normalise):
+        self.first = first  #: (components + 1,) row of each component's first checkpoint in ``bits``
+        self.bits = bits  #: (rows, 2) bit offset in ``stream`` and in ``unary`` of each checkpoint's first residual
+        self.state = state  #: (rows - components, 2) q and q - q_prev at the key before checkpoints 1, 2, ...
+        self.segment_keys = segment_keys  #: (bases, segments + 1) last key at or before each segment's start
+        self.t0, self.length, self.segments = t0, length, segments
+        self.normalise = normalise  #: (channels,) bool: rotation channels whose decoded keys are normalised
+        self._references = None
+
+    def references(self, take: CompressedTake) -> np.ndarray:
+        """(channels, 4) float64: each RELATIVE lattice channel's reference rotation (as the decoder has it)."""
+        if self._references is None:
+            table = take._channels
+            refs = np.zeros((len(table), 4))
+            for i in np.flatnonzero((table[:, _CODEC] == LATTICE) & (table[:, _FORM] == RELATIVE)).tolist():
+                refs[i] = take._lattice(i).reference
+            self._references = refs
+        return self._references
+
+    def arrays(self):
+        return (self.first, self.bits, self.state, self.segment_keys, self.normalise) + (() if self._references is None else
+                                                                        (self._references,))
 
 
-def _build_index(encoded: EncodedTake) -> dict[int, list[_Component]]:
-    """Walk the streams once: check every lattice channel (as the eager decoder) and keep its checkpoints."""
-    if True:
-        if True:
-            counts = lattice_counts(encoded.tracks, encoded.time_bases)
-            blocks, sizes = block_layout(counts)
-            widths = encoded.widths.astype(np.int64)
-            block_bits = widths * sizes
-            low_start = np.concatenate([[0], np.cumsum(block_bits)])
-            block_start = np.concatenate([[0], np.cumsum(blocks)])
-            ones = quotients(encoded.unary, int(counts.sum())).astype(np.int64)  # checked as the decoder does
-            ones += 1
-            np.cumsum(ones, out=ones)
-            ones -= 1  # the bit of each residual's closing 1
-            residual_start = np.concatenate([[0], np.cumsum(counts)])
-            out: dict[int, list[_Component]] = {}
-            component = 0
-            for track in encoded.tracks:
-                for code in track.channels:
-                    if code.codec != LATTICE:
-                        continue
-                    keys = encoded.time_bases[code.time_base].count
-                    q = np.empty((keys, code.components), dtype=np.int64)
-                    parts = []
-                    marks = np.arange(0, keys, CHECKPOINT)
-                    for c in range(code.components):
-                        order = int(code.orders[c])
-                        b0, b1 = block_start[component], block_start[component + 1]
-                        r0, r1 = residual_start[component], residual_start[component + 1]
-                        closing = ones[r0:r1]
-                        high = (np.diff(closing, prepend=ones[r0 - 1] if r0 else -1) - 1).astype(np.uint64)
-                        residuals = _residuals(encoded, widths[b0:b1], sizes[b0:b1], int(low_start[b0]), high)
-                        del high, closing
-                        q[:, c] = reconstruct(residuals, order, code.initial[c], keys)
-                        first = np.maximum(marks - order, 0)  # residual of each checkpoint's first key
-                        block = np.minimum(b0 + first // BLOCK, max(len(widths) - 1, 0))
-                        low_bits = low_start[b0 + first // BLOCK] + (first % BLOCK) * (widths[block] if len(widths)
-                                                                                        else 0)
-                        g = r0 + first  # global residual index
-                        unary_bits = np.where(g > 0, ones[np.maximum(g - 1, 0)] + 1 if len(ones) else 0, 0)
-                        end = int(ones[r1 - 1]) + 1 if r1 > 0 else 0
-                        unary_bits = np.append(unary_bits, end)
-                        before = np.maximum(marks - 1, 0)
-                        prev = np.maximum(marks - 2, 0)
-                        state = np.stack([q[before, c], q[before, c] - q[prev, c]], axis=1)
-                        parts.append(_Component(order, np.array(code.initial[c]), int(b0), low_bits.astype(np.int64),
-                                                unary_bits.astype(np.int64), state))
-                        component += 1
-                    where = f"bone {track.bone!r} {code.kind}"
-                    bad = np.flatnonzero(((q < 0) | (q > MAX_LEVEL)).any(axis=1))
-                    if len(bad):
-                        raise _fail(where, f"key #{int(bad[0])}: lattice index out of range [0, {MAX_LEVEL}]")
-                    for begin in range(0, keys, CHECK_CHUNK):  # bounded temporaries
-                        if not np.isfinite(dequantize(code, q[begin:begin + CHECK_CHUNK])).all():
-                            raise _fail(where, "lattice values overflow")
-                    del q
-                    out[id(code)] = parts
-            for b, base in enumerate(encoded.time_bases):
-                t = _base_times(base, np.arange(base.count))
-                if not np.isfinite(t).all() or (len(t) > 1 and not (np.diff(t) > 0).all()):
-                    raise _fail(f"time base {b}", "key times are not finite and strictly increasing")
-            return out
+def _build_index(take: CompressedTake) -> _Index:
+    """Walk the streams once: check every lattice channel (as the eager decoder does) and keep its checkpoints."""
+    bases, channels = take._bases, take._channels
+    base_counts = np.array([b.count for b in bases], dtype=np.int64)
+    lattice = [i for i in range(len(channels)) if channels[i, _CODEC] == LATTICE]
+    orders = take._orders.astype(np.int64)
+    keys_of = np.repeat(base_counts[channels[lattice, _BASE]] if lattice else np.zeros(0, np.int64),
+                        [take._lattice(i).components for i in lattice]).astype(np.int64)
+    counts = np.maximum(keys_of - orders, 0)
+    blocks, sizes = block_layout(counts)
+    widths = take._widths().astype(np.int64)
+    low_start = np.concatenate([[0], np.cumsum(widths * sizes)])
+    block_start = np.concatenate([[0], np.cumsum(blocks)])
+    closing = quotients(take._unary(), int(counts.sum())).astype(np.int64)  # checked as the decoder does
+    closing += 1
+    np.cumsum(closing, out=closing)
+    closing -= 1  # the bit of each residual's closing 1
+    residual_start = np.concatenate([[0], np.cumsum(counts)])
+    checkpoints = -(-keys_of // CHECKPOINT)
+    first = np.concatenate([[0], np.cumsum(checkpoints)])
+    bits = np.zeros((int(first[-1]), 2), dtype=np.int64)
+    state = np.zeros((int(first[-1]) - len(keys_of), 2), dtype=np.int64)
+    stream = take._stream()
+    normalise = np.zeros(len(channels), dtype=bool)
+    for i, (values, _, _) in take._raw.items():
+        if channels[i, _KIND] == _KIND_CODE["rotation"] and channels[i, _INTERP] != Interpolation.CUBICSPLINE:
+            _check_rotations(take, i, values, 0, normalise)
+    for i in lattice:
+        lattice_numbers = take._lattice(i)
+        comp0, n = int(channels[i, _COMP0]), lattice_numbers.components
+        keys = int(base_counts[channels[i, _BASE]])
+        q = np.empty((keys, n), dtype=np.int64)
+        marks = np.arange(0, keys, CHECKPOINT)
+        for c in range(comp0, comp0 + n):
+            order = int(orders[c])
+            b0, b1 = block_start[c], block_start[c + 1]
+            r0, r1 = residual_start[c], residual_start[c + 1]
+            high = (np.diff(closing[r0:r1], prepend=closing[r0 - 1] if r0 else -1) - 1).astype(np.uint64)
+            residuals = _residuals(stream, widths[b0:b1], sizes[b0:b1], int(low_start[b0]), high)
+            q[:, c - comp0] = reconstruct(residuals, order, take._initial[c].astype(np.int64), keys)
+            start = np.maximum(marks - order, 0)  # residual of each checkpoint's first key
+            block = b0 + start // BLOCK
+            rows = slice(int(first[c]), int(first[c + 1]))
+            within = widths[np.minimum(block, len(widths) - 1)] if len(widths) else np.zeros_like(block)
+            bits[rows, 0] = low_start[block] + (start % BLOCK) * within
+            g = r0 + start
+            bits[rows, 1] = np.where(g > 0, closing[np.maximum(g - 1, 0)] + 1 if len(closing) else 0, 0)
+            before = marks[1:] - 1
+            state_rows = slice(int(first[c]) - c, int(first[c + 1]) - c - 1)
+            state[state_rows, 0] = q[before, c - comp0]
+            state[state_rows, 1] = q[before, c - comp0] - q[np.maximum(before - 1, 0), c - comp0]
+        bad = np.flatnonzero(((q < 0) | (q > MAX_LEVEL)).any(axis=1))
+        if len(bad):
+            raise _fail(_channel_name(take, i), f"key #{int(bad[0])}: lattice index out of range [0, {MAX_LEVEL}]")
+        for begin in range(0, keys, CHECK_CHUNK):  # bounded temporaries
+            values = dequantize(lattice_numbers, q[begin:begin + CHECK_CHUNK])
+            if not np.isfinite(values).all():
+                raise _fail(_channel_name(take, i), "lattice values overflow")
+            if channels[i, _KIND] == _KIND_CODE["rotation"]:
+                _check_rotations(take, i, values, begin, normalise)
+        del q
+    # time segments: about SEGMENT keys of the densest base each; the last key of every base at each one's start
+    t_first, t_last = math.inf, -math.inf
+    times = []
+    for b, base in enumerate(bases):
+        t = _base_times(base, np.arange(base.count))
+        if not np.isfinite(t).all() or (len(t) > 1 and not (np.diff(t) > 0).all()):
+            raise _fail(f"time base {b}", "key times are not finite and strictly increasing")
+        times.append(t)
+        t_first, t_last = min(t_first, float(t[0])), max(t_last, float(t[-1]))
+    segments = max(1, -(-int(base_counts.max(initial=1)) // SEGMENT))
+    length = (t_last - t_first) / segments if segments > 1 else 0.0
+    if not (length > 0 and math.isfinite(length)):
+        segments, length = 1, 0.0
+    bounds = t_first + length * np.arange(segments + 1)
+    segment_keys = np.stack([np.maximum(np.searchsorted(t, bounds, side="right") - 1, 0) for t in times]) \
+        if times else np.zeros((0, segments + 1), np.int64)
+    return _Index(_small_int(first), _small_int(bits), _small_int(state), _small_int(segment_keys),
+                  t_first if times else 0.0, length, segments, normalise)
+
+
+def _check_rotations(take: CompressedTake, i: int, values: np.ndarray, first: int, normalise: np.ndarray) -> None:
+    """Rotation keys ``first ..`` of channel ``i``: none may be a zero quaternion; ``normalise[i]`` is set when one
+    is more than 1e-15 off unit (``Channel``'s rule: then the decoded take normalises every key of the channel, and
+    so does a window)."""
+    norms = np.sqrt(np.add.reduce(values * values, axis=-1))  # Channel's arithmetic
+    zero = np.flatnonzero(norms < 1e-12)
+    if len(zero):
+        raise _fail(_channel_name(take, i), f"rotation key #{first + int(zero[0])} is a zero quaternion")
+    if len(norms) and np.max(np.abs(norms - 1.0)) > 1e-15:
+        normalise[i] = True
+
+
+def _channel_name(take: CompressedTake, i: int) -> str:
+    """``channel #i bone 'hip' rotation``: how first sampling's errors name a channel (``_Locations`` reads it)."""
+    row = take._channels[i]
+    return f"channel #{i} bone {take.bones()[row[_TRACK]]!r} {_KINDS[row[_KIND]]}"
 
 
 class CompressedSampler:
     """What :func:`~.sampling.compile_take` returns for a :class:`CompressedTake`: the ``CompiledTake`` interface
-    (``local_times``, ``sample``, ``sample_local``, ``table``) over windows of decoded segments."""
+    (``local_times``, ``sample``, ``sample_local``, ``sample_components``, ``table``) over windows of decoded
+    segments, and ``window(local_times)``: the ordinary compiled take of just the keys those times need."""
 
     def __init__(self, take: CompressedTake, skeleton: Skeleton):
         names = set(skeleton.names)
-        encoded = take._pending
-        for track in encoded.tracks:
-            if track.bone not in names:
-                raise DragonflyValidationError(f"take {take.name!r}: track for unknown bone {track.bone!r}")
-        self.take, self.skeleton, self.encoded = take, skeleton, encoded
+        for bone in take.bones():
+            if bone not in names:
+                raise DragonflyValidationError(f"take {take.name!r}: track for unknown bone {bone!r}")
+        self.take, self.skeleton = take, skeleton
         self.clock = CompiledTake(Take(take.name, [], start=take.start, duration=take.duration, loop=take.loop),
                                   skeleton)
         self._lock = threading.RLock()
-        self._segments: OrderedDict = OrderedDict()
-        self._window = None  # (segments per base: dict base -> frozenset, CompiledTake)
+        self._windows: OrderedDict = OrderedDict()  # (s0, s1) -> (compiled window, bytes)
+        self._cached_bytes = 0
+        self._last = None  # (s0, s1, window): the last window used (no cache look-up for forward playback)
         self.table = _TableView(self)
+        self.decoded_windows = 0  #: windows decoded so far (a measure for tests and benchmarks)
 
-    # ------------------------------------------------------------------------------------------- the index
+    # --------------------------------------------------------------------------------------- windows
 
-    def _index(self) -> dict[int, list[_Component]]:
-        return self.take.checkpoints()
-
-    # --------------------------------------------------------------------------------------- segments
-
-    def _segment(self, b: int, s: int) -> dict[int, np.ndarray]:
-        """Values of every channel on time base ``b`` at the keys of segment ``s``, or of every key with ``s = -1``
-        (the whole base, one piece) (cached)."""
-        key = (b, s)
-        with self._lock:
-            found = self._segments.get(key)
-            if found is not None:
-                self._segments.move_to_end(key)
-                return found
-        components = self._index()
-        encoded = self.encoded
-        count = encoded.time_bases[b].count
-        a, e = (0, count) if s < 0 else (s * SEGMENT, min((s + 1) * SEGMENT, count))
-        values = {}
-        for track in encoded.tracks:
-            for code in track.channels:
-                if code.time_base != b:
-                    continue
-                if code.codec == RAW:
-                    values[id(code)] = code.values[a:e]
-                    continue
-                q = np.stack([_component_keys(encoded, part, a, e) for part in components[id(code)]], axis=1)
-                values[id(code)] = dequantize(code, q)
-        with self._lock:
-            self._segments[key] = values
-            while len(self._segments) > CACHE_SEGMENTS:
-                self._segments.popitem(last=False)
-        return values
-
-    def _needed(self, local_times: np.ndarray) -> dict[int, frozenset]:
-        """Segments of each time base the times need: those of keys i - 1 .. i + 2 around each time."""
-        needed = {}
-        for b, base in enumerate(self.encoded.time_bases):
-            if base.count <= SEGMENT or self._whole_base(b):
-                needed[b] = frozenset([-1])  # the whole base, one piece
-                continue
-            if base.kind in (UNIFORM, UNIFORM_RATE):
-                n = (local_times - base.start) / base.step if base.kind == UNIFORM else local_times * base.step - base.start
-                with np.errstate(invalid="ignore"):
-                    i = np.floor(np.nan_to_num(n, nan=0.0, posinf=base.count, neginf=-1.0))
-            else:
-                t = _base_times(base, np.arange(base.count))
-                i = np.searchsorted(t, local_times, side="right") - 1.0
-            i = np.clip(i, 0, base.count - 1).astype(np.int64)
-            low = np.clip(i - 2, 0, base.count - 1) // SEGMENT
-            high = np.clip(i + 3, 0, base.count - 1) // SEGMENT
-            spans = [low + k for k in range(int((high - low).max(initial=0)) + 1)]  # every segment low .. high
-            needed[b] = frozenset(np.unique(np.concatenate([np.minimum(x, high) for x in spans])).tolist())
-        return needed
-
-    def _whole_base(self, b: int) -> bool:
-        """Bases kept whole: those of CUBICSPLINE channels (tangents) and of single keys."""
-        return any(code.time_base == b and code.interpolation == Interpolation.CUBICSPLINE
-                   for track in self.encoded.tracks for code in track.channels)
+    def _span(self, local_times: np.ndarray) -> tuple[int, int]:
+        """The first and last time segment of ``local_times`` (every segment for times that are not finite)."""
+        index = self.take.checkpoints()
+        last = index.segments - 1
+        if last == 0:
+            return 0, 0
+        if len(local_times) == 1:
+            u = (float(local_times[0]) - index.t0) / index.length
+            if not math.isfinite(u):
+                return 0, last
+            s = min(max(math.floor(u), 0), last)
+            return s, s
+        u = (local_times - index.t0) / index.length
+        if not np.isfinite(u).all():
+            return 0, last
+        lo, hi = float(u.min()), float(u.max())
+        return min(max(math.floor(lo), 0), last), min(max(math.floor(hi), 0), last)
 
     def window(self, local_times: np.ndarray) -> CompiledTake:
-        """An ordinary compiled take holding exactly the decoded keys ``local_times`` need."""
+        """An ordinary compiled take holding the decoded keys ``local_times`` (on the take's clock) need."""
         local_times = np.asarray(local_times, dtype=np.float64).reshape(-1)
-        needed = self._needed(local_times)
-        current = self._window
-        if current is not None and all(needed[b] <= current[0][b] for b in needed):
-            return current[1]
-        encoded = self.encoded
-        keys_of, parts = {}, {}
-        for b, segments in needed.items():
-            base = encoded.time_bases[b]
-            if -1 in segments:
-                keys_of[b] = np.arange(base.count)
-                parts[b] = [self._segment(b, -1)]
-                continue
-            order = sorted(segments)
-            keys_of[b] = np.concatenate([np.arange(s * SEGMENT, min((s + 1) * SEGMENT, base.count)) for s in order])
-            parts[b] = [self._segment(b, s) for s in order]
-        tracks = []
-        for track in encoded.tracks:
-            channels = {}
-            for code in track.channels:
-                b = code.time_base
-                keys = keys_of[b]
-                values = np.concatenate([p[id(code)] for p in parts[b]]) if len(parts[b]) > 1 else parts[b][0][id(code)]
-                channels[code.kind] = (_base_times(encoded.time_bases[b], keys), values, code.interpolation,
-                                       code.in_tangents, code.out_tangents)
-            tracks.append(build_track(track.bone, channels))
-        take = self.take
-        compiled = CompiledTake(Take(take.name, tracks, start=take.start, duration=take.duration, loop=take.loop),
-                                self.skeleton)
-        self._window = (needed, compiled)
+        span = self._span(local_times)
+        last = self._last
+        if last is not None and last[0] == span:
+            return last[1]
+        with self._lock:
+            found = self._windows.get(span)
+            if found is not None:
+                self._windows.move_to_end(span)
+                self._last = (span, found[0])
+                return found[0]
+        compiled = self._build(*span)
+        size = _nbytes(compiled)
+        with self._lock:
+            self.decoded_windows += 1
+            if size <= CACHE_BYTES and span not in self._windows:
+                self._windows[span] = (compiled, size)
+                self._cached_bytes += size
+                while self._cached_bytes > CACHE_BYTES:
+                    _, (_, dropped) = self._windows.popitem(last=False)
+                    self._cached_bytes -= dropped
+            self._last = (span, compiled)
         return compiled
+
+    def _build(self, s0: int, s1: int) -> CompiledTake:
+        """The compiled window of time segments ``s0 .. s1``: every base's keys from a few before the first
+        segment's start to a few after the last one's end."""
+        take = self.take
+        index = take.checkpoints()
+        ranges = []
+        for b, base in enumerate(take._bases):
+            lo = 0 if s0 == 0 else max(int(index.segment_keys[b, s0]) - MARGIN, 0)
+            hi = base.count if s1 == index.segments - 1 else min(int(index.segment_keys[b, s1 + 1]) + MARGIN + 1,
+                                                                base.count)
+            ranges.append((lo, hi))
+        times, decoded, lattice = {}, {}, {}
+        for i in np.flatnonzero(take._channels[:, _CODEC] == LATTICE).tolist():
+            lattice.setdefault(int(take._channels[i, _BASE]), []).append(i)
+        bones = take.bones()
+        per_track: list[dict] = [{} for _ in bones]
+        for i, row in enumerate(take._channels.tolist()):
+            t, kind, interpolation, b, codec = row[:5]
+            lo, hi = ranges[b]
+            if b not in times:
+                times[b] = _base_times(take._bases[b], np.arange(lo, hi))
+            tangents = (None, None)
+            if codec == RAW:
+                values, inner, outer = take._raw[i]
+                values = values[lo:hi]
+                if inner is not None:
+                    tangents = (inner[lo:hi], outer[lo:hi])
+            else:
+                if b not in decoded:
+                    decoded[b] = _decode_base(take, index, lattice[b], lo, hi)
+                values = decoded[b][i]
+            if index.normalise[i]:  # as Channel normalises the whole decoded channel
+                values = quat_normalize(values)
+            per_track[t][_KINDS[kind]] = (times[b], values, Interpolation(interpolation), *tangents)
+        tracks = [build_track(bone, channels) for bone, channels in zip(bones, per_track)]
+        return CompiledTake(Take(take.name, tracks, start=take.start, duration=take.duration, loop=take.loop),
+                            self.skeleton)
 
     # ------------------------------------------------------------------------------- CompiledTake's interface
 
@@ -361,13 +580,12 @@ class CompressedSampler:
         return self.window(flat).sample(times, out)
 
     def memory_bytes(self) -> int:
-        """Bytes the sampler holds beyond the encoding: checkpoints and cached segments (the window aside)."""
-        total = 0
-        for parts in (self.take._checkpoints or {}).values():
-            total += sum(p.low.nbytes + p.unary.nbytes + p.state.nbytes for p in parts)
-        for values in self._segments.values():
-            total += sum(v.nbytes for v in values.values())
-        return total
+        """Bytes the sampler holds beyond the take's tables: its cached windows (at most ``CACHE_BYTES``, plus the
+        last window used when it was too large to keep)."""
+        with self._lock:
+            last = self._last
+            extra = 0 if last is None or last[0] in self._windows else _nbytes(last[1])
+            return self._cached_bytes + extra
 
 
 class _TableView:
@@ -383,62 +601,166 @@ class _TableView:
         return call
 
 
-def _residuals(encoded: EncodedTake, widths: np.ndarray, sizes: np.ndarray, low_bit: int, high: np.ndarray):
+def _nbytes(value, seen=None, depth: int = 0) -> int:
+    """Bytes of the numpy arrays ``value`` holds (through objects, dicts, lists and tuples, each array once)."""
+    seen = set() if seen is None else seen
+    if id(value) in seen or depth > 6:
+        return 0
+    seen.add(id(value))
+    if isinstance(value, np.ndarray):
+        return value.nbytes if value.base is None or id(value.base) not in seen else 0
+    if isinstance(value, dict):
+        return sum(_nbytes(v, seen, depth + 1) for v in value.values())
+    if isinstance(value, (list, tuple)):
+        return sum(_nbytes(v, seen, depth + 1) for v in value)
+    if hasattr(value, "__dict__") and not isinstance(value, (type, Skeleton)):
+        return _nbytes(vars(value), seen, depth + 1)
+    if hasattr(value, "__slots__"):
+        return sum(_nbytes(getattr(value, s, None), seen, depth + 1) for s in value.__slots__)
+    return 0
+
+
+def _residuals(stream: np.ndarray, widths: np.ndarray, sizes: np.ndarray, low_bit: int, high: np.ndarray):
     """Residuals (uint64) of consecutive blocks starting at bit ``low_bit`` of ``stream``, with their unary parts."""
     total = int((widths * sizes).sum())
     first = low_bit // 8
-    chunk = encoded.stream[first:-(-(low_bit + total) // 8)]
-    low = _unpack_from(chunk, low_bit - 8 * first, widths, sizes)
+    chunk = stream[first:-(-(low_bit + total) // 8)]
+    skip = low_bit - 8 * first
+    if skip == 0:
+        low = unpack_bits(chunk, widths, sizes)
+    else:
+        low = unpack_bits(chunk, np.concatenate([[skip], widths]).astype(np.uint8),
+                          np.concatenate([[1], sizes]).astype(np.int64))[1:]
     shift = np.repeat(widths.astype(np.uint64), sizes)
     return (high << shift) | low
 
 
-def _unpack_from(chunk: np.ndarray, skip: int, widths: np.ndarray, sizes: np.ndarray) -> np.ndarray:
-    """``unpack_bits`` of values starting ``skip`` bits into ``chunk``."""
-    if skip == 0:
-        return unpack_bits(chunk, widths, sizes)
-    lead = np.array([skip], dtype=np.uint8)
-    values = unpack_bits(chunk, np.concatenate([lead, widths.astype(np.uint8)]),
-                         np.concatenate([[1], sizes]).astype(np.int64))
-    return values[1:]
+def _decode_base(take: CompressedTake, index: _Index, channels: list[int], a: int, e: int) -> dict[int, np.ndarray]:
+    """Values (e - a, width) of lattice ``channels`` (all on one time base) at keys ``[a, e)``: every component at
+    once, those of one prediction order as one (components, keys) array (bit-unpacking, unary parts and the
+    prediction's cumulative sums vectorised), each from the checkpoint before ``a``."""
+    table = take._channels
+    comp0 = table[channels, _COMP0].astype(np.int64)
+    width = np.array([take._lattice(i).components for i in channels], dtype=np.int64)
+    components = np.concatenate([np.arange(c, c + n) for c, n in zip(comp0, width)]) if channels else \
+        np.zeros(0, np.int64)
+    q_of = np.empty((len(components), e - a), dtype=np.int64)
+    orders = take._orders[components].astype(np.int64)
+    for order in np.unique(orders):
+        rows = np.flatnonzero(orders == order)
+        q_of[rows] = _component_keys(take, index, components[rows], int(order), a, e)
+    # dequantize (``compressed.dequantize``'s arithmetic, element by element the same) a kind of lattice at once
+    out, offsets = {}, np.concatenate([[0], np.cumsum(width)])
+    numbers = take._numbers[channels].astype(np.float64)  # a float32 table holds these exactly
+    forms = table[channels, _FORM]
+    for n in np.unique(width).tolist():
+        for form in (0, RELATIVE):
+            group = np.flatnonzero((width == n) & (forms == form))
+            if not len(group):
+                continue
+            rows = (offsets[group][:, None] + np.arange(n)[None, :]).reshape(-1)
+            q = np.ascontiguousarray(q_of[rows].reshape(len(group), n, e - a).transpose(0, 2, 1))  # (ch, keys, n)
+            values = numbers[group, 1:1 + n][:, None, :] + q.astype(np.float64) * numbers[group, 0][:, None, None]
+            if form == RELATIVE:
+                flat = values.reshape(-1, n)
+                w = np.sqrt(np.maximum(0.0, 1.0 - np.einsum("ki,ki->k", flat, flat)))[:, None]
+                reference = np.repeat(index.references(take)[[channels[g] for g in group]], e - a, axis=0)
+                values = quat_multiply(reference, np.concatenate([flat, w], axis=1)).reshape(len(group), e - a, 4)
+            for g, v in zip(group.tolist(), values):
+                out[channels[g]] = v
+    return out
 
 
-def _component_keys(encoded: EncodedTake, part: _Component, a: int, e: int) -> np.ndarray:
-    """Lattice indices (e - a,) int64 of one component at keys ``[a, e)``, from the checkpoint before ``a``."""
+def _component_keys(take: CompressedTake, index: _Index, comps: np.ndarray, order: int, a: int, e: int):
+    """Lattice indices (components, e - a) int64 of components ``comps`` (one prediction order, one time base)
+    at keys ``[a, e)``, decoded from the checkpoint before ``a``."""
     h = a // CHECKPOINT
     start = h * CHECKPOINT
-    order = part.order
-    r0 = max(start - order, 0)  # first residual decoded
-    r1 = max(e - order, 0)
-    if r1 > r0:
-        within0 = r0 - (r0 // BLOCK) * BLOCK
-        b0, b1 = r0 // BLOCK, -(-r1 // BLOCK)
-        widths = encoded.widths[part.first_block + b0:part.first_block + b1].astype(np.int64)
-        sizes = np.full(b1 - b0, BLOCK, dtype=np.int64)
-        sizes[0] -= within0
-        sizes[-1] -= b1 * BLOCK - r1
-        if b1 - b0 == 1:
-            sizes[0] = r1 - r0
-        u0 = int(part.unary[h])
-        u1 = int(part.unary[min(-(-e // CHECKPOINT), len(part.unary) - 1)])
-        bits = np.unpackbits(encoded.unary[u0 // 8:-(-u1 // 8)], bitorder="little")[u0 % 8:]
-        ones = np.flatnonzero(bits)[:r1 - r0]
-        high = (np.diff(ones, prepend=-1) - 1).astype(np.uint64)
-        residuals = _residuals(encoded, widths, sizes, int(part.low[h]), high)
+    m = len(comps)
+    first = index.first.astype(np.int64)
+    rows = first[comps] + h
+    r0, r1 = max(start - order, 0), max(e - order, 0)  # residuals decoded (the same for every component)
+    n = r1 - r0
+    if n > 0:
+        # low parts: the widths of each residual's block, their running sum from the checkpoint's bit
+        starts = _block_starts(take)
+        r = np.arange(r0, r1)
+        widths_all = take._widths()
+        w = widths_all[starts[comps][:, None] + (r // BLOCK)[None, :]].astype(np.int64)  # (m, n)
+        pos = np.cumsum(w, axis=1)
+        pos -= w
+        pos += index.bits[rows, 0].astype(np.int64)[:, None]
+        low = _gather_bits(take._stream(), pos, w)
+        # unary parts: the first n one bits of each component's span from the checkpoint
+        unary = take._unary()
+        u0 = index.bits[rows, 1].astype(np.int64)
+        end_rows = first[comps] + np.minimum(-(-e // CHECKPOINT), first[comps + 1] - first[comps])
+        u1 = np.where(end_rows < len(index.bits), index.bits[np.minimum(end_rows, len(index.bits) - 1), 1],
+                      8 * len(unary)).astype(np.int64)
+        span = int((u1 - u0).max())
+        bit = u0[:, None] + np.arange(span)[None, :]
+        ones = (unary[np.minimum(bit >> 3, max(len(unary) - 1, 0))] >> (bit & 7).astype(np.uint8)) & 1
+        ones &= (bit < u1[:, None])
+        taken = ones.astype(bool) & (np.cumsum(ones, axis=1) <= n)
+        closing = np.nonzero(taken)[1].reshape(m, n)
+        high = np.diff(closing, axis=1, prepend=-1) - 1
+        residuals = (high.astype(np.uint64) << w.astype(np.uint64)) | low
     else:
-        residuals = np.zeros(0, dtype=np.uint64)
-    if start == 0:
-        q = reconstruct(residuals, order, part.initial, e)
-        return q[a:e]
+        residuals = np.zeros((m, 0), dtype=np.uint64)
     if order == 0:
-        q = residuals.astype(np.int64)
+        return residuals[:, a - start:e - start].astype(np.int64)
+    signed = (residuals >> np.uint64(1)).astype(np.int64) ^ -(residuals & np.uint64(1)).astype(np.int64)
+    initial = take._initial[comps].astype(np.int64)
+    if start == 0:
+        q_prev, d_prev = initial[:, 0], initial[:, 1]
     else:
-        signed = (residuals >> np.uint64(1)).astype(np.int64) ^ -(residuals & np.uint64(1)).astype(np.int64)
-        q_prev, d_prev = part.state[h]
-        with np.errstate(over="ignore"):
-            steps = signed if order == 1 else d_prev + np.cumsum(signed)
-            q = q_prev + np.cumsum(steps)
-    return q[a - start:e - start]
+        state = index.state[first[comps] - comps + h - 1].astype(np.int64)
+        q_prev, d_prev = state[:, 0], state[:, 1]
+    with np.errstate(over="ignore"):
+        if order == 2:
+            if start == 0:  # the first difference, then the residuals' ones
+                steps = np.concatenate([d_prev[:, None], d_prev[:, None] + np.cumsum(signed, axis=1)], axis=1)
+            else:
+                steps = d_prev[:, None] + np.cumsum(signed, axis=1)
+        else:
+            steps = signed
+        q = q_prev[:, None] + np.cumsum(steps, axis=1)
+        if start == 0:
+            q = np.concatenate([q_prev[:, None], q], axis=1)
+    return q[:, a - start:e - start]
 
 
-__all__ = ["CACHE_SEGMENTS", "CHECKPOINT", "SEGMENT", "CompressedSampler", "CompressedTake", "lazy_take"]
+def _gather_bits(stream: np.ndarray, pos: np.ndarray, widths: np.ndarray) -> np.ndarray:
+    """The ``widths``-bit fields (uint64) starting at bit offsets ``pos`` of ``stream`` (LSB first)."""
+    if stream.size == 0:
+        return np.zeros(pos.shape, dtype=np.uint64)
+    byte = pos >> 3
+    last = len(stream) - 1
+    word = np.zeros(pos.shape, dtype=np.uint64)
+    for k in range(5):  # a field of at most 31 bits starting anywhere in a byte spans at most 5 bytes
+        word |= stream[np.minimum(byte + k, last)].astype(np.uint64) << np.uint64(8 * k)
+    word >>= (pos & 7).astype(np.uint64)
+    return word & ((np.uint64(1) << widths.astype(np.uint64)) - np.uint64(1))
+
+
+def _block_starts(take: CompressedTake) -> np.ndarray:
+    """The first residual block of each lattice component (blocks are laid out component after component)."""
+    starts = take.__dict__.get("_block_starts")
+    if starts is None:
+        counts = lattice_counts_of(take)
+        starts = np.concatenate([[0], np.cumsum(-(-counts // BLOCK))]).astype(np.int64)
+        take._block_starts = starts
+    return starts
+
+
+def lattice_counts_of(take: CompressedTake) -> np.ndarray:
+    """Residuals per lattice component of ``take`` (as :func:`~.compressed.lattice_counts` of its encoding)."""
+    base_counts = np.array([b.count for b in take._bases], dtype=np.int64)
+    lattice = take._channels[take._channels[:, _CODEC] == LATTICE]
+    n = np.where(lattice[:, _FORM] == RELATIVE, 3, [CHANNEL_WIDTH[_KINDS[k]] for k in lattice[:, _KIND]]) \
+        if len(lattice) else np.zeros(0, np.int64)
+    keys = np.repeat(base_counts[lattice[:, _BASE]], n.astype(np.int64))
+    return np.maximum(keys - take._orders.astype(np.int64), 0)
+
+
+__all__ = ["CACHE_BYTES", "CHECKPOINT", "MARGIN", "SEGMENT", "CompressedSampler", "CompressedTake", "lazy_take"]

@@ -17,7 +17,7 @@ from ...errors import DragonflyError, DragonflyFormatError
 from ...skeleton import Skeleton
 from .compact import read_compact
 from .layout import _BYTE_CODES, _CHANNEL_BITS, _FLOAT_CODES, BASE_VERSION, COMPACT_CODEC_VERSION
-from .sections import _Converting, _min_size, _SectionReader, _track_codes
+from .sections import _Converting, _error, _min_size, _SectionReader, _track_codes
 
 
 def _read_channel(r: _SectionReader, kind: str, where: str) -> Channel:
@@ -286,18 +286,23 @@ def _read_take_header(r: _SectionReader, i: int, names: set) -> tuple[str, float
 
 def _read_compressed_take(r: _SectionReader, start: int, name: str, bones: set, take_start: float, duration: float,
                           loop: int, metadata: dict, compact: bool = False) -> Take:
-    """A compressed take's record (the first or the compact one), its streams checked; a decoding error points at
-    the record of the part it names."""
+    """A compressed take's record (the first or the compact one), its structure checked; a structural error points
+    at the record of the part it names (a take whose streams are damaged raises on first sampling)."""
     try:
         encoded, offsets = read_compact(r, name, bones) if compact else _read_encoded(r, name, bones)
     except DragonflyFormatError as error:
         if getattr(error, "offset", None) is not None:
             raise
         raise r.fail(f"take {name!r}: {error}") from None
+    section, source = r.name, r.source  # (not the reader: the take must not keep the file's bytes alive)
+
+    def fail(message: str, offset: int) -> DragonflyFormatError:
+        return _error(section, offset, message, source)
+
     try:
-        take = lazy_take(encoded, name, take_start, duration, LoopMode(loop), metadata)
-        take.checkpoints()  # every stream checked now (errors point at the record), kept for the sampler
-        return take
+        # the structure is checked now; the streams' contents when the take is first sampled (or decoded), where
+        # an error names the byte offset of the part it is about as well
+        return lazy_take(encoded, name, take_start, duration, LoopMode(loop), metadata, offsets, fail)
     except DragonflyError as error:
         # the decoder names the part ("bone 'hip' rotation: ..."): point at its record
         message = str(error)

@@ -445,7 +445,11 @@ def _check_rotations(take: CompressedTake, i: int, values: np.ndarray, first: in
     """Rotation keys ``first ..`` of channel ``i``: none may be a zero quaternion; ``normalise[i]`` is set when one
     is more than 1e-15 off unit (``Channel``'s rule: then the decoded take normalises every key of the channel, and
     so does a window)."""
-    norms = np.sqrt(np.add.reduce(values * values, axis=-1))  # Channel's arithmetic
+    with np.errstate(over="ignore"):
+        norms = np.sqrt(np.add.reduce(values * values, axis=-1))  # Channel's arithmetic
+    huge = np.flatnonzero(~np.isfinite(norms))
+    if len(huge):
+        raise _fail(_channel_name(take, i), f"rotation key #{first + int(huge[0])}: its norm overflows")
     zero = np.flatnonzero(norms < 1e-12)
     if len(zero):
         raise _fail(_channel_name(take, i), f"rotation key #{first + int(zero[0])} is a zero quaternion")
@@ -559,7 +563,10 @@ class CompressedSampler:
             if index.normalise[i]:  # as Channel normalises the whole decoded channel
                 values = quat_normalize(values)
             per_track[t][_KINDS[kind]] = (times[b], values, Interpolation(interpolation), *tangents)
-        tracks = [build_track(bone, channels) for bone, channels in zip(bones, per_track)]
+        try:
+            tracks = [build_track(bone, channels) for bone, channels in zip(bones, per_track)]
+        except ValueError as error:  # (the index checks what the keys must satisfy: a safety net)
+            raise take._located(DragonflyFormatError(str(error))) from None
         return CompiledTake(Take(take.name, tracks, start=take.start, duration=take.duration, loop=take.loop),
                             self.skeleton)
 
@@ -748,7 +755,7 @@ def _block_starts(take: CompressedTake) -> np.ndarray:
     starts = take.__dict__.get("_block_starts")
     if starts is None:
         counts = lattice_counts_of(take)
-        starts = np.concatenate([[0], np.cumsum(-(-counts // BLOCK))]).astype(np.int64)
+        starts = _small_int(np.concatenate([[0], np.cumsum(-(-counts // BLOCK))]))
         take._block_starts = starts
     return starts
 

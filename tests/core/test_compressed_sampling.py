@@ -12,9 +12,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_reduction import animated_rigs, seven_bones, smooth_take
 
-from dragonfly_addon.core import AnimatedModel, LoopMode, Take, compress, dfly, sample, sample_palette
+from dragonfly_addon.core import AnimatedModel, LoopMode, Take, compile_take, compress, dfly, sample, sample_palette
 from dragonfly_addon.core import compressed_sampling as lazy
-from dragonfly_addon.core.compressed import decode, encoding
+from dragonfly_addon.core.compressed import decode, encoding, take_record_size
 from dragonfly_addon.core.errors import DragonflyFormatError
 from dragonfly_addon.core.formats.bvh import read_bvh
 
@@ -96,8 +96,7 @@ def test_cmu_clip_plays_compressed_and_stays_near_its_stored_bytes():
     tracemalloc.start()
     try:
         before = tracemalloc.get_traced_memory()[0]
-        loaded = dfly.loads(data)
-        take = loaded.takes[0]
+        take = dfly.loads(data).takes[0]  # the take alone (the skeleton is the caller's)
         held = tracemalloc.get_traced_memory()[0] - before
         frames = take.start + np.arange(0, 240) / 120.0
         for t in frames:  # two seconds of playback
@@ -106,12 +105,18 @@ def test_cmu_clip_plays_compressed_and_stays_near_its_stored_bytes():
     finally:
         tracemalloc.stop()
     stored = len(data)
+    record = take_record_size(take)
     decoded_bytes = sum(c.times.nbytes + c.values.nbytes for t in compressed.tracks for _, c in t.channels())
-    # loaded (streams checked, checkpoints kept) and not yet played: a few times the stored bytes (the skeleton,
-    # the checkpoints' arrays and their Python objects); playing adds a few decoded segments and the window's
-    # tables, still below the decoded keys
-    assert held <= 3 * stored + 64_000 and held < decoded_bytes / 3, (held, stored, decoded_bytes)
-    assert playing <= 1.5 * stored + 1_000_000 and playing < decoded_bytes, (playing, stored, decoded_bytes)
+    # loaded and not yet played: the streams as one buffer and small tables, about the stored bytes (Python
+    # objects included); playing adds the checkpoints and at most CACHE_BYTES of decoded windows (plus the one in
+    # use), below the decoded keys' own bytes and the compiled decoded take's
+    assert held <= 1.2 * stored and held <= 1.5 * record, (held, stored, record)
+    print(f"held {held} B, record {record} B, file {stored} B, decoded keys {decoded_bytes} B")
+    # the tables and buffer (numpy data) with the checkpoints first sampling added
+    assert take.memory_bytes() <= 1.3 * record, (take.memory_bytes(), record)
+    assert playing - held <= lazy.CACHE_BYTES + 300_000, (playing, held)
+    sampler = compile_take(take, skeleton)
+    assert sampler.memory_bytes() <= lazy.CACHE_BYTES + max(lazy._nbytes(w) for w, _ in sampler._windows.values())
     assert take._decoded is None
     decoded = decode(encoding(take), take.name, take.start, take.duration, take.loop, take.metadata)
     assert_same_pose(sample(take, skeleton, frames), sample(decoded, skeleton, frames))
@@ -139,3 +144,100 @@ def test_corrupt_stream_is_reported_naming_the_channel_on_first_sampling():
     take = lazy.lazy_take(encoded, "broken")
     with pytest.raises(DragonflyFormatError, match="unary parts"):
         sample(take, skeleton, 0.5)
+
+
+def long_take_loaded(loop=LoopMode.REPEAT, seconds=20.0):
+    skeleton = seven_bones()
+    base = smooth_take(skeleton, seconds=seconds, noise=0.002, seed=5)
+    take = Take(base.name, base.tracks, start=base.start, duration=base.duration, loop=loop)
+    compressed, _ = compress(take, skeleton, 1e-3, 0.1, effort="fast", resample=None)
+    loaded, decoded = round_trip(compressed, skeleton)
+    return skeleton, loaded, decoded
+
+
+def test_random_seeks_decode_only_the_segments_they_need_and_match(segments):
+    skeleton, loaded, decoded = long_take_loaded()
+    rng = np.random.default_rng(7)
+    seeks = rng.uniform(loaded.start - 3, loaded.end + 3, 60)
+    for t in seeks:  # one character jumping around: a window of one segment each
+        assert_same_pose(sample(loaded, skeleton, t), sample(decoded, skeleton, t))
+        assert np.array_equal(sample_palette(loaded, skeleton, t), sample_palette(decoded, skeleton, t))
+    sampler = compile_take(loaded, skeleton)
+    index = loaded.checkpoints()
+    assert index.segments > 8  # the take is many segments long ...
+    # ... and every window decoded was one segment (a single time each), never the whole take
+    assert all(s0 == s1 for s0, s1 in sampler._windows)
+    assert sampler.memory_bytes() <= lazy.CACHE_BYTES + max(lazy._nbytes(w) for w, _ in sampler._windows.values())
+    assert loaded._decoded is None
+
+
+def test_forward_cursors_of_several_characters_match(segments):
+    """Three characters playing forward at different offsets through the forward-playback cache slots (cache_key)
+    of the window they share, a batch at a time, as the runtime's players do."""
+    skeleton, loaded, decoded = long_take_loaded(LoopMode.PING_PONG)
+    a, b = compile_take(loaded, skeleton), compile_take(decoded, skeleton)
+    offsets = np.array([0.0, 0.37, 5.1])
+    for frame in range(0, 600, 3):
+        times = offsets + frame / 60.0
+        local_a, local_b = a.local_times(times), b.local_times(times)
+        assert np.array_equal(local_a, local_b)
+        for k, t in enumerate(local_a):  # each character its own slot
+            assert_same_pose(a.sample_local(np.array([t]), cache_key=("player", k)),
+                             b.sample_local(np.array([t]), cache_key=("player", k)))
+    assert loaded._decoded is None
+
+
+def test_crowds_at_many_times_match_in_both_dtypes(segments):
+    skeleton, loaded, decoded = long_take_loaded(LoopMode.CLAMP)
+    rng = np.random.default_rng(3)
+    for spread in (0.2, 3.0, loaded.duration + 4):  # a crowd within one segment, a few, the whole take
+        crowd = loaded.start + rng.uniform(-1, spread, 700)
+        assert np.array_equal(sample_palette(loaded, skeleton, crowd), sample_palette(decoded, skeleton, crowd))
+        assert np.array_equal(sample_palette(loaded, skeleton, crowd, np.float32),
+                              sample_palette(decoded, skeleton, crowd, np.float32))
+        assert_same_pose(sample(loaded, skeleton, crowd.reshape(20, 35)), sample(decoded, skeleton,
+                                                                                crowd.reshape(20, 35)))
+    assert loaded._decoded is None
+
+
+def test_several_threads_sampling_one_compressed_take_match():
+    import threading
+
+    skeleton, loaded, decoded = long_take_loaded()
+    rng = np.random.default_rng(11)
+    jobs = [rng.uniform(loaded.start - 1, loaded.end + 1, 40) for _ in range(4)]
+    expected = [[sample(decoded, skeleton, t) for t in times] for times in jobs]
+    failures = []
+
+    def play(k):
+        try:
+            for t, want in zip(jobs[k], expected[k]):
+                assert_same_pose(sample(loaded, skeleton, t), want)
+        except BaseException as error:  # reported below
+            failures.append(error)
+
+    threads = [threading.Thread(target=play, args=(k,)) for k in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert not failures, failures[0]
+    assert loaded._decoded is None
+
+
+def test_loading_checks_the_structure_and_first_sampling_the_streams():
+    """A damaged unary stream loads (load reads the structure only) and is refused on first sampling, naming the
+    byte offset of the unary parts in the file; so is decoding it whole, and so is ``check``."""
+    skeleton = seven_bones()
+    compressed, _ = compress(smooth_take(skeleton, seconds=3.0, noise=0.002), skeleton, 1e-3, 0.1)
+    data = bytearray(dfly.dumps(AnimatedModel(skeleton, takes=[compressed])))
+    unary = encoding(compressed).unary.tobytes()
+    at = bytes(data).rindex(unary)  # the compact record ends with the unary parts
+    data[at:at + len(unary)] = bytes(len(unary))  # no residual ends
+    damaged = dfly.reseal(bytes(data))
+    for job in (lambda take: sample(take, skeleton, 0.5), lambda take: take.tracks, lambda take: take.check()):
+        take = dfly.loads(damaged).takes[0]  # no error yet
+        with pytest.raises(DragonflyFormatError, match="unary parts") as info:
+            job(take)
+        assert info.value.section == "TAKE" and info.value.offset == at, str(info.value)
+        assert str(info.value).startswith(f"TAKE section, byte {at}: take "), str(info.value)

@@ -238,10 +238,26 @@ def patched(data: bytes, offset: int, fmt: str, *values, reseal: bool = True) ->
     return dfly.reseal(bytes(out)) if reseal else bytes(out)
 
 
+#: where ``load_and_play`` found the last damage: "load" (the structure) or "sampling" (a stream's contents)
+SURFACED: list[str] = []
+
+
+def load_and_play(data: bytes, verify: bool = True):
+    """Load ``data`` and sample every take once: a compressed take's structure is checked at load, the contents
+    of its streams when it is first sampled (``docs/dfly-format.md``); both must raise only DragonflyFormatError."""
+    SURFACED[:] = ["load"]
+    model = dfly.loads(data, verify_checksums=verify)
+    SURFACED[:] = ["sampling"]
+    for take in model.takes:
+        core.sample(take, model.skeleton, np.array([take.start, take.end]))
+    SURFACED[:] = []
+    return model
+
+
 def refused(data: bytes, match: str, offset: int | None = None, section: str = "TAKE",
             verify: bool = True) -> DragonflyFormatError:
     with pytest.raises(DragonflyFormatError) as info:
-        dfly.loads(data, verify_checksums=verify)
+        load_and_play(data, verify)
     error = info.value
     assert not getattr(error, "unexpected", False), f"only the safety net caught it: {error}"
     assert error.section == section, str(error)
@@ -888,7 +904,7 @@ def test_truncated_record(data, record):
         count = struct.unpack_from("<I", out, 24)[0]
         struct.pack_into("<Q", out, HEADER + ENTRY * (count - 1) + 16, cut - start)
         with pytest.raises(DragonflyFormatError) as info:
-            dfly.loads(dfly.reseal(bytes(out)))
+            load_and_play(dfly.reseal(bytes(out)))
         assert not getattr(info.value, "unexpected", False), str(info.value)
         assert info.value.section == "TAKE", str(info.value)
 
@@ -929,20 +945,22 @@ def _mutate(rng: np.random.Generator, data: bytes, lo: int, hi: int) -> bytes:
 def test_mutation_fuzz_of_the_compressed_record(data, record, seed):
     rng = np.random.default_rng(seed)
     lo, hi = record["encoding"], record["unary"]["end"]
-    counts = {"loaded": 0, "refused": 0}
+    counts = {"loaded": 0, "refused": 0, "refused on first sampling": 0}
     for i in range(700):
         out = _mutate(rng, data, lo, hi)
         resealed = i % 4 != 0
         if resealed:
             out = dfly.reseal(out)
         try:
-            dfly.loads(out, verify_checksums=resealed)
+            model = load_and_play(out, verify=resealed)
         except DragonflyFormatError as error:
             assert not getattr(error, "unexpected", False), f"mutation {i}: only the safety net caught: {error}"
             assert str(error).startswith(f"{error.section} section, byte {error.offset}: "), str(error)
-            counts["refused"] += 1
+            counts["refused" if SURFACED == ["load"] else "refused on first sampling"] += 1
         else:
             counts["loaded"] += 1
+            for take in model.takes:  # played without error: decoding it whole agrees
+                assert take.tracks is not None
     assert counts["refused"] > 0 and counts["loaded"] > 0, counts
 
 

@@ -12,7 +12,8 @@ Per clip in ``../shared/assets/bvh/``: bones, samples, raw bytes, the take's sto
 percentile error in cm (re-measured here, independently, on the take read back from the file), encode seconds;
 then the totals over every clip, and ACL 2.1's published figures.
 
-Run: ``python benchmarks/bench_compress_acl.py [--effort fast|best] [--tolerance-cm 0.01]``.
+Run: ``python benchmarks/bench_compress_acl.py [--effort fast|best] [--tolerance-cm 0.01]``; ``--playback-only [--full-rate]``
+prints only the load, memory and playback tables.
 """
 
 from __future__ import annotations
@@ -95,36 +96,104 @@ def held_bytes(job, *args) -> tuple[object, int]:
         tracemalloc.stop()
 
 
+def keys_file(data: bytes) -> bytes:
+    """The same model with the take stored as its decoded keys (a raw ``.dfly``: float64 times and values)."""
+    model = dfly.loads(data)
+    take = load_decoded(data)
+    plain = Take(take.name, [Track(t.bone, **{kind: Channel(np.array(c.times), np.array(c.values), c.interpolation)
+                                              for kind, c in t.channels()}) for t in take.tracks],
+                 start=take.start, duration=take.duration, loop=take.loop, metadata=dict(take.metadata))
+    return dfly.dumps(AnimatedModel(model.skeleton, takes=[plain], name=model.name))
+
+
 def playback(clips, repeat: int) -> None:
     """Compressed takes as ``core.load`` gives them (never decoded whole) against the same takes decoded:
-    load time, memory held, microseconds per pose (one character forward frame by frame, one character at random
-    times, a crowd of 1000 at random times, palettes), round-robin medians."""
-    print("Playing compressed (as loaded, segments decoded on demand) against decoded (every key in memory):")
-    head = ["clip", "file bytes", "load ms", "decoded load ms", "held KB", "decoded KB", "fwd us/pose",
-            "decoded", "seek us/pose", "decoded", "crowd us/pose", "decoded"]
-    widths = [8, 10, 8, 15, 8, 10, 11, 8, 12, 8, 13, 8]
+    load time (against a raw ``.dfly`` of the decoded keys too), memory held, microseconds per pose (one character
+    forward frame by frame, one character at random times, a crowd of 1000 at random times, palettes),
+    round-robin medians."""
+    from dragonfly_addon.core import compile_take
+    from dragonfly_addon.core.compressed_sampling import CACHE_BYTES
+
+    print("Loading: a compressed .dfly (structure checked, streams checked on first sampling) against the raw "
+          ".dfly of the same keys, and against loading + decoding whole; median ms")
+    head = ["clip", "file bytes", "raw bytes", "load ms", "raw load ms", "ratio", "load+decode ms", "bytes read ms"]
+    widths = [8, 10, 10, 8, 11, 6, 14, 13]
+    print(row(head, widths))
+    for name, skeleton, data in clips:
+        raw = keys_file(data)
+        times = {key: [] for key in ("load", "raw", "decode", "read")}
+        for _ in range(max(repeat, 5)):
+            times["load"].append(seconds_of(load_lazy, data))
+            times["raw"].append(seconds_of(dfly.loads, raw))
+            times["decode"].append(seconds_of(load_decoded, data))
+            times["read"].append(seconds_of(lambda d: bytes(bytearray(d)), data))
+        m = {key: statistics.median(v) for key, v in times.items()}
+        print(row([name, len(data), len(raw), f"{m['load'] * 1e3:.2f}", f"{m['raw'] * 1e3:.2f}",
+                   f"{m['load'] / m['raw']:.2f}", f"{m['decode'] * 1e3:.2f}", f"{m['read'] * 1e3:.3f}"], widths))
+    print()
+    print("Memory: what a loaded take holds (tracemalloc, the take alone) against its record's stored bytes and "
+          "the decoded take; after playing, the sampler's windows (bounded by CACHE_BYTES "
+          f"= {CACHE_BYTES // 1024} KB)")
+    head = ["clip", "record B", "file B", "held B", "/record", "/file", "tables B", "+index B", "decoded B",
+            "windows B"]
+    widths = [8, 9, 8, 8, 7, 6, 9, 9, 10, 10]
     print(row(head, widths))
     for name, skeleton, data in clips:
         lazy_take, lazy_bytes = held_bytes(load_lazy, data)
-        decoded_take, decoded_bytes = held_bytes(load_decoded, data)
+        _, decoded_bytes = held_bytes(load_decoded, data)
+        tables = lazy_take.memory_bytes()
+        record = take_record_size(lazy_take)
+        one_by_one(lazy_take, skeleton, lazy_take.start + np.arange(int(lazy_take.duration * 120)) / 120.0)
+        sample_palette(lazy_take, skeleton, np.random.default_rng(1).uniform(lazy_take.start, lazy_take.end, 1000))
+        print(row([name, record, len(data), lazy_bytes, f"{lazy_bytes / record:.2f}", f"{lazy_bytes / len(data):.2f}",
+                   tables, lazy_take.memory_bytes() - tables, decoded_bytes,
+                   compile_take(lazy_take, skeleton).memory_bytes()], widths))
+    print()
+    print("Playing compressed (as loaded, windows decoded on demand) against decoded (every key in memory), "
+          "us per pose, medians:")
+    head = ["clip", "fwd", "decoded", "ratio", "seek", "decoded", "ratio", "crowd", "decoded", "ratio",
+            "first sample ms"]
+    widths = [8, 8, 8, 6, 8, 8, 6, 8, 8, 6, 15]
+    print(row(head, widths))
+    for name, skeleton, data in clips:
+        lazy_take = load_lazy(data)
+        first = seconds_of(sample, lazy_take, skeleton, lazy_take.start)  # the streams' check and checkpoints
+        decoded_take = load_decoded(data)
         frames = lazy_take.start + np.arange(int(lazy_take.duration * 120)) / 120.0
         seeks = np.random.default_rng(0).uniform(lazy_take.start, lazy_take.end, 200)
         crowd = np.random.default_rng(1).uniform(lazy_take.start, lazy_take.end, 1000)
-        timings = {key: [] for key in ("load", "load decoded", "fwd", "fwd decoded", "seek", "seek decoded",
-                                       "crowd", "crowd decoded")}
+        timings = {key: [] for key in ("fwd", "fwd decoded", "seek", "seek decoded", "crowd", "crowd decoded")}
         for _ in range(repeat):  # round-robin, like for like
-            for suffix, take, loader in (("", lazy_take, load_lazy), (" decoded", decoded_take, load_decoded)):
-                timings["load" + suffix].append(seconds_of(loader, data))
+            for suffix, take in (("", lazy_take), (" decoded", decoded_take)):
                 timings["fwd" + suffix].append(seconds_of(one_by_one, take, skeleton, frames) / len(frames))
                 timings["seek" + suffix].append(seconds_of(one_by_one, take, skeleton, seeks) / len(seeks))
                 timings["crowd" + suffix].append(seconds_of(sample_palette, take, skeleton, crowd) / len(crowd))
-        m = {key: statistics.median(v) for key, v in timings.items()}
-        print(row([name, len(data), f"{m['load'] * 1e3:.2f}", f"{m['load decoded'] * 1e3:.2f}",
-                   f"{lazy_bytes / 1024:.1f}", f"{decoded_bytes / 1024:.1f}", f"{m['fwd'] * 1e6:.1f}",
-                   f"{m['fwd decoded'] * 1e6:.1f}", f"{m['seek'] * 1e6:.1f}", f"{m['seek decoded'] * 1e6:.1f}",
-                   f"{m['crowd'] * 1e6:.2f}", f"{m['crowd decoded'] * 1e6:.2f}"], widths))
-    print("(held KB: what a loaded take holds before playing, skeleton included; the sampler then adds checkpoints "
-          "and at most CACHE_SEGMENTS decoded segments plus its window)")
+        m = {key: statistics.median(v) * 1e6 for key, v in timings.items()}
+        print(row([name, f"{m['fwd']:.1f}", f"{m['fwd decoded']:.1f}", f"{m['fwd'] / m['fwd decoded']:.2f}",
+                   f"{m['seek']:.1f}", f"{m['seek decoded']:.1f}", f"{m['seek'] / m['seek decoded']:.2f}",
+                   f"{m['crowd']:.2f}", f"{m['crowd decoded']:.2f}", f"{m['crowd'] / m['crowd decoded']:.2f}",
+                   f"{first * 1e3:.2f}"], widths))
+    print("(seek: 200 random times over the clip, one at a time, after a first pass; the windows of the segments "
+          "visited stay cached while they fit CACHE_BYTES)")
+
+
+def playback_only(args) -> int:
+    """``--playback-only``: the playback tables on every clip compressed at ``--effort fast`` (no error table)."""
+    tolerance, distance = args.tolerance_cm / CM_PER_UNIT, SHELL_CM / CM_PER_UNIT
+    clips = []
+    for path in sorted(ASSETS.glob("*.bvh")):
+        model = read_bvh(path)
+        compressed, _ = compress(at_24_fps(model.takes[0]), model.skeleton, tolerance, distance, effort="fast",
+                                 resample=None)
+        clips.append((path.stem, model.skeleton, dfly.dumps(AnimatedModel(model.skeleton, takes=[compressed],
+                                                                          name=path.stem))))
+        if args.full_rate:  # the 120 fps clip as BVH gives it (five times the keys)
+            compressed, _ = compress(model.takes[0], model.skeleton, tolerance, distance, effort="fast",
+                                     resample=None)
+            clips.append((path.stem + "@120", model.skeleton,
+                          dfly.dumps(AnimatedModel(model.skeleton, takes=[compressed], name=path.stem))))
+    playback(clips, args.repeat)
+    return 0
 
 
 def main() -> int:
@@ -132,7 +201,11 @@ def main() -> int:
     parser.add_argument("--effort", choices=("fast", "best"), default="best")
     parser.add_argument("--repeat", type=int, default=5, help="rounds for the playback timings (median)")
     parser.add_argument("--tolerance-cm", type=float, default=0.01, help="hard max error in cm (ACL's target)")
+    parser.add_argument("--playback-only", action="store_true", help="only the load / memory / playback tables")
+    parser.add_argument("--full-rate", action="store_true", help="with --playback-only: the 120 fps clips too")
     args = parser.parse_args()
+    if args.playback_only:
+        return playback_only(args)
     clips = sorted(ASSETS.glob("*.bvh"))
     if not clips:
         print(f"no BVH clips in {ASSETS}: nothing to measure")

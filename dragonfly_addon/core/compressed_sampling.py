@@ -71,6 +71,7 @@ CHECK_CHUNK = 1 << 16
 
 _KINDS = ("translation", "rotation", "scale")
 _KIND_CODE = {kind: i for i, kind in enumerate(_KINDS)}
+_WIDTHS = np.array([CHANNEL_WIDTH[kind] for kind in _KINDS])
 # columns of the channel table
 _TRACK, _KIND, _INTERP, _BASE, _CODEC, _FORM, _COMP0 = range(7)
 
@@ -648,7 +649,7 @@ def _decode_base(take: CompressedTake, index: _Index, channels: list[int], a: in
     prediction's cumulative sums vectorised), each from the checkpoint before ``a``."""
     table = take._channels
     comp0 = table[channels, _COMP0].astype(np.int64)
-    width = np.array([take._lattice(i).components for i in channels], dtype=np.int64)
+    width = np.where(table[channels, _FORM] == RELATIVE, 3, _WIDTHS[table[channels, _KIND]]).astype(np.int64)
     components = np.concatenate([np.arange(c, c + n) for c, n in zip(comp0, width)]) if channels else \
         np.zeros(0, np.int64)
     q_of = np.empty((len(components), e - a), dtype=np.int64)
@@ -704,12 +705,16 @@ def _component_keys(take: CompressedTake, index: _Index, comps: np.ndarray, orde
         end_rows = first[comps] + np.minimum(-(-e // CHECKPOINT), first[comps + 1] - first[comps])
         u1 = np.where(end_rows < len(index.bits), index.bits[np.minimum(end_rows, len(index.bits) - 1), 1],
                       8 * len(unary)).astype(np.int64)
-        span = int((u1 - u0).max())
-        bit = u0[:, None] + np.arange(span)[None, :]
-        ones = (unary[np.minimum(bit >> 3, max(len(unary) - 1, 0))] >> (bit & 7).astype(np.uint8)) & 1
-        ones &= (bit < u1[:, None])
-        taken = ones.astype(bool) & (np.cumsum(ones, axis=1) <= n)
-        closing = np.nonzero(taken)[1].reshape(m, n)
+        first_byte = u0 >> 3
+        span = int(((u1 + 7 >> 3) - first_byte).max())
+        byte = np.minimum(first_byte[:, None] + np.arange(span)[None, :], max(len(unary) - 1, 0))
+        ones = np.unpackbits(unary[byte] if len(unary) else np.zeros((m, span), np.uint8), axis=1,
+                             bitorder="little")  # (m, 8 span): bit j is unary bit 8 first_byte + j
+        bit = np.arange(8 * span)[None, :]
+        ones[(bit < (u0 & 7)[:, None]) | (bit >= (u1 - 8 * first_byte)[:, None])] = 0  # outside the span
+        row, col = np.nonzero(ones)
+        row_start = np.concatenate([[0], np.cumsum(np.bincount(row, minlength=m))[:-1]])
+        closing = col[row_start[:, None] + np.arange(n)[None, :]] - (u0 & 7)[:, None]  # the first n per row
         high = np.diff(closing, axis=1, prepend=-1) - 1
         residuals = (high.astype(np.uint64) << w.astype(np.uint64)) | low
     else:

@@ -277,7 +277,7 @@ class _Locations:
     base, the residual stream and the unary parts (``formats.dfly`` gives them; ``fail(message, offset)`` builds
     the file format's error)."""
 
-    __slots__ = ("channels", "bases", "streams", "fail")
+    __slots__ = ("bases", "channels", "fail", "streams")
 
     def __init__(self, encoded: EncodedTake, offsets: dict, fail):
         labels = [f"bone {track.bone!r} {code.kind}" for track in encoded.tracks for code in track.channels]
@@ -335,7 +335,7 @@ class _Index:
     """What first sampling keeps: per component its checkpoints' bit offsets in both streams, the prediction
     state at each checkpoint after the first, and the time segments' key ranges per time base."""
 
-    __slots__ = ("first", "bits", "state", "segment_keys", "t0", "length", "segments", "normalise", "_references")
+    __slots__ = ("_references", "bits", "first", "length", "normalise", "segment_keys", "segments", "state", "t0")
 
     def __init__(self, first, bits, state, segment_keys, t0, length, segments, normalise):
         self.first = first  #: (components + 1,) row of each component's first checkpoint in ``bits``

@@ -504,6 +504,22 @@ def test_validate(capsys, tmp_path, model_path):
     assert code == 1 and json.loads(out)["valid"] is False and "checksum mismatch" in json.loads(out)["error"]
 
 
+def test_validate_checks_every_stream_of_a_compressed_take(capsys, tmp_path):
+    """Loading reads a compressed take's structure only; ``validate`` still checks its streams eagerly."""
+    skeleton = build_skeleton()
+    take, _ = core.compress(build_takes(skeleton)[0], skeleton, 1e-3, resample=None)
+    data = bytearray(dfly.dumps(AnimatedModel(skeleton, takes=[take])))
+    unary = core.encoding(take).unary.tobytes()
+    at = bytes(data).rindex(unary)
+    data[at:at + len(unary)] = bytes(len(unary))  # no residual ends
+    broken = tmp_path / "streams.dfly"
+    broken.write_bytes(dfly.reseal(bytes(data)))
+    dfly.load(broken)  # loads: the structure is sound
+    code, out, err = call(capsys, "validate", broken)
+    assert code == 1 and out == ""
+    assert_one_error_line(err, f"TAKE section, byte {at}: take {take.name!r}: unary parts")
+
+
 # ----------------------------------------------------------------------------------------------------- registry
 
 

@@ -213,7 +213,7 @@ def test_several_threads_sampling_one_compressed_take_match():
         try:
             for t, want in zip(jobs[k], expected[k]):
                 assert_same_pose(sample(loaded, skeleton, t), want)
-        except BaseException as error:  # reported below
+        except AssertionError as error:  # reported below
             failures.append(error)
 
     threads = [threading.Thread(target=play, args=(k,)) for k in range(4)]

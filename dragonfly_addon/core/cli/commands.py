@@ -363,6 +363,8 @@ def cmd_validate(args) -> int:
     try:
         model = load_model(args.model)
         for take in model.takes:  # every track resolves to a bone and packs for sampling
+            if hasattr(take, "check"):  # a compressed take: every stream now (loading checks the structure only)
+                take.check()
             compile_take(take, model.skeleton).sample(np.array([take.start, take.end]))
     except DragonflyError as error:
         message = _one_line(error)

@@ -27,7 +27,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .animation import CHANNEL_WIDTH, Interpolation, LoopMode, Take
+from .animation import CHANNEL_WIDTH, Channel, Interpolation, LoopMode, Take, Track
 from .compressed import (
     BLOCK,
     EXPLICIT,
@@ -43,7 +43,6 @@ from .compressed import (
     _fail,
     attach,
     block_layout,
-    build_track,
     check_structure,
     compact_exact,
     decode_tracks,
@@ -458,6 +457,25 @@ def _check_rotations(take: CompressedTake, i: int, values: np.ndarray, first: in
         normalise[i] = True
 
 
+def _window_track(bone: str, channels: dict) -> Track:
+    """A window's track: ``Track`` and ``Channel`` objects holding the decoded arrays as they are, without their
+    constructors' checks (first sampling checked every key the way they do: finite, increasing times, no zero
+    quaternion; rotation channels come normalised as the decoded take's are)."""
+    track = object.__new__(Track)
+    track.bone = bone
+    for kind in _KINDS:
+        args = channels.get(kind)
+        channel = None
+        if args is not None:
+            channel = object.__new__(Channel)
+            channel.times, channel.values, channel.interpolation, channel.in_tangents, channel.out_tangents = args
+            for array in (channel.times, channel.values, channel.in_tangents, channel.out_tangents):
+                if array is not None:
+                    array.flags.writeable = False
+        setattr(track, kind, channel)
+    return track
+
+
 def _channel_name(take: CompressedTake, i: int) -> str:
     """``channel #i bone 'hip' rotation``: how first sampling's errors name a channel (``_Locations`` reads it)."""
     row = take._channels[i]
@@ -564,10 +582,7 @@ class CompressedSampler:
             if index.normalise[i]:  # as Channel normalises the whole decoded channel
                 values = quat_normalize(values)
             per_track[t][_KINDS[kind]] = (times[b], values, Interpolation(interpolation), *tangents)
-        try:
-            tracks = [build_track(bone, channels) for bone, channels in zip(bones, per_track)]
-        except ValueError as error:  # (the index checks what the keys must satisfy: a safety net)
-            raise take._located(DragonflyFormatError(str(error))) from None
+        tracks = [_window_track(bone, channels) for bone, channels in zip(bones, per_track)]
         return CompiledTake(Take(take.name, tracks, start=take.start, duration=take.duration, loop=take.loop),
                             self.skeleton)
 

@@ -91,7 +91,9 @@ class CompressedTake(Take):
     """
 
     def __new__(cls, *args, **kwargs):
-        if "encoded" not in kwargs:  # dataclasses.replace, copy: an ordinary take
+        if not args and not kwargs:  # unpickling, copy.copy: the state follows
+            return object.__new__(cls)
+        if "encoded" not in kwargs:  # dataclasses.replace: an ordinary take
             return Take(*args, **kwargs)
         return object.__new__(cls)
 
@@ -244,6 +246,7 @@ class CompressedTake(Take):
         state = dict(self.__dict__)
         state.pop("_lock", None)
         state["_compiled"] = None
+        state["_locations"] = None  # (its error builder is the reader's; a copy's errors name the part only)
         return state
 
     def __setstate__(self, state):

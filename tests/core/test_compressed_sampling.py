@@ -241,3 +241,18 @@ def test_loading_checks_the_structure_and_first_sampling_the_streams():
             job(take)
         assert info.value.section == "TAKE" and info.value.offset == at, str(info.value)
         assert str(info.value).startswith(f"TAKE section, byte {at}: take "), str(info.value)
+
+
+def test_a_compressed_take_pickles_and_plays_the_same():
+    """Worker processes get a take by pickle: still compressed, the same bits, saved to the same bytes."""
+    import copy
+    import pickle
+
+    skeleton, loaded, decoded = long_take_loaded(seconds=4.0)
+    times = np.random.default_rng(2).uniform(loaded.start, loaded.end, 50)
+    sample(loaded, skeleton, times[:3])  # with its index and a sampler: neither is needed by the copy
+    for twin in (pickle.loads(pickle.dumps(loaded)), copy.deepcopy(loaded)):
+        assert isinstance(twin, lazy.CompressedTake) and twin._decoded is None
+        assert_same_pose(sample(twin, skeleton, times), sample(decoded, skeleton, times))
+        assert dfly.dumps(AnimatedModel(skeleton, takes=[twin])) == dfly.dumps(AnimatedModel(skeleton,
+                                                                                              takes=[loaded]))

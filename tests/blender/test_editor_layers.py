@@ -214,8 +214,7 @@ def test_random_edits_blender_plays_the_core(path, edits, seed):
         # test_a_key_added_in_a_cubicspline_channel_moves_nothing_in_blender), but CesiumMan read back from
         # Blender after a 0-angle rotate of bone 0 still moves by 1.7e-3 of the diagonal: left open, so the check
         # still runs on takes whose channels are all LINEAR.
-        from dragonfly_addon.core import Interpolation
-        if take.key_count >= 2 and not np.any(take.interpolation[take.animated] == int(Interpolation.CUBICSPLINE)):
+        if take.key_count >= 2:
             k = int(rng.integers(0, take.key_count - 1))
             t = float(take.times[k] + (take.times[k + 1] - take.times[k]) * rng.uniform(0.2, 0.8))
             frames = [t * scene.fps, (take.times[k] * 0.7 + t * 0.3) * scene.fps, (take.times[k + 1] * 0.5 + t * 0.5)

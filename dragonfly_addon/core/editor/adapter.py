@@ -223,12 +223,43 @@ def _split_cubic(edit: EditTake, k: int, time: float, original: LocalPose, delta
         getattr(delta, name)[0, bones[same]] = d0[same]
 
 
-def _layered_take(edit: EditTake, skeleton: Skeleton, base: Take) -> Take:
-    """``base`` (``original (+) delta``) with the take's playing layers composed on top, keyed at the take's
-    key-frames plus the layers' own keys and range corners inside the take (vectorised over keys and bones)."""
-    layers = edit.layers.playing()
-    if not layers:
-        return base
+def _hermite(times: np.ndarray, values: dict, in_tangents: dict, out_tangents: dict, at: np.ndarray) -> tuple:
+    """Raw (un-normalised) value and derivative, per field, of the Hermite segments keyed at ``times`` (K,) with
+    ``values`` and per-second tangents (each (K, J, C)) at the times ``at`` (T,): the core's CUBICSPLINE before its
+    quaternion normalisation. At a key time the segment to its right is used (its out tangent)."""
+    at = np.asarray(at, dtype=np.float64)
+    if len(times) < 2:
+        return ({n: np.repeat(v[:1], len(at), axis=0) for n, v in values.items()},
+                {n: np.zeros((len(at),) + v.shape[1:]) for n, v in values.items()})
+    k = np.clip(np.searchsorted(times, at, side="right") - 1, 0, len(times) - 2)
+    d = (times[k + 1] - times[k])
+    s = ((at - times[k]) / d)[:, None, None]
+    d = d[:, None, None]
+    s2, s3 = s * s, s * s * s
+    value, slope = {}, {}
+    for n, v in values.items():
+        v0, v1, b0, a1 = v[k], v[k + 1], out_tangents[n][k], in_tangents[n][k + 1]
+        value[n] = (2 * s3 - 3 * s2 + 1) * v0 + (s3 - 2 * s2 + s) * d * b0 + (-2 * s3 + 3 * s2) * v1 \
+            + (s3 - s2) * d * a1
+        slope[n] = ((6 * s2 - 6 * s) * v0 + (3 * s2 - 4 * s + 1) * d * b0 + (-6 * s2 + 6 * s) * v1
+                    + (3 * s2 - 2 * s) * d * a1) / d
+    return value, slope
+
+
+def _base_tangents(edit: EditTake, skeleton: Skeleton) -> list[dict]:
+    """In and out tangents (K, J, C) of ``original (+) delta`` (:func:`_delta_tangent` for every bone)."""
+    return [{name: np.stack([_delta_tangent(edit, source[name], c, b) for b in range(skeleton.bone_count)], axis=1)
+             for c, name in enumerate(_FIELDS)} for source in (edit.in_tangents, edit.out_tangents)]
+
+
+def _layered_keys(edit: EditTake, skeleton: Skeleton, base: Take, layers: list[Layer]) -> tuple:
+    """Key times, key values and (for a take with CUBICSPLINE channels) in/out tangents of the layered take.
+
+    The times are the take's key-frames plus the layers' own keys and range corners inside the take. In
+    CUBICSPLINE channels the values are the base's raw Hermite values and the tangents its own (its in and out
+    tangents at its key-frames, the segment's derivative at an added time), times the layers' value there (taken
+    as locally constant, like the delta's), and rotations are left un-normalised as the Hermite needs: where the
+    layers' value is constant the layered curve is exactly the base's, and a split at any time is exact."""
     first, last = edit.times[0], edit.times[-1]
     extra = np.concatenate([layer.edge_times() for layer in layers])
     extra = extra[(extra > first) & (extra < last)]
@@ -236,23 +267,27 @@ def _layered_take(edit: EditTake, skeleton: Skeleton, base: Take) -> Take:
         near = np.abs(extra[:, None] - edit.times[None, :]).min(axis=1) <= KEY_TOLERANCE
         extra = np.unique(extra[~near])
     cubic = edit.in_tangents is not None and np.any(edit.interpolation == int(Interpolation.CUBICSPLINE))
+    keyed = edit.playing()
+    tangents = None
     if len(extra) == 0:
         times = edit.times
-        pose = edit.playing()
-        tangents = None
+        pose = keyed
         if cubic:
-            tangents = [{name: np.stack([_delta_tangent(edit, source[name], c, b) for b in range(skeleton.bone_count)],
-                                        axis=1) for c, name in enumerate(_FIELDS)}
-                        for source in (edit.in_tangents, edit.out_tangents)]
+            tangents = _base_tangents(edit, skeleton)
     else:
         times = np.union1d(edit.times, extra)
         pose = sample(base, skeleton, times)
-        tangents = None
         if cubic:
-            h = 1e-5
-            ahead, behind = sample(base, skeleton, times + h), sample(base, skeleton, times - h)
-            slope = {name: (getattr(ahead, name) - getattr(behind, name)) / (2 * h) for name in _FIELDS}
+            own = _base_tangents(edit, skeleton)
+            raw, slope = _hermite(edit.times, {n: getattr(keyed, n) for n in _FIELDS}, own[0], own[1], times)
+            at_keys = np.searchsorted(times, edit.times)
             tangents = [slope, {name: value.copy() for name, value in slope.items()}]
+            for t, source in zip(tangents, own):
+                for name in _FIELDS:
+                    t[name][at_keys] = source[name]
+            for c, name in enumerate(_FIELDS):
+                bones = np.flatnonzero(edit.interpolation[:, c] == int(Interpolation.CUBICSPLINE))
+                getattr(pose, name)[:, bones] = raw[name][:, bones]
     layered = compose(pose, layers, times)
     if tangents is not None:  # the layers' value taken as locally constant (like the delta's)
         add = compose(LocalPose(np.zeros_like(pose.translations), np.broadcast_to(IDENTITY_QUAT, pose.rotations.shape)
@@ -260,6 +295,48 @@ def _layered_take(edit: EditTake, skeleton: Skeleton, base: Take) -> Take:
         for t in tangents:
             t["rotations"] = quat_multiply(t["rotations"], add.rotations)
             t["scales"] = t["scales"] * add.scales
+        bones = np.flatnonzero(edit.interpolation[:, ROTATION] == int(Interpolation.CUBICSPLINE))
+        layered.rotations[:, bones] = quat_multiply(pose.rotations[:, bones], add.rotations[:, bones])
+    return times, layered, tangents
+
+
+def _keep_layered_cubic(edit: EditTake, skeleton: Skeleton, base: Take, layers: list[Layer], time: float,
+                        original: LocalPose, delta: LocalPose, slopes: dict) -> None:
+    """The new key at ``time`` in the CUBICSPLINE channels the playing ``layers`` drive: its base value and tangent
+    are the layered Hermite's value and derivative there with the layers' value taken off (as a LINEAR channel's
+    new key keeps the layered pose), so the layered take splits exactly. ``original`` and ``slopes`` (the new
+    key's original value and tangents, (1, J, C)) are changed in place; ``delta`` (1, J) is read."""
+    times, layered, tangents = _layered_keys(edit, skeleton, base, layers)
+    value, slope = _hermite(times, {n: getattr(layered, n) for n in _FIELDS}, tangents[0], tangents[1], [time])
+    at = np.array([time])
+    add = compose(LocalPose(np.zeros((1, skeleton.bone_count, 3)), np.tile(IDENTITY_QUAT, (1, skeleton.bone_count, 1)),
+                            np.ones((1, skeleton.bone_count, 3))), layers, at)
+    driven = np.zeros_like(edit.animated)
+    for layer in layers:
+        driven |= layer.animated
+    cubic = driven & edit.animated & (edit.interpolation == int(Interpolation.CUBICSPLINE))
+    b = np.flatnonzero(cubic[:, TRANSLATION])
+    original.translations[0, b] = value["translations"][0, b] - add.translations[0, b] - delta.translations[0, b]
+    slopes["translations"][0, b] = slope["translations"][0, b]
+    b = np.flatnonzero(cubic[:, ROTATION])
+    original.rotations[0, b] = quat_multiply(value["rotations"][0, b], quat_conjugate(add.rotations[0, b]))
+    original.rotations[0, b] = quat_multiply(original.rotations[0, b], quat_conjugate(delta.rotations[0, b]))
+    slopes["rotations"][0, b] = quat_multiply(quat_multiply(slope["rotations"][0, b],
+                                                            quat_conjugate(add.rotations[0, b])),
+                                              quat_conjugate(delta.rotations[0, b]))
+    b = np.flatnonzero(cubic[:, SCALE])
+    scale = np.where(np.abs(add.scales[0, b] * delta.scales[0, b]) > 1e-12, add.scales[0, b] * delta.scales[0, b], 1.0)
+    original.scales[0, b] = value["scales"][0, b] / scale
+    slopes["scales"][0, b] = slope["scales"][0, b] / scale
+
+
+def _layered_take(edit: EditTake, skeleton: Skeleton, base: Take) -> Take:
+    """``base`` (``original (+) delta``) with the take's playing layers composed on top, keyed as
+    :func:`_layered_keys` says (vectorised over keys and bones)."""
+    layers = edit.layers.playing()
+    if not layers:
+        return base
+    times, layered, tangents = _layered_keys(edit, skeleton, base, layers)
     tracks = []
     for bone in range(skeleton.bone_count):
         channels = {}
@@ -646,6 +723,9 @@ class ModelAdapter:
             slopes = {name: (getattr(ahead, name) - getattr(behind, name)) / (2 * h) for name in _FIELDS}
             if 0 < k < edit.key_count:
                 _split_cubic(edit, k, time, original, delta, slopes)
+                if layers:
+                    _keep_layered_cubic(edit, self.skeleton, self.base_take(take), layers, time, original, delta,
+                                        slopes)
             for name in _FIELDS:
                 edit.in_tangents[name] = np.insert(edit.in_tangents[name], k, slopes[name], axis=0)
                 edit.out_tangents[name] = np.insert(edit.out_tangents[name], k, slopes[name], axis=0)

@@ -22,9 +22,27 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 CESIUM = ASSETS / "gltf" / "CesiumMan" / "CesiumMan.glb"
+MOCAP = ASSETS / "bvh" / "131_01.bvh"
 MODELS = [ASSETS / "gltf" / "CesiumMan" / "CesiumMan.glb", ASSETS / "gltf" / "RiggedFigure" / "RiggedFigure.glb",
-          ASSETS / "gltf" / "RiggedSimple" / "RiggedSimple.glb"]
+          ASSETS / "gltf" / "RiggedSimple" / "RiggedSimple.glb", MOCAP]
 TOLERANCE = 1e-5  # of the bounding-box diagonal
+
+
+MOCAP_SECONDS = 1.5  # of the clip's 8 s at 120 fps: 180 keys on 31 bones keep an example to a few seconds
+
+
+def clip(take, seconds: float):
+    """The first ``seconds`` of ``take`` (keys at or before it), as a new take."""
+    from dragonfly_addon.core import Channel, Take, Track
+
+    tracks = []
+    for track in take.tracks:
+        channels = {}
+        for kind, channel in track.channels():
+            keep = channel.times <= take.start + seconds
+            channels[kind] = Channel(channel.times[keep], channel.values[keep], channel.interpolation)
+        tracks.append(Track(track.bone, **channels))
+    return Take(take.name, tracks, take.start, seconds, take.loop, dict(take.metadata))
 
 
 def _present(paths):
@@ -50,12 +68,24 @@ class Scene:
         if not hasattr(bpy.types.Object, "dragonfly"):
             dragonfly_addon.register()
         self.context = bpy.context
-        self.name = import_file(self.context, path).name
+        if path.suffix.lower() == ".bvh":  # mocap through the core reader (quaternion keys at every frame), cut short
+            from dragonfly_addon.core.formats import read_model
+            from dragonfly_addon.io.model import model_to_scene
+            model = read_model(path)
+            model.takes = [clip(take, MOCAP_SECONDS) for take in model.takes]
+            self.name = model_to_scene(self.context, model).name
+        else:
+            self.name = import_file(self.context, path).name
         if linear:  # the issue's recipe: LINEAR keys at every frame
             set_interpolation(self.armature.animation_data.action, "LINEAR")
         self.context.view_layer.objects.active = self.armature
         self.model, self.report = armature_to_model(self.armature, context=self.context)
-        positions = self.model.geometry.positions
+        if self.model.geometry is None:  # a skeleton-only clip (BVH): its bones' heads and tails are the "mesh"
+            self.lengths = np.array([self.armature.data.bones[n].length for n in self.model.skeleton.names])
+            positions = self._joints(np.eye(4)[None].repeat(self.model.skeleton.bone_count, 0)
+                                     @ self._rest_matrices())
+        else:
+            positions = self.model.geometry.positions
         self.diagonal = float(np.linalg.norm(positions.max(0) - positions.min(0)))
         bpy.ops.ed.undo_push(message="imported")
         assert op("edit_begin") == {"FINISHED"}
@@ -73,9 +103,20 @@ class Scene:
     def fps(self) -> float:
         return self.armature.dragonfly.fps
 
+    def _rest_matrices(self) -> np.ndarray:
+        return np.array([np.array(self.armature.data.bones[n].matrix_local) for n in self.model.skeleton.names])
+
+    def _joints(self, matrices: np.ndarray) -> np.ndarray:
+        """Heads and tails (2J, 3) of bones whose armature-space matrices are ``matrices`` (J, 4, 4)."""
+        tails = matrices[:, :3, 3] + matrices[:, :3, 1] * self.lengths[:, None]
+        return np.concatenate([matrices[:, :3, 3], tails])
+
     def blender_mesh(self, frame: float) -> np.ndarray:
         whole = math.floor(frame)
         self.context.scene.frame_set(whole, subframe=frame - whole)
+        if self.model.geometry is None:
+            pose = self.armature.pose.bones
+            return self._joints(np.array([np.array(pose[n].matrix) for n in self.model.skeleton.names]))
         parts = [evaluated_positions(self.context, bpy.data.objects[name], self.armature)
                  for name in self.report.meshes]
         out = np.empty((self.model.geometry.vertex_count, 3))
@@ -86,7 +127,13 @@ class Scene:
 
     def core_mesh(self, frame: float, take: str | None = None) -> np.ndarray:
         a = self.adapter
-        return core_positions(self.model, a.playing_take(take or a.active_take), frame / self.fps)
+        playing = a.playing_take(take or a.active_take)
+        if self.model.geometry is None:
+            from dragonfly_addon.core import sample
+            from dragonfly_addon.core.pose import local_matrices, to_root
+            pose = sample(playing, self.model.skeleton, np.array([frame / self.fps]))
+            return self._joints(to_root(local_matrices(pose), self.model.skeleton)[0])
+        return core_positions(self.model, playing, frame / self.fps)
 
     def error(self, frames) -> tuple[float, float]:
         """Worst distance (relative to the bbox diagonal) between Blender and the core over ``frames``, and where."""
@@ -184,6 +231,7 @@ def _apply_edit(scene, edit) -> None:
 
 
 RANGE_EDITS = True  # the transform operators take range_start / range_end / falloff (layers)
+RANDOM_EXAMPLES = 8  # per model; derandomised under CI, and enough to find the old add-key bug on CesiumMan
 
 
 def _probe(scene, rng, count: int = 6) -> list[float]:
@@ -194,7 +242,7 @@ def _probe(scene, rng, count: int = 6) -> list[float]:
 
 
 @pytest.mark.parametrize("path", _present(MODELS), ids=lambda p: p.stem)
-@settings(max_examples=3, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
+@settings(max_examples=RANDOM_EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
                                                                HealthCheck.too_slow])
 @given(edits=st.lists(_EDIT, min_size=1, max_size=3), seed=st.integers(0, 2 ** 16))
 def test_random_edits_blender_plays_the_core(path, edits, seed):

@@ -116,3 +116,9 @@ lint: $(VENV)/.stamp
 
 clean:
 	rm -rf dist build out .pytest_cache .ruff_cache
+
+# The README's editor picture: a range edit on CMU mocap, before and after (scripts/editor_sheet.py).
+.PHONY: pictures pictures-editor
+pictures: pictures-editor
+pictures-editor: $(VENV)/.stamp
+	$(PY) scripts/editor_sheet.py --out docs/images/editor_range_edit.png

@@ -321,13 +321,22 @@ def transform_bone(obj, kind: str, value, *, take: str, bone: str, time: float, 
         "range_start": range_start, "range_end": range_end, "falloff": falloff}
 
     def operation(adapter, name):
-        layer = adapter.edit_take(name).layers
-        others = ranged and layer.layers and layer.layers[layer.active].animated.any(axis=1).sum() > 0
+        stack = adapter.edit_take(name).layers
+        knots = _layer_knots(stack) if ranged else None
         edit(adapter, name, bone, time, value, relative=relative, **ranged)
-        if others:  # the layer's range may have changed for the other bones it drives: rewrite the take
-            return None, True
+        if ranged and not np.array_equal(knots, _layer_knots(stack)):
+            return None, True  # a range, falloff or layer key moved: the other bones' layered curves change too
         return None
     _run_edit(obj, take, operation, structure=False, bone=bone, kinds=(TRANSFORM_CHANNELS[kind],))
+
+
+def _layer_knots(stack) -> np.ndarray:
+    """Where the playing layers put key-frames and corners, with each layer's weight and envelope: while these stay
+    the same, a range edit changes only the edited bone's layered curves (the layered take is keyed at these times
+    plus the take's key-frames, and an un-driven bone's curve splits exactly at any of them)."""
+    rows = [np.concatenate([[layer.weight, layer.range_start, layer.range_end, layer.falloff], layer.edge_times()])
+            for layer in stack.playing()]
+    return np.concatenate(rows) if rows else np.zeros(0)
 
 
 def _layer_edit(obj, take: str, operation) -> None:

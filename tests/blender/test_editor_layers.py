@@ -455,3 +455,56 @@ def test_a_key_added_in_a_cubicspline_channel_moves_nothing_in_blender():
         _mesh_close(scene, frames)
     finally:
         _reset()
+
+
+def _curve_keys(armature, bone: str) -> list:
+    """(data path, index, keys (N, 2)) of ``bone``'s F-curves in the armature's action."""
+    from dragonfly_addon.io.animation import armature_channelbag
+
+    bag = armature_channelbag(armature, armature.animation_data.action)
+    out = []
+    for fc in bag.fcurves:
+        if fc.data_path.startswith(f'pose.bones["{bone}"]'):
+            keys = np.empty(2 * len(fc.keyframe_points))
+            fc.keyframe_points.foreach_get("co", keys)
+            out.append((fc.data_path, fc.array_index, keys.reshape(-1, 2)))
+    return sorted(out, key=lambda x: (x[0], x[1]))
+
+
+def _middle_keys(armature, bone: str) -> list:
+    """The middle key of each of ``bone``'s F-curves (read afresh: a rewrite frees the old points)."""
+    from dragonfly_addon.io.animation import armature_channelbag
+
+    bag = armature_channelbag(armature, armature.animation_data.action)
+    return [fc.keyframe_points[len(fc.keyframe_points) // 2] for fc in bag.fcurves
+            if fc.data_path.startswith(f'pose.bones["{bone}"]')]
+
+
+def test_a_range_edit_of_another_bone_rewrites_only_that_bone(cesium):
+    """Two bones edited over the same range in one layer: the second edit leaves the first bone's curves as they
+    were (only the edited bone is rewritten); a new range then moves both, and Blender plays the core throughout."""
+    scene = cesium
+    a = scene.adapter
+    take = a.active_take
+    times = a.key_times(take)
+    names = a.skeleton.names
+    first, second = _skinned_bone(scene), next(n for n in names[1:] if n != _skinned_bone(scene))
+    span = {"range_start": float(times[10]), "range_end": float(times[30]), "falloff": 0.2}
+    frames = sorted(set((np.linspace(times[0], times[-1], 19) * scene.fps).tolist()))
+    assert op("rotate_bone", take=take, time=float(times[20]), bone=first, rotation=(0.5, 0.0, 0.2), **span) \
+        == {"FINISHED"}
+    kept = _curve_keys(scene.armature, first)
+    for point in _middle_keys(scene.armature, first):  # a rewrite (clear + add) loses this flag (never written)
+        point.easing = "EASE_IN"
+    assert op("rotate_bone", take=take, time=float(times[20]), bone=second, rotation=(0.0, 0.4, 0.0), **span) \
+        == {"FINISHED"}
+    again = _curve_keys(scene.armature, first)
+    assert [(p, i) for p, i, _ in again] == [(p, i) for p, i, _ in kept]
+    assert all(np.array_equal(x[2], y[2]) for x, y in zip(kept, again))
+    assert all(p.easing == "EASE_IN" for p in _middle_keys(scene.armature, first)), "the first bone was rewritten"
+    _mesh_close(scene, frames)
+    span["range_end"] = float(times[35])  # a new range changes what plays for both bones
+    assert op("rotate_bone", take=take, time=float(times[20]), bone=second, rotation=(0.0, 0.4, 0.0), **span) \
+        == {"FINISHED"}
+    assert not all(np.array_equal(x[2], y[2]) for x, y in zip(kept, _curve_keys(scene.armature, first)))
+    _mesh_close(scene, frames)

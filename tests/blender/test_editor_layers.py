@@ -4,8 +4,9 @@ the adapter's playing take, at key-frames and sub-frames, for per-key edits and 
 The rule under test (issue 15): after an edit the edited bone's F-curves follow the core's sampling (slerp between
 LINEAR rotation keys) within ``slerp_tolerance``, so Blender's playback, exporters and Armature modifier show the
 motion the core and the ``.dfly`` file play; adding a key-frame between two keys then moves no vertex. The random
-edits run on the models' takes made LINEAR (mocap's interpolation); CesiumMan's own CUBICSPLINE take gets a
-deterministic key edit, range edit and added key.
+edits run on the glTF models' takes made LINEAR in Blender (mocap's interpolation; read back, some channels are
+CUBICSPLINE) and on a clip of CMU's 131_01.bvh (its bones' heads and tails stand for the mesh); CesiumMan's own
+CUBICSPLINE take gets a deterministic key edit, range edit and added key.
 """
 
 from __future__ import annotations
@@ -257,11 +258,11 @@ def test_random_edits_blender_plays_the_core(path, edits, seed):
             assert worst <= TOLERANCE, f"{path.name} after {edits}: {worst:.3g} of the diagonal at frame {where}"
         # a key-frame added between two keys moves no vertex
         take = scene.adapter.edit_take(scene.adapter.active_take)
-        # (with playing layers too: the new key keeps the layered pose, and what plays on either side of it). A key
-        # in a CUBICSPLINE channel now splits the Hermite exactly in the core (RiggedFigure's case passes, see
-        # test_a_key_added_in_a_cubicspline_channel_moves_nothing_in_blender), but CesiumMan read back from
-        # Blender after a 0-angle rotate of bone 0 still moves by 1.7e-3 of the diagonal: left open, so the check
-        # still runs on takes whose channels are all LINEAR.
+        # (with playing layers too: the new key keeps the layered pose, and what plays on either side of it), in
+        # every channel: LINEAR, and CUBICSPLINE (Blender's component-wise LINEAR quaternions and Bezier curves read
+        # back as Hermites with different in and out tangents at a key). The old failure: CesiumMan and RiggedFigure
+        # after any range edit moved by 1.75e-3 and 2.26e-3 of the diagonal, because the layered take re-keyed the
+        # CUBICSPLINE channels with central differences (averaging the kinks away); see ``_layered_keys``.
         if take.key_count >= 2:
             k = int(rng.integers(0, take.key_count - 1))
             t = float(take.times[k] + (take.times[k + 1] - take.times[k]) * rng.uniform(0.2, 0.8))

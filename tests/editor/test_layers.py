@@ -222,3 +222,70 @@ def test_a_key_added_in_a_cubicspline_channel_splits_the_segment_exactly(seed):
         after = a.sample("cubic", probe)
         for field in ("translations", "rotations", "scales"):
             assert np.max(np.abs(getattr(after, field) - getattr(before, field))) <= 1e-12, field
+
+
+def _kinked_cubic_take(skeleton, rng, keys: int = 8):
+    """CUBICSPLINE channels whose in and out tangents differ at every key (a kink), as Blender's component-wise
+    LINEAR quaternions and Bezier curves read back."""
+    take = _cubic_take(skeleton, rng, keys)
+    for track in take.tracks:
+        for _, channel in track.channels():
+            channel.out_tangents = channel.in_tangents + rng.normal(size=channel.in_tangents.shape) * 2.0
+    return take
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_layer_keeps_cubicspline_kinks_and_a_key_added_under_it_moves_nothing(seed):
+    """A playing layer (even one adding nothing) leaves kinked CUBICSPLINE channels playing the base exactly where
+    its value is constant; a key added anywhere, falloff included, changes nothing that plays (the old layered
+    take re-keyed such channels with central differences: 1.75e-3 of CesiumMan's diagonal)."""
+    rng = np.random.default_rng(seed)
+    skeleton = make_skeleton()
+    a = ModelAdapter(skeleton, [_kinked_cubic_take(skeleton, rng)])
+    times = a.key_times("cubic")
+    probe = np.sort(np.concatenate([rng.uniform(times[0], times[-1], 300), times]))
+    base = a.sample("cubic", probe)
+    a.rotate("cubic", 0, float(times[2]), [0.0, 0.0, 0.0], range_start=float(times[1]), range_end=float(times[4]))
+    layered = a.sample("cubic", probe)
+    for field in ("translations", "rotations", "scales"):
+        assert np.max(np.abs(getattr(layered, field) - getattr(base, field))) <= 1e-12, field
+    a.rotate("cubic", 1, float(times[3]), [0.4, -0.2, 0.3], range_start=float(times[2]), range_end=float(times[4]),
+             falloff=float(times[2] - times[0]))
+    a.translate("cubic", 2, float(times[3]), [0.2, 0.0, -0.1], relative=True, range_start=float(times[2]),
+                range_end=float(times[4]), falloff=float(times[2] - times[0]))
+    before = a.sample("cubic", probe)
+    for _ in range(6):
+        keys = a.key_times("cubic")
+        k = int(rng.integers(0, len(keys) - 1))
+        a.add_keyframe("cubic", float(keys[k] + (keys[k + 1] - keys[k]) * rng.uniform(0.1, 0.9)))
+        after = a.sample("cubic", probe)
+        for field in ("translations", "rotations", "scales"):
+            assert np.max(np.abs(getattr(after, field) - getattr(before, field))) <= 1e-9, field
+
+
+@pytest.mark.parametrize("cubic", [False, True])
+def test_a_few_bones_layered_take_is_the_full_ones_tracks(cubic, adapter_small):
+    """``playing_take(bones=...)`` computed for those bones alone equals their tracks of the full layered take."""
+    rng = np.random.default_rng(5)
+    skeleton = make_skeleton()
+    a = ModelAdapter(skeleton, [_kinked_cubic_take(skeleton, rng)]) if cubic else adapter_small
+    take = a.active_take
+    times = a.key_times(take)
+    a.rotate(take, 1, float(times[2]), [0.3, 0.1, 0.0], range_start=float(times[1]), range_end=float(times[3]),
+             falloff=0.2)
+    a.scale(take, 2, float(times[2]), [1.1, 1.0, 0.9], range_start=float(times[1]), range_end=float(times[3]),
+            falloff=0.2)
+    names = skeleton.names
+    for bones in ([1], [2, 0], list(range(skeleton.bone_count))):
+        a._take_revision[take] += 1  # drop the cache: the few-bones path runs only when the full take is not cached
+        part = a.playing_take(take, bones=bones)
+        full = a.playing_take(take)
+        tracks = {t.bone: t for t in full.tracks}
+        assert sorted(t.bone for t in part.tracks) == sorted(names[b] for b in bones if names[b] in tracks)
+        for track in part.tracks:
+            for (kind, mine), (_, theirs) in zip(track.channels(), tracks[track.bone].channels()):
+                np.testing.assert_allclose(mine.times, theirs.times, err_msg=kind)
+                np.testing.assert_allclose(mine.values, theirs.values, atol=1e-12, err_msg=kind)
+                if mine.in_tangents is not None:
+                    np.testing.assert_allclose(mine.in_tangents, theirs.in_tangents, atol=1e-12, err_msg=kind)
+                    np.testing.assert_allclose(mine.out_tangents, theirs.out_tangents, atol=1e-12, err_msg=kind)

@@ -96,6 +96,17 @@ class EditTake:
         """Key values (K, J) of ``original (+) delta``."""
         return combine(self.original, self.delta)
 
+    def columns(self, bones) -> EditTake:
+        """The take restricted to the bones at indices ``bones`` (views of its arrays; its layers restricted too),
+        for work on a few bones' curves: bone ``i`` of the result is ``bones[i]`` here."""
+        b = np.asarray(bones, dtype=np.intp)
+        pick = (lambda pose: LocalPose(pose.translations[:, b], pose.rotations[:, b], pose.scales[:, b]))
+        tangents = (lambda d: None if d is None else {k: v[:, b] for k, v in d.items()})
+        stack = LayerStack([layer.columns(b) for layer in self.layers.layers], self.layers.active)
+        return EditTake(self.name, self.times, pick(self.original), pick(self.delta), self.animated[b],
+                        self.interpolation[b], self.start, self.duration, self.loop, self.metadata,
+                        tangents(self.in_tangents), tangents(self.out_tangents), stack)
+
 
 def _normalise_take(take: Take, skeleton: Skeleton) -> EditTake:
     """A core take -> :class:`EditTake` with every animated channel keyed at the union of the take's key times."""
@@ -155,6 +166,13 @@ def _normalise_layered(take: Take, skeleton: Skeleton) -> EditTake:
     edit.name = take.name
     edit.layers = LayerStack([Layer.from_data(data, skeleton.names) for data in stored.layers], stored.active)
     return edit
+
+
+def _bones_only(skeleton: Skeleton, bones: list[int]) -> Skeleton:
+    """The bones at indices ``bones`` with their names and rest values, each a root: enough to sample their local
+    channels (local sampling does not look at parents)."""
+    return Skeleton([skeleton.names[b] for b in bones], np.full(len(bones), -1),
+                    skeleton.rest_translations[bones], skeleton.rest_rotations[bones], skeleton.rest_scales[bones])
 
 
 def _to_core_take(edit: EditTake, skeleton: Skeleton, values: LocalPose, name: str | None = None,
@@ -464,12 +482,20 @@ class ModelAdapter:
         when given; the full take is cached)."""
         edit = self.edit_take(take)
         if edit.layers.playing():
-            full = self._cached(take, "playing", lambda e: _layered_take(e, self.skeleton, self.base_take(take)))
-            if bones is None:
-                return full
-            names = {self.skeleton.names[self.bone_index(b)] for b in bones}
-            return Take(full.name, [t for t in full.tracks if t.bone in names], full.start, full.duration, full.loop,
-                        dict(full.metadata))
+            hit = self._cache.get((take, "playing"))
+            if bones is None or (hit is not None and hit[0] == self._take_revision[take]):
+                full = self._cached(take, "playing", lambda e: _layered_take(e, self.skeleton, self.base_take(take)))
+                if bones is None:
+                    return full
+                names = {self.skeleton.names[self.bone_index(b)] for b in bones}
+                return Take(full.name, [t for t in full.tracks if t.bone in names], full.start, full.duration,
+                            full.loop, dict(full.metadata))
+            # only those bones: the layered take's curves of a bone depend on its own channels and the layers'
+            # knots (the same for every bone), so the bones' columns alone give the same tracks
+            chosen = sorted({self.bone_index(b) for b in bones})
+            part = edit.columns(chosen)
+            sub = _bones_only(self.skeleton, chosen)
+            return _layered_take(part, sub, _to_core_take(part, sub, part.playing()))
         if bones is not None:
             chosen = [self.bone_index(b) for b in bones]
             values = combine(edit.original[:, chosen], edit.delta[:, chosen])  # only those bones' columns

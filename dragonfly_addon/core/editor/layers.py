@@ -99,6 +99,14 @@ class Layer:
         uu = np.broadcast_to(u[:, None], (len(t), bones))
         return LocalPose(lerp(v.translations), _slerp_rows(v.rotations[k], v.rotations[k + 1], uu), lerp(v.scales))
 
+    def columns(self, bones) -> Layer:
+        """The layer restricted to the bones at indices ``bones`` (views of its arrays)."""
+        b = np.asarray(bones, dtype=np.intp)
+        v = self.values
+        return Layer(self.name, self.times, LocalPose(v.translations[:, b], v.rotations[:, b], v.scales[:, b]),
+                     self.animated[b], self.weight, self.mute, self.solo, self.range_start, self.range_end,
+                     self.falloff)
+
     def contribution(self, times) -> LocalPose:
         """What the layer adds at ``times``: its value weighted by ``weight * envelope`` (identity where 0)."""
         t = np.asarray(times, dtype=np.float64).reshape(-1)

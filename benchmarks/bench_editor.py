@@ -22,7 +22,8 @@ the repeats, with the best also printed.
 Range edits on mocap (issue 15), when the shared CMU clip is there (``../shared/assets/bvh/01_01.bvh``, 120 fps, 31
 bones, rotations on every bone and translation on the root), read with the core's BVH reader: one
 ``dragonfly.rotate_bone`` over a 2-second range (240 keys) with a 0.25 s falloff into a layer, with and without the
-undo push, the core's share (``ModelAdapter.rotate`` + the layered playing take), against re-importing the action.
+undo push, the core's share (``ModelAdapter.rotate`` + the edited bone's layered take, which is all an edit writes
+while the layer's range and keys stay put), against re-importing the action.
 
 Run: ``python benchmarks/bench_editor.py [--repeats N] [--bones 64] [--takes 10] [--frames 250]``.
 """
@@ -232,7 +233,7 @@ def mocap_range_edit(repeats: int) -> None:
         a = edit_args()
         adapter.rotate(take, a["bone"], a["time"], a["rotation"], range_start=a["range_start"],
                        range_end=a["range_end"], falloff=a["falloff"])
-        adapter.playing_take(take)
+        adapter.playing_take(take, bones=[a["bone"]])  # what the edit writes: the edited bone's layered curves
     core_only = timed(core, repeats)
     obj = bpy.data.objects[armature.name]
     action = bpy.data.actions[take]
@@ -243,7 +244,7 @@ def mocap_range_edit(repeats: int) -> None:
     baseline = timed(reimport, max(3, repeats // 5))
     edit = describe("range edit via bpy.ops, undo step pushed", with_undo)
     quiet = describe("range edit via bpy.ops, no undo push", without_undo)
-    work = describe("core: ModelAdapter.rotate (range) + layered playing take", core_only)
+    work = describe("core: ModelAdapter.rotate (range) + the bone's layered take", core_only)
     base = describe("baseline: action_to_take + take_to_action of the take", baseline)
     print(f"  undo push share {edit - quiet:.4f} s; speed-up over re-importing: {base / quiet:.1f}x (no undo), "
           f"{base / edit:.1f}x (with undo); core share {work / quiet:.0%} of an edit")

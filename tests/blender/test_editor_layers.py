@@ -4,8 +4,9 @@ the adapter's playing take, at key-frames and sub-frames, for per-key edits and 
 The rule under test (issue 15): after an edit the edited bone's F-curves follow the core's sampling (slerp between
 LINEAR rotation keys) within ``slerp_tolerance``, so Blender's playback, exporters and Armature modifier show the
 motion the core and the ``.dfly`` file play; adding a key-frame between two keys then moves no vertex. The random
-edits run on the models' takes made LINEAR (mocap's interpolation); CesiumMan's own CUBICSPLINE take gets a
-deterministic key edit, range edit and added key.
+edits run on the glTF models' takes made LINEAR in Blender (mocap's interpolation; read back, some channels are
+CUBICSPLINE) and on a clip of CMU's 131_01.bvh (its bones' heads and tails stand for the mesh); CesiumMan's own
+CUBICSPLINE take gets a deterministic key edit, range edit and added key.
 """
 
 from __future__ import annotations
@@ -22,9 +23,27 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 CESIUM = ASSETS / "gltf" / "CesiumMan" / "CesiumMan.glb"
+MOCAP = ASSETS / "bvh" / "131_01.bvh"
 MODELS = [ASSETS / "gltf" / "CesiumMan" / "CesiumMan.glb", ASSETS / "gltf" / "RiggedFigure" / "RiggedFigure.glb",
-          ASSETS / "gltf" / "RiggedSimple" / "RiggedSimple.glb"]
+          ASSETS / "gltf" / "RiggedSimple" / "RiggedSimple.glb", MOCAP]
 TOLERANCE = 1e-5  # of the bounding-box diagonal
+
+
+MOCAP_SECONDS = 1.5  # of the clip's 8 s at 120 fps: 180 keys on 31 bones keep an example to a few seconds
+
+
+def clip(take, seconds: float):
+    """The first ``seconds`` of ``take`` (keys at or before it), as a new take."""
+    from dragonfly_addon.core import Channel, Take, Track
+
+    tracks = []
+    for track in take.tracks:
+        channels = {}
+        for kind, channel in track.channels():
+            keep = channel.times <= take.start + seconds
+            channels[kind] = Channel(channel.times[keep], channel.values[keep], channel.interpolation)
+        tracks.append(Track(track.bone, **channels))
+    return Take(take.name, tracks, take.start, seconds, take.loop, dict(take.metadata))
 
 
 def _present(paths):
@@ -50,12 +69,24 @@ class Scene:
         if not hasattr(bpy.types.Object, "dragonfly"):
             dragonfly_addon.register()
         self.context = bpy.context
-        self.name = import_file(self.context, path).name
+        if path.suffix.lower() == ".bvh":  # mocap through the core reader (quaternion keys at every frame), cut short
+            from dragonfly_addon.core.formats import read_model
+            from dragonfly_addon.io.model import model_to_scene
+            model = read_model(path)
+            model.takes = [clip(take, MOCAP_SECONDS) for take in model.takes]
+            self.name = model_to_scene(self.context, model).name
+        else:
+            self.name = import_file(self.context, path).name
         if linear:  # the issue's recipe: LINEAR keys at every frame
             set_interpolation(self.armature.animation_data.action, "LINEAR")
         self.context.view_layer.objects.active = self.armature
         self.model, self.report = armature_to_model(self.armature, context=self.context)
-        positions = self.model.geometry.positions
+        if self.model.geometry is None:  # a skeleton-only clip (BVH): its bones' heads and tails are the "mesh"
+            self.lengths = np.array([self.armature.data.bones[n].length for n in self.model.skeleton.names])
+            positions = self._joints(np.eye(4)[None].repeat(self.model.skeleton.bone_count, 0)
+                                     @ self._rest_matrices())
+        else:
+            positions = self.model.geometry.positions
         self.diagonal = float(np.linalg.norm(positions.max(0) - positions.min(0)))
         bpy.ops.ed.undo_push(message="imported")
         assert op("edit_begin") == {"FINISHED"}
@@ -73,9 +104,20 @@ class Scene:
     def fps(self) -> float:
         return self.armature.dragonfly.fps
 
+    def _rest_matrices(self) -> np.ndarray:
+        return np.array([np.array(self.armature.data.bones[n].matrix_local) for n in self.model.skeleton.names])
+
+    def _joints(self, matrices: np.ndarray) -> np.ndarray:
+        """Heads and tails (2J, 3) of bones whose armature-space matrices are ``matrices`` (J, 4, 4)."""
+        tails = matrices[:, :3, 3] + matrices[:, :3, 1] * self.lengths[:, None]
+        return np.concatenate([matrices[:, :3, 3], tails])
+
     def blender_mesh(self, frame: float) -> np.ndarray:
         whole = math.floor(frame)
         self.context.scene.frame_set(whole, subframe=frame - whole)
+        if self.model.geometry is None:
+            pose = self.armature.pose.bones
+            return self._joints(np.array([np.array(pose[n].matrix) for n in self.model.skeleton.names]))
         parts = [evaluated_positions(self.context, bpy.data.objects[name], self.armature)
                  for name in self.report.meshes]
         out = np.empty((self.model.geometry.vertex_count, 3))
@@ -86,7 +128,13 @@ class Scene:
 
     def core_mesh(self, frame: float, take: str | None = None) -> np.ndarray:
         a = self.adapter
-        return core_positions(self.model, a.playing_take(take or a.active_take), frame / self.fps)
+        playing = a.playing_take(take or a.active_take)
+        if self.model.geometry is None:
+            from dragonfly_addon.core import sample
+            from dragonfly_addon.core.pose import local_matrices, to_root
+            pose = sample(playing, self.model.skeleton, np.array([frame / self.fps]))
+            return self._joints(to_root(local_matrices(pose), self.model.skeleton)[0])
+        return core_positions(self.model, playing, frame / self.fps)
 
     def error(self, frames) -> tuple[float, float]:
         """Worst distance (relative to the bbox diagonal) between Blender and the core over ``frames``, and where."""
@@ -184,6 +232,7 @@ def _apply_edit(scene, edit) -> None:
 
 
 RANGE_EDITS = True  # the transform operators take range_start / range_end / falloff (layers)
+RANDOM_EXAMPLES = 8  # per model; derandomised under CI, and enough to find the old add-key bug on CesiumMan
 
 
 def _probe(scene, rng, count: int = 6) -> list[float]:
@@ -194,7 +243,7 @@ def _probe(scene, rng, count: int = 6) -> list[float]:
 
 
 @pytest.mark.parametrize("path", _present(MODELS), ids=lambda p: p.stem)
-@settings(max_examples=3, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
+@settings(max_examples=RANDOM_EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
                                                                HealthCheck.too_slow])
 @given(edits=st.lists(_EDIT, min_size=1, max_size=3), seed=st.integers(0, 2 ** 16))
 def test_random_edits_blender_plays_the_core(path, edits, seed):
@@ -209,13 +258,12 @@ def test_random_edits_blender_plays_the_core(path, edits, seed):
             assert worst <= TOLERANCE, f"{path.name} after {edits}: {worst:.3g} of the diagonal at frame {where}"
         # a key-frame added between two keys moves no vertex
         take = scene.adapter.edit_take(scene.adapter.active_take)
-        # (with playing layers too: the new key keeps the layered pose, and what plays on either side of it). A key
-        # in a CUBICSPLINE channel now splits the Hermite exactly in the core (RiggedFigure's case passes, see
-        # test_a_key_added_in_a_cubicspline_channel_moves_nothing_in_blender), but CesiumMan read back from
-        # Blender after a 0-angle rotate of bone 0 still moves by 1.7e-3 of the diagonal: left open, so the check
-        # still runs on takes whose channels are all LINEAR.
-        from dragonfly_addon.core import Interpolation
-        if take.key_count >= 2 and not np.any(take.interpolation[take.animated] == int(Interpolation.CUBICSPLINE)):
+        # (with playing layers too: the new key keeps the layered pose, and what plays on either side of it), in
+        # every channel: LINEAR, and CUBICSPLINE (Blender's component-wise LINEAR quaternions and Bezier curves read
+        # back as Hermites with different in and out tangents at a key). The old failure: CesiumMan and RiggedFigure
+        # after any range edit moved by 1.75e-3 and 2.26e-3 of the diagonal, because the layered take re-keyed the
+        # CUBICSPLINE channels with central differences (averaging the kinks away); see ``_layered_keys``.
+        if take.key_count >= 2:
             k = int(rng.integers(0, take.key_count - 1))
             t = float(take.times[k] + (take.times[k + 1] - take.times[k]) * rng.uniform(0.2, 0.8))
             frames = [t * scene.fps, (take.times[k] * 0.7 + t * 0.3) * scene.fps, (take.times[k + 1] * 0.5 + t * 0.5)
@@ -408,3 +456,56 @@ def test_a_key_added_in_a_cubicspline_channel_moves_nothing_in_blender():
         _mesh_close(scene, frames)
     finally:
         _reset()
+
+
+def _curve_keys(armature, bone: str) -> list:
+    """(data path, index, keys (N, 2)) of ``bone``'s F-curves in the armature's action."""
+    from dragonfly_addon.io.animation import armature_channelbag
+
+    bag = armature_channelbag(armature, armature.animation_data.action)
+    out = []
+    for fc in bag.fcurves:
+        if fc.data_path.startswith(f'pose.bones["{bone}"]'):
+            keys = np.empty(2 * len(fc.keyframe_points))
+            fc.keyframe_points.foreach_get("co", keys)
+            out.append((fc.data_path, fc.array_index, keys.reshape(-1, 2)))
+    return sorted(out, key=lambda x: (x[0], x[1]))
+
+
+def _middle_keys(armature, bone: str) -> list:
+    """The middle key of each of ``bone``'s F-curves (read afresh: a rewrite frees the old points)."""
+    from dragonfly_addon.io.animation import armature_channelbag
+
+    bag = armature_channelbag(armature, armature.animation_data.action)
+    return [fc.keyframe_points[len(fc.keyframe_points) // 2] for fc in bag.fcurves
+            if fc.data_path.startswith(f'pose.bones["{bone}"]')]
+
+
+def test_a_range_edit_of_another_bone_rewrites_only_that_bone(cesium):
+    """Two bones edited over the same range in one layer: the second edit leaves the first bone's curves as they
+    were (only the edited bone is rewritten); a new range then moves both, and Blender plays the core throughout."""
+    scene = cesium
+    a = scene.adapter
+    take = a.active_take
+    times = a.key_times(take)
+    names = a.skeleton.names
+    first, second = _skinned_bone(scene), next(n for n in names[1:] if n != _skinned_bone(scene))
+    span = {"range_start": float(times[10]), "range_end": float(times[30]), "falloff": 0.2}
+    frames = sorted(set((np.linspace(times[0], times[-1], 19) * scene.fps).tolist()))
+    assert op("rotate_bone", take=take, time=float(times[20]), bone=first, rotation=(0.5, 0.0, 0.2), **span) \
+        == {"FINISHED"}
+    kept = _curve_keys(scene.armature, first)
+    for point in _middle_keys(scene.armature, first):  # a rewrite (clear + add) loses this flag (never written)
+        point.easing = "EASE_IN"
+    assert op("rotate_bone", take=take, time=float(times[20]), bone=second, rotation=(0.0, 0.4, 0.0), **span) \
+        == {"FINISHED"}
+    again = _curve_keys(scene.armature, first)
+    assert [(p, i) for p, i, _ in again] == [(p, i) for p, i, _ in kept]
+    assert all(np.array_equal(x[2], y[2]) for x, y in zip(kept, again))
+    assert all(p.easing == "EASE_IN" for p in _middle_keys(scene.armature, first)), "the first bone was rewritten"
+    _mesh_close(scene, frames)
+    span["range_end"] = float(times[35])  # a new range changes what plays for both bones
+    assert op("rotate_bone", take=take, time=float(times[20]), bone=second, rotation=(0.0, 0.4, 0.0), **span) \
+        == {"FINISHED"}
+    assert not all(np.array_equal(x[2], y[2]) for x, y in zip(kept, _curve_keys(scene.armature, first)))
+    _mesh_close(scene, frames)

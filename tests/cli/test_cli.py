@@ -648,6 +648,55 @@ def test_convert_refuses_bad_targets(capsys, tmp_path, model_path):
     assert not (tmp_path / "o.glb").exists()
 
 
+def _cubic_model() -> AnimatedModel:
+    """Two bones, a CUBICSPLINE rotation (Blender's component-wise LINEAR quaternions, as the bridge holds them)."""
+    from dragonfly_addon.core import Interpolation, Skeleton
+
+    skeleton = Skeleton(["root", "arm"], [-1, 0], rest_translations=[[0, 0, 0], [0, 1, 0]])
+    times = np.array([0.0, 1.0, 2.5])
+    keys = quat_normalize(np.array([[0, 0, 0, 1.0], [0.7, 0, 0, 0.7], [0, 0.6, 0.2, 0.77]]))
+    slopes = np.diff(keys, axis=0) / np.diff(times)[:, None]
+    rotation = Channel(times, keys, Interpolation.CUBICSPLINE, np.concatenate([slopes[:1], slopes]),
+                       np.concatenate([slopes, slopes[-1:]]))
+    return AnimatedModel(skeleton, takes=[Take("swing", [Track("arm", rotation=rotation)])], name="cubic")
+
+
+def test_convert_cubic_as_linear_for_blender(capsys, tmp_path):
+    """``--cubic-as-linear TOL`` (glTF outputs): CUBICSPLINE channels become LINEAR keys that glTF's slerp plays
+    within TOL of the core's curve; without it they stay CUBICSPLINE; other outputs refuse the option."""
+    from dragonfly_addon.core import Interpolation
+    from dragonfly_addon.core.sampling import sample
+
+    model = _cubic_model()
+    source = tmp_path / "cubic.dfly"
+    core.save(model, source)
+    code, _, _ = call(capsys, "convert", source, tmp_path / "exact.glb")
+    exact = core.read_model(tmp_path / "exact.glb").takes[0].tracks[0].rotation
+    assert code == 0 and exact.interpolation == Interpolation.CUBICSPLINE
+    code, out, _ = call(capsys, "convert", source, tmp_path / "linear.glb", "--cubic-as-linear", "1e-5")
+    assert code == 0, out
+    back = core.read_model(tmp_path / "linear.glb")
+    rotation = back.takes[0].tracks[0].rotation
+    assert rotation.interpolation == Interpolation.LINEAR and rotation.key_count > 3
+    probe = np.linspace(0.0, 2.5, 2001)
+    from dragonfly_addon.core.formats.directx_x import rotate_model
+
+    back = rotate_model(back, np.array(core.formats.Y_UP_TO_Z_UP))  # glTF is Y-up, .dfly Z-up: turn it back
+    a = sample(model.takes[0], model.skeleton, probe).rotations[:, 1]
+    b = sample(back.takes[0], back.skeleton, probe).rotations[:, 1]
+    angle = 2.0 * np.arccos(np.clip(np.abs(np.einsum("...i,...i->...", a, b)), 0.0, 1.0))
+    assert angle.max() <= 1e-5 + 1e-6  # float32 keys
+    for argv, message in ((("--cubic-as-linear", "1e-5"), "is for glTF outputs"),
+                          (("--cubic-as-linear", "0"), "must be a finite number > 0")):
+        target = tmp_path / ("x.dfly" if "1e-5" in argv else "y.glb")
+        code, _, err = call(capsys, "convert", source, target, *argv)
+        assert code == 1 and not target.exists()
+        assert_one_error_line(err, message)
+    with pytest.raises(ValueError, match="does not take cubic_tolerance"):
+        core.write_model(model, tmp_path / "z.dfly", cubic_tolerance=1e-5)
+    assert not (tmp_path / "z.dfly").exists()
+
+
 def test_a_format_needs_a_known_up_axis():
     from dragonfly_addon.core import formats
 

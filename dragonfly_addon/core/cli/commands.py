@@ -399,6 +399,13 @@ def cmd_convert(args) -> int:
         raise CommandError("give --reduce or --compress, not both")
     source, target = Path(args.input), Path(args.output)
     writer = format_of(target, "write")  # refuses an unknown or read-only output extension, naming the writable
+    options = {}
+    if args.cubic_as_linear is not None:
+        if not (math.isfinite(args.cubic_as_linear) and args.cubic_as_linear > 0):
+            raise CommandError(f"--cubic-as-linear must be a finite number > 0, got {args.cubic_as_linear}")
+        if "cubic_tolerance" not in writer.write_options:
+            raise CommandError(f"--cubic-as-linear is for glTF outputs; {target} is {writer.label}")
+        options["cubic_tolerance"] = args.cubic_as_linear
     folder = target.parent if str(target.parent) else Path(".")
     if not folder.is_dir():
         raise CommandError(f"{target}: the output folder {folder} does not exist")
@@ -418,7 +425,7 @@ def cmd_convert(args) -> int:
             job = "compressed"
             model, reports = compress_model(model, args.compress, relative=args.relative, distance=args.distance,
                                             effort=args.effort, takes=names)
-    write_model(model, target)
+    write_model(model, target, **options)
     g = model.geometry
     reports = [r.as_dict() for r in reports]
     if args.json:
@@ -547,6 +554,10 @@ def _add_convert(commands, common) -> None:
                          help="virtual vertex distance from each bone (default: 2%% of the skeleton's height)")
     convert.add_argument("--effort", choices=("best", "fast"), default="best", help="compression effort")
     convert.add_argument("--take", action="append", metavar="NAME", help="reduce/compress only this take")
+    convert.add_argument("--cubic-as-linear", type=float, metavar="TOL", default=None,
+                         help="glTF output: write CUBICSPLINE channels as LINEAR keys within TOL (radians for "
+                              "rotations, fraction of the skeleton height for translations), for importers that "
+                              "drop CUBICSPLINE tangents (Blender's)")
     convert.set_defaults(run=cmd_convert)
 
 

@@ -29,6 +29,8 @@ class FileFormat:
     #: the file's up axis as its reader gives it: "Y" (DirectX .x, BVH) or "Z" (.dfly holds Blender's axes); a
     #: program moving models between formats turns Y-up to Z-up with :data:`Y_UP_TO_Z_UP`, as Blender's importers do
     up_axis: str = "Z"
+    #: keyword options the writer takes beyond (model, path), e.g. ("cubic_tolerance",) for glTF
+    write_options: tuple[str, ...] = ()
 
 
 #: extension (lower case, with the dot) -> its :class:`FileFormat`
@@ -46,11 +48,12 @@ Y_UP_TO_Z_UP = ((1.0, 0.0, 0.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0))
 
 
 def register_format(extension: str, label: str, read: Callable | None = None, write: Callable | None = None,
-                    up_axis: str = "Z") -> FileFormat:
-    """Add (or replace) the reader and writer of files ending in ``extension``; returns the registered format."""
+                    up_axis: str = "Z", write_options: tuple[str, ...] = ()) -> FileFormat:
+    """Add (or replace) the reader and writer of files ending in ``extension``; returns the registered format.
+    ``write_options`` names the keyword options ``write`` accepts (see :func:`write_model`)."""
     if up_axis not in ("Y", "Z"):
         raise ValueError(f"up_axis must be 'Y' or 'Z', got {up_axis!r}")
-    entry = FileFormat(_normal_extension(extension), label, read, write, up_axis)
+    entry = FileFormat(_normal_extension(extension), label, read, write, up_axis, tuple(write_options))
     FORMATS[entry.extension] = entry
     return entry
 
@@ -72,10 +75,16 @@ def read_model(path: str | os.PathLike) -> AnimatedModel:
     return format_of(path, "read").read(Path(path))
 
 
-def write_model(model: AnimatedModel, path: str | os.PathLike) -> None:
+def write_model(model: AnimatedModel, path: str | os.PathLike, **options) -> None:
     """Write ``model`` to ``path`` in the format its extension names (atomically: the writers use a temporary
-    file and a rename)."""
-    format_of(path, "write").write(model, Path(path))
+    file and a rename). ``options`` go to the format's writer; an option it does not take is refused by name,
+    e.g. ``cubic_tolerance`` (glTF only: CUBICSPLINE channels as LINEAR keys within it, for Blender's importer)."""
+    entry = format_of(path, "write")
+    unknown = sorted(set(options) - set(entry.write_options))
+    if unknown:
+        takes = f"takes {', '.join(entry.write_options)}" if entry.write_options else "takes no options"
+        raise ValueError(f"the {entry.label} writer does not take {', '.join(unknown)} ({takes})")
+    entry.write(model, Path(path), **options)
 
 
 def _read_dfly(path: Path) -> AnimatedModel:
@@ -108,16 +117,16 @@ def _read_gltf(path: Path) -> AnimatedModel:
     return read_gltf(path)
 
 
-def _write_gltf(model: AnimatedModel, path: Path) -> None:
+def _write_gltf(model: AnimatedModel, path: Path, cubic_tolerance: float | None = None) -> None:
     from .gltf import write_gltf
-    write_gltf(model, path)
+    write_gltf(model, path, cubic_tolerance=cubic_tolerance)
 
 
 register_format(".dfly", "Dragonfly (.dfly)", _read_dfly, _write_dfly)
 register_format(".bvh", "BVH (.bvh)", _read_bvh, up_axis="Y")
 register_format(".x", "DirectX (.x)", _read_x, _write_x, up_axis="Y")
 # glTF 2.0 is Y-up, metres; the reader and writer keep the file's axes (see formats/gltf)
-register_format(".glb", "glTF binary (.glb)", _read_gltf, _write_gltf, up_axis="Y")
-register_format(".gltf", "glTF (.gltf)", _read_gltf, _write_gltf, up_axis="Y")
+register_format(".glb", "glTF binary (.glb)", _read_gltf, _write_gltf, up_axis="Y", write_options=("cubic_tolerance",))
+register_format(".gltf", "glTF (.gltf)", _read_gltf, _write_gltf, up_axis="Y", write_options=("cubic_tolerance",))
 
 __all__ = ["FORMATS", "Y_UP_TO_Z_UP", "FileFormat", "format_of", "read_model", "register_format", "write_model"]

@@ -23,6 +23,8 @@ import subprocess
 import sys
 import time
 import zlib
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -320,7 +322,16 @@ def _show_take(armature, take: str) -> None:
         data.action_slot = action.slots[0]
 
 
-def _setup_render(scene, size: tuple[int, int]) -> object:
+def aim_camera(camera, location, target) -> None:
+    """Put ``camera`` at ``location`` looking at ``target`` (world points), its up towards +Z."""
+    camera.location = tuple(location)
+    forward = np.asarray(target, dtype=np.float64) - np.asarray(location, dtype=np.float64)
+    camera.rotation_euler = (math.atan2(math.hypot(forward[0], forward[1]), -forward[2]), 0.0,
+                             math.atan2(forward[1], forward[0]) - math.pi / 2)
+
+
+def _setup_render(scene, size: tuple[int, int], camera_location=(2.3, -3.0, 2.9),
+                  camera_target=(0.0, 0.45, 1.05)) -> object:
     import bpy
 
     scene.render.engine = "BLENDER_WORKBENCH"
@@ -338,18 +349,15 @@ def _setup_render(scene, size: tuple[int, int]) -> object:
     camera_data.lens = 50
     camera = bpy.data.objects.new("PreviewCamera", camera_data)
     scene.collection.objects.link(camera)
-    camera.location = (2.3, -3.0, 2.9)
-    target = np.array([0.0, 0.45, 1.05])
-    forward = target - np.array(camera.location)
-    camera.rotation_euler = (math.atan2(math.hypot(forward[0], forward[1]), -forward[2]), 0.0,
-                             math.atan2(forward[1], forward[0]) - math.pi / 2)
+    aim_camera(camera, camera_location, camera_target)
     scene.camera = camera
     label_data = bpy.data.curves.new("PreviewLabel", "FONT")
     label_data.size = 0.05
     label = bpy.data.objects.new("PreviewLabel", label_data)
     scene.collection.objects.link(label)
     label.parent = camera
-    label.location = (-0.34, -0.245, -1.0)  # bottom left of the view, in camera space
+    half = 0.36  # half the larger side of the view at 1 unit (36 mm sensor, 50 mm lens): bottom left, camera space
+    label.location = (0.02 - half * min(1.0, size[0] / size[1]), 0.025 - half * min(1.0, size[1] / size[0]), -1.0)
     label.color = (1.0, 1.0, 1.0, 1.0)
     label_material = bpy.data.materials.new("PreviewLabel")
     label_material.diffuse_color = (1.0, 1.0, 1.0, 1.0)
@@ -372,30 +380,61 @@ def _render_frame(scene, path: Path) -> np.ndarray:
         bpy.data.images.remove(image)
 
 
+@dataclass
+class SheetRow:
+    """One row of a contact sheet: the scene frames to render (fractional frames are sub-frames), a label per
+    frame, ``show()`` run once before the row (e.g. assign its take, hide other figures) and ``posed(scene)`` run
+    after each ``frame_set`` (e.g. aim the camera at the posed figure)."""
+
+    name: str
+    frames: list[float]
+    labels: list[str]
+    show: Callable[[], None] | None = None
+    posed: Callable[[object], None] | None = None
+
+
+def render_sheet(rows: list[SheetRow], out: Path, size: tuple[int, int], *, sheet_name: str = "preview.png",
+                 highlight: set[tuple[int, int]] = frozenset(), camera_location=(2.3, -3.0, 2.9),
+                 camera_target=(0.0, 0.45, 1.05)) -> Path:
+    """Render every row's frames with Workbench (frames kept in ``out/frames``) and tile them into
+    ``out/sheet_name``; ``highlight`` (row, column) cells get a coloured border."""
+    import bpy
+
+    scene = bpy.context.scene
+    label = _setup_render(scene, size, camera_location, camera_target)
+    frames_dir = out / "frames"
+    frames_dir.mkdir(parents=True, exist_ok=True)
+    tiles = []
+    for row in rows:
+        if row.show is not None:
+            row.show()
+        cells = []
+        for column, (frame, text) in enumerate(zip(row.frames, row.labels, strict=True)):
+            scene.frame_set(math.floor(frame), subframe=float(frame - math.floor(frame)))
+            if row.posed is not None:
+                row.posed(scene)
+            label.data.body = text
+            cells.append(_render_frame(scene, frames_dir / f"{row.name}_{column:02d}.png"))
+        tiles.append(cells)
+    sheet_path = out / sheet_name
+    write_png(sheet_path, tile(tiles, highlight=highlight))
+    return sheet_path
+
+
 def render_contact_sheet(armature, takes: list[tuple[str, float]], out: Path, columns: int,
                          size: tuple[int, int]) -> Path:
     """Render ``columns`` frames evenly over each take (one row per take) and tile them into ``preview.png``."""
     import bpy
 
-    scene = bpy.context.scene
-    label = _setup_render(scene, size)
-    frames_dir = out / "frames"
-    frames_dir.mkdir(parents=True, exist_ok=True)
+    fps = bpy.context.scene.render.fps
     rows, highlight = [], set()
-    for take, duration in takes:
-        _show_take(armature, take)
-        row = []
-        for column, t in enumerate(np.linspace(0.0, duration, columns)):
-            frame = t * scene.render.fps
-            scene.frame_set(math.floor(frame), subframe=float(frame - math.floor(frame)))
-            label.data.body = f"{take}  t={t:.2f}s"
-            if take == EDITED_TAKE and abs(t - EDIT_TIME) < 1e-9:
-                highlight.add((len(rows), column))  # the frame at the edited key
-            row.append(_render_frame(scene, frames_dir / f"{take}_{column:02d}.png"))
-        rows.append(row)
-    sheet_path = out / "preview.png"
-    write_png(sheet_path, tile(rows, highlight=highlight))
-    return sheet_path
+    for r, (take, duration) in enumerate(takes):
+        times = np.linspace(0.0, duration, columns)
+        if take == EDITED_TAKE:
+            highlight.update((r, c) for c, t in enumerate(times) if abs(t - EDIT_TIME) < 1e-9)  # the edited key
+        rows.append(SheetRow(take, [t * fps for t in times], [f"{take}  t={t:.2f}s" for t in times],
+                             show=lambda take=take: _show_take(armature, take)))
+    return render_sheet(rows, out, size, highlight=highlight)
 
 
 def main(argv: list[str] | None = None) -> int:

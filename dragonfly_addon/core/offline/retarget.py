@@ -11,7 +11,8 @@ The method (Unreal's IK Retargeter in outline):
    the source's at every frame, whatever the bone axes or rest poses (T-pose onto A-pose). Local rotations come
    from the model ones; unmapped bones keep their rest local transform.
 4. *Root*: the topmost mapped bones go where the source's are, scaled about the model origin (the ground) by the
-   ratio of hip heights (the hips' height above the lowest rest joint) or by ``scale``.
+   ratio of hip heights (the hips' height above the lowest mapped joint, the source's measured in the retarget
+   pose, so a rest with splayed legs counts its legs' full length) or by ``scale``.
 5. Optional *IK*: feet (and hands) go where the scaled source puts them (two-bone IK from :mod:`..ik`).
 
 Key times are the source take's (all of its key times, merged); every channel written is LINEAR.
@@ -124,6 +125,7 @@ class _Plan:
                 raise DragonflyValidationError(f"retarget: frame expected (3, 3), got {self.frame.shape}")
         self.frame_q = matrix3_to_quat(self.frame)
         self.align = self._alignments()
+        self.aligned = self._aligned_source()
         self.scale = self._hip_scale() if scale is None else float(scale)
         if not np.isfinite(self.scale) or self.scale <= 0:
             raise DragonflyValidationError(f"retarget: scale must be finite and > 0, got {self.scale}")
@@ -216,13 +218,33 @@ class _Plan:
             align[bone] = align[p] if p >= 0 else np.array([0.0, 0.0, 0.0, 1.0])
         return align
 
+    def _aligned_source(self) -> dict[int, np.ndarray]:
+        """The source's mapped joints in the retarget pose, relative to the top bone, in target model space: each
+        source segment (between bones mapped from consecutive mapped target bones) keeps its length and takes the
+        direction of its target segment. A CMU rest with splayed legs then stands as straight as the target's."""
+        up_to: dict[int, np.ndarray] = {}
+        for bone in (b for level in self.target.levels() for b in level.tolist()):
+            if bone not in self.source_of:
+                continue
+            p = self.target.parents[bone]
+            while p >= 0 and p not in self.source_of:
+                p = self.target.parents[p]
+            if p < 0:
+                up_to[bone] = np.zeros(3)
+                continue
+            direction = self.pt0[bone] - self.pt0[p]
+            length = np.linalg.norm(self.ps0[self.source_of[bone]] - self.ps0[self.source_of[p]])
+            norm = np.linalg.norm(direction)
+            up_to[bone] = up_to[p] + (direction * (length / norm) if norm > _EPS else 0.0)
+        return up_to
+
     def _hip_scale(self) -> float:
+        """Target hip height over the source's, both above their lowest mapped joint in the retarget pose."""
         up_t, _ = skeleton_axes(self.target)
-        up_s, _ = skeleton_axes(self.source)
         top_t = self.tops[0]
-        top_s = self.source_of[top_t]
-        height_t = float(self.pt0[top_t] @ up_t - (self.pt0 @ up_t).min())
-        height_s = float(self.ps0[top_s] @ up_s - (self.ps0 @ up_s).min())
+        bones = [b for b in self.aligned if b not in self.tops or b == top_t]
+        height_t = float(self.pt0[top_t] @ up_t - (self.pt0[bones] @ up_t).min())
+        height_s = float(self.aligned[top_t] @ up_t - min(self.aligned[b] @ up_t for b in bones))
         if height_s <= _EPS or height_t <= _EPS:
             return 1.0
         return height_t / height_s
@@ -316,7 +338,7 @@ def retarget(take: Take, source: Skeleton, target: Skeleton, mapping=None, *, sc
                     continue
                 chains.append((a, b, c, bend * forward))
         if chains:
-            target_model = _solve_limbs(plan, target, target_model, translations, source_positions, chains)
+            target_model = _solve_limbs(plan, target, target_model, translations, source_positions, chains, up)
     rotations = _sign_continuous(local_rotations(target_model, target))
     tracks = []
     tops = set(plan.tops)
@@ -335,21 +357,25 @@ def retarget(take: Take, source: Skeleton, target: Skeleton, mapping=None, *, sc
 
 
 def _solve_limbs(plan: _Plan, target: Skeleton, target_model: np.ndarray, translations: np.ndarray,
-                 source_positions: np.ndarray, chains) -> np.ndarray:
+                 source_positions: np.ndarray, chains, up: np.ndarray) -> np.ndarray:
     """Two-bone IK per chain, all frames at once: each end effector goes where the scaled source's is (shifted by
-    the difference of the rests' end-to-root offsets); the end keeps its model rotation."""
+    the difference of the rests' end-to-root offsets, turned with the hips' heading); the end keeps its model
+    rotation."""
     local = local_rotations(target_model, target)
     frames = len(local)
     pose = LocalPose(translations, local, np.broadcast_to(target.rest_scales, translations.shape).copy())
     matrices = to_root(pose, target)
     target_model = target_model.copy()
+    top = plan.tops[0]
+    heading = _twist(quat_multiply(target_model[:, top], quat_conjugate(plan.qt0[top])), up)
     for a, b, c, bend in chains:
         s = plan.source_of[c]
-        # the scaled source end, shifted by the constant difference of the two rests' end-to-root offsets: a planted
-        # source foot is a constant goal, and a rest-like pose puts the end where the target's own leg does
-        h = plan.source_of[plan.tops[0]]
-        offset = (plan.pt0[c] - plan.pt0[plan.tops[0]]) - plan.scale * ((plan.ps0[s] - plan.ps0[h]) @ plan.frame.T)
-        goal = plan.scale * (source_positions[:, s] @ plan.frame.T) + offset
+        # the scaled source end, shifted by the difference of the end-to-root offsets in the retarget pose (wider or
+        # narrower hips, longer feet), turned with the hips' heading: the aligned rest pose puts the end where the
+        # target's own leg does whichever way the character faces, and a planted foot stays planted while the
+        # heading holds
+        offset = (plan.pt0[c] - plan.pt0[top]) - plan.scale * (plan.aligned[c] - plan.aligned[top])
+        goal = plan.scale * (source_positions[:, s] @ plan.frame.T) + quat_rotate(heading, offset)
         start, mid, end = matrices[:, a], matrices[:, b], matrices[:, c]
         thigh_turn = quat_multiply(target_model[:, a], quat_conjugate(plan.qt0[a]))
         knee = mid[:, :3, 3] - 0.5 * (start[:, :3, 3] + end[:, :3, 3])
@@ -362,6 +388,16 @@ def _solve_limbs(plan: _Plan, target: Skeleton, target_model: np.ndarray, transl
         new_b = quat_multiply(new_a, quat_multiply(local_b, fix_b))
         target_model[:, a], target_model[:, b] = new_a, new_b  # the end keeps its model rotation
     return quat_normalize(target_model)
+
+
+def _twist(q: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """The twist of rotations ``q`` (..., 4) about the unit ``axis`` (swing-twist split); identity where the
+    rotation is a half turn about an axis perpendicular to ``axis`` (no twist defined)."""
+    along = (q[..., :3] @ axis)[..., None] * axis
+    twist = np.concatenate([along, q[..., 3:]], axis=-1)
+    norm = np.linalg.norm(twist, axis=-1, keepdims=True)
+    identity = np.array([0.0, 0.0, 0.0, 1.0])
+    return np.where(norm > 1e-9, twist / np.maximum(norm, 1e-300), identity)
 
 
 def foot_sliding(source_take: Take, source: Skeleton, target_take: Take, target: Skeleton,

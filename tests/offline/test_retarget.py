@@ -258,3 +258,38 @@ def test_cmu_foot_ik_keeps_planted_feet_planted():
         bend, source_bend = b - 0.5 * (a + c), sb - 0.5 * (sa + sc)
         bent = np.linalg.norm(source_bend, axis=-1) > 0.02 * np.linalg.norm(sc - sa, axis=-1)
         assert np.mean(np.sum(bend * source_bend, -1)[bent] > 0) > 0.95
+
+
+@pytest.mark.parametrize("character", ["CesiumMan/CesiumMan.glb", "RiggedFigure/RiggedFigure.glb"])
+def test_foot_ik_onto_gltf_characters_keeps_the_knees_bending(character):
+    """01_01's rest has splayed legs and the clip starts facing away from its rest: foot IK must still bend the
+    characters' knees as the source does (goals measured in the retarget pose, turned with the hips' heading),
+    not stretch every leg straight towards an out-of-reach goal."""
+    from dragonfly_addon.core import read_model
+
+    path = ASSETS / "gltf" / character
+    if not path.exists():
+        pytest.skip(f"{path} is absent")
+    source_model, hero = cmu("01_01.bvh"), read_model(path)
+    source, target = source_model.skeleton, hero.skeleton
+    take = source_model.takes[0]
+    found = bone_map(source, target)
+    role = {r: t for t, r in found.roles.items()}
+    times = key_times_subset(take)
+    planted = retarget(take, source, target, found, foot_ik=True)
+    m, sm = limb_sanity(planted, target, times)[..., :3, 3], world(take, source, times)[..., :3, 3]
+
+    def knee_cosine(positions, skeleton, names):
+        a, b, c = (positions[:, skeleton.index(n)] for n in names)
+        u, v = b - a, c - b
+        return np.sum(u * v, -1) / np.linalg.norm(u, axis=-1) / np.linalg.norm(v, axis=-1)
+
+    for side in ("left", "right"):
+        names = [role[f"{side}_{part}"] for part in ("upper_leg", "lower_leg", "foot")]
+        ours, theirs = knee_cosine(m, target, names), knee_cosine(sm, source, [found.mapping[n] for n in names])
+        bent = theirs < 0.97
+        assert bent.mean() > 0.2, "the clip should bend its knees"
+        assert np.mean(ours[bent] > 0.999) < 0.05, f"{side} knee stretched straight where the source's bends"
+        # other thigh/shin ratios bend the knee a little differently for the same hip-to-ankle reach (measured:
+        # 0.043 CesiumMan, 0.072 RiggedFigure); stretched legs were 0.1-0.35 off
+        assert np.mean(np.abs(ours - theirs)) < 0.1, np.mean(np.abs(ours - theirs))

@@ -116,3 +116,9 @@ lint: $(VENV)/.stamp
 
 clean:
 	rm -rf dist build out .pytest_cache .ruff_cache
+
+# --- pictures for the README (rendered headless with Workbench from the shared assets) --------------------------
+.PHONY: pictures pictures-retarget
+pictures: pictures-retarget
+pictures-retarget: $(VENV)/.stamp
+	$(PY) scripts/retarget_sheet.py --png docs/images/retarget.png

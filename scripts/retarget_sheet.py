@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import demo  # noqa: E402 (scripts/ is not a package; demo.py puts this checkout on sys.path when needed)
+import demo  # scripts/ is not a package; demo.py puts this checkout on sys.path when needed
 
 ROOT = demo.ROOT
 ASSETS = ROOT.parent / "shared" / "assets"

@@ -3,7 +3,10 @@
 Each makes a new action (a new take) on the armature and never changes the source. The work is in the core
 (:mod:`..core.offline.retarget`, :mod:`..core.offline.root_motion`, :mod:`..core.ik`); these operators read the
 scene through the bridge (``io.model.armature_to_model``), call the core and write with ``io.animation``.
-They refuse armatures being edited by the Dragonfly editor (stop editing first: the editor owns their takes).
+An armature in Blender's Edit Mode is read with its edits flushed (``update_from_editmode``, as Blender's own
+operators that need the armature's data do) and stays in Edit Mode. An armature the Dragonfly editor is editing is
+read as it plays (the editor keeps its actions current after every edit); the new action is the operator's own and
+the editor's takes are left as they are.
 """
 
 from __future__ import annotations
@@ -21,7 +24,6 @@ from ..core.offline.root_motion import extract_root_motion
 from ..core.pose import to_root
 from ..core.sampling import sample
 from ..core.transforms import quat_multiply
-from ..io import editor_store
 from ..io.animation import take_to_action
 from ..io.blender_math import scene_fps
 from ..io.files import import_file
@@ -142,17 +144,22 @@ class _RetargetOperator:
         if obj is None or obj.type != "ARMATURE":
             cls.poll_message_set("Select an armature")
             return False
-        if editor_store.is_editing(obj):
-            cls.poll_message_set("Stop editing this armature with Dragonfly first")
-            return False
         return True
 
     def execute(self, context):
+        target = context.active_object
+        for obj in {target, getattr(target.dragonfly_retarget, "source_object", None)}:
+            if obj is not None and obj.mode == "EDIT":
+                obj.update_from_editmode()  # Edit Mode's bones into the armature's data, which the bridge reads
+        mode = target.mode
         try:
-            message = self.work(context, context.active_object)
+            message = self.work(context, target)
         except DragonflyError as error:
             self.report({"ERROR"}, str(error))
             return {"CANCELLED"}
+        finally:
+            if target.mode != mode and context.view_layer.objects.active == target:
+                bpy.ops.object.mode_set(mode=mode)  # a file's importer left the mode the user was in
         self.report({"INFO"}, message)
         return {"FINISHED"}
 

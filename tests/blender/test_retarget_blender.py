@@ -161,3 +161,54 @@ def test_extract_root_motion_and_ik_bake_make_new_actions(addon):
     extended = np.linalg.norm(arm, axis=-1) / (np.linalg.norm(elbow - shoulder, axis=-1)
                                                + np.linalg.norm(hand - elbow, axis=-1))
     assert np.all(extended > 1 - 1e-4)
+
+
+def test_operators_read_an_armature_in_edit_mode_with_its_edits(addon):
+    """Blender's Edit Mode: the operators flush the edit bones (as Blender's own operators do), proceed and leave
+    the armature in Edit Mode; the retarget uses the edited rest (a longer right shin here)."""
+    rig = character(addon, "gltf/RiggedFigure/RiggedFigure.glb")
+    rig.dragonfly_retarget.source_file = str(asset("bvh/01_01.bvh"))
+    rig.dragonfly_retarget.foot_ik = False  # IK would put both feet on the source's: compare plain FK legs
+    bpy.ops.object.mode_set(mode="EDIT")
+    ankle = rig.data.edit_bones["leg_joint_R_3"]
+    along = (ankle.head - rig.data.edit_bones["leg_joint_R_2"].head).normalized() * 0.1
+    for bone in [ankle, *ankle.children_recursive]:  # the shin 0.1 longer, whatever the armature's axes
+        bone.head += along
+        bone.tail += along
+    assert bpy.ops.dragonfly.retarget_map() == {"FINISHED"}
+    assert bpy.ops.dragonfly.retarget_take() == {"FINISHED"}
+    assert rig.mode == "EDIT" and rig.animation_data.action.name.startswith("01_01")
+    bpy.ops.object.mode_set(mode="OBJECT")
+    rest_foot = rig.data.bones["leg_joint_R_3"].head_local
+    model = model_of(rig, rig.animation_data.action)
+    rest = model.skeleton.rest_to_root()[:, :3, 3]
+    np.testing.assert_allclose(rest[model.skeleton.index("leg_joint_R_3")], tuple(rest_foot), atol=1e-5)
+    # the edit reached the armature's data before the operators read it: the retargeted take plays the longer shin
+    m = to_root(sample(model.takes[0], model.skeleton, model.takes[0].start), model.skeleton)[:, :3, 3]
+    names = model.skeleton.names
+    shins = [np.linalg.norm(m[names.index(f"leg_joint_{side}_3")] - m[names.index(f"leg_joint_{side}_2")])
+             for side in "LR"]
+    assert abs(shins[1] - shins[0] - 0.1) < 0.01, shins
+
+
+def test_operators_run_while_the_dragonfly_editor_edits_the_armature(addon):
+    """The editor's session stays open and its takes unchanged; the operators read the edited action as it plays."""
+    rig = character(addon, "gltf/RiggedFigure/RiggedFigure.glb")
+    assert bpy.ops.dragonfly.edit_begin() == {"FINISHED"}
+    take = rig.animation_data.action.name
+    assert bpy.ops.dragonfly.rotate_bone(take=take, time=0.0, bone="arm_joint_L_1", rotation=(0.0, 0.0, 1.0),
+                                         relative=True) == {"FINISHED"}
+    edited = rig.animation_data.action
+    edited_model = model_of(rig, edited)
+    curves_before = [tuple(k.co) for fc in edited.layers[0].strips[0].channelbags[0].fcurves for k in fc.keyframe_points]
+    assert bpy.ops.dragonfly.ik_bake(bone="arm_joint_L_3", mode="AIM", use_cursor=False,
+                                     target=(0.0, -1.0, 1.0)) == {"FINISHED"}
+    baked = rig.animation_data.action
+    assert baked is not edited and rig.dragonfly.editing
+    assert [tuple(k.co) for fc in edited.layers[0].strips[0].channelbags[0].fcurves
+            for k in fc.keyframe_points] == curves_before
+    # bones the bake did not touch play the edited take, the edit included
+    baked_model = model_of(rig, baked)
+    bone = baked_model.skeleton.index("arm_joint_L_1")
+    np.testing.assert_allclose(sample(baked_model.takes[0], baked_model.skeleton, 0.0).rotations[bone],
+                               sample(edited_model.takes[0], edited_model.skeleton, 0.0).rotations[bone], atol=1e-5)

@@ -1,6 +1,6 @@
 """Bone mapping between two skeletons, for retargeting: by structure (chains from the hips) and by name.
 
-Structure first: the hips are the bone that splits into three big branches (two legs and the spine); the legs'
+Structure first: the hips are the bone that splits into three long branches (two legs and the spine); the legs'
 thigh and shin are the two longest consecutive segments of their chains; the arms branch off the spine sideways,
 their upper arm and forearm again the two longest segments; the neck and head continue the spine upwards. Names
 then decide the side (``L``/``Left``/``_l``/``.L``; geometry, from the toes' forward direction, when names say
@@ -30,8 +30,10 @@ _PREFIXES = re.compile(r"^(mixamorig\d*[:_]|def[-_.]|org[-_.]|bip\d*[ _]?|cc_bas
                        re.IGNORECASE)
 _SIDE_PATTERNS = (
     (re.compile(r"^(left|l)(?=[_.\- ]|[A-Z])"), 1), (re.compile(r"^(right|r)(?=[_.\- ]|[A-Z])"), -1),
-    (re.compile(r"(?<=[a-z0-9_.\- ])(left|l)$", re.IGNORECASE), 1),
-    (re.compile(r"(?<=[a-z0-9_.\- ])(right|r)$", re.IGNORECASE), -1),
+    # at the end: after a separator (``_l``, ``.R``, `` Left``), or capitalised after the word (``armL``,
+    # ``HandLeft``); a lowercase last letter is the word's own (``Shoulder``, ``Collar``, ``Pedal``)
+    (re.compile(r"(?<=[_.\- ])(left|l)$", re.IGNORECASE), 1), (re.compile(r"(?<=[_.\- ])(right|r)$", re.IGNORECASE), -1),
+    (re.compile(r"(?<=[a-z0-9])(Left|L)$"), 1), (re.compile(r"(?<=[a-z0-9])(Right|R)$"), -1),
     (re.compile(r"[_.\- ](l|left)[_.\- ]", re.IGNORECASE), 1), (re.compile(r"[_.\- ](r|right)[_.\- ]", re.IGNORECASE), -1),
     (re.compile(r"^(left)", re.IGNORECASE), 1), (re.compile(r"^(right)", re.IGNORECASE), -1),
 )
@@ -138,16 +140,23 @@ class _Shape:
         return float(np.linalg.norm(self.positions[b] - self.positions[a]))
 
     def find_hips(self) -> int | None:
-        best, best_score = None, 1
+        """The bone splitting into three long branches (two legs and the spine): the candidate whose third-longest
+        branch (reach from the bone to its farthest joint) is longest. Counting bones instead would crown a chest
+        whose arms carry fingers and whose head carries eyes and a jaw (VRM): legs have few bones but long reach.
+        Branches of one bone do not count; a bone named hips/pelvis wins ties."""
+        best, best_score = None, 0.0
         for bone in range(len(self.names)):
-            sizes = sorted((int(self.size[c]) for c in self.children[bone]), reverse=True)
-            if len(sizes) < 3:
+            reaches = sorted((self._reach(bone, c) for c in self.children[bone] if self.size[c] >= 2), reverse=True)
+            if len(reaches) < 3:
                 continue
-            score = sizes[2]
+            score = reaches[2]
             named = self.bases[bone] in ("hips", "hip", "pelvis")
-            if score > best_score or (score == best_score and named):
+            if score > best_score * (1 + 1e-9) or (abs(score - best_score) <= 1e-9 * score and named):
                 best, best_score = bone, score
         return best
+
+    def _reach(self, bone: int, child: int) -> float:
+        return float(np.linalg.norm(self.positions[self.subtree(child)] - self.positions[bone], axis=-1).max())
 
     def analyse(self) -> None:
         hips = self.find_hips()
@@ -314,10 +323,24 @@ class _Shape:
         return float(height.max()) + 1e-9 * float(self.size[child])
 
     def _fingers(self, prefix: str, hand: int) -> None:
+        """Finger chains from the hand, through palm / metacarpal bones (Rigify's ``palm.01.L``, UE5's
+        ``index_metacarpal_l``): those get their own role (``left_index_metacarpal``), so a finger's first phalanx
+        pairs with the other rig's first phalanx whether or not either has metacarpals."""
         for kid in self.children[hand]:
-            finger = _finger_of(self.bases[kid])
-            if finger:
-                self.roles[f"{prefix}{finger}"] = self.main_chain(kid)
+            self._finger(prefix, kid, None)
+
+    def _finger(self, prefix: str, bone: int, metacarpal: int | None) -> None:
+        base = self.bases[bone]
+        finger = _finger_of(base)
+        if finger and (finger == "thumb" or not re.search("metacarpal|palm", base)):
+            self.roles.setdefault(f"{prefix}{finger}", self.main_chain(bone))
+            if metacarpal is not None and finger != "thumb":
+                self.roles.setdefault(f"{prefix}{finger}_metacarpal", [metacarpal])
+            return
+        if metacarpal is None and (finger or re.search("metacarpal|palm|carpal", base)):
+            main = max(self.children[bone], key=lambda c: (self.size[c], -c), default=None)
+            for kid in self.children[bone]:
+                self._finger(prefix, kid, bone if kid == main else None)
 
 
 def _proportional(target: list[int], source: list[int]) -> list[tuple[int, int]]:

@@ -220,18 +220,26 @@ class _Shape:
         return int(np.sign(votes))
 
     def _limb(self, chain: list[int]) -> dict[str, list[int]]:
-        """Roles along a limb: the two longest consecutive segments are the upper and lower bones."""
-        if len(chain) < 3:
-            return {"upper": chain[:1], "lower": chain[1:2]} if len(chain) == 2 else {}
-        lengths = [self.length(chain[i], chain[i + 1]) for i in range(len(chain) - 1)]
+        """Roles along a limb: the two longest consecutive segments are the upper and lower bones (Blender's
+        ``.001`` segments, Rigify's ``DEF-thigh.L.001``, join the bone before them)."""
+        groups: list[list[int]] = []
+        for bone in chain:
+            if groups and re.search(r"\.\d{3}$", self.names[bone]):
+                groups[-1].append(bone)
+            else:
+                groups.append([bone])
+        if len(groups) < 3:
+            return {"upper": groups[0], "lower": groups[1]} if len(groups) == 2 else {}
+        lengths = [self.length(groups[i][0], groups[i + 1][0]) for i in range(len(groups) - 1)]
         k = max(range(len(lengths) - 1), key=lambda i: lengths[i] + lengths[i + 1])
-        roles = {"upper": [chain[k]], "lower": [chain[k + 1]], "end": [chain[k + 2]]}
+        roles = {"upper": groups[k], "lower": groups[k + 1], "end": groups[k + 2][:1]}
         if k > 0:
-            roles["before"] = chain[:k]
-        if k + 3 < len(chain):
-            roles["after"] = [chain[k + 3]]
-        if k + 4 < len(chain):
-            roles["after_end"] = chain[k + 4:]
+            roles["before"] = [b for g in groups[:k] for b in g]
+        if k + 3 < len(groups):
+            roles["after"] = groups[k + 3][:1]
+        after_end = groups[k + 2][1:] + [b for g in groups[k + 3:] for b in g][1:]
+        if after_end:
+            roles["after_end"] = after_end
         return roles
 
     def _arm(self, chain: list[int]) -> dict[str, list[int]]:
@@ -289,6 +297,14 @@ class _Shape:
         self.roles["spine"] = spine
         if head_chain:
             head_at = next((i for i, b in enumerate(head_chain) if self.bases[b] == "head"), None)
+            # a face rig (Rigify's ``face``, VRM's eyes and jaw) fans out of the head: the head is the fan, or its
+            # parent when the fan starts where the parent does (Rigify's ``face`` sits on ``spine.006``)
+            fan = next((i for i, b in enumerate(head_chain) if len(self.children[b]) >= 3), None)
+            if head_at is None and fan is not None:
+                head_at = fan
+                if fan > 0 and self.length(head_chain[fan - 1], head_chain[fan]) < 1e-6 * self.leg_length:
+                    head_at = fan - 1
+                head_chain = head_chain[:head_at + 1]
             if head_at is None:
                 head_at = len(head_chain) - 1
                 if head_at > 0 and _END_WORDS.search(self.bases[head_chain[head_at]]):

@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+# this checkout's package (the picture is of this checkout), and demo.py beside this script
+sys.path[:0] = [str(Path(__file__).resolve().parents[1]), str(Path(__file__).resolve().parent)]
 
 import demo  # scripts/ is not a package; demo.py puts this checkout on sys.path when needed
 

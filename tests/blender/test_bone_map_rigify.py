@@ -110,12 +110,10 @@ def test_rigify_fingers_and_names(rigify_skeletons):
         assert found.mapping[name] == name.removeprefix("DEF-"), name
 
 
-@pytest.mark.parametrize("source", ["mixamo", "unreal5", "vrm1", "metarig", "deform"])
-@pytest.mark.parametrize("target", ["metarig", "deform", "unreal5", "vrm0"])
+@pytest.mark.parametrize(("source", "target"), [(a, b) for a in ("mixamo", "unreal5", "vrm1", "metarig", "deform")
+                                               for b in ("metarig", "deform", "unreal5", "vrm0") if a != b])
 def test_retarget_through_rigify_follows_every_limb_exactly(rigify_skeletons, source, target):
     """Every limb's world direction follows the source's (through the fitted frame) within 1e-6 at every key."""
-    if source == target:
-        pytest.skip("the same rig")
     rigs = {**{k: (OTHERS[k][0], OTHERS[k][1]) for k in ("mixamo", "unreal5", "vrm1", "vrm0")},
             **{k: (lambda k=k: rigify_skeletons[k][0], rigify_skeletons[k][1]) for k in ("metarig", "deform")}}
     s, s_roles = rigs[source][0](), rigs[source][1]

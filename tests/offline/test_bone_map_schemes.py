@@ -73,11 +73,8 @@ def test_the_structure_finds_every_key_bone_of_the_scheme(scheme):
     assert len(found["spine"]) == {"unreal5": 5, "unreal4": 3}.get(scheme, 3)
 
 
-@pytest.mark.parametrize("other", sorted(OTHERS))
-@pytest.mark.parametrize("scheme", sorted(SCHEMES))
+@pytest.mark.parametrize(("scheme", "other"), [(a, b) for a in sorted(SCHEMES) for b in sorted(OTHERS) if a != b])
 def test_bone_map_finds_every_twin_both_ways(scheme, other):
-    if scheme == other:
-        pytest.skip("the same rig")
     rig, rig_roles = SCHEMES[scheme][0](), SCHEMES[scheme][1]
     them, their_roles = OTHERS[other][0](), OTHERS[other][1]
     check_twins(them, their_roles, rig, rig_roles)
@@ -118,14 +115,12 @@ LIMBS = [(f"{side}_{a}", f"{side}_{b}") for side in ("left", "right")
                       ("lower_leg", "foot"), ("foot", "toes"))]
 
 
-@pytest.mark.parametrize("target_scheme", sorted(SCHEMES))
-@pytest.mark.parametrize("source_scheme", ["mixamo", *sorted(SCHEMES)])
+@pytest.mark.parametrize(("source_scheme", "target_scheme"),
+                         [(a, b) for a in ["mixamo", *sorted(SCHEMES)] for b in sorted(SCHEMES) if a != b])
 def test_retarget_through_the_found_map_follows_every_limb_exactly(source_scheme, target_scheme):
     """A Mixamo / scheme take onto each scheme (T-pose onto A-pose, Y-up onto Z-up, other bone axes, other spine
     and neck counts, an animated unmapped root): every limb's world direction equals the source's (through the
     fitted frame) within 1e-6 at every key."""
-    if source_scheme == target_scheme:
-        pytest.skip("the same rig")
     source, source_roles = OTHERS[source_scheme][0](), OTHERS[source_scheme][1]
     target, target_roles = SCHEMES[target_scheme][0](), SCHEMES[target_scheme][1]
     found = bone_map(source, target)

@@ -39,7 +39,7 @@ def stick_figure(context, rig, colour=SOURCE_COLOUR):
     import bpy
 
     unit, triangles = demo._ellipsoid(rings=6, segments=10)
-    bones = [b for b in rig.data.bones]
+    bones = list(rig.data.bones)
     heads = np.array([b.head_local for b in bones])
     height = float(np.ptp(heads[:, 2])) or 1.0
     positions, faces, groups = [], [], []
@@ -106,8 +106,6 @@ def show_only(objects, everything):
 
 def retarget_in_blender(context, source_path: Path, target_path: Path):
     """Import both files, retarget through the operators; ``(source rig, target rig, hips pair)``."""
-    import bpy
-
     from dragonfly_addon.io.files import import_file
 
     source = import_file(context, str(source_path))
@@ -121,7 +119,6 @@ def retarget_in_blender(context, source_path: Path, target_path: Path):
     hips = next((p.target, p.source) for p in settings.pairs if p.role == "hips" and p.source)
     print(f"  mapped {sum(1 for p in settings.pairs if p.source)} of {len(settings.pairs)} target bones; "
           f"action {target.animation_data.action.name!r}")
-    del bpy
     return source, target, hips
 
 

@@ -117,8 +117,12 @@ lint: $(VENV)/.stamp
 clean:
 	rm -rf dist build out .pytest_cache .ruff_cache
 
-# The README's editor picture: a range edit on CMU mocap, before and after (scripts/editor_sheet.py).
-.PHONY: pictures pictures-editor
-pictures: pictures-editor
+# --- pictures for the README (rendered headless with Workbench from the shared assets) --------------------------
+.PHONY: pictures pictures-editor pictures-retarget
+pictures: pictures-editor pictures-retarget
+# a range edit on CMU mocap, before and after (scripts/editor_sheet.py)
 pictures-editor: $(VENV)/.stamp
 	$(PY) scripts/editor_sheet.py --out docs/images/editor_range_edit.png
+# a CMU clip retargeted onto CesiumMan, source and target side by side (scripts/retarget_sheet.py)
+pictures-retarget: $(VENV)/.stamp
+	$(PY) scripts/retarget_sheet.py --png docs/images/retarget.png

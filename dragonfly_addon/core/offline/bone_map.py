@@ -1,6 +1,6 @@
 """Bone mapping between two skeletons, for retargeting: by structure (chains from the hips) and by name.
 
-Structure first: the hips are the bone that splits into three big branches (two legs and the spine); the legs'
+Structure first: the hips are the bone that splits into three long branches (two legs and the spine); the legs'
 thigh and shin are the two longest consecutive segments of their chains; the arms branch off the spine sideways,
 their upper arm and forearm again the two longest segments; the neck and head continue the spine upwards. Names
 then decide the side (``L``/``Left``/``_l``/``.L``; geometry, from the toes' forward direction, when names say
@@ -30,8 +30,10 @@ _PREFIXES = re.compile(r"^(mixamorig\d*[:_]|def[-_.]|org[-_.]|bip\d*[ _]?|cc_bas
                        re.IGNORECASE)
 _SIDE_PATTERNS = (
     (re.compile(r"^(left|l)(?=[_.\- ]|[A-Z])"), 1), (re.compile(r"^(right|r)(?=[_.\- ]|[A-Z])"), -1),
-    (re.compile(r"(?<=[a-z0-9_.\- ])(left|l)$", re.IGNORECASE), 1),
-    (re.compile(r"(?<=[a-z0-9_.\- ])(right|r)$", re.IGNORECASE), -1),
+    # at the end: after a separator (``_l``, ``.R``, `` Left``), or capitalised after the word (``armL``,
+    # ``HandLeft``); a lowercase last letter is the word's own (``Shoulder``, ``Collar``, ``Pedal``)
+    (re.compile(r"(?<=[_.\- ])(left|l)$", re.IGNORECASE), 1), (re.compile(r"(?<=[_.\- ])(right|r)$", re.IGNORECASE), -1),
+    (re.compile(r"(?<=[a-z0-9])(Left|L)$"), 1), (re.compile(r"(?<=[a-z0-9])(Right|R)$"), -1),
     (re.compile(r"[_.\- ](l|left)[_.\- ]", re.IGNORECASE), 1), (re.compile(r"[_.\- ](r|right)[_.\- ]", re.IGNORECASE), -1),
     (re.compile(r"^(left)", re.IGNORECASE), 1), (re.compile(r"^(right)", re.IGNORECASE), -1),
 )
@@ -138,16 +140,23 @@ class _Shape:
         return float(np.linalg.norm(self.positions[b] - self.positions[a]))
 
     def find_hips(self) -> int | None:
-        best, best_score = None, 1
+        """The bone splitting into three long branches (two legs and the spine): the candidate whose third-longest
+        branch (reach from the bone to its farthest joint) is longest. Counting bones instead would crown a chest
+        whose arms carry fingers and whose head carries eyes and a jaw (VRM): legs have few bones but long reach.
+        Branches of one bone do not count; a bone named hips/pelvis wins ties."""
+        best, best_score = None, 0.0
         for bone in range(len(self.names)):
-            sizes = sorted((int(self.size[c]) for c in self.children[bone]), reverse=True)
-            if len(sizes) < 3:
+            reaches = sorted((self._reach(bone, c) for c in self.children[bone] if self.size[c] >= 2), reverse=True)
+            if len(reaches) < 3:
                 continue
-            score = sizes[2]
+            score = reaches[2]
             named = self.bases[bone] in ("hips", "hip", "pelvis")
-            if score > best_score or (score == best_score and named):
+            if score > best_score * (1 + 1e-9) or (abs(score - best_score) <= 1e-9 * score and named):
                 best, best_score = bone, score
         return best
+
+    def _reach(self, bone: int, child: int) -> float:
+        return float(np.linalg.norm(self.positions[self.subtree(child)] - self.positions[bone], axis=-1).max())
 
     def analyse(self) -> None:
         hips = self.find_hips()
@@ -211,18 +220,26 @@ class _Shape:
         return int(np.sign(votes))
 
     def _limb(self, chain: list[int]) -> dict[str, list[int]]:
-        """Roles along a limb: the two longest consecutive segments are the upper and lower bones."""
-        if len(chain) < 3:
-            return {"upper": chain[:1], "lower": chain[1:2]} if len(chain) == 2 else {}
-        lengths = [self.length(chain[i], chain[i + 1]) for i in range(len(chain) - 1)]
+        """Roles along a limb: the two longest consecutive segments are the upper and lower bones (Blender's
+        ``.001`` segments, Rigify's ``DEF-thigh.L.001``, join the bone before them)."""
+        groups: list[list[int]] = []
+        for bone in chain:
+            if groups and re.search(r"\.\d{3}$", self.names[bone]):
+                groups[-1].append(bone)
+            else:
+                groups.append([bone])
+        if len(groups) < 3:
+            return {"upper": groups[0], "lower": groups[1]} if len(groups) == 2 else {}
+        lengths = [self.length(groups[i][0], groups[i + 1][0]) for i in range(len(groups) - 1)]
         k = max(range(len(lengths) - 1), key=lambda i: lengths[i] + lengths[i + 1])
-        roles = {"upper": [chain[k]], "lower": [chain[k + 1]], "end": [chain[k + 2]]}
+        roles = {"upper": groups[k], "lower": groups[k + 1], "end": groups[k + 2][:1]}
         if k > 0:
-            roles["before"] = chain[:k]
-        if k + 3 < len(chain):
-            roles["after"] = [chain[k + 3]]
-        if k + 4 < len(chain):
-            roles["after_end"] = chain[k + 4:]
+            roles["before"] = [b for g in groups[:k] for b in g]
+        if k + 3 < len(groups):
+            roles["after"] = groups[k + 3][:1]
+        after_end = groups[k + 2][1:] + [b for g in groups[k + 3:] for b in g][1:]
+        if after_end:
+            roles["after_end"] = after_end
         return roles
 
     def _arm(self, chain: list[int]) -> dict[str, list[int]]:
@@ -280,6 +297,14 @@ class _Shape:
         self.roles["spine"] = spine
         if head_chain:
             head_at = next((i for i, b in enumerate(head_chain) if self.bases[b] == "head"), None)
+            # a face rig (Rigify's ``face``, VRM's eyes and jaw) fans out of the head: the head is the fan, or its
+            # parent when the fan starts where the parent does (Rigify's ``face`` sits on ``spine.006``)
+            fan = next((i for i, b in enumerate(head_chain) if len(self.children[b]) >= 3), None)
+            if head_at is None and fan is not None:
+                head_at = fan
+                if fan > 0 and self.length(head_chain[fan - 1], head_chain[fan]) < 1e-6 * self.leg_length:
+                    head_at = fan - 1
+                head_chain = head_chain[:head_at + 1]
             if head_at is None:
                 head_at = len(head_chain) - 1
                 if head_at > 0 and _END_WORDS.search(self.bases[head_chain[head_at]]):
@@ -314,10 +339,24 @@ class _Shape:
         return float(height.max()) + 1e-9 * float(self.size[child])
 
     def _fingers(self, prefix: str, hand: int) -> None:
+        """Finger chains from the hand, through palm / metacarpal bones (Rigify's ``palm.01.L``, UE5's
+        ``index_metacarpal_l``): those get their own role (``left_index_metacarpal``), so a finger's first phalanx
+        pairs with the other rig's first phalanx whether or not either has metacarpals."""
         for kid in self.children[hand]:
-            finger = _finger_of(self.bases[kid])
-            if finger:
-                self.roles[f"{prefix}{finger}"] = self.main_chain(kid)
+            self._finger(prefix, kid, None)
+
+    def _finger(self, prefix: str, bone: int, metacarpal: int | None) -> None:
+        base = self.bases[bone]
+        finger = _finger_of(base)
+        if finger and (finger == "thumb" or not re.search("metacarpal|palm", base)):
+            self.roles.setdefault(f"{prefix}{finger}", self.main_chain(bone))
+            if metacarpal is not None and finger != "thumb":
+                self.roles.setdefault(f"{prefix}{finger}_metacarpal", [metacarpal])
+            return
+        if metacarpal is None and (finger or re.search("metacarpal|palm|carpal", base)):
+            main = max(self.children[bone], key=lambda c: (self.size[c], -c), default=None)
+            for kid in self.children[bone]:
+                self._finger(prefix, kid, bone if kid == main else None)
 
 
 def _proportional(target: list[int], source: list[int]) -> list[tuple[int, int]]:

@@ -37,6 +37,7 @@ class Lattice:
     values: np.ndarray | None = None  #: decoded (K, width), before Channel validation
     bits: int = 0
     scale: float = 0.0  #: the step as a multiple of the channel's unit step (0: stored verbatim)
+    q: np.ndarray | None = None  #: (K, C') the lattice points of a lattice channel
 
 
 
@@ -53,8 +54,20 @@ def continuous_signs(values: np.ndarray) -> np.ndarray:
     return values * sign[:, None]
 
 
-def quantise(entry: _Entry, time_base: int, step: float) -> Lattice | None:
-    """``entry``'s channel on a lattice of spacing ``step`` (value units), or None when no lattice fits.
+@dataclass(eq=False)
+class Grid:
+    """A channel's lattice before rounding: its stored numbers and each key's position on it (in steps)."""
+
+    form: int
+    reference: np.ndarray | None
+    base: np.ndarray
+    step: float
+    scaled: np.ndarray  #: (K, C') float64: ``(values - base) / step``; ``rint`` of it is the nearest lattice point
+
+
+def grid(entry: _Entry, step: float) -> Grid | None:
+    """``entry``'s channel on a lattice of spacing ``step`` (value units) before rounding, or None when no lattice
+    fits.
 
     The step, the base and the reference rotation are the numbers the compact record stores (float32; the
     reference normalised from its float32 numbers), so the lattice quantised against is the one played back.
@@ -77,10 +90,24 @@ def quantise(entry: _Entry, time_base: int, step: float) -> Lattice | None:
     scaled = (values - base) / step
     if not np.isfinite(scaled).all() or scaled.max() > MAX_LEVEL:
         return None
-    q = np.rint(scaled).astype(np.int64)
+    return Grid(form, reference, base, step, scaled)
+
+
+def quantise(entry: _Entry, time_base: int, step: float) -> Lattice | None:
+    """``entry``'s channel on a lattice of spacing ``step``, each key on its nearest lattice point (or None when no
+    lattice fits: see :func:`grid`)."""
+    found = grid(entry, step)
+    return None if found is None else on_lattice(entry, time_base, found, np.rint(found.scaled).astype(np.int64))
+
+
+def on_lattice(entry: _Entry, time_base: int, found: Grid, q: np.ndarray) -> Lattice | None:
+    """The channel whose keys are the lattice points ``q`` (K, C') of ``found``: predicted, Rice coded, decoded."""
+    if q.min(initial=0) < 0 or q.max(initial=0) > MAX_LEVEL:
+        return None
     orders, initial = np.zeros(q.shape[1], np.uint8), np.zeros((q.shape[1], 2), np.int64)
-    out = Lattice(ChannelCode(entry.kind, entry.mode, time_base, LATTICE, form=form, reference=reference,
-                               base=base, step=float(step), orders=orders, initial=initial))
+    out = Lattice(ChannelCode(entry.kind, entry.mode, time_base, LATTICE, form=found.form,
+                              reference=found.reference, base=found.base, step=found.step, orders=orders,
+                              initial=initial))
     for c in range(q.shape[1]):
         bits, order, init, residuals, widths = best_order(q[:, c])
         if residuals.size and residuals.max() >> np.uint64(MAX_WIDTH):
@@ -90,6 +117,7 @@ def quantise(entry: _Entry, time_base: int, step: float) -> Lattice | None:
         out.widths.append(widths)
         out.bits += bits + 56  # compact record: float32 base, varint initial values
     out.values = dequantize(out.code, q)
+    out.q = q
     if (q == q[0]).all():  # one key plays the same everywhere
         out.code = ChannelCode(entry.kind, entry.mode, -1, RAW, values=out.values[:1].copy())
         out.residuals, out.widths, out.bits = [], [], 64 * out.values.shape[1] + 64

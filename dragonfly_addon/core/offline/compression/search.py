@@ -16,13 +16,14 @@ from ...compressed import (
     TimeBase,
     block_layout,
     build_track,
+    dequantize,
 )
 from ...pose import to_root
 from ...sampling import sample
 from ...skeleton import Skeleton
-from ...transforms import compose
+from ...transforms import compose, quat_normalize
 from ..reduction import _budgets, _entries, _Entry, _sensitivities, key_times
-from .lattice import Lattice, quantise, verbatim
+from .lattice import Lattice, grid, on_lattice, quantise, verbatim
 from .rice import rice_encode
 from .times import time_base
 
@@ -48,6 +49,12 @@ class Encoder:
         self._base_index: dict[bytes, int] = {}
         self.base_of = [self._intern(s.times) for s in self.sources]
         self.unit = [self._unit_step(e) for e in self.active]
+        self.channels_of: dict[int, list[int]] = {b: [] for b in range(skeleton.bone_count)}
+        for i, e in enumerate(self.active):
+            self.channels_of[e.bone].append(i)
+        #: channels whose keys are the measured times (joint rounding sees every key's error there)
+        self.keyed_at_times = [s.interpolation != Interpolation.CUBICSPLINE and np.array_equal(s.times, self.times)
+                               for s in self.sources]
         self.evaluations = 0
         self._cache: dict[tuple[int, float], Lattice | None] = {}
         order = np.concatenate(skeleton.levels()) if skeleton.bone_count else np.zeros(0, np.int64)
@@ -120,54 +127,41 @@ class Encoder:
         return np.sqrt(worst)
 
     def measure(self, chosen: list[Lattice]) -> tuple[float, dict]:
-        """The largest error of a whole choice, and the state that :meth:`adopt` makes current."""
+        """The largest error of a whole choice, jointly rounded (:meth:`round_jointly`), and the state that
+        :meth:`adopt` makes current."""
         self.evaluations += 1
+        chosen, _, _ = self.round_jointly(chosen)
         pose = sample(self.take_of(chosen), self.skeleton, self.times)
         model = to_root(pose, self.skeleton)
         errors = self._bone_errors(model, slice(None))
-        state = {"pose": pose.copy(), "model": model, "errors": errors, "chosen": list(chosen)}
+        parts = {kind: np.array(getattr(pose, kind + "s")) for kind in ("translation", "rotation", "scale")}
+        state = {"parts": parts, "model": model, "errors": errors, "chosen": list(chosen)}
         return float(errors.max(initial=0.0)), state
 
     def adopt(self, state: dict) -> None:
         self.state = state
 
     def measure_one(self, i: int, lattice: Lattice) -> tuple[float, dict]:
-        """The largest error when channel ``i`` of the current choice becomes ``lattice``."""
+        """The largest error when channel ``i`` of the current choice becomes ``lattice``, its bone's subtree
+        rounded again."""
         self.evaluations += 1
         entry, state = self.active[i], self.state
         bone = entry.bone
         one = Take(self.take.name, [build_track(self.take.tracks[entry.track].bone,
                                                  {entry.kind: self._track_args(i, lattice)})],
                    start=self.take.start, duration=self.take.duration, loop=self.take.loop)
-        component = getattr(sample(one, self.skeleton, self.times), entry.kind + "s")[:, bone]
-        pose = state["pose"]
-        parts = {kind: getattr(pose, kind + "s")[:, bone] for kind in ("translation", "rotation", "scale")}
-        parts[entry.kind] = component
-        local = compose(parts["translation"], parts["rotation"], parts["scale"])
+        parts = {kind: array.copy() for kind, array in state["parts"].items()}
+        parts[entry.kind][:, bone] = getattr(sample(one, self.skeleton, self.times), entry.kind + "s")[:, bone]
+        chosen = list(state["chosen"])
+        chosen[i] = lattice
+        chosen, parts, model = self.round_jointly(chosen, bone, parts, state["model"])
         subtree = self.subtrees[bone]
-        model = np.empty((len(self.times), len(subtree), 4, 4))
-        where = {b: k for k, b in enumerate(subtree)}
-        parents = self.skeleton.parents
-        for k, b in enumerate(subtree):
-            own = local if b == bone else compose(pose.translations[:, b], pose.rotations[:, b], pose.scales[:, b])
-            p = int(parents[b])
-            if p < 0:
-                model[:, k] = own
-            else:
-                model[:, k] = np.matmul(model[:, where[p]] if p in where else state["model"][:, p], own)
-        sub_errors = self._bone_errors(model, subtree)
         errors = state["errors"].copy()
-        errors[subtree] = sub_errors
-        change = {"i": i, "lattice": lattice, "kind": entry.kind, "bone": bone, "component": component,
-                  "subtree": subtree, "model": model, "errors": errors}
-        return float(errors.max(initial=0.0)), change
+        errors[subtree] = self._bone_errors(model[:, subtree], subtree)
+        return float(errors.max(initial=0.0)), {"parts": parts, "model": model, "errors": errors, "chosen": chosen}
 
     def adopt_one(self, change: dict) -> None:
-        state, bone = self.state, change["bone"]
-        getattr(state["pose"], change["kind"] + "s")[:, bone] = change["component"]
-        state["model"][:, change["subtree"]] = change["model"]
-        state["errors"] = change["errors"]
-        state["chosen"][change["i"]] = change["lattice"]
+        self.state = change
 
     def search(self, effort: str) -> list[Lattice]:
         """Steps for every active channel: a common factor, then (``best``) channel by channel (docs/compression.md)."""
@@ -211,6 +205,94 @@ class Encoder:
                         self.adopt_one(change)
                         scales[i] *= factor
         return list(self.state["chosen"])
+
+    # Rounding. Nearest rounding makes each component's own error smallest, but a bone's error is the sum of its
+    # ancestors' and its own: choosing, key by key, the lower or the upper lattice point of each component so that
+    # the shells of the bone and of its descendants (their keys still exact) move least, parents first, feeds each
+    # bone's rounding with the error its ancestors left. The residuals change by a step or two, which Rice codes
+    # of residuals many steps wide mostly absorb.
+
+    def _original_pose(self):
+        if getattr(self, "_pose", None) is None:
+            pose = sample(self.take, self.skeleton, self.times)
+            local = compose(pose.translations, pose.rotations, pose.scales)
+            self._pose = (pose, local, to_root(local, self.skeleton))
+        return self._pose
+
+    def _shell(self, model: np.ndarray, bones: np.ndarray) -> np.ndarray:
+        """Each time's largest virtual-vertex displacement (T,) over ``bones``; ``model`` is (T, S, 4, 4)."""
+        delta = model[..., :3, :] - self.reference[:, bones]
+        head = delta[..., 3]
+        worst = np.zeros(delta.shape[0])
+        for axis in range(3):
+            moved = delta[..., axis] * self.distance + head
+            worst = np.maximum(worst, np.einsum("tbi,tbi->tb", moved, moved).max(axis=1))
+        return worst
+
+    def round_jointly(self, chosen: list[Lattice], root: int | None = None, parts: dict | None = None,
+                      model: np.ndarray | None = None) -> tuple[list[Lattice], dict, np.ndarray]:
+        """``chosen`` with each lattice channel's keys moved to the lower or upper lattice point that leaves the
+        smallest error on its bone's subtree, given its ancestors' rounding (channels keyed at the measured times
+        only; the steps are unchanged). Returns the channels, the local pose they play (``{kind: (T, J, C)}``) and
+        its model matrices (T, J, 4, 4).
+
+        With ``root``, only the channels of ``root``'s subtree are rounded again, the rest of the pose being
+        ``parts`` (``root``'s own channels already as ``chosen`` plays them) and ``model``.
+        """
+        _, _, model_orig = self._original_pose()
+        times = self.times
+        if root is None:
+            played = sample(self.take_of(chosen), self.skeleton, times)
+            parts = {kind: np.array(getattr(played, kind + "s")) for kind in ("translation", "rotation", "scale")}
+            model_q = np.empty_like(model_orig)
+            bones = np.concatenate(self.skeleton.levels()) if self.skeleton.bone_count else []
+        else:
+            parts = {kind: array.copy() for kind, array in parts.items()}
+            model_q = model.copy()
+            bones = self.subtrees[root]
+        by_bone: dict[int, list[int]] = {}
+        for i in (self.channels_of[int(b)] for b in bones):
+            for k in i:
+                lattice = chosen[k]
+                if lattice.code.codec == LATTICE and lattice.q is not None and self.keyed_at_times[k]:
+                    by_bone.setdefault(self.active[k].bone, []).append(k)
+        out = list(chosen)
+        parents = self.skeleton.parents
+        for b in bones:
+            b = int(b)
+            p = int(parents[b])
+            parent = model_q[:, p] if p >= 0 else None
+            if b in by_bone:
+                subtree = self.subtrees[b]
+                relative = np.linalg.inv(model_orig[:, b])[:, None] @ model_orig[:, subtree]  # (T, S, 4, 4)
+                for i in by_bone[b]:
+                    entry = self.active[i]
+                    found = grid(entry, chosen[i].code.step)
+                    q = chosen[i].q.copy()
+                    lower = np.floor(found.scaled).astype(np.int64)
+                    for c in range(q.shape[1]):
+                        errors = []
+                        for option in (lower[:, c], lower[:, c] + 1):
+                            q[:, c] = option
+                            parts[entry.kind][:, b] = self._played_q(chosen[i].code, q)
+                            own = compose(parts["translation"][:, b], parts["rotation"][:, b],
+                                          parts["scale"][:, b])
+                            model_b = own if parent is None else parent @ own
+                            errors.append(self._shell(model_b[:, None] @ relative, subtree))
+                        q[:, c] = np.where(errors[1] < errors[0], lower[:, c] + 1, lower[:, c])
+                    lattice = on_lattice(entry, self.base_of[i], found, q)
+                    if lattice is not None:
+                        lattice.scale = chosen[i].scale
+                        out[i] = lattice
+                    parts[entry.kind][:, b] = self._played_q(chosen[i].code, out[i].q)
+            own = compose(parts["translation"][:, b], parts["rotation"][:, b], parts["scale"][:, b])
+            model_q[:, b] = own if parent is None else parent @ own
+        return out, parts, model_q
+
+    @staticmethod
+    def _played_q(code: ChannelCode, q: np.ndarray) -> np.ndarray:
+        values = dequantize(code, q)
+        return quat_normalize(values) if code.kind == "rotation" else values  # as Channel plays the keys
 
     def encode(self, chosen: list[Lattice]) -> EncodedTake:
         tracks: dict[int, list[ChannelCode]] = {}

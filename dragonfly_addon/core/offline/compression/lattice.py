@@ -25,6 +25,8 @@ from .rice import best_order
 
 #: a rotation channel relative to its reference keeps ``w >= ROTATION_MIN_W`` to be stored as x, y, z only
 ROTATION_MIN_W = 0.3
+#: iterations of the minimax search for a reference rotation when the keys' mean is too far from some key
+MINIMAX_ROUNDS = 200
 
 
 @dataclass(eq=False)
@@ -42,10 +44,22 @@ class Lattice:
 
 
 def reference_rotation(values: np.ndarray) -> np.ndarray:
+    """A unit rotation near every key of ``values`` (K, 4): their normalised mean, or, when some key is further
+    than ``ROTATION_MIN_W`` allows from it (a hip turning round), the rotation whose furthest key is nearest."""
     aligned = np.where((values @ values[0] < 0)[:, None], -values, values)
     mean = aligned.mean(axis=0)
     norm = np.linalg.norm(mean)
-    return mean / norm if norm > 1e-6 else values[0].copy()
+    reference = mean / norm if norm > 1e-6 else values[0].copy()
+    if np.abs(values @ reference).min(initial=1.0) >= ROTATION_MIN_W:
+        return reference
+    central = reference
+    for k in range(MINIMAX_ROUNDS):  # Badoiu-Clarkson: step towards the furthest key (sign-free: q and -q)
+        cosines = aligned @ central
+        far = int(np.argmin(np.abs(cosines)))
+        central = central + ((1.0 if cosines[far] >= 0 else -1.0) * aligned[far] - central) / (k + 2)
+        central /= np.linalg.norm(central)
+    better = np.abs(values @ central).min() > np.abs(values @ reference).min()
+    return central if better else reference
 
 
 def continuous_signs(values: np.ndarray) -> np.ndarray:

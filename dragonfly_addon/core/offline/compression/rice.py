@@ -42,13 +42,15 @@ def rice_parameters(residuals: np.ndarray) -> tuple[np.ndarray, int]:
     padded[:len(residuals)] = residuals
     padded = padded.reshape(blocks, BLOCK)
     sizes = block_sizes(len(residuals))
-    best_k = widths.copy()
-    best = sizes * (1 + widths)  # k = width: every unary part is empty (padding values are 0)
-    for k in range(int(widths.max(initial=0))):
-        cost = (padded >> np.uint64(k)).sum(axis=1).astype(np.int64) + sizes * (1 + k)
-        better = (cost < best) & (k < widths)
-        best = np.where(better, cost, best)
-        best_k = np.where(better, k, best_k)
+    top = int(widths.max(initial=0))
+    shifts = np.arange(top + 1, dtype=np.uint64)
+    ks = np.arange(top + 1, dtype=np.int64)[:, None]
+    costs = (padded[None] >> shifts[:, None, None]).sum(axis=2).astype(np.int64) + sizes * (1 + ks)  # (k, blocks)
+    costs = np.where(ks <= widths, costs, np.iinfo(np.int64).max)
+    best = costs.min(axis=0)
+    # the smallest k of the cheapest, except that k = width (every unary part empty) wins its ties
+    at_width = costs[widths, np.arange(blocks)]
+    best_k = np.where(at_width == best, widths, costs.argmin(axis=0))
     return best_k, int(best.sum()) + WIDTH_BITS * blocks
 
 

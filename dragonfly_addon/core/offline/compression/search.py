@@ -28,6 +28,10 @@ from .rice import rice_encode
 from .times import time_base
 
 
+#: lattice points tried per key and component by joint rounding, from the one below the key
+OFFSETS = (0, 1)
+
+
 class Encoder:
     """State of one :func:`compress` run: the take's active channels and the measured error of candidates."""
 
@@ -56,6 +60,8 @@ class Encoder:
         self.keyed_at_times = [s.interpolation != Interpolation.CUBICSPLINE and np.array_equal(s.times, self.times)
                                for s in self.sources]
         self.evaluations = 0
+        self._relatives: dict[int, np.ndarray] = {}
+        self._grids: dict = {}
         self._cache: dict[tuple[int, float], Lattice | None] = {}
         order = np.concatenate(skeleton.levels()) if skeleton.bone_count else np.zeros(0, np.int64)
         depth_first = {int(b): k for k, b in enumerate(order)}
@@ -219,6 +225,19 @@ class Encoder:
             self._pose = (pose, local, to_root(local, self.skeleton))
         return self._pose
 
+    def _grid(self, i: int, step: float):
+        key = (i, step)
+        if key not in self._grids:
+            self._grids[key] = grid(self.active[i], step)
+        return self._grids[key]
+
+    def _relative(self, bone: int) -> np.ndarray:
+        """The original model matrices of ``bone``'s subtree relative to ``bone``'s own (T, S, 4, 4), kept."""
+        if bone not in self._relatives:
+            _, _, model = self._original_pose()
+            self._relatives[bone] = np.linalg.inv(model[:, bone])[:, None] @ model[:, self.subtrees[bone]]
+        return self._relatives[bone]
+
     def _shell(self, model: np.ndarray, bones: np.ndarray) -> np.ndarray:
         """Each time's largest virtual-vertex displacement (T,) over ``bones``; ``model`` is (T, S, 4, 4)."""
         delta = model[..., :3, :] - self.reference[:, bones]
@@ -264,23 +283,23 @@ class Encoder:
             parent = model_q[:, p] if p >= 0 else None
             if b in by_bone:
                 subtree = self.subtrees[b]
-                relative = np.linalg.inv(model_orig[:, b])[:, None] @ model_orig[:, subtree]  # (T, S, 4, 4)
+                relative = self._relative(b)
                 for i in by_bone[b]:
                     entry = self.active[i]
-                    found = grid(entry, chosen[i].code.step)
+                    found = self._grid(i, chosen[i].code.step)
                     q = chosen[i].q.copy()
                     lower = np.floor(found.scaled).astype(np.int64)
                     for c in range(q.shape[1]):
                         errors = []
-                        for option in (lower[:, c], lower[:, c] + 1):
-                            q[:, c] = option
+                        for offset in OFFSETS:
+                            q[:, c] = lower[:, c] + offset
                             parts[entry.kind][:, b] = self._played_q(chosen[i].code, q)
                             own = compose(parts["translation"][:, b], parts["rotation"][:, b],
                                           parts["scale"][:, b])
                             model_b = own if parent is None else parent @ own
                             errors.append(self._shell(model_b[:, None] @ relative, subtree))
-                        q[:, c] = np.where(errors[1] < errors[0], lower[:, c] + 1, lower[:, c])
-                    lattice = on_lattice(entry, self.base_of[i], found, q)
+                        q[:, c] = lower[:, c] + np.asarray(OFFSETS)[np.argmin(errors, axis=0)]
+                    lattice = None if np.array_equal(q, chosen[i].q) else on_lattice(entry, self.base_of[i], found, q)
                     if lattice is not None:
                         lattice.scale = chosen[i].scale
                         out[i] = lattice

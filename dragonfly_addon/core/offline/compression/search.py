@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -30,6 +31,16 @@ from .times import time_base
 
 #: lattice points tried per key and component by joint rounding, from the one below the key
 OFFSETS = (0, 1)
+COMPONENT_PASSES = 1
+JOINT_COMBOS = False
+#: ``effort="best"`` starts from each of these allocations (1: steps as the provable budgets give them; lower:
+#: flatter, since joint rounding lets a child make up for its ancestors' error) and keeps the smallest
+FLATTEN = (1.0, 0.85, 0.7, 0.55)
+#: refinements of the common factor, after doubling
+COMMON_FACTORS = (2 ** 0.5, 2 ** 0.25, 2 ** 0.125)
+ORDER = lambda enc, k: (enc.skeleton.depth[enc.active[k].bone], -enc.state["chosen"][k].bits)
+#: the factors by which ``effort="best"`` tries each channel's step coarser, one pass over the channels each
+CHANNEL_FACTORS = (2.0, 2 ** 0.5, 2 ** 0.25)
 
 
 class Encoder:
@@ -179,30 +190,45 @@ class Encoder:
         # independent measurement (which decides)
         limit = self.tolerance * (1.0 - 1e-9)
 
-        def common(scale: float):
-            return self.measure([self.candidate(i, scale) for i in range(n)])
+        def common(scale: float, weights: np.ndarray):
+            return self.measure([self.candidate(i, scale * weights[i]) for i in range(n)])
 
-        scale = 1.0
-        error, state = common(scale)
-        shrinks = 0
-        while error > limit:
-            shrinks += 1
-            if shrinks > 24:
-                return exact
-            scale /= 2.0
-            error, state = common(scale)
-        if shrinks == 0:  # grow: double while it fits, then refine by 2**(1/2) and 2**(1/4)
-            for factor in (2.0, 2 ** 0.5, 2 ** 0.25):
-                for _ in range(40 if factor == 2.0 else 1):
-                    trial_error, trial = common(scale * factor)
+        units = np.array(self.unit)
+        middle = math.exp(np.log(units[units > 0]).mean()) if (units > 0).any() else 1.0
+        best = None
+        for flatten in FLATTEN if effort == "best" else FLATTEN[:1]:
+            # each channel's unit step ** flatten (steps of channels with long lever arms grow towards the others')
+            weights = np.where(units > 0, (np.where(units > 0, units, 1.0) / middle) ** (flatten - 1.0), 1.0)
+            scale = 1.0
+            error, state = common(scale, weights)
+            shrinks = 0
+            while error > limit and shrinks <= 24:
+                shrinks += 1
+                scale /= 2.0
+                error, state = common(scale, weights)
+            if error > limit:
+                continue
+            if shrinks == 0:  # grow: double while it fits
+                for _ in range(40):
+                    trial_error, trial = common(scale * 2.0, weights)
                     if trial_error > limit:
                         break
+                    scale, state = scale * 2.0, trial
+            for factor in COMMON_FACTORS:  # then refine
+                trial_error, trial = common(scale * factor, weights)
+                if trial_error <= limit:
                     scale, state = scale * factor, trial
+            bits = sum(lattice.bits for lattice in state["chosen"])
+            if best is None or bits < best[0]:
+                best = (bits, state, scale * weights)
+        if best is None:
+            return exact
+        _, state, scales = best
         self.adopt(state)
         if effort == "best":
-            scales = [scale] * n
-            for factor in (2.0, 2 ** 0.5, 2 ** 0.25):
-                for i in sorted(range(n), key=lambda k: -self.state["chosen"][k].bits):
+            scales = list(scales)
+            for factor in CHANNEL_FACTORS:
+                for i in sorted(range(n), key=lambda k: ORDER(self, k)):
                     trial = self.candidate(i, scales[i] * factor)
                     if trial.bits >= self.state["chosen"][i].bits:
                         continue
@@ -289,7 +315,19 @@ class Encoder:
                     found = self._grid(i, chosen[i].code.step)
                     q = chosen[i].q.copy()
                     lower = np.floor(found.scaled).astype(np.int64)
-                    for c in range(q.shape[1]):
+                    if JOINT_COMBOS:
+                        combos = np.array(list(itertools.product((0, 1), repeat=q.shape[1])))
+                        errors = []
+                        for combo in combos:
+                            q = lower + combo
+                            parts[entry.kind][:, b] = self._played_q(chosen[i].code, q)
+                            own = compose(parts["translation"][:, b], parts["rotation"][:, b],
+                                          parts["scale"][:, b])
+                            model_b = own if parent is None else parent @ own
+                            errors.append(self._shell(model_b[:, None] @ relative, subtree))
+                        q = lower + combos[np.argmin(errors, axis=0)]
+                    else:
+                      for c in list(range(q.shape[1])) * COMPONENT_PASSES:
                         errors = []
                         for offset in OFFSETS:
                             q[:, c] = lower[:, c] + offset

@@ -68,6 +68,79 @@ def test_cmu_clips_compress_ten_to_one_within_the_tolerance(clip):
     assert arrays_equal(compressed, again) and encoding(again) is not None
 
 
+CM_PER_UNIT = 2.54 / 0.45  # CMU BVH units: 1 unit = 1/0.45 inch
+
+
+def every_fifth_frame(take: Take) -> Take:
+    """ACL's CMU protocol: the 120 fps clip at 24 fps, on a uniform clock."""
+    tracks = []
+    for track in take.tracks:
+        channels = {}
+        for kind, c in track.channels():
+            kept = c.values[::5]
+            times = float(c.times[0]) + float(c.times[5] - c.times[0]) * np.arange(len(kept))
+            channels[kind] = Channel(times, kept.copy(), c.interpolation)
+        tracks.append(Track(track.bone, **channels))
+    last = max(float(c.times[-1]) for t in tracks for _, c in t.channels())
+    return Take(take.name, tracks, start=take.start, duration=last - take.start)
+
+
+def test_acl_protocol_on_a_cmu_clip_holds_the_hard_bound_and_joint_rounding_lowers_the_error():
+    """131_01 at 24 fps, shell 3 cm, hard max 0.01 cm: the encoder's own measurement and an independent one of the
+    take read back from its file are within the bound; the same steps rounded jointly err less than rounded to the
+    nearest lattice point, for about the same bits."""
+    path = ASSETS / "131_01.bvh"
+    if not path.exists():
+        pytest.skip(f"shared BVH asset {path} is absent")
+    from dragonfly_addon.core.formats.bvh import read_bvh
+    from dragonfly_addon.core.offline.compression.search import Encoder
+
+    model = read_bvh(path)
+    skeleton, take = model.skeleton, every_fifth_frame(model.takes[0])
+    tolerance, distance = 0.01 / CM_PER_UNIT, 3.0 / CM_PER_UNIT
+    compressed, report = compress(take, skeleton, tolerance, distance, resample=None)
+    assert report.encoded and 0 < report.max_error <= tolerance
+    back = reloaded(compressed, skeleton)
+    measured = virtual_vertex_error(take, back, skeleton, key_times(take), distance)
+    assert measured.max() <= tolerance
+    assert measured.max() == pytest.approx(report.max_error, rel=1e-6)
+    acl_raw = 40 * skeleton.bone_count * len(key_times(take))  # ACL's raw size: 10 float32 per bone per sample
+    assert acl_raw / report.bytes_after >= 16.0  # 15.34:1 before joint rounding
+
+    encoder = Encoder(take, skeleton, tolerance, distance)
+    nearest = [encoder.candidate(i, 16.0) for i in range(len(encoder.active))]
+    joint, _, _ = encoder.round_jointly(nearest)
+    assert [a.code.step for a in joint] == [b.code.step for b in nearest]
+    moved = sum(int((a.q != b.q).sum()) for a, b in zip(joint, nearest) if a.q is not None)
+    assert moved > 0
+    errors = [virtual_vertex_error(take, encoder.take_of(choice), skeleton, encoder.times, distance).max()
+              for choice in (nearest, joint)]
+    assert errors[1] < 0.8 * errors[0]
+    bits = [sum(lattice.bits for lattice in choice) for choice in (nearest, joint)]
+    assert bits[1] <= 1.01 * bits[0]
+
+
+def test_a_rotation_far_from_its_mean_but_within_reach_of_a_centre_stays_relative():
+    """Most keys near rest, a short turn to 250 degrees: the mean is too far from the last keys for x, y, z only;
+    the minimax reference is not (01_01's hips)."""
+    chain = Skeleton(["root", "tip"], [-1, 0], rest_translations=[[0, 0, 0], [1, 0, 0]])
+    times = np.arange(241) / 60.0
+    turn = np.concatenate([0.05 * np.sin(times[:200] * 7.0), np.linspace(0.0, np.radians(250.0), 41)])
+    angles = np.stack([np.zeros_like(times), np.zeros_like(times), turn], -1)
+    quats = euler_to_quat(angles, "XYZ")
+    from dragonfly_addon.core.offline.compression.lattice import ROTATION_MIN_W, reference_rotation
+
+    aligned = np.where((quats @ quats[0] < 0)[:, None], -quats, quats)
+    mean = aligned.mean(axis=0) / np.linalg.norm(aligned.mean(axis=0))
+    assert np.abs(quats @ mean).min() < ROTATION_MIN_W  # the mean would not do
+    assert np.abs(quats @ reference_rotation(quats)).min() >= ROTATION_MIN_W
+    take = Take("turn", [Track("root", rotation=Channel(times, quats))])
+    compressed, _ = compress(take, chain, 1e-3, 0.1)
+    code = encoding(compressed).tracks[0].channels[0]
+    assert code.codec == fmt.LATTICE and code.form == fmt.RELATIVE and code.components == 3
+    assert model_error(take, compressed, chain, 0.1) <= 1e-3
+
+
 # --- the bound on synthetic rigs ----------------------------------------------------------------------------
 
 @pytest.mark.parametrize("tolerance", [1e-5, 1e-4, 1e-3, 1e-2, 5e-2])

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import numpy as np
@@ -28,17 +27,11 @@ from .lattice import Lattice, grid, on_lattice, quantise, verbatim
 from .rice import rice_encode
 from .times import time_base
 
-
-#: lattice points tried per key and component by joint rounding, from the one below the key
-OFFSETS = (0, 1)
-COMPONENT_PASSES = 1
-JOINT_COMBOS = False
 #: ``effort="best"`` starts from each of these allocations (1: steps as the provable budgets give them; lower:
 #: flatter, since joint rounding lets a child make up for its ancestors' error) and keeps the smallest
 FLATTEN = (1.0, 0.85, 0.7, 0.55)
 #: refinements of the common factor, after doubling
 COMMON_FACTORS = (2 ** 0.5, 2 ** 0.25, 2 ** 0.125)
-ORDER = lambda enc, k: (enc.skeleton.depth[enc.active[k].bone], -enc.state["chosen"][k].bits)
 #: the factors by which ``effort="best"`` tries each channel's step coarser, one pass over the channels each
 CHANNEL_FACTORS = (2.0, 2 ** 0.5, 2 ** 0.25)
 
@@ -226,9 +219,10 @@ class Encoder:
         _, state, scales = best
         self.adopt(state)
         if effort == "best":
-            scales = list(scales)
+            scales, depth = list(scales), self.skeleton.depth
             for factor in CHANNEL_FACTORS:
-                for i in sorted(range(n), key=lambda k: ORDER(self, k)):
+                # parents first (their steps free the most), the most expensive first among equals
+                for i in sorted(range(n), key=lambda k: (depth[self.active[k].bone], -self.state["chosen"][k].bits)):
                     trial = self.candidate(i, scales[i] * factor)
                     if trial.bits >= self.state["chosen"][i].bits:
                         continue
@@ -264,15 +258,12 @@ class Encoder:
             self._relatives[bone] = np.linalg.inv(model[:, bone])[:, None] @ model[:, self.subtrees[bone]]
         return self._relatives[bone]
 
-    def _shell(self, model: np.ndarray, bones: np.ndarray) -> np.ndarray:
-        """Each time's largest virtual-vertex displacement (T,) over ``bones``; ``model`` is (T, S, 4, 4)."""
-        delta = model[..., :3, :] - self.reference[:, bones]
-        head = delta[..., 3]
-        worst = np.zeros(delta.shape[0])
-        for axis in range(3):
-            moved = delta[..., axis] * self.distance + head
-            worst = np.maximum(worst, np.einsum("tbi,tbi->tb", moved, moved).max(axis=1))
-        return worst
+    def _shell(self, model: np.ndarray, relative: np.ndarray, bones: np.ndarray) -> np.ndarray:
+        """Each time's largest virtual-vertex displacement (T,) over ``bones`` placed at ``model[:, None] @
+        relative`` (``model`` (T, 4, 4), ``relative`` (T, S, 4, 4))."""
+        delta = np.matmul(model[:, None, :3, :], relative) - self.reference[:, bones]  # (T, S, 3, 4)
+        moved = delta[..., :3] * self.distance + delta[..., 3:]  # (T, S, 3 coordinates, 3 vertices)
+        return np.einsum("tsij,tsij->tsj", moved, moved).max(axis=(1, 2))
 
     def round_jointly(self, chosen: list[Lattice], root: int | None = None, parts: dict | None = None,
                       model: np.ndarray | None = None) -> tuple[list[Lattice], dict, np.ndarray]:
@@ -315,28 +306,15 @@ class Encoder:
                     found = self._grid(i, chosen[i].code.step)
                     q = chosen[i].q.copy()
                     lower = np.floor(found.scaled).astype(np.int64)
-                    if JOINT_COMBOS:
-                        combos = np.array(list(itertools.product((0, 1), repeat=q.shape[1])))
+                    for c in range(q.shape[1]):  # each component in turn, the others as chosen so far
                         errors = []
-                        for combo in combos:
-                            q = lower + combo
+                        for option in (lower[:, c], lower[:, c] + 1):
+                            q[:, c] = option
                             parts[entry.kind][:, b] = self._played_q(chosen[i].code, q)
                             own = compose(parts["translation"][:, b], parts["rotation"][:, b],
                                           parts["scale"][:, b])
-                            model_b = own if parent is None else parent @ own
-                            errors.append(self._shell(model_b[:, None] @ relative, subtree))
-                        q = lower + combos[np.argmin(errors, axis=0)]
-                    else:
-                      for c in list(range(q.shape[1])) * COMPONENT_PASSES:
-                        errors = []
-                        for offset in OFFSETS:
-                            q[:, c] = lower[:, c] + offset
-                            parts[entry.kind][:, b] = self._played_q(chosen[i].code, q)
-                            own = compose(parts["translation"][:, b], parts["rotation"][:, b],
-                                          parts["scale"][:, b])
-                            model_b = own if parent is None else parent @ own
-                            errors.append(self._shell(model_b[:, None] @ relative, subtree))
-                        q[:, c] = lower[:, c] + np.asarray(OFFSETS)[np.argmin(errors, axis=0)]
+                            errors.append(self._shell(own if parent is None else parent @ own, relative, subtree))
+                        q[:, c] = np.where(errors[1] < errors[0], lower[:, c] + 1, lower[:, c])
                     lattice = None if np.array_equal(q, chosen[i].q) else on_lattice(entry, self.base_of[i], found, q)
                     if lattice is not None:
                         lattice.scale = chosen[i].scale

@@ -29,7 +29,20 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dragonfly_addon.core import AnimatedModel, Channel, Take, Track, compress, dfly, sample, sample_palette
-from dragonfly_addon.core.compressed import decode, encoding, take_record_size
+from dragonfly_addon.core.compressed import (
+    GRID_KINDS,
+    INDEXED_KINDS,
+    LATTICE,
+    RAW,
+    block_layout,
+    compact_record,
+    decode,
+    encoding,
+    lattice_counts,
+    pack_widths,
+    rice_decode,
+    take_record_size,
+)
 from dragonfly_addon.core.formats.bvh import read_bvh
 from dragonfly_addon.core.offline.reduction import key_times, virtual_vertex_error
 
@@ -56,6 +69,52 @@ def at_24_fps(take: Take, keep: int = KEEP_EVERY) -> Take:
     last = max(float(c.times[-1]) for t in tracks for _, c in t.channels())
     return Take(take.name, tracks, start=take.start, duration=last - take.start, loop=take.loop,
                 metadata=dict(take.metadata))
+
+
+def varint_bytes(value: int) -> int:
+    return max(1, (int(value).bit_length() + 6) // 7)
+
+
+def where_the_bytes_go(take: Take, skeleton) -> str:
+    """The take's stored bytes by part (residual low bits, unary parts, block parameters, channel headers, time
+    bases, the rest) and the residual bits per rotation sample (three components) by bone depth."""
+    encoded = encoding(take)
+    record = take_record_size(take)
+    compact = compact_record(encoded)
+    stream, unary, widths = len(encoded.stream), len(encoded.unary), len(pack_widths(encoded.widths))
+    bases = varint_bytes(len(encoded.time_bases))
+    for b in encoded.time_bases:
+        bases += 1 + varint_bytes(b.count) + (16 if b.kind in GRID_KINDS else 8 * b.count)
+        if b.kind in INDEXED_KINDS:
+            indices = np.asarray(b.indices, dtype=np.int64)
+            bases += sum(varint_bytes(int(v)) for v in np.concatenate([indices[:1], np.diff(indices) - 1]))
+    headers = len(compact) - 16 - bases - widths - stream - unary - varint_bytes(unary)
+    one_key = sum(code.codec == RAW for track in encoded.tracks for code in track.channels)
+    counts = lattice_counts(encoded.tracks, encoded.time_bases)
+    blocks, sizes = block_layout(counts)
+    residuals = rice_decode(encoded, sizes)
+    shifts = np.repeat(encoded.widths.astype(np.uint64), sizes)
+    value_bits = (shifts + np.uint64(1) + (residuals >> shifts)).astype(np.int64)
+    value_ends, block_ends = np.cumsum(counts), np.cumsum(blocks)
+    by_depth: dict[int, list[float]] = {}
+    component = 0
+    for track in encoded.tracks:
+        depth = int(skeleton.depth[skeleton.names.index(track.bone)])
+        for code in track.channels:
+            if code.codec != LATTICE:
+                continue
+            first, last = component, component + code.components
+            lo = value_ends[first - 1] if first else 0
+            bits = value_bits[lo:value_ends[last - 1]].sum()
+            bits += 5 * (block_ends[last - 1] - (block_ends[first - 1] if first else 0))
+            component = last
+            if code.kind == "rotation":
+                by_depth.setdefault(depth, []).append(bits / counts[first])
+    depths = ", ".join(f"{d}: {np.mean(v):.1f}" for d, v in sorted(by_depth.items()))
+    return (f"  {take.name}: {record} bytes = residual low bits {stream} + unary parts {unary} + block parameters "
+            f"{widths} + channel headers {headers} (names included; {one_key} one-key channels) + time bases "
+            f"{bases} + take header {record - len(compact) + 16}\n"
+            f"    residual bits per rotation sample (x, y, z) by bone depth: {depths}")
 
 
 def row(cells, widths):
@@ -131,6 +190,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--effort", choices=("fast", "best"), default="best")
     parser.add_argument("--repeat", type=int, default=5, help="rounds for the playback timings (median)")
+    parser.add_argument("--no-playback", action="store_true", help="skip the playback timings")
     parser.add_argument("--tolerance-cm", type=float, default=0.01, help="hard max error in cm (ACL's target)")
     args = parser.parse_args()
     clips = sorted(ASSETS.glob("*.bvh"))
@@ -146,7 +206,7 @@ def main() -> int:
     widths = [8, 5, 7, 10, 10, 7, 10, 7, 8, 8, 7]
     print(row(head, widths))
     totals = np.zeros(3)
-    loaded = []
+    loaded, breakdown = [], []
     worst, p99s = 0.0, []
     for path in clips:
         model = read_bvh(path)
@@ -165,6 +225,7 @@ def main() -> int:
         p99s.append(errors.reshape(-1))
         totals += (raw, stored, len(data))
         loaded.append((path.stem, skeleton, data))
+        breakdown.append(where_the_bytes_go(compressed, skeleton))
         print(row([path.stem, skeleton.bone_count, samples, raw, stored, f"{raw / stored:.2f}", len(data),
                    f"{raw / len(data):.2f}", f"{errors.max():.5f}", f"{np.percentile(errors, 99):.5f}",
                    f"{seconds:.2f}"], widths))
@@ -172,8 +233,12 @@ def main() -> int:
     print(row(["all", "", "", int(totals[0]), int(totals[1]), f"{totals[0] / totals[1]:.2f}", int(totals[2]),
                f"{totals[0] / totals[2]:.2f}", f"{worst:.5f}", f"{p99:.5f}", ""], widths))
     print()
-    playback(loaded, args.repeat)
+    print("Where the bytes go:")
+    print("\n".join(breakdown))
     print()
+    if not args.no_playback:
+        playback(loaded, args.repeat)
+        print()
     print("ACL's published figures (nfrechette/acl docs; its target 0.01 cm, its max over it):")
     for name, ratio, max_cm, p99_cm in ACL:
         print(f"  {name:18s} {ratio:26s} " + (f"max {max_cm} cm, p99 {p99_cm} cm" if max_cm else ""))

@@ -252,18 +252,28 @@ class Encoder:
         return self._grids[key]
 
     def _relative(self, bone: int) -> np.ndarray:
-        """The original model matrices of ``bone``'s subtree relative to ``bone``'s own (T, S, 4, 4), kept."""
+        """The original model matrices of ``bone``'s subtree relative to ``bone``'s own (T, S, 4, 4): products of
+        the local matrices down the subtree, kept."""
         if bone not in self._relatives:
-            _, _, model = self._original_pose()
-            self._relatives[bone] = np.linalg.inv(model[:, bone])[:, None] @ model[:, self.subtrees[bone]]
+            _, local, _ = self._original_pose()
+            subtree = self.subtrees[bone]
+            where = {int(b): k for k, b in enumerate(subtree)}
+            relative = np.empty((len(self.times), len(subtree), 4, 4))
+            relative[:, 0] = np.eye(4)
+            for k, b in enumerate(subtree[1:], start=1):  # parents before children
+                relative[:, k] = relative[:, where[int(self.skeleton.parents[b])]] @ local[:, b]
+            self._relatives[bone] = relative
         return self._relatives[bone]
 
     def _shell(self, model: np.ndarray, relative: np.ndarray, bones: np.ndarray) -> np.ndarray:
-        """Each time's largest virtual-vertex displacement (T,) over ``bones`` placed at ``model[:, None] @
+        """Each time's largest squared virtual-vertex displacement (T,) over ``bones`` placed at ``model[:, None] @
         relative`` (``model`` (T, 4, 4), ``relative`` (T, S, 4, 4))."""
-        delta = np.matmul(model[:, None, :3, :], relative) - self.reference[:, bones]  # (T, S, 3, 4)
-        moved = delta[..., :3] * self.distance + delta[..., 3:]  # (T, S, 3 coordinates, 3 vertices)
-        return np.einsum("tsij,tsij->tsj", moved, moved).max(axis=(1, 2))
+        delta = np.matmul(model[:, None, :3, :], relative)
+        delta -= self.reference[:, bones]  # (T, S, 3 coordinates, 4 columns)
+        moved = delta[..., :3] * self.distance
+        moved += delta[..., 3:]
+        moved = moved.transpose(0, 1, 3, 2).reshape(len(moved), -1, 3)  # (T, S * 3 vertices, 3)
+        return np.einsum("tvi,tvi->tv", moved, moved).max(axis=1)
 
     def round_jointly(self, chosen: list[Lattice], root: int | None = None, parts: dict | None = None,
                       model: np.ndarray | None = None) -> tuple[list[Lattice], dict, np.ndarray]:

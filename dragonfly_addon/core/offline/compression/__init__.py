@@ -2,8 +2,8 @@
 
 Every key is kept; each channel is quantised on its own lattice, its integer indices predicted and Rice coded, the
 steps searched so that the measured virtual-vertex error stays within the tolerance. The stages: ``times`` (time
-bases), ``rice`` (prediction and Rice coding), ``lattice`` (one channel at one step), ``search`` (the step search
-and the encoding), ``resample`` (CUBICSPLINE and irregular channels on a uniform grid). The format and its decoder
+bases), ``rice`` (prediction and Rice coding), ``lattice`` (one channel at one step), ``search`` (the step search,
+the joint rounding and the encoding), ``resample`` (CUBICSPLINE and irregular channels on a uniform grid). The format and its decoder
 are in :mod:`dragonfly_addon.core.compressed`, which never imports this package. Design: ``docs/compression.md``.
 """
 

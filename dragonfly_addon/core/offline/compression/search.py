@@ -1,4 +1,6 @@
-"""Compression stage: the step search (one common factor, then channel by channel) and the final encoding."""
+"""Compression stage: the step search (one common factor per allocation, then channel by channel), the joint
+rounding of every key to the lower or upper lattice point (parents first, so a bone makes up for its ancestors'
+error) that each of the search's measurements uses, and the final encoding."""
 
 from __future__ import annotations
 

@@ -29,9 +29,10 @@ from .lattice import Lattice, grid, on_lattice, quantise, verbatim
 from .rice import rice_encode
 from .times import time_base
 
-#: ``effort="best"`` starts from each of these allocations (1: steps as the provable budgets give them; lower:
-#: flatter, since joint rounding lets a child make up for its ancestors' error) and keeps the smallest
-FLATTEN = (1.0, 0.7)
+#: the search starts from each of these allocations, ``effort="fast"`` from the first only (1: steps as the provable
+#: budgets give them; lower: flatter, since joint rounding lets a child make up for its ancestors' error) and keeps
+#: the smallest
+FLATTEN = (0.7, 1.0)
 #: refinements of the common factor, after doubling
 COMMON_FACTORS = (2 ** 0.5, 2 ** 0.25, 2 ** 0.125)
 #: the factors by which ``effort="best"`` tries each channel's step coarser, one pass over the channels each

@@ -10,9 +10,11 @@ tolerance is a hard bound of 0.01 cm (0.0017718 units), proven by the encoder's 
 Per clip in ``../shared/assets/bvh/``: bones, samples, raw bytes, the take's stored bytes (its record in the
 ``.dfly`` file) and the ratio, the whole ``.dfly`` file (skeleton, names, header) and its ratio, max and 99th
 percentile error in cm (re-measured here, independently, on the take read back from the file), encode seconds;
-then the totals over every clip, and ACL 2.1's published figures.
+then the totals over every clip; where each take's bytes go (residual low bits, unary parts, block parameters,
+channel headers, time bases) and its residual bits per rotation sample by bone depth; the playback timings
+(``--no-playback`` skips them); and ACL 2.1's published figures.
 
-Run: ``python benchmarks/bench_compress_acl.py [--effort fast|best] [--tolerance-cm 0.01]``.
+Run: ``python benchmarks/bench_compress_acl.py [--effort fast|best] [--tolerance-cm 0.01] [--no-playback]``.
 """
 
 from __future__ import annotations

@@ -10,8 +10,9 @@ converters exit with it (convert.py's parent watchdog), so each file ends conver
 outputs are paths: every worker must see the same file system at the same paths, and run an environment with
 Dragonfly's dependencies (bpy for the Blender route) and Dask. Nothing here imports Dragonfly: the client sends this
 module to a running cluster's workers (``Client.upload_file``); they need ``dask[distributed]`` and the shared
-``convert.py``. ``local:N`` runs its N Dask workers in this process (the conversions run in their converter
-processes, started before the cluster so Blender's start-up overlaps Dask's).
+``convert.py``. ``local:N`` starts a ``LocalCluster`` of N single-threaded worker processes (each with its nanny)
+whose plugin is given at their start, so Blender starts while they register; it sets the Dask options a cluster of
+Blender feeders wants (:data:`LOCAL_CONFIG`: no profiler, no work stealing, one file in flight per worker).
 """
 
 from __future__ import annotations
@@ -121,12 +122,6 @@ class Converter:
                 self.kill()
 
 
-#: converters started by :func:`run` for an in-process LocalCluster before the cluster itself, by route: its
-#: workers' plugins (same process, same module) take them at setup, so Blender starts while Dask does
-_PRESTARTED: dict[str, list[Converter]] = {"blender": [], "core": []}
-_PRESTARTED_LOCK = threading.Lock()
-
-
 def converter_command(script: str, route: str) -> list[str]:
     """This Python (on a worker: the cluster's environment) running the shared convert.py as a converter."""
     return [sys.executable, script, "--worker", *(["--core"] if route == "core" else [])]
@@ -134,15 +129,16 @@ def converter_command(script: str, route: str) -> list[str]:
 
 class ConversionWorkers(WorkerPlugin):
     """A Dask worker plugin that owns the worker's conversion processes: one per route and busy thread, kept between
-    files, replaced when one dies or hangs, stopped when the plugin is removed. At setup it starts one converter per
-    route in ``routes`` (the batch's), or takes one :func:`run` started in this process, so the first file does not
-    wait for Blender to start."""
+    files, replaced when one dies or hangs, stopped when the plugin is removed. At setup it starts (not waiting for
+    it) one converter per route of the batch, so the first file does not wait for Blender to start. ``routes`` maps
+    a route to its number of files: a worker of a ``LocalCluster`` (named 0, 1, ...) skips a route with fewer files
+    than its index, so a batch with one Blender file starts one Blender."""
 
     name = PLUGIN_NAME
 
-    def __init__(self, script: str, routes: tuple[str, ...] = (), wait: bool = True) -> None:
+    def __init__(self, script: str, routes: dict[str, int] | None = None, wait: bool = True) -> None:
         self.script = script
-        self.routes = tuple(routes)
+        self.routes = dict(routes or {})
         self.wait = wait  # at teardown, wait for the converters to exit (local:N: they exit on their own)
 
     def setup(self, worker) -> None:
@@ -152,12 +148,9 @@ class ConversionWorkers(WorkerPlugin):
         self.starts = 0
         self.start_seconds: list[float] = []  # how long each task waited for a converter to be ready
         self.log_dir = Path(tempfile.mkdtemp(prefix="dragonfly-convert-dask-"))
-        with _PRESTARTED_LOCK:  # an in-process worker: one converter per route that run() started
-            for route, started in _PRESTARTED.items():
-                if started:
-                    self.idle[route].append(started.pop())
-        for route in self.routes:
-            if not self.idle[route]:  # a worker of a running cluster: start it now, not waiting for it
+        index = worker.name if isinstance(worker.name, int) else 0
+        for route, files in self.routes.items():
+            if files > index:
                 self.idle[route].append(self._start(route))
 
     def teardown(self, worker) -> None:
@@ -230,19 +223,33 @@ def plugin_starts() -> int:
     return get_worker().plugins[PLUGIN_NAME].starts
 
 
-def connect(scheduler: str):
+#: Dask settings for ``local:N`` (its workers only feed converters, which do the work on the same cores): no
+#: statistical profiler (a thread sampling every 10 ms in each worker), no work stealing (a file runs where it was
+#: given to an idle converter), one file in flight per single-threaded worker (the next goes to whichever converter
+#: is free first, as with ``--jobs``), and slower health checks and system monitors. The workers get no memory
+#: limit (``memory_limit=0``: no nanny or worker memory monitor; the memory is the converters').
+LOCAL_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.scheduler.work-stealing": False,
+    "distributed.scheduler.worker-saturation": 1.0,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.admin.system-monitor.disk": False,
+}
+
+
+def connect(scheduler: str, plugin: WorkerPlugin | None = None):
     """A ``Client`` for ``tcp://HOST:PORT`` (a running cluster), or for a new ``LocalCluster`` of N single-threaded
-    workers with ``local:N``; returns ``(client, cluster or None)``. The local cluster's workers run in this process
-    (``processes=False``: no nanny or worker interpreters competing with Blender for the cores): a conversion runs
-    in its worker's converter process, so a crash or hang still costs that converter only, as on a real cluster."""
+    worker processes with ``local:N``, each started with ``plugin``; returns ``(client, cluster or None)``. Call it
+    inside ``dask.config.set(LOCAL_CONFIG)`` for ``local:N`` (the nannies pass the settings to their workers)."""
     import logging
 
     from distributed import Client, LocalCluster
 
     if scheduler.startswith("local:"):
         workers = int(scheduler.split(":", 1)[1])
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=False, dashboard_address=None,
-                               silence_logs=logging.ERROR)
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                               memory_limit=0, silence_logs=logging.ERROR, plugins=(plugin,) if plugin else ())
         return Client(cluster), cluster
     return Client(scheduler), None
 
@@ -250,41 +257,40 @@ def connect(scheduler: str):
 TIMINGS_ENV = "DRAGONFLY_CONVERT_TIMINGS"  # a path: run() writes where its time went there, as JSON
 
 
-def _prestart(jobs: list[dict], workers: int, script: str, log_dir: Path) -> None:
-    """Start (not waiting for them) the converters an in-process LocalCluster of ``workers`` will need: one per
-    worker and route, fewer when the route has fewer files; the workers' plugins take them at setup."""
-    with _PRESTARTED_LOCK:
-        for route in ("core", "blender"):
-            for index in range(min(workers, sum(job["route"] == route for job in jobs))):
-                _PRESTARTED[route].append(Converter(converter_command(script, route),
-                                                    log_dir / f"{route}-prestarted-{index}.log", wait=False))
-
-
 def run(jobs: list[dict], scheduler: str, timeout: float, script: str,
         finish: Callable[[dict], None], tick: Callable[[], None] = lambda: None) -> None:
     """Convert ``jobs`` (``convert.Job`` as dicts) on the cluster; call ``finish`` with each file's result dict
     (``convert.Result`` fields) once, as files finish. All files are submitted at once, in order; the results come
     back with their futures (no request per file)."""
+    import dask
+
+    local = scheduler.startswith("local:")
+    with dask.config.set(LOCAL_CONFIG if local else {}):
+        _run(jobs, scheduler, timeout, script, finish, tick, local)
+
+
+def _run(jobs: list[dict], scheduler: str, timeout: float, script: str, finish: Callable[[dict], None],
+         tick: Callable[[], None], local: bool) -> None:
     from distributed import as_completed
 
     marks: dict[str, float] = {"run": time.time()}
     files: list[dict] = []
-    local = scheduler.startswith("local:")
-    log_dir = Path(tempfile.mkdtemp(prefix="dragonfly-convert-dask-"))
-    if local:  # Blender starts while Dask does
-        _prestart(jobs, int(scheduler.split(":", 1)[1]), script, log_dir)
+    routes = {route: sum(job["route"] == route for job in jobs) for route in dict.fromkeys(j["route"] for j in jobs)}
     client = cluster = None
     try:
-        client, cluster = connect(scheduler)
-        marks["connected"] = time.time()
-        if not local:
+        if local:
+            # its worker processes import this module (spawned with this sys.path) and start their converters
+            # before they register; every file is done when they close, so their idle converters are told to exit
+            # (stdin closed) and left to it while the report is printed
+            client, cluster = connect(scheduler, ConversionWorkers(script, routes, wait=False))
+            marks["connected"] = marks["uploaded"] = marks["plugin"] = time.time()
+        else:
+            client, cluster = connect(scheduler)
+            marks["connected"] = time.time()
             client.upload_file(__file__)  # the workers import this module (also workers that join later)
-        marks["uploaded"] = time.time()
-        routes = () if local else tuple(dict.fromkeys(job["route"] for job in jobs))
-        # local:N: every file is done when its workers close, so their idle converters are told to exit (stdin
-        # closed) and left to it while the report is printed; a running cluster's are waited for
-        client.register_plugin(ConversionWorkers(script, routes, wait=not local), name=PLUGIN_NAME)
-        marks["plugin"] = time.time()
+            marks["uploaded"] = time.time()
+            client.register_plugin(ConversionWorkers(script, routes), name=PLUGIN_NAME)
+            marks["plugin"] = time.time()
         futures = client.map(convert_on_worker, jobs, timeout=timeout, pure=False)
         pending = {future: (job, None, time.monotonic()) for future, job in zip(futures, jobs, strict=True)}
         marks["submitted"] = time.time()
@@ -326,12 +332,6 @@ def run(jobs: list[dict], scheduler: str, timeout: float, script: str,
             client.close()
         if cluster is not None:
             cluster.close()  # its workers' plugins stop their converters
-        with _PRESTARTED_LOCK:
-            for started in _PRESTARTED.values():  # not taken by a worker (one that failed to start)
-                for converter in started:
-                    converter.stop()
-                started.clear()
-        shutil.rmtree(log_dir, ignore_errors=True)
         marks["closed"] = time.time()
         if os.environ.get(TIMINGS_ENV):
             Path(os.environ[TIMINGS_ENV]).write_text(json.dumps({"marks": marks, "files": files}))

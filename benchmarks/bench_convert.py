@@ -79,15 +79,57 @@ def make_route_batch(folder: Path, count: int) -> list[Path]:
     return make_batch(inputs, count, ROUTE_SOURCES, assets)
 
 
-def run_pool(inputs: Path, out: Path, to: str, jobs: int, *extra: str, env: dict | None = None
-             ) -> tuple[float, dict, float]:
-    """Wall seconds, the JSON report, and the CPU seconds the main process and its workers used."""
+def _kind(process) -> str:
+    """Which part of a convert.py run a process of its tree is (for :func:`_sampled_run`)."""
+    command = " ".join(process.cmdline())
+    if "--worker" in command:
+        return "converters"
+    if "multiprocessing" in command:
+        return "dask workers"
+    return "main process"
+
+
+def _sampled_run(command: list[str], env: dict | None, cpu: dict[str, float]) -> subprocess.CompletedProcess:
+    """Run ``command``, polling its process tree every 0.1 s; adds each process's last seen CPU seconds (user +
+    system) to ``cpu`` by :func:`_kind` (a process's last 0.1 s before it exits is missed)."""
+    import psutil
+
+    seen: dict[int, tuple[str, float]] = {}
+    with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env) as process:
+        root = psutil.Process(process.pid)
+        while process.poll() is None:
+            try:
+                tree = [root, *root.children(recursive=True)]
+            except psutil.NoSuchProcess:
+                break
+            for member in tree:
+                try:
+                    with member.oneshot():
+                        times = member.cpu_times()
+                        kind = seen[member.pid][0] if member.pid in seen else _kind(member)
+                        seen[member.pid] = (kind, times.user + times.system)
+                except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+                    pass
+            time.sleep(0.1)
+        stdout, stderr = process.communicate()
+    for kind, seconds in seen.values():
+        cpu[kind] = cpu.get(kind, 0.0) + seconds
+    return subprocess.CompletedProcess(command, process.returncode, stdout, stderr)
+
+
+def run_pool(inputs: Path, out: Path, to: str, jobs: int, *extra: str, env: dict | None = None,
+             cpu_by_kind: dict[str, float] | None = None) -> tuple[float, dict, float]:
+    """Wall seconds, the JSON report, and the CPU seconds the main process and its workers used (with
+    ``cpu_by_kind``, also by part of the process tree, sampled: :func:`_sampled_run`)."""
     report = out.with_suffix(".json")
     cpu = _children_cpu()
     started = time.perf_counter()
-    result = subprocess.run([sys.executable, str(SCRIPT), str(inputs), "--to", to, "--out", str(out), "--jobs",
-                             str(jobs), "--overwrite", "--quiet", "--report", str(report), *extra],
-                            capture_output=True, text=True, check=False, env=env)
+    command = [sys.executable, str(SCRIPT), str(inputs), "--to", to, "--out", str(out), "--jobs", str(jobs),
+               "--overwrite", "--quiet", "--report", str(report), *extra]
+    if cpu_by_kind is not None:
+        result = _sampled_run(command, env, cpu_by_kind)
+    else:
+        result = subprocess.run(command, capture_output=True, text=True, check=False, env=env)
     seconds = time.perf_counter() - started
     cpu = _children_cpu() - cpu
     summary = json.loads(report.read_text()) if report.exists() else {}
@@ -224,10 +266,13 @@ def bench_cluster(tmp: Path, count: int, rounds: int, to: str, naive: bool = Tru
     breakdowns: list[dict[str, float]] = []
     pool_converting: list[float] = []
     starts: list[float] = []
+    loads: list[float] = []
+    cpus: dict[str, list[dict[str, float]]] = {name: [] for name in runs if not name.startswith("one")}
     timings_path = tmp / "cluster-timings.json"
     for round_index in range(rounds):
         starts.append(blender_start_seconds(2))
         for name, seconds_list in runs.items():
+            loads.append(os.getloadavg()[0])
             out = tmp / f"cluster-out-{round_index}-{len(seconds_list)}-{name.split()[-1]}"
             if name.startswith("one"):
                 started = time.perf_counter()
@@ -240,7 +285,8 @@ def bench_cluster(tmp: Path, count: int, rounds: int, to: str, naive: bool = Tru
             cluster = "scheduler" in name
             extra = (("--scheduler", "local:2") if cluster else ()) + (("--via-blender",) if via_blender else ())
             env = dict(os.environ, DRAGONFLY_CONVERT_TIMINGS=str(timings_path)) if cluster else None
-            seconds, summary, _ = run_pool(inputs, out, to, 2, *extra, env=env)
+            cpus[name].append({})
+            seconds, summary, _ = run_pool(inputs, out, to, 2, *extra, env=env, cpu_by_kind=cpus[name][-1])
             if summary["failed"]:
                 raise SystemExit(f"bench_convert: {summary['failed']} file(s) failed with {name}")
             seconds_list.append(seconds)
@@ -265,6 +311,16 @@ def bench_cluster(tmp: Path, count: int, rounds: int, to: str, naive: bool = Tru
     print("  --scheduler local:2:")
     for key in breakdowns[0]:
         print(f"    {key:56} {statistics.median(b[key] for b in breakdowns):7.3f}")
+    # CPU seconds are less sensitive than wall seconds to the other processes sharing the cores
+    print("CPU seconds by part of the process tree (sampled every 0.1 s, medians of the rounds):")
+    kinds = ("main process", "dask workers", "converters")
+    print(f"  {'run':32} " + " ".join(f"{kind:>13}" for kind in kinds) + f" {'total':>8}")
+    for name, samples in cpus.items():
+        print(f"  {name:32} " + " ".join(f"{statistics.median(c.get(kind, 0.0) for c in samples):13.2f}"
+                                         for kind in kinds)
+              + f" {statistics.median(sum(c.values()) for c in samples):8.2f}")
+    print(f"load average (1 min) before each run: median {statistics.median(loads):.2f}, "
+          f"min {min(loads):.2f}, max {max(loads):.2f}")
 
 
 def main() -> int:

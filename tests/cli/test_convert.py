@@ -12,6 +12,7 @@ import shutil
 import subprocess
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -351,6 +352,43 @@ def test_bpy_free_batch_on_a_local_dask_cluster_matches_the_local_pool(core_inpu
     again = _run_without_bpy(str(core_inputs), "--to", "dfly", "--out", str(tmp_path / "dask"), "--scheduler",
                              "local:2", "--quiet", cwd=tmp_path)
     assert again.returncode == 1 and "0 converted, 4 skipped, 2 failed" in again.stdout
+
+
+def _converter_parents(dask_worker) -> list[int]:
+    """(On a Dask worker) the parent process of each idle converter its plugin holds."""
+    import psutil
+
+    plugin = dask_worker.plugins["dragonfly-convert"]
+    return [psutil.Process(c.process.pid).ppid() for idle in plugin.idle.values() for c in idle]
+
+
+def test_local_n_is_a_local_cluster_of_n_worker_processes_each_owning_its_converters(core_inputs, tmp_path,
+                                                                                     monkeypatch):
+    """``--scheduler local:N``'s cluster: N nanny-run worker processes (not threads of this one), each started with
+    the plugin, whose converters are its own children; the Dask settings reach the workers."""
+    pytest.importorskip("distributed")
+    import dask
+
+    monkeypatch.syspath_prepend(str(SCRIPT.parent))  # the workers are spawned with this sys.path: convert_dask
+    import convert_dask
+    with dask.config.set(convert_dask.LOCAL_CONFIG):
+        plugin = convert_dask.ConversionWorkers(str(SCRIPT), {"core": 2}, wait=False)
+        client, cluster = convert_dask.connect("local:2", plugin)
+    try:
+        assert cluster.processes and len(cluster.workers) == 2
+        pids = client.run(os.getpid)
+        assert len(set(pids.values())) == 2 and os.getpid() not in pids.values()
+        parents = client.run(_converter_parents)
+        assert {address: [pids[address]] for address in pids} == parents  # one converter each, the worker's child
+        assert set(client.run(dask.config.get, "distributed.worker.profile.enabled").values()) == {False}
+        job = asdict(convert.Job(str(core_inputs / "anim_test.x"), str(tmp_path / "anim_test.dfly"), "dfly",
+                                 route="core"))
+        answer = client.submit(convert_dask.convert_on_worker, job, 60.0, pure=False).result()
+        assert answer["result"]["status"] == "converted", answer
+        assert read_model(tmp_path / "anim_test.dfly").skeleton.bone_count > 0
+    finally:
+        client.close()
+        cluster.close()
 
 
 def test_a_file_that_crashes_its_worker_every_time_fails_after_one_retry_and_the_batch_goes_on(core_inputs,

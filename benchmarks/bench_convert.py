@@ -271,7 +271,8 @@ def bench_cluster(tmp: Path, count: int, rounds: int, to: str, naive: bool = Tru
     timings_path = tmp / "cluster-timings.json"
     for round_index in range(rounds):
         starts.append(blender_start_seconds(2))
-        for name, seconds_list in runs.items():
+        # every other round in the reverse order: a load that rises or falls during a round favours neither
+        for name, seconds_list in (list(runs.items()) if round_index % 2 == 0 else list(runs.items())[::-1]):
             loads.append(os.getloadavg()[0])
             out = tmp / f"cluster-out-{round_index}-{len(seconds_list)}-{name.split()[-1]}"
             if name.startswith("one"):

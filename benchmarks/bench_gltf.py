@@ -4,7 +4,10 @@ Blender's exporter.
 For each shared glTF/GLB and for a generated 1M-vertex skinned .glb (4 influences, 64 bones, a 2 s take of
 mocap shape: rotations on every bone, translation on the root), reads are timed round-robin (core, Blender, core,
 ...) and the medians printed with their ratio; the core reads in a worker process without bpy, Blender imports in
-this one. Blender's time is an empty factory scene and its importer (read_factory_settings(use_empty=True), then
+this one. Two ways, each the same on both sides: "batch", blocks of back-to-back reads (as a conversion batch
+or a game's loader reads files), blocks alternating between the two; and "after idle", every read after
+IDLE seconds of sleep (a single file opened by a user: the processor wakes up first, which costs this VM about
+3 ms, a large share of a small file's read). Blender's time is an empty factory scene and its importer (read_factory_settings(use_empty=True), then
 bpy.ops.import_scene.gltf). Wall and CPU medians are both printed: on
 a machine shared with other work wall times carry the scheduler's noise, CPU times much less. Sizes: the core
 writer's .glb of the core's model against Blender's .glb export of its own import of the same file. Run with
@@ -84,11 +87,12 @@ class CoreWorker:
         self.process = subprocess.Popen([sys.executable, __file__, "--worker"], stdin=subprocess.PIPE,
                                         stdout=subprocess.PIPE, text=True)
 
-    def read(self, path: Path) -> tuple[float, float]:
-        self.process.stdin.write(f"{path}\n")
+    def read(self, path: Path, count: int = 1, idle: float = 0.0) -> list[tuple[float, float]]:
+        """``count`` reads of ``path``, each after ``idle`` seconds of sleep: their (wall, CPU) seconds."""
+        self.process.stdin.write(f"{count} {idle} {path}\n")
         self.process.stdin.flush()
-        wall, cpu = self.process.stdout.readline().split()
-        return float(wall), float(cpu)
+        values = [float(v) for v in self.process.stdout.readline().split()]
+        return list(zip(values[::2], values[1::2]))
 
     def close(self) -> None:
         self.process.stdin.close()
@@ -99,20 +103,31 @@ def worker() -> None:
     import warnings
     warnings.simplefilter("ignore")  # the skipped-channel warnings of some files
     for line in sys.stdin:
-        path = Path(line.strip())
-        wall, cpu = _timed(lambda path=path: read_gltf(path))
-        print(wall, cpu, flush=True)
+        count, idle, path = line.strip().split(" ", 2)
+        times = []
+        for _ in range(int(count)):
+            time.sleep(float(idle))
+            times.extend(_timed(lambda path=path: read_gltf(Path(path))))
+        print(*times, flush=True)
 
 
-def round_robin(core_worker: CoreWorker, path: Path,
-                rounds: int) -> tuple[tuple[float, float], tuple[float, float] | None]:
-    """Medians of (wall, CPU) seconds of the core's read and of Blender's import, alternating."""
+BLOCK = 5  #: back-to-back reads per block in the "batch" way
+IDLE = 0.25  #: seconds of sleep before each read in the "after idle" way
+
+
+def round_robin(core_worker: CoreWorker, path: Path, rounds: int, idle: bool = False
+                ) -> tuple[tuple[float, float], tuple[float, float] | None]:
+    """Medians of (wall, CPU) seconds of the core's read and of Blender's import: blocks of BLOCK back-to-back
+    reads alternating between the two (``idle``: single reads, each after IDLE seconds of sleep, alternating)."""
     core_worker.read(path)  # warm: the core's modules and the file in the page cache, as Blender's first import
+    count, pause = (1, IDLE) if idle else (BLOCK, 0.0)
     core, blender = [], []
     for _ in range(rounds):
-        core.append(core_worker.read(path))
+        core.extend(core_worker.read(path, count, pause))
         if bpy is not None:
-            blender.append(_timed(lambda: blender_import(path)))
+            for _ in range(count):
+                time.sleep(pause)
+                blender.append(_timed(lambda: blender_import(path)))
 
     def medians(samples):
         return statistics.median(s[0] for s in samples), statistics.median(s[1] for s in samples)
@@ -131,24 +146,26 @@ def main() -> None:
         million = folder / "million.glb"
         write_gltf(generated(), million)
         files = sorted(ASSETS.rglob("*.gl*")) if ASSETS.is_dir() else []
-        print(f"{'file':40s} {'core ms':>8s} {'Blender ms':>10s} {'ratio':>7s} {'core CPU':>8s} {'Bl. CPU':>8s} "
-              f"{'ratio':>7s} {'core bytes':>10s} {'Bl. bytes':>10s}")
+        print(f"{'file':40s} {'way':>6s} {'core ms':>8s} {'Blender ms':>10s} {'ratio':>7s} {'core CPU':>8s} "
+              f"{'Bl. CPU':>8s} {'ratio':>7s} {'core bytes':>10s} {'Bl. bytes':>10s}")
         for path in files + [million]:
-            rounds = 3 if path == million else 15
-            (core, core_cpu), theirs_time = round_robin(core_worker, path, rounds)
             ours = folder / f"core_{path.stem}.glb"
             write_gltf(read_gltf(path), ours)
             theirs = blender_export_size(path, folder) if bpy is not None else None
             label = str(path.relative_to(ASSETS)) if path != million else "generated 1M vertices, 64 bones"
-            if theirs_time is None:
-                timing = f"{core * 1e3:8.1f} {'-':>10s} {'-':>7s} {core_cpu * 1e3:8.1f} {'-':>8s} {'-':>7s}"
-            else:
-                blender, blender_cpu = theirs_time
-                timing = (f"{core * 1e3:8.1f} {blender * 1e3:10.1f} {blender / core:6.1f}x {core_cpu * 1e3:8.1f} "
-                          f"{blender_cpu * 1e3:8.1f} {blender_cpu / core_cpu:6.1f}x")
-            print(f"{label:40s} {timing} {ours.stat().st_size:10d} {'-' if theirs is None else theirs:>10}",
-                  flush=True)
-
+            for way in ("batch", "idle"):
+                if path == million and way == "idle":
+                    continue  # a 1M-vertex read takes far longer than the wake-up
+                rounds = (2 if path == million else 4) if way == "batch" else 15
+                (core, core_cpu), theirs_time = round_robin(core_worker, path, rounds, idle=way == "idle")
+                if theirs_time is None:
+                    timing = f"{core * 1e3:8.1f} {'-':>10s} {'-':>7s} {core_cpu * 1e3:8.1f} {'-':>8s} {'-':>7s}"
+                else:
+                    blender, blender_cpu = theirs_time
+                    timing = (f"{core * 1e3:8.1f} {blender * 1e3:10.1f} {blender / core:6.1f}x "
+                              f"{core_cpu * 1e3:8.1f} {blender_cpu * 1e3:8.1f} {blender_cpu / core_cpu:6.1f}x")
+                print(f"{label:40s} {way:>6s} {timing} {ours.stat().st_size:10d} "
+                      f"{'-' if theirs is None else theirs:>10}", flush=True)
 
     core_worker.close()
 

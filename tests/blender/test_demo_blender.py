@@ -15,6 +15,8 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
+from contact_sheets import frames, read_sheet
+
 from dragonfly_addon import core
 from dragonfly_addon.core.transforms import euler_to_quat, quat_multiply
 
@@ -94,18 +96,9 @@ def test_demo_glb_is_valid_gltf(demo_run):
 
 def test_demo_preview_shows_each_take_moving_and_the_edit(demo_run):
     out, _ = demo_run
-    image = bpy.data.images.load(str(out / "preview.png"))  # Blender's own PNG reader, not ours
-    try:
-        width, height = image.size
-        pixels = np.empty(width * height * 4, np.float32)
-        image.pixels.foreach_get(pixels)
-    finally:
-        bpy.data.images.remove(image)
-    sheet = pixels.reshape(height, width, 4)[::-1]
-    gap, (w, h) = 4, SIZE
-    assert (width, height) == (gap + COLUMNS * (w + gap), gap + 3 * (h + gap))
-    tiles = np.array([[sheet[gap + r * (h + gap):gap + r * (h + gap) + h, gap + c * (w + gap):gap + c * (w + gap) + w]
-                       for c in range(COLUMNS)] for r in range(3)])
+    sheet = read_sheet(out / "preview.png")  # Blender's own PNG reader, not ours
+    gap, h = 4, SIZE[1]
+    tiles = frames(sheet, 3, COLUMNS, SIZE, gap)
     rows = dict(zip(("hover", "hover_edited", "turn"), tiles, strict=True))  # sorted take names
     for name, row in rows.items():
         changes = [np.abs(row[c] - row[c + 1]).mean() for c in range(COLUMNS - 1)]

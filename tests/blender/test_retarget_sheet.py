@@ -13,6 +13,8 @@ from conftest import ASSETS
 
 bpy = pytest.importorskip("bpy")
 
+from contact_sheets import frames, read_sheet
+
 ROOT = Path(__file__).resolve().parents[2]
 COLUMNS, SIZE, GAP = 4, (64, 80), 4
 
@@ -29,18 +31,9 @@ def test_retarget_sheet_draws_source_and_target(tmp_path):
                             capture_output=True, text=True, timeout=900, check=False, cwd=ROOT)
     assert result.returncode == 0, f"{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
     assert "dragonfly.retarget_take()" in result.stdout
-    image = bpy.data.images.load(str(png))  # Blender's own PNG reader
-    try:
-        width, height = image.size
-        pixels = np.empty(width * height * 4, np.float32)
-        image.pixels.foreach_get(pixels)
-    finally:
-        bpy.data.images.remove(image)
-    w, h = SIZE
-    assert (width, height) == (GAP + COLUMNS * (w + GAP), GAP + 2 * (h + GAP))
-    sheet = pixels.reshape(height, width, 4)[::-1, :, :3]
-    tiles = np.array([[sheet[GAP + r * (h + GAP):GAP + r * (h + GAP) + h, GAP + c * (w + GAP):GAP + c * (w + GAP) + w]
-                       for c in range(COLUMNS)] for r in range(2)])
+    sheet = read_sheet(png)[..., :3]
+    tiles = frames(sheet, 2, COLUMNS, SIZE, GAP)
+    h = SIZE[1]
     figure = tiles[:, :, : h * 3 // 4]  # above the label printed at the bottom of each frame
     background = np.median(figure[:, :, :3, :3].reshape(2, -1, 3), axis=1)  # top-left corners: the world
     drawn = np.abs(figure - background[:, None, None, None]).max(axis=-1) > 0.1

@@ -53,7 +53,7 @@ from .compressed import (
     unpack_bits,
 )
 from .errors import DragonflyError, DragonflyFormatError, DragonflyValidationError
-from .sampling import CompiledTake
+from .sampling import CompiledTake, LocalPose
 from .skeleton import Skeleton
 from .transforms import quat_multiply, quat_normalize
 
@@ -65,6 +65,10 @@ SEGMENT = 32
 MARGIN = 3
 #: bytes of decoded windows a sampler keeps (LRU); a window larger than this is used once and not kept
 CACHE_BYTES = 1 << 20
+#: segments a window spans when a request follows the last window's end (forward playback)
+FORWARD_SEGMENTS = 4
+#: segments per window of a crowd spread over more segments than this (aligned runs: each one's window is cached)
+CROWD_SEGMENTS = 4
 #: keys whose values are checked per pass when the streams are first walked
 CHECK_CHUNK = 1 << 16
 
@@ -501,7 +505,8 @@ class CompressedSampler:
         self._lock = threading.RLock()
         self._windows: OrderedDict = OrderedDict()  # (s0, s1) -> (compiled window, bytes)
         self._cached_bytes = 0
-        self._last = None  # (s0, s1, window): the last window used (no cache look-up for forward playback)
+        self._covering: dict = {}  # segment -> the cached span (s0, s1) covering it
+        self._last = None  # ((s0, s1), window): the last window used (no cache look-up for forward playback)
         self.table = _TableView(self)
         self.decoded_windows = 0  #: windows decoded so far (a measure for tests and benchmarks)
 
@@ -525,29 +530,69 @@ class CompressedSampler:
         lo, hi = float(u.min()), float(u.max())
         return min(max(math.floor(lo), 0), last), min(max(math.floor(hi), 0), last)
 
-    def window(self, local_times: np.ndarray) -> CompiledTake:
-        """An ordinary compiled take holding the decoded keys ``local_times`` (on the take's clock) need."""
+    def groups(self, local_times: np.ndarray) -> list[tuple[np.ndarray | None, CompiledTake]]:
+        """``[(indices, window), ...]``: the windows ``local_times`` need and which times each one samples
+        (``indices`` None: all of them). Times within ``CROWD_SEGMENTS`` segments share one window; a crowd spread
+        wider is cut by aligned runs of ``CROWD_SEGMENTS`` segments, one window each (so no window is larger than
+        a run's keys and the cache bound holds); times that are not finite share a window of every segment."""
         local_times = np.asarray(local_times, dtype=np.float64).reshape(-1)
-        span = self._span(local_times)
+        s0, s1 = self._span(local_times)
+        if s1 - s0 < CROWD_SEGMENTS:
+            return [(None, self._window((s0, s1)))]
+        index = self.take.checkpoints()
+        u = (local_times - index.t0) / index.length
+        finite = np.isfinite(u)
+        run = np.full(len(u), -1, dtype=np.int64)
+        run[finite] = np.clip(np.floor(u[finite]), 0, index.segments - 1).astype(np.int64) // CROWD_SEGMENTS
+        order = np.argsort(run, kind="stable")
+        runs, starts = np.unique(run[order], return_index=True)
+        if len(runs) == 1:
+            return [(None, self._window((s0, s1)))]
+        ends = np.append(starts[1:], len(order))
+        out = []
+        for r, a, e in zip(runs.tolist(), starts.tolist(), ends.tolist()):
+            span = (0, index.segments - 1) if r < 0 else \
+                (r * CROWD_SEGMENTS, min((r + 1) * CROWD_SEGMENTS, index.segments) - 1)
+            out.append((order[a:e], self._window(span)))
+        return out
+
+    def window(self, local_times: np.ndarray) -> CompiledTake:
+        """An ordinary compiled take holding the decoded keys ``local_times`` (on the take's clock) need (one
+        window of every segment they span; :meth:`groups` cuts a wide crowd into windows of a few segments)."""
+        local_times = np.asarray(local_times, dtype=np.float64).reshape(-1)
+        return self._window(self._span(local_times))
+
+    def _window(self, span: tuple[int, int]) -> CompiledTake:
+        """The window of segments ``span``: the last one used or a cached one covering it, else decoded. A request
+        of the segment right after the last window's end (forward playback) decodes ``FORWARD_SEGMENTS``
+        segments at once."""
         last = self._last
-        if last is not None and last[0] == span:
+        if last is not None and last[0][0] <= span[0] and span[1] <= last[0][1]:
             return last[1]
         with self._lock:
-            found = self._windows.get(span)
-            if found is not None:
-                self._windows.move_to_end(span)
-                self._last = (span, found[0])
+            key = self._covering.get(span[0])
+            if key is not None and span[1] <= key[1]:
+                found = self._windows[key]
+                self._windows.move_to_end(key)
+                self._last = (key, found[0])
                 return found[0]
+            if last is not None and span[0] == span[1] == last[0][1] + 1:  # playing forward
+                span = (span[0], min(span[0] + FORWARD_SEGMENTS, self.take.checkpoints().segments) - 1)
         compiled = self._build(*span)
-        size = _nbytes(compiled)
+        size = _window_bytes(compiled)
         with self._lock:
             self.decoded_windows += 1
             if size <= CACHE_BYTES and span not in self._windows:
                 self._windows[span] = (compiled, size)
                 self._cached_bytes += size
+                for s in range(span[0], span[1] + 1):
+                    self._covering[s] = span
                 while self._cached_bytes > CACHE_BYTES:
-                    _, (_, dropped) = self._windows.popitem(last=False)
+                    dropped_span, (_, dropped) = self._windows.popitem(last=False)
                     self._cached_bytes -= dropped
+                    for s in range(dropped_span[0], dropped_span[1] + 1):
+                        if self._covering.get(s) == dropped_span:
+                            del self._covering[s]
             self._last = (span, compiled)
         return compiled
 
@@ -595,22 +640,55 @@ class CompressedSampler:
         return self.clock.local_times(times)
 
     def sample_local(self, local_times: np.ndarray, cache_key=None):
-        return self.window(local_times).sample_local(local_times, cache_key)
+        groups = self.groups(local_times)
+        if len(groups) == 1:
+            return groups[0][1].sample_local(local_times, cache_key)
+        parts = [(rows, window.sample_local(local_times[rows])) for rows, window in groups]
+        first = parts[0][1]
+        pose = LocalPose(*(np.empty(local_times.shape + a.shape[1:]) for a in
+                           (first.translations, first.rotations, first.scales)))
+        for rows, part in parts:
+            pose.translations[rows], pose.rotations[rows], pose.scales[rows] = \
+                part.translations, part.rotations, part.scales
+        return pose
 
     def sample_components(self, local_times: np.ndarray, cache_key=None):
-        return self.window(local_times).sample_components(local_times, cache_key)
+        groups = self.groups(local_times)
+        if len(groups) == 1:
+            return groups[0][1].sample_components(local_times, cache_key)
+        parts = [(rows, window.sample_components(local_times[rows])) for rows, window in groups]
+        if any(part is None for _, part in parts):
+            return None
+        out = tuple(np.empty(a.shape[:-1] + local_times.shape) for a in parts[0][1])
+        for rows, part in parts:
+            for target, source in zip(out, part):
+                target[..., rows] = source
+        return out
 
     def sample(self, times, out=None):
         times = np.asarray(times, dtype=np.float64)
         flat = self.clock.local_times(times.reshape(-1))
-        return self.window(flat).sample(times, out)
+        groups = self.groups(flat)
+        if len(groups) == 1:
+            return groups[0][1].sample(times, out)
+        pose = self.sample_local(flat)  # what CompiledTake.sample computes, window by window
+        batch = times.shape
+        pose = LocalPose(pose.translations.reshape(batch + pose.translations.shape[1:]),
+                         pose.rotations.reshape(batch + pose.rotations.shape[1:]),
+                         pose.scales.reshape(batch + pose.scales.shape[1:]))
+        if out is not None:
+            out.translations[...] = pose.translations.reshape(out.translations.shape)
+            out.rotations[...] = pose.rotations.reshape(out.rotations.shape)
+            out.scales[...] = pose.scales.reshape(out.scales.shape)
+            return out
+        return pose
 
     def memory_bytes(self) -> int:
         """Bytes the sampler holds beyond the take's tables: its cached windows (at most ``CACHE_BYTES``, plus the
         last window used when it was too large to keep)."""
         with self._lock:
             last = self._last
-            extra = 0 if last is None or last[0] in self._windows else _nbytes(last[1])
+            extra = 0 if last is None or last[0] in self._windows else _window_bytes(last[1])
             return self._cached_bytes + extra
 
 
@@ -625,6 +703,33 @@ class _TableView:
             table = self._sampler.window(local_times).table
             return None if table is None else getattr(table, name)(local_times, *args, **kwargs)
         return call
+
+
+def _window_bytes(window: CompiledTake) -> int:
+    """Bytes of the arrays a window holds: its key table's (the frame-major groups' too) and its tracks'."""
+    table, total, seen = window.table, 0, set()
+
+    def add(array):
+        nonlocal total
+        if isinstance(array, np.ndarray) and id(array) not in seen:
+            seen.add(id(array))
+            total += array.nbytes if array.base is None or not isinstance(array.base, np.ndarray) else 0
+    if table is not None:
+        for value in vars(table).values():
+            add(value)
+            if isinstance(value, dict):
+                for item in value.values():
+                    add(item)
+        for group in table.groups:
+            for item in group.values():
+                add(item)
+    for track in window.take.tracks:
+        for kind in _KINDS:
+            channel = getattr(track, kind)
+            if channel is not None:
+                for array in (channel.times, channel.values, channel.in_tangents, channel.out_tangents):
+                    add(array)
+    return total
 
 
 def _nbytes(value, seen=None, depth: int = 0) -> int:
@@ -793,4 +898,4 @@ def lattice_counts_of(take: CompressedTake) -> np.ndarray:
     return np.maximum(keys - take._orders.astype(np.int64), 0)
 
 
-__all__ = ["CACHE_BYTES", "CHECKPOINT", "MARGIN", "SEGMENT", "CompressedSampler", "CompressedTake", "lazy_take"]
+__all__ = ["CACHE_BYTES", "CHECKPOINT", "CROWD_SEGMENTS", "FORWARD_SEGMENTS", "MARGIN", "SEGMENT", "CompressedSampler", "CompressedTake", "lazy_take"]

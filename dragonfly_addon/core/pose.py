@@ -178,13 +178,29 @@ def sample_palette(take, skeleton: Skeleton, times, dtype=np.float64) -> np.ndar
     times = np.asarray(times, dtype=np.float64)
     batch = times.shape
     flat = compiled.local_times(times.reshape(-1))
-    window = getattr(compiled, "window", None)
-    if window is not None:  # a compressed take: an ordinary compiled take of just the keys these times need
-        compiled = window(flat)
-    count = len(flat)
-    j = skeleton.bone_count
     if np.dtype(dtype) not in (np.float32, np.float64):
         raise DragonflyValidationError(f"sample_palette: dtype must be float64 or float32, got {np.dtype(dtype)}")
+    groups = getattr(compiled, "groups", None)
+    if groups is not None:  # a compressed take: ordinary compiled takes of just the keys these times need
+        parts = groups(flat)
+        if len(parts) == 1:
+            compiled = parts[0][1]
+        else:  # a crowd spread over the take: window by window
+            j = skeleton.bone_count
+            out = np.empty((len(flat), j, 4, 4), dtype=dtype)
+            for rows, window in parts:
+                out[rows] = _palettes(window, flat[rows], skeleton, dtype, crowd=len(flat))
+            return out.reshape(batch + (j, 4, 4))
+    return _palettes(compiled, flat, skeleton, dtype).reshape(batch + (skeleton.bone_count, 4, 4))
+
+
+def _palettes(compiled, flat: np.ndarray, skeleton: Skeleton, dtype, crowd: int | None = None) -> np.ndarray:
+    """:func:`sample_palette` of an ordinary compiled take at flat times on its clock -> (n, J, 4, 4); ``crowd``:
+    the whole crowd's size when these are a part of it (the path, and so the arithmetic, is the whole crowd's)."""
+    batch = flat.shape
+    count = len(flat)
+    crowd = count if crowd is None else crowd
+    j = skeleton.bone_count
     kernel = kernels.kernels()
     if kernel is not None and j and count:
         # one pass per character: sample, compose, to-root and palette (float64, or float32 throughout)
@@ -213,7 +229,7 @@ def sample_palette(take, skeleton: Skeleton, times, dtype=np.float64) -> np.ndar
         if j == 0 or count == 0:
             return np.zeros(batch + (j, 4, 4), dtype=np.float32)
         return _palette32(compiled, flat, skeleton).reshape(batch + (j, 4, 4))
-    if count <= JUMP_MAX_BATCH or j == 0:
+    if crowd <= JUMP_MAX_BATCH or j == 0:
         return pose_palette(compiled.sample_local(flat), skeleton).reshape(batch + (j, 4, 4))
 
     table = compiled.table

@@ -165,8 +165,9 @@ def test_random_seeks_decode_only_the_segments_they_need_and_match(segments):
     sampler = compile_take(loaded, skeleton)
     index = loaded.checkpoints()
     assert index.segments > 8  # the take is many segments long ...
-    # ... and every window decoded was one segment (a single time each), never the whole take
-    assert all(s0 == s1 for s0, s1 in sampler._windows)
+    # ... and every window decoded was one segment (a single time each; a few when a seek happened to land on the
+    # segment after the last window's, as forward playback does), never the whole take
+    assert all(s1 - s0 < lazy.FORWARD_SEGMENTS for s0, s1 in sampler._windows)
     assert sampler.memory_bytes() <= lazy.CACHE_BYTES + max(lazy._nbytes(w) for w, _ in sampler._windows.values())
     assert loaded._decoded is None
 

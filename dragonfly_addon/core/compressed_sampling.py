@@ -72,6 +72,7 @@ CROWD_SEGMENTS = 4
 #: keys whose values are checked per pass when the streams are first walked
 CHECK_CHUNK = 1 << 16
 
+_PAD = 8  # zero bytes after a take's buffer
 _KINDS = ("translation", "rotation", "scale")
 _KIND_CODE = {kind: i for i, kind in enumerate(_KINDS)}
 _WIDTHS = np.array([CHANNEL_WIDTH[kind] for kind in _KINDS])
@@ -152,8 +153,10 @@ class CompressedTake(Take):
         self._raw = raw
         widths = np.asarray(encoded.widths, dtype=np.uint8)
         self._sizes = (len(widths), len(encoded.stream), len(encoded.unary))
+        # 8 zero bytes after the unary parts: a window reads any bit field as one unaligned 8-byte word
         self._buffer = np.concatenate([widths, np.asarray(encoded.stream, np.uint8), np.asarray(encoded.unary,
-                                                                                                 np.uint8)])
+                                                                                                 np.uint8),
+                                       np.zeros(_PAD, np.uint8)])
         self._codec_numbers = (float(encoded.tolerance), float(encoded.distance))
 
     def _widths(self) -> np.ndarray:
@@ -163,7 +166,14 @@ class CompressedTake(Take):
         return self._buffer[self._sizes[0]:self._sizes[0] + self._sizes[1]]
 
     def _unary(self) -> np.ndarray:
-        return self._buffer[self._sizes[0] + self._sizes[1]:]
+        return self._buffer[self._sizes[0] + self._sizes[1]:len(self._buffer) - _PAD]
+
+    def _words(self, first: int) -> np.ndarray:
+        """(bytes, 8) overlapping view of the buffer from byte ``first``: row k is bytes k .. k + 7 (a little-endian
+        uint64 once gathered)."""
+        buffer = self._buffer[first:]
+        return np.lib.stride_tricks.as_strided(buffer, shape=(max(len(buffer) - _PAD + 1, 0), 8),
+                                               strides=(1, 1), writeable=False)
 
     def _lattice(self, i: int) -> SimpleNamespace:
         """Channel ``i``'s lattice numbers as the decoder's ``dequantize`` wants them (float64)."""
@@ -341,9 +351,11 @@ class _Index:
     """What first sampling keeps: per component its checkpoints' bit offsets in both streams, the prediction
     state at each checkpoint after the first, and the time segments' key ranges per time base."""
 
-    __slots__ = ("_references", "bits", "first", "length", "normalise", "segment_keys", "segments", "state", "t0")
+    __slots__ = ("_references", "bits", "first", "length", "normalise", "segment_keys", "segments", "spacing",
+                 "state", "t0")
 
-    def __init__(self, first, bits, state, segment_keys, t0, length, segments, normalise):
+    def __init__(self, first, bits, state, segment_keys, t0, length, segments, normalise, spacing):
+        self.spacing = spacing  #: keys between two checkpoints (``CHECKPOINT`` when the index was built)
         self.first = first  #: (components + 1,) row of each component's first checkpoint in ``bits``
         self.bits = bits  #: (rows, 2) bit offset in ``stream`` and in ``unary`` of each checkpoint's first residual
         self.state = state  #: (rows - components, 2) q and q - q_prev at the key before checkpoints 1, 2, ...
@@ -385,7 +397,10 @@ def _build_index(take: CompressedTake) -> _Index:
     np.cumsum(closing, out=closing)
     closing -= 1  # the bit of each residual's closing 1
     residual_start = np.concatenate([[0], np.cumsum(counts)])
-    checkpoints = -(-keys_of // CHECKPOINT)
+    spacing = int(CHECKPOINT)
+    if spacing < 4:  # (a checkpoint's first residual is its key minus the prediction order, at most 2)
+        raise DragonflyValidationError(f"CHECKPOINT must be at least 4 keys, got {spacing}")
+    checkpoints = -(-keys_of // spacing)
     first = np.concatenate([[0], np.cumsum(checkpoints)])
     bits = np.zeros((int(first[-1]), 2), dtype=np.int64)
     state = np.zeros((int(first[-1]) - len(keys_of), 2), dtype=np.int64)
@@ -399,7 +414,7 @@ def _build_index(take: CompressedTake) -> _Index:
         comp0, n = int(channels[i, _COMP0]), lattice_numbers.components
         keys = int(base_counts[channels[i, _BASE]])
         q = np.empty((keys, n), dtype=np.int64)
-        marks = np.arange(0, keys, CHECKPOINT)
+        marks = np.arange(0, keys, spacing)
         for c in range(comp0, comp0 + n):
             order = int(orders[c])
             b0, b1 = block_start[c], block_start[c + 1]
@@ -445,7 +460,7 @@ def _build_index(take: CompressedTake) -> _Index:
     segment_keys = np.stack([np.maximum(np.searchsorted(t, bounds, side="right") - 1, 0) for t in times]) \
         if times else np.zeros((0, segments + 1), np.int64)
     return _Index(_small_int(first), _small_int(bits), _small_int(state), _small_int(segment_keys),
-                  t_first if times else 0.0, length, segments, normalise)
+                  t_first if times else 0.0, length, segments, normalise, spacing)
 
 
 def _check_rotations(take: CompressedTake, i: int, values: np.ndarray, first: int, normalise: np.ndarray) -> None:
@@ -775,11 +790,7 @@ def _decode_base(take: CompressedTake, index: _Index, channels: list[int], a: in
     width = np.where(table[channels, _FORM] == RELATIVE, 3, _WIDTHS[table[channels, _KIND]]).astype(np.int64)
     components = np.concatenate([np.arange(c, c + n) for c, n in zip(comp0, width)]) if channels else \
         np.zeros(0, np.int64)
-    q_of = np.empty((len(components), e - a), dtype=np.int64)
-    orders = take._orders[components].astype(np.int64)
-    for order in np.unique(orders):
-        rows = np.flatnonzero(orders == order)
-        q_of[rows] = _component_keys(take, index, components[rows], int(order), a, e)
+    q_of = _component_keys(take, index, components, a, e)
     # dequantize (``compressed.dequantize``'s arithmetic, element by element the same) a kind of lattice at once
     out, offsets = {}, np.concatenate([[0], np.cumsum(width)])
     numbers = take._numbers[channels].astype(np.float64)  # a float32 table holds these exactly
@@ -802,67 +813,111 @@ def _decode_base(take: CompressedTake, index: _Index, channels: list[int], a: in
     return out
 
 
-def _component_keys(take: CompressedTake, index: _Index, comps: np.ndarray, order: int, a: int, e: int):
-    """Lattice indices (components, e - a) int64 of components ``comps`` (one prediction order, one time base)
-    at keys ``[a, e)``, decoded from the checkpoint before ``a``."""
-    h = a // CHECKPOINT
-    start = h * CHECKPOINT
-    m = len(comps)
+def _component_keys(take: CompressedTake, index: _Index, comps: np.ndarray, a: int, e: int) -> np.ndarray:
+    """Lattice indices (components, e - a) int64 of components ``comps`` (one time base, any prediction orders)
+    at keys ``[a, e)``, decoded from the checkpoint before ``a``: one pass for all of them (columns are keys
+    ``start .. e - 1``: a component of order o has its residual j at key j + o)."""
+    spacing = index.spacing
+    h = a // spacing
+    start = h * spacing
+    m, n = len(comps), e - start
     first = index.first.astype(np.int64)
     rows = first[comps] + h
-    r0, r1 = max(start - order, 0), max(e - order, 0)  # residuals decoded (the same for every component)
-    n = r1 - r0
-    if n > 0:
-        # low parts: the widths of each residual's block, their running sum from the checkpoint's bit
+    orders = take._orders[comps].astype(np.int64)
+    # the first residual each row reads: the checkpoint's (start - order); from key 0, residual 0 (keys before
+    # the order come from the initial values; the columns past a row's residuals are not used)
+    r0 = np.maximum(start - orders, 0)
+    if n > 0 and m:
         starts = _block_starts(take)
-        r = np.arange(r0, r1)
         widths_all = take._widths()
-        w = widths_all[starts[comps][:, None] + (r // BLOCK)[None, :]].astype(np.int64)  # (m, n)
+        block = starts[comps].astype(np.int64)[:, None] + (r0[:, None] + np.arange(n)[None, :]) // BLOCK
+        w = widths_all[np.minimum(block, max(len(widths_all) - 1, 0))].astype(np.int64) if len(widths_all) else \
+            np.zeros((m, n), np.int64)
         pos = np.cumsum(w, axis=1)
         pos -= w
         pos += index.bits[rows, 0].astype(np.int64)[:, None]
-        low = _gather_bits(take._stream(), pos, w)
-        # unary parts: the first n one bits of each component's span from the checkpoint
+        low = _gather_words(take, take._sizes[0], pos, w)
+        # unary parts: the first n one bits of each component's span from the checkpoint, found byte by byte (the
+        # ones each byte holds, their running count, the byte holding the k-th one and its place in that byte)
         unary = take._unary()
         u0 = index.bits[rows, 1].astype(np.int64)
-        end_rows = first[comps] + np.minimum(-(-e // CHECKPOINT), first[comps + 1] - first[comps])
+        end_rows = first[comps] + np.minimum(-(-e // spacing), first[comps + 1] - first[comps])
         u1 = np.where(end_rows < len(index.bits), index.bits[np.minimum(end_rows, len(index.bits) - 1), 1],
                       8 * len(unary)).astype(np.int64)
         first_byte = u0 >> 3
-        span = int(((u1 + 7 >> 3) - first_byte).max())
-        byte = np.minimum(first_byte[:, None] + np.arange(span)[None, :], max(len(unary) - 1, 0))
-        ones = np.unpackbits(unary[byte] if len(unary) else np.zeros((m, span), np.uint8), axis=1,
-                             bitorder="little")  # (m, 8 span): bit j is unary bit 8 first_byte + j
-        bit = np.arange(8 * span)[None, :]
-        ones[(bit < (u0 & 7)[:, None]) | (bit >= (u1 - 8 * first_byte)[:, None])] = 0  # outside the span
-        row, col = np.nonzero(ones)
-        row_start = np.concatenate([[0], np.cumsum(np.bincount(row, minlength=m))[:-1]])
-        closing = col[row_start[:, None] + np.arange(n)[None, :]] - (u0 & 7)[:, None]  # the first n per row
+        span = max(int(((u1 + 7 >> 3) - first_byte).max()), 1)
+        byte = first_byte[:, None] + np.arange(span)[None, :]
+        bytes_ = take._buffer[take._sizes[0] + take._sizes[1] + np.minimum(byte, len(unary))]  # (m, span)
+        bytes_[:, 0] &= (0xFF << (u0 & 7)).astype(np.uint8)  # before the first bit
+        end_byte, end_bit = u1 >> 3, u1 & 7
+        inside = byte < end_byte[:, None]
+        last = byte == end_byte[:, None]
+        bytes_[last] &= np.repeat(((1 << end_bit) - 1).astype(np.uint8), last.sum(axis=1))
+        bytes_[~inside & ~last] = 0
+        counts = np.cumsum(_POPCOUNT[bytes_], axis=1, dtype=np.int64)  # (m, span) ones up to each byte
+        counts += (np.arange(m, dtype=np.int64) * (8 * span + 1))[:, None]  # rows apart: one sorted run
+        target = (np.arange(m, dtype=np.int64) * (8 * span + 1))[:, None] + np.arange(1, n + 1)[None, :]
+        flat = np.minimum(np.searchsorted(counts.reshape(-1), target.reshape(-1)), m * span - 1).reshape(m, n)
+        within = target - np.where(flat % span > 0, counts.reshape(-1)[np.maximum(flat - 1, 0)],
+                                   (np.arange(m, dtype=np.int64) * (8 * span + 1))[:, None])  # 1 .. 8
+        chosen = bytes_.reshape(-1)[flat]
+        closing = 8 * (flat % span) + _SELECT[chosen, np.clip(within - 1, 0, 7)] - (u0 & 7)[:, None]
         high = np.diff(closing, axis=1, prepend=-1) - 1
-        residuals = (high.astype(np.uint64) << w.astype(np.uint64)) | low
+        with np.errstate(over="ignore", invalid="ignore"):
+            residuals = (high.astype(np.uint64) << w.astype(np.uint64)) | low
     else:
-        residuals = np.zeros((m, 0), dtype=np.uint64)
-    if order == 0:
-        return residuals[:, a - start:e - start].astype(np.int64)
-    signed = (residuals >> np.uint64(1)).astype(np.int64) ^ -(residuals & np.uint64(1)).astype(np.int64)
-    initial = take._initial[comps].astype(np.int64)
-    if start == 0:
-        q_prev, d_prev = initial[:, 0], initial[:, 1]
-    else:
-        state = index.state[first[comps] - comps + h - 1].astype(np.int64)
-        q_prev, d_prev = state[:, 0], state[:, 1]
-    with np.errstate(over="ignore"):
-        if order == 2:
-            if start == 0:  # the first difference, then the residuals' ones
-                steps = np.concatenate([d_prev[:, None], d_prev[:, None] + np.cumsum(signed, axis=1)], axis=1)
-            else:
-                steps = d_prev[:, None] + np.cumsum(signed, axis=1)
+        residuals = np.zeros((m, max(n, 0)), dtype=np.uint64)
+    q = np.empty((m, max(n, 0)), dtype=np.int64)
+    zero = orders == 0
+    q[zero] = residuals[zero].astype(np.int64)
+    predicted = np.flatnonzero(~zero)
+    if len(predicted) and n > 0:
+        res = residuals[predicted]
+        signed = (res >> np.uint64(1)).astype(np.int64) ^ -(res & np.uint64(1)).astype(np.int64)
+        o = orders[predicted]
+        initial = take._initial[comps[predicted]].astype(np.int64)
+        if start == 0:  # key-aligned: residual j at key j + o (the columns before hold no residual)
+            for k in (1, 2):
+                sel = o == k
+                if sel.any():
+                    shifted = np.zeros_like(signed[sel])
+                    shifted[:, k:] = signed[sel][:, :n - k]
+                    signed[sel] = shifted
+            q_prev = np.where(o == 2, initial[:, 0] - initial[:, 1], initial[:, 0])
+            d_prev = initial[:, 1]
         else:
-            steps = signed
-        q = q_prev[:, None] + np.cumsum(steps, axis=1)
-        if start == 0:
-            q = np.concatenate([q_prev[:, None], q], axis=1)
+            state = index.state[first[comps[predicted]] - comps[predicted] + h - 1].astype(np.int64)
+            q_prev, d_prev = state[:, 0], state[:, 1]
+        with np.errstate(over="ignore"):
+            second = np.flatnonzero(o == 2)
+            if len(second):  # the first differences
+                steps = np.cumsum(signed[second], axis=1)
+                steps += d_prev[second][:, None]
+                signed[second] = steps
+            values = np.cumsum(signed, axis=1)
+            values += q_prev[:, None]
+        q[predicted] = values
     return q[:, a - start:e - start]
+
+
+_POPCOUNT = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(axis=1).astype(np.uint8)
+# _SELECT[b, k]: the place (0..7, LSB first) of the k-th one bit of byte b (0 when b has fewer ones)
+_SELECT = np.zeros((256, 8), dtype=np.int64)
+for _b in range(256):
+    _places = [i for i in range(8) if _b >> i & 1]
+    _SELECT[_b, :len(_places)] = _places
+del _b, _places
+
+
+def _gather_words(take: CompressedTake, first: int, pos: np.ndarray, widths: np.ndarray) -> np.ndarray:
+    """The ``widths``-bit fields (uint64) at bit offsets ``pos`` of the take's buffer from byte ``first`` (the
+    residual stream), LSB first: one unaligned 8-byte word each (a field is at most 31 bits)."""
+    words = take._words(first)
+    if len(words) == 0:
+        return np.zeros(pos.shape, dtype=np.uint64)
+    word = words[np.minimum(pos >> 3, len(words) - 1)].copy().view("<u8")[..., 0]
+    word >>= (pos & 7).astype(np.uint64)
+    return word & ((np.uint64(1) << widths.astype(np.uint64)) - np.uint64(1))
 
 
 def _gather_bits(stream: np.ndarray, pos: np.ndarray, widths: np.ndarray) -> np.ndarray:

@@ -177,6 +177,50 @@ def playback(clips, repeat: int) -> None:
           "visited stay cached while they fit CACHE_BYTES)")
 
 
+def checkpoint_spacing(clips, repeat: int, spacings=(64, 128, 256)) -> None:
+    """Checkpoint spacing against index bytes and the cost of a window that misses the cache: per clip and
+    ``CHECKPOINT``, the index's bytes (over the file's), a loaded take's tables + index over the file, and
+    microseconds per random seek with the window cache emptied before each one (every seek decodes its window
+    from the checkpoint before it), round-robin medians."""
+    from dragonfly_addon.core import compile_take
+    from dragonfly_addon.core import compressed_sampling as lazy
+
+    print("Checkpoint spacing: index bytes against a seek that misses the window cache (us, median)")
+    head = ["clip", "spacing", "index B", "/file", "take+index /file", "miss us"]
+    widths = [10, 7, 8, 6, 16, 8]
+    print(row(head, widths))
+    saved = lazy.CHECKPOINT
+    try:
+        for name, skeleton, data in clips:
+            takes, timings = {}, {spacing: [] for spacing in spacings}
+            for spacing in spacings:
+                lazy.CHECKPOINT = spacing
+                take = load_lazy(data)
+                take.checkpoints()  # built with this spacing
+                takes[spacing] = take
+            seeks = np.random.default_rng(4).uniform(take.start, take.end, 40)
+
+            def misses(take, skeleton=skeleton, seeks=seeks):
+                sampler = compile_take(take, skeleton)
+                for t in seeks:
+                    sampler._windows.clear()
+                    sampler._covering.clear()
+                    sampler._cached_bytes, sampler._last = 0, None
+                    sample(take, skeleton, t)
+            for _ in range(repeat):
+                for spacing in spacings:
+                    timings[spacing].append(seconds_of(misses, takes[spacing]) / len(seeks))
+            for spacing in spacings:
+                take = takes[spacing]
+                index = sum(a.nbytes for a in take.checkpoints().arrays())
+                print(row([name, spacing, index, f"{index / len(data):.3f}",
+                           f"{take.memory_bytes() / len(data):.2f}",
+                           f"{statistics.median(timings[spacing]) * 1e6:.0f}"], widths))
+    finally:
+        lazy.CHECKPOINT = saved
+    print()
+
+
 def playback_only(args) -> int:
     """``--playback-only``: the playback tables on every clip compressed at ``--effort fast`` (no error table)."""
     tolerance, distance = args.tolerance_cm / CM_PER_UNIT, SHELL_CM / CM_PER_UNIT
@@ -192,6 +236,7 @@ def playback_only(args) -> int:
                                      resample=None)
             clips.append((path.stem + "@120", model.skeleton,
                           dfly.dumps(AnimatedModel(model.skeleton, takes=[compressed], name=path.stem))))
+    checkpoint_spacing(clips, args.repeat)
     playback(clips, args.repeat)
     return 0
 

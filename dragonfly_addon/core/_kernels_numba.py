@@ -730,4 +730,58 @@ def palette32_serial(times, cursor, base_f, base_next, ranges, slots, keys_f, ne
                     rot_f, rotation_slots, parents, inverse_bind, out)
 
 
+@njit(cache=True, error_model="numpy", boundscheck=False, nogil=True)
+def lattice_keys(buffer, stream_first, unary_first, unary_bits, widths, block0, r0, low0, unary0, orders, q_prev,
+                 d_prev, from_start, block, out):
+    """Lattice indices ``out`` (rows, n) int64 of compressed-take components read from their checkpoint
+    (``compressed_sampling._component_keys``'s numpy arithmetic, one residual at a time): per row its first block
+    ``block0``, first residual ``r0``, bit in the residual stream ``low0`` and in the unary parts ``unary0``, its
+    prediction order and state; ``from_start``: the checkpoint is key 0 (the first ``order`` keys are the initial
+    values ``q_prev``, ``d_prev``). ``buffer`` is the take's byte buffer (padded by 8 zero bytes)."""
+    rows, n = out.shape
+    last_byte = buffer.shape[0] - 1
+    last_block = widths.shape[0] - 1
+    for i in range(rows):
+        order = orders[i]
+        low_bit = low0[i]
+        unary_bit = unary0[i]
+        q = q_prev[i]
+        d = d_prev[i]
+        r = r0[i]
+        for j in range(n):
+            if from_start and j < order:  # keys before the first residual: the initial values
+                if j == 1:
+                    q = q + d
+                out[i, j] = q
+                continue
+            b = block0[i] + r // block
+            w = np.int64(widths[min(b, last_block)]) if last_block >= 0 else np.int64(0)
+            byte = stream_first + (low_bit >> 3)
+            word = np.uint64(0)
+            for t in range(5):
+                word |= np.uint64(buffer[min(byte + t, last_byte)]) << np.uint64(8 * t)
+            word >>= np.uint64(low_bit & 7)
+            low = word & ((np.uint64(1) << np.uint64(w)) - np.uint64(1))
+            low_bit += w
+            high = np.uint64(0)
+            while unary_bit < unary_bits:
+                bit = (buffer[unary_first + (unary_bit >> 3)] >> (unary_bit & 7)) & 1
+                unary_bit += 1
+                if bit:
+                    break
+                high += np.uint64(1)
+            residual = (high << np.uint64(w)) | low
+            r += 1
+            if order == 0:
+                out[i, j] = np.int64(residual)
+                continue
+            signed = np.int64(residual >> np.uint64(1)) ^ -np.int64(residual & np.uint64(1))
+            if order == 2:
+                d = d + signed
+                q = q + d
+            else:
+                q = q + signed
+            out[i, j] = q
+
+
 numba.config.CACHE_DIR = _CACHE_DIR_BEFORE  # every kernel above has its cache: other numba users keep numba's default

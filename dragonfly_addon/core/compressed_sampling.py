@@ -27,6 +27,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from . import kernels
 from .animation import CHANNEL_WIDTH, Channel, Interpolation, LoopMode, Take, Track
 from .compressed import (
     BLOCK,
@@ -68,7 +69,7 @@ CACHE_BYTES = 1 << 20
 #: segments a window spans when a request follows the last window's end (forward playback)
 FORWARD_SEGMENTS = 4
 #: segments per window of a crowd spread over more segments than this (aligned runs: each one's window is cached)
-CROWD_SEGMENTS = 4
+CROWD_SEGMENTS = 8
 #: keys whose values are checked per pass when the streams are first walked
 CHECK_CHUNK = 1 << 16
 
@@ -351,13 +352,15 @@ class _Index:
     """What first sampling keeps: per component its checkpoints' bit offsets in both streams, the prediction
     state at each checkpoint after the first, and the time segments' key ranges per time base."""
 
-    __slots__ = ("_references", "bits", "first", "length", "normalise", "segment_keys", "segments", "spacing",
-                 "state", "t0")
+    __slots__ = ("_references", "bits", "first", "length", "low", "normalise", "segment_keys", "segments",
+                 "spacing", "state", "t0")
 
-    def __init__(self, first, bits, state, segment_keys, t0, length, segments, normalise, spacing):
+    def __init__(self, first, bits, state, segment_keys, t0, length, segments, normalise, spacing, low):
+        self.low = low  #: (components,) bit of each component's first residual in ``stream`` (the blocks' widths
+        #: give the bit of any residual from it)
         self.spacing = spacing  #: keys between two checkpoints (``CHECKPOINT`` when the index was built)
         self.first = first  #: (components + 1,) row of each component's first checkpoint in ``bits``
-        self.bits = bits  #: (rows, 2) bit offset in ``stream`` and in ``unary`` of each checkpoint's first residual
+        self.bits = bits  #: (rows,) bit offset in ``unary`` of each checkpoint's first residual
         self.state = state  #: (rows - components, 2) q and q - q_prev at the key before checkpoints 1, 2, ...
         self.segment_keys = segment_keys  #: (bases, segments + 1) last key at or before each segment's start
         self.t0, self.length, self.segments = t0, length, segments
@@ -375,7 +378,7 @@ class _Index:
         return self._references
 
     def arrays(self):
-        return (self.first, self.bits, self.state, self.segment_keys, self.normalise) + (() if self._references is None else
+        return (self.first, self.bits, self.state, self.segment_keys, self.normalise, self.low) + (() if self._references is None else
                                                                         (self._references,))
 
 
@@ -402,7 +405,7 @@ def _build_index(take: CompressedTake) -> _Index:
         raise DragonflyValidationError(f"CHECKPOINT must be at least 4 keys, got {spacing}")
     checkpoints = -(-keys_of // spacing)
     first = np.concatenate([[0], np.cumsum(checkpoints)])
-    bits = np.zeros((int(first[-1]), 2), dtype=np.int64)
+    bits = np.zeros(int(first[-1]), dtype=np.int64)
     state = np.zeros((int(first[-1]) - len(keys_of), 2), dtype=np.int64)
     stream = take._stream()
     normalise = np.zeros(len(channels), dtype=bool)
@@ -423,12 +426,9 @@ def _build_index(take: CompressedTake) -> _Index:
             residuals = _residuals(stream, widths[b0:b1], sizes[b0:b1], int(low_start[b0]), high)
             q[:, c - comp0] = reconstruct(residuals, order, take._initial[c].astype(np.int64), keys)
             start = np.maximum(marks - order, 0)  # residual of each checkpoint's first key
-            block = b0 + start // BLOCK
             rows = slice(int(first[c]), int(first[c + 1]))
-            within = widths[np.minimum(block, len(widths) - 1)] if len(widths) else np.zeros_like(block)
-            bits[rows, 0] = low_start[block] + (start % BLOCK) * within
             g = r0 + start
-            bits[rows, 1] = np.where(g > 0, closing[np.maximum(g - 1, 0)] + 1 if len(closing) else 0, 0)
+            bits[rows] = np.where(g > 0, closing[np.maximum(g - 1, 0)] + 1 if len(closing) else 0, 0)
             before = marks[1:] - 1
             state_rows = slice(int(first[c]) - c, int(first[c + 1]) - c - 1)
             state[state_rows, 0] = q[before, c - comp0]
@@ -460,7 +460,8 @@ def _build_index(take: CompressedTake) -> _Index:
     segment_keys = np.stack([np.maximum(np.searchsorted(t, bounds, side="right") - 1, 0) for t in times]) \
         if times else np.zeros((0, segments + 1), np.int64)
     return _Index(_small_int(first), _small_int(bits), _small_int(state), _small_int(segment_keys),
-                  t_first if times else 0.0, length, segments, normalise, spacing)
+                  t_first if times else 0.0, length, segments, normalise, spacing,
+                  low_start[block_start[:-1]].astype(np.int64))
 
 
 def _check_rotations(take: CompressedTake, i: int, values: np.ndarray, first: int, normalise: np.ndarray) -> None:
@@ -568,7 +569,7 @@ class CompressedSampler:
         for r, a, e in zip(runs.tolist(), starts.tolist(), ends.tolist()):
             span = (0, index.segments - 1) if r < 0 else \
                 (r * CROWD_SEGMENTS, min((r + 1) * CROWD_SEGMENTS, index.segments) - 1)
-            out.append((order[a:e], self._window(span)))
+            out.append((order[a:e], self._window(span, crowd=True)))
         return out
 
     def window(self, local_times: np.ndarray) -> CompiledTake:
@@ -577,10 +578,11 @@ class CompressedSampler:
         local_times = np.asarray(local_times, dtype=np.float64).reshape(-1)
         return self._window(self._span(local_times))
 
-    def _window(self, span: tuple[int, int]) -> CompiledTake:
+    def _window(self, span: tuple[int, int], crowd: bool = False) -> CompiledTake:
         """The window of segments ``span``: the last one used or a cached one covering it, else decoded. A request
         of the segment right after the last window's end (forward playback) decodes ``FORWARD_SEGMENTS``
-        segments at once."""
+        segments at once. A window larger than ``CACHE_BYTES`` is not cached; one of a crowd's runs (``crowd``)
+        is then not kept at all (the next run's replaces it)."""
         last = self._last
         if last is not None and last[0][0] <= span[0] and span[1] <= last[0][1]:
             return last[1]
@@ -591,7 +593,7 @@ class CompressedSampler:
                 self._windows.move_to_end(key)
                 self._last = (key, found[0])
                 return found[0]
-            if last is not None and span[0] == span[1] == last[0][1] + 1:  # playing forward
+            if not crowd and last is not None and span[0] == span[1] == last[0][1] + 1:  # playing forward
                 span = (span[0], min(span[0] + FORWARD_SEGMENTS, self.take.checkpoints().segments) - 1)
         compiled = self._build(*span)
         size = _window_bytes(compiled)
@@ -608,7 +610,8 @@ class CompressedSampler:
                     for s in range(dropped_span[0], dropped_span[1] + 1):
                         if self._covering.get(s) == dropped_span:
                             del self._covering[s]
-            self._last = (span, compiled)
+            if not crowd or size <= CACHE_BYTES:
+                self._last = (span, compiled)
         return compiled
 
     def _build(self, s0: int, s1: int) -> CompiledTake:
@@ -827,6 +830,9 @@ def _component_keys(take: CompressedTake, index: _Index, comps: np.ndarray, a: i
     # the first residual each row reads: the checkpoint's (start - order); from key 0, residual 0 (keys before
     # the order come from the initial values; the columns past a row's residuals are not used)
     r0 = np.maximum(start - orders, 0)
+    kernel = kernels.kernels()
+    if kernel is not None and n > 0 and m:
+        return _component_keys_compiled(kernel, take, index, comps, orders, rows, r0, h, start, a, e)
     if n > 0 and m:
         starts = _block_starts(take)
         widths_all = take._widths()
@@ -835,14 +841,18 @@ def _component_keys(take: CompressedTake, index: _Index, comps: np.ndarray, a: i
             np.zeros((m, n), np.int64)
         pos = np.cumsum(w, axis=1)
         pos -= w
-        pos += index.bits[rows, 0].astype(np.int64)[:, None]
+        # the checkpoint's bit in the residual stream: the component's first bit, then its full blocks before
+        w0 = np.minimum(starts[comps].astype(np.int64) + r0 // BLOCK, max(len(widths_all) - 1, 0))
+        before = np.concatenate([[0], np.cumsum(widths_all, dtype=np.int64)])
+        pos += (index.low[comps] + BLOCK * (before[w0] - before[starts[comps]])
+                + (r0 % BLOCK) * (widths_all[w0].astype(np.int64) if len(widths_all) else 0))[:, None]
         low = _gather_words(take, take._sizes[0], pos, w)
         # unary parts: the first n one bits of each component's span from the checkpoint, found byte by byte (the
         # ones each byte holds, their running count, the byte holding the k-th one and its place in that byte)
         unary = take._unary()
-        u0 = index.bits[rows, 1].astype(np.int64)
+        u0 = index.bits[rows].astype(np.int64)
         end_rows = first[comps] + np.minimum(-(-e // spacing), first[comps + 1] - first[comps])
-        u1 = np.where(end_rows < len(index.bits), index.bits[np.minimum(end_rows, len(index.bits) - 1), 1],
+        u1 = np.where(end_rows < len(index.bits), index.bits[np.minimum(end_rows, len(index.bits) - 1)],
                       8 * len(unary)).astype(np.int64)
         first_byte = u0 >> 3
         span = max(int(((u1 + 7 >> 3) - first_byte).max()), 1)
@@ -907,6 +917,28 @@ for _b in range(256):
     _places = [i for i in range(8) if _b >> i & 1]
     _SELECT[_b, :len(_places)] = _places
 del _b, _places
+
+
+def _component_keys_compiled(kernel, take, index, comps, orders, rows, r0, h, start, a, e) -> np.ndarray:
+    """:func:`_component_keys` by the numba kernel (``lattice_keys``): the same integers, one residual at a time."""
+    starts = _block_starts(take).astype(np.int64)
+    widths_all = take._widths()
+    first = index.first.astype(np.int64)
+    w0 = np.minimum(starts[comps] + r0 // BLOCK, max(len(widths_all) - 1, 0))
+    before = np.concatenate([[0], np.cumsum(widths_all, dtype=np.int64)])
+    low0 = index.low[comps].astype(np.int64) + BLOCK * (before[w0] - before[starts[comps]]) + \
+        (r0 % BLOCK) * (widths_all[w0].astype(np.int64) if len(widths_all) else 0)
+    initial = take._initial[comps].astype(np.int64).reshape(-1, 2)
+    if start == 0:
+        q_prev, d_prev = initial[:, 0].copy(), initial[:, 1].copy()
+    else:
+        state = index.state[np.maximum(first[comps] - comps + h - 1, 0)].astype(np.int64).reshape(-1, 2)
+        q_prev, d_prev = state[:, 0].copy(), state[:, 1].copy()
+    out = np.empty((len(comps), e - start), dtype=np.int64)
+    w, stream = take._sizes[0], take._sizes[1]
+    kernel.lattice_keys(take._buffer, w, w + stream, 8 * take._sizes[2], widths_all, starts[comps], r0, low0,
+                        index.bits[rows].astype(np.int64), orders, q_prev, d_prev, start == 0, BLOCK, out)
+    return out[:, a - start:e - start]
 
 
 def _gather_words(take: CompressedTake, first: int, pos: np.ndarray, widths: np.ndarray) -> np.ndarray:

@@ -14,6 +14,7 @@ from test_reduction import animated_rigs, seven_bones, smooth_take
 
 from dragonfly_addon.core import AnimatedModel, LoopMode, Take, compile_take, compress, dfly, sample, sample_palette
 from dragonfly_addon.core import compressed_sampling as lazy
+from dragonfly_addon.core import kernels
 from dragonfly_addon.core.compressed import decode, encoding, take_record_size
 from dragonfly_addon.core.errors import DragonflyFormatError
 from dragonfly_addon.core.formats.bvh import read_bvh
@@ -198,7 +199,43 @@ def test_crowds_at_many_times_match_in_both_dtypes(segments):
                               sample_palette(decoded, skeleton, crowd, np.float32))
         assert_same_pose(sample(loaded, skeleton, crowd.reshape(20, 35)), sample(decoded, skeleton,
                                                                                 crowd.reshape(20, 35)))
+        sampler = compile_take(loaded, skeleton)
+        # a crowd over the whole take is sampled a run of CROWD_SEGMENTS segments at a time: no window is larger,
+        # and the sampler holds at most CACHE_BYTES of them plus the one in use
+        assert all(s1 - s0 < max(lazy.CROWD_SEGMENTS, lazy.FORWARD_SEGMENTS) for s0, s1 in sampler._windows)
+        last = sampler._last
+        assert last is None or last[0][1] - last[0][0] < max(lazy.CROWD_SEGMENTS, lazy.FORWARD_SEGMENTS)
+        assert sampler._cached_bytes <= lazy.CACHE_BYTES
+    assert loaded.checkpoints().segments > lazy.CROWD_SEGMENTS  # (so the widest crowd spans several runs)
     assert loaded._decoded is None
+
+
+def test_forward_playback_decodes_a_few_segments_per_window(segments):
+    skeleton, loaded, decoded = long_take_loaded(LoopMode.CLAMP)
+    sampler = compile_take(loaded, skeleton)
+    frames = loaded.start + np.arange(int(loaded.duration * 60)) / 60.0
+    for t in frames:
+        assert_same_pose(sample(loaded, skeleton, t), sample(decoded, skeleton, t))
+    segments_count = loaded.checkpoints().segments
+    # the first window is one segment, every later one FORWARD_SEGMENTS (the last ones fewer at the end)
+    assert sampler.decoded_windows <= 2 + segments_count // lazy.FORWARD_SEGMENTS, (sampler.decoded_windows,
+                                                                                   segments_count)
+
+
+@pytest.mark.skipif(not kernels.available(), reason="numba not installed (or DRAGONFLY_NUMBA=0)")
+def test_compiled_and_numpy_key_reading_agree(segments):
+    """The numba kernel reading lattice keys from a checkpoint gives the numpy path's integers, at windows
+    starting on, just after and between checkpoints."""
+    skeleton, loaded, _ = long_take_loaded(seconds=8.0)
+    index = loaded.checkpoints()
+    comps = np.arange(len(loaded._orders))
+    count = max(b.count for b in loaded._bases)
+    starts = sorted({0, 1, 2, 3, index.spacing - 1, index.spacing, index.spacing + 1, *range(0, count, 13)})
+    for a in (a for a in starts if a < count):
+        e = min(count, a + 37)
+        with kernels.numpy_only():
+            expected = lazy._component_keys(loaded, index, comps, a, e)
+        assert np.array_equal(lazy._component_keys(loaded, index, comps, a, e), expected), a
 
 
 def test_several_threads_sampling_one_compressed_take_match():

@@ -5,8 +5,9 @@ A :class:`CompressedTake` holds its encoding in table form: the bit streams as o
 names as one string, about the stored record's bytes (``memory_bytes``). Loading checks the structure only (counts,
 sizes and offsets against the bytes, in ``formats.dfly`` and :func:`~.compressed.check_structure`); the contents
 (unary parts, lattice ranges, key times) are checked when the take is first sampled, which walks the streams once
-and keeps a *checkpoint* per component every ``CHECKPOINT`` keys (both streams' bit offsets and the prediction
-state). ``tracks`` decodes every key (once) for the jobs that want keys (editing, exporting).
+and keeps a *checkpoint* per component every ``CHECKPOINT`` keys (its bit in the unary parts and the prediction
+state; its bit in the residual stream follows from the component's first bit and the blocks' widths).
+``tracks`` decodes every key (once) for the jobs that want keys (editing, exporting).
 
 ``sample`` and ``sample_palette`` never ask for the tracks: :func:`~.sampling.compile_take` calls
 :meth:`CompressedTake.compile_for`, a :class:`CompressedSampler`. The take's clock is cut into time segments of
@@ -14,8 +15,10 @@ about ``SEGMENT`` keys of its densest time base; the times of a request fall in 
 (with a margin of a few keys each side) are decoded from the checkpoints before them into an ordinary compiled take
 of just those keys (a *window*), kept in an LRU cache bounded by ``CACHE_BYTES``. Each interval's result depends
 only on its two keys and the key times and values are the decoded ones bit for bit, so the result equals sampling
-the decoded take bit for bit; forward playback and one character's random seeks reuse a segment's window (and its
-forward cursors), a crowd gets one window of the segments it spans. Design: ``docs/compression.md``.
+the decoded take bit for bit. One character seeking reuses a segment's window (and its forward cursors); playing
+forward into the next segment decodes ``FORWARD_SEGMENTS`` at once; a crowd spread over more than
+``CROWD_SEGMENTS`` segments is sampled one aligned run of them at a time. Reading the keys from a checkpoint is one
+vectorised pass for every component (numpy) or the ``lattice_keys`` kernel (numba). Design: ``docs/compression.md``.
 """
 
 from __future__ import annotations
@@ -255,12 +258,15 @@ class CompressedTake(Take):
                      for b in self._bases)
         if self._index is not None:
             total += sum(a.nbytes for a in self._index.arrays())
+        for components, groups in self.__dict__.get("_plans", {}).values():  # the windows' per-base plans
+            total += components.nbytes + sum(g[3].nbytes + g[4].nbytes + g[5].nbytes for g in groups)
         return total
 
     def __getstate__(self):
         state = dict(self.__dict__)
         state.pop("_lock", None)
         state["_compiled"] = None
+        state.pop("_plans", None)
         state["_locations"] = None  # (its error builder is the reader's; a copy's errors name the part only)
         return state
 
@@ -522,6 +528,7 @@ class CompressedSampler:
         self._windows: OrderedDict = OrderedDict()  # (s0, s1) -> (compiled window, bytes)
         self._cached_bytes = 0
         self._covering: dict = {}  # segment -> the cached span (s0, s1) covering it
+        self._plan = None  # what every window's build reads from the take's tables (once)
         self._last = None  # ((s0, s1), window): the last window used (no cache look-up for forward playback)
         self.table = _TableView(self)
         self.decoded_windows = 0  #: windows decoded so far (a measure for tests and benchmarks)
@@ -625,13 +632,17 @@ class CompressedSampler:
             hi = base.count if s1 == index.segments - 1 else min(int(index.segment_keys[b, s1 + 1]) + MARGIN + 1,
                                                                 base.count)
             ranges.append((lo, hi))
-        times, decoded, lattice = {}, {}, {}
-        for i in np.flatnonzero(take._channels[:, _CODEC] == LATTICE).tolist():
-            lattice.setdefault(int(take._channels[i, _BASE]), []).append(i)
-        bones = take.bones()
+        times, decoded = {}, {}
+        if self._plan is None:  # per take: the lattice channels of each base, the bones, the channel rows
+            lattice: dict = {}
+            for i in np.flatnonzero(take._channels[:, _CODEC] == LATTICE).tolist():
+                lattice.setdefault(int(take._channels[i, _BASE]), []).append(i)
+            self._plan = (lattice, take.bones(), [(row[:5], Interpolation(row[_INTERP]), bool(index.normalise[i]))
+                                                  for i, row in enumerate(take._channels.tolist())])
+        lattice, bones, channel_rows = self._plan
         per_track: list[dict] = [{} for _ in bones]
-        for i, row in enumerate(take._channels.tolist()):
-            t, kind, interpolation, b, codec = row[:5]
+        for i, (row, interpolation, normalise) in enumerate(channel_rows):
+            t, kind, _, b, codec = row
             lo, hi = ranges[b]
             if b not in times:
                 times[b] = _base_times(take._bases[b], np.arange(lo, hi))
@@ -645,9 +656,9 @@ class CompressedSampler:
                 if b not in decoded:
                     decoded[b] = _decode_base(take, index, lattice[b], lo, hi)
                 values = decoded[b][i]
-            if index.normalise[i]:  # as Channel normalises the whole decoded channel
+            if normalise:  # as Channel normalises the whole decoded channel
                 values = quat_normalize(values)
-            per_track[t][_KINDS[kind]] = (times[b], values, Interpolation(interpolation), *tangents)
+            per_track[t][_KINDS[kind]] = (times[b], values, interpolation, *tangents)
         tracks = [_window_track(bone, channels) for bone, channels in zip(bones, per_track)]
         return CompiledTake(Take(take.name, tracks, start=take.start, duration=take.duration, loop=take.loop),
                             self.skeleton)
@@ -786,34 +797,56 @@ def _residuals(stream: np.ndarray, widths: np.ndarray, sizes: np.ndarray, low_bi
 
 def _decode_base(take: CompressedTake, index: _Index, channels: list[int], a: int, e: int) -> dict[int, np.ndarray]:
     """Values (e - a, width) of lattice ``channels`` (all on one time base) at keys ``[a, e)``: every component at
-    once, those of one prediction order as one (components, keys) array (bit-unpacking, unary parts and the
-    prediction's cumulative sums vectorised), each from the checkpoint before ``a``."""
+    once (:func:`_component_keys`), each from the checkpoint before ``a``, then dequantized a kind of lattice at
+    once (the per-base plan of which rows are which channel's is made once per take: :func:`_base_plan`)."""
+    components, groups = _base_plan(take, index, channels)
+    q_of = _component_keys(take, index, components, a, e)
+    # dequantize (``compressed.dequantize``'s arithmetic, element by element the same) a kind of lattice at once
+    out = {}
+    for n, form, members, rows, base, step, reference in groups:
+        q = np.ascontiguousarray(q_of[rows].reshape(len(members), n, e - a).transpose(0, 2, 1))  # (ch, keys, n)
+        values = base[:, None, :] + q.astype(np.float64) * step[:, None, None]
+        if form == RELATIVE:
+            flat = values.reshape(-1, n)
+            w = np.sqrt(np.maximum(0.0, 1.0 - np.einsum("ki,ki->k", flat, flat)))[:, None]
+            values = quat_multiply(np.repeat(reference, e - a, axis=0),
+                                   np.concatenate([flat, w], axis=1)).reshape(len(members), e - a, 4)
+        for i, v in zip(members, values):
+            out[i] = v
+    return out
+
+
+def _base_plan(take: CompressedTake, index: _Index, channels: list[int]):
+    """(components, groups) of lattice ``channels`` of one time base: their components in order, and per kind of
+    lattice (width, form) the channels, their rows among the components and their lattice numbers (kept on the
+    take: the same for every window)."""
+    plans = take.__dict__.setdefault("_plans", {})
+    key = tuple(channels)
+    plan = plans.get(key)
+    if plan is not None:
+        return plan
     table = take._channels
     comp0 = table[channels, _COMP0].astype(np.int64)
     width = np.where(table[channels, _FORM] == RELATIVE, 3, _WIDTHS[table[channels, _KIND]]).astype(np.int64)
     components = np.concatenate([np.arange(c, c + n) for c, n in zip(comp0, width)]) if channels else \
         np.zeros(0, np.int64)
-    q_of = _component_keys(take, index, components, a, e)
-    # dequantize (``compressed.dequantize``'s arithmetic, element by element the same) a kind of lattice at once
-    out, offsets = {}, np.concatenate([[0], np.cumsum(width)])
+    offsets = np.concatenate([[0], np.cumsum(width)])
     numbers = take._numbers[channels].astype(np.float64)  # a float32 table holds these exactly
     forms = table[channels, _FORM]
+    groups = []
     for n in np.unique(width).tolist():
         for form in (0, RELATIVE):
             group = np.flatnonzero((width == n) & (forms == form))
             if not len(group):
                 continue
             rows = (offsets[group][:, None] + np.arange(n)[None, :]).reshape(-1)
-            q = np.ascontiguousarray(q_of[rows].reshape(len(group), n, e - a).transpose(0, 2, 1))  # (ch, keys, n)
-            values = numbers[group, 1:1 + n][:, None, :] + q.astype(np.float64) * numbers[group, 0][:, None, None]
-            if form == RELATIVE:
-                flat = values.reshape(-1, n)
-                w = np.sqrt(np.maximum(0.0, 1.0 - np.einsum("ki,ki->k", flat, flat)))[:, None]
-                reference = np.repeat(index.references(take)[[channels[g] for g in group]], e - a, axis=0)
-                values = quat_multiply(reference, np.concatenate([flat, w], axis=1)).reshape(len(group), e - a, 4)
-            for g, v in zip(group.tolist(), values):
-                out[channels[g]] = v
-    return out
+            members = [channels[g] for g in group.tolist()]
+            reference = index.references(take)[members] if form == RELATIVE else None
+            groups.append((n, form, members, rows, np.ascontiguousarray(numbers[group, 1:1 + n]),
+                           np.ascontiguousarray(numbers[group, 0]), reference))
+    plan = (components, groups)
+    plans[key] = plan
+    return plan
 
 
 def _component_keys(take: CompressedTake, index: _Index, comps: np.ndarray, a: int, e: int) -> np.ndarray:

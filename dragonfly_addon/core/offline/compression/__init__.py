@@ -2,8 +2,8 @@
 
 Every key is kept; each channel is quantised on its own lattice, its integer indices predicted and Rice coded, the
 steps searched so that the measured virtual-vertex error stays within the tolerance. The stages: ``times`` (time
-bases), ``rice`` (prediction and Rice coding), ``lattice`` (one channel at one step), ``search`` (the step search
-and the encoding), ``resample`` (CUBICSPLINE and irregular channels on a uniform grid). The format and its decoder
+bases), ``rice`` (prediction and Rice coding), ``lattice`` (one channel at one step), ``search`` (the step search,
+the joint rounding and the encoding), ``resample`` (CUBICSPLINE and irregular channels on a uniform grid). The format and its decoder
 are in :mod:`dragonfly_addon.core.compressed`, which never imports this package. Design: ``docs/compression.md``.
 """
 
@@ -183,8 +183,9 @@ def _finish(encoder: Encoder, chosen: list[Lattice], original: Take, plan) -> di
         errors = virtual_vertex_error(original, compressed, encoder.skeleton, encoder.times, encoder.distance)
         if errors.max(initial=0.0) <= encoder.tolerance:
             break
-        chosen = [encoder.candidate(i, lat.scale * 2 ** -0.25) if lat.scale > 0 and attempt < FINAL_RETRIES
-                  else encoder.candidate(i, 0.0) for i, lat in enumerate(chosen)]
+        chosen, _, _ = encoder.round_jointly([encoder.candidate(i, lat.scale * 2 ** -0.25)
+                                              if lat.scale > 0 and attempt < FINAL_RETRIES
+                                              else encoder.candidate(i, 0.0) for i, lat in enumerate(chosen)])
     return {"encoder": encoder, "chosen": chosen, "encoded": encoded, "take": compressed, "errors": errors,
             "plan": plan}
 

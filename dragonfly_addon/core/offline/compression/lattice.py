@@ -25,6 +25,8 @@ from .rice import best_order
 
 #: a rotation channel relative to its reference keeps ``w >= ROTATION_MIN_W`` to be stored as x, y, z only
 ROTATION_MIN_W = 0.3
+#: iterations of the minimax search for a reference rotation when the keys' mean is too far from some key
+MINIMAX_ROUNDS = 200
 
 
 @dataclass(eq=False)
@@ -37,14 +39,27 @@ class Lattice:
     values: np.ndarray | None = None  #: decoded (K, width), before Channel validation
     bits: int = 0
     scale: float = 0.0  #: the step as a multiple of the channel's unit step (0: stored verbatim)
+    q: np.ndarray | None = None  #: (K, C') the lattice points of a lattice channel
 
 
 
 def reference_rotation(values: np.ndarray) -> np.ndarray:
+    """A unit rotation near every key of ``values`` (K, 4): their normalised mean, or, when some key is further
+    than ``ROTATION_MIN_W`` allows from it (a hip turning round), the rotation whose furthest key is nearest."""
     aligned = np.where((values @ values[0] < 0)[:, None], -values, values)
     mean = aligned.mean(axis=0)
     norm = np.linalg.norm(mean)
-    return mean / norm if norm > 1e-6 else values[0].copy()
+    reference = mean / norm if norm > 1e-6 else values[0].copy()
+    if np.abs(values @ reference).min(initial=1.0) >= ROTATION_MIN_W:
+        return reference
+    central = reference
+    for k in range(MINIMAX_ROUNDS):  # Badoiu-Clarkson: step towards the furthest key (sign-free: q and -q)
+        cosines = aligned @ central
+        far = int(np.argmin(np.abs(cosines)))
+        central = central + ((1.0 if cosines[far] >= 0 else -1.0) * aligned[far] - central) / (k + 2)
+        central /= np.linalg.norm(central)
+    better = np.abs(values @ central).min() > np.abs(values @ reference).min()
+    return central if better else reference
 
 
 def continuous_signs(values: np.ndarray) -> np.ndarray:
@@ -53,8 +68,20 @@ def continuous_signs(values: np.ndarray) -> np.ndarray:
     return values * sign[:, None]
 
 
-def quantise(entry: _Entry, time_base: int, step: float) -> Lattice | None:
-    """``entry``'s channel on a lattice of spacing ``step`` (value units), or None when no lattice fits.
+@dataclass(eq=False)
+class Grid:
+    """A channel's lattice before rounding: its stored numbers and each key's position on it (in steps)."""
+
+    form: int
+    reference: np.ndarray | None
+    base: np.ndarray
+    step: float
+    scaled: np.ndarray  #: (K, C') float64: ``(values - base) / step``; ``rint`` of it is the nearest lattice point
+
+
+def grid(entry: _Entry, step: float) -> Grid | None:
+    """``entry``'s channel on a lattice of spacing ``step`` (value units) before rounding, or None when no lattice
+    fits.
 
     The step, the base and the reference rotation are the numbers the compact record stores (float32; the
     reference normalised from its float32 numbers), so the lattice quantised against is the one played back.
@@ -77,10 +104,24 @@ def quantise(entry: _Entry, time_base: int, step: float) -> Lattice | None:
     scaled = (values - base) / step
     if not np.isfinite(scaled).all() or scaled.max() > MAX_LEVEL:
         return None
-    q = np.rint(scaled).astype(np.int64)
+    return Grid(form, reference, base, step, scaled)
+
+
+def quantise(entry: _Entry, time_base: int, step: float) -> Lattice | None:
+    """``entry``'s channel on a lattice of spacing ``step``, each key on its nearest lattice point (or None when no
+    lattice fits: see :func:`grid`)."""
+    found = grid(entry, step)
+    return None if found is None else on_lattice(entry, time_base, found, np.rint(found.scaled).astype(np.int64))
+
+
+def on_lattice(entry: _Entry, time_base: int, found: Grid, q: np.ndarray) -> Lattice | None:
+    """The channel whose keys are the lattice points ``q`` (K, C') of ``found``: predicted, Rice coded, decoded."""
+    if q.min(initial=0) < 0 or q.max(initial=0) > MAX_LEVEL:
+        return None
     orders, initial = np.zeros(q.shape[1], np.uint8), np.zeros((q.shape[1], 2), np.int64)
-    out = Lattice(ChannelCode(entry.kind, entry.mode, time_base, LATTICE, form=form, reference=reference,
-                               base=base, step=float(step), orders=orders, initial=initial))
+    out = Lattice(ChannelCode(entry.kind, entry.mode, time_base, LATTICE, form=found.form,
+                              reference=found.reference, base=found.base, step=found.step, orders=orders,
+                              initial=initial))
     for c in range(q.shape[1]):
         bits, order, init, residuals, widths = best_order(q[:, c])
         if residuals.size and residuals.max() >> np.uint64(MAX_WIDTH):
@@ -90,6 +131,7 @@ def quantise(entry: _Entry, time_base: int, step: float) -> Lattice | None:
         out.widths.append(widths)
         out.bits += bits + 56  # compact record: float32 base, varint initial values
     out.values = dequantize(out.code, q)
+    out.q = q
     if (q == q[0]).all():  # one key plays the same everywhere
         out.code = ChannelCode(entry.kind, entry.mode, -1, RAW, values=out.values[:1].copy())
         out.residuals, out.widths, out.bits = [], [], 64 * out.values.shape[1] + 64

@@ -1,4 +1,6 @@
-"""Compression stage: the step search (one common factor, then channel by channel) and the final encoding."""
+"""Compression stage: the step search (one common factor per allocation, then channel by channel), the joint
+rounding of every key to the lower or upper lattice point (parents first, so a bone makes up for its ancestors'
+error) that each of the search's measurements uses, and the final encoding."""
 
 from __future__ import annotations
 
@@ -16,15 +18,25 @@ from ...compressed import (
     TimeBase,
     block_layout,
     build_track,
+    dequantize,
 )
 from ...pose import to_root
 from ...sampling import sample
 from ...skeleton import Skeleton
-from ...transforms import compose
+from ...transforms import compose, quat_normalize
 from ..reduction import _budgets, _entries, _Entry, _sensitivities, key_times
-from .lattice import Lattice, quantise, verbatim
+from .lattice import Lattice, grid, on_lattice, quantise, verbatim
 from .rice import rice_encode
 from .times import time_base
+
+#: the search starts from each of these allocations, ``effort="fast"`` from the first only (1: steps as the provable
+#: budgets give them; lower: flatter, since joint rounding lets a child make up for its ancestors' error) and keeps
+#: the smallest
+FLATTEN = (0.7, 1.0)
+#: refinements of the common factor, after doubling
+COMMON_FACTORS = (2 ** 0.5, 2 ** 0.25, 2 ** 0.125)
+#: the factors by which ``effort="best"`` tries each channel's step coarser, one pass over the channels each
+CHANNEL_FACTORS = (2.0, 2 ** 0.5, 2 ** 0.25)
 
 
 class Encoder:
@@ -48,7 +60,15 @@ class Encoder:
         self._base_index: dict[bytes, int] = {}
         self.base_of = [self._intern(s.times) for s in self.sources]
         self.unit = [self._unit_step(e) for e in self.active]
+        self.channels_of: dict[int, list[int]] = {b: [] for b in range(skeleton.bone_count)}
+        for i, e in enumerate(self.active):
+            self.channels_of[e.bone].append(i)
+        #: channels whose keys are the measured times (joint rounding sees every key's error there)
+        self.keyed_at_times = [s.interpolation != Interpolation.CUBICSPLINE and np.array_equal(s.times, self.times)
+                               for s in self.sources]
         self.evaluations = 0
+        self._relatives: dict[int, np.ndarray] = {}
+        self._grids: dict = {}
         self._cache: dict[tuple[int, float], Lattice | None] = {}
         order = np.concatenate(skeleton.levels()) if skeleton.bone_count else np.zeros(0, np.int64)
         depth_first = {int(b): k for k, b in enumerate(order)}
@@ -120,54 +140,41 @@ class Encoder:
         return np.sqrt(worst)
 
     def measure(self, chosen: list[Lattice]) -> tuple[float, dict]:
-        """The largest error of a whole choice, and the state that :meth:`adopt` makes current."""
+        """The largest error of a whole choice, jointly rounded (:meth:`round_jointly`), and the state that
+        :meth:`adopt` makes current."""
         self.evaluations += 1
+        chosen, _, _ = self.round_jointly(chosen)
         pose = sample(self.take_of(chosen), self.skeleton, self.times)
         model = to_root(pose, self.skeleton)
         errors = self._bone_errors(model, slice(None))
-        state = {"pose": pose.copy(), "model": model, "errors": errors, "chosen": list(chosen)}
+        parts = {kind: np.array(getattr(pose, kind + "s")) for kind in ("translation", "rotation", "scale")}
+        state = {"parts": parts, "model": model, "errors": errors, "chosen": list(chosen)}
         return float(errors.max(initial=0.0)), state
 
     def adopt(self, state: dict) -> None:
         self.state = state
 
     def measure_one(self, i: int, lattice: Lattice) -> tuple[float, dict]:
-        """The largest error when channel ``i`` of the current choice becomes ``lattice``."""
+        """The largest error when channel ``i`` of the current choice becomes ``lattice``, its bone's subtree
+        rounded again."""
         self.evaluations += 1
         entry, state = self.active[i], self.state
         bone = entry.bone
         one = Take(self.take.name, [build_track(self.take.tracks[entry.track].bone,
                                                  {entry.kind: self._track_args(i, lattice)})],
                    start=self.take.start, duration=self.take.duration, loop=self.take.loop)
-        component = getattr(sample(one, self.skeleton, self.times), entry.kind + "s")[:, bone]
-        pose = state["pose"]
-        parts = {kind: getattr(pose, kind + "s")[:, bone] for kind in ("translation", "rotation", "scale")}
-        parts[entry.kind] = component
-        local = compose(parts["translation"], parts["rotation"], parts["scale"])
+        parts = {kind: array.copy() for kind, array in state["parts"].items()}
+        parts[entry.kind][:, bone] = getattr(sample(one, self.skeleton, self.times), entry.kind + "s")[:, bone]
+        chosen = list(state["chosen"])
+        chosen[i] = lattice
+        chosen, parts, model = self.round_jointly(chosen, bone, parts, state["model"])
         subtree = self.subtrees[bone]
-        model = np.empty((len(self.times), len(subtree), 4, 4))
-        where = {b: k for k, b in enumerate(subtree)}
-        parents = self.skeleton.parents
-        for k, b in enumerate(subtree):
-            own = local if b == bone else compose(pose.translations[:, b], pose.rotations[:, b], pose.scales[:, b])
-            p = int(parents[b])
-            if p < 0:
-                model[:, k] = own
-            else:
-                model[:, k] = np.matmul(model[:, where[p]] if p in where else state["model"][:, p], own)
-        sub_errors = self._bone_errors(model, subtree)
         errors = state["errors"].copy()
-        errors[subtree] = sub_errors
-        change = {"i": i, "lattice": lattice, "kind": entry.kind, "bone": bone, "component": component,
-                  "subtree": subtree, "model": model, "errors": errors}
-        return float(errors.max(initial=0.0)), change
+        errors[subtree] = self._bone_errors(model[:, subtree], subtree)
+        return float(errors.max(initial=0.0)), {"parts": parts, "model": model, "errors": errors, "chosen": chosen}
 
     def adopt_one(self, change: dict) -> None:
-        state, bone = self.state, change["bone"]
-        getattr(state["pose"], change["kind"] + "s")[:, bone] = change["component"]
-        state["model"][:, change["subtree"]] = change["model"]
-        state["errors"] = change["errors"]
-        state["chosen"][change["i"]] = change["lattice"]
+        self.state = change
 
     def search(self, effort: str) -> list[Lattice]:
         """Steps for every active channel: a common factor, then (``best``) channel by channel (docs/compression.md)."""
@@ -179,30 +186,46 @@ class Encoder:
         # independent measurement (which decides)
         limit = self.tolerance * (1.0 - 1e-9)
 
-        def common(scale: float):
-            return self.measure([self.candidate(i, scale) for i in range(n)])
+        def common(scale: float, weights: np.ndarray):
+            return self.measure([self.candidate(i, scale * weights[i]) for i in range(n)])
 
-        scale = 1.0
-        error, state = common(scale)
-        shrinks = 0
-        while error > limit:
-            shrinks += 1
-            if shrinks > 24:
-                return exact
-            scale /= 2.0
-            error, state = common(scale)
-        if shrinks == 0:  # grow: double while it fits, then refine by 2**(1/2) and 2**(1/4)
-            for factor in (2.0, 2 ** 0.5, 2 ** 0.25):
-                for _ in range(40 if factor == 2.0 else 1):
-                    trial_error, trial = common(scale * factor)
+        units = np.array(self.unit)
+        middle = math.exp(np.log(units[units > 0]).mean()) if (units > 0).any() else 1.0
+        best = None
+        for flatten in FLATTEN if effort == "best" else FLATTEN[:1]:
+            # each channel's unit step ** flatten (steps of channels with long lever arms grow towards the others')
+            weights = np.where(units > 0, (np.where(units > 0, units, 1.0) / middle) ** (flatten - 1.0), 1.0)
+            scale = 1.0
+            error, state = common(scale, weights)
+            shrinks = 0
+            while error > limit and shrinks <= 24:
+                shrinks += 1
+                scale /= 2.0
+                error, state = common(scale, weights)
+            if error > limit:
+                continue
+            if shrinks == 0:  # grow: double while it fits
+                for _ in range(40):
+                    trial_error, trial = common(scale * 2.0, weights)
                     if trial_error > limit:
                         break
+                    scale, state = scale * 2.0, trial
+            for factor in COMMON_FACTORS:  # then refine
+                trial_error, trial = common(scale * factor, weights)
+                if trial_error <= limit:
                     scale, state = scale * factor, trial
+            bits = sum(lattice.bits for lattice in state["chosen"])
+            if best is None or bits < best[0]:
+                best = (bits, state, scale * weights)
+        if best is None:
+            return exact
+        _, state, scales = best
         self.adopt(state)
         if effort == "best":
-            scales = [scale] * n
-            for factor in (2.0, 2 ** 0.5, 2 ** 0.25):
-                for i in sorted(range(n), key=lambda k: -self.state["chosen"][k].bits):
+            scales, depth = list(scales), self.skeleton.depth
+            for factor in CHANNEL_FACTORS:
+                # parents first (their steps free the most), the most expensive first among equals
+                for i in sorted(range(n), key=lambda k: (depth[self.active[k].bone], -self.state["chosen"][k].bits)):
                     trial = self.candidate(i, scales[i] * factor)
                     if trial.bits >= self.state["chosen"][i].bits:
                         continue
@@ -211,6 +234,113 @@ class Encoder:
                         self.adopt_one(change)
                         scales[i] *= factor
         return list(self.state["chosen"])
+
+    # Rounding. Nearest rounding makes each component's own error smallest, but a bone's error is the sum of its
+    # ancestors' and its own: choosing, key by key, the lower or the upper lattice point of each component so that
+    # the shells of the bone and of its descendants (their keys still exact) move least, parents first, feeds each
+    # bone's rounding with the error its ancestors left. The residuals change by a step or two, which Rice codes
+    # of residuals many steps wide mostly absorb.
+
+    def _original_pose(self):
+        if getattr(self, "_pose", None) is None:
+            pose = sample(self.take, self.skeleton, self.times)
+            local = compose(pose.translations, pose.rotations, pose.scales)
+            self._pose = (pose, local, to_root(local, self.skeleton))
+        return self._pose
+
+    def _grid(self, i: int, step: float):
+        key = (i, step)
+        if key not in self._grids:
+            self._grids[key] = grid(self.active[i], step)
+        return self._grids[key]
+
+    def _relative(self, bone: int) -> np.ndarray:
+        """The original model matrices of ``bone``'s subtree relative to ``bone``'s own (T, S, 4, 4): products of
+        the local matrices down the subtree, kept."""
+        if bone not in self._relatives:
+            _, local, _ = self._original_pose()
+            subtree = self.subtrees[bone]
+            where = {int(b): k for k, b in enumerate(subtree)}
+            relative = np.empty((len(self.times), len(subtree), 4, 4))
+            relative[:, 0] = np.eye(4)
+            for k, b in enumerate(subtree[1:], start=1):  # parents before children
+                relative[:, k] = relative[:, where[int(self.skeleton.parents[b])]] @ local[:, b]
+            self._relatives[bone] = relative
+        return self._relatives[bone]
+
+    def _shell(self, model: np.ndarray, relative: np.ndarray, bones: np.ndarray) -> np.ndarray:
+        """Each time's largest squared virtual-vertex displacement (T,) over ``bones`` placed at ``model[:, None] @
+        relative`` (``model`` (T, 4, 4), ``relative`` (T, S, 4, 4))."""
+        delta = np.matmul(model[:, None, :3, :], relative)
+        delta -= self.reference[:, bones]  # (T, S, 3 coordinates, 4 columns)
+        moved = delta[..., :3] * self.distance
+        moved += delta[..., 3:]
+        moved = moved.transpose(0, 1, 3, 2).reshape(len(moved), -1, 3)  # (T, S * 3 vertices, 3)
+        return np.einsum("tvi,tvi->tv", moved, moved).max(axis=1)
+
+    def round_jointly(self, chosen: list[Lattice], root: int | None = None, parts: dict | None = None,
+                      model: np.ndarray | None = None) -> tuple[list[Lattice], dict, np.ndarray]:
+        """``chosen`` with each lattice channel's keys moved to the lower or upper lattice point that leaves the
+        smallest error on its bone's subtree, given its ancestors' rounding (channels keyed at the measured times
+        only; the steps are unchanged). Returns the channels, the local pose they play (``{kind: (T, J, C)}``) and
+        its model matrices (T, J, 4, 4).
+
+        With ``root``, only the channels of ``root``'s subtree are rounded again, the rest of the pose being
+        ``parts`` (``root``'s own channels already as ``chosen`` plays them) and ``model``.
+        """
+        _, _, model_orig = self._original_pose()
+        times = self.times
+        if root is None:
+            played = sample(self.take_of(chosen), self.skeleton, times)
+            parts = {kind: np.array(getattr(played, kind + "s")) for kind in ("translation", "rotation", "scale")}
+            model_q = np.empty_like(model_orig)
+            bones = np.concatenate(self.skeleton.levels()) if self.skeleton.bone_count else []
+        else:
+            parts = {kind: array.copy() for kind, array in parts.items()}
+            model_q = model.copy()
+            bones = self.subtrees[root]
+        by_bone: dict[int, list[int]] = {}
+        for i in (self.channels_of[int(b)] for b in bones):
+            for k in i:
+                lattice = chosen[k]
+                if lattice.code.codec == LATTICE and lattice.q is not None and self.keyed_at_times[k]:
+                    by_bone.setdefault(self.active[k].bone, []).append(k)
+        out = list(chosen)
+        parents = self.skeleton.parents
+        for b in bones:
+            b = int(b)
+            p = int(parents[b])
+            parent = model_q[:, p] if p >= 0 else None
+            if b in by_bone:
+                subtree = self.subtrees[b]
+                relative = self._relative(b)
+                for i in by_bone[b]:
+                    entry = self.active[i]
+                    found = self._grid(i, chosen[i].code.step)
+                    q = chosen[i].q.copy()
+                    lower = np.floor(found.scaled).astype(np.int64)
+                    for c in range(q.shape[1]):  # each component in turn, the others as chosen so far
+                        errors = []
+                        for option in (lower[:, c], lower[:, c] + 1):
+                            q[:, c] = option
+                            parts[entry.kind][:, b] = self._played_q(chosen[i].code, q)
+                            own = compose(parts["translation"][:, b], parts["rotation"][:, b],
+                                          parts["scale"][:, b])
+                            errors.append(self._shell(own if parent is None else parent @ own, relative, subtree))
+                        q[:, c] = np.where(errors[1] < errors[0], lower[:, c] + 1, lower[:, c])
+                    lattice = None if np.array_equal(q, chosen[i].q) else on_lattice(entry, self.base_of[i], found, q)
+                    if lattice is not None:
+                        lattice.scale = chosen[i].scale
+                        out[i] = lattice
+                    parts[entry.kind][:, b] = self._played_q(chosen[i].code, out[i].q)
+            own = compose(parts["translation"][:, b], parts["rotation"][:, b], parts["scale"][:, b])
+            model_q[:, b] = own if parent is None else parent @ own
+        return out, parts, model_q
+
+    @staticmethod
+    def _played_q(code: ChannelCode, q: np.ndarray) -> np.ndarray:
+        values = dequantize(code, q)
+        return quat_normalize(values) if code.kind == "rotation" else values  # as Channel plays the keys
 
     def encode(self, chosen: list[Lattice]) -> EncodedTake:
         tracks: dict[int, list[ChannelCode]] = {}

@@ -259,7 +259,7 @@ class CompressedTake(Take):
         if self._index is not None:
             total += sum(a.nbytes for a in self._index.arrays())
         for components, groups in self.__dict__.get("_plans", {}).values():  # the windows' per-base plans
-            total += components.nbytes + sum(g[3].nbytes + g[4].nbytes + g[5].nbytes for g in groups)
+            total += components.nbytes + sum(g[2].nbytes + g[3].nbytes for g in groups)
         return total
 
     def __getstate__(self):
@@ -467,7 +467,7 @@ def _build_index(take: CompressedTake) -> _Index:
         if times else np.zeros((0, segments + 1), np.int64)
     return _Index(_small_int(first), _small_int(bits), _small_int(state), _small_int(segment_keys),
                   t_first if times else 0.0, length, segments, normalise, spacing,
-                  low_start[block_start[:-1]].astype(np.int64))
+                  _small_int(low_start[block_start[:-1]]))
 
 
 def _check_rotations(take: CompressedTake, i: int, values: np.ndarray, first: int, normalise: np.ndarray) -> None:
@@ -803,15 +803,17 @@ def _decode_base(take: CompressedTake, index: _Index, channels: list[int], a: in
     q_of = _component_keys(take, index, components, a, e)
     # dequantize (``compressed.dequantize``'s arithmetic, element by element the same) a kind of lattice at once
     out = {}
-    for n, form, members, rows, base, step, reference in groups:
+    for n, form, members, rows in groups:
         q = np.ascontiguousarray(q_of[rows].reshape(len(members), n, e - a).transpose(0, 2, 1))  # (ch, keys, n)
-        values = base[:, None, :] + q.astype(np.float64) * step[:, None, None]
+        numbers = take._numbers[members].astype(np.float64)  # a float32 table holds these exactly
+        values = numbers[:, 1:1 + n][:, None, :] + q.astype(np.float64) * numbers[:, 0][:, None, None]
         if form == RELATIVE:
+            reference = index.references(take)[members]
             flat = values.reshape(-1, n)
             w = np.sqrt(np.maximum(0.0, 1.0 - np.einsum("ki,ki->k", flat, flat)))[:, None]
             values = quat_multiply(np.repeat(reference, e - a, axis=0),
                                    np.concatenate([flat, w], axis=1)).reshape(len(members), e - a, 4)
-        for i, v in zip(members, values):
+        for i, v in zip(members.tolist(), values):
             out[i] = v
     return out
 
@@ -831,7 +833,6 @@ def _base_plan(take: CompressedTake, index: _Index, channels: list[int]):
     components = np.concatenate([np.arange(c, c + n) for c, n in zip(comp0, width)]) if channels else \
         np.zeros(0, np.int64)
     offsets = np.concatenate([[0], np.cumsum(width)])
-    numbers = take._numbers[channels].astype(np.float64)  # a float32 table holds these exactly
     forms = table[channels, _FORM]
     groups = []
     for n in np.unique(width).tolist():
@@ -840,11 +841,8 @@ def _base_plan(take: CompressedTake, index: _Index, channels: list[int]):
             if not len(group):
                 continue
             rows = (offsets[group][:, None] + np.arange(n)[None, :]).reshape(-1)
-            members = [channels[g] for g in group.tolist()]
-            reference = index.references(take)[members] if form == RELATIVE else None
-            groups.append((n, form, members, rows, np.ascontiguousarray(numbers[group, 1:1 + n]),
-                           np.ascontiguousarray(numbers[group, 0]), reference))
-    plan = (components, groups)
+            groups.append((n, form, _small_int(np.asarray(channels)[group]), _small_int(rows)))
+    plan = (_small_int(components), groups)
     plans[key] = plan
     return plan
 

@@ -983,19 +983,6 @@ def _gather_words(take: CompressedTake, first: int, pos: np.ndarray, widths: np.
     return word & ((np.uint64(1) << widths.astype(np.uint64)) - np.uint64(1))
 
 
-def _gather_bits(stream: np.ndarray, pos: np.ndarray, widths: np.ndarray) -> np.ndarray:
-    """The ``widths``-bit fields (uint64) starting at bit offsets ``pos`` of ``stream`` (LSB first)."""
-    if stream.size == 0:
-        return np.zeros(pos.shape, dtype=np.uint64)
-    byte = pos >> 3
-    last = len(stream) - 1
-    word = np.zeros(pos.shape, dtype=np.uint64)
-    for k in range(5):  # a field of at most 31 bits starting anywhere in a byte spans at most 5 bytes
-        word |= stream[np.minimum(byte + k, last)].astype(np.uint64) << np.uint64(8 * k)
-    word >>= (pos & 7).astype(np.uint64)
-    return word & ((np.uint64(1) << widths.astype(np.uint64)) - np.uint64(1))
-
-
 def _block_starts(take: CompressedTake) -> np.ndarray:
     """The first residual block of each lattice component (blocks are laid out component after component)."""
     starts = take.__dict__.get("_block_starts")

@@ -12,9 +12,18 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_reduction import animated_rigs, seven_bones, smooth_take
 
-from dragonfly_addon.core import AnimatedModel, LoopMode, Take, compile_take, compress, dfly, sample, sample_palette
+from dragonfly_addon.core import (
+    AnimatedModel,
+    LoopMode,
+    Take,
+    compile_take,
+    compress,
+    dfly,
+    kernels,
+    sample,
+    sample_palette,
+)
 from dragonfly_addon.core import compressed_sampling as lazy
-from dragonfly_addon.core import kernels
 from dragonfly_addon.core.compressed import decode, encoding, take_record_size
 from dragonfly_addon.core.errors import DragonflyFormatError
 from dragonfly_addon.core.formats.bvh import read_bvh
@@ -226,7 +235,7 @@ def test_forward_playback_decodes_a_few_segments_per_window(segments):
 def test_compiled_and_numpy_key_reading_agree(segments):
     """The numba kernel reading lattice keys from a checkpoint gives the numpy path's integers, at windows
     starting on, just after and between checkpoints."""
-    skeleton, loaded, _ = long_take_loaded(seconds=8.0)
+    _, loaded, _ = long_take_loaded(seconds=8.0)
     index = loaded.checkpoints()
     comps = np.arange(len(loaded._orders))
     count = max(b.count for b in loaded._bases)

@@ -5,8 +5,9 @@ A :class:`CompressedTake` holds its encoding in table form: the bit streams as o
 names as one string, about the stored record's bytes (``memory_bytes``). Loading checks the structure only (counts,
 sizes and offsets against the bytes, in ``formats.dfly`` and :func:`~.compressed.check_structure`); the contents
 (unary parts, lattice ranges, key times) are checked when the take is first sampled, which walks the streams once
-and keeps a *checkpoint* per component every ``CHECKPOINT`` keys (both streams' bit offsets and the prediction
-state). ``tracks`` decodes every key (once) for the jobs that want keys (editing, exporting).
+and keeps a *checkpoint* per component every ``CHECKPOINT`` keys (its bit in the unary parts and the prediction
+state; its bit in the residual stream follows from the component's first bit and the blocks' widths).
+``tracks`` decodes every key (once) for the jobs that want keys (editing, exporting).
 
 ``sample`` and ``sample_palette`` never ask for the tracks: :func:`~.sampling.compile_take` calls
 :meth:`CompressedTake.compile_for`, a :class:`CompressedSampler`. The take's clock is cut into time segments of
@@ -14,8 +15,10 @@ about ``SEGMENT`` keys of its densest time base; the times of a request fall in 
 (with a margin of a few keys each side) are decoded from the checkpoints before them into an ordinary compiled take
 of just those keys (a *window*), kept in an LRU cache bounded by ``CACHE_BYTES``. Each interval's result depends
 only on its two keys and the key times and values are the decoded ones bit for bit, so the result equals sampling
-the decoded take bit for bit; forward playback and one character's random seeks reuse a segment's window (and its
-forward cursors), a crowd gets one window of the segments it spans. Design: ``docs/compression.md``.
+the decoded take bit for bit. One character seeking reuses a segment's window (and its forward cursors); playing
+forward into the next segment decodes ``FORWARD_SEGMENTS`` at once; a crowd spread over more than
+``CROWD_SEGMENTS`` segments is sampled one aligned run of them at a time. Reading the keys from a checkpoint is one
+vectorised pass for every component (numpy) or the ``lattice_keys`` kernel (numba). Design: ``docs/compression.md``.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from . import kernels
 from .animation import CHANNEL_WIDTH, Channel, Interpolation, LoopMode, Take, Track
 from .compressed import (
     BLOCK,
@@ -53,7 +57,7 @@ from .compressed import (
     unpack_bits,
 )
 from .errors import DragonflyError, DragonflyFormatError, DragonflyValidationError
-from .sampling import CompiledTake
+from .sampling import CompiledTake, LocalPose
 from .skeleton import Skeleton
 from .transforms import quat_multiply, quat_normalize
 
@@ -65,9 +69,14 @@ SEGMENT = 32
 MARGIN = 3
 #: bytes of decoded windows a sampler keeps (LRU); a window larger than this is used once and not kept
 CACHE_BYTES = 1 << 20
+#: segments a window spans when a request follows the last window's end (forward playback)
+FORWARD_SEGMENTS = 4
+#: segments per window of a crowd spread over more segments than this (aligned runs: each one's window is cached)
+CROWD_SEGMENTS = 8
 #: keys whose values are checked per pass when the streams are first walked
 CHECK_CHUNK = 1 << 16
 
+_PAD = 8  # zero bytes after a take's buffer
 _KINDS = ("translation", "rotation", "scale")
 _KIND_CODE = {kind: i for i, kind in enumerate(_KINDS)}
 _WIDTHS = np.array([CHANNEL_WIDTH[kind] for kind in _KINDS])
@@ -148,8 +157,10 @@ class CompressedTake(Take):
         self._raw = raw
         widths = np.asarray(encoded.widths, dtype=np.uint8)
         self._sizes = (len(widths), len(encoded.stream), len(encoded.unary))
+        # 8 zero bytes after the unary parts: a window reads any bit field as one unaligned 8-byte word
         self._buffer = np.concatenate([widths, np.asarray(encoded.stream, np.uint8), np.asarray(encoded.unary,
-                                                                                                 np.uint8)])
+                                                                                                 np.uint8),
+                                       np.zeros(_PAD, np.uint8)])
         self._codec_numbers = (float(encoded.tolerance), float(encoded.distance))
 
     def _widths(self) -> np.ndarray:
@@ -159,7 +170,14 @@ class CompressedTake(Take):
         return self._buffer[self._sizes[0]:self._sizes[0] + self._sizes[1]]
 
     def _unary(self) -> np.ndarray:
-        return self._buffer[self._sizes[0] + self._sizes[1]:]
+        return self._buffer[self._sizes[0] + self._sizes[1]:len(self._buffer) - _PAD]
+
+    def _words(self, first: int) -> np.ndarray:
+        """(bytes, 8) overlapping view of the buffer from byte ``first``: row k is bytes k .. k + 7 (a little-endian
+        uint64 once gathered)."""
+        buffer = self._buffer[first:]
+        return np.lib.stride_tricks.as_strided(buffer, shape=(max(len(buffer) - _PAD + 1, 0), 8),
+                                               strides=(1, 1), writeable=False)
 
     def _lattice(self, i: int) -> SimpleNamespace:
         """Channel ``i``'s lattice numbers as the decoder's ``dequantize`` wants them (float64)."""
@@ -240,12 +258,15 @@ class CompressedTake(Take):
                      for b in self._bases)
         if self._index is not None:
             total += sum(a.nbytes for a in self._index.arrays())
+        for components, groups in self.__dict__.get("_plans", {}).values():  # the windows' per-base plans
+            total += components.nbytes + sum(g[2].nbytes + g[3].nbytes for g in groups)
         return total
 
     def __getstate__(self):
         state = dict(self.__dict__)
         state.pop("_lock", None)
         state["_compiled"] = None
+        state.pop("_plans", None)
         state["_locations"] = None  # (its error builder is the reader's; a copy's errors name the part only)
         return state
 
@@ -337,11 +358,15 @@ class _Index:
     """What first sampling keeps: per component its checkpoints' bit offsets in both streams, the prediction
     state at each checkpoint after the first, and the time segments' key ranges per time base."""
 
-    __slots__ = ("_references", "bits", "first", "length", "normalise", "segment_keys", "segments", "state", "t0")
+    __slots__ = ("_references", "bits", "first", "length", "low", "normalise", "segment_keys", "segments",
+                 "spacing", "state", "t0")
 
-    def __init__(self, first, bits, state, segment_keys, t0, length, segments, normalise):
+    def __init__(self, first, bits, state, segment_keys, t0, length, segments, normalise, spacing, low):
+        self.low = low  #: (components,) bit of each component's first residual in ``stream`` (the blocks' widths
+        #: give the bit of any residual from it)
+        self.spacing = spacing  #: keys between two checkpoints (``CHECKPOINT`` when the index was built)
         self.first = first  #: (components + 1,) row of each component's first checkpoint in ``bits``
-        self.bits = bits  #: (rows, 2) bit offset in ``stream`` and in ``unary`` of each checkpoint's first residual
+        self.bits = bits  #: (rows,) bit offset in ``unary`` of each checkpoint's first residual
         self.state = state  #: (rows - components, 2) q and q - q_prev at the key before checkpoints 1, 2, ...
         self.segment_keys = segment_keys  #: (bases, segments + 1) last key at or before each segment's start
         self.t0, self.length, self.segments = t0, length, segments
@@ -359,7 +384,7 @@ class _Index:
         return self._references
 
     def arrays(self):
-        return (self.first, self.bits, self.state, self.segment_keys, self.normalise) + (() if self._references is None else
+        return (self.first, self.bits, self.state, self.segment_keys, self.normalise, self.low) + (() if self._references is None else
                                                                         (self._references,))
 
 
@@ -381,9 +406,12 @@ def _build_index(take: CompressedTake) -> _Index:
     np.cumsum(closing, out=closing)
     closing -= 1  # the bit of each residual's closing 1
     residual_start = np.concatenate([[0], np.cumsum(counts)])
-    checkpoints = -(-keys_of // CHECKPOINT)
+    spacing = int(CHECKPOINT)
+    if spacing < 4:  # (a checkpoint's first residual is its key minus the prediction order, at most 2)
+        raise DragonflyValidationError(f"CHECKPOINT must be at least 4 keys, got {spacing}")
+    checkpoints = -(-keys_of // spacing)
     first = np.concatenate([[0], np.cumsum(checkpoints)])
-    bits = np.zeros((int(first[-1]), 2), dtype=np.int64)
+    bits = np.zeros(int(first[-1]), dtype=np.int64)
     state = np.zeros((int(first[-1]) - len(keys_of), 2), dtype=np.int64)
     stream = take._stream()
     normalise = np.zeros(len(channels), dtype=bool)
@@ -395,7 +423,7 @@ def _build_index(take: CompressedTake) -> _Index:
         comp0, n = int(channels[i, _COMP0]), lattice_numbers.components
         keys = int(base_counts[channels[i, _BASE]])
         q = np.empty((keys, n), dtype=np.int64)
-        marks = np.arange(0, keys, CHECKPOINT)
+        marks = np.arange(0, keys, spacing)
         for c in range(comp0, comp0 + n):
             order = int(orders[c])
             b0, b1 = block_start[c], block_start[c + 1]
@@ -404,12 +432,9 @@ def _build_index(take: CompressedTake) -> _Index:
             residuals = _residuals(stream, widths[b0:b1], sizes[b0:b1], int(low_start[b0]), high)
             q[:, c - comp0] = reconstruct(residuals, order, take._initial[c].astype(np.int64), keys)
             start = np.maximum(marks - order, 0)  # residual of each checkpoint's first key
-            block = b0 + start // BLOCK
             rows = slice(int(first[c]), int(first[c + 1]))
-            within = widths[np.minimum(block, len(widths) - 1)] if len(widths) else np.zeros_like(block)
-            bits[rows, 0] = low_start[block] + (start % BLOCK) * within
             g = r0 + start
-            bits[rows, 1] = np.where(g > 0, closing[np.maximum(g - 1, 0)] + 1 if len(closing) else 0, 0)
+            bits[rows] = np.where(g > 0, closing[np.maximum(g - 1, 0)] + 1 if len(closing) else 0, 0)
             before = marks[1:] - 1
             state_rows = slice(int(first[c]) - c, int(first[c + 1]) - c - 1)
             state[state_rows, 0] = q[before, c - comp0]
@@ -441,7 +466,8 @@ def _build_index(take: CompressedTake) -> _Index:
     segment_keys = np.stack([np.maximum(np.searchsorted(t, bounds, side="right") - 1, 0) for t in times]) \
         if times else np.zeros((0, segments + 1), np.int64)
     return _Index(_small_int(first), _small_int(bits), _small_int(state), _small_int(segment_keys),
-                  t_first if times else 0.0, length, segments, normalise)
+                  t_first if times else 0.0, length, segments, normalise, spacing,
+                  _small_int(low_start[block_start[:-1]]))
 
 
 def _check_rotations(take: CompressedTake, i: int, values: np.ndarray, first: int, normalise: np.ndarray) -> None:
@@ -501,7 +527,9 @@ class CompressedSampler:
         self._lock = threading.RLock()
         self._windows: OrderedDict = OrderedDict()  # (s0, s1) -> (compiled window, bytes)
         self._cached_bytes = 0
-        self._last = None  # (s0, s1, window): the last window used (no cache look-up for forward playback)
+        self._covering: dict = {}  # segment -> the cached span (s0, s1) covering it
+        self._plan = None  # what every window's build reads from the take's tables (once)
+        self._last = None  # ((s0, s1), window): the last window used (no cache look-up for forward playback)
         self.table = _TableView(self)
         self.decoded_windows = 0  #: windows decoded so far (a measure for tests and benchmarks)
 
@@ -525,30 +553,72 @@ class CompressedSampler:
         lo, hi = float(u.min()), float(u.max())
         return min(max(math.floor(lo), 0), last), min(max(math.floor(hi), 0), last)
 
-    def window(self, local_times: np.ndarray) -> CompiledTake:
-        """An ordinary compiled take holding the decoded keys ``local_times`` (on the take's clock) need."""
+    def groups(self, local_times: np.ndarray) -> list[tuple[np.ndarray | None, CompiledTake]]:
+        """``[(indices, window), ...]``: the windows ``local_times`` need and which times each one samples
+        (``indices`` None: all of them). Times within ``CROWD_SEGMENTS`` segments share one window; a crowd spread
+        wider is cut by aligned runs of ``CROWD_SEGMENTS`` segments, one window each (so no window is larger than
+        a run's keys and the cache bound holds); times that are not finite share a window of every segment."""
         local_times = np.asarray(local_times, dtype=np.float64).reshape(-1)
-        span = self._span(local_times)
+        s0, s1 = self._span(local_times)
+        if s1 - s0 < CROWD_SEGMENTS:
+            return [(None, self._window((s0, s1)))]
+        index = self.take.checkpoints()
+        u = (local_times - index.t0) / index.length
+        finite = np.isfinite(u)
+        run = np.full(len(u), -1, dtype=np.int64)
+        run[finite] = np.clip(np.floor(u[finite]), 0, index.segments - 1).astype(np.int64) // CROWD_SEGMENTS
+        order = np.argsort(run, kind="stable")
+        runs, starts = np.unique(run[order], return_index=True)
+        if len(runs) == 1:
+            return [(None, self._window((s0, s1)))]
+        ends = np.append(starts[1:], len(order))
+        out = []
+        for r, a, e in zip(runs.tolist(), starts.tolist(), ends.tolist()):
+            span = (0, index.segments - 1) if r < 0 else \
+                (r * CROWD_SEGMENTS, min((r + 1) * CROWD_SEGMENTS, index.segments) - 1)
+            out.append((order[a:e], self._window(span, crowd=True)))
+        return out
+
+    def window(self, local_times: np.ndarray) -> CompiledTake:
+        """An ordinary compiled take holding the decoded keys ``local_times`` (on the take's clock) need (one
+        window of every segment they span; :meth:`groups` cuts a wide crowd into windows of a few segments)."""
+        local_times = np.asarray(local_times, dtype=np.float64).reshape(-1)
+        return self._window(self._span(local_times))
+
+    def _window(self, span: tuple[int, int], crowd: bool = False) -> CompiledTake:
+        """The window of segments ``span``: the last one used or a cached one covering it, else decoded. A request
+        of the segment right after the last window's end (forward playback) decodes ``FORWARD_SEGMENTS``
+        segments at once. A window larger than ``CACHE_BYTES`` is not cached; one of a crowd's runs (``crowd``)
+        is then not kept at all (the next run's replaces it)."""
         last = self._last
-        if last is not None and last[0] == span:
+        if last is not None and last[0][0] <= span[0] and span[1] <= last[0][1]:
             return last[1]
         with self._lock:
-            found = self._windows.get(span)
-            if found is not None:
-                self._windows.move_to_end(span)
-                self._last = (span, found[0])
+            key = self._covering.get(span[0])
+            if key is not None and span[1] <= key[1]:
+                found = self._windows[key]
+                self._windows.move_to_end(key)
+                self._last = (key, found[0])
                 return found[0]
+            if not crowd and last is not None and span[0] == span[1] == last[0][1] + 1:  # playing forward
+                span = (span[0], min(span[0] + FORWARD_SEGMENTS, self.take.checkpoints().segments) - 1)
         compiled = self._build(*span)
-        size = _nbytes(compiled)
+        size = _window_bytes(compiled)
         with self._lock:
             self.decoded_windows += 1
             if size <= CACHE_BYTES and span not in self._windows:
                 self._windows[span] = (compiled, size)
                 self._cached_bytes += size
+                for s in range(span[0], span[1] + 1):
+                    self._covering[s] = span
                 while self._cached_bytes > CACHE_BYTES:
-                    _, (_, dropped) = self._windows.popitem(last=False)
+                    dropped_span, (_, dropped) = self._windows.popitem(last=False)
                     self._cached_bytes -= dropped
-            self._last = (span, compiled)
+                    for s in range(dropped_span[0], dropped_span[1] + 1):
+                        if self._covering.get(s) == dropped_span:
+                            del self._covering[s]
+            if not crowd or size <= CACHE_BYTES:
+                self._last = (span, compiled)
         return compiled
 
     def _build(self, s0: int, s1: int) -> CompiledTake:
@@ -562,13 +632,17 @@ class CompressedSampler:
             hi = base.count if s1 == index.segments - 1 else min(int(index.segment_keys[b, s1 + 1]) + MARGIN + 1,
                                                                 base.count)
             ranges.append((lo, hi))
-        times, decoded, lattice = {}, {}, {}
-        for i in np.flatnonzero(take._channels[:, _CODEC] == LATTICE).tolist():
-            lattice.setdefault(int(take._channels[i, _BASE]), []).append(i)
-        bones = take.bones()
+        times, decoded = {}, {}
+        if self._plan is None:  # per take: the lattice channels of each base, the bones, the channel rows
+            lattice: dict = {}
+            for i in np.flatnonzero(take._channels[:, _CODEC] == LATTICE).tolist():
+                lattice.setdefault(int(take._channels[i, _BASE]), []).append(i)
+            self._plan = (lattice, take.bones(), [(row[:5], Interpolation(row[_INTERP]), bool(index.normalise[i]))
+                                                  for i, row in enumerate(take._channels.tolist())])
+        lattice, bones, channel_rows = self._plan
         per_track: list[dict] = [{} for _ in bones]
-        for i, row in enumerate(take._channels.tolist()):
-            t, kind, interpolation, b, codec = row[:5]
+        for i, (row, interpolation, normalise) in enumerate(channel_rows):
+            t, kind, _, b, codec = row
             lo, hi = ranges[b]
             if b not in times:
                 times[b] = _base_times(take._bases[b], np.arange(lo, hi))
@@ -582,9 +656,9 @@ class CompressedSampler:
                 if b not in decoded:
                     decoded[b] = _decode_base(take, index, lattice[b], lo, hi)
                 values = decoded[b][i]
-            if index.normalise[i]:  # as Channel normalises the whole decoded channel
+            if normalise:  # as Channel normalises the whole decoded channel
                 values = quat_normalize(values)
-            per_track[t][_KINDS[kind]] = (times[b], values, Interpolation(interpolation), *tangents)
+            per_track[t][_KINDS[kind]] = (times[b], values, interpolation, *tangents)
         tracks = [_window_track(bone, channels) for bone, channels in zip(bones, per_track)]
         return CompiledTake(Take(take.name, tracks, start=take.start, duration=take.duration, loop=take.loop),
                             self.skeleton)
@@ -595,22 +669,55 @@ class CompressedSampler:
         return self.clock.local_times(times)
 
     def sample_local(self, local_times: np.ndarray, cache_key=None):
-        return self.window(local_times).sample_local(local_times, cache_key)
+        groups = self.groups(local_times)
+        if len(groups) == 1:
+            return groups[0][1].sample_local(local_times, cache_key)
+        parts = [(rows, window.sample_local(local_times[rows])) for rows, window in groups]
+        first = parts[0][1]
+        pose = LocalPose(*(np.empty(local_times.shape + a.shape[1:]) for a in
+                           (first.translations, first.rotations, first.scales)))
+        for rows, part in parts:
+            pose.translations[rows], pose.rotations[rows], pose.scales[rows] = \
+                part.translations, part.rotations, part.scales
+        return pose
 
     def sample_components(self, local_times: np.ndarray, cache_key=None):
-        return self.window(local_times).sample_components(local_times, cache_key)
+        groups = self.groups(local_times)
+        if len(groups) == 1:
+            return groups[0][1].sample_components(local_times, cache_key)
+        parts = [(rows, window.sample_components(local_times[rows])) for rows, window in groups]
+        if any(part is None for _, part in parts):
+            return None
+        out = tuple(np.empty(a.shape[:-1] + local_times.shape) for a in parts[0][1])
+        for rows, part in parts:
+            for target, source in zip(out, part):
+                target[..., rows] = source
+        return out
 
     def sample(self, times, out=None):
         times = np.asarray(times, dtype=np.float64)
         flat = self.clock.local_times(times.reshape(-1))
-        return self.window(flat).sample(times, out)
+        groups = self.groups(flat)
+        if len(groups) == 1:
+            return groups[0][1].sample(times, out)
+        pose = self.sample_local(flat)  # what CompiledTake.sample computes, window by window
+        batch = times.shape
+        pose = LocalPose(pose.translations.reshape(batch + pose.translations.shape[1:]),
+                         pose.rotations.reshape(batch + pose.rotations.shape[1:]),
+                         pose.scales.reshape(batch + pose.scales.shape[1:]))
+        if out is not None:
+            out.translations[...] = pose.translations.reshape(out.translations.shape)
+            out.rotations[...] = pose.rotations.reshape(out.rotations.shape)
+            out.scales[...] = pose.scales.reshape(out.scales.shape)
+            return out
+        return pose
 
     def memory_bytes(self) -> int:
         """Bytes the sampler holds beyond the take's tables: its cached windows (at most ``CACHE_BYTES``, plus the
         last window used when it was too large to keep)."""
         with self._lock:
             last = self._last
-            extra = 0 if last is None or last[0] in self._windows else _nbytes(last[1])
+            extra = 0 if last is None or last[0] in self._windows else _window_bytes(last[1])
             return self._cached_bytes + extra
 
 
@@ -625,6 +732,33 @@ class _TableView:
             table = self._sampler.window(local_times).table
             return None if table is None else getattr(table, name)(local_times, *args, **kwargs)
         return call
+
+
+def _window_bytes(window: CompiledTake) -> int:
+    """Bytes of the arrays a window holds: its key table's (the frame-major groups' too) and its tracks'."""
+    table, total, seen = window.table, 0, set()
+
+    def add(array):
+        nonlocal total
+        if isinstance(array, np.ndarray) and id(array) not in seen:
+            seen.add(id(array))
+            total += array.nbytes if array.base is None or not isinstance(array.base, np.ndarray) else 0
+    if table is not None:
+        for value in vars(table).values():
+            add(value)
+            if isinstance(value, dict):
+                for item in value.values():
+                    add(item)
+        for group in table.groups:
+            for item in group.values():
+                add(item)
+    for track in window.take.tracks:
+        for kind in _KINDS:
+            channel = getattr(track, kind)
+            if channel is not None:
+                for array in (channel.times, channel.values, channel.in_tangents, channel.out_tangents):
+                    add(array)
+    return total
 
 
 def _nbytes(value, seen=None, depth: int = 0) -> int:
@@ -663,112 +797,188 @@ def _residuals(stream: np.ndarray, widths: np.ndarray, sizes: np.ndarray, low_bi
 
 def _decode_base(take: CompressedTake, index: _Index, channels: list[int], a: int, e: int) -> dict[int, np.ndarray]:
     """Values (e - a, width) of lattice ``channels`` (all on one time base) at keys ``[a, e)``: every component at
-    once, those of one prediction order as one (components, keys) array (bit-unpacking, unary parts and the
-    prediction's cumulative sums vectorised), each from the checkpoint before ``a``."""
+    once (:func:`_component_keys`), each from the checkpoint before ``a``, then dequantized a kind of lattice at
+    once (the per-base plan of which rows are which channel's is made once per take: :func:`_base_plan`)."""
+    components, groups = _base_plan(take, index, channels)
+    q_of = _component_keys(take, index, components, a, e)
+    # dequantize (``compressed.dequantize``'s arithmetic, element by element the same) a kind of lattice at once
+    out = {}
+    for n, form, members, rows in groups:
+        q = np.ascontiguousarray(q_of[rows].reshape(len(members), n, e - a).transpose(0, 2, 1))  # (ch, keys, n)
+        numbers = take._numbers[members].astype(np.float64)  # a float32 table holds these exactly
+        values = numbers[:, 1:1 + n][:, None, :] + q.astype(np.float64) * numbers[:, 0][:, None, None]
+        if form == RELATIVE:
+            reference = index.references(take)[members]
+            flat = values.reshape(-1, n)
+            w = np.sqrt(np.maximum(0.0, 1.0 - np.einsum("ki,ki->k", flat, flat)))[:, None]
+            values = quat_multiply(np.repeat(reference, e - a, axis=0),
+                                   np.concatenate([flat, w], axis=1)).reshape(len(members), e - a, 4)
+        for i, v in zip(members.tolist(), values):
+            out[i] = v
+    return out
+
+
+def _base_plan(take: CompressedTake, index: _Index, channels: list[int]):
+    """(components, groups) of lattice ``channels`` of one time base: their components in order, and per kind of
+    lattice (width, form) the channels, their rows among the components and their lattice numbers (kept on the
+    take: the same for every window)."""
+    plans = take.__dict__.setdefault("_plans", {})
+    key = tuple(channels)
+    plan = plans.get(key)
+    if plan is not None:
+        return plan
     table = take._channels
     comp0 = table[channels, _COMP0].astype(np.int64)
     width = np.where(table[channels, _FORM] == RELATIVE, 3, _WIDTHS[table[channels, _KIND]]).astype(np.int64)
     components = np.concatenate([np.arange(c, c + n) for c, n in zip(comp0, width)]) if channels else \
         np.zeros(0, np.int64)
-    q_of = np.empty((len(components), e - a), dtype=np.int64)
-    orders = take._orders[components].astype(np.int64)
-    for order in np.unique(orders):
-        rows = np.flatnonzero(orders == order)
-        q_of[rows] = _component_keys(take, index, components[rows], int(order), a, e)
-    # dequantize (``compressed.dequantize``'s arithmetic, element by element the same) a kind of lattice at once
-    out, offsets = {}, np.concatenate([[0], np.cumsum(width)])
-    numbers = take._numbers[channels].astype(np.float64)  # a float32 table holds these exactly
+    offsets = np.concatenate([[0], np.cumsum(width)])
     forms = table[channels, _FORM]
+    groups = []
     for n in np.unique(width).tolist():
         for form in (0, RELATIVE):
             group = np.flatnonzero((width == n) & (forms == form))
             if not len(group):
                 continue
             rows = (offsets[group][:, None] + np.arange(n)[None, :]).reshape(-1)
-            q = np.ascontiguousarray(q_of[rows].reshape(len(group), n, e - a).transpose(0, 2, 1))  # (ch, keys, n)
-            values = numbers[group, 1:1 + n][:, None, :] + q.astype(np.float64) * numbers[group, 0][:, None, None]
-            if form == RELATIVE:
-                flat = values.reshape(-1, n)
-                w = np.sqrt(np.maximum(0.0, 1.0 - np.einsum("ki,ki->k", flat, flat)))[:, None]
-                reference = np.repeat(index.references(take)[[channels[g] for g in group]], e - a, axis=0)
-                values = quat_multiply(reference, np.concatenate([flat, w], axis=1)).reshape(len(group), e - a, 4)
-            for g, v in zip(group.tolist(), values):
-                out[channels[g]] = v
-    return out
+            groups.append((n, form, _small_int(np.asarray(channels)[group]), _small_int(rows)))
+    plan = (_small_int(components), groups)
+    plans[key] = plan
+    return plan
 
 
-def _component_keys(take: CompressedTake, index: _Index, comps: np.ndarray, order: int, a: int, e: int):
-    """Lattice indices (components, e - a) int64 of components ``comps`` (one prediction order, one time base)
-    at keys ``[a, e)``, decoded from the checkpoint before ``a``."""
-    h = a // CHECKPOINT
-    start = h * CHECKPOINT
-    m = len(comps)
+def _component_keys(take: CompressedTake, index: _Index, comps: np.ndarray, a: int, e: int) -> np.ndarray:
+    """Lattice indices (components, e - a) int64 of components ``comps`` (one time base, any prediction orders)
+    at keys ``[a, e)``, decoded from the checkpoint before ``a``: one pass for all of them (columns are keys
+    ``start .. e - 1``: a component of order o has its residual j at key j + o)."""
+    spacing = index.spacing
+    h = a // spacing
+    start = h * spacing
+    m, n = len(comps), e - start
     first = index.first.astype(np.int64)
     rows = first[comps] + h
-    r0, r1 = max(start - order, 0), max(e - order, 0)  # residuals decoded (the same for every component)
-    n = r1 - r0
-    if n > 0:
-        # low parts: the widths of each residual's block, their running sum from the checkpoint's bit
+    orders = take._orders[comps].astype(np.int64)
+    # the first residual each row reads: the checkpoint's (start - order); from key 0, residual 0 (keys before
+    # the order come from the initial values; the columns past a row's residuals are not used)
+    r0 = np.maximum(start - orders, 0)
+    kernel = kernels.kernels()
+    if kernel is not None and n > 0 and m:
+        return _component_keys_compiled(kernel, take, index, comps, orders, rows, r0, h, start, a, e)
+    if n > 0 and m:
         starts = _block_starts(take)
-        r = np.arange(r0, r1)
         widths_all = take._widths()
-        w = widths_all[starts[comps][:, None] + (r // BLOCK)[None, :]].astype(np.int64)  # (m, n)
+        block = starts[comps].astype(np.int64)[:, None] + (r0[:, None] + np.arange(n)[None, :]) // BLOCK
+        w = widths_all[np.minimum(block, max(len(widths_all) - 1, 0))].astype(np.int64) if len(widths_all) else \
+            np.zeros((m, n), np.int64)
         pos = np.cumsum(w, axis=1)
         pos -= w
-        pos += index.bits[rows, 0].astype(np.int64)[:, None]
-        low = _gather_bits(take._stream(), pos, w)
-        # unary parts: the first n one bits of each component's span from the checkpoint
+        # the checkpoint's bit in the residual stream: the component's first bit, then its full blocks before
+        w0 = np.minimum(starts[comps].astype(np.int64) + r0 // BLOCK, max(len(widths_all) - 1, 0))
+        before = np.concatenate([[0], np.cumsum(widths_all, dtype=np.int64)])
+        pos += (index.low[comps] + BLOCK * (before[w0] - before[starts[comps]])
+                + (r0 % BLOCK) * (widths_all[w0].astype(np.int64) if len(widths_all) else 0))[:, None]
+        low = _gather_words(take, take._sizes[0], pos, w)
+        # unary parts: the first n one bits of each component's span from the checkpoint, found byte by byte (the
+        # ones each byte holds, their running count, the byte holding the k-th one and its place in that byte)
         unary = take._unary()
-        u0 = index.bits[rows, 1].astype(np.int64)
-        end_rows = first[comps] + np.minimum(-(-e // CHECKPOINT), first[comps + 1] - first[comps])
-        u1 = np.where(end_rows < len(index.bits), index.bits[np.minimum(end_rows, len(index.bits) - 1), 1],
+        u0 = index.bits[rows].astype(np.int64)
+        end_rows = first[comps] + np.minimum(-(-e // spacing), first[comps + 1] - first[comps])
+        u1 = np.where(end_rows < len(index.bits), index.bits[np.minimum(end_rows, len(index.bits) - 1)],
                       8 * len(unary)).astype(np.int64)
         first_byte = u0 >> 3
-        span = int(((u1 + 7 >> 3) - first_byte).max())
-        byte = np.minimum(first_byte[:, None] + np.arange(span)[None, :], max(len(unary) - 1, 0))
-        ones = np.unpackbits(unary[byte] if len(unary) else np.zeros((m, span), np.uint8), axis=1,
-                             bitorder="little")  # (m, 8 span): bit j is unary bit 8 first_byte + j
-        bit = np.arange(8 * span)[None, :]
-        ones[(bit < (u0 & 7)[:, None]) | (bit >= (u1 - 8 * first_byte)[:, None])] = 0  # outside the span
-        row, col = np.nonzero(ones)
-        row_start = np.concatenate([[0], np.cumsum(np.bincount(row, minlength=m))[:-1]])
-        closing = col[row_start[:, None] + np.arange(n)[None, :]] - (u0 & 7)[:, None]  # the first n per row
+        span = max(int(((u1 + 7 >> 3) - first_byte).max()), 1)
+        byte = first_byte[:, None] + np.arange(span)[None, :]
+        bytes_ = take._buffer[take._sizes[0] + take._sizes[1] + np.minimum(byte, len(unary))]  # (m, span)
+        bytes_[:, 0] &= (0xFF << (u0 & 7)).astype(np.uint8)  # before the first bit
+        end_byte, end_bit = u1 >> 3, u1 & 7
+        inside = byte < end_byte[:, None]
+        last = byte == end_byte[:, None]
+        bytes_[last] &= np.repeat(((1 << end_bit) - 1).astype(np.uint8), last.sum(axis=1))
+        bytes_[~inside & ~last] = 0
+        counts = np.cumsum(_POPCOUNT[bytes_], axis=1, dtype=np.int64)  # (m, span) ones up to each byte
+        counts += (np.arange(m, dtype=np.int64) * (8 * span + 1))[:, None]  # rows apart: one sorted run
+        target = (np.arange(m, dtype=np.int64) * (8 * span + 1))[:, None] + np.arange(1, n + 1)[None, :]
+        flat = np.minimum(np.searchsorted(counts.reshape(-1), target.reshape(-1)), m * span - 1).reshape(m, n)
+        within = target - np.where(flat % span > 0, counts.reshape(-1)[np.maximum(flat - 1, 0)],
+                                   (np.arange(m, dtype=np.int64) * (8 * span + 1))[:, None])  # 1 .. 8
+        chosen = bytes_.reshape(-1)[flat]
+        closing = 8 * (flat % span) + _SELECT[chosen, np.clip(within - 1, 0, 7)] - (u0 & 7)[:, None]
         high = np.diff(closing, axis=1, prepend=-1) - 1
-        residuals = (high.astype(np.uint64) << w.astype(np.uint64)) | low
+        with np.errstate(over="ignore", invalid="ignore"):
+            residuals = (high.astype(np.uint64) << w.astype(np.uint64)) | low
     else:
-        residuals = np.zeros((m, 0), dtype=np.uint64)
-    if order == 0:
-        return residuals[:, a - start:e - start].astype(np.int64)
-    signed = (residuals >> np.uint64(1)).astype(np.int64) ^ -(residuals & np.uint64(1)).astype(np.int64)
-    initial = take._initial[comps].astype(np.int64)
-    if start == 0:
-        q_prev, d_prev = initial[:, 0], initial[:, 1]
-    else:
-        state = index.state[first[comps] - comps + h - 1].astype(np.int64)
-        q_prev, d_prev = state[:, 0], state[:, 1]
-    with np.errstate(over="ignore"):
-        if order == 2:
-            if start == 0:  # the first difference, then the residuals' ones
-                steps = np.concatenate([d_prev[:, None], d_prev[:, None] + np.cumsum(signed, axis=1)], axis=1)
-            else:
-                steps = d_prev[:, None] + np.cumsum(signed, axis=1)
+        residuals = np.zeros((m, max(n, 0)), dtype=np.uint64)
+    q = np.empty((m, max(n, 0)), dtype=np.int64)
+    zero = orders == 0
+    q[zero] = residuals[zero].astype(np.int64)
+    predicted = np.flatnonzero(~zero)
+    if len(predicted) and n > 0:
+        res = residuals[predicted]
+        signed = (res >> np.uint64(1)).astype(np.int64) ^ -(res & np.uint64(1)).astype(np.int64)
+        o = orders[predicted]
+        initial = take._initial[comps[predicted]].astype(np.int64)
+        if start == 0:  # key-aligned: residual j at key j + o (the columns before hold no residual)
+            for k in (1, 2):
+                sel = o == k
+                if sel.any():
+                    shifted = np.zeros_like(signed[sel])
+                    shifted[:, k:] = signed[sel][:, :n - k]
+                    signed[sel] = shifted
+            q_prev = np.where(o == 2, initial[:, 0] - initial[:, 1], initial[:, 0])
+            d_prev = initial[:, 1]
         else:
-            steps = signed
-        q = q_prev[:, None] + np.cumsum(steps, axis=1)
-        if start == 0:
-            q = np.concatenate([q_prev[:, None], q], axis=1)
+            state = index.state[first[comps[predicted]] - comps[predicted] + h - 1].astype(np.int64)
+            q_prev, d_prev = state[:, 0], state[:, 1]
+        with np.errstate(over="ignore"):
+            second = np.flatnonzero(o == 2)
+            if len(second):  # the first differences
+                steps = np.cumsum(signed[second], axis=1)
+                steps += d_prev[second][:, None]
+                signed[second] = steps
+            values = np.cumsum(signed, axis=1)
+            values += q_prev[:, None]
+        q[predicted] = values
     return q[:, a - start:e - start]
 
 
-def _gather_bits(stream: np.ndarray, pos: np.ndarray, widths: np.ndarray) -> np.ndarray:
-    """The ``widths``-bit fields (uint64) starting at bit offsets ``pos`` of ``stream`` (LSB first)."""
-    if stream.size == 0:
+_POPCOUNT = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(axis=1).astype(np.uint8)
+# _SELECT[b, k]: the place (0..7, LSB first) of the k-th one bit of byte b (0 when b has fewer ones)
+_SELECT = np.zeros((256, 8), dtype=np.int64)
+for _b in range(256):
+    _places = [i for i in range(8) if _b >> i & 1]
+    _SELECT[_b, :len(_places)] = _places
+del _b, _places
+
+
+def _component_keys_compiled(kernel, take, index, comps, orders, rows, r0, h, start, a, e) -> np.ndarray:
+    """:func:`_component_keys` by the numba kernel (``lattice_keys``): the same integers, one residual at a time."""
+    starts = _block_starts(take).astype(np.int64)
+    widths_all = take._widths()
+    first = index.first.astype(np.int64)
+    w0 = np.minimum(starts[comps] + r0 // BLOCK, max(len(widths_all) - 1, 0))
+    before = np.concatenate([[0], np.cumsum(widths_all, dtype=np.int64)])
+    low0 = index.low[comps].astype(np.int64) + BLOCK * (before[w0] - before[starts[comps]]) + \
+        (r0 % BLOCK) * (widths_all[w0].astype(np.int64) if len(widths_all) else 0)
+    initial = take._initial[comps].astype(np.int64).reshape(-1, 2)
+    if start == 0:
+        q_prev, d_prev = initial[:, 0].copy(), initial[:, 1].copy()
+    else:
+        state = index.state[np.maximum(first[comps] - comps + h - 1, 0)].astype(np.int64).reshape(-1, 2)
+        q_prev, d_prev = state[:, 0].copy(), state[:, 1].copy()
+    out = np.empty((len(comps), e - start), dtype=np.int64)
+    w, stream = take._sizes[0], take._sizes[1]
+    kernel.lattice_keys(take._buffer, w, w + stream, 8 * take._sizes[2], widths_all, starts[comps], r0, low0,
+                        index.bits[rows].astype(np.int64), orders, q_prev, d_prev, start == 0, BLOCK, out)
+    return out[:, a - start:e - start]
+
+
+def _gather_words(take: CompressedTake, first: int, pos: np.ndarray, widths: np.ndarray) -> np.ndarray:
+    """The ``widths``-bit fields (uint64) at bit offsets ``pos`` of the take's buffer from byte ``first`` (the
+    residual stream), LSB first: one unaligned 8-byte word each (a field is at most 31 bits)."""
+    words = take._words(first)
+    if len(words) == 0:
         return np.zeros(pos.shape, dtype=np.uint64)
-    byte = pos >> 3
-    last = len(stream) - 1
-    word = np.zeros(pos.shape, dtype=np.uint64)
-    for k in range(5):  # a field of at most 31 bits starting anywhere in a byte spans at most 5 bytes
-        word |= stream[np.minimum(byte + k, last)].astype(np.uint64) << np.uint64(8 * k)
+    word = words[np.minimum(pos >> 3, len(words) - 1)].copy().view("<u8")[..., 0]
     word >>= (pos & 7).astype(np.uint64)
     return word & ((np.uint64(1) << widths.astype(np.uint64)) - np.uint64(1))
 
@@ -793,4 +1003,4 @@ def lattice_counts_of(take: CompressedTake) -> np.ndarray:
     return np.maximum(keys - take._orders.astype(np.int64), 0)
 
 
-__all__ = ["CACHE_BYTES", "CHECKPOINT", "MARGIN", "SEGMENT", "CompressedSampler", "CompressedTake", "lazy_take"]
+__all__ = ["CACHE_BYTES", "CHECKPOINT", "CROWD_SEGMENTS", "FORWARD_SEGMENTS", "MARGIN", "SEGMENT", "CompressedSampler", "CompressedTake", "lazy_take"]

@@ -267,8 +267,8 @@ def dq_parallel(real, dual, remainder, positions, normals, joints, weights, unwe
 # --- sampling -----------------------------------------------------------------------------------------------------
 # A table is the tuple built by :func:`table_arrays`: per time-base key (6, Kb) float64 rows key time, interval end,
 # snap-low, snap-high, 1 / interval, interval; the next key of each base key; per base (first, last); per slot
-# (base, local first key, mode); per key (values, delta, in-tangents, out-tangents) (4, K, 4); the next key of each
-# key; rotation keys' aligned next rotation (Kr, 4) and (angle, 1 / sin(angle)) (2, Kr).
+# (base, local first key, mode); per key (values, delta, in-tangents, out-tangents) (4, K, 4), or (2, K, 4) without
+# CUBICSPLINE slots; the next key of each key; rotation keys' aligned next rotation (Kr, 4) and (angle, 1 / sin(angle)) (2, Kr).
 
 def table_arrays(table) -> tuple:
     """The flat arrays of a :class:`.sampling._KeyTable` the sampling kernels read (built once per table)."""
@@ -278,11 +278,10 @@ def table_arrays(table) -> tuple:
                                                 table.base_snap_hi, table.base_inv_dt, table.base_dt]))
         ranges = np.ascontiguousarray(np.stack([table.base_first, table.base_last]).astype(np.int64))
         slots = np.ascontiguousarray(np.stack([table.base_of, table.local_first, table.modes]).astype(np.int64))
-        if len(table.cubic):
-            tangents = (table.in_tangents, table.out_tangents)
-        else:
-            tangents = (np.zeros_like(table.values), np.zeros_like(table.values))
+        # the kernels read the tangents (rows 2, 3) of CUBICSPLINE slots only: without any, (2, K, 4)
+        tangents = (table.in_tangents, table.out_tangents) if len(table.cubic) else ()
         keys_f = np.ascontiguousarray(np.stack([table.values, table.delta, *tangents]))
+        table.values, table.delta = keys_f[0], keys_f[1]  # the same numbers, held once
         rot_f = np.ascontiguousarray(np.stack([table.rot_theta, table.rot_inv_sin]))
         cached = (base_f, np.ascontiguousarray(table.base_next, dtype=np.int64), ranges, slots, keys_f,
                   np.ascontiguousarray(table.next_key, dtype=np.int64), np.ascontiguousarray(table.rot_next),

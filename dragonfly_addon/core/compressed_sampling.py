@@ -31,7 +31,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from . import kernels
-from .animation import CHANNEL_WIDTH, Channel, Interpolation, LoopMode, Take, Track
+from .animation import CHANNEL_WIDTH, Interpolation, LoopMode, Take
 from .compressed import (
     BLOCK,
     EXPLICIT,
@@ -57,7 +57,7 @@ from .compressed import (
     unpack_bits,
 )
 from .errors import DragonflyError, DragonflyFormatError, DragonflyValidationError
-from .sampling import CompiledTake, LocalPose
+from .sampling import CompiledTake, LocalPose, SlotChannel
 from .skeleton import Skeleton
 from .transforms import quat_multiply, quat_normalize
 
@@ -80,6 +80,7 @@ _PAD = 8  # zero bytes after a take's buffer
 _KINDS = ("translation", "rotation", "scale")
 _KIND_CODE = {kind: i for i, kind in enumerate(_KINDS)}
 _WIDTHS = np.array([CHANNEL_WIDTH[kind] for kind in _KINDS])
+_SLOT_KIND = (1, 0, 2)  # a compiled take's slots: rotations, translations, scales
 # columns of the channel table
 _TRACK, _KIND, _INTERP, _BASE, _CODEC, _FORM, _COMP0 = range(7)
 
@@ -486,25 +487,6 @@ def _check_rotations(take: CompressedTake, i: int, values: np.ndarray, first: in
         normalise[i] = True
 
 
-def _window_track(bone: str, channels: dict) -> Track:
-    """A window's track: ``Track`` and ``Channel`` objects holding the decoded arrays as they are, without their
-    constructors' checks (first sampling checked every key the way they do: finite, increasing times, no zero
-    quaternion; rotation channels come normalised as the decoded take's are)."""
-    track = object.__new__(Track)
-    track.bone = bone
-    for kind in _KINDS:
-        args = channels.get(kind)
-        channel = None
-        if args is not None:
-            channel = object.__new__(Channel)
-            channel.times, channel.values, channel.interpolation, channel.in_tangents, channel.out_tangents = args
-            for array in (channel.times, channel.values, channel.in_tangents, channel.out_tangents):
-                if array is not None:
-                    array.flags.writeable = False
-        setattr(track, kind, channel)
-    return track
-
-
 def _channel_name(take: CompressedTake, i: int) -> str:
     """``channel #i bone 'hip' rotation``: how first sampling's errors name a channel (``_Locations`` reads it)."""
     row = take._channels[i]
@@ -637,12 +619,21 @@ class CompressedSampler:
             lattice: dict = {}
             for i in np.flatnonzero(take._channels[:, _CODEC] == LATTICE).tolist():
                 lattice.setdefault(int(take._channels[i, _BASE]), []).append(i)
-            self._plan = (lattice, take.bones(), [(row[:5], Interpolation(row[_INTERP]), bool(index.normalise[i]))
-                                                  for i, row in enumerate(take._channels.tolist())])
-        lattice, bones, channel_rows = self._plan
-        per_track: list[dict] = [{} for _ in bones]
-        for i, (row, interpolation, normalise) in enumerate(channel_rows):
-            t, kind, _, b, codec = row
+            bone_index = {name: j for j, name in enumerate(self.skeleton.names)}
+            j = self.skeleton.bone_count
+            slot_of = []
+            for bone in take.bones():  # as CompiledTake finds each track's bone
+                if bone not in bone_index:
+                    raise DragonflyValidationError(f"take {take.name!r}: track for unknown bone {bone!r}")
+                slot_of.append(bone_index[bone])
+            self._plan = (lattice, [(row[:5], _SLOT_KIND[row[_KIND]] * j + slot_of[row[_TRACK]],
+                                     Interpolation(row[_INTERP]), bool(index.normalise[i]))
+                                    for i, row in enumerate(take._channels.tolist())],
+                          Take(take.name, [], start=take.start, duration=take.duration, loop=take.loop))
+        lattice, channel_rows, clock = self._plan
+        slots: list = [None] * (3 * self.skeleton.bone_count)
+        for i, (row, slot, interpolation, normalise) in enumerate(channel_rows):
+            b, codec = row[3], row[4]
             lo, hi = ranges[b]
             if b not in times:
                 times[b] = _base_times(take._bases[b], np.arange(lo, hi))
@@ -658,10 +649,16 @@ class CompressedSampler:
                 values = decoded[b][i]
             if normalise:  # as Channel normalises the whole decoded channel
                 values = quat_normalize(values)
-            per_track[t][_KINDS[kind]] = (times[b], values, interpolation, *tangents)
-        tracks = [_window_track(bone, channels) for bone, channels in zip(bones, per_track)]
-        return CompiledTake(Take(take.name, tracks, start=take.start, duration=take.duration, loop=take.loop),
-                            self.skeleton)
+            slots[slot] = SlotChannel(times[b], values, interpolation, *tangents)  # (a later track of a bone wins)
+        # the tables straight from the decoded arrays (no tracks kept: ``clock`` is the take's clock alone)
+        compiled = CompiledTake.from_slots(clock, self.skeleton, slots)
+        kernel = kernels.kernels()
+        if compiled.table is not None:  # what sampling will build, now: the window's bytes count it
+            if kernel is not None:
+                kernel.table_arrays(compiled.table)
+            else:
+                compiled.table.groups  # noqa: B018 (the numpy path's frame-major groups, built on first use)
+        return compiled
 
     # ------------------------------------------------------------------------------- CompiledTake's interface
 
@@ -735,30 +732,24 @@ class _TableView:
 
 
 def _window_bytes(window: CompiledTake) -> int:
-    """Bytes of the arrays a window holds: its key table's (the frame-major groups' too) and its tracks'."""
-    table, total, seen = window.table, 0, set()
+    """Bytes of the arrays a window holds: its key table's (the frame-major groups' and the kernels' too), each
+    array's memory once (views count as the array they view)."""
+    owners: dict[int, int] = {}
 
-    def add(array):
-        nonlocal total
-        if isinstance(array, np.ndarray) and id(array) not in seen:
-            seen.add(id(array))
-            total += array.nbytes if array.base is None or not isinstance(array.base, np.ndarray) else 0
-    if table is not None:
-        for value in vars(table).values():
-            add(value)
-            if isinstance(value, dict):
-                for item in value.values():
-                    add(item)
-        for group in table.groups:
-            for item in group.values():
-                add(item)
-    for track in window.take.tracks:
-        for kind in _KINDS:
-            channel = getattr(track, kind)
-            if channel is not None:
-                for array in (channel.times, channel.values, channel.in_tangents, channel.out_tangents):
-                    add(array)
-    return total
+    def add(value, depth=0):
+        if isinstance(value, np.ndarray):
+            while isinstance(value.base, np.ndarray):
+                value = value.base
+            owners[id(value)] = value.nbytes
+        elif depth < 3 and isinstance(value, dict):
+            for item in value.values():
+                add(item, depth + 1)
+        elif depth < 3 and isinstance(value, (list, tuple)):
+            for item in value:
+                add(item, depth + 1)
+    if window.table is not None:
+        add(vars(window.table))
+    return sum(owners.values())
 
 
 def _nbytes(value, seen=None, depth: int = 0) -> int:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -64,6 +65,11 @@ class LocalPose:
         return cls(tile(skeleton.rest_translations), tile(skeleton.rest_rotations), tile(skeleton.rest_scales))
 
 
+#: the attributes of a key table :meth:`_KeyTable._build_groups` sets (on first use)
+_GROUPED = frozenset({"constant", "constant_slice", "constant_values", "groups", "flat", "whole", "flat_rot",
+                      "flat_lerp"})
+
+
 class _KeyTable:
     """All tracks of a compiled take, in slot order: rotations of bones 0..J-1, then translations, then scales.
 
@@ -100,9 +106,9 @@ class _KeyTable:
                     padded_t = np.zeros((len(times), 4))
                     padded_t[:, :vals.shape[1]] = source
                     target.append(padded_t)
-            else:
-                in_tan.append(np.zeros((len(times), 4)))
-                out_tan.append(in_tan[-1])
+            else:  # (zero tangents, concatenated only when some slot is CUBICSPLINE: filled in below)
+                in_tan.append(len(times))
+                out_tan.append(len(times))
         counts = np.array([len(t) for t in times_list], dtype=np.intp)
         self.first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.intp)
         self.last = self.first + counts - 1
@@ -156,12 +162,24 @@ class _KeyTable:
         self.nearest = np.flatnonzero(modes == Interpolation.NEAREST)
         self.cubic = np.flatnonzero(modes == Interpolation.CUBICSPLINE)
         if len(self.cubic):
-            self.in_tangents = np.concatenate(in_tan)
-            self.out_tangents = np.concatenate(out_tan)
-        self._build_groups(slots)
+            self.in_tangents = np.concatenate([np.zeros((t, 4)) if isinstance(t, int) else t for t in in_tan])
+            self.out_tangents = np.concatenate([np.zeros((t, 4)) if isinstance(t, int) else t for t in out_tan])
+        self._slots = slots
+        self._groups_lock = threading.Lock()  # the frame-major groups are built on first use (see __getattr__)
         self._cache_lock = threading.Lock()
         self._cache: dict[int, np.ndarray] = {}
         self._bases_cache: dict[int, np.ndarray] = {}
+
+    def __getattr__(self, name: str):
+        """The attributes :meth:`_build_groups` sets, built on first use: the numpy sampler reads them, the numba
+        kernels never do (their tables are :func:`~._kernels_numba.table_arrays`), so a table sampled by the
+        kernels never holds the groups' frame-major copies."""
+        if name in _GROUPED and "_groups_lock" in self.__dict__:
+            with self._groups_lock:
+                if "groups" not in self.__dict__:
+                    self._build_groups(self._slots)
+            return self.__dict__[name]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def _build_groups(self, slots: int) -> None:
         """Frame-major copies for the big time bases: one contiguous row of every slot's values per key.
@@ -178,7 +196,7 @@ class _KeyTable:
         self.constant_values = self.values[self.first[self.constant]]
         sizes = np.bincount(self.base_of[~constant], minlength=self.base_count)
         order = np.argsort(-sizes, kind="stable")
-        self.groups = []
+        groups = []  # (``self.groups`` is set last: another thread waits for it in __getattr__)
         grouped = constant.copy()
         for base in order[:8]:
             members = np.flatnonzero((self.base_of == base) & ~cubic & ~constant)
@@ -205,10 +223,10 @@ class _KeyTable:
                 "lerp_step": np.flatnonzero(np.isin(lerp, self.step)),
                 "lerp_nearest": np.flatnonzero(np.isin(lerp, self.nearest)),
             }
-            self.groups.append(group)
+            groups.append(group)
         self.flat = np.flatnonzero(~grouped & ~cubic)
         j = self.rotation_slots
-        whole = self.groups[0] if len(self.groups) == 1 else None
+        whole = groups[0] if len(groups) == 1 else None
         if (whole is not None and whole["rot_slice"] == slice(0, j) and whole["lerp_slice"] == slice(j, 3 * j)
                 and not len(self.flat) and not len(self.cubic) and not len(self.constant)):
             self.whole = whole
@@ -216,6 +234,7 @@ class _KeyTable:
             self.whole = None
         self.flat_rot = self.flat[self.flat < self.rotation_slots]
         self.flat_lerp = self.flat[self.flat >= self.rotation_slots]
+        self.groups = groups
 
     def base_keys(self, local_times: np.ndarray, cache_key=None) -> tuple[np.ndarray, np.ndarray]:
         """Clipped (and key-snapped) times (B, U) and the key of each time base starting each time's interval (B, U).
@@ -530,13 +549,21 @@ def _slerp_keys(q0: np.ndarray, q1: np.ndarray, theta: np.ndarray, inv_sin: np.n
     return q0
 
 
+class SlotChannel(NamedTuple):
+    """One slot's keys for :meth:`CompiledTake.from_slots` (the fields of a :class:`~.animation.Channel`)."""
+
+    times: np.ndarray
+    values: np.ndarray
+    interpolation: Interpolation
+    in_tangents: np.ndarray | None = None
+    out_tangents: np.ndarray | None = None
+
+
 class CompiledTake:
     """A take bound to a skeleton: bone names resolved, channels packed (see the module docstring)."""
 
     def __init__(self, take: Take, skeleton: Skeleton):
         index = {name: i for i, name in enumerate(skeleton.names)}
-        self.skeleton = skeleton
-        self.take = take
         j = skeleton.bone_count
         by_kind: dict[str, list] = {kind: [None] * j for kind in CHANNELS}
         for track in take.tracks:
@@ -544,7 +571,23 @@ class CompiledTake:
                 raise DragonflyValidationError(f"take {take.name!r}: track for unknown bone {track.bone!r}")
             for kind in CHANNELS:
                 by_kind[kind][index[track.bone]] = getattr(track, kind)
-        channels = by_kind["rotation"] + by_kind["translation"] + by_kind["scale"]
+        self._setup(take, skeleton, by_kind["rotation"] + by_kind["translation"] + by_kind["scale"])
+
+    @classmethod
+    def from_slots(cls, take: Take, skeleton: Skeleton, channels: list) -> CompiledTake:
+        """A compiled take of already-checked channels in slot order (rotations of bones 0..J-1, then translations,
+        then scales; None: the rest value), without ``take``'s tracks: ``take`` gives only the clock (name, start,
+        duration, loop). A channel is anything with ``times``, ``values``, ``interpolation``, ``in_tangents`` and
+        ``out_tangents`` (:class:`SlotChannel`); the tables are exactly those of a take holding those channels.
+        """
+        compiled = object.__new__(cls)
+        compiled._setup(take, skeleton, channels)
+        return compiled
+
+    def _setup(self, take: Take, skeleton: Skeleton, channels: list) -> None:
+        self.skeleton = skeleton
+        self.take = take
+        j = skeleton.bone_count
         rest = np.zeros((3 * j, 4))
         rest[:j] = skeleton.rest_rotations
         rest[j:2 * j, :3] = skeleton.rest_translations

@@ -603,17 +603,23 @@ class CompressedSampler:
                 self._last = (span, compiled)
         return compiled
 
+    def key_ranges(self, s0: int, s1: int) -> list[tuple[int, int]]:
+        """Per time base, the keys ``[lo, hi)`` the window of time segments ``s0 .. s1`` holds."""
+        index = self.take.checkpoints()
+        ranges = []
+        for b, base in enumerate(self.take._bases):
+            lo = 0 if s0 == 0 else max(int(index.segment_keys[b, s0]) - MARGIN, 0)
+            hi = base.count if s1 == index.segments - 1 else min(int(index.segment_keys[b, s1 + 1]) + MARGIN + 1,
+                                                                base.count)
+            ranges.append((lo, hi))
+        return ranges
+
     def _build(self, s0: int, s1: int) -> CompiledTake:
         """The compiled window of time segments ``s0 .. s1``: every base's keys from a few before the first
         segment's start to a few after the last one's end."""
         take = self.take
         index = take.checkpoints()
-        ranges = []
-        for b, base in enumerate(take._bases):
-            lo = 0 if s0 == 0 else max(int(index.segment_keys[b, s0]) - MARGIN, 0)
-            hi = base.count if s1 == index.segments - 1 else min(int(index.segment_keys[b, s1 + 1]) + MARGIN + 1,
-                                                                base.count)
-            ranges.append((lo, hi))
+        ranges = self.key_ranges(s0, s1)
         times, decoded = {}, {}
         if self._plan is None:  # per take: the lattice channels of each base, the bones, the channel rows
             lattice: dict = {}

@@ -81,38 +81,42 @@ class _KeyTable:
         slots = len(channels)
         bases: dict[bytes, int] = {}
         base_times: list[np.ndarray] = []
-        self.base_of = np.empty(slots, dtype=np.intp)
-        values, in_tan, out_tan, times_list = [], [], [], []
-        modes = np.empty(slots, dtype=np.int64)
-        for slot, channel in enumerate(channels):
+        rest_key = np.zeros(1).tobytes()  # a missing channel: one key at time 0 holding the rest value
+        base_of, counts, modes = [], [], []
+        for channel in channels:
             if channel is None:
-                times = np.zeros(1)
-                vals = rest_values[slot][None, :]
-                mode = Interpolation.STEP
+                key, times, mode = rest_key, None, Interpolation.STEP
             else:
-                times, vals, mode = channel.times, channel.values, Interpolation(channel.interpolation)
-            key = times.tobytes()
-            if key not in bases:
-                bases[key] = len(base_times)
-                base_times.append(times)
-            self.base_of[slot] = bases[key]
-            padded = np.zeros((len(times), 4))
-            padded[:, :vals.shape[1]] = vals
-            values.append(padded)
-            times_list.append(times)
-            modes[slot] = int(mode)
-            if mode == Interpolation.CUBICSPLINE:
-                for source, target in ((channel.in_tangents, in_tan), (channel.out_tangents, out_tan)):
-                    padded_t = np.zeros((len(times), 4))
-                    padded_t[:, :vals.shape[1]] = source
-                    target.append(padded_t)
-            else:  # (zero tangents, concatenated only when some slot is CUBICSPLINE: filled in below)
-                in_tan.append(len(times))
-                out_tan.append(len(times))
-        counts = np.array([len(t) for t in times_list], dtype=np.intp)
+                times, mode = channel.times, Interpolation(channel.interpolation)
+                key = times.tobytes()
+            base = bases.get(key)
+            if base is None:
+                base = bases[key] = len(base_times)
+                base_times.append(np.zeros(1) if times is None else times)
+            base_of.append(base)
+            counts.append(1 if times is None else len(times))
+            modes.append(int(mode))
+        self.base_of = np.array(base_of, dtype=np.intp)
+        modes = np.array(modes, dtype=np.int64)
+        counts = np.array(counts, dtype=np.intp)
         self.first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.intp)
         self.last = self.first + counts - 1
-        self.values = np.concatenate(values)  # (keys, 4)
+        # (keys, 4): each slot's keys padded with zeros to 4 components, one slot after another
+        self.values = np.zeros((int(counts.sum()), 4))
+        cubic = modes == Interpolation.CUBICSPLINE
+        if cubic.any():
+            in_tan, out_tan = np.zeros_like(self.values), np.zeros_like(self.values)
+        for slot, (channel, first) in enumerate(zip(channels, self.first.tolist())):
+            if channel is None:
+                continue
+            end = first + len(channel.times)
+            width = channel.values.shape[1]
+            self.values[first:end, :width] = channel.values
+            if cubic[slot]:
+                in_tan[first:end, :width] = channel.in_tangents
+                out_tan[first:end, :width] = channel.out_tangents
+        missing = np.array([channel is None for channel in channels], dtype=bool)
+        self.values[self.first[missing]] = rest_values[missing]
         self.modes = modes
         key_count = len(self.values)
         track_of_key = np.repeat(np.arange(slots), counts)
@@ -162,8 +166,7 @@ class _KeyTable:
         self.nearest = np.flatnonzero(modes == Interpolation.NEAREST)
         self.cubic = np.flatnonzero(modes == Interpolation.CUBICSPLINE)
         if len(self.cubic):
-            self.in_tangents = np.concatenate([np.zeros((t, 4)) if isinstance(t, int) else t for t in in_tan])
-            self.out_tangents = np.concatenate([np.zeros((t, 4)) if isinstance(t, int) else t for t in out_tan])
+            self.in_tangents, self.out_tangents = in_tan, out_tan
         self._slots = slots
         self._groups_lock = threading.Lock()  # the frame-major groups are built on first use (see __getattr__)
         self._cache_lock = threading.Lock()

@@ -303,3 +303,76 @@ def test_a_compressed_take_pickles_and_plays_the_same():
         assert_same_pose(sample(twin, skeleton, times), sample(decoded, skeleton, times))
         assert dfly.dumps(AnimatedModel(skeleton, takes=[twin])) == dfly.dumps(AnimatedModel(skeleton,
                                                                                               takes=[loaded]))
+
+
+def _table_arrays_of(table) -> dict:
+    """Every array (and number) a compiled take's key table holds, the frame-major groups' too, by name."""
+    table.groups  # noqa: B018 (built on first use)
+    out = {}
+    for name, value in vars(table).items():
+        if name.startswith("_"):  # locks, caches, the kernels' copies
+            continue
+        if name in ("groups", "whole"):
+            for g, group in enumerate(value if name == "groups" else [value] if value is not None else []):
+                for key, item in group.items():
+                    if key != "planes":
+                        out[f"{name}[{g}].{key}"] = item
+        else:
+            out[name] = value
+    return out
+
+
+@pytest.mark.parametrize("clip", ["01_01", "131_01"])
+def test_a_window_holds_the_tables_the_generic_compile_makes_of_its_keys(clip):
+    """A window's tables, built straight from the decoded segment arrays (``CompiledTake.from_slots``), are
+    array for array (values, dtypes, shapes) those ``CompiledTake`` makes of a take holding the decoded take's keys
+    in the window's key ranges, on real CMU clips at 120 fps."""
+    path = CMU.parent / f"{clip}.bvh"
+    if not path.exists():
+        pytest.skip(f"{path} absent")
+    model = read_bvh(path)
+    skeleton = model.skeleton
+    compressed, _ = compress(model.takes[0], skeleton, 0.0003 * skeleton.height(), effort="fast", resample=None)
+    take, decoded = round_trip(compressed, skeleton)
+    sampler = compile_take(take, skeleton)
+    index = take.checkpoints()
+    bases = take._channels[:, lazy._BASE].tolist()
+    spans = [(0, 0), (1, 1), (index.segments // 2, index.segments // 2 + 3), (index.segments - 1,) * 2]
+    assert index.segments > 4
+    for s0, s1 in spans:
+        window = sampler._build(s0, s1)
+        assert window.take.tracks == []  # the clock alone: no tracks kept
+        ranges = sampler.key_ranges(s0, s1)
+        tracks, i = [], 0
+        for track in decoded.tracks:  # the decoded keys in the window's ranges, as the channels hold them
+            part = object.__new__(type(track))
+            part.bone = track.bone
+            for kind in ("translation", "rotation", "scale"):
+                channel = getattr(track, kind)
+                if channel is not None:
+                    lo, hi = ranges[bases[i]]
+                    i += 1
+                    cut = object.__new__(type(channel))
+                    cut.times, cut.values = channel.times[lo:hi], channel.values[lo:hi]
+                    cut.interpolation = channel.interpolation
+                    cut.in_tangents = None if channel.in_tangents is None else channel.in_tangents[lo:hi]
+                    cut.out_tangents = None if channel.out_tangents is None else channel.out_tangents[lo:hi]
+                    channel = cut
+                setattr(part, kind, channel)
+            tracks.append(part)
+        generic = lazy.CompiledTake(Take(take.name, tracks, start=take.start, duration=take.duration,
+                                         loop=take.loop), skeleton)
+        mine, theirs = _table_arrays_of(window.table), _table_arrays_of(generic.table)
+        assert sorted(mine) == sorted(theirs)
+        for name, value in theirs.items():
+            if isinstance(value, np.ndarray):
+                assert value.dtype == mine[name].dtype and value.shape == mine[name].shape, name
+                assert value.tobytes() == mine[name].tobytes(), (clip, (s0, s1), name)
+            else:
+                assert value == mine[name], (clip, (s0, s1), name)
+        if kernels.kernels() is not None:  # the kernels' arrays too
+            ours, generic_arrays = kernels.kernels().table_arrays(window.table), \
+                kernels.kernels().table_arrays(generic.table)
+            for a, b in zip(ours, generic_arrays):
+                assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+        assert {"values", "delta", "rot_next", "base_key_times", "groups[0].rot_values"} <= set(theirs)

@@ -975,7 +975,8 @@ def _gather_words(take: CompressedTake, first: int, pos: np.ndarray, widths: np.
     words = take._words(first)
     if len(words) == 0:
         return np.zeros(pos.shape, dtype=np.uint64)
-    word = words[np.minimum(pos >> 3, len(words) - 1)].copy().view("<u8")[..., 0]
+    # (a component without residuals reads nothing: its columns are not used, and its offsets may lie outside)
+    word = words[np.clip(pos >> 3, 0, len(words) - 1)].copy().view("<u8")[..., 0]
     word >>= (pos & 7).astype(np.uint64)
     return word & ((np.uint64(1) << widths.astype(np.uint64)) - np.uint64(1))
 

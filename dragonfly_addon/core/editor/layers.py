@@ -12,7 +12,7 @@ bones; no bpy.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -103,9 +103,8 @@ class Layer:
         """The layer restricted to the bones at indices ``bones`` (views of its arrays)."""
         b = np.asarray(bones, dtype=np.intp)
         v = self.values
-        return Layer(self.name, self.times, LocalPose(v.translations[:, b], v.rotations[:, b], v.scales[:, b]),
-                     self.animated[b], self.weight, self.mute, self.solo, self.range_start, self.range_end,
-                     self.falloff)
+        return replace(self, values=LocalPose(v.translations[:, b], v.rotations[:, b], v.scales[:, b]),
+                       animated=self.animated[b])
 
     def contribution(self, times) -> LocalPose:
         """What the layer adds at ``times``: its value weighted by ``weight * envelope`` (identity where 0)."""

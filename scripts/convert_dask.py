@@ -216,13 +216,6 @@ def convert_on_worker(job: dict, timeout: float) -> dict:
     return answer
 
 
-def plugin_starts() -> int:
-    """How many conversion processes this worker's plugin has started (benchmarks and tests read it)."""
-    from distributed import get_worker
-
-    return get_worker().plugins[PLUGIN_NAME].starts
-
-
 #: Dask settings for ``local:N`` (its workers only feed converters, which do the work on the same cores): no
 #: statistical profiler (a thread sampling every 10 ms in each worker), no work stealing (a file runs where it was
 #: given to an idle converter), one file in flight per single-threaded worker (the next goes to whichever converter

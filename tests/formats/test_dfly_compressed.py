@@ -1012,3 +1012,24 @@ def test_files_of_the_version_2_record_still_load_bit_for_bit(name, expected):
             for part in ("translations", "rotations", "scales"):
                 assert getattr(lazy, part).tobytes() == getattr(whole, part).tobytes(), part
     assert dfly.dumps(model) == data  # an old record is written back as it was read
+
+
+def test_rotation_keys_whose_norm_overflows(data, record):
+    """A PLAIN rotation lattice whose step makes every key finite but its norm overflow (1e154 x indices): the
+    loaded take refuses it when it is first sampled, naming the channel and the key."""
+    (bone, _), code = code_of(record, codec_value=codec.LATTICE, kind="rotation", form=codec.PLAIN)
+    refused(patched(data, code["step"], "d", 1e154), rf"bone '{bone}' rotation: rotation key #\d+: its norm overflows")
+    assert SURFACED == ["sampling"]
+
+
+def test_checkpoint_spacing_below_four_keys_is_refused(monkeypatch, data):
+    """``compressed_sampling.CHECKPOINT`` is a tunable; a spacing under 4 keys (a checkpoint's first residual may
+    reach 2 keys back) is refused when the index is built (through the take's located error), not silently
+    mis-decoded."""
+    from dragonfly_addon.core import compressed_sampling
+
+    monkeypatch.setattr(compressed_sampling, "CHECKPOINT", 3)
+    model = dfly.loads(data)
+    take = next(t for t in model.takes if isinstance(t, compressed_sampling.CompressedTake))
+    with pytest.raises(DragonflyFormatError, match="CHECKPOINT must be at least 4 keys, got 3"):
+        core.sample(take, model.skeleton, np.array([take.start]))

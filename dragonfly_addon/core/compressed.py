@@ -81,7 +81,11 @@ class ChannelCode:
     form: int = PLAIN  #: LATTICE: PLAIN or RELATIVE
     reference: np.ndarray | None = None  #: LATTICE RELATIVE: (4,) unit quaternion
     base: np.ndarray | None = None  #: LATTICE: (C',) per-component minimum
-    step: float = 0.0  #: LATTICE: lattice spacing, > 0
+    #: LATTICE: lattice spacing, > 0: one for every component (float) or one per component ((C',) float64)
+    step: float | np.ndarray = 0.0
+    #: LATTICE RELATIVE: (4,) unit quaternion whose rotated axes the lattice's x, y, z are measured along (None: the
+    #: reference's own axes); see :func:`dequantize`
+    basis: np.ndarray | None = None
     orders: np.ndarray | None = None  #: LATTICE: (C',) prediction order 0, 1 or 2
     initial: np.ndarray | None = None  #: LATTICE: (C', 2) int64: first index; first difference (order 2)
 
@@ -182,11 +186,34 @@ def reconstruct(residuals: np.ndarray, order: int, initial: np.ndarray, count: i
         return np.concatenate([[initial[0]], initial[0] + np.cumsum(steps)])[:count]
 
 
+def basis_matrix(basis: np.ndarray) -> np.ndarray:
+    """The rotation matrix (3, 3) of the unit quaternion ``basis`` (x, y, z, w), float64."""
+    x, y, z, w = (float(v) for v in basis)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def in_basis(values: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """``values`` (..., 3) measured along a basis's axes, as vectors of the frame the basis is in: ``matrix @ v``
+    element by element (no BLAS, whose summation order and fused operations may differ between array shapes: the
+    sampler's windows and the decoder get the same numbers bit for bit)."""
+    x, y, z = values[..., 0], values[..., 1], values[..., 2]
+    return np.stack([matrix[r, 0] * x + matrix[r, 1] * y + matrix[r, 2] * z for r in range(3)], axis=-1)
+
+
 def dequantize(code: ChannelCode, q: np.ndarray) -> np.ndarray:
-    """Values (K, width) of a lattice channel from its indices (K, C')."""
+    """Values (K, width) of a lattice channel from its indices (K, C').
+
+    ``base + q * step`` per component; a RELATIVE rotation's three are the vector part of a rotation relative to
+    ``reference``, measured along ``basis``'s axes when it has one (turned into the reference's frame by
+    :func:`in_basis`), its ``w`` rebuilt as ``sqrt(1 - |xyz|**2)``, then multiplied by ``reference`` on the left.
+    """
     values = code.base + q.astype(np.float64) * code.step
     if code.form != RELATIVE:
         return values
+    if code.basis is not None:
+        values = in_basis(values, basis_matrix(code.basis))
     w = np.sqrt(np.maximum(0.0, 1.0 - np.einsum("ki,ki->k", values, values)))[:, None]
     relative = np.concatenate([values, w], axis=1)
     return quat_multiply(np.broadcast_to(code.reference, relative.shape), relative)
@@ -262,8 +289,9 @@ def check_structure(encoded: EncodedTake) -> None:
                 raise _fail(where, f"lattice form {code.form} is not valid for {code.kind}")
             if code.components != expected:
                 raise _fail(where, f"{code.components} lattice components, expected {expected}")
-            if not (math.isfinite(code.step) and code.step > 0):
-                raise _fail(where, f"lattice step {code.step} must be finite and positive")
+            steps = np.asarray(code.step, dtype=np.float64)
+            if not (np.isfinite(steps).all() and (steps > 0).all()) or steps.shape not in ((), (code.components,)):
+                raise _fail(where, f"lattice step {code.step} must be finite and positive, one or one per component")
             if keys < 2:
                 raise _fail(where, f"a lattice channel needs at least 2 keys, its time base has {keys}")
             for c, order in enumerate(code.orders):
@@ -493,6 +521,27 @@ def float32_floor(values: np.ndarray) -> np.ndarray:
     return rounded.astype(np.float64)
 
 
+# The numbers the record stores for a lattice. The encoder quantises against exactly these (so the lattice it measures
+# is the one played back): each function returns, in float64, what the decoder will have.
+
+def record_step(step):
+    """The lattice step(s) nearest ``step`` (a float or (C',) array) that the record stores."""
+    with np.errstate(over="ignore", under="ignore"):
+        if np.ndim(step):
+            return np.asarray(step, dtype=np.float64).astype(np.float32).astype(np.float64)
+        return float(np.float32(step))
+
+
+def record_rotation(rotation: np.ndarray) -> np.ndarray:
+    """The unit quaternion near ``rotation`` (a reference rotation or a basis) that the record stores."""
+    return reference_from_float32(np.asarray(rotation, dtype=np.float64).astype(np.float32))
+
+
+def record_base(minimum: np.ndarray, step) -> np.ndarray:
+    """A lattice base (C',) at or below ``minimum`` (per component) that the record stores, for lattice ``step``."""
+    return float32_floor(minimum)
+
+
 def _float32_exact(values) -> bool:
     values = np.asarray(values, dtype=np.float64)
     with np.errstate(over="ignore"):
@@ -506,6 +555,8 @@ def compact_exact(encoded: EncodedTake) -> bool:
         for code in track.channels:
             if code.codec != LATTICE:
                 continue
+            if np.ndim(code.step) or code.basis is not None:  # one float32 step, no basis: the compact record's
+                return False
             if not (_float32_exact([code.step]) and _float32_exact(code.base)) or code.components > 4:
                 return False
             if code.form == RELATIVE and not np.array_equal(

@@ -46,11 +46,13 @@ from .compressed import (
     EncodedTrack,
     _fail,
     attach,
+    basis_matrix,
     block_layout,
     check_structure,
     compact_exact,
     decode_tracks,
     dequantize,
+    in_basis,
     quotients,
     reconstruct,
     reference_from_float32,
@@ -131,7 +133,7 @@ class CompressedTake(Take):
         self._name_ends = _small_int(np.cumsum([len(n) for n in names], dtype=np.int64))
         self._bases = list(encoded.time_bases)
         exact = compact_exact(encoded)
-        rows, numbers, orders, initial, raw = [], [], [], [], {}
+        rows, numbers, orders, initial, raw, extra = [], [], [], [], {}, {}
         component = 0
         for t, track in enumerate(encoded.tracks):
             for code in track.channels:
@@ -142,9 +144,12 @@ class CompressedTake(Take):
                 else:
                     row[_FORM], row[_COMP0] = code.form, component
                     n = code.components
-                    line[0], line[1:1 + n] = code.step, code.base
+                    line[0], line[1:1 + n] = np.ravel(code.step)[0], code.base
                     if code.form == RELATIVE:
                         line[5:9] = code.reference
+                    if np.ndim(code.step) or code.basis is not None:  # per-component steps, a basis: kept apart
+                        extra[len(rows)] = (np.broadcast_to(np.asarray(code.step, np.float64), (n,)).copy(),
+                                            None if code.basis is None else np.asarray(code.basis, np.float64))
                     orders.extend(int(o) for o in code.orders)
                     initial.extend(np.asarray(code.initial, dtype=np.int64).reshape(n, 2).tolist())
                     component += n
@@ -156,6 +161,7 @@ class CompressedTake(Take):
         self._orders = np.array(orders, dtype=np.uint8)
         self._initial = _small_int(np.array(initial, dtype=np.int64).reshape(-1, 2))
         self._raw = raw
+        self._extra = extra  #: {channel: (steps (C',), basis (4,) or None)} of lattices with either
         widths = np.asarray(encoded.widths, dtype=np.uint8)
         self._sizes = (len(widths), len(encoded.stream), len(encoded.unary))
         # 8 zero bytes after the unary parts: a window reads any bit field as one unaligned 8-byte word
@@ -187,8 +193,9 @@ class CompressedTake(Take):
         reference = None
         if row[_FORM] == RELATIVE:
             reference = reference_from_float32(line[5:9]) if line.dtype == np.float32 else line[5:9].astype(np.float64)
-        return SimpleNamespace(form=int(row[_FORM]), step=float(line[0]), base=line[1:1 + n].astype(np.float64),
-                               reference=reference, components=n)
+        step, basis = self._extra.get(i, (float(line[0]), None))
+        return SimpleNamespace(form=int(row[_FORM]), step=step, base=line[1:1 + n].astype(np.float64),
+                               reference=reference, basis=basis, components=n)
 
     def _encoding(self) -> EncodedTake:
         """The :class:`EncodedTake` the tables stand for (the same numbers the take was built from)."""
@@ -202,6 +209,7 @@ class CompressedTake(Take):
                 lattice = self._lattice(i)
                 n = lattice.components
                 code.form, code.step, code.base, code.reference = form, lattice.step, lattice.base, lattice.reference
+                code.basis = lattice.basis
                 code.orders = self._orders[comp0:comp0 + n].copy()
                 code.initial = self._initial[comp0:comp0 + n].astype(np.int64)
             tracks[t].channels.append(code)
@@ -255,6 +263,7 @@ class CompressedTake(Take):
         arrays = [self._buffer, self._channels, self._numbers, self._orders, self._initial, self._name_ends]
         total = sum(a.nbytes for a in arrays) + len(self._names.encode("utf-8"))
         total += sum(a.nbytes for v in self._raw.values() for a in v if a is not None)
+        total += sum(a.nbytes for v in self._extra.values() for a in v if a is not None)
         total += sum(b.indices.nbytes if b.indices is not None else b.times.nbytes if b.times is not None else 0
                      for b in self._bases)
         if self._index is not None:
@@ -803,9 +812,17 @@ def _decode_base(take: CompressedTake, index: _Index, channels: list[int], a: in
     for n, form, members, rows in groups:
         q = np.ascontiguousarray(q_of[rows].reshape(len(members), n, e - a).transpose(0, 2, 1))  # (ch, keys, n)
         numbers = take._numbers[members].astype(np.float64)  # a float32 table holds these exactly
-        values = numbers[:, 1:1 + n][:, None, :] + q.astype(np.float64) * numbers[:, 0][:, None, None]
+        steps = np.repeat(numbers[:, :1], n, axis=1)
+        for k, i in enumerate(members.tolist()):
+            if i in take._extra:
+                steps[k] = take._extra[i][0]
+        values = numbers[:, 1:1 + n][:, None, :] + q.astype(np.float64) * steps[:, None, :]
         if form == RELATIVE:
             reference = index.references(take)[members]
+            for k, i in enumerate(members.tolist()):
+                basis = take._extra.get(i, (None, None))[1]
+                if basis is not None:
+                    values[k] = in_basis(values[k], basis_matrix(basis))
             flat = values.reshape(-1, n)
             w = np.sqrt(np.maximum(0.0, 1.0 - np.einsum("ki,ki->k", flat, flat)))[:, None]
             values = quat_multiply(np.repeat(reference, e - a, axis=0),

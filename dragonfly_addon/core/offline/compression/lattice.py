@@ -16,8 +16,9 @@ from ...compressed import (
     RELATIVE,
     ChannelCode,
     dequantize,
-    float32_floor,
-    reference_from_float32,
+    record_base,
+    record_rotation,
+    record_step,
 )
 from ...transforms import quat_conjugate, quat_multiply
 from ..reduction import _Entry
@@ -88,19 +89,18 @@ def grid(entry: _Entry, step: float) -> Grid | None:
     """
     values = entry.values
     form, reference = PLAIN, None
-    with np.errstate(over="ignore", under="ignore"):
-        step = float(np.float32(step))
+    step = record_step(step)
     if not (np.isfinite(step) and step > 0):
         return None
     if entry.kind == "rotation":
-        reference = reference_from_float32(reference_rotation(values).astype(np.float32))
+        reference = record_rotation(reference_rotation(values))
         relative = quat_multiply(np.broadcast_to(quat_conjugate(reference), values.shape), values)
         relative = np.where(relative[:, 3:4] < 0, -relative, relative)
         if relative[:, 3].min() >= ROTATION_MIN_W:
             form, values = RELATIVE, relative[:, :3]
         else:
             reference, values = None, continuous_signs(values)
-    base = float32_floor(values.min(axis=0))
+    base = record_base(values.min(axis=0), step)
     scaled = (values - base) / step
     if not np.isfinite(scaled).all() or scaled.max() > MAX_LEVEL:
         return None

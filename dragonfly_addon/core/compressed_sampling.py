@@ -44,12 +44,12 @@ from .compressed import (
     ChannelCode,
     EncodedTake,
     EncodedTrack,
+    TimeBase,
     _fail,
     attach,
     basis_matrix,
     block_layout,
     check_structure,
-    compact_exact,
     decode_tracks,
     dequantize,
     in_basis,
@@ -79,12 +79,24 @@ CROWD_SEGMENTS = 8
 CHECK_CHUNK = 1 << 16
 
 _PAD = 8  # zero bytes after a take's buffer
+_LOCKS = threading.Lock()  # makes a take's own lock on first use
 _KINDS = ("translation", "rotation", "scale")
 _KIND_CODE = {kind: i for i, kind in enumerate(_KINDS)}
 _WIDTHS = np.array([CHANNEL_WIDTH[kind] for kind in _KINDS])
 _SLOT_KIND = (1, 0, 2)  # a compiled take's slots: rotations, translations, scales
-# columns of the channel table
-_TRACK, _KIND, _INTERP, _BASE, _CODEC, _FORM, _COMP0 = range(7)
+# columns of the channel table: track, kind, interpolation, time base, codec, lattice form, first lattice component,
+# first number (a lattice's in ``_floats``, a verbatim channel's values in ``_wide``), flags
+_TRACK, _KIND, _INTERP, _BASE, _CODEC, _FORM, _COMP0, _NUM0, _FLAGS = range(9)
+_COLUMNS = 9
+_STEPS, _BASIS = 1, 2  # flags: one step per component, a basis
+# The take holds one byte buffer: ``_wide`` (float64), ``_floats`` (the lattice numbers, float32 or float64), ``_ints``
+# (int16, int32 or int64), each padded to 8 bytes, then the block widths, the residual low bits, the unary parts, 8
+# zero bytes and the bone names. ``_wide`` starts with: the codec's tolerance and distance; channels, lattice
+# components, time bases; blocks, the bytes of block widths, of residuals, of unary parts, of names; where the
+# parts' file offsets are in ``_wide`` (-1: none); the numbers ``_wide``, ``_floats``, ``_ints`` hold and the bytes
+# of one of ``_floats`` and of ``_ints``; then a row per time base:
+_HEAD = 16
+_BASE_ROW = 5  # kind, count, start, step, first extra number (indices or times; -1: none)
 
 
 def _small_int(values: np.ndarray) -> np.ndarray:
@@ -93,6 +105,28 @@ def _small_int(values: np.ndarray) -> np.ndarray:
     if values.size == 0 or (values.min() >= -2 ** 31 and values.max() < 2 ** 31):
         return values.astype(np.int32)
     return values
+
+
+def _narrow_int(values: np.ndarray) -> np.ndarray:
+    """``values`` in the narrowest of int16, int32, int64 that holds every one."""
+    values = np.asarray(values, dtype=np.int64)
+    if values.size == 0 or (values.min() >= -2 ** 15 and values.max() < 2 ** 15):
+        return values.astype(np.int16)
+    return _small_int(values)
+
+
+def _rotation32(rotation: np.ndarray) -> bool:
+    """Whether unit quaternion ``rotation`` is :func:`~.compressed.reference_from_float32` of its float32 numbers
+    (what a record stores of a reference rotation or a basis)."""
+    rotation = np.asarray(rotation, dtype=np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return bool(np.array_equal(reference_from_float32(rotation.astype(np.float32)), rotation))
+
+
+def _float32_exact(values) -> bool:
+    values = np.asarray(values, dtype=np.float64)
+    with np.errstate(over="ignore"):
+        return bool(np.array_equal(values.astype(np.float32).astype(np.float64), values))
 
 
 class CompressedTake(Take):
@@ -112,116 +146,292 @@ class CompressedTake(Take):
     def __init__(self, name: str, start: float, duration: float | None, loop, metadata: dict | None, *,
                  encoded: EncodedTake, locations: dict | None = None, fail=None):
         check_structure(encoded)
-        self._store(encoded)
-        self._locations = None if locations is None else _Locations(encoded, locations, fail)
+        self._store(encoded, locations)
+        self._locations = None if locations is None else fail  #: the reader's error builder (the offsets: _wide)
         self._index = None
         self._decoded = None
-        self._lock = threading.RLock()
+        self._lock = None  # made on first use (_guard)
         if duration is None:
-            ends = [_time_base_end(base) for base in self._bases]
+            ends = [float(self._times_of(b, [c - 1])[0]) if c else float("-inf")
+                    for b, c in enumerate(self._base_counts().tolist())]
             duration = max(0.0, max(ends, default=float(start)) - float(start))
         self._decoded = []  # Take's own checks see no tracks (the encoding's were checked above)
-        Take.__init__(self, name, [], start=start, duration=duration, loop=loop, metadata=dict(metadata or {}))
+        metadata = {} if metadata is None else metadata if type(metadata) is dict else dict(metadata)
+        Take.__init__(self, name, [], start=start, duration=duration, loop=loop, metadata=metadata)
         self._decoded = None
 
     # ------------------------------------------------------------------------------------ the tables
 
-    def _store(self, encoded: EncodedTake) -> None:
-        """Keep ``encoded`` as tables: one byte buffer (widths, stream, unary), channel and component tables."""
-        names = [track.bone for track in encoded.tracks]
-        self._names = "".join(names)
-        self._name_ends = _small_int(np.cumsum([len(n) for n in names], dtype=np.int64))
-        self._bases = list(encoded.time_bases)
-        exact = compact_exact(encoded)
-        rows, numbers, orders, initial, raw, extra = [], [], [], [], {}, {}
-        component = 0
+    def _store(self, encoded: EncodedTake, locations: dict | None = None) -> None:
+        """Keep ``encoded`` as a few flat arrays and no per-channel objects: one byte buffer (block widths, two per
+        byte when they fit 4 bits; residual low bits; unary parts), one narrow int table (channel rows, component
+        rows: prediction order and initial values, the bone names' ends), the lattice numbers in one flat array
+        (float32 when every number is one the records store: steps, bases, rotations as
+        :func:`~.compressed.reference_from_float32` of four float32), and one float64 array (the codec's numbers,
+        a row per time base and its indices or times, the verbatim channels' values, the parts' offsets in the
+        file for the errors first sampling raises: ``locations``)."""
+        names = [track.bone.encode("utf-8") for track in encoded.tracks]
+        lattice = [code for track in encoded.tracks for code in track.channels if code.codec != RAW]
+        single = all(_float32_exact(np.ravel(code.step)) and _float32_exact(code.base)
+                     and (code.form != RELATIVE or _rotation32(code.reference))
+                     and (code.basis is None or _rotation32(code.basis)) for code in lattice)
+        wide = [np.zeros(_HEAD)]
+        extras = []
+        at = _HEAD + _BASE_ROW * len(encoded.time_bases)
+        for base in encoded.time_bases:
+            extra = base.indices if base.kind in INDEXED_KINDS else base.times if base.kind == EXPLICIT else None
+            wide.append(np.array([base.kind, base.count, base.start, base.step, -1 if extra is None else at]))
+            if extra is not None:
+                extras.append(np.asarray(extra, dtype=np.float64).reshape(-1))
+                at += len(extras[-1])
+        wide.extend(extras)
+        rows, numbers, components = [], [], []
+        floats = 0
         for t, track in enumerate(encoded.tracks):
             for code in track.channels:
-                row = [t, _KIND_CODE[code.kind], int(code.interpolation), code.time_base, code.codec, 0, -1]
-                line = np.zeros(9)
+                row = [t, _KIND_CODE[code.kind], int(code.interpolation), code.time_base, code.codec, 0, -1, 0, 0]
                 if code.codec == RAW:
-                    raw[len(rows)] = (code.values, code.in_tangents, code.out_tangents)
+                    row[_NUM0] = at
+                    for part in (code.values, code.in_tangents, code.out_tangents):
+                        if part is not None:
+                            wide.append(np.asarray(part, dtype=np.float64).reshape(-1))
+                            at += len(wide[-1])
                 else:
-                    row[_FORM], row[_COMP0] = code.form, component
                     n = code.components
-                    line[0], line[1:1 + n] = np.ravel(code.step)[0], code.base
-                    if code.form == RELATIVE:
-                        line[5:9] = code.reference
-                    if np.ndim(code.step) or code.basis is not None:  # per-component steps, a basis: kept apart
-                        extra[len(rows)] = (np.broadcast_to(np.asarray(code.step, np.float64), (n,)).copy(),
-                                            None if code.basis is None else np.asarray(code.basis, np.float64))
-                    orders.extend(int(o) for o in code.orders)
-                    initial.extend(np.asarray(code.initial, dtype=np.int64).reshape(n, 2).tolist())
-                    component += n
+                    steps = np.ravel(np.asarray(code.step, dtype=np.float64))
+                    flags = (_STEPS if np.ndim(code.step) else 0) | (0 if code.basis is None else _BASIS)
+                    parts = [np.broadcast_to(steps, (n,)) if flags & _STEPS else steps[:1],
+                             np.asarray(code.base, dtype=np.float64)]
+                    for rotation in (code.reference if code.form == RELATIVE else None, code.basis):
+                        if rotation is not None:
+                            rotation = np.asarray(rotation, dtype=np.float64)
+                            parts.append(rotation.astype(np.float32).astype(np.float64) if single else rotation)
+                    row[_FORM], row[_COMP0], row[_NUM0], row[_FLAGS] = code.form, len(components), floats, flags
+                    numbers.extend(parts)
+                    floats += sum(len(part) for part in parts)
+                    initial = np.asarray(code.initial, dtype=np.int64).reshape(n, 2)
+                    components.extend(zip(np.asarray(code.orders, dtype=np.int64).tolist(), *initial.T.tolist()))
                 rows.append(row)
-                numbers.append(line)
-        self._channels = _small_int(np.array(rows, dtype=np.int64).reshape(-1, 7))
-        # a compact record's numbers are float32 (its reference rotations float32 normalised: compact_exact)
-        self._numbers = np.array(numbers, dtype=np.float32 if exact else np.float64).reshape(-1, 9)
-        self._orders = np.array(orders, dtype=np.uint8)
-        self._initial = _small_int(np.array(initial, dtype=np.int64).reshape(-1, 2))
-        self._raw = raw
-        self._extra = extra  #: {channel: (steps (C',), basis (4,) or None)} of lattices with either
+        ends = np.cumsum([len(n) for n in names], dtype=np.int64)
+        located = -1
+        if locations is not None:
+            labels = [f"bone {track.bone!r} {code.kind}" for track in encoded.tracks for code in track.channels]
+            labels += [f"time base {b}" for b in range(len(encoded.time_bases))] + ["residuals", "unary parts"]
+            wide.append(np.array([locations.get(label, -1) for label in labels], dtype=np.float64))
+            located = at
+        ints = _narrow_int(np.concatenate([np.array(rows, dtype=np.int64).reshape(-1),
+                                           np.array(components, dtype=np.int64).reshape(-1), ends]))
+        floats = np.concatenate(numbers).astype(np.float32 if single else np.float64) if numbers else \
+            np.zeros(0, np.float32)
+        wide = np.concatenate(wide)
         widths = np.asarray(encoded.widths, dtype=np.uint8)
-        self._sizes = (len(widths), len(encoded.stream), len(encoded.unary))
+        packed = len(widths) and int(widths.max()) < 16
+        if packed:  # two 4-bit widths per byte (the first in the low half)
+            pairs = np.zeros(2 * (-(-len(widths) // 2)), np.uint8)
+            pairs[:len(widths)] = widths
+            widths = pairs[0::2] | (pairs[1::2] << 4)
+        names = b"".join(names)
+        wide[:_HEAD] = [encoded.tolerance, encoded.distance, len(rows), len(components), len(encoded.time_bases),
+                        len(encoded.widths), len(widths), len(encoded.stream), len(encoded.unary), len(names),
+                        located, len(wide), len(floats), floats.itemsize, len(ints), ints.itemsize]
+
+        def aligned(array):
+            data = array.view(np.uint8).reshape(-1)
+            return np.concatenate([data, np.zeros(-len(data) % 8, np.uint8)])
+
         # 8 zero bytes after the unary parts: a window reads any bit field as one unaligned 8-byte word
-        self._buffer = np.concatenate([widths, np.asarray(encoded.stream, np.uint8), np.asarray(encoded.unary,
-                                                                                                 np.uint8),
-                                       np.zeros(_PAD, np.uint8)])
-        self._codec_numbers = (float(encoded.tolerance), float(encoded.distance))
+        self._buffer = np.concatenate([aligned(wide), aligned(floats), aligned(ints), widths,
+                                       np.asarray(encoded.stream, np.uint8), np.asarray(encoded.unary, np.uint8),
+                                       np.zeros(_PAD, np.uint8), np.frombuffer(names, np.uint8)])
+
+    @property
+    def _wide(self) -> np.ndarray:
+        """float64: the head, the time bases, verbatim channels' values, the parts' file offsets."""
+        count = int(self._buffer[8 * 11:8 * 12].view(np.float64)[0])
+        return self._buffer[:8 * count].view(np.float64)
+
+    def _table_at(self) -> tuple[int, int, int, int, int]:
+        """Byte offsets in the buffer of ``_floats``, ``_ints``, the block widths, the residuals, the unary parts."""
+        head = self._buffer[:8 * _HEAD].view(np.float64).tolist()
+        floats = 8 * int(head[11])
+        ints = floats + -(-int(head[12] * head[13]) // 8) * 8
+        widths = ints + -(-int(head[14] * head[15]) // 8) * 8
+        return floats, ints, widths, widths + int(head[6]), widths + int(head[6]) + int(head[7])
+
+    @property
+    def _floats(self) -> np.ndarray:
+        head = self._buffer[:8 * _HEAD].view(np.float64).tolist()
+        at = 8 * int(head[11])
+        return self._buffer[at:at + int(head[12] * head[13])].view(np.float32 if head[13] == 4 else np.float64)
+
+    @property
+    def _ints(self) -> np.ndarray:
+        head = self._buffer[:8 * _HEAD].view(np.float64).tolist()
+        at = 8 * int(head[11]) + -(-int(head[12] * head[13]) // 8) * 8
+        size = int(head[15])
+        return self._buffer[at:at + int(head[14]) * size].view({2: np.int16, 4: np.int32, 8: np.int64}[size])
+
+    @property
+    def _counts(self) -> tuple[int, int, int]:
+        """(channels, lattice components, time bases)."""
+        return tuple(int(v) for v in self._wide[2:5].tolist())
+
+    @property
+    def _sizes(self) -> tuple[int, int, int, int]:
+        """(blocks, the buffer's bytes of block widths, of residuals, of unary parts): the buffer's parts."""
+        return tuple(int(v) for v in self._wide[5:9].tolist())
+
+    def _end(self) -> int:
+        """The end of the unary parts in the buffer (the pad and the names follow)."""
+        return len(self._buffer) - _PAD - int(self._buffer[8 * 9:8 * 10].view(np.float64)[0])
+
+    def _location(self, i: int) -> int:
+        """File offset of part ``i`` (channels, time bases, the residuals, the unary parts), -1: unknown."""
+        located = int(self._wide[10])
+        return -1 if located < 0 else int(self._wide[located + i])
+
+    # (views of the tables: made when asked, so the take holds no array objects but its four)
+    @property
+    def _channels(self) -> np.ndarray:
+        """(channels, 9) the channel table (``_TRACK`` .. ``_FLAGS``)."""
+        return self._ints[:_COLUMNS * self._counts[0]].reshape(-1, _COLUMNS)
+
+    @property
+    def _orders(self) -> np.ndarray:
+        """(components,) each lattice component's prediction order."""
+        first = _COLUMNS * self._counts[0]
+        return self._ints[first:first + 3 * self._counts[1]:3]
+
+    @property
+    def _initial(self) -> np.ndarray:
+        """(components, 2) each lattice component's initial values."""
+        first = _COLUMNS * self._counts[0]
+        return self._ints[first:first + 3 * self._counts[1]].reshape(-1, 3)[:, 1:]
+
+    @property
+    def _name_ends(self) -> np.ndarray:
+        return self._ints[_COLUMNS * self._counts[0] + 3 * self._counts[1]:]
+
+    def _base_counts(self) -> np.ndarray:
+        """(bases,) int64 keys per time base."""
+        return self._wide[_HEAD + 1:_HEAD + _BASE_ROW * self._base_total():_BASE_ROW].astype(np.int64)
+
+    def _base_total(self) -> int:
+        return self._counts[2]
+
+    def _times_of(self, b: int, keys: np.ndarray) -> np.ndarray:
+        """Key times of time base ``b`` at key indices ``keys``: the very numbers ``TimeBase.materialise`` gives
+        there."""
+        kind, _, start, step, extra = self._wide[_HEAD + _BASE_ROW * b:_HEAD + _BASE_ROW * (b + 1)].tolist()
+        kind, keys = int(kind), np.asarray(keys, dtype=np.int64)
+        if kind == EXPLICIT:
+            return self._wide[int(extra) + keys]
+        n = self._wide[int(extra) + keys] if kind in INDEXED_KINDS else keys.astype(np.float64)
+        if kind in (UNIFORM, 1):  # UNIFORM, GRID
+            return start + step * n
+        return (start + n) / step
+
+    @property
+    def _bases(self) -> list:
+        """The time bases (:class:`~.compressed.TimeBase`), made when asked."""
+        out = []
+        for b in range(self._base_total()):
+            kind, count, start, step, extra = self._wide[_HEAD + _BASE_ROW * b:_HEAD + _BASE_ROW * (b + 1)].tolist()
+            kind, count, extra = int(kind), int(count), int(extra)
+            base = TimeBase(kind, count, start, step)
+            if kind in INDEXED_KINDS:
+                base.indices = self._wide[extra:extra + count].astype(np.uint32)
+            elif kind == EXPLICIT:
+                base.times = self._wide[extra:extra + count].copy()
+            out.append(base)
+        return out
+
+    def _raw_channel(self, i: int) -> tuple:
+        """(values, in tangents, out tangents) (keys, width) of verbatim channel ``i`` (views of ``_wide``)."""
+        row = self._channels[i]
+        keys = int(self._wide[_HEAD + _BASE_ROW * int(row[_BASE]) + 1])
+        width = CHANNEL_WIDTH[_KINDS[row[_KIND]]]
+        at, size = int(row[_NUM0]), keys * width
+        values = self._wide[at:at + size].reshape(keys, width)
+        if row[_INTERP] != Interpolation.CUBICSPLINE:
+            return values, None, None
+        return (values, self._wide[at + size:at + 2 * size].reshape(keys, width),
+                self._wide[at + 2 * size:at + 3 * size].reshape(keys, width))
 
     def _widths(self) -> np.ndarray:
-        return self._buffer[:self._sizes[0]]
+        """(blocks,) uint8 the residual blocks' widths (unpacked when the buffer holds them two per byte)."""
+        blocks, held = self._sizes[:2]
+        at = self._table_at()[2]
+        if blocks == held:
+            return self._buffer[at:at + blocks]
+        packed = self._buffer[at:at + held]
+        out = np.empty(2 * held, np.uint8)
+        np.bitwise_and(packed, 15, out=out[0::2])
+        np.right_shift(packed, 4, out=out[1::2])
+        return out[:blocks]
 
     def _stream(self) -> np.ndarray:
-        return self._buffer[self._sizes[0]:self._sizes[0] + self._sizes[1]]
+        _, _, _, stream, unary = self._table_at()
+        return self._buffer[stream:unary]
 
     def _unary(self) -> np.ndarray:
-        return self._buffer[self._sizes[0] + self._sizes[1]:len(self._buffer) - _PAD]
+        return self._buffer[self._table_at()[4]:self._end()]
 
     def _words(self, first: int) -> np.ndarray:
         """(bytes, 8) overlapping view of the buffer from byte ``first``: row k is bytes k .. k + 7 (a little-endian
         uint64 once gathered)."""
-        buffer = self._buffer[first:]
+        buffer = self._buffer[first:self._end() + _PAD]
         return np.lib.stride_tricks.as_strided(buffer, shape=(max(len(buffer) - _PAD + 1, 0), 8),
                                                strides=(1, 1), writeable=False)
 
     def _lattice(self, i: int) -> SimpleNamespace:
         """Channel ``i``'s lattice numbers as the decoder's ``dequantize`` wants them (float64)."""
-        row, line = self._channels[i], self._numbers[i]
-        n = 3 if row[_FORM] == RELATIVE else CHANNEL_WIDTH[_KINDS[row[_KIND]]]
-        reference = None
-        if row[_FORM] == RELATIVE:
-            reference = reference_from_float32(line[5:9]) if line.dtype == np.float32 else line[5:9].astype(np.float64)
-        step, basis = self._extra.get(i, (float(line[0]), None))
-        return SimpleNamespace(form=int(row[_FORM]), step=step, base=line[1:1 + n].astype(np.float64),
+        row = self._channels[i].tolist()
+        form, flags = row[_FORM], row[_FLAGS]
+        n = 3 if form == RELATIVE else CHANNEL_WIDTH[_KINDS[row[_KIND]]]
+        steps = n if flags & _STEPS else 1
+        length = steps + n + (4 if form == RELATIVE else 0) + (4 if flags & _BASIS else 0)
+        numbers = self._floats[row[_NUM0]:row[_NUM0] + length]
+        single = numbers.dtype == np.float32
+
+        def rotation(at):
+            part = numbers[at:at + 4]
+            return reference_from_float32(part) if single else part.astype(np.float64)
+
+        step = numbers[:n].astype(np.float64) if flags & _STEPS else float(numbers[0])
+        reference = rotation(steps + n) if form == RELATIVE else None
+        basis = rotation(length - 4) if flags & _BASIS else None
+        return SimpleNamespace(form=form, step=step, base=numbers[steps:steps + n].astype(np.float64),
                                reference=reference, basis=basis, components=n)
 
     def _encoding(self) -> EncodedTake:
         """The :class:`EncodedTake` the tables stand for (the same numbers the take was built from)."""
         tracks = [EncodedTrack(bone, []) for bone in self.bones()]
+        orders, initial = self._orders, self._initial
         for i, row in enumerate(self._channels.tolist()):
-            t, kind, interpolation, base, codec, form, comp0 = row
+            t, kind, interpolation, base, codec, form, comp0 = row[:_NUM0]
             code = ChannelCode(_KINDS[kind], Interpolation(interpolation), base, codec)
             if codec == RAW:
-                code.values, code.in_tangents, code.out_tangents = self._raw[i]
+                code.values, code.in_tangents, code.out_tangents = (None if a is None else a.copy()
+                                                                    for a in self._raw_channel(i))
             else:
                 lattice = self._lattice(i)
                 n = lattice.components
                 code.form, code.step, code.base, code.reference = form, lattice.step, lattice.base, lattice.reference
                 code.basis = lattice.basis
-                code.orders = self._orders[comp0:comp0 + n].copy()
-                code.initial = self._initial[comp0:comp0 + n].astype(np.int64)
+                code.orders = orders[comp0:comp0 + n].astype(np.uint8)
+                code.initial = initial[comp0:comp0 + n].astype(np.int64)
             tracks[t].channels.append(code)
-        return EncodedTake(tracks, list(self._bases), self._widths().copy(), self._stream().copy(),
-                           self._unary().copy(), *self._codec_numbers)
+        tolerance, distance = self._wide[:2].tolist()
+        return EncodedTake(tracks, self._bases, self._widths().copy(), self._stream().copy(),
+                           self._unary().copy(), tolerance, distance)
 
     # ------------------------------------------------------------------------------------ the Take interface
 
     @property
     def tracks(self):
         if self._decoded is None:
-            with self._lock:
+            with self._guard():
                 if self._decoded is None:
                     encoded = self._encoding()
                     try:
@@ -238,13 +448,14 @@ class CompressedTake(Take):
 
     @property
     def key_count(self) -> int:
-        counts = np.array([base.count for base in self._bases], dtype=np.int64)
+        counts = self._base_counts()
         return int(counts[self._channels[:, _BASE]].sum())
 
     def bones(self) -> list[str]:
         """The animated bones' names, in track order (without decoding the keys)."""
         ends = self._name_ends.tolist()
-        return [self._names[a:b] for a, b in zip([0, *ends[:-1]], ends)]
+        names = self._buffer[self._end() + _PAD:].tobytes()
+        return [names[a:b].decode("utf-8") for a, b in zip([0, *ends[:-1]], ends)]
 
     def compile_for(self, skeleton: Skeleton) -> CompressedSampler:
         return CompressedSampler(self, skeleton)
@@ -260,16 +471,12 @@ class CompressedTake(Take):
 
     def memory_bytes(self) -> int:
         """Bytes of the take's tables and buffer (numpy data; the checkpoints once sampled)."""
-        arrays = [self._buffer, self._channels, self._numbers, self._orders, self._initial, self._name_ends]
-        total = sum(a.nbytes for a in arrays) + len(self._names.encode("utf-8"))
-        total += sum(a.nbytes for v in self._raw.values() for a in v if a is not None)
-        total += sum(a.nbytes for v in self._extra.values() for a in v if a is not None)
-        total += sum(b.indices.nbytes if b.indices is not None else b.times.nbytes if b.times is not None else 0
-                     for b in self._bases)
+        total = self._buffer.nbytes
         if self._index is not None:
             total += sum(a.nbytes for a in self._index.arrays())
         for components, groups in self.__dict__.get("_plans", {}).values():  # the windows' per-base plans
-            total += components.nbytes + sum(g[2].nbytes + g[3].nbytes for g in groups)
+            total += components.nbytes + sum(g[2].nbytes + g[3].nbytes + g[4].nbytes + g[5].nbytes
+                                             + 72 * len(g[6]) for g in groups)
         return total
 
     def __getstate__(self):
@@ -282,7 +489,17 @@ class CompressedTake(Take):
 
     def __setstate__(self, state):
         self.__dict__.update(state)
-        self._lock = threading.RLock()
+        self._lock = None
+
+    def _guard(self) -> threading.RLock:
+        """The take's lock (decoding, the index), made on first use."""
+        lock = self._lock
+        if lock is None:
+            with _LOCKS:
+                if self._lock is None:
+                    self._lock = threading.RLock()
+                lock = self._lock
+        return lock
 
     # ------------------------------------------------------------------------------------ checking, the index
 
@@ -290,7 +507,7 @@ class CompressedTake(Take):
         """Check every stream (raising :class:`DragonflyFormatError` naming the part, as the decoder does) and keep
         the checkpoints the sampler decodes from (once)."""
         if self._index is None:
-            with self._lock:
+            with self._guard():
                 if self._index is None:
                     try:
                         self._index = _build_index(self)
@@ -302,42 +519,31 @@ class CompressedTake(Take):
         """``error`` with the byte offset of the part it names, for a take read from a file."""
         if self._locations is None or getattr(error, "offset", None) is not None:
             return error
-        return self._locations.error(self, str(error))
+        return _location_error(self, str(error))
 
 
-class _Locations:
-    """Byte offsets of a take's parts in its file, for the errors first sampling raises: per channel, per time
-    base, the residual stream and the unary parts (``formats.dfly`` gives them; ``fail(message, offset)`` builds
-    the file format's error)."""
-
-    __slots__ = ("bases", "channels", "fail", "streams")
-
-    def __init__(self, encoded: EncodedTake, offsets: dict, fail):
-        labels = [f"bone {track.bone!r} {code.kind}" for track in encoded.tracks for code in track.channels]
-        self.channels = np.array([offsets.get(label, -1) for label in labels], dtype=np.int64)
-        self.bases = np.array([offsets.get(f"time base {b}", -1) for b in range(len(encoded.time_bases))], np.int64)
-        self.streams = np.array([offsets.get("residuals", -1), offsets.get("unary parts", -1)], dtype=np.int64)
-        self.fail = fail
-
-    def error(self, take: CompressedTake, message: str) -> DragonflyFormatError:
-        offset = -1
-        if message.startswith("bone "):  # the eager decoder's name of a channel
-            labels = [_channel_name(take, i).split(" ", 2)[2] for i in range(len(self.channels))]
-            named = [i for i, label in enumerate(labels) if message.startswith(f"{label}:")]
-            offset = int(self.channels[named[0]]) if named else -1
-        elif message.startswith("residuals:"):
-            offset = int(self.streams[0])
-        elif message.startswith("unary parts:"):
-            offset = int(self.streams[1])
-        elif message.startswith("time base "):
-            b = message[len("time base "):].split(":")[0]
-            offset = int(self.bases[int(b)]) if b.isdigit() and int(b) < len(self.bases) else -1
-        elif message.startswith("channel #"):
-            i = message[len("channel #"):].split(" ")[0]
-            offset = int(self.channels[int(i)]) if i.isdigit() and int(i) < len(self.channels) else -1
-            message = message.split(" ", 2)[2]  # the channel's name follows its number
-        offset = int(self.streams[0]) if offset < 0 else offset
-        return self.fail(f"take {take.name!r}: {message}", offset)
+def _location_error(take: CompressedTake, message: str) -> DragonflyFormatError:
+    """The reader's error (``take._locations(message, offset)``) for first sampling's ``message``, at the byte
+    offset in the file of the part it names: a channel, a time base, the residual stream or the unary parts."""
+    channels, _, bases = take._counts
+    offset = -1
+    if message.startswith("bone "):  # the eager decoder's name of a channel
+        labels = [_channel_name(take, i).split(" ", 2)[2] for i in range(channels)]
+        named = [i for i, label in enumerate(labels) if message.startswith(f"{label}:")]
+        offset = take._location(named[0]) if named else -1
+    elif message.startswith("residuals:"):
+        offset = take._location(channels + bases)
+    elif message.startswith("unary parts:"):
+        offset = take._location(channels + bases + 1)
+    elif message.startswith("time base "):
+        b = message[len("time base "):].split(":")[0]
+        offset = take._location(channels + int(b)) if b.isdigit() and int(b) < bases else -1
+    elif message.startswith("channel #"):
+        i = message[len("channel #"):].split(" ")[0]
+        offset = take._location(int(i)) if i.isdigit() and int(i) < channels else -1
+        message = message.split(" ", 2)[2]  # the channel's name follows its number
+    offset = take._location(channels + bases) if offset < 0 else offset
+    return take._locations(f"take {take.name!r}: {message}", offset)
 
 
 def lazy_take(encoded: EncodedTake, name: str, start: float = 0.0, duration: float | None = None, loop=0,
@@ -348,20 +554,6 @@ def lazy_take(encoded: EncodedTake, name: str, start: float = 0.0, duration: flo
     ``fail(message, offset)`` make the errors first sampling raises name the byte offset in the file."""
     return CompressedTake(name, start, duration, LoopMode(loop), metadata, encoded=encoded, locations=locations,
                           fail=fail)
-
-
-def _time_base_end(base) -> float:
-    return float(_base_times(base, np.array([base.count - 1]))[0]) if base.count else float("-inf")
-
-
-def _base_times(base, keys: np.ndarray) -> np.ndarray:
-    """Key times of ``base`` at key indices ``keys``: the very numbers ``TimeBase.materialise`` gives there."""
-    if base.kind == EXPLICIT:
-        return np.asarray(base.times, dtype=np.float64)[keys]
-    n = base.indices[keys].astype(np.float64) if base.kind in INDEXED_KINDS else keys.astype(np.float64)
-    if base.kind in (UNIFORM, 1):  # UNIFORM, GRID
-        return base.start + base.step * n
-    return (base.start + n) / base.step
 
 
 class _Index:
@@ -400,8 +592,8 @@ class _Index:
 
 def _build_index(take: CompressedTake) -> _Index:
     """Walk the streams once: check every lattice channel (as the eager decoder does) and keep its checkpoints."""
-    bases, channels = take._bases, take._channels
-    base_counts = np.array([b.count for b in bases], dtype=np.int64)
+    channels = take._channels
+    base_counts = take._base_counts()
     lattice = [i for i in range(len(channels)) if channels[i, _CODEC] == LATTICE]
     orders = take._orders.astype(np.int64)
     keys_of = np.repeat(base_counts[channels[lattice, _BASE]] if lattice else np.zeros(0, np.int64),
@@ -425,7 +617,8 @@ def _build_index(take: CompressedTake) -> _Index:
     state = np.zeros((int(first[-1]) - len(keys_of), 2), dtype=np.int64)
     stream = take._stream()
     normalise = np.zeros(len(channels), dtype=bool)
-    for i, (values, _, _) in take._raw.items():
+    for i in np.flatnonzero(channels[:, _CODEC] == RAW).tolist():
+        values = take._raw_channel(i)[0]
         if channels[i, _KIND] == _KIND_CODE["rotation"] and channels[i, _INTERP] != Interpolation.CUBICSPLINE:
             _check_rotations(take, i, values, 0, normalise)
     for i in lattice:
@@ -462,8 +655,8 @@ def _build_index(take: CompressedTake) -> _Index:
     # time segments: about SEGMENT keys of the densest base each; the last key of every base at each one's start
     t_first, t_last = math.inf, -math.inf
     times = []
-    for b, base in enumerate(bases):
-        t = _base_times(base, np.arange(base.count))
+    for b, count in enumerate(base_counts.tolist()):
+        t = take._times_of(b, np.arange(count))
         if not np.isfinite(t).all() or (len(t) > 1 and not (np.diff(t) > 0).all()):
             raise _fail(f"time base {b}", "key times are not finite and strictly increasing")
         times.append(t)
@@ -497,7 +690,7 @@ def _check_rotations(take: CompressedTake, i: int, values: np.ndarray, first: in
 
 
 def _channel_name(take: CompressedTake, i: int) -> str:
-    """``channel #i bone 'hip' rotation``: how first sampling's errors name a channel (``_Locations`` reads it)."""
+    """``channel #i bone 'hip' rotation``: how first sampling's errors name a channel (``_location_error`` reads it)."""
     row = take._channels[i]
     return f"channel #{i} bone {take.bones()[row[_TRACK]]!r} {_KINDS[row[_KIND]]}"
 
@@ -616,10 +809,9 @@ class CompressedSampler:
         """Per time base, the keys ``[lo, hi)`` the window of time segments ``s0 .. s1`` holds."""
         index = self.take.checkpoints()
         ranges = []
-        for b, base in enumerate(self.take._bases):
+        for b, count in enumerate(self.take._base_counts().tolist()):
             lo = 0 if s0 == 0 else max(int(index.segment_keys[b, s0]) - MARGIN, 0)
-            hi = base.count if s1 == index.segments - 1 else min(int(index.segment_keys[b, s1 + 1]) + MARGIN + 1,
-                                                                base.count)
+            hi = count if s1 == index.segments - 1 else min(int(index.segment_keys[b, s1 + 1]) + MARGIN + 1, count)
             ranges.append((lo, hi))
         return ranges
 
@@ -651,10 +843,10 @@ class CompressedSampler:
             b, codec = row[3], row[4]
             lo, hi = ranges[b]
             if b not in times:
-                times[b] = _base_times(take._bases[b], np.arange(lo, hi))
+                times[b] = take._times_of(b, np.arange(lo, hi))
             tangents = (None, None)
             if codec == RAW:
-                values, inner, outer = take._raw[i]
+                values, inner, outer = take._raw_channel(i)
                 values = values[lo:hi]
                 if inner is not None:
                     tangents = (inner[lo:hi], outer[lo:hi])
@@ -809,20 +1001,15 @@ def _decode_base(take: CompressedTake, index: _Index, channels: list[int], a: in
     q_of = _component_keys(take, index, components, a, e)
     # dequantize (``compressed.dequantize``'s arithmetic, element by element the same) a kind of lattice at once
     out = {}
-    for n, form, members, rows in groups:
+    for n, form, members, rows, steps, bases, matrices in groups:
         q = np.ascontiguousarray(q_of[rows].reshape(len(members), n, e - a).transpose(0, 2, 1))  # (ch, keys, n)
-        numbers = take._numbers[members].astype(np.float64)  # a float32 table holds these exactly
-        steps = np.repeat(numbers[:, :1], n, axis=1)
-        for k, i in enumerate(members.tolist()):
-            if i in take._extra:
-                steps[k] = take._extra[i][0]
-        values = numbers[:, 1:1 + n][:, None, :] + q.astype(np.float64) * steps[:, None, :]
+        values = q.astype(np.float64)
+        values *= steps[:, None, :]
+        values += bases[:, None, :]
         if form == RELATIVE:
             reference = index.references(take)[members]
-            for k, i in enumerate(members.tolist()):
-                basis = take._extra.get(i, (None, None))[1]
-                if basis is not None:
-                    values[k] = in_basis(values[k], basis_matrix(basis))
+            for k, matrix in matrices:
+                values[k] = in_basis(values[k], matrix)
             flat = values.reshape(-1, n)
             w = np.sqrt(np.maximum(0.0, 1.0 - np.einsum("ki,ki->k", flat, flat)))[:, None]
             values = quat_multiply(np.repeat(reference, e - a, axis=0),
@@ -834,8 +1021,8 @@ def _decode_base(take: CompressedTake, index: _Index, channels: list[int], a: in
 
 def _base_plan(take: CompressedTake, index: _Index, channels: list[int]):
     """(components, groups) of lattice ``channels`` of one time base: their components in order, and per kind of
-    lattice (width, form) the channels, their rows among the components and their lattice numbers (kept on the
-    take: the same for every window)."""
+    lattice (width, form) the channels, their rows among the components and their lattice numbers: steps and
+    bases (channels, width) float64 and the bases' matrices (kept on the take: the same for every window)."""
     plans = take.__dict__.setdefault("_plans", {})
     key = tuple(channels)
     plan = plans.get(key)
@@ -855,7 +1042,13 @@ def _base_plan(take: CompressedTake, index: _Index, channels: list[int]):
             if not len(group):
                 continue
             rows = (offsets[group][:, None] + np.arange(n)[None, :]).reshape(-1)
-            groups.append((n, form, _small_int(np.asarray(channels)[group]), _small_int(rows)))
+            members = np.asarray(channels)[group]
+            lattices = [take._lattice(i) for i in members.tolist()]
+            steps = np.array([np.broadcast_to(lattice.step, (n,)) for lattice in lattices], dtype=np.float64)
+            bases = np.array([lattice.base for lattice in lattices], dtype=np.float64)
+            matrices = [(k, basis_matrix(lattice.basis)) for k, lattice in enumerate(lattices)
+                        if lattice.basis is not None]
+            groups.append((n, form, _small_int(members), _small_int(rows), steps, bases, matrices))
     plan = (_small_int(components), groups)
     plans[key] = plan
     return plan
@@ -891,7 +1084,8 @@ def _component_keys(take: CompressedTake, index: _Index, comps: np.ndarray, a: i
         before = np.concatenate([[0], np.cumsum(widths_all, dtype=np.int64)])
         pos += (index.low[comps] + BLOCK * (before[w0] - before[starts[comps]])
                 + (r0 % BLOCK) * (widths_all[w0].astype(np.int64) if len(widths_all) else 0))[:, None]
-        low = _gather_words(take, take._sizes[0], pos, w)
+        _, _, _, stream_at, unary_at = take._table_at()
+        low = _gather_words(take, stream_at, pos, w)
         # unary parts: the first n one bits of each component's span from the checkpoint, found byte by byte (the
         # ones each byte holds, their running count, the byte holding the k-th one and its place in that byte)
         unary = take._unary()
@@ -902,7 +1096,7 @@ def _component_keys(take: CompressedTake, index: _Index, comps: np.ndarray, a: i
         first_byte = u0 >> 3
         span = max(int(((u1 + 7 >> 3) - first_byte).max()), 1)
         byte = first_byte[:, None] + np.arange(span)[None, :]
-        bytes_ = take._buffer[take._sizes[0] + take._sizes[1] + np.minimum(byte, len(unary))]  # (m, span)
+        bytes_ = take._buffer[unary_at + np.minimum(byte, len(unary))]  # (m, span)
         bytes_[:, 0] &= (0xFF << (u0 & 7)).astype(np.uint8)  # before the first bit
         end_byte, end_bit = u1 >> 3, u1 & 7
         inside = byte < end_byte[:, None]
@@ -980,8 +1174,8 @@ def _component_keys_compiled(kernel, take, index, comps, orders, rows, r0, h, st
         state = index.state[np.maximum(first[comps] - comps + h - 1, 0)].astype(np.int64).reshape(-1, 2)
         q_prev, d_prev = state[:, 0].copy(), state[:, 1].copy()
     out = np.empty((len(comps), e - start), dtype=np.int64)
-    w, stream = take._sizes[0], take._sizes[1]
-    kernel.lattice_keys(take._buffer, w, w + stream, 8 * take._sizes[2], widths_all, starts[comps], r0, low0,
+    _, _, _, stream_at, unary_at = take._table_at()
+    kernel.lattice_keys(take._buffer, stream_at, unary_at, 8 * (take._end() - unary_at), widths_all, starts[comps], r0, low0,
                         index.bits[rows].astype(np.int64), orders, q_prev, d_prev, start == 0, BLOCK, out)
     return out[:, a - start:e - start]
 
@@ -1010,7 +1204,7 @@ def _block_starts(take: CompressedTake) -> np.ndarray:
 
 def lattice_counts_of(take: CompressedTake) -> np.ndarray:
     """Residuals per lattice component of ``take`` (as :func:`~.compressed.lattice_counts` of its encoding)."""
-    base_counts = np.array([b.count for b in take._bases], dtype=np.int64)
+    base_counts = take._base_counts()
     lattice = take._channels[take._channels[:, _CODEC] == LATTICE]
     n = np.where(lattice[:, _FORM] == RELATIVE, 3, [CHANNEL_WIDTH[_KINDS[k]] for k in lattice[:, _KIND]]) \
         if len(lattice) else np.zeros(0, np.int64)

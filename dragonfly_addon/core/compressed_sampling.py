@@ -64,7 +64,7 @@ from .skeleton import Skeleton
 from .transforms import quat_multiply, quat_normalize
 
 #: keys between two checkpoints of a component (a window is decoded from the checkpoint before it)
-CHECKPOINT = 256
+CHECKPOINT = 128
 #: keys of the densest time base per time segment (the unit of the window cache)
 SEGMENT = 32
 #: keys each side of a segment a window also holds (the key search may look one or two keys past an interval)
@@ -107,11 +107,13 @@ def _small_int(values: np.ndarray) -> np.ndarray:
     return values
 
 
-def _narrow_int(values: np.ndarray) -> np.ndarray:
-    """``values`` in the narrowest of int16, int32, int64 that holds every one."""
+def _narrow_int(values: np.ndarray, unsigned: bool = False) -> np.ndarray:
+    """``values`` in the narrowest of int16, int32, int64 that holds every one (uint16 too when ``unsigned``)."""
     values = np.asarray(values, dtype=np.int64)
     if values.size == 0 or (values.min() >= -2 ** 15 and values.max() < 2 ** 15):
         return values.astype(np.int16)
+    if unsigned and values.min() >= 0 and values.max() < 2 ** 16:
+        return values.astype(np.uint16)
     return _small_int(values)
 
 
@@ -378,11 +380,10 @@ class CompressedTake(Take):
         return self._buffer[self._table_at()[4]:self._end()]
 
     def _words(self, first: int) -> np.ndarray:
-        """(bytes, 8) overlapping view of the buffer from byte ``first``: row k is bytes k .. k + 7 (a little-endian
-        uint64 once gathered)."""
-        buffer = self._buffer[first:self._end() + _PAD]
-        return np.lib.stride_tricks.as_strided(buffer, shape=(max(len(buffer) - _PAD + 1, 0), 8),
-                                               strides=(1, 1), writeable=False)
+        """Overlapping unaligned little-endian uint64 view of the buffer from byte ``first``: word k is bytes
+        k .. k + 7."""
+        count = max(self._end() + 1 - first, 0)
+        return np.ndarray((count,), dtype="<u8", buffer=self._buffer, offset=first, strides=(1,))
 
     def _lattice(self, i: int) -> SimpleNamespace:
         """Channel ``i``'s lattice numbers as the decoder's ``dequantize`` wants them (float64)."""
@@ -561,15 +562,18 @@ class _Index:
     state at each checkpoint after the first, and the time segments' key ranges per time base."""
 
     __slots__ = ("_references", "bits", "first", "length", "low", "normalise", "segment_keys", "segments",
-                 "spacing", "state", "t0")
+                 "spacing", "state", "t0", "unary0")
 
-    def __init__(self, first, bits, state, segment_keys, t0, length, segments, normalise, spacing, low):
+    def __init__(self, first, bits, state, segment_keys, t0, length, segments, normalise, spacing, low, unary0):
         self.low = low  #: (components,) bit of each component's first residual in ``stream`` (the blocks' widths
         #: give the bit of any residual from it)
         self.spacing = spacing  #: keys between two checkpoints (``CHECKPOINT`` when the index was built)
         self.first = first  #: (components + 1,) row of each component's first checkpoint in ``bits``
-        self.bits = bits  #: (rows,) bit offset in ``unary`` of each checkpoint's first residual
-        self.state = state  #: (rows - components, 2) q and q - q_prev at the key before checkpoints 1, 2, ...
+        self.bits = bits  #: (rows,) bit offset of each checkpoint's first residual from its component's first
+        self.unary0 = unary0  #: (components + 1,) bit offset in ``unary`` of each component's first residual (and
+        #: the end of the last one's)
+        self.state = state  #: (q, q - q_prev) (rows - components,) each at the key before checkpoints 1, 2, ...
+        #: (``bits`` and both of ``state`` in the narrowest int type that holds them)
         self.segment_keys = segment_keys  #: (bases, segments + 1) last key at or before each segment's start
         self.t0, self.length, self.segments = t0, length, segments
         self.normalise = normalise  #: (channels,) bool: rotation channels whose decoded keys are normalised
@@ -585,9 +589,23 @@ class _Index:
             self._references = refs
         return self._references
 
+    def states(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(q, q - q_prev) int64 at the key before the checkpoints of ``state`` rows ``rows``."""
+        return self.state[0][rows].astype(np.int64), self.state[1][rows].astype(np.int64)
+
+    def unary_bits(self, comps: np.ndarray, h: int) -> np.ndarray:
+        """(len(comps),) int64 bit offset in ``unary`` of components ``comps``' checkpoint ``h`` (past a
+        component's last checkpoint: the end of its unary parts)."""
+        first = self.first[comps].astype(np.int64)
+        count = self.first[comps + 1].astype(np.int64) - first
+        inside = h < count
+        bits = self.unary0[comps + 1].astype(np.int64)
+        bits[inside] = self.unary0[comps[inside]] + self.bits[first[inside] + h].astype(np.int64)
+        return bits
+
     def arrays(self):
-        return (self.first, self.bits, self.state, self.segment_keys, self.normalise, self.low) + (() if self._references is None else
-                                                                        (self._references,))
+        return (self.first, self.bits, *self.state, self.segment_keys, self.normalise, self.low, self.unary0) + \
+            (() if self._references is None else (self._references,))
 
 
 def _build_index(take: CompressedTake) -> _Index:
@@ -668,9 +686,13 @@ def _build_index(take: CompressedTake) -> _Index:
     bounds = t_first + length * np.arange(segments + 1)
     segment_keys = np.stack([np.maximum(np.searchsorted(t, bounds, side="right") - 1, 0) for t in times]) \
         if times else np.zeros((0, segments + 1), np.int64)
-    return _Index(_small_int(first), _small_int(bits), _small_int(state), _small_int(segment_keys),
+    # each component's checkpoints' unary bits from its first one's (bounded by the component's unary bits)
+    unary0 = np.append(bits[first[:-1]], int(closing[-1]) + 1 if len(closing) else 0)
+    bits -= np.repeat(unary0[:-1], checkpoints)
+    state = (_narrow_int(state[:, 0], unsigned=True), _narrow_int(state[:, 1]))
+    return _Index(_small_int(first), _narrow_int(bits), state, _small_int(segment_keys),
                   t_first if times else 0.0, length, segments, normalise, spacing,
-                  _small_int(low_start[block_start[:-1]]))
+                  _small_int(low_start[block_start[:-1]]), _small_int(unary0))
 
 
 def _check_rotations(take: CompressedTake, i: int, values: np.ndarray, first: int, normalise: np.ndarray) -> None:
@@ -1089,10 +1111,8 @@ def _component_keys(take: CompressedTake, index: _Index, comps: np.ndarray, a: i
         # unary parts: the first n one bits of each component's span from the checkpoint, found byte by byte (the
         # ones each byte holds, their running count, the byte holding the k-th one and its place in that byte)
         unary = take._unary()
-        u0 = index.bits[rows].astype(np.int64)
-        end_rows = first[comps] + np.minimum(-(-e // spacing), first[comps + 1] - first[comps])
-        u1 = np.where(end_rows < len(index.bits), index.bits[np.minimum(end_rows, len(index.bits) - 1)],
-                      8 * len(unary)).astype(np.int64)
+        u0 = index.unary_bits(comps, h)
+        u1 = index.unary_bits(comps, -(-e // spacing))
         first_byte = u0 >> 3
         span = max(int(((u1 + 7 >> 3) - first_byte).max()), 1)
         byte = first_byte[:, None] + np.arange(span)[None, :]
@@ -1135,8 +1155,7 @@ def _component_keys(take: CompressedTake, index: _Index, comps: np.ndarray, a: i
             q_prev = np.where(o == 2, initial[:, 0] - initial[:, 1], initial[:, 0])
             d_prev = initial[:, 1]
         else:
-            state = index.state[first[comps[predicted]] - comps[predicted] + h - 1].astype(np.int64)
-            q_prev, d_prev = state[:, 0], state[:, 1]
+            q_prev, d_prev = index.states(first[comps[predicted]] - comps[predicted] + h - 1)
         with np.errstate(over="ignore"):
             second = np.flatnonzero(o == 2)
             if len(second):  # the first differences
@@ -1171,12 +1190,11 @@ def _component_keys_compiled(kernel, take, index, comps, orders, rows, r0, h, st
     if start == 0:
         q_prev, d_prev = initial[:, 0].copy(), initial[:, 1].copy()
     else:
-        state = index.state[np.maximum(first[comps] - comps + h - 1, 0)].astype(np.int64).reshape(-1, 2)
-        q_prev, d_prev = state[:, 0].copy(), state[:, 1].copy()
+        q_prev, d_prev = index.states(np.maximum(first[comps] - comps + h - 1, 0))
     out = np.empty((len(comps), e - start), dtype=np.int64)
     _, _, _, stream_at, unary_at = take._table_at()
     kernel.lattice_keys(take._buffer, stream_at, unary_at, 8 * (take._end() - unary_at), widths_all, starts[comps], r0, low0,
-                        index.bits[rows].astype(np.int64), orders, q_prev, d_prev, start == 0, BLOCK, out)
+                        index.unary_bits(comps, h), orders, q_prev, d_prev, start == 0, BLOCK, out)
     return out[:, a - start:e - start]
 
 
@@ -1187,7 +1205,7 @@ def _gather_words(take: CompressedTake, first: int, pos: np.ndarray, widths: np.
     if len(words) == 0:
         return np.zeros(pos.shape, dtype=np.uint64)
     # (a component without residuals reads nothing: its columns are not used, and its offsets may lie outside)
-    word = words[np.clip(pos >> 3, 0, len(words) - 1)].copy().view("<u8")[..., 0]
+    word = words.take(np.clip(pos >> 3, 0, len(words) - 1))
     word >>= (pos & 7).astype(np.uint64)
     return word & ((np.uint64(1) << widths.astype(np.uint64)) - np.uint64(1))
 

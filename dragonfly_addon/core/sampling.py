@@ -83,16 +83,21 @@ class _KeyTable:
         base_times: list[np.ndarray] = []
         rest_key = np.zeros(1).tobytes()  # a missing channel: one key at time 0 holding the rest value
         base_of, counts, modes = [], [], []
+        known: dict[int, int] = {}  # id of a times array -> its base (channels often share one array)
         for channel in channels:
             if channel is None:
-                key, times, mode = rest_key, None, Interpolation.STEP
+                times, mode = None, Interpolation.STEP
+                base = known.get(0)
             else:
                 times, mode = channel.times, Interpolation(channel.interpolation)
-                key = times.tobytes()
-            base = bases.get(key)
+                base = known.get(id(times))
             if base is None:
-                base = bases[key] = len(base_times)
-                base_times.append(np.zeros(1) if times is None else times)
+                key = rest_key if times is None else times.tobytes()
+                base = bases.get(key)
+                if base is None:
+                    base = bases[key] = len(base_times)
+                    base_times.append(np.zeros(1) if times is None else times)
+                known[0 if times is None else id(times)] = base
             base_of.append(base)
             counts.append(1 if times is None else len(times))
             modes.append(int(mode))

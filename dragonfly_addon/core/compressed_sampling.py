@@ -1044,7 +1044,7 @@ def _decode_base(take: CompressedTake, index: _Index, channels: list[int], a: in
 def _base_plan(take: CompressedTake, index: _Index, channels: list[int]):
     """(components, groups) of lattice ``channels`` of one time base: their components in order, and per kind of
     lattice (width, form) the channels, their rows among the components and their lattice numbers: steps and
-    bases (channels, width) float64 and the bases' matrices (kept on the take: the same for every window)."""
+    bases (channels, width) and the bases' matrices (kept on the take: the same for every window)."""
     plans = take.__dict__.setdefault("_plans", {})
     key = tuple(channels)
     plan = plans.get(key)
@@ -1066,8 +1066,9 @@ def _base_plan(take: CompressedTake, index: _Index, channels: list[int]):
             rows = (offsets[group][:, None] + np.arange(n)[None, :]).reshape(-1)
             members = np.asarray(channels)[group]
             lattices = [take._lattice(i) for i in members.tolist()]
-            steps = np.array([np.broadcast_to(lattice.step, (n,)) for lattice in lattices], dtype=np.float64)
-            bases = np.array([lattice.base for lattice in lattices], dtype=np.float64)
+            # (in the take's number type: float32 numbers widen to float64 exactly in the arithmetic)
+            steps = np.array([np.broadcast_to(lattice.step, (n,)) for lattice in lattices], take._floats.dtype)
+            bases = np.array([lattice.base for lattice in lattices], dtype=take._floats.dtype)
             matrices = [(k, basis_matrix(lattice.basis)) for k, lattice in enumerate(lattices)
                         if lattice.basis is not None]
             groups.append((n, form, _small_int(members), _small_int(rows), steps, bases, matrices))

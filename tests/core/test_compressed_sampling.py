@@ -376,3 +376,121 @@ def test_a_window_holds_the_tables_the_generic_compile_makes_of_its_keys(clip):
             for a, b in zip(ours, generic_arrays):
                 assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
         assert {"values", "delta", "rot_next", "base_key_times", "groups[0].rot_values"} <= set(theirs)
+
+
+def _every_fifth_key(take: Take) -> Take:
+    """``take`` at 24 fps from 120 (ACL's CMU protocol: every 5th key of each channel, on a uniform clock)."""
+    from dragonfly_addon.core import Channel, Track
+
+    tracks = []
+    for track in take.tracks:
+        channels = {}
+        for kind, c in track.channels():
+            count = len(c.times[::5])
+            step = float(c.times[5] - c.times[0]) if len(c.times) > 5 else 1.0
+            channels[kind] = Channel(float(c.times[0]) + step * np.arange(count), c.values[::5].copy(),
+                                     c.interpolation)
+        tracks.append(Track(track.bone, **channels))
+    return Take(take.name, tracks, start=take.start, loop=take.loop)
+
+
+def _held_per_take(data: bytes, copies: int = 10) -> tuple[Take, float]:
+    """A take loaded from ``data`` and the bytes each loaded take holds (tracemalloc over ``copies`` loads kept
+    alive, after a full collection: every Python object and array the takes keep, not the interpreter's free
+    lists or numpy's small-buffer cache, which one load alone would count)."""
+    import gc
+
+    gc.collect()
+    tracemalloc.start()
+    try:
+        gc.collect()
+        before = tracemalloc.get_traced_memory()[0]
+        takes = [dfly.loads(data).takes[0] for _ in range(copies)]
+        gc.collect()
+        return takes[0], (tracemalloc.get_traced_memory()[0] - before) / copies
+    finally:
+        tracemalloc.stop()
+
+
+@pytest.mark.parametrize("clip", ["01_01", "131_01"])
+@pytest.mark.parametrize("rate", [24, 120])
+def test_a_loaded_cmu_take_holds_at_most_a_fifth_more_than_its_record(clip, rate):
+    """ACL's CMU protocol (0.01 cm, 3 cm shell): a loaded take holds one buffer and no per-channel objects, at most
+    1.2x its take record's bytes (everything the take keeps: the Take's own fields, its metadata, the reader's error
+    builder); its numpy data alone at most 1.1x the record's bytes; the index first sampling builds is a small
+    part of it; and sampling still equals the decoded take."""
+    path = CMU.parent / f"{clip}.bvh"
+    if not path.exists():
+        pytest.skip(f"{path} absent")
+    model = read_bvh(path)
+    skeleton = model.skeleton
+    take = model.takes[0] if rate == 120 else _every_fifth_key(model.takes[0])
+    unit = 2.54 / 0.45  # cm per CMU unit
+    compressed, _ = compress(take, skeleton, 0.01 / unit, 3.0 / unit, effort="fast", resample=None)
+    data = dfly.dumps(AnimatedModel(skeleton, takes=[compressed]))
+    loaded, held = _held_per_take(data)
+    record = take_record_size(loaded)
+    assert held <= 1.2 * record, (held, record, held / record)
+    assert loaded.memory_bytes() <= 1.1 * record, (loaded.memory_bytes(), record)
+    assert [k for k, v in vars(loaded).items() if isinstance(v, np.ndarray)] == ["_buffer"]  # one array
+    tables = loaded.memory_bytes()
+    times = np.random.default_rng(0).uniform(loaded.start, loaded.end, 30)
+    decoded = decode(encoding(loaded), loaded.name, loaded.start, loaded.duration, loaded.loop, loaded.metadata)
+    assert_same_pose(sample(loaded, skeleton, times), sample(decoded, skeleton, times))
+    index = sum(a.nbytes for a in loaded.checkpoints().arrays())
+    assert index <= 0.2 * record and loaded.memory_bytes() - tables <= 0.3 * record, (index, record)
+    assert loaded._decoded is None
+
+
+def _with_steps_and_basis(encoded, single: bool):
+    """``encoded`` with its first rotation lattice given one step per component and a basis (float32 numbers, as a
+    record stores them, or float64 ones no float32 record holds), the lattice indices unchanged."""
+    from dragonfly_addon.core.compressed import record_rotation
+
+    for track in encoded.tracks:
+        for code in track.channels:
+            if code.codec == 1 and code.form == 1:  # LATTICE, RELATIVE
+                scale = np.array([1.0, 0.75, 1.25]) if single else np.array([1.0, 0.7, 1.3])
+                code.step = np.float64(code.step) * scale
+                if single:
+                    code.step = code.step.astype(np.float32).astype(np.float64)
+                turn = np.array([0.1, -0.2, 0.05, 0.97])
+                code.basis = turn / np.linalg.norm(turn)
+                while single and not np.array_equal(record_rotation(code.basis), code.basis):
+                    code.basis = record_rotation(code.basis)  # (a rotation its float32 numbers give back)
+                return encoded
+    raise AssertionError("no rotation lattice")
+
+
+@pytest.mark.parametrize("single", [True, False], ids=["float32 numbers", "float64 numbers"])
+def test_per_component_steps_and_a_basis_sample_as_decoded(single):
+    """A lattice with one step per component and a basis (what the aligned-frame encoder writes) keeps its numbers
+    in the take's flat number table (float32 when they are a record's, float64 otherwise): ``_lattice`` gives them
+    back, the encoding comes back the same, and sampling equals the decoded take bit for bit."""
+    from dragonfly_addon.core.compressed import decode_tracks
+
+    skeleton = seven_bones()
+    compressed, _ = compress(smooth_take(skeleton, seconds=6.0, noise=0.002, seed=2), skeleton, 1e-3, 0.1,
+                             effort="fast", resample=None)
+    encoded = _with_steps_and_basis(encoding(compressed), single)
+    take = lazy.lazy_take(encoded, "turned", compressed.start, compressed.duration, compressed.loop)
+    assert take._floats.dtype == (np.float32 if single else np.float64)
+    again = take._encoding()
+    for mine, theirs in zip((c for t in again.tracks for c in t.channels),
+                            (c for t in encoded.tracks for c in t.channels)):
+        if theirs.codec == 1:
+            assert np.array_equal(np.asarray(mine.step), np.asarray(theirs.step)) and \
+                np.ndim(mine.step) == np.ndim(theirs.step)
+            assert np.array_equal(mine.base, theirs.base)
+            assert (mine.basis is None) == (theirs.basis is None)
+            if theirs.basis is not None:
+                assert mine.basis.tobytes() == np.asarray(theirs.basis, np.float64).tobytes()
+            if theirs.form == 1:
+                assert mine.reference.tobytes() == theirs.reference.tobytes()
+    decoded = Take("turned", decode_tracks(encoded), start=compressed.start, duration=compressed.duration,
+                   loop=compressed.loop)
+    times = np.concatenate([np.linspace(take.start - 0.5, take.end + 0.5, 97),
+                            np.random.default_rng(5).uniform(take.start, take.end, 40)])
+    assert_same_pose(sample(take, skeleton, times), sample(decoded, skeleton, times))
+    for t in times[::9]:
+        assert_same_pose(sample(take, skeleton, t), sample(decoded, skeleton, t))

@@ -21,6 +21,7 @@ Run: ``python benchmarks/bench_compress_acl.py [--effort fast|best] [--tolerance
 from __future__ import annotations
 
 import argparse
+import gc
 import statistics
 import sys
 import time
@@ -147,12 +148,30 @@ def one_by_one(take: Take, skeleton, times) -> None:
 
 
 def held_bytes(job, *args) -> tuple[object, int]:
-    """What ``job(*args)`` returns and the bytes it still holds (tracemalloc) once it has returned."""
+    """What ``job(*args)`` returns and the bytes it still holds (tracemalloc) once it has returned (one call: the
+    figure includes what the call left in the interpreter's free lists and numpy's small-buffer cache)."""
     tracemalloc.start()
     try:
         before = tracemalloc.get_traced_memory()[0]
         result = job(*args)
         return result, tracemalloc.get_traced_memory()[0] - before
+    finally:
+        tracemalloc.stop()
+
+
+def held_per_result(job, *args, copies: int = 10) -> float:
+    """Bytes each result of ``job(*args)`` holds: tracemalloc over ``copies`` calls whose results are kept, after a
+    full collection (so every object the results keep counts, and free lists and bounded caches do not)."""
+    gc.collect()
+    tracemalloc.start()
+    try:
+        gc.collect()
+        before = tracemalloc.get_traced_memory()[0]
+        results = [job(*args) for _ in range(copies)]
+        gc.collect()
+        held = tracemalloc.get_traced_memory()[0] - before
+        del results
+        return held / copies
     finally:
         tracemalloc.stop()
 
@@ -193,22 +212,26 @@ def playback(clips, repeat: int) -> None:
                    f"{m['load'] / m['raw']:.2f}", f"{m['decode'] * 1e3:.2f}", f"{m['read'] * 1e3:.3f}"], widths))
     print()
     print("Memory: what a loaded take holds (tracemalloc, the take alone) against its record's stored bytes and "
-          "the decoded take; after playing, the sampler's windows (bounded by CACHE_BYTES "
-          f"= {CACHE_BYTES // 1024} KB)")
-    head = ["clip", "record B", "file B", "held B", "/record", "/file", "tables B", "+index B", "decoded B",
-            "windows B"]
-    widths = [8, 9, 8, 8, 7, 6, 9, 9, 10, 10]
+          "the decoded take: one load (held B), and per take over 10 loads kept, after a full collection (per take "
+          "B: every object the takes keep, not the free lists and small-buffer caches one load leaves); the take's "
+          "numpy data (tables B); after playing, the index and per-base plans (+index B) and the sampler's windows "
+          f"(bounded by CACHE_BYTES = {CACHE_BYTES // 1024} KB)")
+    head = ["clip", "record B", "file B", "held B", "/record", "per take B", "/record", "/file", "tables B",
+            "+index B", "decoded B", "windows B"]
+    widths = [10, 9, 8, 8, 7, 10, 7, 6, 9, 9, 10, 10]
     print(row(head, widths))
     for name, skeleton, data in clips:
         lazy_take, lazy_bytes = held_bytes(load_lazy, data)
+        per_take = held_per_result(load_lazy, data)
         _, decoded_bytes = held_bytes(load_decoded, data)
         tables = lazy_take.memory_bytes()
         record = take_record_size(lazy_take)
         one_by_one(lazy_take, skeleton, lazy_take.start + np.arange(int(lazy_take.duration * 120)) / 120.0)
         sample_palette(lazy_take, skeleton, np.random.default_rng(1).uniform(lazy_take.start, lazy_take.end, 1000))
-        print(row([name, record, len(data), lazy_bytes, f"{lazy_bytes / record:.2f}", f"{lazy_bytes / len(data):.2f}",
-                   tables, lazy_take.memory_bytes() - tables, decoded_bytes,
-                   compile_take(lazy_take, skeleton).memory_bytes()], widths))
+        print(row([name, record, len(data), lazy_bytes, f"{lazy_bytes / record:.2f}", f"{per_take:.0f}",
+                   f"{per_take / record:.2f}", f"{per_take / len(data):.2f}", tables,
+                   lazy_take.memory_bytes() - tables, decoded_bytes, compile_take(lazy_take, skeleton).memory_bytes()],
+                  widths))
     print()
     print("Playing compressed (as loaded, windows decoded on demand) against decoded (every key in memory), "
           "us per pose, medians:")

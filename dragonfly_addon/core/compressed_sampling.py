@@ -797,11 +797,11 @@ class CompressedSampler:
         segments at once. A window larger than ``CACHE_BYTES`` is not cached; one of a crowd's runs (``crowd``)
         is then not kept at all (the next run's replaces it)."""
         last = self._last
-        if last is not None and last[0][0] <= span[0] and span[1] <= last[0][1]:
+        if last is not None and last[0][0] <= span[0] and span[1] <= last[0][1] and _usable(last[1]):
             return last[1]
         with self._lock:
             key = self._covering.get(span[0])
-            if key is not None and span[1] <= key[1]:
+            if key is not None and span[1] <= key[1] and _usable(self._windows[key][0]):
                 found = self._windows[key]
                 self._windows.move_to_end(key)
                 self._last = (key, found[0])
@@ -812,6 +812,10 @@ class CompressedSampler:
         size = _window_bytes(compiled)
         with self._lock:
             self.decoded_windows += 1
+            stale = self._windows.get(span)
+            if stale is not None and not _usable(stale[0]):  # (built for the numpy sampler alone)
+                del self._windows[span]
+                self._cached_bytes -= stale[1]
             if size <= CACHE_BYTES and span not in self._windows:
                 self._windows[span] = (compiled, size)
                 self._cached_bytes += size
@@ -885,8 +889,8 @@ class CompressedSampler:
         if compiled.table is not None:  # what sampling will build, now: the window's bytes count it
             if kernel is not None:
                 kernel.table_arrays(compiled.table)
-            else:
-                compiled.table.groups  # noqa: B018 (the numpy path's frame-major groups, built on first use)
+            else:  # the numpy path's frame-major groups, without the flat per-key arrays only the kernels read
+                compiled.table.drop_flat_keys()
         return compiled
 
     # ------------------------------------------------------------------------------- CompiledTake's interface
@@ -945,6 +949,12 @@ class CompressedSampler:
             last = self._last
             extra = 0 if last is None or last[0] in self._windows else _window_bytes(last[1])
             return self._cached_bytes + extra
+
+
+def _usable(window: CompiledTake) -> bool:
+    """Whether ``window`` can be sampled now: one built for the numpy sampler alone (its flat per-key arrays
+    dropped) cannot go to the numba kernels (``kernels.numpy_only`` ended, or ``DRAGONFLY_NUMBA`` changed)."""
+    return window.table is None or not getattr(window.table, "numpy_only", False) or kernels.kernels() is None
 
 
 class _TableView:

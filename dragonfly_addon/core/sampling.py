@@ -244,6 +244,19 @@ class _KeyTable:
         self.flat_lerp = self.flat[self.flat >= self.rotation_slots]
         self.groups = groups
 
+    def drop_flat_keys(self) -> bool:
+        """Build the frame-major groups and drop the flat per-key arrays when the numpy sampler reads none of them
+        (every slot grouped or constant, none CUBICSPLINE): ``values``, ``delta``, ``next_key``, ``rot_next``,
+        ``rot_theta``, ``rot_inv_sin``. The numba kernels read exactly those (:func:`~._kernels_numba.table_arrays`),
+        so a table that dropped them (``numpy_only``) must not be given to the kernels. Returns whether it did."""
+        self.groups  # noqa: B018 (built on first use)
+        if len(self.flat) or len(self.cubic) or "_kernel_arrays" in self.__dict__:
+            return False
+        for name in ("values", "delta", "next_key", "rot_next", "rot_theta", "rot_inv_sin"):
+            self.__dict__.pop(name, None)
+        self.numpy_only = True
+        return True
+
     def base_keys(self, local_times: np.ndarray, cache_key=None) -> tuple[np.ndarray, np.ndarray]:
         """Clipped (and key-snapped) times (B, U) and the key of each time base starting each time's interval (B, U).
 

@@ -326,7 +326,8 @@ def _table_arrays_of(table) -> dict:
 def test_a_window_holds_the_tables_the_generic_compile_makes_of_its_keys(clip):
     """A window's tables, built straight from the decoded segment arrays (``CompiledTake.from_slots``), are
     array for array (values, dtypes, shapes) those ``CompiledTake`` makes of a take holding the decoded take's keys
-    in the window's key ranges, on real CMU clips at 120 fps."""
+    in the window's key ranges, on real CMU clips at 120 fps; on the numpy path, less the flat per-key arrays only
+    the numba kernels read (a window then holds well under two thirds of the generic table's bytes)."""
     path = CMU.parent / f"{clip}.bvh"
     if not path.exists():
         pytest.skip(f"{path} absent")
@@ -363,6 +364,12 @@ def test_a_window_holds_the_tables_the_generic_compile_makes_of_its_keys(clip):
         generic = lazy.CompiledTake(Take(take.name, tracks, start=take.start, duration=take.duration,
                                          loop=take.loop), skeleton)
         mine, theirs = _table_arrays_of(window.table), _table_arrays_of(generic.table)
+        assert {"values", "delta", "rot_next", "base_key_times", "groups[0].rot_values"} <= set(theirs)
+        if kernels.kernels() is None:  # a window for the numpy sampler alone: without the flat per-key arrays
+            dropped = {"values", "delta", "next_key", "rot_next", "rot_theta", "rot_inv_sin"}
+            assert mine.pop("numpy_only") is True and not dropped & set(mine)
+            theirs = {name: value for name, value in theirs.items() if name not in dropped}
+            assert lazy._window_bytes(window) < 0.65 * lazy._window_bytes(generic)
         assert sorted(mine) == sorted(theirs)
         for name, value in theirs.items():
             if isinstance(value, np.ndarray):
@@ -375,7 +382,6 @@ def test_a_window_holds_the_tables_the_generic_compile_makes_of_its_keys(clip):
                 kernels.kernels().table_arrays(generic.table)
             for a, b in zip(ours, generic_arrays):
                 assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
-        assert {"values", "delta", "rot_next", "base_key_times", "groups[0].rot_values"} <= set(theirs)
 
 
 def _every_fifth_key(take: Take) -> Take:
@@ -494,3 +500,25 @@ def test_per_component_steps_and_a_basis_sample_as_decoded(single):
     assert_same_pose(sample(take, skeleton, times), sample(decoded, skeleton, times))
     for t in times[::9]:
         assert_same_pose(sample(take, skeleton, t), sample(decoded, skeleton, t))
+
+
+@pytest.mark.skipif(not kernels.available(), reason="numba not installed (or DRAGONFLY_NUMBA=0)")
+def test_windows_built_for_the_numpy_sampler_are_rebuilt_for_the_kernels():
+    """A window built on the numpy path holds no flat per-key arrays (the kernels' tables); when the kernels come
+    back (``numpy_only`` ends) such a window is decoded again rather than given to them, and every result stays the
+    decoded take's."""
+    skeleton, loaded, decoded = long_take_loaded(seconds=6.0)
+    times = np.random.default_rng(9).uniform(loaded.start, loaded.end, 25)
+    with kernels.numpy_only():
+        for t in times:
+            assert_same_pose(sample(loaded, skeleton, t), sample(decoded, skeleton, t))
+        sampler = compile_take(loaded, skeleton)
+        assert all(window.table.numpy_only for window, _ in sampler._windows.values())
+        assert np.array_equal(sample_palette(loaded, skeleton, times), sample_palette(decoded, skeleton, times))
+    for t in times:  # the kernels again: the same windows are decoded anew, with their flat arrays
+        assert_same_pose(sample(loaded, skeleton, t), sample(decoded, skeleton, t))
+        assert np.array_equal(sample_palette(loaded, skeleton, t), sample_palette(decoded, skeleton, t))
+    assert np.array_equal(sample_palette(loaded, skeleton, times, np.float32),
+                          sample_palette(decoded, skeleton, times, np.float32))
+    assert not any(getattr(window.table, "numpy_only", False) for window, _ in sampler._windows.values())
+    assert loaded._decoded is None

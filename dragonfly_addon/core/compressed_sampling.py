@@ -1,19 +1,22 @@
 """Playing a compressed take without decoding it whole: :class:`CompressedTake` and its sampler.
 
-A :class:`CompressedTake` holds its encoding in table form: the bit streams as one byte buffer, a few numpy tables
-(per channel: codes and lattice numbers; per lattice component: prediction order and initial values) and the bone
-names as one string, about the stored record's bytes (``memory_bytes``). Loading checks the structure only (counts,
-sizes and offsets against the bytes, in ``formats.dfly`` and :func:`~.compressed.check_structure`); the contents
-(unary parts, lattice ranges, key times) are checked when the take is first sampled, which walks the streams once
-and keeps a *checkpoint* per component every ``CHECKPOINT`` keys (its bit in the unary parts and the prediction
-state; its bit in the residual stream follows from the component's first bit and the blocks' widths).
+A :class:`CompressedTake` holds its encoding as one byte buffer and no per-channel objects: the lattice numbers
+(float32 when they are a record's), a narrow int table (channels; per lattice component its prediction order and
+initial values; the names' ends), the time bases, verbatim channels' values and the parts' file offsets (float64),
+the block widths (4 bits each when they fit), the bit streams and the bone names: about the stored record's bytes
+(``memory_bytes``). Loading checks the structure only (counts, sizes and offsets against the bytes, in
+``formats.dfly`` and :func:`~.compressed.check_structure`); the contents (unary parts, lattice ranges, key times) are
+checked when the take is first sampled, which walks the streams once and keeps a *checkpoint* per component every
+``CHECKPOINT`` keys (its bit in the unary parts and the prediction state; its bit in the residual stream follows
+from the component's first bit and the blocks' widths).
 ``tracks`` decodes every key (once) for the jobs that want keys (editing, exporting).
 
 ``sample`` and ``sample_palette`` never ask for the tracks: :func:`~.sampling.compile_take` calls
 :meth:`CompressedTake.compile_for`, a :class:`CompressedSampler`. The take's clock is cut into time segments of
 about ``SEGMENT`` keys of its densest time base; the times of a request fall in segments ``s0 .. s1``, whose keys
 (with a margin of a few keys each side) are decoded from the checkpoints before them into an ordinary compiled take
-of just those keys (a *window*), kept in an LRU cache bounded by ``CACHE_BYTES``. Each interval's result depends
+of just those keys (a *window*; on the numpy path without the flat per-key arrays only the numba kernels read),
+kept in an LRU cache bounded by ``CACHE_BYTES``. Each interval's result depends
 only on its two keys and the key times and values are the decoded ones bit for bit, so the result equals sampling
 the decoded take bit for bit. One character seeking reuses a segment's window (and its forward cursors); playing
 forward into the next segment decodes ``FORWARD_SEGMENTS`` at once; a crowd spread over more than
@@ -471,7 +474,7 @@ class CompressedTake(Take):
         self.checkpoints()
 
     def memory_bytes(self) -> int:
-        """Bytes of the take's tables and buffer (numpy data; the checkpoints once sampled)."""
+        """Bytes of the take's buffer (all its numpy data) and, once sampled, of its index and per-base plans."""
         total = self._buffer.nbytes
         if self._index is not None:
             total += sum(a.nbytes for a in self._index.arrays())

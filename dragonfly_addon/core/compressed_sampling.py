@@ -92,13 +92,15 @@ _SLOT_KIND = (1, 0, 2)  # a compiled take's slots: rotations, translations, scal
 _TRACK, _KIND, _INTERP, _BASE, _CODEC, _FORM, _COMP0, _NUM0, _FLAGS = range(9)
 _COLUMNS = 9
 _STEPS, _BASIS = 1, 2  # flags: one step per component, a basis
-# The take holds one byte buffer: ``_wide`` (float64), ``_floats`` (the lattice numbers, float32 or float64), ``_ints``
-# (int16, int32 or int64), each padded to 8 bytes, then the block widths, the residual low bits, the unary parts, 8
-# zero bytes and the bone names. ``_wide`` starts with: the codec's tolerance and distance; channels, lattice
-# components, time bases; blocks, the bytes of block widths, of residuals, of unary parts, of names; where the
-# parts' file offsets are in ``_wide`` (-1: none); the numbers ``_wide``, ``_floats``, ``_ints`` hold and the bytes
-# of one of ``_floats`` and of ``_ints``; then a row per time base:
-_HEAD = 16
+# The take holds one byte buffer: ``_wide`` (float64), ``_floats`` (the lattice numbers, float32 or float64),
+# ``_channels`` (the channel table) and ``_ints`` (per lattice component its order and initial values, the names'
+# ends), the last two in the narrowest int type that holds them, each part padded to 8 bytes; then the block widths,
+# the residual low bits, the unary parts, 8 zero bytes and the bone names. ``_wide`` starts with: the codec's
+# tolerance and distance; channels, lattice components, time bases; blocks, the bytes of block widths, of residuals,
+# of unary parts, of names; where the parts' file offsets are in ``_wide`` (-1: none); the numbers ``_wide`` holds;
+# the numbers and type (``_TYPES``) of ``_floats``, ``_channels``, ``_ints``; then a row per time base:
+_HEAD = 18
+_TYPES = (np.uint8, np.int16, np.uint16, np.int32, np.int64, np.float32, np.float64)
 _BASE_ROW = 5  # kind, count, start, step, first extra number (indices or times; -1: none)
 
 
@@ -194,7 +196,7 @@ class CompressedTake(Take):
         floats = 0
         for t, track in enumerate(encoded.tracks):
             for code in track.channels:
-                row = [t, _KIND_CODE[code.kind], int(code.interpolation), code.time_base, code.codec, 0, -1, 0, 0]
+                row = [t, _KIND_CODE[code.kind], int(code.interpolation), code.time_base, code.codec, 0, 0, 0, 0]
                 if code.codec == RAW:
                     row[_NUM0] = at
                     for part in (code.values, code.in_tangents, code.out_tangents):
@@ -224,8 +226,9 @@ class CompressedTake(Take):
             labels += [f"time base {b}" for b in range(len(encoded.time_bases))] + ["residuals", "unary parts"]
             wide.append(np.array([locations.get(label, -1) for label in labels], dtype=np.float64))
             located = at
-        ints = _narrow_int(np.concatenate([np.array(rows, dtype=np.int64).reshape(-1),
-                                           np.array(components, dtype=np.int64).reshape(-1), ends]))
+        table = np.array(rows, dtype=np.int64).reshape(-1)
+        table = table.astype(np.uint8) if not len(table) or table.max() < 256 else _narrow_int(table, unsigned=True)
+        ints = _narrow_int(np.concatenate([np.array(components, dtype=np.int64).reshape(-1), ends]))
         floats = np.concatenate(numbers).astype(np.float32 if single else np.float64) if numbers else \
             np.zeros(0, np.float32)
         wide = np.concatenate(wide)
@@ -236,16 +239,17 @@ class CompressedTake(Take):
             pairs[:len(widths)] = widths
             widths = pairs[0::2] | (pairs[1::2] << 4)
         names = b"".join(names)
-        wide[:_HEAD] = [encoded.tolerance, encoded.distance, len(rows), len(components), len(encoded.time_bases),
-                        len(encoded.widths), len(widths), len(encoded.stream), len(encoded.unary), len(names),
-                        located, len(wide), len(floats), floats.itemsize, len(ints), ints.itemsize]
+        wide[:11] = [encoded.tolerance, encoded.distance, len(rows), len(components), len(encoded.time_bases),
+                     len(encoded.widths), len(widths), len(encoded.stream), len(encoded.unary), len(names), located]
+        wide[11:_HEAD] = [len(wide), *(v for part in (floats, table, ints)
+                                       for v in (len(part), _TYPES.index(part.dtype.type)))]
 
         def aligned(array):
             data = array.view(np.uint8).reshape(-1)
             return np.concatenate([data, np.zeros(-len(data) % 8, np.uint8)])
 
         # 8 zero bytes after the unary parts: a window reads any bit field as one unaligned 8-byte word
-        self._buffer = np.concatenate([aligned(wide), aligned(floats), aligned(ints), widths,
+        self._buffer = np.concatenate([aligned(wide), aligned(floats), aligned(table), aligned(ints), widths,
                                        np.asarray(encoded.stream, np.uint8), np.asarray(encoded.unary, np.uint8),
                                        np.zeros(_PAD, np.uint8), np.frombuffer(names, np.uint8)])
 
@@ -255,26 +259,29 @@ class CompressedTake(Take):
         count = int(self._buffer[8 * 11:8 * 12].view(np.float64)[0])
         return self._buffer[:8 * count].view(np.float64)
 
-    def _table_at(self) -> tuple[int, int, int, int, int]:
-        """Byte offsets in the buffer of ``_floats``, ``_ints``, the block widths, the residuals, the unary parts."""
+    def _table_at(self) -> tuple[int, int, int, int, int, int]:
+        """Byte offsets in the buffer of ``_floats``, ``_channels``, ``_ints``, the block widths, the residuals, the
+        unary parts."""
         head = self._buffer[:8 * _HEAD].view(np.float64).tolist()
-        floats = 8 * int(head[11])
-        ints = floats + -(-int(head[12] * head[13]) // 8) * 8
-        widths = ints + -(-int(head[14] * head[15]) // 8) * 8
-        return floats, ints, widths, widths + int(head[6]), widths + int(head[6]) + int(head[7])
+        at = [8 * int(head[11])]
+        for k in (12, 14, 16):
+            at.append(at[-1] + -(-int(head[k]) * np.dtype(_TYPES[int(head[k + 1])]).itemsize // 8) * 8)
+        return (*at, at[3] + int(head[6]), at[3] + int(head[6]) + int(head[7]))
+
+    def _part(self, k: int) -> np.ndarray:
+        """Part ``k`` of the buffer: 0 ``_floats``, 1 the channel table, 2 ``_ints``."""
+        head = self._buffer[8 * (12 + 2 * k):8 * (14 + 2 * k)].view(np.float64).tolist()
+        at = self._table_at()[k]
+        kind = _TYPES[int(head[1])]
+        return self._buffer[at:at + int(head[0]) * np.dtype(kind).itemsize].view(kind)
 
     @property
     def _floats(self) -> np.ndarray:
-        head = self._buffer[:8 * _HEAD].view(np.float64).tolist()
-        at = 8 * int(head[11])
-        return self._buffer[at:at + int(head[12] * head[13])].view(np.float32 if head[13] == 4 else np.float64)
+        return self._part(0)
 
     @property
     def _ints(self) -> np.ndarray:
-        head = self._buffer[:8 * _HEAD].view(np.float64).tolist()
-        at = 8 * int(head[11]) + -(-int(head[12] * head[13]) // 8) * 8
-        size = int(head[15])
-        return self._buffer[at:at + int(head[14]) * size].view({2: np.int16, 4: np.int32, 8: np.int64}[size])
+        return self._part(2)
 
     @property
     def _counts(self) -> tuple[int, int, int]:
@@ -299,23 +306,21 @@ class CompressedTake(Take):
     @property
     def _channels(self) -> np.ndarray:
         """(channels, 9) the channel table (``_TRACK`` .. ``_FLAGS``)."""
-        return self._ints[:_COLUMNS * self._counts[0]].reshape(-1, _COLUMNS)
+        return self._part(1).reshape(-1, _COLUMNS)
 
     @property
     def _orders(self) -> np.ndarray:
         """(components,) each lattice component's prediction order."""
-        first = _COLUMNS * self._counts[0]
-        return self._ints[first:first + 3 * self._counts[1]:3]
+        return self._ints[:3 * self._counts[1]:3]
 
     @property
     def _initial(self) -> np.ndarray:
         """(components, 2) each lattice component's initial values."""
-        first = _COLUMNS * self._counts[0]
-        return self._ints[first:first + 3 * self._counts[1]].reshape(-1, 3)[:, 1:]
+        return self._ints[:3 * self._counts[1]].reshape(-1, 3)[:, 1:]
 
     @property
     def _name_ends(self) -> np.ndarray:
-        return self._ints[_COLUMNS * self._counts[0] + 3 * self._counts[1]:]
+        return self._ints[3 * self._counts[1]:]
 
     def _base_counts(self) -> np.ndarray:
         """(bases,) int64 keys per time base."""
@@ -366,7 +371,7 @@ class CompressedTake(Take):
     def _widths(self) -> np.ndarray:
         """(blocks,) uint8 the residual blocks' widths (unpacked when the buffer holds them two per byte)."""
         blocks, held = self._sizes[:2]
-        at = self._table_at()[2]
+        at = self._table_at()[3]
         if blocks == held:
             return self._buffer[at:at + blocks]
         packed = self._buffer[at:at + held]
@@ -376,11 +381,11 @@ class CompressedTake(Take):
         return out[:blocks]
 
     def _stream(self) -> np.ndarray:
-        _, _, _, stream, unary = self._table_at()
+        stream, unary = self._table_at()[4:]
         return self._buffer[stream:unary]
 
     def _unary(self) -> np.ndarray:
-        return self._buffer[self._table_at()[4]:self._end()]
+        return self._buffer[self._table_at()[5]:self._end()]
 
     def _words(self, first: int) -> np.ndarray:
         """Overlapping unaligned little-endian uint64 view of the buffer from byte ``first``: word k is bytes
@@ -1120,7 +1125,7 @@ def _component_keys(take: CompressedTake, index: _Index, comps: np.ndarray, a: i
         before = np.concatenate([[0], np.cumsum(widths_all, dtype=np.int64)])
         pos += (index.low[comps] + BLOCK * (before[w0] - before[starts[comps]])
                 + (r0 % BLOCK) * (widths_all[w0].astype(np.int64) if len(widths_all) else 0))[:, None]
-        _, _, _, stream_at, unary_at = take._table_at()
+        stream_at, unary_at = take._table_at()[4:]
         low = _gather_words(take, stream_at, pos, w)
         # unary parts: the first n one bits of each component's span from the checkpoint, found byte by byte (the
         # ones each byte holds, their running count, the byte holding the k-th one and its place in that byte)
@@ -1206,7 +1211,7 @@ def _component_keys_compiled(kernel, take, index, comps, orders, rows, r0, h, st
     else:
         q_prev, d_prev = index.states(np.maximum(first[comps] - comps + h - 1, 0))
     out = np.empty((len(comps), e - start), dtype=np.int64)
-    _, _, _, stream_at, unary_at = take._table_at()
+    stream_at, unary_at = take._table_at()[4:]
     kernel.lattice_keys(take._buffer, stream_at, unary_at, 8 * (take._end() - unary_at), widths_all, starts[comps], r0, low0,
                         index.unary_bits(comps, h), orders, q_prev, d_prev, start == 0, BLOCK, out)
     return out[:, a - start:e - start]

@@ -84,6 +84,7 @@ class _KeyTable:
         rest_key = np.zeros(1).tobytes()  # a missing channel: one key at time 0 holding the rest value
         base_of, counts, modes = [], [], []
         known: dict[int, int] = {}  # id of a times array -> its base (channels often share one array)
+        held = []  # the arrays ``known`` names, kept alive so that no id is reused while it is in use
         for channel in channels:
             if channel is None:
                 times, mode = None, Interpolation.STEP
@@ -98,6 +99,7 @@ class _KeyTable:
                     base = bases[key] = len(base_times)
                     base_times.append(np.zeros(1) if times is None else times)
                 known[0 if times is None else id(times)] = base
+                held.append(times)
             base_of.append(base)
             counts.append(1 if times is None else len(times))
             modes.append(int(mode))

@@ -33,16 +33,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dragonfly_addon.core import AnimatedModel, Channel, Take, Track, compress, dfly, sample, sample_palette
 from dragonfly_addon.core.compressed import (
-    GRID_KINDS,
-    INDEXED_KINDS,
     LATTICE,
     RAW,
     block_layout,
-    compact_record,
     decode,
     encoding,
     lattice_counts,
-    pack_widths,
+    packed_record,
     rice_decode,
     take_record_size,
 )
@@ -74,25 +71,18 @@ def at_24_fps(take: Take, keep: int = KEEP_EVERY) -> Take:
                 metadata=dict(take.metadata))
 
 
-def varint_bytes(value: int) -> int:
-    return max(1, (int(value).bit_length() + 6) // 7)
-
-
 def where_the_bytes_go(take: Take, skeleton) -> str:
-    """The take's stored bytes by part (residual low bits, unary parts, block parameters, channel headers, time
-    bases, the rest) and the residual bits per rotation sample (three components) by bone depth."""
+    """The take's stored bytes by part of its packed record (residual low bits, unary parts, block parameters,
+    channel codes, tracks, time bases, the take's header) and the residual bits per rotation sample (three
+    components) by bone depth."""
     encoded = encoding(take)
-    record = take_record_size(take)
-    compact = compact_record(encoded)
-    stream, unary, widths = len(encoded.stream), len(encoded.unary), len(pack_widths(encoded.widths))
-    bases = varint_bytes(len(encoded.time_bases))
-    for b in encoded.time_bases:
-        bases += 1 + varint_bytes(b.count) + (16 if b.kind in GRID_KINDS else 8 * b.count)
-        if b.kind in INDEXED_KINDS:
-            indices = np.asarray(b.indices, dtype=np.int64)
-            bases += sum(varint_bytes(int(v)) for v in np.concatenate([indices[:1], np.diff(indices) - 1]))
-    headers = len(compact) - 16 - bases - widths - stream - unary - varint_bytes(unary)
+    record = take_record_size(take, skeleton)
+    parts: dict = {}
+    packed = packed_record(encoded, skeleton.names, parts)
     one_key = sum(code.codec == RAW for track in encoded.tracks for code in track.channels)
+    lattice = [code for track in encoded.tracks for code in track.channels if code.codec == LATTICE]
+    per_component = sum(np.ndim(code.step) > 0 for code in lattice)
+    bases = sum(code.basis is not None for code in lattice)
     counts = lattice_counts(encoded.tracks, encoded.time_bases)
     blocks, sizes = block_layout(counts)
     residuals = rice_decode(encoded, sizes)
@@ -114,10 +104,12 @@ def where_the_bytes_go(take: Take, skeleton) -> str:
             if code.kind == "rotation":
                 by_depth.setdefault(depth, []).append(bits / counts[first])
     depths = ", ".join(f"{d}: {np.mean(v):.1f}" for d, v in sorted(by_depth.items()))
-    return (f"  {take.name}: {record} bytes = residual low bits {stream} + unary parts {unary} + block parameters "
-            f"{widths} + channel headers {headers} (names included; {one_key} one-key channels) + time bases "
-            f"{bases} + take header {record - len(compact) + 16}\n"
-            f"    residual bits per rotation sample (x, y, z) by bone depth: {depths}")
+    return (f"  {take.name}: {record} bytes = residual low bits {parts['residuals']} + unary parts "
+            f"{parts['unary parts']} + block parameters {parts['block parameters']} + channel codes "
+            f"{parts['channels']} ({len(lattice)} lattices: {per_component} with per-component steps, {bases} with "
+            f"a basis; {one_key} one-key channels) + tracks {parts['tracks']} + time bases {parts['time bases']} + "
+            f"take header {record - len(packed) + parts['header']}\n"
+            f"    residual bits per rotation sample (x, y, z) by bone depth (block parameters at 5 bits): {depths}")
 
 
 def row(cells, widths):
@@ -203,7 +195,7 @@ def playback(clips, repeat: int) -> None:
         lazy_take, lazy_bytes = held_bytes(load_lazy, data)
         _, decoded_bytes = held_bytes(load_decoded, data)
         tables = lazy_take.memory_bytes()
-        record = take_record_size(lazy_take)
+        record = take_record_size(lazy_take, skeleton)
         one_by_one(lazy_take, skeleton, lazy_take.start + np.arange(int(lazy_take.duration * 120)) / 120.0)
         sample_palette(lazy_take, skeleton, np.random.default_rng(1).uniform(lazy_take.start, lazy_take.end, 1000))
         print(row([name, record, len(data), lazy_bytes, f"{lazy_bytes / record:.2f}", f"{lazy_bytes / len(data):.2f}",
@@ -337,7 +329,7 @@ def main() -> int:
         started = time.perf_counter()
         compressed, _ = compress(take, skeleton, tolerance, distance, effort=args.effort, resample=None)
         seconds = time.perf_counter() - started
-        stored = take_record_size(compressed)
+        stored = take_record_size(compressed, skeleton)  # as the file stores it
         data = dfly.dumps(AnimatedModel(skeleton, takes=[compressed], name=path.stem))
         back = dfly.loads(data).takes[0]
         errors = virtual_vertex_error(take, back, skeleton, key_times(take), distance) * CM_PER_UNIT

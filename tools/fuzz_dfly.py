@@ -143,8 +143,10 @@ def seed_files(count: int = 6, compressed: int = 2) -> list[bytes]:
               {"vertices": 20, "bones": 2, "takes": 0}, {"vertices": 8, "bones": 6, "keys": 7}]
     files = [dfly.dumps(build_model(seed=i, **shapes[i % len(shapes)])) for i in range(count)]
     models = [build_compressed_model(seed=i, bones=4 + i, geometry=i % 2 == 1) for i in range(compressed)]
-    # each compressed model twice: the first record (version 2) and the compact one (dfly.COMPACT_CODEC_VERSION)
-    return files + [dfly.dumps(m, version=2) for m in models] + [dfly.dumps(m) for m in models]
+    # each compressed model three times: the first record (version 2), the compact one (dfly.COMPACT_CODEC_VERSION)
+    # and the packed one (dfly.PACKED_CODEC_VERSION)
+    return files + [dfly.dumps(m, version=v) for v in (2, dfly.COMPACT_CODEC_VERSION) for m in models] + [
+        dfly.dumps(m) for m in models]
 
 
 # ----------------------------------------------------------------------------------------------------- mutations

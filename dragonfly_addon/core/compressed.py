@@ -10,6 +10,7 @@ The design is in ``docs/compression.md``, the stored layout in ``docs/dfly-forma
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from dataclasses import dataclass, field
@@ -521,27 +522,6 @@ def float32_floor(values: np.ndarray) -> np.ndarray:
     return rounded.astype(np.float64)
 
 
-# The numbers the record stores for a lattice. The encoder quantises against exactly these (so the lattice it measures
-# is the one played back): each function returns, in float64, what the decoder will have.
-
-def record_step(step):
-    """The lattice step(s) nearest ``step`` (a float or (C',) array) that the record stores."""
-    with np.errstate(over="ignore", under="ignore"):
-        if np.ndim(step):
-            return np.asarray(step, dtype=np.float64).astype(np.float32).astype(np.float64)
-        return float(np.float32(step))
-
-
-def record_rotation(rotation: np.ndarray) -> np.ndarray:
-    """The unit quaternion near ``rotation`` (a reference rotation or a basis) that the record stores."""
-    return reference_from_float32(np.asarray(rotation, dtype=np.float64).astype(np.float32))
-
-
-def record_base(minimum: np.ndarray, step) -> np.ndarray:
-    """A lattice base (C',) at or below ``minimum`` (per component) that the record stores, for lattice ``step``."""
-    return float32_floor(minimum)
-
-
 def _float32_exact(values) -> bool:
     values = np.asarray(values, dtype=np.float64)
     with np.errstate(over="ignore"):
@@ -625,21 +605,383 @@ def compact_record(encoded: EncodedTake) -> bytes:
     return bytes(out)
 
 
-def take_record_size(take: Take) -> int:
-    """Bytes ``take`` occupies in a ``.dfly`` TAKE section (format version 2 or later, laid out from an aligned
-    offset): its compressed record when it has an encoding (:func:`encoding`; the compact record when
-    :func:`compact_exact`), its keys otherwise.
+# ------------------------------------------------------------------------------ the packed record (encoding 3)
+
+#: take encoding byte of the packed record (``.dfly`` version 5, ``docs/dfly-format.md``): bit fields for each
+#: channel's codes, steps of 16 bits (one, or one per component), bases as integer multiples of the step, rotations
+#: (reference, basis) as three int16, tracks named by the skeleton's bones, block parameters coded as differences
+PACKED_ENCODING = 3
+#: a stored rotation's x, y, z are int16 numbers over this (w >= 0 rebuilt): :func:`rotation_from_int16`
+ROTATION_SCALE = 32767
+#: significant bits of a base's integer multiple B (with a step's 8 significant bits, B * step is a float32)
+BASE_BITS = 16
+#: largest |B| a reader accepts (B * step is exact in float64)
+MAX_BASE = 2 ** 53
+#: a block parameter's difference code is at most this many bits long (zigzag 62 -> 6 zeros, a 1, 5 bits)
+_DELTA_PREFIX = 5
+
+
+def _bfloat16(values) -> np.ndarray:
+    """``values`` (float64) rounded to the nearest 16-bit float (the top half of a float32: sign, exponent, 7
+    mantissa bits; ties to even), as float64; overflow gives inf."""
+    with np.errstate(over="ignore", under="ignore", invalid="ignore"):
+        bits = np.atleast_1d(np.asarray(values, dtype=np.float64)).astype(np.float32).view(np.uint32)
+    rounded = (bits.astype(np.uint64) + 0x7FFF + ((bits >> 16) & 1)) >> 16
+    return (rounded.astype(np.uint32) << 16).view(np.float32).astype(np.float64)
+
+
+def step_bits(steps) -> np.ndarray:
+    """The stored u16 of each step (which must be a 16-bit float: :func:`record_step`)."""
+    return (np.atleast_1d(np.asarray(steps, dtype=np.float64)).astype(np.float32).view(np.uint32) >> 16).astype("<u2")
+
+
+def steps_from_bits(bits: np.ndarray) -> np.ndarray:
+    """The steps (float64) of stored u16 numbers."""
+    return (np.asarray(bits, dtype=np.uint32) << 16).view(np.float32).astype(np.float64)
+
+
+def rotation_from_int16(stored) -> np.ndarray:
+    """The unit quaternion (x, y, z, w), float64, of a record's three int16 numbers.
+
+    Each is divided by ``ROTATION_SCALE`` in float32; ``w = sqrt(max(0, 1 - x*x - y*y - z*z))`` (float64 from the
+    float32 numbers) is rounded to float32; the four are normalised in float64, one number at a time (Python floats:
+    the same bits on every machine, in the encoder and the decoder)."""
+    a, b, c = (np.float32(int(v)) / np.float32(ROTATION_SCALE) for v in stored)
+    x, y, z = float(a), float(b), float(c)
+    w = float(np.float32(math.sqrt(max(0.0, 1.0 - ((x * x + y * y) + z * z)))))
+    norm = math.sqrt(((x * x + y * y) + z * z) + w * w)
+    return np.array([x / norm, y / norm, z / norm, w / norm])
+
+
+def rotation_int16(rotation) -> tuple[int, int, int] | None:
+    """The three int16 numbers a record stores for ``rotation``, or None when it is not exactly
+    :func:`rotation_from_int16` of any."""
+    q = np.asarray(rotation, dtype=np.float64)
+    if q.shape != (4,) or not np.isfinite(q).all():
+        return None
+    for sign in ((1.0, -1.0) if q[3] == 0 else (1.0 if q[3] > 0 else -1.0,)):
+        stored = np.rint(sign * q[:3] * ROTATION_SCALE)
+        if (np.abs(stored) <= ROTATION_SCALE).all():
+            triple = tuple(int(v) for v in stored)
+            if rotation_from_int16(triple).tobytes() == q.tobytes():
+                return triple
+    return None
+
+
+def _float32_table_exact(rotation: np.ndarray) -> bool:
+    """Whether a float32 table holds ``rotation`` (as :func:`reference_from_float32` of its float32 numbers)."""
+    return bool(np.array_equal(reference_from_float32(np.asarray(rotation).astype(np.float32)), rotation))
+
+
+# The numbers the record stores for a lattice. The encoder quantises against exactly these (so the lattice it measures
+# is the one played back): each function returns, in float64, what the decoder will have.
+
+def record_step(step):
+    """The lattice step(s) nearest ``step`` (a float or (C',) array) that the record stores: 16-bit floats."""
+    rounded = _bfloat16(step)
+    return rounded if np.ndim(step) else float(rounded[0])
+
+
+def record_rotation(rotation: np.ndarray) -> np.ndarray:
+    """The unit quaternion near ``rotation`` (a reference rotation or a basis) that the record stores:
+    :func:`rotation_from_int16` of three int16 numbers. Of the int16 triples next to the nearest one, the first
+    whose quaternion a float32 table also holds is taken (a loaded take's tables stay float32)."""
+    q = np.asarray(rotation, dtype=np.float64)
+    q = q / np.linalg.norm(q)
+    if q[3] < 0:
+        q = -q
+    centre = np.clip(np.rint(q[:3] * ROTATION_SCALE), -ROTATION_SCALE, ROTATION_SCALE).astype(np.int64)
+    first = None
+    for offset in _NEIGHBOURS:
+        triple = np.clip(centre + offset, -ROTATION_SCALE, ROTATION_SCALE)
+        candidate = rotation_from_int16(triple)
+        if first is None:
+            first = candidate
+        if _float32_table_exact(candidate):
+            return candidate
+    return first
+
+
+#: the int16 triples :func:`record_rotation` tries, nearest first
+_NEIGHBOURS = sorted(((a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)),
+                     key=lambda o: (sum(v * v for v in o), o))
+
+
+def _base_multiples(minimum, step) -> np.ndarray:
+    """The integers B (int64, at most ``BASE_BITS`` significant bits) with ``B * step`` at or below ``minimum``."""
+    minimum = np.atleast_1d(np.asarray(minimum, dtype=np.float64))
+    steps = np.broadcast_to(np.asarray(step, dtype=np.float64), minimum.shape)
+    with np.errstate(over="ignore", invalid="ignore"):
+        b = np.floor(minimum / steps)
+    b = np.clip(np.nan_to_num(b, nan=0.0), -MAX_BASE, MAX_BASE).astype(np.int64)
+    b -= (b.astype(np.float64) * steps > minimum)  # division rounded up
+    drop = np.maximum(0, np.array([int(abs(int(v))).bit_length() for v in b]) - BASE_BITS)
+    return (b >> drop) << drop  # floor to BASE_BITS significant bits (towards -inf)
+
+
+def record_base(minimum: np.ndarray, step) -> np.ndarray:
+    """A lattice base (C',) at or below ``minimum`` (per component) that the record stores, for lattice ``step``:
+    ``B * step`` with B an integer of at most ``BASE_BITS`` significant bits (stored as B)."""
+    steps = np.broadcast_to(np.asarray(step, dtype=np.float64), np.shape(np.atleast_1d(minimum)))
+    return _base_multiples(minimum, step).astype(np.float64) * steps
+
+
+def _packed_lattice(code: ChannelCode):
+    """``(steps (n,) u16, multiples (C',) int64, reference triple, basis triple)`` of a lattice the packed record
+    holds exactly, or None."""
+    steps = np.atleast_1d(np.asarray(code.step, dtype=np.float64))
+    if code.components not in (3, 4) or steps.shape not in ((1,), (code.components,)):
+        return None
+    if not (np.isfinite(steps).all() and (steps > 0).all()) or not np.array_equal(_bfloat16(steps), steps):
+        return None
+    if len(steps) > 1 and (steps == steps[0]).all():
+        steps = steps[:1]
+    per = np.broadcast_to(steps, (code.components,))
+    base = np.asarray(code.base, dtype=np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        multiples = base / per
+    if not (np.isfinite(multiples).all() and (np.abs(multiples) <= MAX_BASE).all()):
+        return None
+    multiples = multiples.astype(np.int64)
+    if (multiples.astype(np.float64) * per).tobytes() != base.tobytes():
+        return None
+    reference = basis = None
+    if code.form == RELATIVE:
+        reference = rotation_int16(code.reference)
+        if reference is None:
+            return None
+    if code.basis is not None:
+        basis = rotation_int16(code.basis)
+        if basis is None or code.form != RELATIVE:
+            return None
+    orders, initial = np.asarray(code.orders), np.asarray(code.initial)
+    if (orders > 2).any() or (initial[orders < 1, 0] != 0).any() or (initial[orders < 2, 1] != 0).any():
+        return None
+    if (initial[:, 0] < 0).any() or (initial[:, 0] > MAX_LEVEL).any():
+        return None
+    return step_bits(steps), multiples, reference, basis
+
+
+def packed_exact(encoded: EncodedTake) -> bool:
+    """Whether the packed record holds ``encoded`` exactly: every lattice step a 16-bit float (:func:`record_step`),
+    every base an integer multiple of its step, every reference rotation and basis :func:`rotation_from_int16` of
+    three int16 numbers, initial values only where the orders use them."""
+    return all(code.codec != LATTICE or _packed_lattice(code) is not None
+               for track in encoded.tracks for code in track.channels)
+
+
+def table_float32(encoded: EncodedTake) -> bool:
+    """Whether a loaded take's float32 tables hold ``encoded``'s lattice numbers (the first step, the bases, the
+    reference rotations as :func:`reference_from_float32` of their float32 numbers; per-component steps and bases
+    are kept apart in float64): true of the compact record's numbers, and of the packed record's as
+    :func:`record_step`, :func:`record_base` and :func:`record_rotation` make them."""
+    for track in encoded.tracks:
+        for code in track.channels:
+            if code.codec != LATTICE:
+                continue
+            if not (_float32_exact(np.ravel(code.step)[:1]) and _float32_exact(code.base)):
+                return False
+            if code.form == RELATIVE and not _float32_table_exact(np.asarray(code.reference, dtype=np.float64)):
+                return False
+    return True
+
+
+def _integral(value: float, signed: bool) -> bool:
+    """Whether a time base's start (``signed``) or step is stored as a varint: an integer below 2**53 (not -0.0)."""
+    if not (math.isfinite(value) and value.is_integer() and abs(value) < 2 ** 53):
+        return False
+    return (value > 0 or (signed and value < 0)) or (value == 0 and signed and math.copysign(1.0, value) > 0)
+
+
+def bone_positions(encoded: EncodedTake, bones) -> list[int | None]:
+    """Each track's bone as an index into ``bones`` (the file's skeleton's names), None where it is not one."""
+    index = {} if bones is None else {name: i for i, name in enumerate(bones)}
+    return [index.get(track.bone) for track in encoded.tracks]
+
+
+def _as_bitmap(positions: list[int | None]) -> bool:
+    return all(p is not None for p in positions) and all(a < b for a, b in itertools.pairwise(positions))
+
+
+def width_deltas(widths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The block parameters as the packed record codes them: per block the difference from the block before (the
+    first from 0), zigzagged, plus one, in Elias-gamma form: ``(prefix lengths n, values v)``, ``v`` of n + 1
+    bits."""
+    w = np.asarray(widths, dtype=np.int64)
+    d = np.diff(w, prepend=0)
+    v = np.where(d >= 0, 2 * d, -2 * d - 1) + 1
+    n = np.floor(np.log2(np.maximum(v, 1))).astype(np.int64)
+    return n, v
+
+
+def pack_width_deltas(widths: np.ndarray) -> bytes:
+    """The block parameters' bit string: per block ``n`` 0 bits and a 1 bit, then after every block's prefix the
+    ``n`` low bits of each ``v`` (least significant first), zero padding to a whole byte."""
+    n, v = width_deltas(widths)
+    if not len(n):
+        return b""
+    prefix = np.zeros(int((n + 1).sum()), dtype=np.uint8)
+    prefix[np.cumsum(n + 1) - 1] = 1
+    total = int(n.sum())
+    starts = np.repeat(np.cumsum(n) - n, n)
+    shift = (np.arange(total, dtype=np.int64) - starts).astype(np.uint64)
+    tails = ((np.repeat(v.astype(np.uint64), n) >> shift) & np.uint64(1)).astype(np.uint8)
+    return np.packbits(np.concatenate([prefix, tails]), bitorder="little").tobytes()
+
+
+def unpack_width_deltas(bits: np.ndarray, blocks: int) -> tuple[np.ndarray, int]:
+    """The inverse of :func:`pack_width_deltas` from ``bits`` (uint8 0/1, at least the code's bits): the widths
+    (int64, unchecked) and the code's length in bits. Raises :class:`DragonflyFormatError` ("block parameters")."""
+    if blocks == 0:
+        return np.zeros(0, dtype=np.int64), 0
+    ones = np.flatnonzero(bits[:(_DELTA_PREFIX + 1) * blocks + 1])
+    if len(ones) < blocks:
+        raise _fail("block parameters", f"they end after {len(ones)} of {blocks} blocks")
+    ends = ones[:blocks]
+    n = np.diff(ends, prepend=-1) - 1
+    long = np.flatnonzero(n > _DELTA_PREFIX)
+    if len(long):
+        raise _fail("block parameters", f"block {int(long[0])}: a difference code of {int(n[long[0]])} "
+                                        f"prefix bits (at most {_DELTA_PREFIX})")
+    start = int(ends[-1]) + 1
+    length = start + int(n.sum())
+    if len(bits) < length:
+        raise _fail("block parameters", f"{length} bits needed, {len(bits)} present")
+    first = start + np.cumsum(n) - n
+    v = np.ones(blocks, dtype=np.int64) << n
+    for j in range(_DELTA_PREFIX):
+        take = n > j
+        v[take] |= bits[first[take] + j].astype(np.int64) << j
+    zz = v - 1
+    return np.cumsum((zz >> 1) ^ -(zz & 1)), length
+
+
+def packed_record(encoded: EncodedTake, bones=None, parts: dict | None = None) -> bytes:
+    """The packed record of ``encoded`` (which must be :func:`packed_exact`), as ``.dfly`` stores it after the
+    take's encoding byte 3; ``bones`` are the file skeleton's bone names (tracks of those bones are named by
+    index). The layout is in ``docs/dfly-format.md``. ``parts``, when given, receives the bytes of each part
+    (``header``, ``time bases``, ``tracks``, ``channels``, ``block parameters``, ``residuals``, ``unary parts``)."""
+    positions = bone_positions(encoded, bones)
+    bitmap = bones is not None and _as_bitmap(positions)
+    out = bytearray([1 if bitmap else 0])
+    out += np.array([encoded.tolerance, encoded.distance], "<f8").tobytes()
+    ends = {"header": len(out)}
+    out += _varint(len(encoded.time_bases))
+    for base in encoded.time_bases:
+        start, step = float(base.start), float(base.step)
+        whole = base.kind in GRID_KINDS and (_integral(start, True), _integral(step, False))
+        out += bytes([base.kind | (16 if whole and whole[0] else 0) | (32 if whole and whole[1] else 0)])
+        out += _varint(base.count)
+        if base.kind in GRID_KINDS:
+            out += _varint(_zigzag(int(start))) if whole[0] else np.float64(start).astype("<f8").tobytes()
+            out += _varint(int(step)) if whole[1] else np.float64(step).astype("<f8").tobytes()
+        if base.kind in INDEXED_KINDS:
+            indices = np.asarray(base.indices, dtype=np.int64)
+            out += b"".join(_varint(int(v)) for v in np.concatenate([indices[:1], np.diff(indices) - 1]))
+        elif base.kind == EXPLICIT:
+            out += np.asarray(base.times, "<f8").tobytes()
+    ends["time bases"] = len(out)
+    if bitmap:
+        present = np.zeros(-(-len(bones) // 8) * 8, dtype=np.uint8)
+        present[positions] = 1
+        out += np.packbits(present, bitorder="little").tobytes()
+    else:
+        out += _varint(len(encoded.tracks))
+        for track, position in zip(encoded.tracks, positions):
+            if position is not None:
+                out += _varint(position + 1)
+            else:
+                name = track.bone.encode("utf-8")
+                out += _varint(0) + _varint(len(name)) + name
+    masks = [sum({"translation": 1, "rotation": 2, "scale": 4}[code.kind] for code in track.channels)
+             for track in encoded.tracks]
+    out += pack_bits(np.asarray(masks, np.uint64), np.array([3], np.uint8), np.array([len(masks)], np.int64)).tobytes()
+    ends["tracks"] = len(out)
+    previous = 0
+    for track in encoded.tracks:
+        for code in track.channels:
+            head = int(code.interpolation) | (code.codec << 2)
+            if code.time_base != previous:
+                head |= 8 if code.time_base == previous + 1 else 16
+            lattice = _packed_lattice(code) if code.codec == LATTICE else None
+            if lattice is not None:
+                steps, multiples, reference, basis = lattice
+                head |= (32 if code.form == RELATIVE else 0) | (64 if basis is not None else 0)
+                head |= 128 if len(steps) > 1 else 0
+            out.append(head)
+            if head & 16:
+                out += _varint(code.time_base)
+            previous = code.time_base
+            if code.codec == RAW:
+                arrays = [code.values]
+                if code.interpolation == Interpolation.CUBICSPLINE:
+                    arrays += [code.in_tangents, code.out_tangents]
+                out += b"".join(np.asarray(a, "<f8").tobytes() for a in arrays)
+                continue
+            orders = [int(o) for o in code.orders]
+            out.append(sum(o << (2 * c) for c, o in enumerate(orders)))
+            out += steps.tobytes()
+            out += b"".join(_varint(_zigzag(int(b))) for b in multiples)
+            for triple in (reference, basis):
+                if triple is not None:
+                    out += np.asarray(triple, "<i2").tobytes()
+            for order, (first, second) in zip(orders, code.initial):
+                if order >= 1:
+                    out += _varint(int(first))
+                if order == 2:
+                    out += _varint(_zigzag(int(second)))
+    ends["channels"] = len(out)
+    out += pack_width_deltas(encoded.widths)
+    ends["block parameters"] = len(out)
+    out += np.asarray(encoded.stream, np.uint8).tobytes()
+    ends["residuals"] = len(out)
+    out += _varint(len(encoded.unary)) + np.asarray(encoded.unary, np.uint8).tobytes()
+    ends["unary parts"] = len(out)
+    if parts is not None:
+        starts = [0, *ends.values()]
+        parts.update({part: end - begin for (part, end), begin in zip(ends.items(), starts)})
+    return bytes(out)
+
+
+def record_encoding(encoded: EncodedTake | None, version: int) -> int:
+    """The take encoding byte a ``.dfly`` file of format ``version`` stores ``encoded`` in: 3 the packed record
+    (version 5), 2 the compact record (version 3), 1 the first record (version 2), 0 the keys (an ordinary take,
+    or an encoding that none of the records this version has holds)."""
+    if encoded is None or version < 2:
+        return 0
+    if version >= PACKED_VERSION and packed_exact(encoded):
+        return PACKED_ENCODING
+    if version >= 3 and compact_exact(encoded):
+        return COMPACT_ENCODING
+    plain = all(code.codec != LATTICE or (np.ndim(code.step) == 0 and code.basis is None)
+                for track in encoded.tracks for code in track.channels)
+    return 1 if plain else 0
+
+
+#: the ``.dfly`` format version of the packed record (``formats.dfly.PACKED_CODEC_VERSION`` is this)
+PACKED_VERSION = 5
+
+
+def take_record_size(take: Take, skeleton=None, version: int = PACKED_VERSION) -> int:
+    """Bytes ``take`` occupies in a ``.dfly`` TAKE section of format ``version`` (2 or later, laid out from an
+    aligned offset): its compressed record when it has an encoding (:func:`encoding`; the record
+    :func:`record_encoding` picks), its keys otherwise. ``skeleton`` (a Skeleton or its bone names) is the file's:
+    the packed record names the tracks of its bones by index (without it, by name).
 
     ``formats.dfly`` writes exactly this many bytes; the encoder measures its results with it.
     """
     pos = _string_size(take.name) + 8 + 8 + 1 + _string_size(metadata_json(take)) + 1  # times, loop; encoding
     encoded = encoding(take)
-    if encoded is None:
+    kind = record_encoding(encoded, version)
+    if kind == 0:
         return _keys_record_end(pos, take)
-    return pos + len(compact_record(encoded)) if compact_exact(encoded) else _encoded_record_end(pos, encoded)
+    if kind == PACKED_ENCODING:
+        return pos + len(packed_record(encoded, getattr(skeleton, "names", skeleton)))
+    return pos + len(compact_record(encoded)) if kind == COMPACT_ENCODING else _encoded_record_end(pos, encoded)
 
 
 __all__ = [
+    "BASE_BITS",
     "BLOCK",
     "COMPACT_ENCODING",
     "EXPLICIT",
@@ -648,13 +990,17 @@ __all__ = [
     "GRID_RATE",
     "INDEXED_KINDS",
     "LATTICE",
+    "MAX_BASE",
     "MAX_LEVEL",
     "MAX_QUOTIENT",
     "MAX_WIDTH",
+    "PACKED_ENCODING",
+    "PACKED_VERSION",
     "PLAIN",
     "RAW",
     "RECORD_ALIGN",
     "RELATIVE",
+    "ROTATION_SCALE",
     "UNIFORM",
     "UNIFORM_RATE",
     "VARINT_BYTES",
@@ -666,6 +1012,7 @@ __all__ = [
     "attach",
     "block_count",
     "block_layout",
+    "bone_positions",
     "build_track",
     "check_structure",
     "compact_exact",
@@ -678,12 +1025,26 @@ __all__ = [
     "lattice_counts",
     "metadata_json",
     "pack_bits",
+    "pack_width_deltas",
     "pack_widths",
+    "packed_exact",
+    "packed_record",
     "quotients",
     "reconstruct",
+    "record_base",
+    "record_encoding",
+    "record_rotation",
+    "record_step",
     "reference_from_float32",
     "rice_decode",
+    "rotation_from_int16",
+    "rotation_int16",
+    "step_bits",
+    "steps_from_bits",
+    "table_float32",
     "take_record_size",
     "unpack_bits",
+    "unpack_width_deltas",
     "unpack_widths",
+    "width_deltas",
 ]

@@ -49,13 +49,13 @@ from .compressed import (
     basis_matrix,
     block_layout,
     check_structure,
-    compact_exact,
     decode_tracks,
     dequantize,
     in_basis,
     quotients,
     reconstruct,
     reference_from_float32,
+    table_float32,
     unpack_bits,
 )
 from .errors import DragonflyError, DragonflyFormatError, DragonflyValidationError
@@ -132,7 +132,7 @@ class CompressedTake(Take):
         self._names = "".join(names)
         self._name_ends = _small_int(np.cumsum([len(n) for n in names], dtype=np.int64))
         self._bases = list(encoded.time_bases)
-        exact = compact_exact(encoded)
+        exact = table_float32(encoded)
         rows, numbers, orders, initial, raw, extra = [], [], [], [], {}, {}
         component = 0
         for t, track in enumerate(encoded.tracks):
@@ -156,7 +156,7 @@ class CompressedTake(Take):
                 rows.append(row)
                 numbers.append(line)
         self._channels = _small_int(np.array(rows, dtype=np.int64).reshape(-1, 7))
-        # a compact record's numbers are float32 (its reference rotations float32 normalised: compact_exact)
+        # the compact and packed records' numbers are float32 (reference rotations float32 normalised: table_float32)
         self._numbers = np.array(numbers, dtype=np.float32 if exact else np.float64).reshape(-1, 9)
         self._orders = np.array(orders, dtype=np.uint8)
         self._initial = _small_int(np.array(initial, dtype=np.int64).reshape(-1, 2))

@@ -53,7 +53,7 @@ def test_export_operator_compresses_every_take_within_the_tolerance(clean_blende
     finally:
         operators.unregister()
     data = path.read_bytes()
-    assert int.from_bytes(data[8:12], "little") == dfly.COMPACT_CODEC_VERSION  # compressed takes inside
+    assert int.from_bytes(data[8:12], "little") == dfly.PACKED_CODEC_VERSION  # compressed takes inside
     assert int.from_bytes(uncompressed.read_bytes()[8:12], "little") == 1
     saved = dfly.load(path)
     assert [t.name for t in saved.takes] == [t.name for t in plain.takes]

@@ -321,8 +321,8 @@ def test_compress_a_real_bvh_clip(capsys, tmp_path):
         assert entry["quantized"] > 0 and 0 < entry["bits_per_value"] < 32
         assert 0 <= entry["p99_error"] <= entry["max_error"] <= tolerance
     assert dfly.loads(dfly.dumps(written)).takes[0].key_count == written.takes[0].key_count
-    # a compressed take makes it the compact record's format version
-    assert out.read_bytes()[8:12] == dfly.COMPACT_CODEC_VERSION.to_bytes(4, "little")
+    # a compressed take makes it the packed record's format version
+    assert out.read_bytes()[8:12] == dfly.PACKED_CODEC_VERSION.to_bytes(4, "little")
 
 
 def test_compress_a_synthetic_dfly_text_report(capsys, tmp_path):
@@ -365,7 +365,7 @@ def test_compress_take_filter_distance_and_a_compressed_input(capsys, tmp_path):
     assert written.take("run").key_count == original.take("run").key_count
     tolerance = 0.0005 * original.skeleton.height()
     assert_within(original, written, ["walk"], tolerance, 0.25)
-    assert first.read_bytes()[8:12] == dfly.COMPACT_CODEC_VERSION.to_bytes(4, "little")
+    assert first.read_bytes()[8:12] == dfly.PACKED_CODEC_VERSION.to_bytes(4, "little")
     # compressing the other take of that file keeps the first one's encoding as it was
     second = tmp_path / "both.dfly"
     code, _, err = call(capsys, "compress", first, second, "--tolerance", str(tolerance), "--take", "run",

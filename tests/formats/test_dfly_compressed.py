@@ -368,14 +368,17 @@ def test_dumps_loads_is_bit_exact(model, model_and_take, data):
 def test_the_compact_record_round_trips_bit_exact(model, model_and_take, data):
     """The default file holds the compact record (format version COMPACT_CODEC_VERSION, take encoding 2), is
     smaller than the first record and decodes to the same keys bit for bit; loaded, it saves back unchanged."""
-    compact = dfly.dumps(model)
+    compact = dfly.dumps(model, version=dfly.COMPACT_CODEC_VERSION)
     assert struct.unpack_from("<I", compact, 8)[0] == dfly.COMPACT_CODEC_VERSION
     assert codec.compact_exact(core.encoding(model_and_take[1]))
     assert len(compact) < len(data)
     loaded = dfly.loads(compact)
     assert_takes_equal(loaded.takes[0], model_and_take[1])
     assert_takes_equal(loaded.takes[1], model.takes[1])
-    assert dfly.dumps(loaded) == compact
+    assert dfly.dumps(loaded, version=dfly.COMPACT_CODEC_VERSION) == compact
+    packed = dfly.dumps(model)  # new files: the packed record (format version 5), smaller still
+    assert struct.unpack_from("<I", packed, 8)[0] == dfly.PACKED_CODEC_VERSION and len(packed) < len(compact)
+    assert dfly.dumps(loaded) == packed
     assert dfly.dumps(loaded, version=FIRST_RECORD) == data  # an older reader's file, from the same encoding
     keys_only = dfly.loads(dfly.dumps(loaded, version=dfly.BASE_VERSION))
     assert core.encoding(keys_only.takes[0]) is None
@@ -475,10 +478,11 @@ def test_bit_layout_of_the_stream(record, model_and_take):
         assert channel.values[:, 0].tobytes() == expected.tobytes()
 
 
-def _written_record_size(take: Take) -> int:
-    """The bytes the .dfly writer itself lays down for ``take`` in a version-2 TAKE section (from an aligned offset)."""
+def _written_record_size(take: Take, version: int = dfly.VERSION, bones=None) -> int:
+    """The bytes the .dfly writer itself lays down for ``take`` in a TAKE section of ``version`` (from an aligned
+    offset), the tracks named against ``bones``."""
     section = dfly_writer._SectionWriter(0)
-    dfly_writer._write_take(section, take, dfly.VERSION)
+    dfly_writer._write_take(section, take, version, bones)
     return section.size
 
 
@@ -501,11 +505,16 @@ def _sized_takes(take: Take) -> list[Take]:
 
 def test_take_record_size_is_what_the_writer_writes(model_and_take):
     assert dfly.take_record_size is codec.take_record_size  # the base computes it; the format re-exports it
+    skeleton = build_skeleton()
     for take in _sized_takes(model_and_take[1]):
         assert codec.take_record_size(take) == _written_record_size(take), take.name
+        assert codec.take_record_size(take, skeleton) == _written_record_size(take, bones=skeleton.names), take.name
+        for version in (dfly.COMPRESSED_VERSION, dfly.COMPACT_CODEC_VERSION):
+            assert codec.take_record_size(take, version=version) == _written_record_size(take, version), take.name
         if codec.encoding(take) is not None:  # and in a whole file: a TAKE section of that one record
-            start, end = take_section(dfly.dumps(AnimatedModel(build_skeleton(), None, [], [take], "one")))
-            assert end - start == codec.take_record_size(take), take.name
+            start, end = take_section(dfly.dumps(AnimatedModel(skeleton, None, [], [take], "one")))
+            assert end - start == codec.take_record_size(take, skeleton), take.name
+            assert codec.take_record_size(take, skeleton) < codec.take_record_size(take), take.name  # bones by index
 
 
 def test_take_record_size_refuses_metadata_json_cannot_hold():
@@ -613,11 +622,16 @@ def test_bvh_clips_round_trip(tmp_path, bvh_models):
         assert_takes_equal(loaded.takes[0], take)
         assert core.encoding(loaded.takes[0]) is not None
         assert dfly.dumps(loaded, version=FIRST_RECORD) == data
-        compact = dfly.dumps(m)
+        compact = dfly.dumps(m, version=dfly.COMPACT_CODEC_VERSION)
         assert struct.unpack_from("<I", compact, 8)[0] == dfly.COMPACT_CODEC_VERSION and len(compact) < len(data)
         again = dfly.loads(compact)
         assert_takes_equal(again.takes[0], take)
-        assert dfly.dumps(again) == compact
+        assert dfly.dumps(again, version=dfly.COMPACT_CODEC_VERSION) == compact
+        packed = dfly.dumps(m)
+        assert struct.unpack_from("<I", packed, 8)[0] == dfly.PACKED_CODEC_VERSION and len(packed) < len(compact)
+        again = dfly.loads(packed)
+        assert_takes_equal(again.takes[0], take)
+        assert dfly.dumps(again) == packed and dfly.dumps(again, version=dfly.COMPACT_CODEC_VERSION) == compact
 
 
 # ----------------------------------------------------------------------------------------------------- corruption

@@ -50,6 +50,7 @@ def test_seeds_include_compressed_takes(fuzz, seeds):
     versions = [struct.unpack_from("<I", data, 8)[0] for data in seeds]
     assert versions.count(1) >= 6 and versions.count(2) >= 1, versions
     assert versions.count(dfly.COMPACT_CODEC_VERSION) >= 1, versions
+    assert versions.count(dfly.PACKED_CODEC_VERSION) >= 1, versions
     kinds = set()
     for data, version in zip(seeds, versions):
         if version >= 2:

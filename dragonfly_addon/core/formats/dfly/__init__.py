@@ -26,6 +26,7 @@ from .layout import (
     DTYPES,
     LAYERS_VERSION,
     MAGIC,
+    PACKED_CODEC_VERSION,
     SECTIONS,
     VERSION,
 )
@@ -33,5 +34,5 @@ from .reader import load, loads
 from .writer import dumps, reseal, save, take_record_size
 
 __all__ = ["ALIGN", "BASE_VERSION", "COMPACT_CODEC_VERSION", "COMPRESSED_VERSION", "DTYPES", "LAYERS_VERSION", "MAGIC",
-           "SECTIONS", "VERSION", "dumps", "load", "loads", "reseal",
+           "PACKED_CODEC_VERSION", "SECTIONS", "VERSION", "dumps", "load", "loads", "reseal",
            "save", "take_record_size"]

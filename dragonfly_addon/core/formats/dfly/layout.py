@@ -6,7 +6,7 @@ import struct
 
 import numpy as np
 
-from ...compressed import RECORD_ALIGN
+from ...compressed import PACKED_VERSION, RECORD_ALIGN
 
 MAGIC = b"DFLY\r\n\x1a\n"  #: like PNG's: catches text-mode transfers (CRLF / LF conversion) and truncation to 7 bits
 #: the version of files with compressed takes: a take encoding byte and the first compressed take record
@@ -15,7 +15,10 @@ COMPRESSED_VERSION = 2
 COMPACT_CODEC_VERSION = 3
 #: the version of files whose takes carry editor layers: the optional LAYR section (written only then)
 LAYERS_VERSION = 4
-VERSION = LAYERS_VERSION  #: the newest format version this module reads and writes; newer files are refused
+#: the version that adds the packed compressed-take record (take encoding 3, ``compressed.packed_record``): what new
+#: files with compressed takes are written in
+PACKED_CODEC_VERSION = PACKED_VERSION
+VERSION = PACKED_CODEC_VERSION  #: the newest format version this module reads and writes; newer files are refused
 #: the version written for models without compressed takes (readable by every Dragonfly); version 2 adds a take
 #: encoding byte and the compressed take record (``core.compress``)
 BASE_VERSION = 1

@@ -1,4 +1,4 @@
-"""Reading ``.dfly``: the TAKE section, takes stored as keys and compressed takes (format version 2).
+"""Reading ``.dfly``: the TAKE section, takes stored as keys and compressed takes (format versions 2, 3 and 5).
 
 A compressed take's record is read field by field, each checked against the bytes present before anything is
 allocated for its keys, then decoded by :func:`~dragonfly_addon.core.compressed.decode`.
@@ -15,8 +15,15 @@ from ...animation import CHANNEL_WIDTH, CHANNELS, Channel, Interpolation, LoopMo
 from ...compressed_sampling import lazy_take
 from ...errors import DragonflyError, DragonflyFormatError
 from ...skeleton import Skeleton
-from .compact import read_compact
-from .layout import _BYTE_CODES, _CHANNEL_BITS, _FLOAT_CODES, BASE_VERSION, COMPACT_CODEC_VERSION
+from .compact import read_compact, read_packed
+from .layout import (
+    _BYTE_CODES,
+    _CHANNEL_BITS,
+    _FLOAT_CODES,
+    BASE_VERSION,
+    COMPACT_CODEC_VERSION,
+    PACKED_CODEC_VERSION,
+)
 from .sections import _Converting, _error, _min_size, _SectionReader, _track_codes
 
 
@@ -240,20 +247,22 @@ def _read_takes(r: _SectionReader, count: int, skeleton: Skeleton, version: int 
     _min_size(r, count, 4 + 17 + 4 + 4, "takes")
     bones = set(skeleton.names)
     takes, names = [], set()
+    known = (0, 1) + ((codec.COMPACT_ENCODING,) if version >= COMPACT_CODEC_VERSION else ()) + (
+        (codec.PACKED_ENCODING,) if version >= PACKED_CODEC_VERSION else ())
+    labels = {0: "0 keys", 1: "1 compressed", codec.COMPACT_ENCODING: f"{codec.COMPACT_ENCODING} compact compressed",
+              codec.PACKED_ENCODING: f"{codec.PACKED_ENCODING} packed compressed"}
     for i in range(count):
         start = r.pos
         name, take_start, duration, loop, metadata = _read_take_header(r, i, names)
         encoding = 0
         if version >= 2:
             encoding = r.u8(f"take {name!r} encoding")
-            known = (0, 1, codec.COMPACT_ENCODING) if version >= COMPACT_CODEC_VERSION else (0, 1)
             if encoding not in known:
-                raise r.fail(f"take {name!r}: unknown encoding {encoding} (0 keys, 1 compressed"
-                             + (f", {codec.COMPACT_ENCODING} compact compressed)" if len(known) > 2 else ")"),
+                raise r.fail(f"take {name!r}: unknown encoding {encoding} ({', '.join(labels[k] for k in known)})",
                              r.pos - 1)
-        if encoding in (1, codec.COMPACT_ENCODING):
+        if encoding:
             takes.append(_read_compressed_take(r, start, name, bones, take_start, duration, loop, metadata,
-                                               compact=encoding == codec.COMPACT_ENCODING))
+                                               record=encoding, names=skeleton.names))
             continue
         tracks = _read_keyed_tracks(r, name, bones)
         with _Converting(r, start, f"take {name!r}"):
@@ -285,11 +294,17 @@ def _read_take_header(r: _SectionReader, i: int, names: set) -> tuple[str, float
 
 
 def _read_compressed_take(r: _SectionReader, start: int, name: str, bones: set, take_start: float, duration: float,
-                          loop: int, metadata: dict, compact: bool = False) -> Take:
-    """A compressed take's record (the first or the compact one), its structure checked; a structural error points
-    at the record of the part it names (a take whose streams are damaged raises on first sampling)."""
+                          loop: int, metadata: dict, record: int = 1, names: list[str] = ()) -> Take:
+    """A compressed take's record (take encoding ``record``: the first, the compact or the packed one; ``names``
+    the skeleton's bones in order), its structure checked; a structural error points at the record of the part it
+    names (a take whose streams are damaged raises on first sampling)."""
     try:
-        encoded, offsets = read_compact(r, name, bones) if compact else _read_encoded(r, name, bones)
+        if record == codec.PACKED_ENCODING:
+            encoded, offsets = read_packed(r, name, list(names))
+        elif record == codec.COMPACT_ENCODING:
+            encoded, offsets = read_compact(r, name, bones)
+        else:
+            encoded, offsets = _read_encoded(r, name, bones)
     except DragonflyFormatError as error:
         if getattr(error, "offset", None) is not None:
             raise

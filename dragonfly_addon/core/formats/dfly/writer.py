@@ -28,6 +28,7 @@ from .layout import (
     COMPRESSED_VERSION,
     LAYERS_VERSION,
     MAGIC,
+    PACKED_CODEC_VERSION,
     SECTIONS,
     VERSION,
     _align,
@@ -107,27 +108,29 @@ def _write_skeleton(section: _SectionWriter, skeleton: Skeleton) -> None:
         section.array(array, np.dtype("<f8"))
 
 
-def _write_takes(section: _SectionWriter, takes: list[Take], version: int = BASE_VERSION) -> None:
+def _write_takes(section: _SectionWriter, takes: list[Take], version: int = BASE_VERSION,
+                 bones: list[str] | None = None) -> None:
     for take in takes:
-        _write_take(section, take, version)
+        _write_take(section, take, version, bones)
 
 
-def _write_take(section: _SectionWriter, take: Take, version: int) -> None:
+def _write_take(section: _SectionWriter, take: Take, version: int, bones: list[str] | None = None) -> None:
     metadata = codec.metadata_json(take)  # the record's size is computed in the base: one serialisation for both
     section.string(take.name)
     section.pack("ddB", take.start, take.duration, int(take.loop))
     section.string(metadata)
     encoded = codec.encoding(take) if version >= 2 else None
-    compact = encoded is not None and version >= COMPACT_CODEC_VERSION and codec.compact_exact(encoded)
+    record = codec.record_encoding(encoded, version)
     if version >= 2:
-        section.pack("B", 0 if encoded is None else codec.COMPACT_ENCODING if compact else 1)
-    if compact:
+        section.pack("B", record)
+    if record == codec.PACKED_ENCODING:
+        section.raw(codec.packed_record(encoded, bones))
+    elif record == codec.COMPACT_ENCODING:
         section.raw(codec.compact_record(encoded))
-        return
-    if encoded is not None:
+    elif record == 1:
         _write_encoded(section, encoded)
-        return
-    _write_keyed_tracks(section, take.tracks)
+    else:
+        _write_keyed_tracks(section, take.tracks)
 
 
 def _write_keyed_tracks(section: _SectionWriter, tracks) -> None:
@@ -211,15 +214,15 @@ def _layout(model: AnimatedModel, limit: int | None = None) -> tuple[bytes, list
                  (b"ATTR", g.vertex_count, lambda s: s.array(g.material_indices, _index_dtype(g.material_indices)))]
     plan += [(b"MATL", len(model.materials), lambda s: _write_materials(s, model.materials)),
              (b"BONE", model.skeleton.bone_count, lambda s: _write_skeleton(s, model.skeleton)),
-             (b"TAKE", len(model.takes), lambda s: _write_takes(s, model.takes, version))]
+             (b"TAKE", len(model.takes), lambda s: _write_takes(s, model.takes, version, model.skeleton.names))]
     layered = [take for take in model.takes if getattr(take, "layers", None) is not None]
     if layered:
         plan.append((b"LAYR", len(layered), lambda s: _write_layers(s, layered)))
     version = LAYERS_VERSION if layered else BASE_VERSION
     for take in model.takes:
-        encoded = codec.encoding(take)
-        if encoded is not None:
-            version = max(version, COMPACT_CODEC_VERSION if codec.compact_exact(encoded) else COMPRESSED_VERSION)
+        record = codec.record_encoding(codec.encoding(take), VERSION)
+        version = max(version, {0: BASE_VERSION, 1: COMPRESSED_VERSION, codec.COMPACT_ENCODING: COMPACT_CODEC_VERSION,
+                                codec.PACKED_ENCODING: PACKED_CODEC_VERSION}[record])
     if limit is not None:
         if not (isinstance(limit, int) and BASE_VERSION <= limit <= VERSION):
             raise DragonflyFormatError(f"save: format version must be {BASE_VERSION} to {VERSION}, got {limit!r}")

@@ -775,15 +775,17 @@ def table_float32(encoded: EncodedTake) -> bool:
     reference rotations as :func:`reference_from_float32` of their float32 numbers; per-component steps and bases
     are kept apart in float64): true of the compact record's numbers, and of the packed record's as
     :func:`record_step`, :func:`record_base` and :func:`record_rotation` make them."""
+    numbers, references = [], []
     for track in encoded.tracks:
         for code in track.channels:
-            if code.codec != LATTICE:
-                continue
-            if not (_float32_exact(np.ravel(code.step)[:1]) and _float32_exact(code.base)):
-                return False
-            if code.form == RELATIVE and not _float32_table_exact(np.asarray(code.reference, dtype=np.float64)):
-                return False
-    return True
+            if code.codec == LATTICE:
+                numbers.append(np.ravel(code.step)[:1])
+                numbers.append(np.ravel(code.base))
+                if code.form == RELATIVE:
+                    references.append(np.asarray(code.reference, dtype=np.float64))
+    if numbers and not _float32_exact(np.concatenate(numbers)):
+        return False
+    return all(_float32_table_exact(row) for row in references)
 
 
 def _integral(value: float, signed: bool) -> bool:

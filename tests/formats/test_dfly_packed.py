@@ -667,3 +667,16 @@ def test_mutation_fuzz_of_the_packed_record(which, data, record, hand_data, hand
             counts["loaded"] += 1
     assert counts["refused"] > 0, counts
     assert SURFACED == [] or SURFACED in (["load"], ["sampling"])
+
+
+def test_padding_bits_that_are_not_zero(data, record):
+    """The channel masks' and the block parameters' last byte: bits after the last field must be 0."""
+    masks = len(record["names"]) * 3
+    assert masks % 8, "the test model's masks end inside a byte"
+    at = record["at"]["masks"] + masks // 8
+    refused(patched(data, at, "B", data[at] | 0x80), "channel masks: padding bits after the last field", at)
+    n, _ = codec.width_deltas(np.array(record["widths"]))
+    bits = int((2 * n + 1).sum())
+    assert bits % 8, "the test model's block parameters end inside a byte"
+    last = record["at"]["widths"] + bits // 8
+    refused(patched(data, last, "B", data[last] | 0x80), "block parameters: padding bits", last)

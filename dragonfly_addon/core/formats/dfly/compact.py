@@ -8,6 +8,9 @@ layouts are in ``docs/dfly-format.md``, and :func:`~dragonfly_addon.core.compres
 
 from __future__ import annotations
 
+import math
+import struct
+
 import numpy as np
 
 from ... import compressed as codec
@@ -373,42 +376,42 @@ def _packed_code(r: _SectionReader, label: str, kind: str, bases: list[codec.Tim
     components = 3 if relative else width
     orders_at = r.pos
     packed_orders = r.u8(f"{label} prediction orders")
-    orders = np.array([(packed_orders >> (2 * c)) & 3 for c in range(components)], dtype=np.uint8)
-    if (orders > 2).any() or packed_orders >> (2 * components):
-        c = int(np.argmax(orders > 2)) if (orders > 2).any() else components
+    orders = [(packed_orders >> (2 * c)) & 3 for c in range(components)]
+    if 3 in orders or packed_orders >> (2 * components):
+        c = orders.index(3) if 3 in orders else components
         raise r.fail(f"{label}: component {c}: prediction order {packed_orders >> (2 * c) & 3} (0, 1 or 2 allowed)",
                      orders_at)
     step_at = r.pos
     count = components if per_component else 1
     r.need(2 * count, f"{label} lattice steps")
-    bits = np.frombuffer(r.data, "<u2", count, r.pos)
+    # a 16-bit step is the top half of a float32 (struct reads it as one, exactly)
+    steps = struct.unpack_from(f"<{count}f", b"".join(b"\0\0" + bytes(r.data[r.pos + 2 * i:r.pos + 2 * i + 2])
+                                                       for i in range(count)))
     r.pos += 2 * count
-    steps = codec.steps_from_bits(bits)
-    bad = np.flatnonzero(~(np.isfinite(steps) & (steps > 0)))
-    if len(bad):
-        raise r.fail(f"{label}: lattice step {steps[bad[0]]} must be finite and positive", step_at + 2 * int(bad[0]))
+    for i, step in enumerate(steps):
+        if not (math.isfinite(step) and step > 0):
+            raise r.fail(f"{label}: lattice step {step} must be finite and positive", step_at + 2 * i)
     base_at = r.pos
-    multiples = np.array([_signed(r, f"{label} component {c} base") for c in range(components)], dtype=np.float64)
-    if (np.abs(multiples) > codec.MAX_BASE).any():
+    multiples = [_signed(r, f"{label} component {c} base") for c in range(components)]
+    if max(abs(m) for m in multiples) > codec.MAX_BASE:
         raise r.fail(f"{label}: lattice base multiple out of range (at most 2**53)", base_at)
-    with np.errstate(over="ignore", invalid="ignore"):
-        base = multiples * np.broadcast_to(steps, (components,))
-    if not np.isfinite(base).all():
-        raise r.fail(f"{label}: lattice base overflows", base_at)
+    per = steps if per_component else steps * components
     code.form = codec.RELATIVE if relative else codec.PLAIN
-    code.step = steps if per_component else float(steps[0])
-    code.base, code.orders = base, orders
+    code.step = np.array(steps) if per_component else steps[0]
+    code.base = np.array([float(m) * s for m, s in zip(multiples, per)])  # below 2**53 * 2**128: finite
+    code.orders = np.array(orders, dtype=np.uint8)
     for part, wanted in (("reference", relative), ("basis", has_basis)):
         if wanted:
             r.need(6, f"{label} {part} rotation")
-            triple = np.frombuffer(r.data, "<i2", 3, r.pos)
+            triple = struct.unpack_from("<3h", r.data, r.pos)
             r.pos += 6
             setattr(code, part, codec.rotation_from_int16(triple))
-    initial = np.zeros((components, 2), dtype=np.int64)
+    initial = [[0, 0] for _ in range(components)]
     for c, order in enumerate(orders):
         if order >= 1:
-            initial[c, 0] = _varint(r, f"{label} component {c} initial index", codec.MAX_LEVEL)
+            initial[c][0] = _varint(r, f"{label} component {c} initial index", codec.MAX_LEVEL)
         if order == 2:
-            initial[c, 1] = _signed(r, f"{label} component {c} initial difference")
+            initial[c][1] = _signed(r, f"{label} component {c} initial difference")
+    initial = np.array(initial, dtype=np.int64)
     code.initial = initial
     return code

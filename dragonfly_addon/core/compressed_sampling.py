@@ -97,9 +97,10 @@ _STEPS, _BASIS = 1, 2  # flags: one step per component, a basis
 # ends), the last two in the narrowest int type that holds them, each part padded to 8 bytes; then the block widths,
 # the residual low bits, the unary parts, 8 zero bytes and the bone names. ``_wide`` starts with: the codec's
 # tolerance and distance; channels, lattice components, time bases; blocks, the bytes of block widths, of residuals,
-# of unary parts, of names; where the parts' file offsets are in ``_wide`` (-1: none); the numbers ``_wide`` holds;
-# the numbers and type (``_TYPES``) of ``_floats``, ``_channels``, ``_ints``; then a row per time base:
-_HEAD = 18
+# of unary parts, of names; the least of the parts' file offsets (-1: none known); the numbers ``_wide`` holds; the
+# numbers and type (``_TYPES``) of ``_floats``, ``_channels``, ``_ints`` and the file offsets (from the least); then a
+# row per time base:
+_HEAD = 20
 _TYPES = (np.uint8, np.int16, np.uint16, np.int32, np.int64, np.float32, np.float64)
 _BASE_ROW = 5  # kind, count, start, step, first extra number (indices or times; -1: none)
 
@@ -192,7 +193,7 @@ class CompressedTake(Take):
                 extras.append(np.asarray(extra, dtype=np.float64).reshape(-1))
                 at += len(extras[-1])
         wide.extend(extras)
-        rows, numbers, components = [], [], []
+        rows, numbers, components, orders = [], [], [], []
         floats = 0
         for t, track in enumerate(encoded.tracks):
             for code in track.channels:
@@ -217,16 +218,19 @@ class CompressedTake(Take):
                     numbers.extend(parts)
                     floats += sum(len(part) for part in parts)
                     initial = np.asarray(code.initial, dtype=np.int64).reshape(n, 2)
-                    components.extend(zip(np.asarray(code.orders, dtype=np.int64).tolist(), *initial.T.tolist()))
+                    components.extend(zip(*initial.T.tolist()))
+                    orders.extend(np.asarray(code.orders, dtype=np.int64).tolist())
                 rows.append(row)
         ends = np.cumsum([len(n) for n in names], dtype=np.int64)
-        located = -1
-        if locations is not None:
+        located, places = -1, np.zeros(0, np.int16)
+        if locations is not None:  # (from the least known offset, -1: unknown, in the narrowest int type)
             labels = [f"bone {track.bone!r} {code.kind}" for track in encoded.tracks for code in track.channels]
             labels += [f"time base {b}" for b in range(len(encoded.time_bases))] + ["residuals", "unary parts"]
-            wide.append(np.array([locations.get(label, -1) for label in labels], dtype=np.float64))
-            located = at
-        table = np.array(rows, dtype=np.int64).reshape(-1)
+            places = np.array([locations.get(label, -1) for label in labels], dtype=np.int64)
+            known = places >= 0
+            located = int(places[known].min()) if known.any() else 0
+            places = _narrow_int(np.where(known, places - located, -1))
+        table = np.concatenate([np.array(rows, dtype=np.int64).reshape(-1), np.array(orders, dtype=np.int64)])
         table = table.astype(np.uint8) if not len(table) or table.max() < 256 else _narrow_int(table, unsigned=True)
         ints = _narrow_int(np.concatenate([np.array(components, dtype=np.int64).reshape(-1), ends]))
         floats = np.concatenate(numbers).astype(np.float32 if single else np.float64) if numbers else \
@@ -241,7 +245,7 @@ class CompressedTake(Take):
         names = b"".join(names)
         wide[:11] = [encoded.tolerance, encoded.distance, len(rows), len(components), len(encoded.time_bases),
                      len(encoded.widths), len(widths), len(encoded.stream), len(encoded.unary), len(names), located]
-        wide[11:_HEAD] = [len(wide), *(v for part in (floats, table, ints)
+        wide[11:_HEAD] = [len(wide), *(v for part in (floats, table, ints, places)
                                        for v in (len(part), _TYPES.index(part.dtype.type)))]
 
         def aligned(array):
@@ -249,27 +253,29 @@ class CompressedTake(Take):
             return np.concatenate([data, np.zeros(-len(data) % 8, np.uint8)])
 
         # 8 zero bytes after the unary parts: a window reads any bit field as one unaligned 8-byte word
-        self._buffer = np.concatenate([aligned(wide), aligned(floats), aligned(table), aligned(ints), widths,
+        self._buffer = np.concatenate([aligned(wide), aligned(floats), aligned(table), aligned(ints), aligned(places),
+                                       widths,
                                        np.asarray(encoded.stream, np.uint8), np.asarray(encoded.unary, np.uint8),
                                        np.zeros(_PAD, np.uint8), np.frombuffer(names, np.uint8)])
 
     @property
     def _wide(self) -> np.ndarray:
-        """float64: the head, the time bases, verbatim channels' values, the parts' file offsets."""
+        """float64: the head, the time bases, verbatim channels' values."""
         count = int(self._buffer[8 * 11:8 * 12].view(np.float64)[0])
         return self._buffer[:8 * count].view(np.float64)
 
-    def _table_at(self) -> tuple[int, int, int, int, int, int]:
-        """Byte offsets in the buffer of ``_floats``, ``_channels``, ``_ints``, the block widths, the residuals, the
-        unary parts."""
+    def _table_at(self) -> tuple[int, int, int, int, int, int, int]:
+        """Byte offsets in the buffer of ``_floats``, ``_channels``, ``_ints``, the parts' file offsets, the block
+        widths, the residuals, the unary parts."""
         head = self._buffer[:8 * _HEAD].view(np.float64).tolist()
         at = [8 * int(head[11])]
-        for k in (12, 14, 16):
+        for k in (12, 14, 16, 18):
             at.append(at[-1] + -(-int(head[k]) * np.dtype(_TYPES[int(head[k + 1])]).itemsize // 8) * 8)
-        return (*at, at[3] + int(head[6]), at[3] + int(head[6]) + int(head[7]))
+        return (*at, at[4] + int(head[6]), at[4] + int(head[6]) + int(head[7]))
 
     def _part(self, k: int) -> np.ndarray:
-        """Part ``k`` of the buffer: 0 ``_floats``, 1 the channel table, 2 ``_ints``."""
+        """Part ``k`` of the buffer: 0 ``_floats``, 1 the channel table, 2 ``_ints``, 3 the parts' file offsets
+        (from the least, ``_wide[10]``)."""
         head = self._buffer[8 * (12 + 2 * k):8 * (14 + 2 * k)].view(np.float64).tolist()
         at = self._table_at()[k]
         kind = _TYPES[int(head[1])]
@@ -300,27 +306,28 @@ class CompressedTake(Take):
     def _location(self, i: int) -> int:
         """File offset of part ``i`` (channels, time bases, the residuals, the unary parts), -1: unknown."""
         located = int(self._wide[10])
-        return -1 if located < 0 else int(self._wide[located + i])
+        place = -1 if located < 0 else int(self._part(3)[i])
+        return -1 if place < 0 else located + place
 
-    # (views of the tables: made when asked, so the take holds no array objects but its four)
+    # (views of the buffer's parts: made when asked, so the take holds one array)
     @property
     def _channels(self) -> np.ndarray:
         """(channels, 9) the channel table (``_TRACK`` .. ``_FLAGS``)."""
-        return self._part(1).reshape(-1, _COLUMNS)
+        return self._part(1)[:_COLUMNS * self._counts[0]].reshape(-1, _COLUMNS)
 
     @property
     def _orders(self) -> np.ndarray:
-        """(components,) each lattice component's prediction order."""
-        return self._ints[:3 * self._counts[1]:3]
+        """(components,) each lattice component's prediction order (after the channel table)."""
+        return self._part(1)[_COLUMNS * self._counts[0]:]
 
     @property
     def _initial(self) -> np.ndarray:
         """(components, 2) each lattice component's initial values."""
-        return self._ints[:3 * self._counts[1]].reshape(-1, 3)[:, 1:]
+        return self._ints[:2 * self._counts[1]].reshape(-1, 2)
 
     @property
     def _name_ends(self) -> np.ndarray:
-        return self._ints[3 * self._counts[1]:]
+        return self._ints[2 * self._counts[1]:]
 
     def _base_counts(self) -> np.ndarray:
         """(bases,) int64 keys per time base."""
@@ -371,7 +378,7 @@ class CompressedTake(Take):
     def _widths(self) -> np.ndarray:
         """(blocks,) uint8 the residual blocks' widths (unpacked when the buffer holds them two per byte)."""
         blocks, held = self._sizes[:2]
-        at = self._table_at()[3]
+        at = self._table_at()[4]
         if blocks == held:
             return self._buffer[at:at + blocks]
         packed = self._buffer[at:at + held]
@@ -381,11 +388,11 @@ class CompressedTake(Take):
         return out[:blocks]
 
     def _stream(self) -> np.ndarray:
-        stream, unary = self._table_at()[4:]
+        stream, unary = self._table_at()[5:]
         return self._buffer[stream:unary]
 
     def _unary(self) -> np.ndarray:
-        return self._buffer[self._table_at()[5]:self._end()]
+        return self._buffer[self._table_at()[6]:self._end()]
 
     def _words(self, first: int) -> np.ndarray:
         """Overlapping unaligned little-endian uint64 view of the buffer from byte ``first``: word k is bytes
@@ -867,12 +874,20 @@ class CompressedSampler:
                 if bone not in bone_index:
                     raise DragonflyValidationError(f"take {take.name!r}: track for unknown bone {bone!r}")
                 slot_of.append(bone_index[bone])
+            # which slots share a time base in the decoded take's table: those whose whole key times are the same
+            # numbers (a window's key ranges of two bases may be equal where their whole times are not)
+            same: dict = {}
+            base_keys = []
+            for b, count in enumerate(take._base_counts().tolist()):
+                whole = take._times_of(b, np.arange(count)).tobytes()
+                base_keys.append(whole if count == 1 else ("time base", same.setdefault(whole, b)))
             self._plan = (lattice, [(row[:5], _SLOT_KIND[row[_KIND]] * j + slot_of[row[_TRACK]],
                                      Interpolation(row[_INTERP]), bool(index.normalise[i]))
                                     for i, row in enumerate(take._channels.tolist())],
-                          Take(take.name, [], start=take.start, duration=take.duration, loop=take.loop))
-        lattice, channel_rows, clock = self._plan
+                          Take(take.name, [], start=take.start, duration=take.duration, loop=take.loop), base_keys)
+        lattice, channel_rows, clock, base_keys = self._plan
         slots: list = [None] * (3 * self.skeleton.bone_count)
+        slot_keys: list = [None] * len(slots)
         for i, (row, slot, interpolation, normalise) in enumerate(channel_rows):
             b, codec = row[3], row[4]
             lo, hi = ranges[b]
@@ -891,8 +906,9 @@ class CompressedSampler:
             if normalise:  # as Channel normalises the whole decoded channel
                 values = quat_normalize(values)
             slots[slot] = SlotChannel(times[b], values, interpolation, *tangents)  # (a later track of a bone wins)
+            slot_keys[slot] = base_keys[b]
         # the tables straight from the decoded arrays (no tracks kept: ``clock`` is the take's clock alone)
-        compiled = CompiledTake.from_slots(clock, self.skeleton, slots)
+        compiled = CompiledTake.from_slots(clock, self.skeleton, slots, slot_keys)
         kernel = kernels.kernels()
         if compiled.table is not None:  # what sampling will build, now: the window's bytes count it
             if kernel is not None:
@@ -1125,7 +1141,7 @@ def _component_keys(take: CompressedTake, index: _Index, comps: np.ndarray, a: i
         before = np.concatenate([[0], np.cumsum(widths_all, dtype=np.int64)])
         pos += (index.low[comps] + BLOCK * (before[w0] - before[starts[comps]])
                 + (r0 % BLOCK) * (widths_all[w0].astype(np.int64) if len(widths_all) else 0))[:, None]
-        stream_at, unary_at = take._table_at()[4:]
+        stream_at, unary_at = take._table_at()[5:]
         low = _gather_words(take, stream_at, pos, w)
         # unary parts: the first n one bits of each component's span from the checkpoint, found byte by byte (the
         # ones each byte holds, their running count, the byte holding the k-th one and its place in that byte)
@@ -1211,7 +1227,7 @@ def _component_keys_compiled(kernel, take, index, comps, orders, rows, r0, h, st
     else:
         q_prev, d_prev = index.states(np.maximum(first[comps] - comps + h - 1, 0))
     out = np.empty((len(comps), e - start), dtype=np.int64)
-    stream_at, unary_at = take._table_at()[4:]
+    stream_at, unary_at = take._table_at()[5:]
     kernel.lattice_keys(take._buffer, stream_at, unary_at, 8 * (take._end() - unary_at), widths_all, starts[comps], r0, low0,
                         index.unary_bits(comps, h), orders, q_prev, d_prev, start == 0, BLOCK, out)
     return out[:, a - start:e - start]

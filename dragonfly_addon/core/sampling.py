@@ -77,7 +77,7 @@ class _KeyTable:
     a *time base*; searches run per base, and ``first[track] + local index`` gives the global key.
     """
 
-    def __init__(self, channels: list, rest_values: np.ndarray):
+    def __init__(self, channels: list, rest_values: np.ndarray, base_keys: list | None = None):
         slots = len(channels)
         bases: dict[bytes, int] = {}
         base_times: list[np.ndarray] = []
@@ -92,8 +92,8 @@ class _KeyTable:
             else:
                 times, mode = channel.times, Interpolation(channel.interpolation)
                 base = known.get(id(times))
-            if base is None:
-                key = rest_key if times is None else times.tobytes()
+            if base is None or base_keys is not None:
+                key = rest_key if times is None else times.tobytes() if base_keys is None else base_keys[len(base_of)]
                 base = bases.get(key)
                 if base is None:
                     base = bases[key] = len(base_times)
@@ -597,17 +597,20 @@ class CompiledTake:
         self._setup(take, skeleton, by_kind["rotation"] + by_kind["translation"] + by_kind["scale"])
 
     @classmethod
-    def from_slots(cls, take: Take, skeleton: Skeleton, channels: list) -> CompiledTake:
+    def from_slots(cls, take: Take, skeleton: Skeleton, channels: list,
+                   base_keys: list | None = None) -> CompiledTake:
         """A compiled take of already-checked channels in slot order (rotations of bones 0..J-1, then translations,
         then scales; None: the rest value), without ``take``'s tracks: ``take`` gives only the clock (name, start,
         duration, loop). A channel is anything with ``times``, ``values``, ``interpolation``, ``in_tangents`` and
         ``out_tangents`` (:class:`SlotChannel`); the tables are exactly those of a take holding those channels.
+        ``base_keys`` (one hashable per slot, None for a missing one) say which slots share a time base, in place of
+        their key times' bytes: a window of a longer take's keys shares a base where the whole take does.
         """
         compiled = object.__new__(cls)
-        compiled._setup(take, skeleton, channels)
+        compiled._setup(take, skeleton, channels, base_keys)
         return compiled
 
-    def _setup(self, take: Take, skeleton: Skeleton, channels: list) -> None:
+    def _setup(self, take: Take, skeleton: Skeleton, channels: list, base_keys: list | None = None) -> None:
         self.skeleton = skeleton
         self.take = take
         j = skeleton.bone_count
@@ -615,7 +618,7 @@ class CompiledTake:
         rest[:j] = skeleton.rest_rotations
         rest[j:2 * j, :3] = skeleton.rest_translations
         rest[2 * j:, :3] = skeleton.rest_scales
-        self.table = _KeyTable(channels, rest) if j else None
+        self.table = _KeyTable(channels, rest, base_keys) if j else None
         self._start = take.start
         self._duration = take.duration
         self._loop = take.loop

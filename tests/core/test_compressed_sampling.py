@@ -3,6 +3,7 @@ take at any time, in any loop mode and interpolation mode, with only the segment
 
 from __future__ import annotations
 
+import contextlib
 import tracemalloc
 from pathlib import Path
 
@@ -438,6 +439,7 @@ def test_a_loaded_cmu_take_holds_at_most_a_fifth_more_than_its_record(clip, rate
     data = dfly.dumps(AnimatedModel(skeleton, takes=[compressed]))
     loaded, held = _held_per_take(data)
     record = take_record_size(loaded)
+    print(f"{clip}@{rate}: held {held:.0f} B per take, record {record} B, {held / record:.3f}x")
     assert held <= 1.2 * record, (held, record, held / record)
     assert loaded.memory_bytes() <= 1.1 * record, (loaded.memory_bytes(), record)
     assert [k for k, v in vars(loaded).items() if isinstance(v, np.ndarray)] == ["_buffer"]  # one array
@@ -524,3 +526,41 @@ def test_windows_built_for_the_numpy_sampler_are_rebuilt_for_the_kernels():
                           sample_palette(decoded, skeleton, times, np.float32))
     assert not any(getattr(window.table, "numpy_only", False) for window, _ in sampler._windows.values())
     assert loaded._decoded is None
+
+
+@pytest.mark.parametrize("numpy_path", [True, False], ids=["numpy", "kernels"])
+def test_time_bases_equal_only_within_a_window_stay_apart(numpy_path, monkeypatch):
+    """Two time bases whose keys agree over a window's key range but not over the take (found by hypothesis: a
+    3-key window of two 17-key explicit bases) stay two bases in the window's table, as in the decoded take's: a
+    window that merged them sampled the lone channel through the frame-major group, whose slerp rounds differently
+    from the flat path's, and missed the decoded take's result by an ulp."""
+    from dragonfly_addon.core import Channel, Track
+    from dragonfly_addon.core.transforms import quat_normalize
+
+    if not numpy_path and not kernels.available():
+        pytest.skip("numba not installed (or DRAGONFLY_NUMBA=0)")
+    monkeypatch.setattr(lazy, "SEGMENT", 4)
+    monkeypatch.setattr(lazy, "CHECKPOINT", 8)
+    skeleton = seven_bones()
+    rng = np.random.default_rng(4)
+    shared = np.cumsum(rng.uniform(0.02, 0.05, 40))
+    apart = shared.copy()
+    apart[20:] += 0.011  # the same first 20 key times, then others
+
+    def rotations(times):
+        angles = 0.6 * np.sin(np.outer(times, [1.3, 0.7, 2.1]) + rng.uniform(0, 3, 3))
+        return quat_normalize(np.concatenate([np.sin(angles / 2), np.ones((len(times), 1))], axis=1))
+
+    tracks = [Track(bone, rotation=Channel(shared, rotations(shared)))
+              for bone in ("root", "spine", "chest", "head", "arm")]
+    tracks.append(Track("forearm", rotation=Channel(apart, rotations(apart))))
+    take = Take("apart", tracks, start=float(shared[0]))
+    compressed, _ = compress(take, skeleton, 1e-4, effort="fast", resample=None)
+    loaded, decoded = round_trip(compressed, skeleton)
+    assert len(loaded._bases) == 2
+    times = np.concatenate([shared[:24], shared[:23] + 0.5 * np.diff(shared[:24]), [shared[0] - 1.0]])
+    with kernels.numpy_only() if numpy_path else contextlib.nullcontext():
+        for t in times:
+            assert_same_pose(sample(loaded, skeleton, t), sample(decoded, skeleton, t))
+        window = compile_take(loaded, skeleton).window(np.array([shared[1]]))
+        assert window.table.base_count == compile_take(decoded, skeleton).table.base_count

@@ -490,7 +490,8 @@ class CompressedTake(Take):
         total = self._buffer.nbytes
         if self._index is not None:
             total += sum(a.nbytes for a in self._index.arrays())
-        for components, groups in self.__dict__.get("_plans", {}).values():  # the windows' per-base plans
+        plans = {} if self._index is None else self._index.plans
+        for components, groups in plans.values():  # the windows' per-base plans
             total += components.nbytes + sum(g[2].nbytes + g[3].nbytes + g[4].nbytes + g[5].nbytes
                                              + 72 * len(g[6]) for g in groups)
         return total
@@ -499,7 +500,7 @@ class CompressedTake(Take):
         state = dict(self.__dict__)
         state.pop("_lock", None)
         state["_compiled"] = None
-        state.pop("_plans", None)
+        state["_index"] = None  # (the copy builds its own on first sampling)
         state["_locations"] = None  # (its error builder is the reader's; a copy's errors name the part only)
         return state
 
@@ -576,8 +577,8 @@ class _Index:
     """What first sampling keeps: per component its checkpoints' bit offsets in both streams, the prediction
     state at each checkpoint after the first, and the time segments' key ranges per time base."""
 
-    __slots__ = ("_references", "bits", "first", "length", "low", "normalise", "segment_keys", "segments",
-                 "spacing", "state", "t0", "unary0")
+    __slots__ = ("_references", "bits", "block_starts", "first", "length", "low", "normalise", "plans",
+                 "segment_keys", "segments", "spacing", "state", "t0", "unary0")
 
     def __init__(self, first, bits, state, segment_keys, t0, length, segments, normalise, spacing, low, unary0):
         self.low = low  #: (components,) bit of each component's first residual in ``stream`` (the blocks' widths
@@ -593,6 +594,8 @@ class _Index:
         self.t0, self.length, self.segments = t0, length, segments
         self.normalise = normalise  #: (channels,) bool: rotation channels whose decoded keys are normalised
         self._references = None
+        self.plans: dict = {}  #: the window builds' per-base plans (:func:`_base_plan`)
+        self.block_starts = None  #: each lattice component's first residual block (:func:`_block_starts`)
 
     def references(self, take: CompressedTake) -> np.ndarray:
         """(channels, 4) float64: each RELATIVE lattice channel's reference rotation (as the decoder has it)."""
@@ -620,7 +623,7 @@ class _Index:
 
     def arrays(self):
         return (self.first, self.bits, *self.state, self.segment_keys, self.normalise, self.low, self.unary0) + \
-            (() if self._references is None else (self._references,))
+            tuple(a for a in (self._references, self.block_starts) if a is not None)
 
 
 def _build_index(take: CompressedTake) -> _Index:
@@ -1079,7 +1082,7 @@ def _base_plan(take: CompressedTake, index: _Index, channels: list[int]):
     """(components, groups) of lattice ``channels`` of one time base: their components in order, and per kind of
     lattice (width, form) the channels, their rows among the components and their lattice numbers: steps and
     bases (channels, width) and the bases' matrices (kept on the take: the same for every window)."""
-    plans = take.__dict__.setdefault("_plans", {})
+    plans = index.plans
     key = tuple(channels)
     plan = plans.get(key)
     if plan is not None:
@@ -1129,7 +1132,7 @@ def _component_keys(take: CompressedTake, index: _Index, comps: np.ndarray, a: i
     if kernel is not None and n > 0 and m:
         return _component_keys_compiled(kernel, take, index, comps, orders, rows, r0, h, start, a, e)
     if n > 0 and m:
-        starts = _block_starts(take)
+        starts = _block_starts(take, index)
         widths_all = take._widths()
         block = starts[comps].astype(np.int64)[:, None] + (r0[:, None] + np.arange(n)[None, :]) // BLOCK
         w = widths_all[np.minimum(block, max(len(widths_all) - 1, 0))].astype(np.int64) if len(widths_all) else \
@@ -1214,7 +1217,7 @@ del _b, _places
 
 def _component_keys_compiled(kernel, take, index, comps, orders, rows, r0, h, start, a, e) -> np.ndarray:
     """:func:`_component_keys` by the numba kernel (``lattice_keys``): the same integers, one residual at a time."""
-    starts = _block_starts(take).astype(np.int64)
+    starts = _block_starts(take, index).astype(np.int64)
     widths_all = take._widths()
     first = index.first.astype(np.int64)
     w0 = np.minimum(starts[comps] + r0 // BLOCK, max(len(widths_all) - 1, 0))
@@ -1245,13 +1248,13 @@ def _gather_words(take: CompressedTake, first: int, pos: np.ndarray, widths: np.
     return word & ((np.uint64(1) << widths.astype(np.uint64)) - np.uint64(1))
 
 
-def _block_starts(take: CompressedTake) -> np.ndarray:
+def _block_starts(take: CompressedTake, index: _Index) -> np.ndarray:
     """The first residual block of each lattice component (blocks are laid out component after component)."""
-    starts = take.__dict__.get("_block_starts")
+    starts = index.block_starts
     if starts is None:
         counts = lattice_counts_of(take)
         starts = _small_int(np.concatenate([[0], np.cumsum(-(-counts // BLOCK))]))
-        take._block_starts = starts
+        index.block_starts = starts
     return starts
 
 

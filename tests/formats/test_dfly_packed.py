@@ -304,7 +304,7 @@ def test_new_files_hold_the_packed_record(model_and_take, data):
     assert len(data) < len(compact)
     loaded = dfly.loads(data)
     assert isinstance(loaded.takes[0], core.compressed_sampling.CompressedTake)
-    assert loaded.takes[0]._numbers.dtype == np.float32  # the loaded take's tables stay float32
+    assert loaded.takes[0]._floats.dtype == np.float32  # the loaded take's lattice numbers stay float32
     assert_takes_equal(loaded.takes[0], take)
     assert_takes_equal(loaded.takes[1], model.takes[1])
     assert dfly.dumps(loaded) == data

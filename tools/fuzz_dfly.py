@@ -134,6 +134,10 @@ def build_compressed_model(seed: int = 0, bones: int = 5, keys: int = 24, geomet
     return model
 
 
+#: files written by older writers (the first and compact compressed records), used as seeds when present
+FIXTURES = Path(__file__).resolve().parents[1] / "tests" / "formats" / "fixtures"
+
+
 def seed_files(count: int = 6, compressed: int = 2) -> list[bytes]:
     """Small valid files of different shapes (with and without geometry, UVs, several takes): ``count`` of format
     version 1, then ``compressed`` of version 2 (a compressed take, see :func:`build_compressed_model`), then the same
@@ -144,9 +148,11 @@ def seed_files(count: int = 6, compressed: int = 2) -> list[bytes]:
     files = [dfly.dumps(build_model(seed=i, **shapes[i % len(shapes)])) for i in range(count)]
     models = [build_compressed_model(seed=i, bones=4 + i, geometry=i % 2 == 1) for i in range(compressed)]
     # each compressed model three times: the first record (version 2), the compact one (dfly.COMPACT_CODEC_VERSION)
-    # and the packed one (dfly.PACKED_CODEC_VERSION)
+    # and the packed one (dfly.PACKED_CODEC_VERSION); an encoding an older record cannot hold (per-component steps, a
+    # basis) is stored there as keys, so the files older writers wrote (tests/formats/fixtures) are seeds too
+    old = sorted(FIXTURES.glob("v[23]_*.dfly")) if FIXTURES.is_dir() else []
     return files + [dfly.dumps(m, version=v) for v in (2, dfly.COMPACT_CODEC_VERSION) for m in models] + [
-        dfly.dumps(m) for m in models]
+        dfly.dumps(m) for m in models] + [path.read_bytes() for path in old]
 
 
 # ----------------------------------------------------------------------------------------------------- mutations

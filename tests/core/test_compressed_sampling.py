@@ -23,6 +23,7 @@ from dragonfly_addon.core import (
     sample,
     sample_palette,
 )
+from dragonfly_addon.core import compressed as codec
 from dragonfly_addon.core import compressed_sampling as lazy
 from dragonfly_addon.core.compressed import decode, encoding, take_record_size
 from dragonfly_addon.core.errors import DragonflyFormatError
@@ -114,10 +115,11 @@ def test_cmu_clip_plays_compressed_and_stays_near_its_stored_bytes():
         playing = tracemalloc.get_traced_memory()[0] - before
     finally:
         tracemalloc.stop()
-    # measured against the compact record's file (format version 3): the packed record (version 5) is ~8 % smaller
-    # than it, and the tables' bytes have not shrunk with it yet (the loaded take's memory is still the goal)
-    stored = len(dfly.dumps(AnimatedModel(skeleton, takes=[compressed]), version=dfly.COMPACT_CODEC_VERSION))
-    record = take_record_size(take, version=dfly.COMPACT_CODEC_VERSION)
+    # measured against the compact record's file (format version 3) when it holds the encoding: the packed record
+    # (version 5, ``data``) is ~8 % smaller, and the tables' bytes have not shrunk with it yet (still the goal)
+    version = dfly.COMPACT_CODEC_VERSION if codec.compact_exact(encoding(compressed)) else dfly.VERSION
+    stored = len(dfly.dumps(AnimatedModel(skeleton, takes=[compressed]), version=version))
+    record = take_record_size(compressed, skeleton, version=version)
     decoded_bytes = sum(c.times.nbytes + c.values.nbytes for t in compressed.tracks for _, c in t.channels())
     # loaded and not yet played: the streams as one buffer and small tables, about the stored bytes (Python
     # objects included); playing adds the checkpoints and at most CACHE_BYTES of decoded windows (plus the one in

@@ -612,26 +612,32 @@ def bvh_models():
 
 
 def test_bvh_clips_round_trip(tmp_path, bvh_models):
+    """CMU clips compressed: the packed record (new files) and the older records (on request) round trip bit for
+    bit and save back unchanged; an encoding an older record cannot hold (a basis, per-component steps) is stored
+    there as its keys (``compressed.record_encoding``)."""
     for name, m, take in bvh_models:
-        data = dfly.dumps(m, version=FIRST_RECORD)
-        assert struct.unpack_from("<I", data, 8)[0] == FIRST_RECORD, name
-        walk_take_section(data)
+        packed = dfly.dumps(m)
+        assert struct.unpack_from("<I", packed, 8)[0] == dfly.PACKED_CODEC_VERSION, name
         path = tmp_path / f"{name}.dfly"
-        dfly.save(m, path, version=FIRST_RECORD)
+        dfly.save(m, path)
         loaded = dfly.load(path)
         assert_takes_equal(loaded.takes[0], take)
-        assert core.encoding(loaded.takes[0]) is not None
-        assert dfly.dumps(loaded, version=FIRST_RECORD) == data
-        compact = dfly.dumps(m, version=dfly.COMPACT_CODEC_VERSION)
-        assert struct.unpack_from("<I", compact, 8)[0] == dfly.COMPACT_CODEC_VERSION and len(compact) < len(data)
-        again = dfly.loads(compact)
-        assert_takes_equal(again.takes[0], take)
-        assert dfly.dumps(again, version=dfly.COMPACT_CODEC_VERSION) == compact
-        packed = dfly.dumps(m)
-        assert struct.unpack_from("<I", packed, 8)[0] == dfly.PACKED_CODEC_VERSION and len(packed) < len(compact)
-        again = dfly.loads(packed)
-        assert_takes_equal(again.takes[0], take)
-        assert dfly.dumps(again) == packed and dfly.dumps(again, version=dfly.COMPACT_CODEC_VERSION) == compact
+        assert core.encoding(loaded.takes[0]) is not None and dfly.dumps(loaded) == packed
+        sizes = {}
+        for version in (FIRST_RECORD, dfly.COMPACT_CODEC_VERSION):
+            record = codec.record_encoding(core.encoding(take), version)
+            data = dfly.dumps(m, version=version)
+            assert struct.unpack_from("<I", data, 8)[0] == (version if record else dfly.BASE_VERSION), name
+            again = dfly.loads(data)
+            assert_takes_equal(dataclasses.replace(again.takes[0]), dataclasses.replace(take))
+            assert (core.encoding(again.takes[0]) is not None) == (record != 0), name
+            assert dfly.dumps(again, version=version) == data
+            if record:  # the older record's numbers are the packed record's: the same file again
+                assert dfly.dumps(again) == packed
+                sizes[version] = len(data)
+        if FIRST_RECORD in sizes:
+            walk_take_section(dfly.dumps(m, version=FIRST_RECORD))
+        assert all(len(packed) < size for size in sizes.values()), (name, len(packed), sizes)
 
 
 # ----------------------------------------------------------------------------------------------------- corruption
@@ -981,7 +987,7 @@ def test_mutation_fuzz_of_the_compressed_record(data, record, seed):
 # ------------------------------------------------------------------------------- files written by older writers
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
-FIXTURE_MANIFEST = FIXTURES / "v2_manifest.json"
+FIXTURE_MANIFESTS = (FIXTURES / "v2_manifest.json", FIXTURES / "v3_manifest.json")
 
 
 def _keys_digest(take: Take) -> str:
@@ -998,15 +1004,16 @@ def _keys_digest(take: Take) -> str:
     return digest.hexdigest()
 
 
-def _v2_fixtures() -> list[tuple[str, dict]]:
+def _old_fixtures() -> list[tuple[str, dict]]:
     import json
 
-    return sorted(json.loads(FIXTURE_MANIFEST.read_text()).items())
+    return sorted(item for manifest in FIXTURE_MANIFESTS for item in json.loads(manifest.read_text()).items())
 
 
-@pytest.mark.parametrize("name, expected", _v2_fixtures())
-def test_files_of_the_version_2_record_still_load_bit_for_bit(name, expected):
-    """Files written by the version-2 record writer (``fixtures/``: the synthetic take above, using every time base
+@pytest.mark.parametrize("name, expected", _old_fixtures())
+def test_files_of_the_version_2_and_3_records_still_load_bit_for_bit(name, expected):
+    """Files written by the version-2 record writer and by the compact record's (version 3, main at 1e44925, the
+    last writer whose new files were version 3) (``fixtures/``: the synthetic take above, using every time base
     kind, and the first 32 samples of both CMU clips at 24 fps at 0.1 and 0.005 cm) decode to the keys recorded
     when they were written, sample as those keys do, and save back to the same bytes."""
     import hashlib
@@ -1014,7 +1021,9 @@ def test_files_of_the_version_2_record_still_load_bit_for_bit(name, expected):
     data = (FIXTURES / name).read_bytes()
     assert hashlib.sha256(data).hexdigest() == expected["sha256"], "the fixture file itself changed"
     model = dfly.loads(data)
+    assert struct.unpack_from("<I", data, 8)[0] == int(name[1])  # v2_..., v3_...
     assert sorted(t.name for t in model.takes) == sorted(expected["takes"])
+    assert any(core.encoding(take) is not None for take in model.takes)
     for take in model.takes:
         encoded = core.encoding(take)
         decoded = (take if encoded is None

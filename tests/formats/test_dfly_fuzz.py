@@ -44,19 +44,20 @@ def test_seed_files_are_valid(fuzz, seeds):
 
 
 def test_seeds_include_compressed_takes(fuzz, seeds):
-    """Version-2 seeds with a compressed take that uses every time base kind, so that record is fuzzed too."""
+    """Seeds with a compressed take in each compressed record (versions 2, 3 and 5), together using every time base
+    kind, so every record is fuzzed too."""
     from dragonfly_addon.core import compressed as compression  # the compressed-take format
 
     versions = [struct.unpack_from("<I", data, 8)[0] for data in seeds]
-    assert versions.count(1) >= 6 and versions.count(2) >= 1, versions
-    assert versions.count(dfly.COMPACT_CODEC_VERSION) >= 1, versions
-    assert versions.count(dfly.PACKED_CODEC_VERSION) >= 1, versions
-    kinds = set()
+    assert versions.count(1) >= 6, versions
+    kinds, compressed = set(), set()
     for data, version in zip(seeds, versions):
-        if version >= 2:
-            encoded = compression.encoding(dfly.loads(data).takes[0])
-            assert encoded is not None
-            kinds |= {base.kind for base in encoded.time_bases}
+        for take in dfly.loads(data).takes:
+            encoded = compression.encoding(take)
+            if encoded is not None:
+                compressed.add(version)
+                kinds |= {base.kind for base in encoded.time_bases}
+    assert compressed >= {2, dfly.COMPACT_CODEC_VERSION, dfly.PACKED_CODEC_VERSION}, compressed
     assert kinds == {compression.EXPLICIT, *compression.GRID_KINDS}, kinds
 
 

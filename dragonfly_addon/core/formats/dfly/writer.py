@@ -218,18 +218,19 @@ def _layout(model: AnimatedModel, limit: int | None = None) -> tuple[bytes, list
     layered = [take for take in model.takes if getattr(take, "layers", None) is not None]
     if layered:
         plan.append((b"LAYR", len(layered), lambda s: _write_layers(s, layered)))
-    version = LAYERS_VERSION if layered else BASE_VERSION
-    for take in model.takes:
-        record = codec.record_encoding(codec.encoding(take), VERSION)
-        version = max(version, {0: BASE_VERSION, 1: COMPRESSED_VERSION, codec.COMPACT_ENCODING: COMPACT_CODEC_VERSION,
-                                codec.PACKED_ENCODING: PACKED_CODEC_VERSION}[record])
     if limit is not None:
         if not (isinstance(limit, int) and BASE_VERSION <= limit <= VERSION):
             raise DragonflyFormatError(f"save: format version must be {BASE_VERSION} to {VERSION}, got {limit!r}")
         if layered and limit < LAYERS_VERSION:
             raise DragonflyFormatError(f"save: take {layered[0].name!r} has editor layers, which need format version "
                                        f"{LAYERS_VERSION} (asked for {limit})")
-        version = min(version, limit)
+    # the oldest version that holds every take as the newest record at most ``limit`` stores it (a take whose
+    # encoding no such record holds is stored as keys)
+    version = LAYERS_VERSION if layered else BASE_VERSION
+    for take in model.takes:
+        record = codec.record_encoding(codec.encoding(take), VERSION if limit is None else limit)
+        version = max(version, {0: BASE_VERSION, 1: COMPRESSED_VERSION, codec.COMPACT_ENCODING: COMPACT_CODEC_VERSION,
+                                codec.PACKED_ENCODING: PACKED_CODEC_VERSION}[record])
     offset = _HEADER.size + _ENTRY.size * len(plan)
     sections, table = [], b""
     for tag, count, fill in plan:

@@ -15,6 +15,7 @@ from ...compressed import (
     RAW,
     RELATIVE,
     ChannelCode,
+    basis_matrix,
     dequantize,
     record_base,
     record_rotation,
@@ -26,6 +27,10 @@ from .rice import best_order
 
 #: a rotation channel relative to its reference keeps ``w >= ROTATION_MIN_W`` to be stored as x, y, z only
 ROTATION_MIN_W = 0.3
+#: bits a lattice's header costs beyond the one-step record's, per extra step (one per component) and for a basis
+#: (a unit quaternion), as the encoder counts them (float32 numbers)
+EXTRA_STEP_BITS = 32
+BASIS_BITS = 128
 #: iterations of the minimax search for a reference rotation when the keys' mean is too far from some key
 MINIMAX_ROUNDS = 200
 
@@ -41,6 +46,9 @@ class Lattice:
     bits: int = 0
     scale: float = 0.0  #: the step as a multiple of the channel's unit step (0: stored verbatim)
     q: np.ndarray | None = None  #: (K, C') the lattice points of a lattice channel
+    #: per-component multipliers of the step on top of ``scale`` (None: all ones), see ``Encoder.candidate``
+    shape: tuple | None = None
+    grid: "Grid | None" = None  #: the lattice before rounding that ``q`` lies on
 
 
 
@@ -63,6 +71,15 @@ def reference_rotation(values: np.ndarray) -> np.ndarray:
     return central if better else reference
 
 
+def relative_rotation(values: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The reference rotation (as the record stores it) of rotation keys ``values`` (K, 4) and the keys relative to
+    it (K, 4, ``w >= 0``), or None when some key is too far from it to be stored as x, y, z (``ROTATION_MIN_W``)."""
+    reference = record_rotation(reference_rotation(values))
+    relative = quat_multiply(np.broadcast_to(quat_conjugate(reference), values.shape), values)
+    relative = np.where(relative[:, 3:4] < 0, -relative, relative)
+    return (reference, relative) if relative[:, 3].min() >= ROTATION_MIN_W else None
+
+
 def continuous_signs(values: np.ndarray) -> np.ndarray:
     flips = np.einsum("ki,ki->k", values[1:], values[:-1]) < 0
     sign = np.concatenate([[1.0], np.where(np.cumsum(flips) % 2 == 1, -1.0, 1.0)])
@@ -76,41 +93,49 @@ class Grid:
     form: int
     reference: np.ndarray | None
     base: np.ndarray
-    step: float
+    step: float | np.ndarray  #: one for every component, or (C',) one per component
     scaled: np.ndarray  #: (K, C') float64: ``(values - base) / step``; ``rint`` of it is the nearest lattice point
+    basis: np.ndarray | None = None  #: RELATIVE: the unit quaternion whose axes x, y, z are measured along
 
 
-def grid(entry: _Entry, step: float) -> Grid | None:
-    """``entry``'s channel on a lattice of spacing ``step`` (value units) before rounding, or None when no lattice
-    fits.
+def grid(entry: _Entry, step: float | np.ndarray, basis: np.ndarray | None = None) -> Grid | None:
+    """``entry``'s channel on a lattice of spacing ``step`` (value units; a float, or one per component) before
+    rounding, or None when no lattice fits.
 
+    ``basis`` (a RELATIVE rotation's only, with a step per component of x, y, z) is a unit quaternion as the record
+    stores it: the lattice's components are the relative rotation's x, y, z measured along its axes,
+    ``R(basis)^T xyz``, which :func:`~dragonfly_addon.core.compressed.dequantize` turns back.
     The step, the base and the reference rotation are the numbers the compact record stores (float32; the
     reference normalised from its float32 numbers), so the lattice quantised against is the one played back.
     """
     values = entry.values
     form, reference = PLAIN, None
     step = record_step(step)
-    if not (np.isfinite(step) and step > 0):
+    if not (np.isfinite(step).all() and (np.asarray(step) > 0).all()):
         return None
     if entry.kind == "rotation":
-        reference = record_rotation(reference_rotation(values))
-        relative = quat_multiply(np.broadcast_to(quat_conjugate(reference), values.shape), values)
-        relative = np.where(relative[:, 3:4] < 0, -relative, relative)
-        if relative[:, 3].min() >= ROTATION_MIN_W:
+        found = relative_rotation(values)
+        if found is not None:
+            reference, relative = found
             form, values = RELATIVE, relative[:, :3]
+            if basis is not None:
+                values = values @ basis_matrix(basis)  # row by row R^T xyz
         else:
-            reference, values = None, continuous_signs(values)
+            values = continuous_signs(values)
+    if np.ndim(step) and np.shape(step) != values.shape[1:]:
+        return None  # a step per component of x, y, z on a rotation that needs all four
     base = record_base(values.min(axis=0), step)
     scaled = (values - base) / step
     if not np.isfinite(scaled).all() or scaled.max() > MAX_LEVEL:
         return None
-    return Grid(form, reference, base, step, scaled)
+    return Grid(form, reference, base, step, scaled, basis if form == RELATIVE else None)
 
 
-def quantise(entry: _Entry, time_base: int, step: float) -> Lattice | None:
-    """``entry``'s channel on a lattice of spacing ``step``, each key on its nearest lattice point (or None when no
-    lattice fits: see :func:`grid`)."""
-    found = grid(entry, step)
+def quantise(entry: _Entry, time_base: int, step: float | np.ndarray,
+             basis: np.ndarray | None = None) -> Lattice | None:
+    """``entry``'s channel on a lattice of spacing ``step`` (and ``basis``: see :func:`grid`), each key on its
+    nearest lattice point (or None when no lattice fits)."""
+    found = grid(entry, step, basis)
     return None if found is None else on_lattice(entry, time_base, found, np.rint(found.scaled).astype(np.int64))
 
 
@@ -120,8 +145,8 @@ def on_lattice(entry: _Entry, time_base: int, found: Grid, q: np.ndarray) -> Lat
         return None
     orders, initial = np.zeros(q.shape[1], np.uint8), np.zeros((q.shape[1], 2), np.int64)
     out = Lattice(ChannelCode(entry.kind, entry.mode, time_base, LATTICE, form=found.form,
-                              reference=found.reference, base=found.base, step=found.step, orders=orders,
-                              initial=initial))
+                              reference=found.reference, base=found.base, step=found.step, basis=found.basis,
+                              orders=orders, initial=initial), grid=found)
     for c in range(q.shape[1]):
         bits, order, init, residuals, widths = best_order(q[:, c])
         if residuals.size and residuals.max() >> np.uint64(MAX_WIDTH):
@@ -130,6 +155,10 @@ def on_lattice(entry: _Entry, time_base: int, found: Grid, q: np.ndarray) -> Lat
         out.residuals.append(residuals)
         out.widths.append(widths)
         out.bits += bits + 56  # compact record: float32 base, varint initial values
+    if np.ndim(found.step):
+        out.bits += EXTRA_STEP_BITS * (q.shape[1] - 1)
+    if found.basis is not None:
+        out.bits += BASIS_BITS
     out.values = dequantize(out.code, q)
     out.q = q
     if (q == q[0]).all():  # one key plays the same everywhere

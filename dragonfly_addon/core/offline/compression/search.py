@@ -23,9 +23,10 @@ from ...compressed import (
 from ...pose import to_root
 from ...sampling import sample
 from ...skeleton import Skeleton
-from ...transforms import compose, quat_normalize
+from ...compressed import basis_matrix, record_rotation
+from ...transforms import compose, matrix3_to_quat, quat_conjugate, quat_multiply, quat_normalize
 from ..reduction import _budgets, _entries, _Entry, _sensitivities, key_times
-from .lattice import Lattice, grid, on_lattice, quantise, verbatim
+from .lattice import BASIS_BITS, EXTRA_STEP_BITS, Lattice, on_lattice, quantise, relative_rotation, verbatim
 from .rice import rice_encode
 from .times import time_base
 
@@ -37,6 +38,16 @@ FLATTEN = (0.7, 1.0)
 COMMON_FACTORS = (2 ** 0.5, 2 ** 0.25, 2 ** 0.125)
 #: the factors by which ``effort="best"`` tries each channel's step coarser, one pass over the channels each
 CHANNEL_FACTORS = (2.0, 2 ** 0.5, 2 ** 0.25)
+#: RELATIVE rotations get a lattice frame aligned with their bone's sensitivity (a basis and a step per component of
+#: x, y, z) where that saves bits (docs/compression.md, "Frames")
+ALIGNED_FRAMES = True
+#: a frame is used where its first-order saving, bits per key times keys, is at least this many times the bits its
+#: header adds (two more steps and the basis)
+FRAME_MIN_SAVING = 0.0
+#: the factors by which ``effort="best"`` then tries each component of an aligned channel's step coarser on its own
+COMPONENT_FACTORS = (2 ** 0.5, 2 ** 0.25)
+#: the smallest ``w`` of a relative rotation the frame's first-order lever model divides by
+FRAME_MIN_W = 0.3
 
 
 class Encoder:
@@ -68,8 +79,7 @@ class Encoder:
                                for s in self.sources]
         self.evaluations = 0
         self._relatives: dict[int, np.ndarray] = {}
-        self._grids: dict = {}
-        self._cache: dict[tuple[int, float], Lattice | None] = {}
+        self._cache: dict[tuple, Lattice | None] = {}
         order = np.concatenate(skeleton.levels()) if skeleton.bone_count else np.zeros(0, np.int64)
         depth_first = {int(b): k for k, b in enumerate(order)}
         self.subtrees = {}
@@ -79,6 +89,10 @@ class Encoder:
                 if int(skeleton.parents[d]) in members and int(d) not in members:
                     members.append(int(d))
             self.subtrees[b] = np.array(sorted(members, key=depth_first.get), dtype=np.int64)
+        #: per channel: None, or (basis, ratios): the unit quaternion the lattice's x, y, z are measured along and
+        #: each component's step over the channel's unit step
+        self.frames: list[tuple[np.ndarray, np.ndarray] | None] = [
+            self._frame(i) if ALIGNED_FRAMES else None for i in range(len(self.active))]
 
     def _intern(self, times: np.ndarray) -> int:
         key = np.ascontiguousarray(times, dtype=np.float64).tobytes()
@@ -96,15 +110,82 @@ class Encoder:
             return 2.0 * limit
         return limit / (2.0 * math.sqrt(3.0))  # rotation: x, y, z and the rebuilt w (w >= 0.3), doubled to angle
 
-    def candidate(self, i: int, scale: float) -> Lattice:
+    def _frame(self, i: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """Channel ``i``'s aligned lattice frame (a RELATIVE rotation's): the basis and the per-component ratios of
+        its steps to the unit step, or None where it would not pay for its header.
+
+        A small change ``e`` of the lattice's x, y, z (the vector part of ``d = conj(reference) * v``, ``w``
+        rebuilt) turns the bone, in its own frame, by ``2 N e`` with ``N = w I + x x^T / w - [x]_x`` (``x, w`` of
+        ``d``), and so moves a point ``p`` of its subtree (its joints and shell vertices at each measured time, in
+        the bone's frame) by ``|2 N e x p|``. Along a lattice axis ``u`` the lever is ``max |N u x p|`` over times
+        and points; the basis is the eigenbasis of ``sum N^T (|p|^2 I - p p^T) N`` (the twist axis, towards the
+        children, has the least). First order, a lattice of steps ``h_c`` moves the shell at most ``sum h_c
+        lever_c``: each component gets an equal share of what today's one step ``h`` gives along the reference's
+        own axes (``h sum lever_axis``), the step a component's share over its lever. The bits saved per key are
+        ``-sum log2 ratio_c``.
+        """
+        entry = self.active[i]
+        if entry.kind != "rotation" or self.unit[i] <= 0 or self.sources[i].interpolation == Interpolation.CUBICSPLINE:
+            return None
+        found = relative_rotation(entry.values)
+        if found is None:
+            return None
+        reference = found[0]
+        pose, _, _ = self._original_pose()
+        b = entry.bone
+        d = quat_multiply(np.broadcast_to(quat_conjugate(reference), (len(self.times), 4)), pose.rotations[:, b])
+        d = np.where(d[:, 3:4] < 0, -d, d)
+        x, w = d[:, :3], np.maximum(d[:, 3], FRAME_MIN_W)[:, None, None]
+        skew = np.zeros((len(d), 3, 3))
+        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -x[:, 2], x[:, 1], -x[:, 0]
+        skew -= skew.transpose(0, 2, 1)
+        turn = w * np.eye(3) + x[:, :, None] * x[:, None, :] / w - skew  # (T, 3, 3): N
+        relative = self._relative(b)  # (T, S, 4, 4): the subtree in the bone's frame
+        heads = relative[:, :, :3, 3]
+        columns = relative[:, :, :3, :3].transpose(0, 1, 3, 2)  # (T, S, 3 axes, 3)
+        points = np.concatenate([heads[:, :, None], heads[:, :, None] + self.distance * columns], axis=2)
+        points = points.reshape(len(self.times), -1, 3) * pose.scales[:, b, None, :]  # (T, P, 3)
+        squared = np.einsum("tpi,tpi->tp", points, points)
+        moments = np.eye(3) * squared.sum(axis=1)[:, None, None] - np.einsum("tpi,tpj->tij", points, points)
+        _, vectors = np.linalg.eigh(np.einsum("tki,tkl,tlj->ij", turn, moments, turn))
+        if np.linalg.det(vectors) < 0:
+            vectors[:, 0] = -vectors[:, 0]
+        basis = record_rotation(matrix3_to_quat(vectors))
+
+        def levers(axes: np.ndarray) -> np.ndarray:  # (3,): max |N a_c x p| for each column a_c of ``axes``
+            turned = np.einsum("tij,jc->tci", turn, axes)  # (T, 3 axes, 3)
+            along = np.einsum("tci,tpi->tcp", turned, points)
+            size = np.einsum("tci,tci->tc", turned, turned)
+            return np.sqrt(np.maximum(size[:, :, None] * squared[:, None, :] - along * along, 0.0).max(axis=(0, 2)))
+
+        own, aligned = levers(np.eye(3)), levers(basis_matrix(basis))
+        if not (np.isfinite(own).all() and np.isfinite(aligned).all() and own.sum() > 0):
+            return None
+        ratios = own.sum() / (3.0 * np.maximum(aligned, own.sum() * 2.0 ** -10))
+        saving = float(np.log2(ratios).sum()) * len(entry.values)
+        if saving < FRAME_MIN_SAVING * (2 * EXTRA_STEP_BITS + BASIS_BITS):
+            return None
+        return basis, ratios
+
+    def candidate(self, i: int, scale: float, shape: tuple | None = None) -> Lattice:
+        """Channel ``i`` on its lattice at ``scale`` times its unit step (0: verbatim); an aligned channel's step
+        per component is also times its frame's ratios and ``shape`` (per-component multipliers, None: ones)."""
         entry, source = self.active[i], self.sources[i]
         if source.interpolation == Interpolation.CUBICSPLINE or self.unit[i] <= 0 or scale <= 0:
             return verbatim(entry, source, self.base_of[i])
-        key = (i, scale)
+        frame = self.frames[i]
+        if frame is None:
+            shape = None
+        key = (i, scale, shape)
         if key not in self._cache:
-            self._cache[key] = quantise(entry, self.base_of[i], self.unit[i] * scale)
-            if self._cache[key] is not None:
-                self._cache[key].scale = scale
+            if frame is None:
+                found = quantise(entry, self.base_of[i], self.unit[i] * scale)
+            else:
+                steps = self.unit[i] * scale * frame[1] * (1.0 if shape is None else np.array(shape))
+                found = quantise(entry, self.base_of[i], steps, frame[0])
+            if found is not None:
+                found.scale, found.shape = scale, shape
+            self._cache[key] = found
         found = self._cache[key]
         return verbatim(entry, source, self.base_of[i]) if found is None else found
 
@@ -233,7 +314,27 @@ class Encoder:
                     if error <= limit:
                         self.adopt_one(change)
                         scales[i] *= factor
+            self._coarsen_components(scales, limit)
         return list(self.state["chosen"])
+
+    def _coarsen_components(self, scales: list[float], limit: float) -> None:
+        """``best``'s last pass: each component of each aligned channel tried coarser on its own (parents first)."""
+        depth = self.skeleton.depth
+        aligned = [i for i in range(len(self.active)) if self.frames[i] is not None]
+        for factor in COMPONENT_FACTORS:
+            for i in sorted(aligned, key=lambda k: (depth[self.active[k].bone], -self.state["chosen"][k].bits)):
+                for c in range(3):
+                    current = self.state["chosen"][i]
+                    if current.code.codec != LATTICE or current.scale != scales[i]:
+                        break
+                    shape = list(current.shape or (1.0, 1.0, 1.0))
+                    shape[c] *= factor
+                    trial = self.candidate(i, scales[i], tuple(shape))
+                    if trial.bits >= current.bits:
+                        continue
+                    error, change = self.measure_one(i, trial)
+                    if error <= limit:
+                        self.adopt_one(change)
 
     # Rounding. Nearest rounding makes each component's own error smallest, but a bone's error is the sum of its
     # ancestors' and its own: choosing, key by key, the lower or the upper lattice point of each component so that
@@ -247,12 +348,6 @@ class Encoder:
             local = compose(pose.translations, pose.rotations, pose.scales)
             self._pose = (pose, local, to_root(local, self.skeleton))
         return self._pose
-
-    def _grid(self, i: int, step: float):
-        key = (i, step)
-        if key not in self._grids:
-            self._grids[key] = grid(self.active[i], step)
-        return self._grids[key]
 
     def _relative(self, bone: int) -> np.ndarray:
         """The original model matrices of ``bone``'s subtree relative to ``bone``'s own (T, S, 4, 4): products of
@@ -316,7 +411,7 @@ class Encoder:
                 relative = self._relative(b)
                 for i in by_bone[b]:
                     entry = self.active[i]
-                    found = self._grid(i, chosen[i].code.step)
+                    found = chosen[i].grid
                     q = chosen[i].q.copy()
                     lower = np.floor(found.scaled).astype(np.int64)
                     for c in range(q.shape[1]):  # each component in turn, the others as chosen so far
@@ -330,7 +425,7 @@ class Encoder:
                         q[:, c] = np.where(errors[1] < errors[0], lower[:, c] + 1, lower[:, c])
                     lattice = None if np.array_equal(q, chosen[i].q) else on_lattice(entry, self.base_of[i], found, q)
                     if lattice is not None:
-                        lattice.scale = chosen[i].scale
+                        lattice.scale, lattice.shape = chosen[i].scale, chosen[i].shape
                         out[i] = lattice
                     parts[entry.kind][:, b] = self._played_q(chosen[i].code, out[i].q)
             own = compose(parts["translation"][:, b], parts["rotation"][:, b], parts["scale"][:, b])

@@ -183,7 +183,7 @@ def _finish(encoder: Encoder, chosen: list[Lattice], original: Take, plan) -> di
         errors = virtual_vertex_error(original, compressed, encoder.skeleton, encoder.times, encoder.distance)
         if errors.max(initial=0.0) <= encoder.tolerance:
             break
-        chosen, _, _ = encoder.round_jointly([encoder.candidate(i, lat.scale * 2 ** -0.25, lat.shape)
+        chosen, _, _ = encoder.round_jointly([encoder.candidate(i, lat.scale * 2 ** -0.25, lat.shape, lat.frame)
                                               if lat.scale > 0 and attempt < FINAL_RETRIES
                                               else encoder.candidate(i, 0.0) for i, lat in enumerate(chosen)])
     return {"encoder": encoder, "chosen": chosen, "encoded": encoded, "take": compressed, "errors": errors,

@@ -48,6 +48,7 @@ class Lattice:
     q: np.ndarray | None = None  #: (K, C') the lattice points of a lattice channel
     #: per-component multipliers of the step on top of ``scale`` (None: all ones), see ``Encoder.candidate``
     shape: tuple | None = None
+    frame: int = 0  #: which of the encoder's frames for the channel it is measured in (0: none)
     grid: "Grid | None" = None  #: the lattice before rounding that ``q`` lies on
 
 

@@ -41,11 +41,10 @@ CHANNEL_FACTORS = (2.0, 2 ** 0.5, 2 ** 0.25)
 #: RELATIVE rotations get a lattice frame aligned with their bone's sensitivity (a basis and a step per component of
 #: x, y, z) where that saves bits (docs/compression.md, "Frames")
 ALIGNED_FRAMES = True
-#: a frame is used where its first-order saving, bits per key times keys, is at least this many times the bits its
-#: header adds (two more steps and the basis)
-FRAME_MIN_SAVING = 0.0
 #: the factors by which ``effort="best"`` then tries each component of an aligned channel's step coarser on its own
 COMPONENT_FACTORS = (2 ** 0.5, 2 ** 0.25)
+#: which components (0: the twist, the least lever; 1, 2: the swing axes) that pass tries
+COARSENED_COMPONENTS = (0, 1, 2)
 #: the smallest ``w`` of a relative rotation the frame's first-order lever model divides by
 FRAME_MIN_W = 0.3
 
@@ -91,8 +90,8 @@ class Encoder:
             self.subtrees[b] = np.array(sorted(members, key=depth_first.get), dtype=np.int64)
         #: per channel: None, or (basis, ratios): the unit quaternion the lattice's x, y, z are measured along and
         #: each component's step over the channel's unit step
-        self.frames: list[tuple[np.ndarray, np.ndarray] | None] = [
-            self._frame(i) if ALIGNED_FRAMES else None for i in range(len(self.active))]
+        self.frames: list[list[tuple[np.ndarray, np.ndarray]]] = [
+            self._frames(i) if ALIGNED_FRAMES else [] for i in range(len(self.active))]
 
     def _intern(self, times: np.ndarray) -> int:
         key = np.ascontiguousarray(times, dtype=np.float64).tobytes()
@@ -110,7 +109,7 @@ class Encoder:
             return 2.0 * limit
         return limit / (2.0 * math.sqrt(3.0))  # rotation: x, y, z and the rebuilt w (w >= 0.3), doubled to angle
 
-    def _frame(self, i: int) -> tuple[np.ndarray, np.ndarray] | None:
+    def _frames(self, i: int) -> list[tuple[np.ndarray, np.ndarray]]:
         """Channel ``i``'s aligned lattice frame (a RELATIVE rotation's): the basis and the per-component ratios of
         its steps to the unit step, or None where it would not pay for its header.
 
@@ -126,11 +125,11 @@ class Encoder:
         """
         entry = self.active[i]
         if entry.kind != "rotation" or self.unit[i] <= 0 or self.sources[i].interpolation == Interpolation.CUBICSPLINE:
-            return None
+            return []
         found = relative_rotation(entry.values)
         if found is None:
-            return None
-        reference = found[0]
+            return []
+        reference, keys = found
         pose, _, _ = self._original_pose()
         b = entry.bone
         d = quat_multiply(np.broadcast_to(quat_conjugate(reference), (len(self.times), 4)), pose.rotations[:, b])
@@ -147,47 +146,59 @@ class Encoder:
         points = points.reshape(len(self.times), -1, 3) * pose.scales[:, b, None, :]  # (T, P, 3)
         squared = np.einsum("tpi,tpi->tp", points, points)
         moments = np.eye(3) * squared.sum(axis=1)[:, None, None] - np.einsum("tpi,tpj->tij", points, points)
-        _, vectors = np.linalg.eigh(np.einsum("tki,tkl,tlj->ij", turn, moments, turn))
-        if np.linalg.det(vectors) < 0:
-            vectors[:, 0] = -vectors[:, 0]
-        basis = record_rotation(matrix3_to_quat(vectors))
-
         def levers(axes: np.ndarray) -> np.ndarray:  # (3,): max |N a_c x p| for each column a_c of ``axes``
             turned = np.einsum("tij,jc->tci", turn, axes)  # (T, 3 axes, 3)
             along = np.einsum("tci,tpi->tcp", turned, points)
             size = np.einsum("tci,tci->tc", turned, turned)
             return np.sqrt(np.maximum(size[:, :, None] * squared[:, None, :] - along * along, 0.0).max(axis=(0, 2)))
 
-        own, aligned = levers(np.eye(3)), levers(basis_matrix(basis))
-        if not (np.isfinite(own).all() and np.isfinite(aligned).all() and own.sum() > 0):
-            return None
-        ratios = own.sum() / (3.0 * np.maximum(aligned, own.sum() * 2.0 ** -10))
-        saving = float(np.log2(ratios).sum()) * len(entry.values)
-        if saving < FRAME_MIN_SAVING * (2 * EXTRA_STEP_BITS + BASIS_BITS):
-            return None
-        return basis, ratios
+        own = levers(np.eye(3))
+        if not (np.isfinite(own).all() and own.sum() > 0):
+            return []
+        options = []
+        motion = np.diff(keys[:, :3], axis=0)
+        for matrix in (np.einsum("tki,tkl,tlj->ij", turn, moments, turn), motion.T @ motion):
+            _, vectors = np.linalg.eigh(matrix)
+            if not np.isfinite(vectors).all():
+                continue
+            if np.linalg.det(vectors) < 0:
+                vectors[:, 0] = -vectors[:, 0]
+            basis = record_rotation(matrix3_to_quat(vectors))
+            aligned = levers(basis_matrix(basis))
+            if np.isfinite(aligned).all():
+                options.append((basis, own.sum() / (3.0 * np.maximum(aligned, own.sum() * 2.0 ** -10))))
+        return options
 
-    def candidate(self, i: int, scale: float, shape: tuple | None = None) -> Lattice:
-        """Channel ``i`` on its lattice at ``scale`` times its unit step (0: verbatim); an aligned channel's step
-        per component is also times its frame's ratios and ``shape`` (per-component multipliers, None: ones)."""
+    def candidate(self, i: int, scale: float, shape: tuple | None = None, frame: int | None = None) -> Lattice:
+        """Channel ``i`` on its lattice at ``scale`` times its unit step (0: verbatim). A RELATIVE rotation may be
+        measured in one of its aligned frames (``frame``: 0 none, ``k`` the ``k``-th of ``frames[i]``; None: the
+        one of fewest bits, the first-order error being the same), each component's step then also times the
+        frame's ratio and ``shape`` (per-component multipliers, None: ones)."""
         entry, source = self.active[i], self.sources[i]
         if source.interpolation == Interpolation.CUBICSPLINE or self.unit[i] <= 0 or scale <= 0:
             return verbatim(entry, source, self.base_of[i])
-        frame = self.frames[i]
-        if frame is None:
-            shape = None
-        key = (i, scale, shape)
+        options = range(len(self.frames[i]) + 1) if frame is None else [frame]
+        found = None
+        for k in options:
+            lattice = self._on_frame(i, scale, shape if k else None, k)
+            if lattice is not None and (found is None or lattice.bits < found.bits):
+                found = lattice
+        return verbatim(entry, source, self.base_of[i]) if found is None else found
+
+    def _on_frame(self, i: int, scale: float, shape: tuple | None, frame: int) -> Lattice | None:
+        key = (i, scale, shape, frame)
         if key not in self._cache:
-            if frame is None:
+            entry = self.active[i]
+            if frame == 0:
                 found = quantise(entry, self.base_of[i], self.unit[i] * scale)
             else:
-                steps = self.unit[i] * scale * frame[1] * (1.0 if shape is None else np.array(shape))
-                found = quantise(entry, self.base_of[i], steps, frame[0])
+                basis, ratios = self.frames[i][frame - 1]
+                steps = self.unit[i] * scale * ratios * (1.0 if shape is None else np.array(shape))
+                found = quantise(entry, self.base_of[i], steps, basis)
             if found is not None:
-                found.scale, found.shape = scale, shape
+                found.scale, found.shape, found.frame = scale, shape, frame
             self._cache[key] = found
-        found = self._cache[key]
-        return verbatim(entry, source, self.base_of[i]) if found is None else found
+        return self._cache[key]
 
     def _track_args(self, i: int, lattice: Lattice) -> tuple:
         code, source = lattice.code, self.sources[i]
@@ -320,16 +331,16 @@ class Encoder:
     def _coarsen_components(self, scales: list[float], limit: float) -> None:
         """``best``'s last pass: each component of each aligned channel tried coarser on its own (parents first)."""
         depth = self.skeleton.depth
-        aligned = [i for i in range(len(self.active)) if self.frames[i] is not None]
+        aligned = [i for i in range(len(self.active)) if self.frames[i]]
         for factor in COMPONENT_FACTORS:
             for i in sorted(aligned, key=lambda k: (depth[self.active[k].bone], -self.state["chosen"][k].bits)):
-                for c in range(3):
+                for c in COARSENED_COMPONENTS:
                     current = self.state["chosen"][i]
-                    if current.code.codec != LATTICE or current.scale != scales[i]:
+                    if current.code.codec != LATTICE or current.scale != scales[i] or not current.frame:
                         break
                     shape = list(current.shape or (1.0, 1.0, 1.0))
                     shape[c] *= factor
-                    trial = self.candidate(i, scales[i], tuple(shape))
+                    trial = self.candidate(i, scales[i], tuple(shape), current.frame)
                     if trial.bits >= current.bits:
                         continue
                     error, change = self.measure_one(i, trial)
@@ -425,7 +436,7 @@ class Encoder:
                         q[:, c] = np.where(errors[1] < errors[0], lower[:, c] + 1, lower[:, c])
                     lattice = None if np.array_equal(q, chosen[i].q) else on_lattice(entry, self.base_of[i], found, q)
                     if lattice is not None:
-                        lattice.scale, lattice.shape = chosen[i].scale, chosen[i].shape
+                        lattice.scale, lattice.shape, lattice.frame = chosen[i].scale, chosen[i].shape, chosen[i].frame
                         out[i] = lattice
                     parts[entry.kind][:, b] = self._played_q(chosen[i].code, out[i].q)
             own = compose(parts["translation"][:, b], parts["rotation"][:, b], parts["scale"][:, b])

@@ -38,8 +38,8 @@ FLATTEN = (0.7, 1.0)
 COMMON_FACTORS = (2 ** 0.5, 2 ** 0.25, 2 ** 0.125)
 #: the factors by which ``effort="best"`` tries each channel's step coarser, one pass over the channels each
 CHANNEL_FACTORS = (2.0, 2 ** 0.5, 2 ** 0.25)
-#: RELATIVE rotations get a lattice frame aligned with their bone's sensitivity (a basis and a step per component of
-#: x, y, z) where that saves bits (docs/compression.md, "Frames")
+#: RELATIVE rotations may get a lattice frame aligned with their motion (a basis) and a step per component of x, y,
+#: z from their bone's lever along each axis, where that saves bits (docs/compression.md, "Frames")
 ALIGNED_FRAMES = True
 #: the factors by which ``effort="best"`` then tries each component of an aligned channel's step coarser on its own
 COMPONENT_FACTORS = (2 ** 0.5, 2 ** 0.25)
@@ -110,18 +110,22 @@ class Encoder:
         return limit / (2.0 * math.sqrt(3.0))  # rotation: x, y, z and the rebuilt w (w >= 0.3), doubled to angle
 
     def _frames(self, i: int) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Channel ``i``'s aligned lattice frame (a RELATIVE rotation's): the basis and the per-component ratios of
-        its steps to the unit step, or None where it would not pay for its header.
+        """Channel ``i``'s aligned lattice frames (a RELATIVE rotation's; none for others): each a basis (a unit
+        quaternion as the record stores it) and each component's step over the channel's unit step.
 
-        A small change ``e`` of the lattice's x, y, z (the vector part of ``d = conj(reference) * v``, ``w``
-        rebuilt) turns the bone, in its own frame, by ``2 N e`` with ``N = w I + x x^T / w - [x]_x`` (``x, w`` of
-        ``d``), and so moves a point ``p`` of its subtree (its joints and shell vertices at each measured time, in
-        the bone's frame) by ``|2 N e x p|``. Along a lattice axis ``u`` the lever is ``max |N u x p|`` over times
-        and points; the basis is the eigenbasis of ``sum N^T (|p|^2 I - p p^T) N`` (the twist axis, towards the
-        children, has the least). First order, a lattice of steps ``h_c`` moves the shell at most ``sum h_c
-        lever_c``: each component gets an equal share of what today's one step ``h`` gives along the reference's
-        own axes (``h sum lever_axis``), the step a component's share over its lever. The bits saved per key are
-        ``-sum log2 ratio_c``.
+        The basis is the principal axes of the keys' motion (the eigenvectors of ``sum dx dx^T`` over the key to
+        key changes of the lattice's x, y, z, the vector part of ``d = conj(reference) * v``): a hinge (knee,
+        elbow, toe) then moves along one component, the other two nearly constant and cheap to code. (The
+        eigenbasis of the bone's lever, below, gave no more on the CMU clips: docs/compression.md, "Frames".)
+
+        The steps follow the bone's lever along each axis. A small change ``e`` of x, y, z (``w`` rebuilt) turns
+        the bone, in its own frame, by ``2 N e`` with ``N = w I + x x^T / w - [x]_x`` (``x, w`` of ``d``), and so
+        moves a point ``p`` of its subtree (its joints and shell vertices at each measured time, in the bone's
+        frame) by ``|2 N e x p|``; along a lattice axis ``u`` the lever is ``max |N u x p|`` over times and points.
+        To first order a lattice of steps ``h_c`` moves the shell at most ``sum h_c lever_c`` (half a step per
+        component, doubled to an angle): each component gets an equal share of what the unit step ``h`` gives in
+        the reference's own axes (``h sum lever_axis``), so the provable budget of :meth:`_unit_step` holds
+        whichever frame is chosen, and its step is that share over its own lever.
         """
         entry = self.active[i]
         if entry.kind != "rotation" or self.unit[i] <= 0 or self.sources[i].interpolation == Interpolation.CUBICSPLINE:
@@ -145,7 +149,7 @@ class Encoder:
         points = np.concatenate([heads[:, :, None], heads[:, :, None] + self.distance * columns], axis=2)
         points = points.reshape(len(self.times), -1, 3) * pose.scales[:, b, None, :]  # (T, P, 3)
         squared = np.einsum("tpi,tpi->tp", points, points)
-        moments = np.eye(3) * squared.sum(axis=1)[:, None, None] - np.einsum("tpi,tpj->tij", points, points)
+
         def levers(axes: np.ndarray) -> np.ndarray:  # (3,): max |N a_c x p| for each column a_c of ``axes``
             turned = np.einsum("tij,jc->tci", turn, axes)  # (T, 3 axes, 3)
             along = np.einsum("tci,tpi->tcp", turned, points)
@@ -157,7 +161,7 @@ class Encoder:
             return []
         options = []
         motion = np.diff(keys[:, :3], axis=0)
-        for matrix in (np.einsum("tki,tkl,tlj->ij", turn, moments, turn), motion.T @ motion):
+        for matrix in (motion.T @ motion,):
             _, vectors = np.linalg.eigh(matrix)
             if not np.isfinite(vectors).all():
                 continue

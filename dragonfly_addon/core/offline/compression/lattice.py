@@ -49,7 +49,7 @@ class Lattice:
     #: per-component multipliers of the step on top of ``scale`` (None: all ones), see ``Encoder.candidate``
     shape: tuple | None = None
     frame: int = 0  #: which of the encoder's frames for the channel it is measured in (0: none)
-    grid: "Grid | None" = None  #: the lattice before rounding that ``q`` lies on
+    grid: Grid | None = None  #: the lattice before rounding that ``q`` lies on
 
 
 

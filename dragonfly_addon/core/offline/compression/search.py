@@ -16,17 +16,18 @@ from ...compressed import (
     EncodedTake,
     EncodedTrack,
     TimeBase,
+    basis_matrix,
     block_layout,
     build_track,
     dequantize,
+    record_rotation,
 )
 from ...pose import to_root
 from ...sampling import sample
 from ...skeleton import Skeleton
-from ...compressed import basis_matrix, record_rotation
 from ...transforms import compose, matrix3_to_quat, quat_conjugate, quat_multiply, quat_normalize
 from ..reduction import _budgets, _entries, _Entry, _sensitivities, key_times
-from .lattice import BASIS_BITS, EXTRA_STEP_BITS, Lattice, on_lattice, quantise, relative_rotation, verbatim
+from .lattice import Lattice, on_lattice, quantise, relative_rotation, verbatim
 from .rice import rice_encode
 from .times import time_base
 

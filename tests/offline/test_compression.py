@@ -536,3 +536,127 @@ def test_a_resampling_rate_can_be_asked_for():
     _, report = compress(take, arm, 3e-4 * arm.height(), 0.05, resample=240.0)
     assert report.sample_rate in (0.0, 240.0)  # used only when smaller than the take without resampling
     assert report.max_error <= 3e-4 * arm.height()
+
+
+# --- aligned frames: a basis and a step per component for a rotation's x, y, z --------------------------------
+
+def _aligned_codes(take: Take) -> dict[str, fmt.ChannelCode]:
+    return {t.bone: c for t in encoding(take).tracks for c in t.channels
+            if c.codec == fmt.LATTICE and c.basis is not None}
+
+
+def _residual_bytes(take: Take) -> int:
+    encoded = encoding(take)
+    return len(encoded.stream) + len(encoded.unary) + -(-fmt.WIDTH_BITS * len(encoded.widths) // 8)
+
+
+def test_hinges_of_a_cmu_clip_get_an_aligned_frame_that_saves_bits_within_the_bound(monkeypatch):
+    """131_01 on ACL's protocol: the knees and elbows (hinges) get a basis and three different steps, the take
+    stays within the hard bound (the encoder's measurement and an independent one of the decoded take), decoding
+    gives the encoder's values bit for bit, and the residuals are smaller than with no frames at all."""
+    path = ASSETS / "131_01.bvh"
+    if not path.exists():
+        pytest.skip(f"shared BVH asset {path} is absent")
+    from dragonfly_addon.core.formats.bvh import read_bvh
+    from dragonfly_addon.core.offline.compression import search
+
+    model = read_bvh(path)
+    skeleton, take = model.skeleton, every_fifth_frame(model.takes[0])
+    tolerance, distance = 0.01 / CM_PER_UNIT, 3.0 / CM_PER_UNIT
+    assert search.ALIGNED_FRAMES
+    compressed, report = compress(take, skeleton, tolerance, distance, effort="fast", resample=None)
+    aligned = _aligned_codes(compressed)
+    assert {"LeftKnee", "RightKnee", "LeftElbow", "RightElbow"} <= set(aligned)
+    assert "LFingers" not in aligned and "Hips" not in aligned  # no lever or motion difference: one float step
+    for bone, code in aligned.items():
+        assert code.form == fmt.RELATIVE and np.shape(code.step) == (3,) and (np.asarray(code.step) > 0).all()
+        assert np.linalg.norm(code.basis) == pytest.approx(1.0, abs=1e-12)
+        if bone.endswith(("Knee", "Elbow")):  # the lever along the hinge differs from the lever across it
+            assert len(set(code.step)) >= 2
+    plain = [c for t in encoding(compressed).tracks for c in t.channels
+             if c.codec == fmt.LATTICE and c.basis is None]
+    assert plain and all(np.ndim(c.step) == 0 for c in plain)
+
+    encoded = encoding(compressed)
+    decoded = fmt.decode(encoded, take.name, take.start, take.duration, take.loop, take.metadata)
+    assert arrays_equal(decoded, compressed)
+    measured = virtual_vertex_error(take, decoded, skeleton, key_times(take), distance)
+    assert 0 < measured.max() <= tolerance
+    assert measured.max() == pytest.approx(report.max_error, rel=1e-9)
+
+    monkeypatch.setattr(search, "ALIGNED_FRAMES", False)
+    without, _ = compress(take, skeleton, tolerance, distance, effort="fast", resample=None)
+    assert not _aligned_codes(without)
+    assert _residual_bytes(compressed) <= 0.95 * _residual_bytes(without)  # measured: 12,238 vs 13,384
+
+
+def test_an_aligned_lattice_is_the_relative_rotation_measured_along_its_basis():
+    """The encoder's lattice components are ``R(basis)^T xyz`` of the relative rotation; ``dequantize`` turns the
+    lattice points back into the rotations the encoder measured, and a per-component step coarsens one axis."""
+    path = ASSETS / "131_01.bvh"
+    if not path.exists():
+        pytest.skip(f"shared BVH asset {path} is absent")
+    from dragonfly_addon.core.formats.bvh import read_bvh
+    from dragonfly_addon.core.offline.compression.lattice import relative_rotation
+    from dragonfly_addon.core.offline.compression.search import Encoder
+
+    model = read_bvh(path)
+    skeleton, take = model.skeleton, every_fifth_frame(model.takes[0])
+    encoder = Encoder(take, skeleton, 0.01 / CM_PER_UNIT, 3.0 / CM_PER_UNIT)
+    knee = next(i for i, e in enumerate(encoder.active) if skeleton.names[e.bone] == "LeftKnee"
+                and e.kind == "rotation")
+    assert len(encoder.frames[knee]) == 1
+    lattice = encoder.candidate(knee, 16.0, frame=1)
+    plain = encoder.candidate(knee, 16.0, frame=0)
+    assert lattice.code.basis is not None and plain.code.basis is None and np.ndim(plain.code.step) == 0
+    assert encoder.candidate(knee, 16.0).bits == min(lattice.bits, plain.bits)
+    assert lattice.bits < plain.bits
+    found = lattice.grid
+    _, relative = relative_rotation(encoder.active[knee].values)
+    along = found.base + found.scaled * found.step
+    assert np.allclose(fmt.in_basis(along, fmt.basis_matrix(found.basis)), relative[:, :3], atol=1e-12)
+    played = fmt.dequantize(lattice.code, lattice.q)
+    assert np.array_equal(played, lattice.values)
+    assert np.abs(np.abs(np.einsum("ki,ki->k", played, encoder.active[knee].values)) - 1.0).max() < 1e-4
+    coarser = encoder.candidate(knee, 16.0, (1.0, 1.0, 2.0), frame=1)  # the hinge's own axis, the most motion
+    assert np.array_equal(coarser.code.step, lattice.code.step * [1.0, 1.0, 2.0])
+    assert coarser.bits < lattice.bits
+
+
+@st.composite
+def hinge_chains(draw):
+    """Chains of 2-5 bones, each turning about its own random hinge axis (and a little off it) over 80-240 keys,
+    some with scales: the rotations a frame aligned with the motion codes cheaply."""
+    count = draw(st.integers(2, 5))
+    rng = np.random.default_rng(draw(st.integers(0, 2 ** 31)))
+    skeleton = Skeleton([f"b{i}" for i in range(count)], list(range(-1, count - 1)),
+                        rest_translations=rng.normal(0, 1, (count, 3)),
+                        rest_scales=rng.uniform(0.5, 2.0, (count, 3)) if draw(st.booleans()) else None)
+    keys = draw(st.integers(80, 240))
+    times = np.arange(keys) / 30.0
+    tracks = []
+    for i in range(count):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        angle = rng.uniform(0.2, 2.0) * np.sin(rng.uniform(0.5, 4.0) * times + rng.uniform(0, 6)) + rng.uniform(-1, 1)
+        wobble = rng.uniform(0, 0.05) * rng.standard_normal((keys, 3)).cumsum(axis=0) / np.sqrt(keys)
+        half = (angle[:, None] * axis + wobble) / 2.0
+        norm = np.linalg.norm(half, axis=1, keepdims=True)
+        quats = np.concatenate([np.sin(norm) * half / np.maximum(norm, 1e-12), np.cos(norm)], axis=1)
+        tracks.append(Track(f"b{i}", rotation=Channel(times, quats)))
+    tracks[0] = Track("b0", translation=Channel(times, rng.normal(0, 0.1, (keys, 3)).cumsum(axis=0)),
+                      rotation=tracks[0].rotation)
+    return skeleton, Take("hinges", tracks, duration=float(times[-1]))
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(hinge_chains(), st.sampled_from([1e-4, 1e-3, 1e-2]), st.sampled_from(["fast", "best"]))
+def test_random_hinge_chains_with_aligned_frames_stay_within_tolerance(rig, tolerance, effort):
+    skeleton, take = rig
+    compressed, report = compress(take, skeleton, tolerance, 0.1, effort=effort, resample=None)
+    assert model_error(take, compressed, skeleton, 0.1) <= tolerance * (1 + 1e-9) + 1e-12
+    encoded = encoding(compressed)
+    decoded = fmt.decode(encoded, take.name, take.start, take.duration, take.loop, take.metadata)
+    assert arrays_equal(decoded, compressed)
+    for code in _aligned_codes(compressed).values():
+        assert np.shape(code.step) == (3,) and (np.asarray(code.step) > 0).all()

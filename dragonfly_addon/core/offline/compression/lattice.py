@@ -27,10 +27,10 @@ from .rice import best_order
 
 #: a rotation channel relative to its reference keeps ``w >= ROTATION_MIN_W`` to be stored as x, y, z only
 ROTATION_MIN_W = 0.3
-#: bits a lattice's header costs beyond the one-step record's, per extra step (one per component) and for a basis
-#: (a unit quaternion), as the encoder counts them (float32 numbers)
-EXTRA_STEP_BITS = 32
-BASIS_BITS = 128
+#: bits a lattice's header costs beyond the one-step record's, per extra step (one per component) and for a basis,
+#: as the encoder counts them: the packed record's 16-bit steps and three int16 numbers for a rotation
+EXTRA_STEP_BITS = 16
+BASIS_BITS = 48
 #: iterations of the minimax search for a reference rotation when the keys' mean is too far from some key
 MINIMAX_ROUNDS = 200
 

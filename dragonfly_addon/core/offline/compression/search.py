@@ -44,8 +44,9 @@ CHANNEL_FACTORS = (2.0, 2 ** 0.5, 2 ** 0.25)
 ALIGNED_FRAMES = True
 #: the factors by which ``effort="best"`` then tries each component of an aligned channel's step coarser on its own
 COMPONENT_FACTORS = (2 ** 0.5, 2 ** 0.25)
-#: which components (0: the twist, the least lever; 1, 2: the swing axes) that pass tries
-COARSENED_COMPONENTS = (0, 1, 2)
+#: which components of an aligned frame that pass tries: the two that move least (the frame's axes are in order of
+#: motion; the hinge's own axis, 2, never took a coarser step on the CMU clips)
+COARSENED_COMPONENTS = (0, 1)
 #: the smallest ``w`` of a relative rotation the frame's first-order lever model divides by
 FRAME_MIN_W = 0.3
 

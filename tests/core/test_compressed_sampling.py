@@ -96,9 +96,12 @@ def test_long_takes_forward_playback_and_crowds_match_bit_for_bit(segments, loop
     assert loaded._decoded is None
 
 
-def test_cmu_clip_plays_compressed_and_stays_near_its_stored_bytes():
+def test_cmu_clip_plays_compressed_and_stays_near_its_stored_bytes(monkeypatch):
     if not CMU.exists():
         pytest.skip(f"{CMU} absent")
+    from dragonfly_addon.core.offline.compression import search
+
+    monkeypatch.setattr(search, "ALIGNED_FRAMES", False)  # measured against the compact record, which holds none
     model = read_bvh(CMU)
     skeleton = model.skeleton
     compressed, _ = compress(model.takes[0], skeleton, 0.0003 * skeleton.height(), effort="fast", resample=None)

@@ -602,12 +602,17 @@ def bvh_models():
     if not clips:
         pytest.skip(f"no BVH clips in {BVH}")
     from dragonfly_addon.core.formats.bvh import read_bvh
+    from dragonfly_addon.core.offline.compression import search
 
     out = []
-    for path in clips:
-        m = read_bvh(str(path))
-        take, _ = core.compress(m.takes[0], m.skeleton, 0.0003 * m.skeleton.height(), effort="fast")
-        out.append((path.name, dataclasses.replace(m, takes=[take, *m.takes[1:]]), take))
+    aligned, search.ALIGNED_FRAMES = search.ALIGNED_FRAMES, False  # the first and compact records hold no frames
+    try:
+        for path in clips:
+            m = read_bvh(str(path))
+            take, _ = core.compress(m.takes[0], m.skeleton, 0.0003 * m.skeleton.height(), effort="fast")
+            out.append((path.name, dataclasses.replace(m, takes=[take, *m.takes[1:]]), take))
+    finally:
+        search.ALIGNED_FRAMES = aligned
     return out
 
 

@@ -110,7 +110,7 @@ def test_acl_protocol_on_a_cmu_clip_holds_the_hard_bound_and_joint_rounding_lowe
     encoder = Encoder(take, skeleton, tolerance, distance)
     nearest = [encoder.candidate(i, 16.0) for i in range(len(encoder.active))]
     joint, _, _ = encoder.round_jointly(nearest)
-    assert [a.code.step for a in joint] == [b.code.step for b in nearest]
+    assert all(np.array_equal(a.code.step, b.code.step) for a, b in zip(joint, nearest))
     moved = sum(int((a.q != b.q).sum()) for a, b in zip(joint, nearest) if a.q is not None)
     assert moved > 0
     errors = [virtual_vertex_error(take, encoder.take_of(choice), skeleton, encoder.times, distance).max()
@@ -583,11 +583,17 @@ def test_hinges_of_a_cmu_clip_get_an_aligned_frame_that_saves_bits_within_the_bo
     measured = virtual_vertex_error(take, decoded, skeleton, key_times(take), distance)
     assert 0 < measured.max() <= tolerance
     assert measured.max() == pytest.approx(report.max_error, rel=1e-9)
+    back = reloaded(compressed, skeleton)  # the packed record holds the frames
+    assert arrays_equal(back, compressed) and _aligned_codes(back).keys() == aligned.keys()
+    old = dfly.loads(dfly.dumps(AnimatedModel(skeleton, takes=[compressed]), version=dfly.COMPACT_CODEC_VERSION))
+    assert encoding(old.takes[0]) is None and arrays_equal(old.takes[0], compressed)  # v3: the keys, nothing lost
 
     monkeypatch.setattr(search, "ALIGNED_FRAMES", False)
     without, _ = compress(take, skeleton, tolerance, distance, effort="fast", resample=None)
     assert not _aligned_codes(without)
-    assert _residual_bytes(compressed) <= 0.95 * _residual_bytes(without)  # measured: 12,238 vs 13,384
+    assert _residual_bytes(compressed) <= 0.95 * _residual_bytes(without)  # measured: 12,198 vs 13,384
+    # the take's record, frames' headers included: measured 12,970 vs 13,866 bytes
+    assert fmt.take_record_size(compressed, skeleton) <= 0.96 * fmt.take_record_size(without, skeleton)
 
 
 def test_an_aligned_lattice_is_the_relative_rotation_measured_along_its_basis():
@@ -655,8 +661,11 @@ def test_random_hinge_chains_with_aligned_frames_stay_within_tolerance(rig, tole
     skeleton, take = rig
     compressed, report = compress(take, skeleton, tolerance, 0.1, effort=effort, resample=None)
     assert model_error(take, compressed, skeleton, 0.1) <= tolerance * (1 + 1e-9) + 1e-12
+    assert report.encoded and report.max_error <= tolerance
     encoded = encoding(compressed)
     decoded = fmt.decode(encoded, take.name, take.start, take.duration, take.loop, take.metadata)
     assert arrays_equal(decoded, compressed)
     for code in _aligned_codes(compressed).values():
         assert np.shape(code.step) == (3,) and (np.asarray(code.step) > 0).all()
+    back = reloaded(compressed, skeleton)
+    assert arrays_equal(back, compressed) and _aligned_codes(back).keys() == _aligned_codes(compressed).keys()

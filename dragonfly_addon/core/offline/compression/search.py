@@ -12,6 +12,7 @@ from ...animation import Interpolation, Take
 from ...compressed import (
     EXPLICIT,
     LATTICE,
+    MAX_LEVEL,
     ChannelCode,
     EncodedTake,
     EncodedTrack,
@@ -37,6 +38,10 @@ FLATTEN = (0.7, 1.0)
 COMMON_FACTORS = (2 ** 0.5, 2 ** 0.25, 2 ** 0.125)
 #: the factors by which ``effort="best"`` tries each channel's step coarser, one pass over the channels each
 CHANNEL_FACTORS = (2.0, 2 ** 0.5, 2 ** 0.25)
+#: after joint rounding, the key times whose largest error is above this share of the largest are repaired
+REPAIR_SHARE = 0.8
+#: moves (one lattice step of one component of one key) per repaired time, at most
+REPAIR_MOVES = 2
 
 
 class Encoder:
@@ -335,7 +340,111 @@ class Encoder:
                     parts[entry.kind][:, b] = self._played_q(chosen[i].code, out[i].q)
             own = compose(parts["translation"][:, b], parts["rotation"][:, b], parts["scale"][:, b])
             model_q[:, b] = own if parent is None else parent @ own
-        return out, parts, model_q
+        return self.repair(out, parts, model_q, bones)
+
+    def _time_errors(self, model: np.ndarray, times, bones) -> np.ndarray:
+        """Largest virtual-vertex displacement (n, B) of ``bones`` at ``times`` (indices of the measured times),
+        ``model`` (n, B, 4, 4) their model matrices."""
+        delta = model[..., :3, :] - self.reference[times][:, bones]
+        worst = np.zeros(delta.shape[:2])
+        for axis in range(3):
+            moved = delta[..., axis] * self.distance + delta[..., 3]
+            worst = np.maximum(worst, np.einsum("tbi,tbi->tb", moved, moved))
+        return np.sqrt(worst)
+
+    def repair(self, chosen: list[Lattice], parts: dict, model: np.ndarray, bones) -> tuple:
+        """Joint rounding leaves a few key times with most of the largest error; at each time whose largest error
+        (over ``bones``) is above ``REPAIR_SHARE`` of the largest, move single components of single keys one
+        lattice step at a time (up to ``REPAIR_MOVES``), each time the move that lowers that time's largest error
+        most. A key's value only changes the pose at its own time, so the times are repaired all at once, each with
+        its own moves; the steps are unchanged, the residuals move by a step or two."""
+        bones = np.asarray(bones, dtype=np.int64)
+        errors = self._time_errors(model[:, bones], slice(None), bones)  # (T, B)
+        worst = errors.max(axis=1, initial=0.0)
+        top = float(worst.max(initial=0.0))
+        chosen_times = np.flatnonzero(worst > REPAIR_SHARE * top) if top > 0 else np.zeros(0, np.int64)
+        where = {int(b): k for k, b in enumerate(bones)}
+        movable = [i for b in bones for i in self.channels_of[int(b)]
+                   if chosen[i].code.codec == LATTICE and chosen[i].q is not None and self.keyed_at_times[i]]
+        if not len(chosen_times) or not movable:
+            return chosen, parts, model
+        sel = chosen_times
+        local = {kind: parts[kind][sel].copy() for kind in parts}  # (n, J, C)
+        placed = model[sel].copy()  # (n, J, 4, 4)
+        err = errors[sel].copy()  # (n, B)
+        qs: dict[int, np.ndarray] = {}
+        parents = self.skeleton.parents
+
+        def trial(i: int, c: int, step: int, rows_at=slice(None)):
+            """Channel i's component c moved by ``step`` at the selected times ``rows_at``: (valid, values, the
+            subtree's new model matrices, its errors)."""
+            entry = self.active[i]
+            b, kind = entry.bone, entry.kind
+            q = (qs[i] if i in qs else chosen[i].q)[sel[rows_at]].copy()
+            q[:, c] += step
+            valid = (q[:, c] >= 0) & (q[:, c] <= MAX_LEVEL)
+            values = self._played_q(chosen[i].code, q)
+            own_parts = {k: local[k][rows_at, b] for k in local}
+            own_parts[kind] = values
+            own = compose(own_parts["translation"], own_parts["rotation"], own_parts["scale"])
+            p = int(parents[b])
+            new = own if p < 0 else placed[rows_at, p] @ own
+            change = new @ inverse[rows_at, b]
+            subtree = self.subtrees[b]
+            moved = change[:, None] @ placed[rows_at][:, subtree]
+            return valid, values, moved, self._time_errors(moved, sel[rows_at], subtree)
+
+        inside = {b: np.isin(bones, self.subtrees[b]) for b in {self.active[i].bone for i in movable}}
+        for _ in range(REPAIR_MOVES):
+            inverse = np.linalg.inv(placed)  # (n, J, 4, 4), once per round
+            best = err.max(axis=1)
+            worst_bone = err.argmax(axis=1)  # only a move of one of its ancestors' (or its own) keys can lower it
+            pick = np.full(len(sel), -1)
+            moves = []
+            for i in movable:
+                b = self.active[i].bone
+                rows = np.flatnonzero(inside[b][worst_bone])
+                if not len(rows):
+                    continue
+                others = np.where(inside[b][None, :], 0.0, err[rows]).max(axis=1)
+                for c in range(chosen[i].q.shape[1]):
+                    for step in (-1, 1):
+                        valid, _, _, sub = trial(i, c, step, rows)
+                        after = np.maximum(others, sub.max(axis=1))
+                        better = valid & (after < best[rows] * (1.0 - 1e-12))
+                        best[rows[better]] = after[better]
+                        pick[rows[better]] = len(moves)
+                        moves.append((i, c, step))
+            if (pick < 0).all():
+                break
+            for m in np.unique(pick[pick >= 0]).tolist():
+                i, c, step = moves[m]
+                rows = np.flatnonzero(pick == m)
+                _, values, moved, sub = trial(i, c, step, rows)
+                entry = self.active[i]
+                if i not in qs:
+                    qs[i] = chosen[i].q.copy()
+                qs[i][sel[rows], c] += step
+                local[entry.kind][rows, entry.bone] = values
+                subtree = self.subtrees[entry.bone]
+                placed[rows[:, None], subtree[None, :]] = moved
+                err[rows[:, None], np.array([where[int(x)] for x in subtree])[None, :]] = sub
+        out = list(chosen)
+        parts = {kind: array.copy() for kind, array in parts.items()}
+        model = model.copy()
+        for kind in parts:
+            parts[kind][sel] = local[kind]
+        model[sel] = placed
+        for i, q in qs.items():
+            lattice = on_lattice(self.active[i], self.base_of[i], self._grid(i, chosen[i].code.step), q)
+            if lattice is not None:
+                lattice.scale = chosen[i].scale
+                out[i] = lattice
+            else:  # a residual too wide for the codec: keep the keys as they were, and the poses they make
+                entry = self.active[i]
+                parts[entry.kind][sel, entry.bone] = self._played_q(chosen[i].code, chosen[i].q[sel])
+                model = to_root(compose(parts["translation"], parts["rotation"], parts["scale"]), self.skeleton)
+        return out, parts, model
 
     @staticmethod
     def _played_q(code: ChannelCode, q: np.ndarray) -> np.ndarray:

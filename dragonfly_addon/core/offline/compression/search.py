@@ -35,7 +35,7 @@ from .times import time_base
 #: the smallest
 FLATTEN = (0.7, 1.0)
 #: refinements of the common factor, after doubling
-COMMON_FACTORS = (2 ** 0.5, 2 ** 0.25, 2 ** 0.125)
+COMMON_FACTORS = (2 ** 0.5, 2 ** 0.25, 2 ** 0.125, 2 ** 0.0625)
 #: the factors by which ``effort="best"`` tries each channel's step coarser, one pass over the channels each
 CHANNEL_FACTORS = (2.0, 2 ** 0.5, 2 ** 0.25)
 #: after joint rounding, the key times whose largest error is above this share of the largest are repaired

@@ -10,6 +10,7 @@ import numpy as np
 
 from ...animation import Interpolation, Take
 from ...compressed import (
+    BLOCK,
     EXPLICIT,
     LATTICE,
     MAX_LEVEL,
@@ -54,6 +55,15 @@ FRAME_MIN_W = 0.3
 REPAIR_SHARE = 0.8
 #: moves (one lattice step of one component of one key) per repaired time, at most
 REPAIR_MOVES = 2
+#: passes of the rate pass over the channels once the steps are chosen (0: none)
+RATE_PASSES = 1
+
+
+def _rice_costs(q: np.ndarray, order: int, ks: np.ndarray) -> np.ndarray:
+    """Bits of each residual of one component's indices ``q`` at prediction ``order``, Rice parameters ``ks``."""
+    r = np.diff(q, n=order) if order else q
+    v = (np.where(r >= 0, 2 * r, -2 * r - 1) if order else r).astype(np.int64)
+    return ks + 1 + (v >> ks)
 
 
 class Encoder:
@@ -337,7 +347,82 @@ class Encoder:
                         self.adopt_one(change)
                         scales[i] *= factor
             self._coarsen_components(scales, limit)
+        if RATE_PASSES:
+            self.state["chosen"] = self.rate_pass(list(self.state["chosen"]), limit)
         return list(self.state["chosen"])
+
+    def rate_pass(self, chosen: list[Lattice], limit: float) -> list[Lattice]:
+        """Once the steps are chosen, move single keys one lattice step where that makes their Rice codes shorter
+        (a residual crossing below a multiple of its block's ``2 ** k``) and every shell of the bone's subtree at
+        that time stays within ``limit``. Per component and direction, the keys whose residuals do not overlap
+        (every ``order + 1``-th) are moved at once; a channel is kept as it was unless its bits fell."""
+        state = self.state
+        parts = {k: v.copy() for k, v in state["parts"].items()}
+        model = state["model"].copy()
+        T = len(self.times)
+        parents = self.skeleton.parents
+        out = list(chosen)
+        for _ in range(RATE_PASSES):
+            for i in range(len(out)):
+                lat = out[i]
+                if lat.code.codec != LATTICE or lat.q is None or not self.keyed_at_times[i]:
+                    continue
+                entry = self.active[i]
+                b, kind = entry.bone, entry.kind
+                subtree = self.subtrees[b]
+                p = int(parents[b])
+                q = lat.q.copy()
+                changed = False
+                for c in range(q.shape[1]):
+                    order = int(lat.code.orders[c])
+                    ks = np.repeat(lat.widths[c].astype(np.int64), BLOCK)[:T - order]
+                    for delta in (1, -1):
+                        for phase in range(order + 1):
+                            t = np.arange(order + phase, T, order + 1)
+                            if not len(t):
+                                continue
+                            col = q[:, c]
+                            before = _rice_costs(col, order, ks)
+                            moved = col.copy(); moved[t] += delta
+                            if moved.min() < 0 or moved.max() > MAX_LEVEL:
+                                continue
+                            after = _rice_costs(moved, order, ks)
+                            diff = after - before  # per residual
+                            gain = np.zeros(T)
+                            for m in range(order + 1):  # residual j = t - order + m
+                                j = t - order + m
+                                ok = (j >= 0) & (j < len(diff))
+                                gain[t[ok]] += diff[j[ok]]
+                            cand = t[gain[t] < 0]
+                            if not len(cand):
+                                continue
+                            rows = q[cand].copy(); rows[:, c] += delta
+                            values = self._played_q(lat.code, rows)
+                            own_parts = {k: parts[k][cand, b] for k in parts}
+                            own_parts[kind] = values
+                            own = compose(own_parts["translation"], own_parts["rotation"], own_parts["scale"])
+                            new = own if p < 0 else model[cand, p] @ own
+                            change = new @ np.linalg.inv(model[cand, b])
+                            moved_m = change[:, None] @ model[cand][:, subtree]
+                            err = self._time_errors(moved_m, cand, subtree).max(axis=1)
+                            okk = err <= limit
+                            acc = cand[okk]
+                            if not len(acc):
+                                continue
+                            q[acc, c] += delta
+                            parts[kind][acc, b] = values[okk]
+                            model[acc[:, None], subtree[None, :]] = moved_m[okk]
+                            changed = True
+                if changed:
+                    lattice = on_lattice(entry, self.base_of[i], lat.grid, q)
+                    if lattice is not None and lattice.bits <= lat.bits:
+                        lattice.scale, lattice.shape, lattice.frame = lat.scale, lat.shape, lat.frame
+                        out[i] = lattice
+                    else:
+                        parts[kind][:, b] = self._played_q(lat.code, lat.q)
+                        model = to_root(compose(parts["translation"], parts["rotation"], parts["scale"]), self.skeleton)
+        self.state = {**state, "parts": parts, "model": model, "chosen": out}
+        return out
 
     def _coarsen_components(self, scales: list[float], limit: float) -> None:
         """``best``'s last pass: each component of each aligned channel tried coarser on its own (parents first)."""

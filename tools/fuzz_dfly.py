@@ -90,14 +90,17 @@ def _axis_angle(axes: np.ndarray, angles: np.ndarray) -> np.ndarray:
     return np.concatenate([np.sin(angles / 2)[:, None] * axes, np.cos(angles / 2)[:, None]], axis=1)
 
 
-def build_compressed_model(seed: int = 0, bones: int = 5, keys: int = 24, geometry: bool = True) -> AnimatedModel:
-    """A valid version-2 model: :func:`build_model` plus a first take compressed by ``core.compress``.
+def build_compressed_model(seed: int = 0, bones: int = 5, keys: int = 24, geometry: bool = True,
+                           frames: bool = True) -> AnimatedModel:
+    """A valid version-2 model: :func:`build_model` plus a first take compressed by ``core.compress`` (``frames``:
+    with its rotations' aligned frames, which only the packed record holds).
 
     Its smooth channels use every time base kind (uniform, a grid with gaps, frames over a rate with and without
     gaps, irregular), every interpolation mode, a constant channel (folded to one key), a CUBICSPLINE channel
     (stored verbatim) and a half-turn rotation (stored with all four components on the lattice).
     """
     from dragonfly_addon.core import compress
+    from dragonfly_addon.core.offline.compression import search
 
     model = build_model(vertices=6, bones=bones, seed=seed, takes=1, keys=4, geometry=geometry)
     rng = np.random.default_rng(1000 + seed)
@@ -128,8 +131,12 @@ def build_compressed_model(seed: int = 0, bones: int = 5, keys: int = 24, geomet
             channels[kind] = Channel(times, values, mode, **extra)
         tracks.append(Track(f"b{b}", **channels))
     take = Take("compressed", tracks, loop=LoopMode.REPEAT, metadata={"seed": seed})
-    compressed, _report = compress(take, model.skeleton, 1e-3 * max(model.skeleton.height(), 1e-3), effort="fast",
-                               resample=None)  # keep every kind of time base and channel code
+    aligned, search.ALIGNED_FRAMES = search.ALIGNED_FRAMES, frames and search.ALIGNED_FRAMES
+    try:
+        compressed, _report = compress(take, model.skeleton, 1e-3 * max(model.skeleton.height(), 1e-3),
+                                       effort="fast", resample=None)  # keep every kind of time base and channel code
+    finally:
+        search.ALIGNED_FRAMES = aligned
     model.takes.insert(0, compressed)
     return model
 
@@ -142,11 +149,12 @@ def seed_files(count: int = 6, compressed: int = 2) -> list[bytes]:
               {"vertices": 1, "bones": 1, "takes": 1}, {"vertices": 4, "bones": 4, "geometry": False, "takes": 3},
               {"vertices": 20, "bones": 2, "takes": 0}, {"vertices": 8, "bones": 6, "keys": 7}]
     files = [dfly.dumps(build_model(seed=i, **shapes[i % len(shapes)])) for i in range(count)]
-    models = [build_compressed_model(seed=i, bones=4 + i, geometry=i % 2 == 1) for i in range(compressed)]
-    # each compressed model three times: the first record (version 2), the compact one (dfly.COMPACT_CODEC_VERSION)
-    # and the packed one (dfly.PACKED_CODEC_VERSION)
+    models = [build_compressed_model(seed=i, bones=4 + i, geometry=i % 2 == 1, frames=False) for i in range(compressed)]
+    framed = [build_compressed_model(seed=i, bones=4 + i, geometry=i % 2 == 1) for i in range(compressed)]
+    # each compressed model three times: the first record (version 2), the compact one (dfly.COMPACT_CODEC_VERSION),
+    # both without frames (which they cannot hold), and the packed one (dfly.PACKED_CODEC_VERSION), with them
     return files + [dfly.dumps(m, version=v) for v in (2, dfly.COMPACT_CODEC_VERSION) for m in models] + [
-        dfly.dumps(m) for m in models]
+        dfly.dumps(m) for m in framed]
 
 
 # ----------------------------------------------------------------------------------------------------- mutations

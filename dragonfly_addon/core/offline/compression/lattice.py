@@ -1,4 +1,6 @@
-"""Compression stage: one channel on a lattice of a given step (quantised, predicted, Rice coded), or verbatim."""
+"""Compression stage: one channel on a lattice of a given step (one, or one per component, and for a rotation
+relative to its reference a basis its x, y, z are measured along), quantised, predicted and Rice coded; or
+verbatim."""
 
 from __future__ import annotations
 

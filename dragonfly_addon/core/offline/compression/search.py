@@ -1,6 +1,7 @@
-"""Compression stage: the step search (one common factor per allocation, then channel by channel), the joint
-rounding of every key to the lower or upper lattice point (parents first, so a bone makes up for its ancestors'
-error) that each of the search's measurements uses, and the final encoding."""
+"""Compression stage: the step search (one common factor per allocation, then channel by channel, then component by
+component), each rotation's aligned frame (a basis along its motion and a step per component from its bone's
+lever), the joint rounding of every key to the lower or upper lattice point (parents first, so a bone makes up for
+its ancestors' error) that each of the search's measurements uses, and the final encoding."""
 
 from __future__ import annotations
 
@@ -275,7 +276,8 @@ class Encoder:
         self.state = change
 
     def search(self, effort: str) -> list[Lattice]:
-        """Steps for every active channel: a common factor, then (``best``) channel by channel (docs/compression.md)."""
+        """Steps for every active channel: a common factor, then (``best``) channel by channel and component by
+        component (docs/compression.md)."""
         n = len(self.active)
         exact = [verbatim(e, s, self.base_of[i]) for i, (e, s) in enumerate(zip(self.active, self.sources))]
         if n == 0 or self.tolerance <= 0:

@@ -119,7 +119,8 @@ class Encoder:
         The basis is the principal axes of the keys' motion (the eigenvectors of ``sum dx dx^T`` over the key to
         key changes of the lattice's x, y, z, the vector part of ``d = conj(reference) * v``): a hinge (knee,
         elbow, toe) then moves along one component, the other two nearly constant and cheap to code. (The
-        eigenbasis of the bone's lever, below, gave no more on the CMU clips: docs/compression.md, "Frames".)
+        eigenbasis of the bone's lever, ``sum N^T (|p|^2 I - p p^T) N`` with ``N`` and ``p`` as below, gave no
+        fewer bits on the CMU clips, alone or as a second choice: docs/compression.md, "Frames".)
 
         The steps follow the bone's lever along each axis. A small change ``e`` of x, y, z (``w`` rebuilt) turns
         the bone, in its own frame, by ``2 N e`` with ``N = w I + x x^T / w - [x]_x`` (``x, w`` of ``d``), and so

@@ -1,6 +1,7 @@
-"""Compression stage: the step search (one common factor per allocation, then channel by channel), the joint
-rounding of every key to the lower or upper lattice point (parents first, so a bone makes up for its ancestors'
-error) that each of the search's measurements uses, and the final encoding."""
+"""Compression stage: the step search (one common factor per allocation, then channel by channel, then component by
+component), each rotation's aligned frame (a basis along its motion and a step per component from its bone's
+lever), the joint rounding of every key to the lower or upper lattice point (parents first, so a bone makes up for
+its ancestors' error) that each of the search's measurements uses, and the final encoding."""
 
 from __future__ import annotations
 
@@ -133,7 +134,8 @@ class Encoder:
         The basis is the principal axes of the keys' motion (the eigenvectors of ``sum dx dx^T`` over the key to
         key changes of the lattice's x, y, z, the vector part of ``d = conj(reference) * v``): a hinge (knee,
         elbow, toe) then moves along one component, the other two nearly constant and cheap to code. (The
-        eigenbasis of the bone's lever, below, gave no more on the CMU clips: docs/compression.md, "Frames".)
+        eigenbasis of the bone's lever, ``sum N^T (|p|^2 I - p p^T) N`` with ``N`` and ``p`` as below, gave no
+        fewer bits on the CMU clips, alone or as a second choice: docs/compression.md, "Frames".)
 
         The steps follow the bone's lever along each axis. A small change ``e`` of x, y, z (``w`` rebuilt) turns
         the bone, in its own frame, by ``2 N e`` with ``N = w I + x x^T / w - [x]_x`` (``x, w`` of ``d``), and so
@@ -290,7 +292,8 @@ class Encoder:
         self.state = change
 
     def search(self, effort: str) -> list[Lattice]:
-        """Steps for every active channel: a common factor, then (``best``) channel by channel (docs/compression.md)."""
+        """Steps for every active channel: a common factor, then (``best``) channel by channel and component by
+        component (docs/compression.md)."""
         n = len(self.active)
         exact = [verbatim(e, s, self.base_of[i]) for i, (e, s) in enumerate(zip(self.active, self.sources))]
         if n == 0 or self.tolerance <= 0:

@@ -1,6 +1,7 @@
-"""Compression stage: the step search (one common factor per allocation, then channel by channel), the joint
-rounding of every key to the lower or upper lattice point (parents first, so a bone makes up for its ancestors'
-error) that each of the search's measurements uses, and the final encoding."""
+"""Compression stage: the step search (one common factor per allocation, then channel by channel, then component by
+component), each rotation's aligned frame (a basis along its motion and a step per component from its bone's
+lever), the joint rounding of every key to the lower or upper lattice point (parents first, so a bone makes up for
+its ancestors' error) that each of the search's measurements uses, and the final encoding."""
 
 from __future__ import annotations
 
@@ -10,22 +11,26 @@ import numpy as np
 
 from ...animation import Interpolation, Take
 from ...compressed import (
+    BLOCK,
     EXPLICIT,
     LATTICE,
+    MAX_LEVEL,
     ChannelCode,
     EncodedTake,
     EncodedTrack,
     TimeBase,
+    basis_matrix,
     block_layout,
     build_track,
     dequantize,
+    record_rotation,
 )
 from ...pose import to_root
 from ...sampling import sample
 from ...skeleton import Skeleton
-from ...transforms import compose, quat_normalize
+from ...transforms import compose, matrix3_to_quat, quat_conjugate, quat_multiply, quat_normalize
 from ..reduction import _budgets, _entries, _Entry, _sensitivities, key_times
-from .lattice import Lattice, grid, on_lattice, quantise, verbatim
+from .lattice import Lattice, on_lattice, quantise, relative_rotation, verbatim
 from .rice import rice_encode
 from .times import time_base
 
@@ -34,9 +39,32 @@ from .times import time_base
 #: the smallest
 FLATTEN = (0.7, 1.0)
 #: refinements of the common factor, after doubling
-COMMON_FACTORS = (2 ** 0.5, 2 ** 0.25, 2 ** 0.125)
+COMMON_FACTORS = (2 ** 0.5, 2 ** 0.25, 2 ** 0.125, 2 ** 0.0625)
 #: the factors by which ``effort="best"`` tries each channel's step coarser, one pass over the channels each
 CHANNEL_FACTORS = (2.0, 2 ** 0.5, 2 ** 0.25)
+#: RELATIVE rotations may get a lattice frame aligned with their motion (a basis) and a step per component of x, y,
+#: z from their bone's lever along each axis, where that saves bits (docs/compression.md, "Frames")
+ALIGNED_FRAMES = True
+#: the factors by which ``effort="best"`` then tries each component of an aligned channel's step coarser on its own
+COMPONENT_FACTORS = (2 ** 0.5, 2 ** 0.25)
+#: which components of an aligned frame that pass tries: the two that move least (the frame's axes are in order of
+#: motion; the hinge's own axis, 2, never took a coarser step on the CMU clips)
+COARSENED_COMPONENTS = (0, 1)
+#: the smallest ``w`` of a relative rotation the frame's first-order lever model divides by
+FRAME_MIN_W = 0.3
+#: after joint rounding, the key times whose largest error is above this share of the largest are repaired
+REPAIR_SHARE = 0.8
+#: moves (one lattice step of one component of one key) per repaired time, at most
+REPAIR_MOVES = 2
+#: passes of the rate pass over the channels once the steps are chosen (0: none)
+RATE_PASSES = 1
+
+
+def _rice_costs(q: np.ndarray, order: int, ks: np.ndarray) -> np.ndarray:
+    """Bits of each residual of one component's indices ``q`` at prediction ``order``, Rice parameters ``ks``."""
+    r = np.diff(q, n=order) if order else q
+    v = (np.where(r >= 0, 2 * r, -2 * r - 1) if order else r).astype(np.int64)
+    return ks + 1 + (v >> ks)
 
 
 class Encoder:
@@ -68,8 +96,7 @@ class Encoder:
                                for s in self.sources]
         self.evaluations = 0
         self._relatives: dict[int, np.ndarray] = {}
-        self._grids: dict = {}
-        self._cache: dict[tuple[int, float], Lattice | None] = {}
+        self._cache: dict[tuple, Lattice | None] = {}
         order = np.concatenate(skeleton.levels()) if skeleton.bone_count else np.zeros(0, np.int64)
         depth_first = {int(b): k for k, b in enumerate(order)}
         self.subtrees = {}
@@ -79,6 +106,10 @@ class Encoder:
                 if int(skeleton.parents[d]) in members and int(d) not in members:
                     members.append(int(d))
             self.subtrees[b] = np.array(sorted(members, key=depth_first.get), dtype=np.int64)
+        #: per channel: None, or (basis, ratios): the unit quaternion the lattice's x, y, z are measured along and
+        #: each component's step over the channel's unit step
+        self.frames: list[list[tuple[np.ndarray, np.ndarray]]] = [
+            self._frames(i) if ALIGNED_FRAMES else [] for i in range(len(self.active))]
 
     def _intern(self, times: np.ndarray) -> int:
         key = np.ascontiguousarray(times, dtype=np.float64).tobytes()
@@ -96,17 +127,101 @@ class Encoder:
             return 2.0 * limit
         return limit / (2.0 * math.sqrt(3.0))  # rotation: x, y, z and the rebuilt w (w >= 0.3), doubled to angle
 
-    def candidate(self, i: int, scale: float) -> Lattice:
+    def _frames(self, i: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Channel ``i``'s aligned lattice frames (a RELATIVE rotation's; none for others): each a basis (a unit
+        quaternion as the record stores it) and each component's step over the channel's unit step.
+
+        The basis is the principal axes of the keys' motion (the eigenvectors of ``sum dx dx^T`` over the key to
+        key changes of the lattice's x, y, z, the vector part of ``d = conj(reference) * v``): a hinge (knee,
+        elbow, toe) then moves along one component, the other two nearly constant and cheap to code. (The
+        eigenbasis of the bone's lever, ``sum N^T (|p|^2 I - p p^T) N`` with ``N`` and ``p`` as below, gave no
+        fewer bits on the CMU clips, alone or as a second choice: docs/compression.md, "Frames".)
+
+        The steps follow the bone's lever along each axis. A small change ``e`` of x, y, z (``w`` rebuilt) turns
+        the bone, in its own frame, by ``2 N e`` with ``N = w I + x x^T / w - [x]_x`` (``x, w`` of ``d``), and so
+        moves a point ``p`` of its subtree (its joints and shell vertices at each measured time, in the bone's
+        frame) by ``|2 N e x p|``; along a lattice axis ``u`` the lever is ``max |N u x p|`` over times and points.
+        To first order a lattice of steps ``h_c`` moves the shell at most ``sum h_c lever_c`` (half a step per
+        component, doubled to an angle): each component gets an equal share of what the unit step ``h`` gives in
+        the reference's own axes (``h sum lever_axis``), so the provable budget of :meth:`_unit_step` holds
+        whichever frame is chosen, and its step is that share over its own lever.
+        """
+        entry = self.active[i]
+        if entry.kind != "rotation" or self.unit[i] <= 0 or self.sources[i].interpolation == Interpolation.CUBICSPLINE:
+            return []
+        found = relative_rotation(entry.values)
+        if found is None:
+            return []
+        reference, keys = found
+        pose, _, _ = self._original_pose()
+        b = entry.bone
+        d = quat_multiply(np.broadcast_to(quat_conjugate(reference), (len(self.times), 4)), pose.rotations[:, b])
+        d = np.where(d[:, 3:4] < 0, -d, d)
+        x, w = d[:, :3], np.maximum(d[:, 3], FRAME_MIN_W)[:, None, None]
+        skew = np.zeros((len(d), 3, 3))
+        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -x[:, 2], x[:, 1], -x[:, 0]
+        skew -= skew.transpose(0, 2, 1)
+        turn = w * np.eye(3) + x[:, :, None] * x[:, None, :] / w - skew  # (T, 3, 3): N
+        relative = self._relative(b)  # (T, S, 4, 4): the subtree in the bone's frame
+        heads = relative[:, :, :3, 3]
+        columns = relative[:, :, :3, :3].transpose(0, 1, 3, 2)  # (T, S, 3 axes, 3)
+        points = np.concatenate([heads[:, :, None], heads[:, :, None] + self.distance * columns], axis=2)
+        points = points.reshape(len(self.times), -1, 3) * pose.scales[:, b, None, :]  # (T, P, 3)
+        squared = np.einsum("tpi,tpi->tp", points, points)
+
+        def levers(axes: np.ndarray) -> np.ndarray:  # (3,): max |N a_c x p| for each column a_c of ``axes``
+            turned = np.einsum("tij,jc->tci", turn, axes)  # (T, 3 axes, 3)
+            along = np.einsum("tci,tpi->tcp", turned, points)
+            size = np.einsum("tci,tci->tc", turned, turned)
+            return np.sqrt(np.maximum(size[:, :, None] * squared[:, None, :] - along * along, 0.0).max(axis=(0, 2)))
+
+        own = levers(np.eye(3))
+        if not (np.isfinite(own).all() and own.sum() > 0):
+            return []
+        options = []
+        motion = np.diff(keys[:, :3], axis=0)
+        for matrix in (motion.T @ motion,):
+            _, vectors = np.linalg.eigh(matrix)
+            if not np.isfinite(vectors).all():
+                continue
+            if np.linalg.det(vectors) < 0:
+                vectors[:, 0] = -vectors[:, 0]
+            basis = record_rotation(matrix3_to_quat(vectors))
+            aligned = levers(basis_matrix(basis))
+            if np.isfinite(aligned).all():
+                options.append((basis, own.sum() / (3.0 * np.maximum(aligned, own.sum() * 2.0 ** -10))))
+        return options
+
+    def candidate(self, i: int, scale: float, shape: tuple | None = None, frame: int | None = None) -> Lattice:
+        """Channel ``i`` on its lattice at ``scale`` times its unit step (0: verbatim). A RELATIVE rotation may be
+        measured in one of its aligned frames (``frame``: 0 none, ``k`` the ``k``-th of ``frames[i]``; None: the
+        one of fewest bits, the first-order error being the same), each component's step then also times the
+        frame's ratio and ``shape`` (per-component multipliers, None: ones)."""
         entry, source = self.active[i], self.sources[i]
         if source.interpolation == Interpolation.CUBICSPLINE or self.unit[i] <= 0 or scale <= 0:
             return verbatim(entry, source, self.base_of[i])
-        key = (i, scale)
-        if key not in self._cache:
-            self._cache[key] = quantise(entry, self.base_of[i], self.unit[i] * scale)
-            if self._cache[key] is not None:
-                self._cache[key].scale = scale
-        found = self._cache[key]
+        options = range(len(self.frames[i]) + 1) if frame is None else [frame]
+        found = None
+        for k in options:
+            lattice = self._on_frame(i, scale, shape if k else None, k)
+            if lattice is not None and (found is None or lattice.bits < found.bits):
+                found = lattice
         return verbatim(entry, source, self.base_of[i]) if found is None else found
+
+    def _on_frame(self, i: int, scale: float, shape: tuple | None, frame: int) -> Lattice | None:
+        key = (i, scale, shape, frame)
+        if key not in self._cache:
+            entry = self.active[i]
+            if frame == 0:
+                found = quantise(entry, self.base_of[i], self.unit[i] * scale)
+            else:
+                basis, ratios = self.frames[i][frame - 1]
+                steps = self.unit[i] * scale * ratios * (1.0 if shape is None else np.array(shape))
+                found = quantise(entry, self.base_of[i], steps, basis)
+            if found is not None:
+                found.scale, found.shape, found.frame = scale, shape, frame
+            self._cache[key] = found
+        return self._cache[key]
 
     def _track_args(self, i: int, lattice: Lattice) -> tuple:
         code, source = lattice.code, self.sources[i]
@@ -177,7 +292,8 @@ class Encoder:
         self.state = change
 
     def search(self, effort: str) -> list[Lattice]:
-        """Steps for every active channel: a common factor, then (``best``) channel by channel (docs/compression.md)."""
+        """Steps for every active channel: a common factor, then (``best``) channel by channel and component by
+        component (docs/compression.md)."""
         n = len(self.active)
         exact = [verbatim(e, s, self.base_of[i]) for i, (e, s) in enumerate(zip(self.active, self.sources))]
         if n == 0 or self.tolerance <= 0:
@@ -233,7 +349,102 @@ class Encoder:
                     if error <= limit:
                         self.adopt_one(change)
                         scales[i] *= factor
+            self._coarsen_components(scales, limit)
+        if RATE_PASSES:
+            self.state["chosen"] = self.rate_pass(list(self.state["chosen"]), limit)
         return list(self.state["chosen"])
+
+    def rate_pass(self, chosen: list[Lattice], limit: float) -> list[Lattice]:
+        """Once the steps are chosen, move single keys one lattice step where that makes their Rice codes shorter
+        (a residual crossing below a multiple of its block's ``2 ** k``) and every shell of the bone's subtree at
+        that time stays within ``limit``. Per component and direction, the keys whose residuals do not overlap
+        (every ``order + 1``-th) are moved at once; a channel is kept as it was unless its bits fell."""
+        state = self.state
+        parts = {k: v.copy() for k, v in state["parts"].items()}
+        model = state["model"].copy()
+        T = len(self.times)
+        parents = self.skeleton.parents
+        out = list(chosen)
+        for _ in range(RATE_PASSES):
+            for i in range(len(out)):
+                lat = out[i]
+                if lat.code.codec != LATTICE or lat.q is None or not self.keyed_at_times[i]:
+                    continue
+                entry = self.active[i]
+                b, kind = entry.bone, entry.kind
+                subtree = self.subtrees[b]
+                p = int(parents[b])
+                q = lat.q.copy()
+                changed = False
+                for c in range(q.shape[1]):
+                    order = int(lat.code.orders[c])
+                    ks = np.repeat(lat.widths[c].astype(np.int64), BLOCK)[:T - order]
+                    for delta in (1, -1):
+                        for phase in range(order + 1):
+                            t = np.arange(order + phase, T, order + 1)
+                            if not len(t):
+                                continue
+                            col = q[:, c]
+                            before = _rice_costs(col, order, ks)
+                            moved = col.copy(); moved[t] += delta
+                            if moved.min() < 0 or moved.max() > MAX_LEVEL:
+                                continue
+                            after = _rice_costs(moved, order, ks)
+                            diff = after - before  # per residual
+                            gain = np.zeros(T)
+                            for m in range(order + 1):  # residual j = t - order + m
+                                j = t - order + m
+                                ok = (j >= 0) & (j < len(diff))
+                                gain[t[ok]] += diff[j[ok]]
+                            cand = t[gain[t] < 0]
+                            if not len(cand):
+                                continue
+                            rows = q[cand].copy(); rows[:, c] += delta
+                            values = self._played_q(lat.code, rows)
+                            own_parts = {k: parts[k][cand, b] for k in parts}
+                            own_parts[kind] = values
+                            own = compose(own_parts["translation"], own_parts["rotation"], own_parts["scale"])
+                            new = own if p < 0 else model[cand, p] @ own
+                            change = new @ np.linalg.inv(model[cand, b])
+                            moved_m = change[:, None] @ model[cand][:, subtree]
+                            err = self._time_errors(moved_m, cand, subtree).max(axis=1)
+                            okk = err <= limit
+                            acc = cand[okk]
+                            if not len(acc):
+                                continue
+                            q[acc, c] += delta
+                            parts[kind][acc, b] = values[okk]
+                            model[acc[:, None], subtree[None, :]] = moved_m[okk]
+                            changed = True
+                if changed:
+                    lattice = on_lattice(entry, self.base_of[i], lat.grid, q)
+                    if lattice is not None and lattice.bits <= lat.bits:
+                        lattice.scale, lattice.shape, lattice.frame = lat.scale, lat.shape, lat.frame
+                        out[i] = lattice
+                    else:
+                        parts[kind][:, b] = self._played_q(lat.code, lat.q)
+                        model = to_root(compose(parts["translation"], parts["rotation"], parts["scale"]), self.skeleton)
+        self.state = {**state, "parts": parts, "model": model, "chosen": out}
+        return out
+
+    def _coarsen_components(self, scales: list[float], limit: float) -> None:
+        """``best``'s last pass: each component of each aligned channel tried coarser on its own (parents first)."""
+        depth = self.skeleton.depth
+        aligned = [i for i in range(len(self.active)) if self.frames[i]]
+        for factor in COMPONENT_FACTORS:
+            for i in sorted(aligned, key=lambda k: (depth[self.active[k].bone], -self.state["chosen"][k].bits)):
+                for c in COARSENED_COMPONENTS:
+                    current = self.state["chosen"][i]
+                    if current.code.codec != LATTICE or current.scale != scales[i] or not current.frame:
+                        break
+                    shape = list(current.shape or (1.0, 1.0, 1.0))
+                    shape[c] *= factor
+                    trial = self.candidate(i, scales[i], tuple(shape), current.frame)
+                    if trial.bits >= current.bits:
+                        continue
+                    error, change = self.measure_one(i, trial)
+                    if error <= limit:
+                        self.adopt_one(change)
 
     # Rounding. Nearest rounding makes each component's own error smallest, but a bone's error is the sum of its
     # ancestors' and its own: choosing, key by key, the lower or the upper lattice point of each component so that
@@ -247,12 +458,6 @@ class Encoder:
             local = compose(pose.translations, pose.rotations, pose.scales)
             self._pose = (pose, local, to_root(local, self.skeleton))
         return self._pose
-
-    def _grid(self, i: int, step: float):
-        key = (i, step)
-        if key not in self._grids:
-            self._grids[key] = grid(self.active[i], step)
-        return self._grids[key]
 
     def _relative(self, bone: int) -> np.ndarray:
         """The original model matrices of ``bone``'s subtree relative to ``bone``'s own (T, S, 4, 4): products of
@@ -316,7 +521,7 @@ class Encoder:
                 relative = self._relative(b)
                 for i in by_bone[b]:
                     entry = self.active[i]
-                    found = self._grid(i, chosen[i].code.step)
+                    found = chosen[i].grid
                     q = chosen[i].q.copy()
                     lower = np.floor(found.scaled).astype(np.int64)
                     for c in range(q.shape[1]):  # each component in turn, the others as chosen so far
@@ -330,12 +535,116 @@ class Encoder:
                         q[:, c] = np.where(errors[1] < errors[0], lower[:, c] + 1, lower[:, c])
                     lattice = None if np.array_equal(q, chosen[i].q) else on_lattice(entry, self.base_of[i], found, q)
                     if lattice is not None:
-                        lattice.scale = chosen[i].scale
+                        lattice.scale, lattice.shape, lattice.frame = chosen[i].scale, chosen[i].shape, chosen[i].frame
                         out[i] = lattice
                     parts[entry.kind][:, b] = self._played_q(chosen[i].code, out[i].q)
             own = compose(parts["translation"][:, b], parts["rotation"][:, b], parts["scale"][:, b])
             model_q[:, b] = own if parent is None else parent @ own
-        return out, parts, model_q
+        return self.repair(out, parts, model_q, bones)
+
+    def _time_errors(self, model: np.ndarray, times, bones) -> np.ndarray:
+        """Largest virtual-vertex displacement (n, B) of ``bones`` at ``times`` (indices of the measured times),
+        ``model`` (n, B, 4, 4) their model matrices."""
+        delta = model[..., :3, :] - self.reference[times][:, bones]
+        worst = np.zeros(delta.shape[:2])
+        for axis in range(3):
+            moved = delta[..., axis] * self.distance + delta[..., 3]
+            worst = np.maximum(worst, np.einsum("tbi,tbi->tb", moved, moved))
+        return np.sqrt(worst)
+
+    def repair(self, chosen: list[Lattice], parts: dict, model: np.ndarray, bones) -> tuple:
+        """Joint rounding leaves a few key times with most of the largest error; at each time whose largest error
+        (over ``bones``) is above ``REPAIR_SHARE`` of the largest, move single components of single keys one
+        lattice step at a time (up to ``REPAIR_MOVES``), each time the move that lowers that time's largest error
+        most. A key's value only changes the pose at its own time, so the times are repaired all at once, each with
+        its own moves; the steps are unchanged, the residuals move by a step or two."""
+        bones = np.asarray(bones, dtype=np.int64)
+        errors = self._time_errors(model[:, bones], slice(None), bones)  # (T, B)
+        worst = errors.max(axis=1, initial=0.0)
+        top = float(worst.max(initial=0.0))
+        chosen_times = np.flatnonzero(worst > REPAIR_SHARE * top) if top > 0 else np.zeros(0, np.int64)
+        where = {int(b): k for k, b in enumerate(bones)}
+        movable = [i for b in bones for i in self.channels_of[int(b)]
+                   if chosen[i].code.codec == LATTICE and chosen[i].q is not None and self.keyed_at_times[i]]
+        if not len(chosen_times) or not movable:
+            return chosen, parts, model
+        sel = chosen_times
+        local = {kind: parts[kind][sel].copy() for kind in parts}  # (n, J, C)
+        placed = model[sel].copy()  # (n, J, 4, 4)
+        err = errors[sel].copy()  # (n, B)
+        qs: dict[int, np.ndarray] = {}
+        parents = self.skeleton.parents
+
+        def trial(i: int, c: int, step: int, rows_at=slice(None)):
+            """Channel i's component c moved by ``step`` at the selected times ``rows_at``: (valid, values, the
+            subtree's new model matrices, its errors)."""
+            entry = self.active[i]
+            b, kind = entry.bone, entry.kind
+            q = (qs[i] if i in qs else chosen[i].q)[sel[rows_at]].copy()
+            q[:, c] += step
+            valid = (q[:, c] >= 0) & (q[:, c] <= MAX_LEVEL)
+            values = self._played_q(chosen[i].code, q)
+            own_parts = {k: local[k][rows_at, b] for k in local}
+            own_parts[kind] = values
+            own = compose(own_parts["translation"], own_parts["rotation"], own_parts["scale"])
+            p = int(parents[b])
+            new = own if p < 0 else placed[rows_at, p] @ own
+            change = new @ inverse[rows_at, b]
+            subtree = self.subtrees[b]
+            moved = change[:, None] @ placed[rows_at][:, subtree]
+            return valid, values, moved, self._time_errors(moved, sel[rows_at], subtree)
+
+        inside = {b: np.isin(bones, self.subtrees[b]) for b in {self.active[i].bone for i in movable}}
+        for _ in range(REPAIR_MOVES):
+            inverse = np.linalg.inv(placed)  # (n, J, 4, 4), once per round
+            best = err.max(axis=1)
+            worst_bone = err.argmax(axis=1)  # only a move of one of its ancestors' (or its own) keys can lower it
+            pick = np.full(len(sel), -1)
+            moves = []
+            for i in movable:
+                b = self.active[i].bone
+                rows = np.flatnonzero(inside[b][worst_bone])
+                if not len(rows):
+                    continue
+                others = np.where(inside[b][None, :], 0.0, err[rows]).max(axis=1)
+                for c in range(chosen[i].q.shape[1]):
+                    for step in (-1, 1):
+                        valid, _, _, sub = trial(i, c, step, rows)
+                        after = np.maximum(others, sub.max(axis=1))
+                        better = valid & (after < best[rows] * (1.0 - 1e-12))
+                        best[rows[better]] = after[better]
+                        pick[rows[better]] = len(moves)
+                        moves.append((i, c, step))
+            if (pick < 0).all():
+                break
+            for m in np.unique(pick[pick >= 0]).tolist():
+                i, c, step = moves[m]
+                rows = np.flatnonzero(pick == m)
+                _, values, moved, sub = trial(i, c, step, rows)
+                entry = self.active[i]
+                if i not in qs:
+                    qs[i] = chosen[i].q.copy()
+                qs[i][sel[rows], c] += step
+                local[entry.kind][rows, entry.bone] = values
+                subtree = self.subtrees[entry.bone]
+                placed[rows[:, None], subtree[None, :]] = moved
+                err[rows[:, None], np.array([where[int(x)] for x in subtree])[None, :]] = sub
+        out = list(chosen)
+        parts = {kind: array.copy() for kind, array in parts.items()}
+        model = model.copy()
+        for kind in parts:
+            parts[kind][sel] = local[kind]
+        model[sel] = placed
+        for i, q in qs.items():
+            lattice = on_lattice(self.active[i], self.base_of[i], chosen[i].grid, q)
+            if lattice is not None:
+                lattice.scale, lattice.shape, lattice.frame = chosen[i].scale, chosen[i].shape, chosen[i].frame
+                out[i] = lattice
+            else:  # a residual too wide for the codec: keep the keys as they were, and the poses they make
+                entry = self.active[i]
+                parts[entry.kind][sel, entry.bone] = self._played_q(chosen[i].code, chosen[i].q[sel])
+                model = to_root(compose(parts["translation"], parts["rotation"], parts["scale"]), self.skeleton)
+        return out, parts, model
 
     @staticmethod
     def _played_q(code: ChannelCode, q: np.ndarray) -> np.ndarray:

@@ -110,6 +110,13 @@ def run_acl(driver: Path, folder: Path, name: str, skeleton, times, precision_cm
     return report, read_output(out, bones, samples)
 
 
+def largest_difference(poses: np.ndarray, reference: np.ndarray) -> float:
+    """Largest absolute difference of two pose arrays (T, J, 10), a quaternion and its negation being equal."""
+    sign = np.where(np.sum(poses[..., 0:4] * reference[..., 0:4], axis=-1, keepdims=True) < 0.0, -1.0, 1.0)
+    flipped = np.concatenate([poses[..., 0:4] * sign, poses[..., 4:]], axis=-1)
+    return float(np.abs(flipped - reference).max())
+
+
 def errors_cm(reference: Take, poses: np.ndarray, skeleton, times) -> np.ndarray:
     """Our metric (T, J) in cm between ``reference`` and the take of ``poses`` at ``times``."""
     distance = SHELL_CM / CM_PER_UNIT
@@ -192,9 +199,11 @@ def main() -> int:
         driver = build_driver(folder)
         clips = []
         print("Conversion check: our 24 fps local poses -> float32 -> ACL with lossless formats (quatf_full, "
-              "vector3f_full, no pre-processing, no stripping) -> decompressed; object-space error, our metric, cm")
-        head = ["clip", "bones", "samples", "float32 input max", "ACL lossless max", "ACL's own max cm"]
-        widths = [8, 5, 7, 17, 16, 16]
+              "vector3f_full, no pre-processing, no stripping) -> decompressed; object-space error, our metric, cm; "
+              "lossless - input: the largest difference of any value from the float32 input (clip units)")
+        head = ["clip", "bones", "samples", "float32 input max", "ACL lossless max", "ACL's own max cm",
+                "lossless - input"]
+        widths = [8, 5, 7, 17, 16, 16, 16]
         print(row(head, widths))
         for path in paths:
             model = read_bvh(path)
@@ -209,7 +218,8 @@ def main() -> int:
             print(row([path.stem, skeleton.bone_count, len(times),
                        f"{errors_cm(take, as_float32, skeleton, times).max():.2e}",
                        f"{errors_cm(take, lossless, skeleton, times).max():.2e}",
-                       f"{report['acl_max_error'] * CM_PER_UNIT:.2e}"], widths))
+                       f"{report['acl_max_error'] * CM_PER_UNIT:.2e}",
+                       f"{largest_difference(lossless, as_float32):.1e}"], widths))
             clips.append((path.stem, skeleton, take, times))
         print()
         print(f"ACL (its default settings, qvvf error metric, recommended pre-processing) against compress (effort "

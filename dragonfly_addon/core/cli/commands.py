@@ -152,7 +152,7 @@ def _info(args, model: AnimatedModel) -> dict:
                        "embedded_image_bytes": None if m.image is None else len(m.image)} for m in model.materials],
         "takes": [{"name": t.name, "start": t.start, "duration": t.duration, "keys": t.key_count,
                    "tracks": len(t.tracks), "loop": t.loop.name.lower(), "compressed": encoding(t) is not None,
-                   "stored_bytes": take_record_size(t)} for t in model.takes],
+                   "stored_bytes": take_record_size(t, model.skeleton)} for t in model.takes],
         "bounding_sphere": _rest_sphere(model),
     }
 

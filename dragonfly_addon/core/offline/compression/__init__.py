@@ -129,18 +129,18 @@ def _compress(take: Take, skeleton: Skeleton, tolerance: float, distance: float,
             break
         # with a choice to make, each candidate is first encoded fast; only the smaller gets the best effort
         outcome = _finish(encoder, encoder.search("fast" if len(plans) > 1 else effort), take, plan)
-        outcome["size"] = take_record_size(outcome["take"])
+        outcome["size"] = take_record_size(outcome["take"], skeleton)
         outcomes.append(outcome)
     best = min(outcomes, key=lambda o: o["size"])
     if len(outcomes) > 1 and effort == "best" and best["chosen"]:
         encoder = best["encoder"]
         refined = _finish(encoder, encoder.search("best"), take, best["plan"])
-        refined["size"] = take_record_size(refined["take"])
+        refined["size"] = take_record_size(refined["take"], skeleton)
         best = min(best, refined, key=lambda o: o["size"])
     evaluations = sum(o["encoder"].evaluations for o in outcomes)
     encoder, chosen, encoded, compressed, errors = (best[k] for k in ("encoder", "chosen", "encoded", "take",
                                                                         "errors"))
-    raw_size = take_record_size(_plain(take))
+    raw_size = take_record_size(_plain(take), skeleton)
     stored = best["size"] < raw_size
     if not stored:  # the codec cannot beat the keys as they are (a handful of keys, say): keep them
         compressed, errors = take, np.zeros((len(encoder.times), skeleton.bone_count))

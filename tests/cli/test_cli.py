@@ -139,7 +139,7 @@ def test_info_json(capsys, model_path):
     assert [t["keys"] for t in info["takes"]] == [t.key_count for t in model.takes]
     assert [t["duration"] for t in info["takes"]] == [t.duration for t in model.takes]
     assert [t["compressed"] for t in info["takes"]] == [False] * len(model.takes)
-    assert [t["stored_bytes"] for t in info["takes"]] == [dfly.take_record_size(t) for t in model.takes]
+    assert [t["stored_bytes"] for t in info["takes"]] == [dfly.take_record_size(t, model.skeleton) for t in model.takes]
     assert [m["embedded_image_bytes"] for m in info["materials"]] == [
         None if m.image is None else len(m.image) for m in model.materials]
     center, radius = bounding_sphere(model.geometry.positions)
@@ -316,7 +316,7 @@ def test_compress_a_real_bvh_clip(capsys, tmp_path):
     assert report["distance"] == pytest.approx(DEFAULT_DISTANCE_FRACTION * height, rel=1e-12)
     for entry, take in zip(report["takes"], written.takes):
         assert entry["take"] == take.name and entry["effort"] == "fast"
-        assert entry["bytes_after"] == dfly.take_record_size(take)
+        assert entry["bytes_after"] == dfly.take_record_size(take, written.skeleton)
         assert entry["bytes_before"] > entry["bytes_after"] and entry["ratio"] > 1
         assert entry["quantized"] > 0 and 0 < entry["bits_per_value"] < 32
         assert 0 <= entry["p99_error"] <= entry["max_error"] <= tolerance
@@ -337,7 +337,7 @@ def test_compress_a_synthetic_dfly_text_report(capsys, tmp_path):
     assert_within(original, written, ["walk", "run"], 0.002, distance)
     assert "compressed 2 take(s)" in stdout and "effort best" in stdout and "q/v/f/d" in stdout
     for take in written.takes:
-        record = dfly.take_record_size(take)
+        record = dfly.take_record_size(take, written.skeleton)
         assert re.search(rf"^  {take.name} +{original.take(take.name).key_count} +{take.key_count} +\d+ +{record} ",
                          stdout, re.MULTILINE), stdout
     assert re.search(r"^  total ", stdout, re.MULTILINE)
@@ -345,9 +345,10 @@ def test_compress_a_synthetic_dfly_text_report(capsys, tmp_path):
     code, stdout, _ = call(capsys, "info", "--json", out)
     assert code == 0
     assert [(t["compressed"], t["stored_bytes"]) for t in json.loads(stdout)["takes"]] == [
-        (True, dfly.take_record_size(t)) for t in written.takes]
+        (True, dfly.take_record_size(t, written.skeleton)) for t in written.takes]
     code, stdout, _ = call(capsys, "info", out)
-    assert code == 0 and re.search(rf"walk .* compressed {dfly.take_record_size(written.take('walk'))} bytes", stdout)
+    assert code == 0 and re.search(rf"walk .* compressed {dfly.take_record_size(written.take('walk'), written.skeleton)} bytes",
+                                   stdout)
 
 
 def test_compress_take_filter_distance_and_a_compressed_input(capsys, tmp_path):

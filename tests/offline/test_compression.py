@@ -61,7 +61,7 @@ def test_cmu_clips_compress_ten_to_one_within_the_tolerance(clip):
     # measured here, independently of the report, at every frame of the clip
     assert model_error(take, compressed, skeleton, report.distance) <= 3e-4 * height
     assert report.bytes_before == take_bytes(take)  # raw float32 keys: the baseline
-    assert report.bytes_after == dfly.take_record_size(compressed)
+    assert report.bytes_after == dfly.take_record_size(compressed, skeleton)  # as the file stores it
     assert report.ratio >= 10.0
     assert compressed.track("LHipJoint") is None  # all zero in the file: the rest pose, dropped
     again = reloaded(compressed, skeleton)
@@ -444,7 +444,7 @@ def test_take_without_tracks_comes_back_as_it_was(skeleton):
     take = Take("empty", [], duration=1.0)
     compressed, report = compress(take, skeleton, 1e-3)
     assert compressed is take and not report.encoded and report.max_error == 0.0
-    assert report.bytes_after == dfly.take_record_size(take)
+    assert report.bytes_after == dfly.take_record_size(take, skeleton)
 
 
 def test_two_hand_set_keys_still_shrink_with_the_compact_record():
@@ -455,7 +455,7 @@ def test_two_hand_set_keys_still_shrink_with_the_compact_record():
                                                                                        "XYZ")))])
     compressed, report = compress(take, chain, 1e-3, 0.1)
     assert report.encoded and encoding(compressed) is not None
-    assert report.bytes_after == dfly.take_record_size(compressed) < dfly.take_record_size(take)
+    assert report.bytes_after == dfly.take_record_size(compressed, chain) < dfly.take_record_size(take, chain)
     assert report.keys_after == report.keys_before == 2 and report.max_error <= 1e-3
 
 

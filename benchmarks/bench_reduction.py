@@ -196,7 +196,7 @@ def main() -> int:
                 else:
                     after, bits, evaluations = report.bytes_after, f"{report.bits_per_value:.2f}", report.evaluations
                     exact = (same_bits(back, result) and encoding(back) is not None
-                             and dfly.take_record_size(back) == report.bytes_after)
+                             and dfly.take_record_size(back, skeleton) == report.bytes_after)
                     trip = "exact" if exact else "DIFFERS"
                 errors = virtual_vertex_error(take, back, skeleton, times, distance)  # (T, J), as the reports
                 worst, p99 = float(errors.max()), float(np.percentile(errors, 99))

@@ -235,8 +235,9 @@ def main() -> int:
         print()
         print("Over both clips: " + "; ".join(f"{codec} {raw} / {size} = {raw / size:.2f}:1"
                                               for codec, (raw, size) in totals.items()))
-        print("(ACL's bytes: its whole compressed_tracks buffer, no names or metadata; compress's: its take record in "
-              "the .dfly file, bone names included. ACL's max: its own qvvf error metric, in cm.)")
+        print("(ACL's bytes: its whole compressed_tracks buffer, no names or metadata; compress's: its take record as "
+              "the .dfly file stores it, tracks by the skeleton's bones, its header and metadata included. ACL's max: "
+              "its own qvvf error metric, in cm.)")
     return 0
 
 

@@ -563,6 +563,14 @@ def _zigzag(value: int) -> int:
     return (value << 1) if value >= 0 else ((-value << 1) - 1)
 
 
+def _raw_bytes(code: ChannelCode) -> bytes:
+    """A verbatim channel's values (and CUBICSPLINE tangents) as the compact records store them: float64."""
+    arrays = [code.values]
+    if code.interpolation == Interpolation.CUBICSPLINE:
+        arrays += [code.in_tangents, code.out_tangents]
+    return b"".join(np.asarray(a, "<f8").tobytes() for a in arrays)
+
+
 def compact_record(encoded: EncodedTake) -> bytes:
     """The compact record of ``encoded`` (which must be :func:`compact_exact`), as ``.dfly`` stores it after the
     take's encoding byte 2; the layout is in ``docs/dfly-format.md``."""
@@ -585,10 +593,7 @@ def compact_record(encoded: EncodedTake) -> bytes:
         for code in track.channels:
             out += bytes([int(code.interpolation), code.codec]) + _varint(code.time_base)
             if code.codec == RAW:
-                arrays = [code.values]
-                if code.interpolation == Interpolation.CUBICSPLINE:
-                    arrays += [code.in_tangents, code.out_tangents]
-                out += b"".join(np.asarray(a, "<f8").tobytes() for a in arrays)
+                out += _raw_bytes(code)
                 continue
             orders = [int(o) for o in code.orders]
             out += bytes([code.form, sum(o << (2 * c) for c, o in enumerate(orders))])
@@ -915,10 +920,7 @@ def packed_record(encoded: EncodedTake, bones=None, parts: dict | None = None) -
                 out += _varint(code.time_base)
             previous = code.time_base
             if code.codec == RAW:
-                arrays = [code.values]
-                if code.interpolation == Interpolation.CUBICSPLINE:
-                    arrays += [code.in_tangents, code.out_tangents]
-                out += b"".join(np.asarray(a, "<f8").tobytes() for a in arrays)
+                out += _raw_bytes(code)
                 continue
             orders = [int(o) for o in code.orders]
             out.append(sum(o << (2 * c) for c, o in enumerate(orders)))

@@ -85,19 +85,25 @@ def every_fifth_frame(take: Take) -> Take:
     return Take(take.name, tracks, start=take.start, duration=last - take.start)
 
 
+def acl_protocol_clip(name: str):
+    """A shared CMU clip on ACL's protocol: (skeleton, its take at 24 fps, hard 0.01 cm, 3 cm shell in its units);
+    skips when the asset is absent."""
+    path = ASSETS / f"{name}.bvh"
+    if not path.exists():
+        pytest.skip(f"shared BVH asset {path} is absent")
+    from dragonfly_addon.core.formats.bvh import read_bvh
+
+    model = read_bvh(path)
+    return model.skeleton, every_fifth_frame(model.takes[0]), 0.01 / CM_PER_UNIT, 3.0 / CM_PER_UNIT
+
+
 def test_acl_protocol_on_a_cmu_clip_holds_the_hard_bound_and_joint_rounding_lowers_the_error():
     """131_01 at 24 fps, shell 3 cm, hard max 0.01 cm: the encoder's own measurement and an independent one of the
     take read back from its file are within the bound; the same steps rounded jointly err less than rounded to the
     nearest lattice point, for about the same bits."""
-    path = ASSETS / "131_01.bvh"
-    if not path.exists():
-        pytest.skip(f"shared BVH asset {path} is absent")
-    from dragonfly_addon.core.formats.bvh import read_bvh
     from dragonfly_addon.core.offline.compression.search import Encoder
 
-    model = read_bvh(path)
-    skeleton, take = model.skeleton, every_fifth_frame(model.takes[0])
-    tolerance, distance = 0.01 / CM_PER_UNIT, 3.0 / CM_PER_UNIT
+    skeleton, take, tolerance, distance = acl_protocol_clip("131_01")
     compressed, report = compress(take, skeleton, tolerance, distance, resample=None)
     assert report.encoded and 0 < report.max_error <= tolerance
     back = reloaded(compressed, skeleton)
@@ -554,15 +560,9 @@ def test_hinges_of_a_cmu_clip_get_an_aligned_frame_that_saves_bits_within_the_bo
     """131_01 on ACL's protocol: the knees and elbows (hinges) get a basis and three different steps, the take
     stays within the hard bound (the encoder's measurement and an independent one of the decoded take), decoding
     gives the encoder's values bit for bit, and the residuals are smaller than with no frames at all."""
-    path = ASSETS / "131_01.bvh"
-    if not path.exists():
-        pytest.skip(f"shared BVH asset {path} is absent")
-    from dragonfly_addon.core.formats.bvh import read_bvh
     from dragonfly_addon.core.offline.compression import search
 
-    model = read_bvh(path)
-    skeleton, take = model.skeleton, every_fifth_frame(model.takes[0])
-    tolerance, distance = 0.01 / CM_PER_UNIT, 3.0 / CM_PER_UNIT
+    skeleton, take, tolerance, distance = acl_protocol_clip("131_01")
     assert search.ALIGNED_FRAMES
     compressed, report = compress(take, skeleton, tolerance, distance, effort="fast", resample=None)
     aligned = _aligned_codes(compressed)

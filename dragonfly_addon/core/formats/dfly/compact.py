@@ -60,6 +60,19 @@ def _bytes(r: _SectionReader, count: int, what: str) -> np.ndarray:
     return out
 
 
+def _bone_name(r, where: str, t: int, track_at: int, bones) -> str:
+    """Track ``t``'s bone name (a varint length, then UTF-8), which must be one of ``bones``."""
+    length = _varint(r, f"{where} track #{t} bone name length")
+    raw = bytes(_bytes(r, length, f"{where} track #{t} bone name ({length} bytes)"))
+    try:
+        bone = raw.decode("utf-8")
+    except UnicodeDecodeError as error:
+        raise r.fail(f"{where} track #{t} bone name is not valid UTF-8 ({error.reason})", track_at) from None
+    if bone not in bones:
+        raise r.fail(f"{where}: track for unknown bone {bone!r}", track_at)
+    return bone
+
+
 def read_compact(r: _SectionReader, name: str, bones: set) -> tuple[codec.EncodedTake, dict[str, int]]:
     """A compact record and the byte offset of each part it names (as ``takes._read_encoded``)."""
     where = f"take {name!r}"
@@ -77,14 +90,7 @@ def read_compact(r: _SectionReader, name: str, bones: set) -> tuple[codec.Encode
     tracks, seen, used = [], set(), set()
     for t in range(track_count):
         track_at = r.pos
-        length = _varint(r, f"{where} track #{t} bone name length")
-        raw = bytes(_bytes(r, length, f"{where} track #{t} bone name ({length} bytes)"))
-        try:
-            bone = raw.decode("utf-8")
-        except UnicodeDecodeError as error:
-            raise r.fail(f"{where} track #{t} bone name is not valid UTF-8 ({error.reason})", track_at) from None
-        if bone not in bones:
-            raise r.fail(f"{where}: track for unknown bone {bone!r}", track_at)
+        bone = _bone_name(r, where, t, track_at, bones)
         if bone in seen:
             raise r.fail(f"{where}: bone {bone!r} has two tracks", track_at)
         seen.add(bone)
@@ -298,14 +304,7 @@ def _packed_bones(r: _SectionReader, where: str, bitmap: int, bones: list[str]) 
         if index:
             bone = bones[index - 1]
         else:
-            length = _varint(r, f"{where} track #{t} bone name length")
-            raw = bytes(_bytes(r, length, f"{where} track #{t} bone name ({length} bytes)"))
-            try:
-                bone = raw.decode("utf-8")
-            except UnicodeDecodeError as error:
-                raise r.fail(f"{where} track #{t} bone name is not valid UTF-8 ({error.reason})", track_at) from None
-            if bone not in bones:
-                raise r.fail(f"{where}: track for unknown bone {bone!r}", track_at)
+            bone = _bone_name(r, where, t, track_at, bones)
         if bone in seen:
             raise r.fail(f"{where}: bone {bone!r} has two tracks", track_at)
         seen.add(bone)

@@ -73,17 +73,23 @@ def _bone_name(r, where: str, t: int, track_at: int, bones) -> str:
     return bone
 
 
-def read_compact(r: _SectionReader, name: str, bones: set) -> tuple[codec.EncodedTake, dict[str, int]]:
-    """A compact record and the byte offset of each part it names (as ``takes._read_encoded``)."""
-    where = f"take {name!r}"
+def _codec_header(r: _SectionReader, where: str) -> tuple[float, float, int]:
+    """A compressed record's tolerance and distance (float64, >= 0) and its time base count."""
     header_at = r.pos
     tolerance, distance = _floats(r, 2, "<f8", f"{where} codec header")
     for label, value, offset in (("tolerance", tolerance, header_at), ("distance", distance, header_at + 8)):
         if value < 0:
             raise r.fail(f"{where}: codec {label} {value} must be finite and >= 0", offset)
-    offsets: dict[str, int] = {}
     base_count = _varint(r, f"{where} time base count")
     _min_size(r, base_count, 2, f"time bases of {where}")
+    return tolerance, distance, base_count
+
+
+def read_compact(r: _SectionReader, name: str, bones: set) -> tuple[codec.EncodedTake, dict[str, int]]:
+    """A compact record and the byte offset of each part it names (as ``takes._read_encoded``)."""
+    where = f"take {name!r}"
+    tolerance, distance, base_count = _codec_header(r, where)
+    offsets: dict[str, int] = {}
     bases = [_time_base(r, f"{where} time base #{b}", b, offsets) for b in range(base_count)]
     track_count = _varint(r, f"{where} track count")
     _min_size(r, track_count, 3, f"tracks of {where}")
@@ -224,14 +230,8 @@ def read_packed(r: _SectionReader, name: str, bones: list[str]) -> tuple[codec.E
     flags = r.u8(f"{where} record flags")
     if flags & ~1:
         raise r.fail(f"{where}: unknown record flags {flags:#x} (bit 0: tracks by a bitmap of the skeleton)", flags_at)
-    header_at = r.pos
-    tolerance, distance = _floats(r, 2, "<f8", f"{where} codec header")
-    for label, value, offset in (("tolerance", tolerance, header_at), ("distance", distance, header_at + 8)):
-        if value < 0:
-            raise r.fail(f"{where}: codec {label} {value} must be finite and >= 0", offset)
+    tolerance, distance, base_count = _codec_header(r, where)
     offsets: dict[str, int] = {}
-    base_count = _varint(r, f"{where} time base count")
-    _min_size(r, base_count, 2, f"time bases of {where}")
     bases = [_packed_time_base(r, f"{where} time base #{b}", b, offsets) for b in range(base_count)]
     names = _packed_bones(r, where, flags & 1, bones)
     masks_at = r.pos

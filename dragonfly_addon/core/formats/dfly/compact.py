@@ -73,6 +73,17 @@ def _bone_name(r, where: str, t: int, track_at: int, bones) -> str:
     return bone
 
 
+def _raw_values(r: _SectionReader, code: codec.ChannelCode, keys: int, width: int, label: str) -> codec.ChannelCode:
+    """A verbatim channel's float64 values (and CUBICSPLINE tangents), the size checked before reading."""
+    arrays = 3 if code.interpolation == Interpolation.CUBICSPLINE else 1
+    _min_size(r, keys, 8 * width * arrays, f"{label} values")
+    parts = [_floats(r, keys * width, "<f8", f"{label} values").reshape(keys, width) for _ in range(arrays)]
+    code.values = parts[0]
+    if arrays == 3:
+        code.in_tangents, code.out_tangents = parts[1:]
+    return code
+
+
 def _codec_header(r: _SectionReader, where: str) -> tuple[float, float, int]:
     """A compressed record's tolerance and distance (float64, >= 0) and its time base count."""
     header_at = r.pos
@@ -176,13 +187,7 @@ def _channel_code(r: _SectionReader, label: str, kind: str, bases: list[codec.Ti
     code = codec.ChannelCode(kind, Interpolation(mode), base_index, kind_code)
     keys, width = bases[base_index].count, CHANNEL_WIDTH[kind]
     if kind_code == codec.RAW:
-        arrays = 3 if code.interpolation == Interpolation.CUBICSPLINE else 1
-        _min_size(r, keys, 8 * width * arrays, f"{label} values")
-        parts = [_floats(r, keys * width, "<f8", f"{label} values").reshape(keys, width) for _ in range(arrays)]
-        code.values = parts[0]
-        if arrays == 3:
-            code.in_tangents, code.out_tangents = parts[1:]
-        return code
+        return _raw_values(r, code, keys, width, label)
     if code.interpolation == Interpolation.CUBICSPLINE:
         raise r.fail(f"{label}: a CUBICSPLINE channel cannot be on a lattice", at)
     if keys < 2:
@@ -356,13 +361,7 @@ def _packed_code(r: _SectionReader, label: str, kind: str, bases: list[codec.Tim
     if not lattice:
         if head & 0xE0:
             raise r.fail(f"{label}: verbatim channel with lattice bits {head & 0xE0:#x}", at)
-        arrays = 3 if code.interpolation == Interpolation.CUBICSPLINE else 1
-        _min_size(r, keys, 8 * width * arrays, f"{label} values")
-        parts = [_floats(r, keys * width, "<f8", f"{label} values").reshape(keys, width) for _ in range(arrays)]
-        code.values = parts[0]
-        if arrays == 3:
-            code.in_tangents, code.out_tangents = parts[1:]
-        return code
+        return _raw_values(r, code, keys, width, label)
     relative, has_basis, per_component = head >> 5 & 1, head >> 6 & 1, head >> 7 & 1
     if code.interpolation == Interpolation.CUBICSPLINE:
         raise r.fail(f"{label}: a CUBICSPLINE channel cannot be on a lattice", at)

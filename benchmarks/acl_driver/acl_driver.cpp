@@ -106,6 +106,26 @@ namespace
 			context.decompress_tracks(writer);
 		}
 	}
+
+	// Decompress every sample `repeat` times (microseconds per pose into `us`, the poses into `out`); ACL's own
+	// max error of the compressed tracks against the raw ones.
+	template<typename settings_type>
+	float decompress_and_measure(iallocator& allocator, const track_array_qvvf& tracks,
+								 const compressed_tracks& compressed, const itransform_error_metric& error_metric,
+								 int repeat, uint32_t bones, uint32_t samples, float rate, float duration,
+								 std::vector<float>& out, std::vector<double>& us)
+	{
+		decompression_context<settings_type> context;
+		if (!context.initialize(compressed))
+			fail("decompression_context::initialize failed");
+		for (int r = 0; r < repeat; ++r)
+		{
+			const auto start = std::chrono::steady_clock::now();
+			decompress_all(context, bones, samples, rate, duration, out.data());
+			us.push_back(seconds_since(start) * 1e6 / samples);
+		}
+		return calculate_compression_error(allocator, tracks, context, error_metric).error;
+	}
 }
 
 int main(int argc, char** argv)
@@ -229,32 +249,12 @@ int main(int argc, char** argv)
 	std::vector<float> out(raw.size());
 	std::vector<double> decompress_us;
 	float acl_max_error = 0.0F;
-	if (full)
-	{
-		decompression_context<debug_transform_decompression_settings> context;
-		if (!context.initialize(*compressed))
-			fail("decompression_context::initialize failed");
-		for (int r = 0; r < repeat; ++r)
-		{
-			const auto start = std::chrono::steady_clock::now();
-			decompress_all(context, bones, samples, rate, duration, out.data());
-			decompress_us.push_back(seconds_since(start) * 1e6 / samples);
-		}
-		acl_max_error = calculate_compression_error(allocator, tracks, context, error_metric).error;
-	}
+	if (full)  // the debug settings decompress every format, the lossless ones included
+		acl_max_error = decompress_and_measure<debug_transform_decompression_settings>(
+			allocator, tracks, *compressed, error_metric, repeat, bones, samples, rate, duration, out, decompress_us);
 	else
-	{
-		decompression_context<default_transform_decompression_settings> context;
-		if (!context.initialize(*compressed))
-			fail("decompression_context::initialize failed");
-		for (int r = 0; r < repeat; ++r)
-		{
-			const auto start = std::chrono::steady_clock::now();
-			decompress_all(context, bones, samples, rate, duration, out.data());
-			decompress_us.push_back(seconds_since(start) * 1e6 / samples);
-		}
-		acl_max_error = calculate_compression_error(allocator, tracks, context, error_metric).error;
-	}
+		acl_max_error = decompress_and_measure<default_transform_decompression_settings>(
+			allocator, tracks, *compressed, error_metric, repeat, bones, samples, rate, duration, out, decompress_us);
 
 	std::ofstream file(argv[2], std::ios::binary);
 	file.write("DFACLOUT", 8);

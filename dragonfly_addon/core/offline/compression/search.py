@@ -399,14 +399,12 @@ class Encoder:
                             cand = t[gain[t] < 0]
                             if not len(cand):
                                 continue
-                            rows = q[cand].copy(); rows[:, c] += delta
-                            values = self._played_q(lat.code, rows)
-                            own_parts = {k: parts[k][cand, b] for k in parts}
-                            own_parts[kind] = values
-                            own = compose(own_parts["translation"], own_parts["rotation"], own_parts["scale"])
-                            new = own if p < 0 else model[cand, p] @ own
-                            change = new @ np.linalg.inv(model[cand, b])
-                            moved_m = change[:, None] @ model[cand][:, subtree]
+                            rows = q[cand].copy()
+                            rows[:, c] += delta
+                            values, moved_m = self._moved_subtree(
+                                lat.code, kind, rows, {k: parts[k][cand, b] for k in parts},
+                                None if p < 0 else model[cand, p], np.linalg.inv(model[cand, b]),
+                                model[cand][:, subtree])
                             err = self._time_errors(moved_m, cand, subtree).max(axis=1)
                             okk = err <= limit
                             acc = cand[okk]
@@ -542,6 +540,18 @@ class Encoder:
             model_q[:, b] = own if parent is None else parent @ own
         return self.repair(out, parts, model_q, bones)
 
+    def _moved_subtree(self, code: ChannelCode, kind: str, q: np.ndarray, own: dict, parent, inverse: np.ndarray,
+                       subtree: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A bone's channel ``kind`` (lattice ``code``) moved to the lattice points ``q`` (n, C') at n times: the values
+        it then plays (n, C) and the model matrices (n, S, 4, 4) of the bone's subtree, from the bone's local parts
+        there (``own``: {kind: (n, C)}), its parent's model matrices (n, 4, 4; None at a root), the inverse of its
+        own (n, 4, 4) and the subtree's (n, S, 4, 4): the subtree turns with the bone, ``new @ inv(old)``."""
+        values = self._played_q(code, q)
+        parts = {**own, kind: values}
+        local = compose(parts["translation"], parts["rotation"], parts["scale"])
+        placed = local if parent is None else parent @ local
+        return values, (placed @ inverse)[:, None] @ subtree
+
     def _time_errors(self, model: np.ndarray, times, bones) -> np.ndarray:
         """Largest virtual-vertex displacement (n, B) of ``bones`` at ``times`` (indices of the measured times),
         ``model`` (n, B, 4, 4) their model matrices."""
@@ -583,15 +593,10 @@ class Encoder:
             q = (qs[i] if i in qs else chosen[i].q)[sel[rows_at]].copy()
             q[:, c] += step
             valid = (q[:, c] >= 0) & (q[:, c] <= MAX_LEVEL)
-            values = self._played_q(chosen[i].code, q)
-            own_parts = {k: local[k][rows_at, b] for k in local}
-            own_parts[kind] = values
-            own = compose(own_parts["translation"], own_parts["rotation"], own_parts["scale"])
-            p = int(parents[b])
-            new = own if p < 0 else placed[rows_at, p] @ own
-            change = new @ inverse[rows_at, b]
-            subtree = self.subtrees[b]
-            moved = change[:, None] @ placed[rows_at][:, subtree]
+            p, subtree = int(parents[b]), self.subtrees[b]
+            values, moved = self._moved_subtree(chosen[i].code, kind, q, {k: local[k][rows_at, b] for k in local},
+                                                None if p < 0 else placed[rows_at, p], inverse[rows_at, b],
+                                                placed[rows_at][:, subtree])
             return valid, values, moved, self._time_errors(moved, sel[rows_at], subtree)
 
         inside = {b: np.isin(bones, self.subtrees[b]) for b in {self.active[i].bone for i in movable}}

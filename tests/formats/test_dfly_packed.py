@@ -411,14 +411,19 @@ def test_the_numbers_the_record_stores():
     assert codec.rotation_int16(quat_normalize(np.array([0.1, 0.2, 0.3, 0.9]))) is None  # not int16-made
 
 
+def tracks_reversed(take: Take) -> Take:
+    """The hand-built ``take`` with its tracks in reverse skeleton order (the same codes and lattice indices)."""
+    encoded = core.encoding(take)
+    channels = [(t.bone, copy.deepcopy(c), _indices(encoded, t.bone, c.kind))
+                for t in reversed(encoded.tracks) for c in t.channels]
+    return codec.decode(hand_encoding(channels, encoded.time_bases[0].count), "reordered")
+
+
 def test_tracks_out_of_skeleton_order_are_named_one_by_one(hand):
     """Tracks in skeleton order are a bitmap; out of order, each names its bone by index; the record size follows
     (``take_record_size(take, skeleton)`` is what the writer writes; without the skeleton, names are spelt out)."""
     model, take = hand
-    encoded = core.encoding(take)
-    channels = [(t.bone, copy.deepcopy(c), _indices(encoded, t.bone, c.kind))
-                for t in reversed(encoded.tracks) for c in t.channels]
-    reordered = codec.decode(hand_encoding(channels, encoded.time_bases[0].count), "reordered")
+    reordered = tracks_reversed(take)
     data = dfly.dumps(dataclasses.replace(model, takes=[reordered]))
     walked = walk_packed(data, model.skeleton.names)[0]
     assert walked["names"] == ["spine", "root"] and not data[walked["at"]["flags"]] & 1
@@ -515,6 +520,41 @@ def test_empty_channel_mask(data, record):
 def test_time_base_mode_3(data, record):
     (_bone, _kind), code = code_of(record, lattice=1)
     refused(patched(data, code["at"], "B", data[code["at"]] | 0x18), "time base mode 3", code["at"])
+
+
+def test_time_base_without_keys(data, record):
+    base = next(b for b in record["bases"] if b["kind"] == codec.EXPLICIT)
+    refused(spliced(data, base["at"] + 1, varint(0)), "a time base needs at least one key", base["at"])
+
+
+def test_lattice_channel_on_a_one_key_time_base(data, record):
+    """A uniform time base used by one lattice channel only, its count made 1."""
+    users = {}
+    for key, code in record["codes"].items():
+        users.setdefault(code["base"], []).append((key, code))
+    b, ((_key, code),) = next((b, u) for b, u in users.items() if len(u) == 1 and u[0][1]["lattice"]
+                              and record["bases"][b]["kind"] in (codec.UNIFORM, codec.UNIFORM_RATE))
+    refused(spliced(data, record["bases"][b]["at"] + 1, varint(1)),
+            f"a lattice channel needs at least 2 keys, time base #{b} has 1", code["at"])
+
+
+def test_time_base_no_channel_uses(data, record):
+    """The last channels name their time bases as "the next one": the first of them made "the previous one"
+    leaves the last base unused."""
+    (_bone, _kind), code = code_of(record, lattice=1, base=len(record["bases"]) - 2, base_mode=1)
+    last = len(record["bases"]) - 1
+    assert [c["base"] for c in record["codes"].values()].count(last) == 1
+    refused(patched(data, code["at"], "B", data[code["at"]] & ~0x18), f"time base #{last}: not used by any channel",
+            record["bases"][last]["at"])
+
+
+def test_two_tracks_of_one_bone_by_index(hand):
+    """Tracks out of skeleton order name their bones by index: the second made the first's bone."""
+    model, take = hand
+    data = dfly.dumps(dataclasses.replace(model, takes=[tracks_reversed(take)]))
+    at = walk_packed(data, model.skeleton.names)[0]["at"]["tracks"]
+    assert data[at] == 2 and data[at + 1] < 0x80 and data[at + 2] < 0x80  # two tracks, one-byte indices
+    refused(patched(data, at + 2, "B", data[at + 1]), "bone 'spine' has two tracks", at + 2)
 
 
 def test_time_base_out_of_range(data, record):

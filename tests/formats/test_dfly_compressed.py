@@ -1056,3 +1056,18 @@ def test_checkpoint_spacing_below_four_keys_is_refused(monkeypatch, data):
     take = next(t for t in model.takes if isinstance(t, compressed_sampling.CompressedTake))
     with pytest.raises(DragonflyFormatError, match="CHECKPOINT must be at least 4 keys, got 3"):
         core.sample(take, model.skeleton, np.array([take.start]))
+
+
+@pytest.mark.parametrize("steps, message", [(np.array([1e-3, 2e-3]), "one or one per component"),
+                                             (np.array([1e-3, -2e-3, 1e-3]), "must be finite and positive")])
+def test_per_component_steps_of_the_wrong_shape_or_sign_are_refused(model_and_take, steps, message):
+    """An encoding built in code (not read from a file) with a lattice's per-component steps the wrong length or not
+    positive is refused by the structure check, naming the channel, before anything is decoded."""
+    encoded = copy.deepcopy(codec.encoding(model_and_take[1]))
+    track, code = next((t, c) for t in encoded.tracks for c in t.channels
+                       if c.codec == codec.LATTICE and c.components == 3)
+    code.step = steps
+    with pytest.raises(DragonflyFormatError, match=rf"bone {track.bone!r} {code.kind}: lattice step .*{message}"):
+        codec.check_structure(encoded)
+    with pytest.raises(DragonflyFormatError, match=message):
+        codec.decode(encoded, "bad")
